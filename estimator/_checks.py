@@ -1,0 +1,38 @@
+"""Input checks at the package edge: every message names the argument."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_last_dim(value, name: str, n: int) -> np.ndarray:
+    """Return ``value`` as a finite float array whose last axis has length ``n``."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be numeric, shape (..., {n}): {exc}") from None
+    if arr.ndim == 0 or arr.shape[-1] != n:
+        raise ValueError(f"{name} must have shape (..., {n}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
+    return arr
+
+
+def as_unit_vector(value, name: str) -> np.ndarray:
+    """Return ``value`` as a unit 3-vector; a non-unit vector is normalised, a zero one refused."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must be a 3-vector, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
+    norm = float(np.linalg.norm(arr))
+    if norm == 0.0:
+        raise ValueError(f"{name} is the zero vector; give a direction such as [1, 0, 0]")
+    return arr / norm
+
+
+def positive(value, name: str) -> float:
+    v = float(value)
+    if not np.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return v
