@@ -12,7 +12,7 @@ def as_last_dim(value, name: str, n: int) -> np.ndarray:
         raise TypeError(f"{name} must be numeric, shape (..., {n}): {exc}") from None
     if arr.ndim == 0 or arr.shape[-1] != n:
         raise ValueError(f"{name} must have shape (..., {n}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
     return arr

@@ -134,8 +134,11 @@ def _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d):
     r1 = g1 - sum(jx[j][1] * w[j] for j in wrows)
     det = m00 * m11 - m01 * m10
     fro2 = m00 * m00 + m01 * m01 + m10 * m10 + m11 * m11
-    bad = np.abs(det) <= rcond * fro2
-    if np.any(bad):
+    if isinstance(det, float):   # one configuration: skip numpy's per-call overhead
+        bad = abs(det) <= rcond * fro2
+    else:
+        bad = np.abs(det) <= rcond * fro2
+    if bad is True or (bad is not False and bad.any()):
         idx = np.unravel_index(int(np.argmax(bad)), np.shape(bad)) if np.ndim(bad) else ()
         tl_b = np.broadcast_to(tl, np.shape(bad))[idx]
         d_b = np.broadcast_to(d, np.shape(bad))[idx]
@@ -222,7 +225,7 @@ def sense_wrench(psi, tau, params: RobotParams, prior: ContactPrior | None = Non
             w = _sense_minimum_norm(jx, g0, g1, rcond)
         else:
             w = _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d)
-        if isinstance(w[0], float) and all(isinstance(x, float) for x in w):
+        if all(type(x) is float for x in w):
             return np.array(w)
         return np.stack(np.broadcast_arrays(*w), axis=-1)
 

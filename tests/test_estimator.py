@@ -126,7 +126,8 @@ def test_jx_accurate_near_straight_pose():
     for e in [1e-1, 1e-3, 1e-5, 1e-7, 1e-9, 1e-12, 0.0, -1e-6]:
         psi = np.array([np.pi / 2 + e, 0.3])
         J = est.jacobian_x_psi(psi, L)
-        E = mp.mpf(float(psi[0])) - mp.pi / 2
+        # theta_0 is the double nearest pi/2; the subtraction is exact (Sterbenz)
+        E = mp.mpf(float(psi[0])) - mp.mpf(np.pi / 2)
         d = mp.mpf(0.3)
         if E == 0:
             a, b, c = mp.mpf(-0.5), mp.mpf(0), mp.mpf(0)
@@ -134,7 +135,7 @@ def test_jx_accurate_near_straight_pose():
             a = (1 - mp.cos(E) - E * mp.sin(E)) / E ** 2
             b = (E * mp.cos(E) - mp.sin(E)) / E ** 2
             c = (mp.cos(E) - 1) / E
-        ref = [L * mp.cos(d) * a, L * b, -L * mp.sin(d) * c, mp.sin(mp.pi / 2 + E) - 1]
+        ref = [L * mp.cos(d) * a, L * b, -L * mp.sin(d) * c, mp.cos(E) - 1]  # sin(theta_L) - 1 = cos(E) - 1
         got = [J[0, 0], J[2, 0], J[0, 1], J[5, 1]]
         for g, r in zip(got, ref):
             assert abs(g - float(r)) <= 1e-14 * max(1.0, abs(float(r))) + 4e-16 * L, (e, g, float(r))

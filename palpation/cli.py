@@ -1,0 +1,132 @@
+"""The ``palpation`` command line (argparse: in the standard library, and subcommands with
+their own --help are all this CLI needs)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import BadInput, RunFailed
+
+PROG = "palpation"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with DESIGN.md's one-line error: ``palpation: error: ...``, exit 2."""
+
+    def error(self, message):
+        raise BadInput(f"{message} (see '{self.prog} --help')")
+
+
+def _floats3(text):
+    try:
+        vals = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers like 1,0,0, got {text!r}") from None
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers like 1,0,0, got {text!r}")
+    return vals
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    p = _Parser(prog=PROG, description="Stiffness mapping by intrinsic force sensing of a continuum robot.")
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    s = sub.add_parser("scan", help="run a scan job (no CONFIG: the built-in simulated demo)")
+    s.add_argument("config", nargs="?", help="config TOML (default: the paper's setup, simulated)")
+    s.add_argument("-o", "--output", help="scan file to write (default: scan.h5)")
+    s.add_argument("--resume", action="store_true", help="complete an interrupted scan file")
+    s.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    s.add_argument("--dry-run", action="store_true", help="plan and check only; nothing moves")
+    s.add_argument("--no-plot", action="store_true", help="do not save the map picture")
+
+    s = sub.add_parser("map", help="rebuild the map from a scan file's samples")
+    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("--spacing-mm", type=float, help="map grid spacing, mm (default from the file's config)")
+    s.add_argument("--smoothing", type=float, help="spline smoothing (default: from the measured noise)")
+
+    s = sub.add_parser("detect", help="list detected inclusions")
+    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+
+    s = sub.add_parser("show", help="plot a scan file")
+    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("-o", "--output", help="PNG to write (default: SCAN_<kind>.png)")
+    s.add_argument("--kind", choices=["surface", "heatmap", "path"], default="surface")
+
+    s = sub.add_parser("analyze", help="sensibility analysis of a configuration (Table III, Fig. 6)")
+    s.add_argument("--theta-l", type=float, required=True, metavar="DEG", help="theta_L, degrees (90 = straight)")
+    s.add_argument("--delta", type=float, required=True, metavar="DEG", help="delta, degrees")
+    s.add_argument("--length-mm", type=float, default=None, help="backbone length L, mm (default 50, Table II)")
+    s.add_argument("--normal", type=_floats3, default=None, metavar="X,Y,Z",
+                   help="a surface normal in BDS: report how well its force is sensed")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--plot", metavar="OUT.png", help="save the Fig. 6 picture")
+
+    s = sub.add_parser("calibrate", help="calibration and validation")
+    csub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
+    c = csub.add_parser("kinematics", help="fit the eq (32) correction from desired/actual theta_L")
+    c.add_argument("data", help="CSV with columns desired_deg,actual_deg")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--plot", metavar="OUT.png", help="save the Fig. 10 picture")
+    c = csub.add_parser("loadcells", help="tare and per-channel gain from a known weight")
+    c.add_argument("config", nargs="?", help="config TOML (default: simulated rig)")
+    c.add_argument("--mass-g", type=float, default=50.0, help="the known weight, grams (default 50)")
+    c.add_argument("--yes", action="store_true", help="do not wait for Enter between steps")
+    c = csub.add_parser("forces", help="Experiment I: force sensing against known weights")
+    c.add_argument("data", nargs="?", help="CSV of theta_l_deg,delta_deg,fx_n,fy_n,fz_n,tau1_n,tau2_n,tau3_n")
+    c.add_argument("--sim", action="store_true", help="run the paper's protocol on the simulated rig")
+    c.add_argument("--seed", type=int, default=0, help="simulation seed (with --sim)")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--plot", metavar="OUT.png", help="save the Fig. 13 picture")
+
+    s = sub.add_parser("hardware", help="hardware checks")
+    hsub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
+    h = hsub.add_parser("check", help="connect the configured stage and load cells and report")
+    h.add_argument("config", nargs="?", help="config TOML (default: simulated rig)")
+
+    sub.add_parser("config", help="print the default config as commented TOML")
+
+    s = sub.add_parser("info", help="summary of a scan file")
+    s.add_argument("scan", help="scan file (HDF5)")
+    return p
+
+
+def _dispatch(args) -> int:
+    from . import commands
+
+    handler = getattr(commands, f"cmd_{args.command}")
+    return handler(args) or 0
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return _dispatch(args)
+    except (BadInput, RunFailed) as exc:
+        if debug:
+            raise
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"{PROG}: error: interrupted", file=sys.stderr)
+        return 1
+    except BrokenPipeError:
+        return 1
+    except Exception as exc:  # a bug: still one line, but say how to see it
+        if debug:
+            raise
+        print(f"{PROG}: error: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
