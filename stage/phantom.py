@@ -1,0 +1,152 @@
+"""The simulated sample: a silicone strip with rigid spherical inclusions.
+
+Contact model (why this one)
+----------------------------
+The paper's Fig. 16 explains its map: a 0.5 mm indentation does not move the balls;
+the force comes from the *local* deformation of the silicone between probe and ball.
+So the model is a flat probe of radius ``a`` indenting an elastic layer bonded to a
+rigid body below, whose local thickness h(x, y) is the silicone between the surface
+and whatever is rigid underneath: the top of a ball where there is one, else the
+table under the strip. Its stiffness is the flat-punch half-space value 2 a E* with
+the bonded thin-layer correction of Dimitriadis et al. (Biophys. J. 2002) for an
+incompressible layer:
+
+    k(h) = 2 a E/(1 - nu^2) * (1 + 1.133 chi + 1.283 chi^2 + 0.769 chi^3 + 0.0975 chi^4),
+    chi = a / h.
+
+Over a ball of radius R at depth d (surface to top of ball),
+h(r) = d + R - sqrt(R^2 - r^2) for lateral distance r < R. This reproduces Fig. 15:
+equal-depth balls have the same minimum h = d and so peaks of equal height; a bigger
+ball keeps h small over a larger r, so its peak and contour are wider; a deeper ball
+has a larger minimum h and a lower peak. The probe's finite footprint is modelled by
+averaging k over a 7-point stencil of the contact disk. The modulus carries a smooth
+nonuniformity and small isolated spikes (the paper's hand-mixed, naturally cured
+silicone). Forces are linear in the indentation depth, as the paper's
+stiffness = force / depth assumes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Inclusion:
+    """A rigid ball: centre (x, y) in stage mm, diameter mm, depth mm (surface to top)."""
+
+    center_mm: tuple[float, float]
+    diameter_mm: float
+    depth_mm: float
+
+
+PAPER_INCLUSIONS = (
+    Inclusion((12.0, 10.0), 6.34, 0.5),
+    Inclusion((30.0, 10.0), 9.51, 0.5),
+    Inclusion((50.0, 10.0), 12.69, 0.5),
+)
+
+
+def _thin_layer_factor(chi):
+    return 1 + 1.133 * chi + 1.283 * chi ** 2 + 0.769 * chi ** 3 + 0.0975 * chi ** 4
+
+
+@dataclass(frozen=True)
+class Phantom:
+    """A strip with its corner at stage X = Y = 0, length along X, width along Y.
+
+    Parameters
+    ----------
+    size_mm : (length, width, thickness), mm.
+    youngs_modulus_mpa : silicone modulus E, MPa.
+    nonuniformity : relative amplitude of the smooth modulus variation (0.1 = +/-10 %).
+    spikes : number of small isolated stiff spots; spike_amplitude their relative height.
+    inclusions : the rigid balls.
+    seed : seeds the nonuniformity and spikes.
+    probe_radius_mm : contact radius a of the probe tip, mm.
+    poisson : Poisson ratio of the silicone.
+    """
+
+    size_mm: tuple[float, float, float] = (62.0, 20.0, 15.0)
+    youngs_modulus_mpa: float = 0.1
+    nonuniformity: float = 0.06
+    spikes: int = 6
+    spike_amplitude: float = 0.35
+    inclusions: tuple[Inclusion, ...] = PAPER_INCLUSIONS
+    seed: int = 0
+    probe_radius_mm: float = 0.75
+    poisson: float = 0.5
+    _field: dict = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        L, W, T = (float(v) for v in self.size_mm)
+        if min(L, W, T) <= 0:
+            raise ValueError(f"size_mm must be three positive lengths, got {list(self.size_mm)}")
+        for i, inc in enumerate(self.inclusions):
+            x, y = inc.center_mm
+            R = inc.diameter_mm / 2
+            where = f"inclusions[{i}]"
+            if inc.diameter_mm <= 0 or inc.depth_mm <= 0:
+                raise ValueError(f"{where}: diameter_mm and depth_mm must be positive")
+            if not (0 <= x <= L and 0 <= y <= W):
+                raise ValueError(f"{where}: center_mm {list(inc.center_mm)} is outside the "
+                                 f"{L:g} x {W:g} mm strip (corner at 0, 0)")
+            if inc.depth_mm + inc.diameter_mm > T:
+                raise ValueError(f"{where}: depth {inc.depth_mm:g} + diameter {inc.diameter_mm:g} mm "
+                                 f"exceeds the strip thickness {T:g} mm")
+        rng = np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x5EED])
+        k = rng.uniform(2 * np.pi / 45, 2 * np.pi / 15, (4, 2)) * rng.choice([-1, 1], (4, 2))
+        phase = rng.uniform(0, 2 * np.pi, 4)
+        sx = rng.uniform(0, L, self.spikes)
+        sy = rng.uniform(0, W, self.spikes)
+        sa = self.spike_amplitude * rng.uniform(0.5, 1.0, self.spikes)
+        object.__setattr__(self, "_field", dict(k=k, phase=phase, sx=sx, sy=sy, sa=sa))
+
+    def modulus(self, x, y):
+        """Local Young's modulus E(x, y), MPa."""
+        f = self._field
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        smooth = sum(np.cos(f["k"][i, 0] * x + f["k"][i, 1] * y + f["phase"][i]) for i in range(4)) / 2.0
+        spikes = sum(f["sa"][i] * np.exp(-((x - f["sx"][i]) ** 2 + (y - f["sy"][i]) ** 2) / (2 * 0.3 ** 2))
+                     for i in range(len(f["sa"])))
+        return self.youngs_modulus_mpa * (1 + self.nonuniformity * np.clip(smooth, -1, 1)) * (1 + spikes)
+
+    def layer_thickness(self, x, y):
+        """Silicone between surface and the rigid body below, h(x, y), mm."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        h = np.full(np.broadcast(x, y).shape, float(self.size_mm[2]))
+        for inc in self.inclusions:
+            R = inc.diameter_mm / 2
+            r2 = (x - inc.center_mm[0]) ** 2 + (y - inc.center_mm[1]) ** 2
+            inside = r2 < R * R
+            hb = inc.depth_mm + R - np.sqrt(np.where(inside, R * R - r2, 0.0))
+            h = np.where(inside, np.minimum(h, hb), h)
+        return h
+
+    def _local_stiffness(self, x, y):
+        a = self.probe_radius_mm
+        e_star = self.modulus(x, y) / (1 - self.poisson ** 2)
+        return 2 * a * e_star * _thin_layer_factor(a / self.layer_thickness(x, y))
+
+    def stiffness(self, x, y):
+        """Contact stiffness under the probe at (x, y), N/mm; 0 off the strip."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        a = self.probe_radius_mm
+        # 7-point disk stencil at 0.6 a: centre and a hexagon (equal-area weights)
+        ang = np.arange(6) * np.pi / 3
+        pts = [(0.0, 0.0)] + [(0.6 * a * np.cos(t), 0.6 * a * np.sin(t)) for t in ang]
+        k = sum(self._local_stiffness(x + dx, y + dy) for dx, dy in pts) / len(pts)
+        L, W, _ = self.size_mm
+        on = (x >= 0) & (x <= L) & (y >= 0) & (y <= W)
+        return np.where(on, k, 0.0)
+
+    def to_dict(self) -> dict:
+        return {"size_mm": list(self.size_mm), "youngs_modulus_mpa": self.youngs_modulus_mpa,
+                "nonuniformity": self.nonuniformity, "spikes": self.spikes,
+                "spike_amplitude": self.spike_amplitude, "seed": self.seed,
+                "probe_radius_mm": self.probe_radius_mm, "poisson": self.poisson,
+                "inclusions": [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm,
+                                "depth_mm": i.depth_mm} for i in self.inclusions]}

@@ -1,0 +1,140 @@
+"""The simulated rig: robot, load cells and sample in one, behind SimStage and SimLoadCells.
+
+The robot is driven to the probing configuration psi by joint values computed with the
+*nominal* model (``q = joint_values(psi, nominal)``); a mismatched real robot
+(``actual``) then takes the configuration those q give it, and its actuator forces
+follow eq (15) at that configuration for the contact wrench, plus a common-mode
+preload, per-dwell friction, white noise, 12-bit quantisation and saturation.
+
+Every random draw is a function of (seed, stage position on a micrometre lattice,
+phase, reading index since the stage last moved): a rerun, or a resumed run, reads
+identical samples at the same grid point.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import estimator as est
+
+from .phantom import Phantom
+
+G = 9.80665e-3  # N per gram
+
+
+@dataclass
+class LoadCellModel:
+    """Load-cell chain of the paper's setup (Omega LC703, 12-bit A/D).
+
+    noise_n : white noise per sample, N (std).
+    friction_n : per-dwell friction in the actuation line, N (uniform +/-, per channel).
+    preload_n : common-mode preload on the three backbones, N.
+    range_n : full scale +/-range_n, N; 12 bits over 2 range_n set the quantum.
+    gains : per-channel gain error of the raw signal (1 = exact); calibration undoes it.
+    Defaults give about +/-10 g effective resolution (friction +/-5 g, noise 2 g std),
+    the paper's figure.
+    """
+
+    noise_n: float = 2.0 * G
+    friction_n: float = 5.0 * G
+    preload_n: float = 5.0
+    range_n: float = 20.0
+    bits: int = 12
+    gains: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    @property
+    def quantum_n(self) -> float:
+        return 2 * self.range_n / 2 ** self.bits
+
+
+@dataclass
+class SimRig:
+    """Shared state of the simulated stage, robot, load cells and phantom.
+
+    Parameters
+    ----------
+    phantom : the sample.
+    psi : probing configuration [theta_L, delta], rad.
+    normal, tangent : the tissue's outward normal and a tangent, BDS.
+    surface_z_mm : stage Z at which the probe touches the surface.
+    nominal : the robot model the estimator uses.
+    actual : the simulated real robot (default: the nominal one).
+    loadcells : the load-cell chain.
+    seed : seeds every draw.
+    """
+
+    phantom: Phantom
+    psi: np.ndarray
+    normal: np.ndarray
+    tangent: np.ndarray
+    surface_z_mm: float
+    nominal: est.RobotParams = field(default_factory=est.RobotParams.paper)
+    actual: est.RobotParams | None = None
+    loadcells: LoadCellModel = field(default_factory=LoadCellModel)
+    seed: int = 0
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    reads_since_move: int = 0
+    extra_load_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    tare_offset_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    external_wrench: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.psi = np.asarray(self.psi, float)
+        self.normal = np.asarray(self.normal, float) / np.linalg.norm(self.normal)
+        self.actual = self.actual or self.nominal
+        q = est.joint_values(self.psi, self.nominal)
+        # the configuration the (possibly different) real robot takes for those q
+        self.psi_actual = est.configuration(q, self.actual) if self.actual != self.nominal else self.psi
+
+    def moved(self, new_position):
+        self.position = np.asarray(new_position, float).copy()
+        self.reads_since_move = 0
+
+    def contact_wrench(self) -> np.ndarray:
+        """Wrench of the tissue on the robot at the current stage position, [f; m] N, N mm."""
+        if self.external_wrench is not None:   # Experiment I: weights on a thread
+            return np.asarray(self.external_wrench, float)
+        x, y, z = self.position
+        depth = z - self.surface_z_mm
+        w = np.zeros(6)
+        if depth > 0:
+            w[:3] = float(self.phantom.stiffness(x, y)) * depth * self.normal
+        return w
+
+    def _key(self, phase: int):
+        lattice = [int(round(v * 1000.0)) & 0xFFFFFFFF for v in self.position]
+        return [int(self.seed) & 0xFFFFFFFF, *lattice, phase]
+
+    def read(self, n: int) -> np.ndarray:
+        """n raw readings (n, 3), N, as the load cells would report them."""
+        lc = self.loadcells
+        tau = est.actuation_forces(self.psi_actual, self.contact_wrench(), self.actual)
+        tau = tau + lc.preload_n + self.extra_load_n
+        wkey = self.external_wrench.tobytes() if self.external_wrench is not None else b""
+        extra = [int.from_bytes(wkey[i:i + 4], "little") for i in range(0, len(wkey), 4)]
+        fric = np.random.default_rng(self._key(1) + extra).uniform(-lc.friction_n, lc.friction_n, 3)
+        rng = np.random.default_rng(self._key(2) + extra + [self.reads_since_move])
+        raw = (tau + fric) * np.asarray(lc.gains) + rng.normal(0.0, lc.noise_n, (n, 3))
+        self.reads_since_move += n
+        q = lc.quantum_n
+        raw = np.clip(np.round(raw / q) * q, -lc.range_n, lc.range_n - q)
+        return raw - self.tare_offset_n
+
+    def free_space_tau(self) -> np.ndarray:
+        """Noise-free actuator forces at the probing configuration with no contact, N."""
+        return est.actuation_forces(self.psi_actual, np.zeros(6), self.actual) + self.loadcells.preload_n
+
+    @staticmethod
+    def grams(newtons):
+        return np.asarray(newtons) / G
+
+    @staticmethod
+    def newtons(grams):
+        return np.asarray(grams) * G
+
+
+def paper_probe_psi():
+    """The default probing configuration: theta_L = 60 deg, delta = 0 (Fig. 12)."""
+    return np.array([math.radians(60.0), 0.0])

@@ -1,0 +1,156 @@
+"""Simulated stage and load cells: the same constructors and methods as ``GrblStage``
+and ``Lc3LoadCells``. Simulation-only knobs are the keyword arguments named ``sim_*``."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .base import Limits, LoadCells, Stage
+from .errors import LoadCellError, StageAlarm, StageDisconnected, StageTimeout
+from .motion import MotionModel
+
+DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
+
+
+class SimStage(Stage):
+    """A simulated GRBL stage.
+
+    Parameters (shared with GrblStage)
+    ----------------------------------
+    port, baudrate : ignored (kept so a config switches driver without other changes).
+    limits_mm : soft limits [[x0, x1], [y0, y1], [z0, z1]].
+    feed_mm_min : default feed.
+    home : "unlock" or "home", how connect() leaves the alarm state.
+    timeout_s, tolerance_mm : as GrblStage.
+    motion : MotionModel used for pacing and plan durations.
+
+    Simulation only
+    ---------------
+    sim_rig : the SimRig whose position this stage drives (None: a bare stage).
+    sim_time_scale : 0 = no sleeping; 1 = real time against the motion model.
+    sim_faults : {"alarm_after_moves": N, "disconnect_after_moves": N,
+                  "timeout_after_moves": N}: the fault is raised on move N+1.
+    """
+
+    def __init__(self, port="sim", baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0,
+                 home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None,
+                 sim_rig=None, sim_time_scale=0.0, sim_faults=None):
+        self.port, self.baudrate = port, baudrate
+        self.limits = limits_mm if isinstance(limits_mm, Limits) else Limits.from_list(limits_mm)
+        self.feed_mm_min = float(feed_mm_min)
+        self.home_mode = home
+        self.timeout_s, self.tolerance_mm = timeout_s, tolerance_mm
+        self.motion = motion or MotionModel()
+        self.rig = sim_rig
+        self.time_scale = float(sim_time_scale)
+        self.faults = dict(sim_faults or {})
+        self.moves = 0
+        self.elapsed_s = 0.0   # simulated time spent moving and dwelling
+        self._pos = np.zeros(3) if sim_rig is None else np.asarray(sim_rig.position, float).copy()
+        self._connected = False
+        self.stopped = False
+
+    def connect(self) -> str:
+        self._connected = True
+        self.stopped = False
+        return "Grbl 1.1h ['$' for help] (simulated)"
+
+    def close(self) -> None:
+        self._connected = False
+
+    def _require(self):
+        if not self._connected:
+            raise StageDisconnected("simulated stage is not connected")
+
+    def home(self) -> None:
+        self.move_to(0.0, 0.0, 0.0)
+
+    def _sleep(self, seconds):
+        self.elapsed_s += seconds
+        if self.time_scale > 0 and seconds > 0:
+            time.sleep(seconds * self.time_scale)
+
+    def dwell(self, seconds: float) -> None:
+        """Wait ``seconds`` (scaled by sim_time_scale)."""
+        self._sleep(float(seconds))
+
+    def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
+        self._require()
+        self.limits.check(x, y, z)
+        n = self.moves
+        f = self.faults
+        if "disconnect_after_moves" in f and n >= f["disconnect_after_moves"]:
+            self._connected = False
+            raise StageDisconnected(f"simulated disconnect on move {n + 1} (sim_faults)")
+        if "timeout_after_moves" in f and n >= f["timeout_after_moves"]:
+            raise StageTimeout(f"simulated timeout on move {n + 1}: no 'ok' in {self.timeout_s:g} s (sim_faults)")
+        if "alarm_after_moves" in f and n >= f["alarm_after_moves"]:
+            raise StageAlarm(1, f"simulated on move {n + 1} (sim_faults)")
+        target = self._pos.copy()
+        for i, v in enumerate((x, y, z)):
+            if v is not None:
+                target[i] = float(v)
+        self._sleep(self.motion.move_time(self._pos, target, feed or self.feed_mm_min))
+        self._pos = target
+        self.moves += 1
+        if self.rig is not None:
+            self.rig.moved(target)
+        return target.copy()
+
+    def position(self) -> np.ndarray:
+        self._require()
+        return self._pos.copy()
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
+class SimLoadCells(LoadCells):
+    """Simulated LC3 load cells reading the SimRig.
+
+    Parameters (shared with Lc3LoadCells): port, baudrate, timeout_s, gains.
+
+    Simulation only
+    ---------------
+    sim_rig : the SimRig to read.
+    sim_sample_rate_hz : readings per second (pacing with sim_time_scale).
+    sim_time_scale : as SimStage.
+    sim_fail_after_reads : raise LoadCellError on the read call after this many.
+    """
+
+    def __init__(self, port="sim", baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0),
+                 sim_rig=None, sim_sample_rate_hz=200.0, sim_time_scale=0.0, sim_fail_after_reads=None):
+        if sim_rig is None:
+            raise ValueError("SimLoadCells needs sim_rig")
+        self.port, self.baudrate, self.timeout_s = port, baudrate, timeout_s
+        self.gains = np.asarray(gains, float)
+        self.rig = sim_rig
+        self.rate = float(sim_sample_rate_hz)
+        self.time_scale = float(sim_time_scale)
+        self.fail_after = sim_fail_after_reads
+        self.calls = 0
+        self._connected = False
+
+    def connect(self) -> str:
+        self._connected = True
+        return self.identify()
+
+    def close(self) -> None:
+        self._connected = False
+
+    def identify(self) -> str:
+        return "LC3 sim-1.0"
+
+    def read(self, n: int = 1) -> np.ndarray:
+        if not self._connected:
+            raise LoadCellError("simulated load cells are not connected")
+        if self.fail_after is not None and self.calls >= self.fail_after:
+            raise LoadCellError(f"simulated load-cell timeout on read {self.calls + 1}: no reply to 'READ'")
+        self.calls += 1
+        if self.time_scale > 0:
+            time.sleep(n / self.rate * self.time_scale)
+        return self.rig.read(int(n)) * self.gains
+
+    def tare(self) -> None:
+        self.rig.tare_offset_n = self.rig.tare_offset_n + self.rig.read(16).mean(axis=0)
