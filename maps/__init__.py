@@ -1,0 +1,42 @@
+"""Scan files, spline stiffness maps, inclusion detection and plots."""
+from __future__ import annotations
+
+from .detect import DetectParams, Inclusion, detect_inclusions, score
+from .scanfile import ScanFileError, read_meta, read_samples
+from .stiffness import StiffnessMap, build_map
+
+
+def load(path) -> StiffnessMap:
+    """Load the stiffness map of a scan file.
+
+    Returns the stored /entry/map (with the stored detections, if any); a file without
+    a map (an interrupted scan) gets one built from its samples, not written back
+    (``metadata["map_source"] == "samples"``).
+    """
+    from .detect import read_inclusions
+    from .scanfile import open_checked
+    from .stiffness import read_map
+
+    meta = read_meta(path)
+    with open_checked(path) as f:
+        if meta["has_map"]:
+            m = read_map(f, path)
+            m.metadata["map_source"] = "file"
+            if meta["has_inclusions"]:
+                m.inclusions, m.background_n_per_mm = read_inclusions(f)
+        else:
+            m = None
+    if m is None:
+        s = read_samples(path)
+        u = s.usable
+        if u.sum() < 4:
+            raise ScanFileError(f"{path}: no map stored and only {int(u.sum())} usable samples to build one")
+        m = build_map(s.x[u], s.y[u], s.stiffness[u])
+        m.metadata["map_source"] = "samples"
+    m.metadata.update({k: meta[k] for k in ("status", "start_time", "end_time", "program_name", "version")})
+    m.metadata["sim"] = meta["sim"]
+    return m
+
+
+__all__ = ["DetectParams", "Inclusion", "ScanFileError", "StiffnessMap", "build_map", "detect_inclusions",
+           "load", "read_meta", "read_samples", "score"]

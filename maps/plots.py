@@ -1,0 +1,96 @@
+"""Plots of a scan: the paper's Fig. 15 surface, a heatmap with detections, the scan path.
+Headless (Agg); axes labelled with units; every figure has a colour bar where colour
+carries a value."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_surface(m, path, *, title="Stiffness map", stride: int | None = None):
+    """Fig. 15: the stiffness surface with its contour projected beneath it."""
+    plt = _plt()
+    K = m.stiffness
+    X, Y = np.meshgrid(m.x, m.y)
+    stride = stride or max(1, int(np.ceil(max(K.shape) / 300)))
+    fig = plt.figure(figsize=(9, 6))
+    ax = fig.add_subplot(projection="3d")
+    Km = np.ma.masked_invalid(K)
+    lo = float(np.nanmin(K)) if np.isfinite(K).any() else 0.0
+    hi = float(np.nanmax(K)) if np.isfinite(K).any() else 1.0
+    surf = ax.plot_surface(X[::stride, ::stride], Y[::stride, ::stride], Km[::stride, ::stride],
+                           cmap="viridis", vmin=lo, vmax=hi, linewidth=0, antialiased=True, rcount=200, ccount=200)
+    floor = lo - 0.35 * (hi - lo)
+    if np.isfinite(K).sum() > 4 and hi > lo:
+        ax.contour(X, Y, np.where(np.isfinite(K), K, lo), levels=10, zdir="z", offset=floor, cmap="viridis")
+    ax.set_zlim(floor, hi)
+    ax.set_xlabel("stage X (mm)")
+    ax.set_ylabel("stage Y (mm)")
+    ax.set_zlabel("stiffness (N/mm)")
+    span = [np.ptp(m.x), np.ptp(m.y), 0.5 * max(np.ptp(m.x), np.ptp(m.y))]
+    ax.set_box_aspect([max(s, 1e-9) for s in span])
+    ax.set_title(title)
+    fig.colorbar(surf, ax=ax, shrink=0.6, label="stiffness (N/mm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map and detections"):
+    """Heatmap with every detection outlined and labelled, and the true balls (simulation) dashed."""
+    plt = _plt()
+    from matplotlib.patches import Circle
+    inclusions = m.inclusions if inclusions is None else inclusions
+    fig, ax = plt.subplots(figsize=(10, max(3.5, 10 * np.ptp(m.y) / max(np.ptp(m.x), 1e-9) + 1.5)))
+    im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", aspect="equal",
+                   extent=[m.x[0], m.x[-1], m.y[0], m.y[-1]], interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="stiffness (N/mm)", shrink=0.9)
+    for k, inc in enumerate(inclusions or []):
+        c = Circle(inc.center_mm, inc.diameter_mm / 2, fill=False, ec="red", lw=1.8)
+        ax.add_patch(c)
+        ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm\n{inc.peak_n_per_mm:.2f} N/mm",
+                    (inc.center_mm[0], inc.center_mm[1] + inc.diameter_mm / 2), color="red", fontsize=8,
+                    ha="center", va="bottom")
+    for t in truth or []:
+        ax.add_patch(Circle(t["center_mm"], t["diameter_mm"] / 2, fill=False, ec="white", lw=1.2, ls="--"))
+    handles = [plt.Line2D([], [], color="red", lw=1.8, label="detected")]
+    if truth:
+        handles.append(plt.Line2D([], [], color="white", lw=1.2, ls="--", label="true ball (simulation)"))
+    leg = ax.legend(handles=handles, loc="upper right", fontsize=8, facecolor="0.3", labelcolor="white")
+    leg.get_frame().set_alpha(0.8)
+    ax.set_xlabel("stage X (mm)")
+    ax.set_ylabel("stage Y (mm)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
+    """The planned path in visiting order; finished points coloured by stiffness."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, max(3.5, 10 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.5)))
+    ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path")
+    if len(x):
+        ax.plot(x[0], y[0], "g^", ms=8, label="start", zorder=3)
+    sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
+    if (~done).any():
+        ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
+    fig.colorbar(sc, ax=ax, label="stiffness (N/mm)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("stage X (mm)")
+    ax.set_ylabel("stage Y (mm)")
+    ax.set_title(f"{title}: {int(done.sum())} of {len(x)} points measured")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

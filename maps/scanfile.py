@@ -1,0 +1,344 @@
+"""The scan file: one NeXus-compatible HDF5 file per scan (DESIGN.md).
+
+Durability. The file is created whole, with every planned grid point's row already
+allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
+fsync'd and renamed into place. While the scan runs the HDF5 structure is never
+touched: each finished point's values are written with ``os.pwrite`` straight into its
+row's bytes, flags last, then ``fdatasync``. A ``kill -9`` or power cut at any moment
+therefore leaves a valid HDF5 file in which every row whose flags say "measured" is
+complete. Changes of structure (status, the map, detections) are made on a copy that
+replaces the file atomically.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+# Row flags
+MEASURED = 1          # the row holds a finished point
+BASELINE_REUSED = 2   # tau_free is the run's single baseline, not this point's own
+FORCE_LIMIT = 4       # the normal force exceeded probe.max_force_n; the probe retracted
+SATURATED = 8         # a load-cell reading hit full scale
+NO_CONTACT = 16       # normal force <= 0: the probe did not meet the surface
+
+FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LIMIT: "force_limit",
+              SATURATED: "saturated", NO_CONTACT: "no_contact"}
+
+# name: (trailing shape, dtype, units, description)
+SAMPLE_FIELDS = {
+    "index": ((), "<i8", None, "grid index in plan order"),
+    "x": ((), "<f8", "mm", "stage X of the point"),
+    "y": ((), "<f8", "mm", "stage Y of the point"),
+    "time": ((), "<f8", "s", "seconds since start_time when the point finished"),
+    "tau_free": ((3,), "<f8", "N", "free-space actuator forces (mean)"),
+    "tau_contact": ((3,), "<f8", "N", "actuator forces while indenting (mean)"),
+    "wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS"),
+    "normal_force": ((), "<f8", "N", "f . n, positive when the tissue pushes back"),
+    "stiffness": ((), "<f8", "N/mm", "normal force / indentation depth"),
+    "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact"),
+}
+_WRITTEN = ["time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"]
+
+
+class ScanFileError(ValueError):
+    """A file that is not a readable scan file; the message names the file and the problem."""
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _h5():
+    import h5py
+    return h5py
+
+
+def _str(group, name, value):
+    if name in group:
+        del group[name]
+    group.create_dataset(name, data=value, dtype=_h5().string_dtype())
+
+
+def _fsync_dir(path: Path):
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
+           extra: dict | None = None) -> None:
+    """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically."""
+    h5py = _h5()
+    path = Path(path)
+    xy = np.asarray(xy, float)
+    n = len(xy)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            f.attrs["default"] = "entry"
+            f.attrs["creator"] = f"{program} {version}"
+            e = f.create_group("entry")
+            e.attrs["NX_class"] = "NXentry"
+            e.attrs["default"] = "map"
+            e.attrs["pid"] = os.getpid()
+            e.attrs["host"] = socket.gethostname()
+            _str(e, "status", "running")
+            _str(e, "start_time", now_iso())
+            _str(e, "end_time", "")
+            _str(e, "program_name", program)
+            e["program_name"].attrs["version"] = version
+            _str(e, "config", config_text)
+            for k, v in (extra or {}).items():
+                e.attrs[k] = v
+            s = e.create_group("samples")
+            s.attrs["NX_class"] = "NXdata"
+            s.attrs["signal"] = "stiffness"
+            s.attrs["axes"] = ["x", "y"]   # a 1-D signal with two axes: viewers draw a scatter
+            for name, (shape, dtype, units, desc) in SAMPLE_FIELDS.items():
+                if name == "index":
+                    data = np.arange(n, dtype=dtype)
+                elif name in ("x", "y"):
+                    data = xy[:, 0 if name == "x" else 1].astype(dtype)
+                elif name == "flags":
+                    data = np.zeros(n, dtype)
+                else:
+                    data = np.full((n,) + shape, np.nan, dtype)
+                ds = s.create_dataset(name, data=data, track_times=False)   # contiguous, allocated
+                if units:
+                    ds.attrs["units"] = units
+                ds.attrs["long_name"] = desc
+            if sim is not None:
+                write_sim(e, sim)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_sim(entry, sim: dict):
+    """/entry/sim: the phantom as simulated, its true inclusions as datasets."""
+    if "sim" in entry:
+        del entry["sim"]
+    g = entry.create_group("sim")
+    g.attrs["NX_class"] = "NXcollection"
+    g.attrs["phantom_json"] = json.dumps(sim)
+    inc = sim.get("inclusions", [])
+    g.create_dataset("center_mm", data=np.array([i["center_mm"] for i in inc], float).reshape(-1, 2)).attrs["units"] = "mm"
+    g.create_dataset("diameter_mm", data=np.array([i["diameter_mm"] for i in inc], float)).attrs["units"] = "mm"
+    g.create_dataset("depth_mm", data=np.array([i["depth_mm"] for i in inc], float)).attrs["units"] = "mm"
+    g.create_dataset("size_mm", data=np.array(sim.get("size_mm", [np.nan] * 3), float)).attrs["units"] = "mm"
+    g.create_dataset("youngs_modulus_mpa", data=float(sim.get("youngs_modulus_mpa", np.nan))).attrs["units"] = "MPa"
+
+
+class Recorder:
+    """Writes finished points into their preallocated rows (see the module docstring).
+
+    Parameters
+    ----------
+    path : the scan file.
+    sync : fdatasync after every point (power-cut safety); False trusts the OS cache,
+        which survives kill -9 but not a power cut.
+    """
+
+    def __init__(self, path, *, sync: bool = True):
+        h5py = _h5()
+        self.path = Path(path)
+        self.sync = sync
+        self._layout = {}
+        with h5py.File(self.path, "r") as f:
+            s = f["entry/samples"]
+            self.n = len(s["flags"])
+            for name in _WRITTEN:
+                ds = s[name]
+                off = ds.id.get_offset()
+                if off is None:
+                    raise ScanFileError(f"{self.path}: /entry/samples/{name} has no contiguous storage; "
+                                        "this file was not written by palpation scan")
+                row = int(np.prod(ds.shape[1:], dtype=int)) * ds.dtype.itemsize
+                self._layout[name] = (off, row, np.dtype(ds.dtype))
+            self.flags = s["flags"][...]
+        self._fd = os.open(self.path, os.O_RDWR)
+
+    def done(self) -> np.ndarray:
+        return (self.flags & MEASURED) != 0
+
+    def record(self, i: int, *, time, tau_free, tau_contact, wrench, normal_force, stiffness, flags) -> None:
+        """Write point ``i``; it counts as finished once its flags are on disk."""
+        vals = dict(time=time, tau_free=tau_free, tau_contact=tau_contact, wrench=wrench,
+                    normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED)
+        for name in _WRITTEN:   # flags last
+            off, row, dt = self._layout[name]
+            os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
+        if self.sync:
+            os.fdatasync(self._fd)
+        self.flags[i] = int(flags) | MEASURED
+
+    def close(self):
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def rewrite(path, edit) -> None:
+    """Apply ``edit(h5py.File)`` to a copy of the file and replace the file atomically."""
+    h5py = _h5()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "r+") as f:
+            edit(f)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def set_status(path, status: str, *, end: bool = False, pid: int | None = None) -> None:
+    def edit(f):
+        e = f["entry"]
+        _str(e, "status", status)
+        if end:
+            _str(e, "end_time", now_iso())
+        if pid is not None:
+            e.attrs["pid"] = pid
+            e.attrs["host"] = socket.gethostname()
+    rewrite(path, edit)
+
+
+@dataclass
+class Samples:
+    """The recorded rows of a scan file (all planned rows; ``done`` marks finished ones)."""
+
+    index: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    time: np.ndarray
+    tau_free: np.ndarray
+    tau_contact: np.ndarray
+    wrench: np.ndarray
+    normal_force: np.ndarray
+    stiffness: np.ndarray
+    flags: np.ndarray
+
+    @property
+    def done(self) -> np.ndarray:
+        return (self.flags & MEASURED) != 0
+
+    @property
+    def usable(self) -> np.ndarray:
+        """Finished rows fit for the map: measured, finite, not force-limited or saturated."""
+        bad = FORCE_LIMIT | SATURATED | NO_CONTACT
+        return self.done & ((self.flags & bad) == 0) & np.isfinite(self.stiffness)
+
+
+def open_checked(path):
+    """Open a scan file read-only, turning every failure into a one-line ScanFileError."""
+    h5py = _h5()
+    p = Path(path)
+    if not p.exists():
+        raise ScanFileError(f"{p}: no such file")
+    if p.is_dir():
+        raise ScanFileError(f"{p}: is a directory, not a scan file")
+    try:
+        is_h5 = h5py.is_hdf5(p)
+    except OSError as exc:
+        raise ScanFileError(f"{p}: cannot read: {exc}") from None
+    if not is_h5:
+        raise ScanFileError(f"{p}: not an HDF5 file (expected a scan file written by 'palpation scan')")
+    try:
+        return h5py.File(p, "r")
+    except OSError as exc:
+        msg = str(exc).splitlines()[0]
+        if "truncated" in msg.lower() or "eof" in msg.lower():
+            raise ScanFileError(f"{p}: the HDF5 file is truncated or damaged ({msg})") from None
+        raise ScanFileError(f"{p}: cannot open as HDF5 ({msg})") from None
+
+
+def read_samples(path) -> Samples:
+    with open_checked(path) as f:
+        if "entry/samples" not in f:
+            raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
+        s = f["entry/samples"]
+        data = {}
+        n = None
+        for name, (shape, _, _, _) in SAMPLE_FIELDS.items():
+            if name not in s:
+                raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
+            try:
+                arr = s[name][...]
+            except OSError as exc:
+                raise ScanFileError(f"{path}: /entry/samples/{name} cannot be read ({str(exc).splitlines()[0]}): "
+                                    "the file is truncated or damaged") from None
+            n = len(arr) if n is None else n
+            if arr.shape != (n,) + shape:
+                want = "(n" + "".join(f", {d}" for d in shape) + ")"
+                raise ScanFileError(f"{path}: /entry/samples/{name} has shape {arr.shape}, expected {want} with n = {n}")
+            data[name] = arr
+    return Samples(**data)
+
+
+def read_meta(path) -> dict:
+    """Status, times, program, config text, pid/host, and the simulation truth if any."""
+    with open_checked(path) as f:
+        if "entry" not in f:
+            raise ScanFileError(f"{path}: has no /entry group: not a palpation scan file")
+        e = f["entry"]
+
+        def s(name):
+            if name not in e:
+                return ""
+            v = e[name][()]
+            return v.decode() if isinstance(v, bytes) else str(v)
+        meta = {k: s(k) for k in ("status", "start_time", "end_time", "program_name", "config")}
+        meta["version"] = e["program_name"].attrs.get("version", "") if "program_name" in e else ""
+        meta["pid"] = int(e.attrs.get("pid", -1))
+        meta["host"] = str(e.attrs.get("host", ""))
+        meta["sim"] = json.loads(e["sim"].attrs["phantom_json"]) if "sim" in e else None
+        meta["has_map"] = "map" in e and "stiffness" in e["map"]
+        meta["has_inclusions"] = "inclusions" in e
+        meta.update({k: (v.item() if hasattr(v, "item") else v) for k, v in e.attrs.items()
+                     if k not in ("NX_class", "default", "pid", "host")})
+    return meta
+
+
+def process_alive(meta: dict) -> bool:
+    """Whether the scan process that wrote 'running' is still alive on this host."""
+    if meta.get("host") != socket.gethostname() or meta.get("pid", -1) <= 0:
+        return False
+    try:
+        os.kill(meta["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

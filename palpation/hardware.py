@@ -1,0 +1,109 @@
+"""Build the model objects and devices a config describes."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import estimator as est
+import stage
+from stage.phantom import Inclusion, Phantom
+from stage.rig import LoadCellModel, SimRig
+
+from .config import Config
+from .errors import BadInput
+
+
+def robot_params(cfg: Config) -> est.RobotParams:
+    r = cfg["robot"]
+    try:
+        return est.RobotParams.from_tubes(r["length_mm"], r["pitch_radius_mm"], r["youngs_modulus_mpa"],
+                                          r["tube_outer_mm"], r["tube_inner_mm"], r["kappa"],
+                                          math.radians(r["theta_c_deg"]))
+    except ValueError as exc:
+        raise BadInput(f"{cfg.source}: [robot] {exc}") from None
+
+
+def probe_psi(cfg: Config) -> np.ndarray:
+    p = cfg["probe"]
+    return np.radians([p["theta_l_deg"], p["delta_deg"]])
+
+
+def contact_prior(cfg: Config) -> est.ContactPrior:
+    p = cfg["probe"]
+    return est.ContactPrior.point_contact(p["surface_normal"], p["surface_tangent"])
+
+
+def check_sensible(cfg: Config) -> None:
+    """Refuse a probing configuration in which the normal force cannot be sensed."""
+    params = robot_params(cfg)
+    try:
+        est.sense_wrench(probe_psi(cfg), np.zeros(3), params, contact_prior(cfg), tau_free=np.zeros(3))
+    except est.InsensibleError as exc:
+        raise BadInput(f"{cfg.source}: [probe] theta_l_deg/delta_deg/surface_normal: {exc}") from None
+
+
+def build_phantom(cfg: Config) -> Phantom:
+    ph = cfg["sim.phantom"]
+    incs = tuple(Inclusion(tuple(i["center_mm"]), i["diameter_mm"], i["depth_mm"]) for i in cfg.inclusions)
+    try:
+        return Phantom(size_mm=tuple(ph["size_mm"]), youngs_modulus_mpa=ph["youngs_modulus_mpa"],
+                       nonuniformity=ph["nonuniformity"], spikes=ph["spikes"],
+                       spike_amplitude=ph["spike_amplitude"], inclusions=incs, seed=cfg["sim"]["seed"],
+                       probe_radius_mm=ph["probe_radius_mm"])
+    except ValueError as exc:
+        raise BadInput(f"{cfg.source}: [sim.phantom] {exc}") from None
+
+
+def build_rig(cfg: Config) -> SimRig:
+    s = cfg["sim"]
+    nominal = robot_params(cfg)
+    actual = nominal.replace(youngs_modulus_mpa=nominal.youngs_modulus_mpa * s["stiffness_scale"],
+                             kappa=nominal.kappa + s["kappa_offset"],
+                             theta_c=nominal.theta_c + math.radians(s["theta_c_offset_deg"]))
+    lc = LoadCellModel(noise_n=s["loadcell_noise_n"], friction_n=s["friction_n"], preload_n=s["preload_n"],
+                       range_n=s["range_n"])
+    z0 = cfg["scan"]["surface_z_mm"] - cfg["scan"]["safe_z_mm"]
+    try:
+        rig = SimRig(build_phantom(cfg), probe_psi(cfg), cfg["probe"]["surface_normal"],
+                     cfg["probe"]["surface_tangent"], cfg["scan"]["surface_z_mm"], nominal=nominal,
+                     actual=actual, loadcells=lc, seed=s["seed"])
+    except ValueError as exc:
+        raise BadInput(f"{cfg.source}: [sim] robot mismatch: {exc}") from None
+    rig.moved([cfg["scan"]["x_mm"][0], cfg["scan"]["y_mm"][0], z0])
+    return rig
+
+
+def _faults(cfg):
+    f = cfg["sim.faults"]
+    return {k: v for k, v in f.items() if v >= 0 and k != "loadcell_fail_after_reads"}
+
+
+def make_stage(cfg: Config, rig: SimRig | None):
+    s = cfg["stage"]
+    common = dict(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], home=s["home"],
+                  timeout_s=s["timeout_s"], tolerance_mm=s["tolerance_mm"])
+    if s["driver"] == "grbl":
+        return stage.GrblStage(s["port"], s["baudrate"], **common)
+    return stage.SimStage(s["port"] or "sim", s["baudrate"], **common, sim_rig=rig,
+                          sim_time_scale=cfg["sim"]["time_scale"], sim_faults=_faults(cfg))
+
+
+def make_loadcells(cfg: Config, rig: SimRig | None):
+    lc = cfg["loadcells"]
+    if lc["driver"] == "lc3":
+        return stage.Lc3LoadCells(lc["port"], lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"])
+    n = cfg["sim.faults"]["loadcell_fail_after_reads"]
+    return stage.SimLoadCells(lc["port"] or "sim", lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"],
+                              sim_rig=rig, sim_time_scale=cfg["sim"]["time_scale"],
+                              sim_fail_after_reads=None if n < 0 else n)
+
+
+def uses_sim(cfg: Config) -> bool:
+    return cfg["stage"]["driver"] == "sim" or cfg["loadcells"]["driver"] == "sim"
+
+
+def open_devices(cfg: Config):
+    """(stage, loadcells, rig): rig is the SimRig when any device is simulated, else None."""
+    rig = build_rig(cfg) if uses_sim(cfg) else None
+    return make_stage(cfg, rig), make_loadcells(cfg, rig), rig
