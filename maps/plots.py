@@ -48,16 +48,16 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
     plt = _plt()
     from matplotlib.patches import Circle
     inclusions = m.inclusions if inclusions is None else inclusions
-    fig, ax = plt.subplots(figsize=(10, max(3.5, 10 * np.ptp(m.y) / max(np.ptp(m.x), 1e-9) + 1.5)))
+    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(m.y) / max(np.ptp(m.x), 1e-9) + 1.2))))
     im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", aspect="equal",
                    extent=[m.x[0], m.x[-1], m.y[0], m.y[-1]], interpolation="nearest")
-    fig.colorbar(im, ax=ax, label="stiffness (N/mm)", shrink=0.9)
+    fig.colorbar(im, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
     for k, inc in enumerate(inclusions or []):
         c = Circle(inc.center_mm, inc.diameter_mm / 2, fill=False, ec="red", lw=1.8)
         ax.add_patch(c)
         ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm\n{inc.peak_n_per_mm:.2f} N/mm",
                     (inc.center_mm[0], inc.center_mm[1] + inc.diameter_mm / 2), color="red", fontsize=8,
-                    ha="center", va="bottom")
+                    ha="center", va="bottom", bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
     for t in truth or []:
         ax.add_patch(Circle(t["center_mm"], t["diameter_mm"] / 2, fill=False, ec="white", lw=1.2, ls="--"))
     handles = [plt.Line2D([], [], color="red", lw=1.8, label="detected")]
@@ -69,7 +69,7 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
     ax.set_ylabel("stage Y (mm)")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -77,14 +77,14 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
 def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     """The planned path in visiting order; finished points coloured by stiffness."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, max(3.5, 10 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.5)))
+    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.2))))
     ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path")
     if len(x):
         ax.plot(x[0], y[0], "g^", ms=8, label="start", zorder=3)
     sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
     if (~done).any():
         ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
-    fig.colorbar(sc, ax=ax, label="stiffness (N/mm)")
+    fig.colorbar(sc, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
     ax.set_aspect("equal")
     ax.set_xlabel("stage X (mm)")
     ax.set_ylabel("stage Y (mm)")

@@ -326,7 +326,7 @@ def read_meta(path) -> dict:
         meta["sim"] = json.loads(e["sim"].attrs["phantom_json"]) if "sim" in e else None
         meta["has_map"] = "map" in e and "stiffness" in e["map"]
         meta["has_inclusions"] = "inclusions" in e
-        meta.update({k: (v.item() if hasattr(v, "item") else v) for k, v in e.attrs.items()
+        meta.update({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in e.attrs.items()
                      if k not in ("NX_class", "default", "pid", "host")})
     return meta
 

@@ -173,6 +173,6 @@ def read_map(f, path) -> StiffnessMap:
     k, x, y = g["stiffness"][...], g["x"][...], g["y"][...]
     if x.ndim != 1 or y.ndim != 1 or k.shape != (len(y), len(x)):
         raise ScanFileError(f"{path}: /entry/map/stiffness has shape {k.shape}, expected (ny, nx) = ({len(y)}, {len(x)})")
-    meta = {k_: (v.item() if hasattr(v, "item") else v) for k_, v in g.attrs.items()
+    meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
             if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices")}
     return StiffnessMap(x, y, k, meta)

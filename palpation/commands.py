@@ -62,3 +62,239 @@ def cmd_analyze(args):
         if not args.json:
             print(f"  Fig. 6 picture: {args.plot}")
     return 0
+
+
+# -- scan files ------------------------------------------------------------------------
+
+def _scan_errors(fn):
+    """Turn a ScanFileError (bad file) into BadInput (exit 2)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        from maps import ScanFileError
+        try:
+            return fn(*a, **kw)
+        except ScanFileError as exc:
+            raise BadInput(str(exc)) from None
+    return wrapper
+
+
+def _file_config(path):
+    from maps import read_meta
+    from . import config
+    meta = read_meta(path)
+    try:
+        return config.parse(meta["config"], f"{path}:/entry/config") if meta["config"] else config.defaults()
+    except BadInput:
+        return config.defaults()
+
+
+def cmd_config(args):
+    from .config import default_toml
+    sys.stdout.write(default_toml())
+    return 0
+
+
+def cmd_scan(args):
+    from pathlib import Path
+
+    from . import config
+    from .run import dry_run, run_scan
+
+    cfg = config.load(args.config)
+    out = Path(args.output or "scan.h5")
+    if args.dry_run:
+        d = dry_run(cfg)
+        print(f"Plan: {d['points']} points ({d['grid']} grid, {cfg['scan']['order']}), "
+              f"step {cfg['scan']['step_mm']:g} mm")
+        print(f"  travel at Z = {d['z_travel_mm']:g} mm, indent to Z = {d['z_indent_mm']:g} mm")
+        print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
+              f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])})")
+        print(f"  every target within the stage's soft limits {d['limits']} mm")
+        print("  dry run: nothing moved")
+        return 0
+    try:
+        res = run_scan(cfg, out, resume=args.resume, force=args.force, save_picture=not args.no_plot)
+    except ValueError as exc:  # estimator / maps input errors surfacing from the job's inputs
+        raise BadInput(f"{cfg.source}: {exc}") from None
+    print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
+    _print_detections(res.inclusions, out)
+    if res.picture:
+        print(f"Map picture: {res.picture}")
+    return 0
+
+
+def _hms(s):
+    s = int(round(s))
+    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def _print_detections(found, path):
+    from maps import read_meta
+    if not found:
+        print("No inclusions detected.")
+    else:
+        print(f"{len(found)} inclusion(s):")
+        print("   #   x (mm)   y (mm)   diameter (mm)   peak (N/mm)   contrast   area (mm^2)")
+        for k, i in enumerate(found):
+            print(f"  {k + 1:>2} {i.center_mm[0]:8.2f} {i.center_mm[1]:8.2f} {i.diameter_mm:15.2f} "
+                  f"{i.peak_n_per_mm:13.3f} {i.contrast:10.2f} {i.area_mm2:13.1f}")
+    meta = read_meta(path)
+    if meta["sim"]:
+        from maps import score
+        sc = score(found, meta["sim"]["inclusions"])
+        ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
+        de = "n/a" if sc["mean_diameter_error_mm"] is None else f"{sc['mean_diameter_error_mm']:+.2f} mm"
+        print(f"Against the simulation truth: recall {sc['recall']:.2f}, precision {sc['precision']:.2f}, "
+              f"mean centre error {ce}, mean diameter error {de}")
+
+
+@_scan_errors
+def cmd_map(args):
+    import math as _m
+
+    from maps import scanfile
+    from .run import finish_map
+
+    cfg = _file_config(args.scan)
+    if args.spacing_mm is not None:
+        if not (_m.isfinite(args.spacing_mm) and args.spacing_mm > 0):
+            raise BadInput(f"--spacing-mm must be a positive spacing in mm, got {args.spacing_mm}")
+        cfg["map"]["spacing_mm"] = args.spacing_mm
+    if args.smoothing is not None:
+        if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
+            raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
+        cfg["map"]["smoothing"] = args.smoothing
+    meta = scanfile.read_meta(args.scan)
+    m, found = finish_map(args.scan, cfg, status=meta["status"], end=False)
+    if m is None:
+        raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
+    print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {cfg['map']['spacing_mm']:g} mm "
+          f"from {m.metadata['samples_used']} samples (noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, "
+          f"smoothing {m.metadata['smoothing']:.4g}) -> {args.scan}")
+    _print_detections(found, args.scan)
+    return 0
+
+
+@_scan_errors
+def cmd_detect(args):
+    import maps
+
+    cfg = _file_config(args.scan)
+    m = maps.load(args.scan)
+    found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+    meta = maps.read_meta(args.scan)
+    if args.json:
+        out = {"background_n_per_mm": m.background_n_per_mm, "inclusions": [i.to_dict() for i in found]}
+        if meta["sim"]:
+            out["score"] = maps.score(found, meta["sim"]["inclusions"])
+        print(json.dumps(out))
+    else:
+        print(f"Background stiffness {m.background_n_per_mm:.3f} N/mm ({args.scan})")
+        _print_detections(found, args.scan)
+    return 0
+
+
+@_scan_errors
+def cmd_show(args):
+    from pathlib import Path
+
+    import maps
+    from maps import plots
+
+    out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + f"_{args.kind}.png")
+    meta = maps.read_meta(args.scan)
+    if args.kind == "path":
+        s = maps.read_samples(args.scan)
+        plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: scan path")
+    else:
+        cfg = _file_config(args.scan)
+        m = maps.load(args.scan)
+        if args.kind == "surface":
+            plots.plot_surface(m, out, title=f"{Path(args.scan).name}: stiffness surface (Fig. 15)")
+        else:
+            found = m.inclusions if m.inclusions is not None else maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+            truth = meta["sim"]["inclusions"] if meta["sim"] else None
+            plots.plot_heatmap(m, out, inclusions=found, truth=truth, title=f"{Path(args.scan).name}: stiffness and detections")
+    print(f"Wrote {out}")
+    return 0
+
+
+@_scan_errors
+def cmd_info(args):
+    import maps
+    from maps import scanfile
+
+    meta = maps.read_meta(args.scan)
+    s = maps.read_samples(args.scan)
+    status = meta["status"]
+    if status == "running" and not scanfile.process_alive(meta):
+        status += " (stale: the scan process is gone; complete it with --resume)"
+    print(f"{args.scan}")
+    print(f"  status:     {status}")
+    print(f"  program:    {meta['program_name']} {meta['version']}")
+    print(f"  started:    {meta['start_time']}   ended: {meta['end_time'] or '-'}")
+    done = s.done
+    print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
+    for bit, name in scanfile.FLAG_NAMES.items():
+        if bit != scanfile.MEASURED and (s.flags & bit).any():
+            print(f"              {int(((s.flags & bit) != 0).sum())} flagged {name}")
+    if done.any():
+        k = s.stiffness[s.usable]
+        if len(k):
+            print(f"  stiffness:  {np.nanmin(k):.3f} .. {np.nanmax(k):.3f} N/mm (median {np.nanmedian(k):.3f})")
+        print(f"  region:     X {s.x.min():g}..{s.x.max():g} mm, Y {s.y.min():g}..{s.y.max():g} mm")
+    if meta["has_map"]:
+        m = maps.load(args.scan)
+        print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm")
+        print(f"  inclusions: {len(m.inclusions or [])}")
+    else:
+        print("  map:        none (palpation map builds it)")
+    if meta["sim"]:
+        incs = meta["sim"]["inclusions"]
+        print(f"  simulation: phantom {meta['sim']['size_mm']} mm, {len(incs)} true inclusion(s)")
+    return 0
+
+
+# -- hardware ----------------------------------------------------------------------------
+
+def cmd_hardware(args):
+    from stage.errors import HardwareError
+
+    from . import config
+    from .hardware import open_devices
+
+    cfg = config.load(args.config)
+    stage, loadcells, rig = open_devices(cfg)
+    ok = True
+    print(f"Stage: driver {cfg['stage']['driver']}, port {cfg['stage']['port'] or '(simulated)'}, "
+          f"{cfg['stage']['baudrate']} baud")
+    try:
+        banner = stage.connect()
+        print(f"  connected: {banner}")
+        pos = stage.position()
+        print(f"  position: X {pos[0]:.3f}  Y {pos[1]:.3f}  Z {pos[2]:.3f} mm")
+        print(f"  soft limits: {stage.limits.as_list()} mm")
+    except HardwareError as exc:
+        ok = False
+        print(f"  PROBLEM: {exc}")
+    finally:
+        stage.close()
+    print(f"Load cells: driver {cfg['loadcells']['driver']}, port {cfg['loadcells']['port'] or '(simulated)'}, "
+          f"{cfg['loadcells']['baudrate']} baud")
+    try:
+        ident = loadcells.connect()
+        print(f"  connected: {ident}")
+        r = loadcells.read(1)[0]
+        print(f"  reading: tau = [{r[0]:.4f}, {r[1]:.4f}, {r[2]:.4f}] N")
+    except HardwareError as exc:
+        ok = False
+        print(f"  PROBLEM: {exc}")
+    finally:
+        loadcells.close()
+    if not ok:
+        from .errors import RunFailed
+        raise RunFailed("hardware check found a problem (see above)")
+    print("Hardware check passed.")
+    return 0

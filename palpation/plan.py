@@ -1,0 +1,148 @@
+"""Scan plans are data: the sequence of probe steps, inspectable, checkable against the
+stage's limits and drawable before anything moves (the engine is ``palpation.run``).
+
+A plan yields ``ProbeStep``s. ``GridPlan`` knows all its points up front; an adaptive
+plan implements ``next_step(history)`` to choose each point from the samples so far,
+within ``max_points`` rows.
+"""
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from stage.base import Limits
+from stage.motion import MotionModel
+
+
+@dataclass(frozen=True)
+class ProbeStep:
+    """Probe grid point ``index`` at stage (x, y), mm."""
+
+    index: int
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Levels:
+    """Stage Z levels of one probe, mm: travel, surface and indentation."""
+
+    surface_z_mm: float
+    safe_z_mm: float
+    depth_mm: float
+
+    @property
+    def travel(self) -> float:
+        return self.surface_z_mm - self.safe_z_mm
+
+    @property
+    def indent(self) -> float:
+        return self.surface_z_mm + self.depth_mm
+
+
+class Plan(abc.ABC):
+    """A scan plan. ``max_points`` rows are reserved in the scan file."""
+
+    max_points: int
+
+    @abc.abstractmethod
+    def next_step(self, history: dict[int, float]) -> ProbeStep | None:
+        """The next step given {index: stiffness} of the points finished so far; None when done."""
+
+    @abc.abstractmethod
+    def candidate_points(self) -> np.ndarray:
+        """(max_points, 2) positions the plan may visit (for limit checks and preallocation)."""
+
+
+class GridPlan(Plan):
+    """A regular grid over x_mm x y_mm at step_mm, serpentine (boustrophedon along X) or raster.
+
+    The grid includes both ends of each range when the range is a multiple of the step.
+    """
+
+    def __init__(self, x_mm, y_mm, step_mm: float = 1.0, order: str = "serpentine"):
+        if order not in ("serpentine", "raster"):
+            raise ValueError(f"order must be 'serpentine' or 'raster', got {order!r}")
+        if not step_mm > 0:
+            raise ValueError(f"step_mm must be > 0, got {step_mm}")
+        self.x_mm, self.y_mm, self.step_mm, self.order = tuple(x_mm), tuple(y_mm), float(step_mm), order
+        nx = int(math.floor((x_mm[1] - x_mm[0]) / step_mm + 1e-9)) + 1
+        ny = int(math.floor((y_mm[1] - y_mm[0]) / step_mm + 1e-9)) + 1
+        xs = x_mm[0] + step_mm * np.arange(nx)
+        ys = y_mm[0] + step_mm * np.arange(ny)
+        rows = []
+        for j, yv in enumerate(ys):
+            xr = xs[::-1] if (order == "serpentine" and j % 2) else xs
+            rows.append(np.column_stack([xr, np.full(nx, yv)]))
+        self.points = np.round(np.vstack(rows), 9)
+        self.shape = (ny, nx)
+        self.max_points = len(self.points)
+
+    def __len__(self):
+        return len(self.points)
+
+    def __iter__(self):
+        for i, (x, y) in enumerate(self.points):
+            yield ProbeStep(i, float(x), float(y))
+
+    def next_step(self, history):
+        for i in range(len(self.points)):
+            if i not in history:
+                x, y = self.points[i]
+                return ProbeStep(i, float(x), float(y))
+        return None
+
+    def candidate_points(self):
+        return self.points
+
+    def moves(self, levels: Levels, start=None):
+        """The stage targets of the whole plan, in order: (n_moves, 3) mm."""
+        out = []
+        for x, y in self.points:
+            out += [(x, y, levels.travel), (x, y, levels.indent), (x, y, levels.travel)]
+        return np.array(out) if out else np.zeros((0, 3))
+
+
+def check_limits(plan: Plan, levels: Levels, limits: Limits):
+    """Raise ValueError naming the first target outside the stage's soft limits."""
+    pts = plan.candidate_points()
+    for z, what in ((levels.travel, "travel height surface_z_mm - safe_z_mm"),
+                    (levels.indent, "indentation surface_z_mm + depth_mm")):
+        try:
+            limits.check(z=z)
+        except ValueError as exc:
+            raise ValueError(f"{what}: {exc}") from None
+    for axis, col, (lo, hi) in (("X", 0, limits.x), ("Y", 1, limits.y)):
+        bad = (pts[:, col] < lo - 1e-9) | (pts[:, col] > hi + 1e-9)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"grid point {i} at {axis}={pts[i, col]:g} mm is outside the stage's soft limits "
+                             f"[{lo:g}, {hi:g}] mm ([scan] x_mm/y_mm vs [stage] limits_mm)")
+
+
+@dataclass
+class PlanSummary:
+    points: int
+    path_length_mm: float
+    duration_s: float
+    motion_s: float
+
+
+def summarize(plan: GridPlan, levels: Levels, motion: MotionModel, feed_mm_min: float, *, settle_s: float,
+              samples: int, read_s: float, baseline: str, start=None) -> PlanSummary:
+    """Points, path length and predicted duration from the stage's motion model."""
+    moves = plan.moves(levels)
+    pos = np.asarray(start if start is not None else (moves[0] if len(moves) else np.zeros(3)), float)
+    length = 0.0
+    t = 0.0
+    for target in moves:
+        length += float(np.linalg.norm(target - pos))
+        t += motion.move_time(pos, target, feed_mm_min)
+        pos = target
+    n = len(plan)
+    reads = samples * (2 if baseline == "each" else 1) + 1
+    total = t + n * (settle_s + reads * read_s)
+    return PlanSummary(n, length, total, t)
