@@ -1,0 +1,227 @@
+"""The scan job end to end: config errors, dry run, durable recording, kill -9 and resume,
+faults, force limit, interrupts."""
+import signal
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from maps import scanfile
+from palpation import config
+from tests.helpers import cli, one_line_error, popen, small_config
+
+N_SMALL = 17 * 11
+
+
+def measured(path):
+    try:
+        with h5py.File(path, "r") as f:
+            return int((f["entry/samples/flags"][...] & 1).sum())
+    except (OSError, KeyError):
+        return 0
+
+
+def test_small_scan_complete_and_file_layout(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "s.h5"
+    r = cli("scan", cfg, "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert f"Scan complete: {N_SMALL} points" in r.stdout and "1 inclusion(s)" in r.stdout
+    assert "recall 1.00, precision 1.00" in r.stdout
+    assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+    with h5py.File(out, "r") as f:
+        assert f.attrs["default"] == "entry" and f["entry"].attrs["default"] == "map"
+        assert f["entry"].attrs["NX_class"] == "NXentry"
+        assert f["entry/status"][()].decode() == "complete"
+        mp = f["entry/map"]
+        assert mp.attrs["NX_class"] == "NXdata" and mp.attrs["signal"] == "stiffness"
+        assert list(mp.attrs["axes"]) == ["y", "x"]
+        assert mp["stiffness"].attrs["units"] == "N/mm" and mp["x"].attrs["units"] == "mm"
+        s = f["entry/samples"]
+        for name in ("x", "y", "time", "tau_free", "tau_contact", "normal_force", "stiffness"):
+            assert "units" in s[name].attrs, name
+        assert s["tau_contact"].shape == (N_SMALL, 3) and s["wrench"].shape == (N_SMALL, 6)
+        np.testing.assert_array_equal(s["index"][...], np.arange(N_SMALL))
+        assert f["entry/sim/center_mm"][...].tolist() == [[12.0, 9.0]]
+        assert config.parse(f["entry/config"][()].decode()).comparable() == config.load(cfg).comparable()
+    m = maps.load(out)
+    assert m.stiffness.shape == (101, 161) and len(m.inclusions) == 1
+    # serpentine: the second row runs backwards
+    s = maps.read_samples(out)
+    assert s.x[16] == 20.0 and s.x[17] == 20.0 and s.x[18] == 19.0
+
+
+def test_existing_output_needs_force(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "s.h5"
+    assert cli("scan", cfg, "-o", out).returncode == 0
+    line = one_line_error(cli("scan", cfg, "-o", out))
+    assert "already exists; use --force" in line
+    assert cli("scan", cfg, "-o", out, "--force", "--no-plot").returncode == 0
+
+
+def _uninterrupted(tmp_path, cfg):
+    ref = tmp_path / "ref.h5"
+    r = cli("scan", cfg, "-o", ref, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    return maps.read_samples(ref)
+
+
+def _kill_when(proc, path, at_least, timeout=60):
+    t0 = time.monotonic()
+    while measured(path) < at_least:
+        assert proc.poll() is None, f"scan ended before the kill: {proc.communicate()}"
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.02)
+    proc.kill()          # SIGKILL: no cleanup at all
+    proc.wait()
+
+
+def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "k.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    _kill_when(p, out, 25)
+    first = measured(out)
+    assert 25 <= first < N_SMALL
+    r = cli("info", out)                       # the file opens after kill -9
+    assert r.returncode == 0 and "stale" in r.stdout
+    p = popen("scan", cfg, "-o", out, "--resume", "--no-plot")
+    _kill_when(p, out, first + 25)
+    assert measured(out) < N_SMALL
+    r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    got = maps.read_samples(out)
+    ref = _uninterrupted(tmp_path, small_config(tmp_path, name="ref.toml"))
+    assert got.done.all()
+    np.testing.assert_array_equal(got.index, np.arange(N_SMALL))
+    for name in ("x", "y", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_ctrl_c_marks_interrupted_and_resumes(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "c.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    while measured(out) < 10:
+        time.sleep(0.02)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 1
+    assert "interrupted by Ctrl+C" in err and "--resume" in err
+    meta = maps.read_meta(out)
+    assert meta["status"].startswith("interrupted: interrupted by Ctrl+C")
+    kept = measured(out)
+    assert kept >= 10
+    assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
+    assert maps.read_samples(out).done.all()
+
+
+def test_stage_fault_mid_scan_is_exit_1_and_resumable(tmp_path):
+    faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="faulty.toml")
+    out = tmp_path / "f.h5"
+    r = cli("scan", faulty, "-o", out, "--no-plot")
+    line = one_line_error(r, code=1)
+    assert "hardware fault: stage ALARM:1 (hard limit" in line
+    meta = maps.read_meta(out)
+    assert meta["status"].startswith("interrupted: hardware fault: stage ALARM:1")
+    kept = measured(out)
+    assert 0 < kept < N_SMALL
+    # the faults section does not decide the grid: the fixed rig may resume the file
+    ok = small_config(tmp_path, name="ok.toml")
+    r = cli("scan", ok, "-o", out, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert f"({N_SMALL - kept} this run)" in r.stdout
+
+
+def test_loadcell_fault_is_exit_1(tmp_path):
+    cfg = small_config(tmp_path, extra="\n[sim.faults]\nloadcell_fail_after_reads = 30\n")
+    r = cli("scan", cfg, "-o", tmp_path / "l.h5", "--no-plot")
+    assert "simulated load-cell timeout" in one_line_error(r, code=1)
+
+
+def test_force_limit_retracts_and_stops(tmp_path):
+    cfg = small_config(tmp_path, extra="\n[probe]\nmax_force_n = 0.3\n")
+    out = tmp_path / "m.h5"
+    line = one_line_error(cli("scan", cfg, "-o", out, "--no-plot"), code=1)
+    assert "exceeded probe.max_force_n = 0.3 N" in line
+    s = maps.read_samples(out)
+    limited = (s.flags & scanfile.FORCE_LIMIT) != 0
+    assert limited.sum() == 1 and not s.usable[limited].any()
+    assert maps.read_meta(out)["status"].startswith("interrupted: normal force")
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 30\n", name="a.toml")
+    out = tmp_path / "r.h5"
+    assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1
+    other = small_config(tmp_path, extra="\n[probe]\ndepth_mm = 0.4\n", name="b.toml")
+    line = one_line_error(cli("scan", other, "-o", out, "--resume"))
+    assert "cannot resume, the config differs: probe.depth_mm: file has 0.5, config has 0.4" in line
+    assert "nothing to resume" in one_line_error(cli("scan", other, "-o", tmp_path / "none.h5", "--resume"))
+
+
+BAD_CONFIGS = [
+    ("[probe]\ndept_mm = 0.5\n", "[probe] unknown key 'dept_mm' (did you mean 'depth_mm'?)"),
+    ("[scan]\nstep_mm = \"1\"\n", "[scan] step_mm must be a number, got '1'"),
+    ("[scan]\nstep_mm = -1.0\n", "[scan] step_mm must be > 0"),
+    ("[probe]\ndepth_mm = 0\n", "[probe] depth_mm must be > 0"),
+    ("[scan]\nx_mm = [5.0, 5.0]\n", "[scan] x_mm must be [low, high] with low < high"),
+    ("[probe]\nsurface_normal = [0, 0, 0]\n", "[probe] surface_normal is the zero vector"),
+    ("[sim.phantom]\nsize_mm = [10.0, 10.0, 15.0]\n", "center_mm [12.0, 9.0] is outside the 10 x 10 mm phantom"),
+    ("[probe]\nbaseline = \"sometimes\"\n", "[probe] baseline must be one of 'each', 'once', 'none'"),
+    ("[stagee]\ndriver = \"sim\"\n", "unknown section [stagee] (did you mean 'stage'?)"),
+    ("[stage]\ndriver = \"grbl\"\n", "[stage] port is empty but driver = 'grbl'"),
+    ("[scan]\nx_mm = [1.0, \n", "not valid TOML"),
+    ("[probe]\ntheta_l_deg = 90.0\n", "[probe] theta_l_deg must be in (0, 90)"),
+    ("[scan]\nx_mm = [0.0, 150.0]\n", "outside the stage's soft limits"),
+]
+
+
+@pytest.mark.parametrize("extra, needle", BAD_CONFIGS)
+def test_malformed_config_is_exit_2_naming_the_key(tmp_path, extra, needle):
+    cfg = small_config(tmp_path, extra="\n" + extra)
+    out = tmp_path / "never.h5"
+    line = one_line_error(cli("scan", cfg, "-o", out))
+    assert needle in line and str(cfg) in line
+    assert not out.exists()
+
+
+def test_missing_config_file(tmp_path):
+    line = one_line_error(cli("scan", tmp_path / "nope.toml"))
+    assert "config file not found" in line
+
+
+def test_dry_run_predicts_the_simulated_duration(tmp_path):
+    from palpation.hardware import open_devices
+    from palpation.run import dry_run, run_scan
+    cfg = config.load(small_config(tmp_path))
+    d = dry_run(cfg)
+    assert d["points"] == N_SMALL
+    r = cli("scan", small_config(tmp_path), "--dry-run", cwd=tmp_path)
+    assert r.returncode == 0 and f"Plan: {N_SMALL} points (17 x 11 grid, serpentine)" in r.stdout
+    assert not (tmp_path / "scan.h5").exists()
+    # the simulated stage's clock after a real run agrees with the prediction's motion time
+    import stage.sim
+    seen = {}
+    orig = stage.sim.SimStage.close
+
+    def spy(self):
+        seen["elapsed"] = self.elapsed_s
+        orig(self)
+    stage.sim.SimStage.close = spy
+    try:
+        run_scan(cfg, tmp_path / "d.h5", save_picture=False)
+    finally:
+        stage.sim.SimStage.close = orig
+    expected = d["motion_s"] + N_SMALL * cfg["probe"]["settle_s"]
+    assert seen["elapsed"] == pytest.approx(expected, rel=0.03)
+
+
+def test_default_config_round_trip():
+    text = cli("config").stdout
+    assert config.parse(text).comparable() == config.defaults().comparable()
+    assert dict(config.parse(text)) == dict(config.defaults())
+    assert "# " in text and "[[sim.phantom.inclusions]]" in text
