@@ -1,0 +1,162 @@
+"""Maps: spline interpolation, gaps, NeXus layout, detection and scoring, bad files."""
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from maps import scanfile
+from maps.detect import DetectParams
+from stage.phantom import Inclusion, Phantom
+from tests.helpers import cli, one_line_error
+
+
+def lattice(nx=41, ny=31, h=1.0):
+    X, Y = np.meshgrid(np.arange(nx) * h, np.arange(ny) * h)
+    return X.ravel(), Y.ravel()
+
+
+def smooth(x, y):
+    return 0.3 + 0.05 * np.sin(x / 6.0) * np.cos(y / 5.0)
+
+
+def test_map_reproduces_a_smooth_field_between_samples(rng):
+    x, y = lattice()
+    k = smooth(x, y) + rng.normal(0, 0.002, x.shape)
+    m = maps.build_map(x, y, k, spacing_mm=0.1)
+    assert m.stiffness.shape == (301, 401)
+    X, Y = np.meshgrid(m.x, m.y)
+    err = np.nanmax(np.abs(m.stiffness - smooth(X, Y)))
+    assert err < 0.004              # below 2 sigma of the sample noise, between samples too
+    assert m.metadata["noise_sigma_n_per_mm"] == pytest.approx(0.002, rel=0.25)
+    assert m.metadata["smoothing"] == pytest.approx(len(x) * m.metadata["noise_sigma_n_per_mm"] ** 2)
+
+
+def test_map_fills_single_gaps_and_masks_holes(rng):
+    x, y = lattice()
+    k = smooth(x, y)
+    k[(x == 10) & (y == 10)] = np.nan                           # a flagged point: interpolated
+    hole = (x >= 25) & (x <= 32) & (y >= 15) & (y <= 22)         # an unmeasured patch: NaN
+    k[hole] = np.nan
+    m = maps.build_map(x, y, k)
+    def at(px, py):
+        return m.stiffness[np.argmin(np.abs(m.y - py)), np.argmin(np.abs(m.x - px))]
+    assert at(10, 10) == pytest.approx(smooth(10.0, 10.0), abs=1e-3)
+    assert np.isnan(at(28.5, 18.5))
+    assert np.isfinite(at(20, 18.5))
+
+
+def test_map_from_scattered_samples(rng):
+    x = rng.uniform(0, 30, 900)
+    y = rng.uniform(0, 20, 900)
+    m = maps.build_map(x, y, smooth(x, y), step_mm=1.0)
+    X, Y = np.meshgrid(m.x, m.y)
+    inner = (X > 3) & (X < 27) & (Y > 3) & (Y < 17)
+    assert np.nanmax(np.abs(m.stiffness - smooth(X, Y))[inner]) < 0.01
+
+
+def test_map_input_errors():
+    with pytest.raises(ValueError, match="same length"):
+        maps.build_map([0, 1], [0], [1, 2])
+    with pytest.raises(ValueError, match="at least 4 usable samples"):
+        maps.build_map([0, 1], [0, 1], [1, np.nan])
+    with pytest.raises(ValueError, match="spacing_mm must be positive"):
+        maps.build_map(*lattice(5, 5), np.ones(25), spacing_mm=0)
+
+
+def phantom_map(incs, seed=0, noise=0.01, **kw):
+    ph = Phantom(size_mm=(60, 30, 15), inclusions=tuple(incs), seed=seed, **kw)
+    x, y = lattice(61, 31)
+    rng = np.random.default_rng(seed)
+    k = ph.stiffness(x, y) + rng.normal(0, noise, x.shape)
+    return maps.build_map(x, y, k)
+
+
+def test_detection_finds_balls_not_spikes():
+    incs = [Inclusion((12, 12), 6.34, 0.5), Inclusion((30, 18), 9.51, 0.5), Inclusion((48, 12), 12.69, 0.5)]
+    m = phantom_map(incs, spikes=12, spike_amplitude=2.5, seed=4)   # spikes far above threshold
+    found = maps.detect_inclusions(m)
+    sc = maps.score(found, [dict(center_mm=i.center_mm, diameter_mm=i.diameter_mm) for i in incs])
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0
+    assert sc["mean_center_error_mm"] < 0.3
+    by_x = sorted(found, key=lambda i: i.center_mm[0])
+    assert by_x[0].diameter_mm < by_x[1].diameter_mm < by_x[2].diameter_mm
+    assert m.background_n_per_mm == pytest.approx(0.22, rel=0.1)
+    for inc in found:
+        assert inc.contrast == pytest.approx(inc.peak_n_per_mm / m.background_n_per_mm)
+        assert inc.diameter_mm == pytest.approx(2 * np.sqrt(inc.area_mm2 / np.pi))
+    # without the size threshold the spikes do show up: the threshold is what rejects them
+    assert len(maps.detect_inclusions(m, min_diameter_mm=0.0)) > 3
+
+
+def test_detection_nothing_on_a_plain_strip():
+    m = phantom_map([], spikes=6, seed=9)
+    assert maps.detect_inclusions(m) == []
+
+
+def test_score_counts_misses_and_false_alarms():
+    from maps.detect import Inclusion as Det
+    truth = [dict(center_mm=[10, 10], diameter_mm=6.0), dict(center_mm=[30, 10], diameter_mm=6.0)]
+    found = [Det((10.4, 10.0), 5.0, 1.0, 4.0, 20.0), Det((50, 10), 3.0, 1.0, 4.0, 7.0)]
+    sc = maps.score(found, truth)
+    assert sc["recall"] == 0.5 and sc["precision"] == 0.5
+    assert sc["mean_center_error_mm"] == pytest.approx(0.4)
+    assert sc["mean_diameter_error_mm"] == pytest.approx(-1.0)
+
+
+def test_scan_file_round_trip(tmp_path):
+    path = tmp_path / "a.h5"
+    xy = np.column_stack(lattice(6, 5))
+    scanfile.create(path, xy, config_text="", program="palpation", version="t", sim=None)
+    with scanfile.Recorder(path, sync=False) as rec:
+        for i in range(0, 30, 2):
+            rec.record(i, time=0.5 * i, tau_free=[1, 2, 3], tau_contact=[4, 5, 6], wrench=[i, 0, 0, 0, 0, 1],
+                       normal_force=0.1 * i, stiffness=0.2 * i, flags=0)
+    s = maps.read_samples(path)
+    assert s.done.sum() == 15 and s.done[::2].all() and not s.done[1::2].any()
+    np.testing.assert_array_equal(s.stiffness[::2], 0.2 * np.arange(0, 30, 2))
+    np.testing.assert_array_equal(s.tau_contact[4], [4, 5, 6])
+    assert np.isnan(s.stiffness[1])
+    from palpation.run import finish_map
+    from palpation import config
+    finish_map(path, config.defaults())
+    with h5py.File(path, "r") as f:
+        assert f["entry/status"][()].decode() == "complete"
+        assert f["entry/map/stiffness"].shape[1] == len(f["entry/map/x"])
+    assert maps.read_samples(path).done.sum() == 15     # the rewrite kept the rows
+
+
+def make_bad(tmp_path, kind):
+    p = tmp_path / f"{kind}.h5"
+    if kind == "text":
+        p.write_text("hello")
+    elif kind == "truncated":
+        src = tmp_path / "full.h5"
+        scanfile.create(src, np.column_stack(lattice(20, 20)), config_text="", program="p", version="v")
+        data = src.read_bytes()
+        p.write_bytes(data[: len(data) // 3])
+    elif kind == "nogroup":
+        with h5py.File(p, "w") as f:
+            f.create_group("entry")
+    elif kind == "shape":
+        scanfile.create(p, np.column_stack(lattice(4, 4)), config_text="", program="p", version="v")
+        with h5py.File(p, "r+") as f:
+            del f["entry/samples/tau_contact"]
+            f["entry/samples/tau_contact"] = np.zeros((16, 2))
+    return p
+
+
+@pytest.mark.parametrize("kind, needle", [
+    ("text", "not an HDF5 file"),
+    ("truncated", "truncated or damaged"),
+    ("nogroup", "has no /entry/samples group"),
+    ("shape", "/entry/samples/tau_contact has shape (16, 2), expected (n, 3)"),
+])
+@pytest.mark.parametrize("command", ["info", "detect", "show", "map"])
+def test_bad_files_exit_2_naming_file(tmp_path, kind, needle, command):
+    p = make_bad(tmp_path, kind)
+    line = one_line_error(cli(command, p))
+    assert str(p) in line and needle in line
+
+
+def test_missing_file_exit_2(tmp_path):
+    assert "no such file" in one_line_error(cli("detect", tmp_path / "none.h5"))

@@ -1,0 +1,161 @@
+"""The simulated rig: Fig. 15 observations, noise model, determinism, motion model, faults."""
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+import estimator as est
+from stage import GrblStage, Lc3LoadCells, SimLoadCells, SimStage
+from stage.errors import StageAlarm, StageDisconnected, StageTimeout
+from stage.motion import MotionModel
+from stage.phantom import Inclusion, Phantom
+from stage.rig import G, LoadCellModel, SimRig, paper_probe_psi
+
+
+def clean(incs, **kw):
+    return Phantom(size_mm=(80, 30, 15), nonuniformity=0.0, spikes=0, inclusions=tuple(incs), **kw)
+
+
+def profile(ph, inc, r):
+    return ph.stiffness(inc.center_mm[0] + r, np.full_like(r, inc.center_mm[1]))
+
+
+def fwhm(ph, inc):
+    r = np.linspace(0, 10, 2001)
+    k = profile(ph, inc, r)
+    bg = ph.stiffness(1.0, 1.0)
+    half = bg + (k[0] - bg) / 2
+    return 2 * r[np.argmax(k < half)]
+
+
+def test_fig15_equal_depth_equal_peaks_bigger_wider():
+    incs = [Inclusion((15, 15), 6.34, 0.5), Inclusion((38, 15), 9.51, 0.5), Inclusion((62, 15), 12.69, 0.5)]
+    ph = clean(incs)
+    peaks = [float(ph.stiffness(*i.center_mm)) for i in incs]
+    bg = float(ph.stiffness(2.0, 2.0))
+    assert min(peaks) > 5 * bg
+    # equal depth -> equal height; the finite footprint sees a little more silicone over
+    # a more curved (smaller) ball, so its peak is a few per cent lower
+    assert max(peaks) / min(peaks) < 1.06
+    assert max(peaks) / min(peaks) - 1 < 0.02 * (max(peaks) - bg) / bg
+    widths = [fwhm(ph, i) for i in incs]
+    assert widths[0] < widths[1] < widths[2]              # bigger ball -> wider peak
+
+
+def test_fig15_deeper_is_lower():
+    incs = [Inclusion((15, 15), 9.51, 0.5), Inclusion((40, 15), 9.51, 1.0), Inclusion((65, 15), 9.51, 2.0)]
+    ph = clean(incs)
+    peaks = [float(ph.stiffness(*i.center_mm)) for i in incs]
+    assert peaks[0] > peaks[1] > peaks[2]
+
+
+def test_spikes_are_small_and_local():
+    ph = Phantom(inclusions=(), spikes=5, spike_amplitude=0.35, nonuniformity=0.0, seed=3)
+    f = ph._field
+    for x, y, a in zip(f["sx"], f["sy"], f["sa"]):
+        if 2 < x < 60 and 2 < y < 18:
+            on = float(ph.stiffness(x, y))
+            off = float(ph.stiffness(x + 1.5, y))
+            assert on > off * (1 + 0.3 * a) and off == pytest.approx(ph.stiffness(x + 3, y), rel=0.02)
+
+
+def test_phantom_rejects_inclusion_outside():
+    with pytest.raises(ValueError, match=r"inclusions\[0\]: center_mm \[70, 5\] is outside the 62 x 20 mm strip"):
+        Phantom(inclusions=(Inclusion((70, 5), 5, 0.5),))
+
+
+def make_rig(**kw):
+    ph = Phantom()
+    return SimRig(ph, paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0, **kw)
+
+
+def test_rig_reads_eq15_plus_preload_in_free_space():
+    rig = make_rig(loadcells=LoadCellModel(noise_n=0, friction_n=0, preload_n=3.0, range_n=1e3, bits=40))
+    rig.moved([5, 5, 5])
+    tau = rig.read(4)
+    want = est.actuation_forces(paper_probe_psi(), np.zeros(6), est.RobotParams.paper()) + 3.0
+    np.testing.assert_allclose(tau, np.tile(want, (4, 1)), atol=1e-9)
+
+
+def test_rig_contact_force_is_stiffness_times_depth_along_normal():
+    rig = make_rig(loadcells=LoadCellModel(noise_n=0, friction_n=0, range_n=1e3, bits=40))
+    rig.moved([12.0, 10.0, 10.5])
+    w = rig.contact_wrench()
+    k = float(rig.phantom.stiffness(12.0, 10.0))
+    np.testing.assert_allclose(w, [-0.5 * k, 0, 0, 0, 0, 0])
+    p = est.ContactPrior.point_contact([-1, 0, 0], [0, 1, 0])
+    fn = est.normal_force(rig.psi, rig.read(1)[0], rig.nominal, p, tau_free=rig.free_space_tau())
+    assert fn == pytest.approx(0.5 * k, rel=1e-6)
+
+
+def test_rig_noise_is_deterministic_in_seed_position_and_reading():
+    a, b, c = make_rig(seed=1), make_rig(seed=1), make_rig(seed=2)
+    for r in (a, b, c):
+        r.moved([3.0, 4.0, 10.5])
+    ra, rb, rc = a.read(5), b.read(5), c.read(5)
+    np.testing.assert_array_equal(ra, rb)
+    assert not np.array_equal(ra, rc)
+    np.testing.assert_array_equal(a.read(3), b.read(3))      # next readings: same again
+    assert not np.array_equal(a.read(1), ra[:1])             # but not a repeat of the first
+    a.moved([3.0, 4.0, 10.5])
+    np.testing.assert_array_equal(a.read(5), ra)             # revisiting the point repeats it
+
+
+def test_rig_quantisation_and_effective_resolution():
+    lc = LoadCellModel()
+    assert lc.quantum_n == pytest.approx(40 / 4096)
+    rig = make_rig()
+    errs = []
+    truth = rig.free_space_tau()
+    for i in range(400):
+        rig.moved([i * 0.5, 3.0, 5.0])
+        errs.append(rig.read(10).mean(axis=0) - truth)
+    errs = np.abs(np.array(errs)) / G
+    q = rig.read(3) / lc.quantum_n
+    np.testing.assert_allclose(q, np.round(q), atol=1e-6)
+    # the paper's effective +/-10 g: errors of an averaged reading stay within it
+    assert errs.max() <= 10.0 and np.percentile(errs, 50) > 1.0
+
+
+def test_rig_robot_mismatch_changes_readings():
+    stiff = make_rig(actual=est.RobotParams.paper().replace(youngs_modulus_mpa=62000 * 1.05,
+                                                            theta_c=est.RobotParams.paper().theta_c + math.radians(1)))
+    nominal = make_rig()
+    assert not np.allclose(stiff.free_space_tau(), nominal.free_space_tau(), atol=1e-3)
+
+
+def test_motion_model_trapezoid_and_triangle():
+    m = MotionModel(max_rate_mm_min=(600, 600, 600), accel_mm_s2=(100, 100, 100))
+    # 10 mm at 10 mm/s, 100 mm/s^2: cruise reached (d >= v^2/a = 1): t = d/v + v/a
+    assert m.move_time([0, 0, 0], [10, 0, 0], 600) == pytest.approx(1.0 + 0.1)
+    # 0.25 mm: triangle, t = 2 sqrt(d/a)
+    assert m.move_time([0, 0, 0], [0, 0.25, 0], 600) == pytest.approx(2 * math.sqrt(0.25 / 100))
+    # diagonal move limited by the slow axis
+    slow = MotionModel(max_rate_mm_min=(600, 600, 60), accel_mm_s2=(100, 100, 100))
+    assert slow.move_time([0, 0, 0], [0, 0, 1], 600) > m.move_time([0, 0, 0], [0, 0, 1], 600)
+
+
+def test_sim_stage_faults_and_limits():
+    st = SimStage(limits_mm=[[0, 10], [0, 10], [0, 10]], sim_faults={"alarm_after_moves": 2})
+    with st:
+        st.move_to(1, 1, 1)
+        st.move_to(2, 2, 2)
+        with pytest.raises(StageAlarm, match="ALARM:1"):
+            st.move_to(3, 3, 3)
+        with pytest.raises(ValueError, match="outside the soft limits"):
+            st.move_to(x=11)
+    with SimStage(sim_faults={"timeout_after_moves": 0}) as st, pytest.raises(StageTimeout):
+        st.move_to(1, 1, 1)
+    with SimStage(sim_faults={"disconnect_after_moves": 0}) as st, pytest.raises(StageDisconnected):
+        st.move_to(1, 1, 1)
+
+
+def test_sim_devices_share_the_real_constructors():
+    for sim, real in ((SimStage, GrblStage), (SimLoadCells, Lc3LoadCells)):
+        s = inspect.signature(sim).parameters
+        r = inspect.signature(real).parameters
+        shared = [k for k in s if not k.startswith("sim_")]
+        assert set(r) - {"poll_s", "motion"} <= set(shared), (sim, set(r) - set(shared))
+        for name in ("connect", "close"):
+            assert hasattr(sim, name) and hasattr(real, name)
