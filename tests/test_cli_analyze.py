@@ -47,3 +47,15 @@ def test_bad_usage_is_one_line_exit_2(capsys, argv, needle):
 def test_console_script_version():
     r = subprocess.run([sys.executable, "-m", "palpation", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("palpation ")
+
+
+def test_readme_quick_start_and_config_reference_are_current():
+    from pathlib import Path
+
+    from palpation.config import default_toml
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    block = readme.split("## Quick start", 1)[1].split("```", 2)[1].strip().splitlines()
+    assert len(block) == 2 and block[0].endswith("palpation scan") and "pytest" in block[1]
+    assert block[1] in (root / ".ci" / "run").read_text()       # CI runs the README's test command
+    assert default_toml().strip() in readme
