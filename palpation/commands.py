@@ -298,3 +298,134 @@ def cmd_hardware(args):
         raise RunFailed("hardware check found a problem (see above)")
     print("Hardware check passed.")
     return 0
+
+
+# -- calibration ------------------------------------------------------------------------
+
+def cmd_calibrate(args):
+    return {"kinematics": _cal_kinematics, "loadcells": _cal_loadcells, "forces": _cal_forces}[args.what](args)
+
+
+def _cal_kinematics(args):
+    from .calibrate import fit_kinematics, plot_kinematics, read_csv
+
+    d = read_csv(args.data, ["desired_deg", "actual_deg"], min_rows=3)
+    fit = fit_kinematics(d["desired_deg"], d["actual_deg"])
+    if args.plot:
+        plot_kinematics(d["desired_deg"], d["actual_deg"], fit, args.plot)
+    if args.json:
+        print(json.dumps(fit.to_dict()))
+        return 0
+    print(f"Eq (32) fit from {fit.n} pairs ({args.data}): desired = kappa * actual - theta_c")
+    print(f"  kappa   = {fit.kappa:.4f} +/- {fit.kappa_se:.4f}")
+    print(f"  theta_c = {fit.theta_c_deg:.3f} +/- {fit.theta_c_deg_se:.3f} deg")
+    print(f"  residuals: rms {fit.rms_deg:.3f} deg, max {np.abs(fit.residuals_deg).max():.3f} deg")
+    print("Paste into your config:")
+    print("[robot]")
+    print(f"kappa = {fit.kappa:.4f}")
+    print(f"theta_c_deg = {fit.theta_c_deg:.3f}")
+    if args.plot:
+        print(f"Fig. 10 picture: {args.plot}")
+    return 0
+
+
+def _cal_loadcells(args):
+    from stage.errors import HardwareError
+
+    from . import config
+    from .calibrate import G_N_PER_G
+    from .hardware import build_rig, make_loadcells
+
+    if not (math.isfinite(args.mass_g) and args.mass_g > 0):
+        raise BadInput(f"--mass-g must be a positive mass in grams, got {args.mass_g}")
+    cfg = config.load(args.config)
+    sim = cfg["loadcells"]["driver"] == "sim"
+    rig = build_rig(cfg) if sim else None
+    lc = make_loadcells(cfg, rig)
+    if not sim and not args.yes and not sys.stdin.isatty():
+        raise BadInput("calibrate loadcells prompts you to hang the weight; run it on a terminal or pass --yes")
+    old = np.asarray(cfg["loadcells"]["gains"], float)
+    load_n = args.mass_g * G_N_PER_G
+    gains = old.copy()
+    try:
+        print(f"Load cells: {lc.connect()}")
+        _step(args, "Remove every load from the actuators")
+        lc.tare()
+        zero = lc.read(32).mean(axis=0)
+        print(f"  tared; residual {np.round(zero / G_N_PER_G, 2).tolist()} g")
+        for i in range(3):
+            _step(args, f"Hang the {args.mass_g:g} g weight on actuator {i + 1}")
+            if rig is not None:
+                rig.extra_load_n = np.eye(3)[i] * load_n
+                rig.moved(rig.position)
+            r = lc.read(32).mean(axis=0) - zero
+            if rig is not None:
+                rig.extra_load_n = np.zeros(3)
+            if abs(r[i]) < 0.2 * load_n:
+                raise BadInput(f"channel {i + 1} read {r[i] / G_N_PER_G:.1f} g for a {args.mass_g:g} g weight: "
+                               "is the weight on the right actuator, the cell wired?")
+            gains[i] = old[i] * load_n / r[i]
+            print(f"  channel {i + 1}: read {r[i] / G_N_PER_G:.2f} g -> gain {gains[i]:.5f}")
+    except HardwareError as exc:
+        from .errors import RunFailed
+        raise RunFailed(f"load-cell calibration failed: {exc}") from None
+    finally:
+        lc.close()
+    print("Paste into your config:")
+    print("[loadcells]")
+    print(f"gains = [{gains[0]:.5f}, {gains[1]:.5f}, {gains[2]:.5f}]")
+    return 0
+
+
+def _step(args, text):
+    if args.yes or not sys.stdin.isatty():
+        print(f"  {text}.")
+    else:
+        input(f"  {text}, then press Enter: ")
+
+
+def _cal_forces(args):
+    from . import config
+    from .calibrate import error_table, estimate_forces, plot_forces, read_force_csv, simulate_experiment_one
+    from .hardware import build_rig, robot_params
+
+    if bool(args.sim) == bool(args.data):
+        raise BadInput("calibrate forces takes either DATA.csv or --sim")
+    cfg = config.defaults()
+    params = robot_params(cfg)
+    if args.sim:
+        cfg["sim"]["seed"] = args.seed
+        trials = simulate_experiment_one(lambda psi: build_rig(cfg, psi))
+    else:
+        trials = read_force_csv(args.data)
+    use_free = bool(np.all(np.isfinite(trials.tau_free)))
+    sensed_model = estimate_forces(trials, params, use_free=False)
+    table = error_table(trials, sensed_model)
+    out = {"mean_error_g": table["mean_error_g"], "std_error_g": table["std_error_g"],
+           "mean_abs_error_g": table["mean_abs_error_g"], "max_abs_error_g": table["max_abs_error_g"],
+           "estimate": "model", "tables": table["tables"]}
+    if use_free:
+        free = error_table(trials, estimate_forces(trials, params, use_free=True))
+        out["with_tau_free"] = {k: free[k] for k in ("mean_error_g", "std_error_g", "mean_abs_error_g", "max_abs_error_g")}
+    if args.plot:
+        plot_forces(trials, sensed_model, args.plot)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    src = f"simulated rig, seed {args.seed}" if args.sim else str(args.data)
+    print(f"Experiment I ({src}): S_e = diag(0,0,1,1,1,1), forces in the BDS XY plane; grams")
+    for t in table["tables"]:
+        print(f"\n  theta_L = {t['theta_l_deg']:.0f} deg, delta = {t['delta_deg']:.0f} deg")
+        print("      actual force        sensed (mean)          error")
+        print("       x        y         x        y         x        y")
+        for r in t["rows"]:
+            a, s, e = r["actual_g"], r["sensed_g"], r["error_g"]
+            print(f"  {a[0]:8.2f} {a[1]:8.2f}  {s[0]:8.2f} {s[1]:8.2f}  {e[0]:8.2f} {e[1]:8.2f}")
+    print(f"\nError over all values: mean {out['mean_error_g']:.2f} g, std {out['std_error_g']:.2f} g "
+          f"(paper: 0.34 g, 0.83 g); max |error| {out['max_abs_error_g']:.2f} g")
+    if use_free:
+        w = out["with_tau_free"]
+        print(f"With the free-space baseline (tau_free): mean {w['mean_error_g']:.2f} g, std {w['std_error_g']:.2f} g")
+    if args.plot:
+        print(f"Fig. 13 picture: {args.plot}")
+    return 0

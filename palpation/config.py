@@ -107,6 +107,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "friction_n": Key(0.0490333, "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
         "preload_n": Key(5.0, "common-mode backbone preload, N", "float"),
         "range_n": Key(20.0, "load-cell full scale +/-, N (12-bit quantisation)", "float", _pos),
+        "loadcell_gains": Key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", "vec3", _positive3),
         "stiffness_scale": Key(1.0, "real robot's E relative to the model (robot mismatch)", "float", _pos),
         "kappa_offset": Key(0.0, "real robot's kappa minus the model's", "float"),
         "theta_c_offset_deg": Key(0.0, "real robot's theta_c minus the model's, degrees", "float"),

@@ -55,17 +55,18 @@ def build_phantom(cfg: Config) -> Phantom:
         raise BadInput(f"{cfg.source}: [sim.phantom] {exc}") from None
 
 
-def build_rig(cfg: Config) -> SimRig:
+def build_rig(cfg: Config, psi=None) -> SimRig:
+    """The simulated rig of a config (at its probing configuration, or ``psi``)."""
     s = cfg["sim"]
     nominal = robot_params(cfg)
     actual = nominal.replace(youngs_modulus_mpa=nominal.youngs_modulus_mpa * s["stiffness_scale"],
                              kappa=nominal.kappa + s["kappa_offset"],
                              theta_c=nominal.theta_c + math.radians(s["theta_c_offset_deg"]))
     lc = LoadCellModel(noise_n=s["loadcell_noise_n"], friction_n=s["friction_n"], preload_n=s["preload_n"],
-                       range_n=s["range_n"])
+                       range_n=s["range_n"], gains=tuple(s["loadcell_gains"]))
     z0 = cfg["scan"]["surface_z_mm"] - cfg["scan"]["safe_z_mm"]
     try:
-        rig = SimRig(build_phantom(cfg), probe_psi(cfg), cfg["probe"]["surface_normal"],
+        rig = SimRig(build_phantom(cfg), probe_psi(cfg) if psi is None else psi, cfg["probe"]["surface_normal"],
                      cfg["probe"]["surface_tangent"], cfg["scan"]["surface_z_mm"], nominal=nominal,
                      actual=actual, loadcells=lc, seed=s["seed"])
     except ValueError as exc:

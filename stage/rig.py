@@ -79,6 +79,7 @@ class SimRig:
     extra_load_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
     tare_offset_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
     external_wrench: np.ndarray | None = None
+    trial: int = 0      # distinguishes repeated trials at one position (Experiment I)
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
@@ -105,7 +106,7 @@ class SimRig:
 
     def _key(self, phase: int):
         lattice = [int(round(v * 1000.0)) & 0xFFFFFFFF for v in self.position]
-        return [int(self.seed) & 0xFFFFFFFF, *lattice, phase]
+        return [int(self.seed) & 0xFFFFFFFF, *lattice, phase, int(self.trial) & 0xFFFFFFFF]
 
     def read(self, n: int) -> np.ndarray:
         """n raw readings (n, 3), N, as the load cells would report them."""
