@@ -1,13 +1,12 @@
 """Run the benchmarks: ``python -m benchmarks [names...] [--quick]``.
 
 Each benchmark prints its figures beside a simple baseline measured in the same run,
-and the ratio; the exit code is 1 if any target is missed. Pinned to one core where the
-platform allows it, since the targets are per core.
+and the ratio; the exit code is 1 if any target is missed. The estimator benchmark pins
+itself to one core (its targets are per core).
 """
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 
 ALL = ["estimator", "scan", "maps", "detection", "calibration"]
@@ -17,8 +16,6 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     quick = "--quick" in argv
     names = [a for a in argv if not a.startswith("-")] or ALL
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     ok = True
     for name in names:
         try:

@@ -5,6 +5,7 @@ one shared configuration >= 1e7/s, one single-reading call <= 20 us; all on one 
 """
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
@@ -32,6 +33,17 @@ def naive_sense(psi, tau, params, prior):
 
 
 def main(quick: bool = False) -> bool:
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if cpus:
+        os.sched_setaffinity(0, {min(cpus)})     # the targets are per core
+    try:
+        return _run(quick)
+    finally:
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+
+
+def _run(quick: bool) -> bool:
     rng = np.random.default_rng(1)
     params = est.RobotParams.paper()
     prior = est.ContactPrior.point_contact([1, 0, 0], [0, 1, 0])

@@ -48,14 +48,17 @@ def actuation_forces(psi, wrench, params: RobotParams, *, rcond: float = 1e-12):
     ndarray, shape (..., 3)
         tau in N, with no homogeneous (common-mode) component: sum(tau) = 0.
     """
-    _, tl, d = _split_psi(psi)
+    psi, tl, d = _split_psi(psi)
     w = as_last_dim(wrench, "wrench", 6)
+    if psi.ndim == 1:      # one configuration: its terms as Python floats (no numpy overhead)
+        tl, d = float(tl), float(d)
+    w = [float(v) for v in w] if w.ndim == 1 else [w[..., j] for j in range(6)]
     jx = _core.jx_components(tl, d, params.length_mm)
     jq = _core.jq_components(tl, d, params)
     _, (g_t, g_d) = _core.energy_and_gradient(tl, d, params)
     # rhs = grad E - J_x^T W
-    r0 = g_t - sum(jx[j][0] * w[..., j] for j in range(6))
-    r1 = g_d - sum(jx[j][1] * w[..., j] for j in range(6))
+    r0 = g_t - sum(jx[j][0] * w[j] for j in range(6))
+    r1 = g_d - sum(jx[j][1] * w[j] for j in range(6))
     a = sum(jq[i][0] * jq[i][0] for i in range(3))
     b = sum(jq[i][0] * jq[i][1] for i in range(3))
     c = sum(jq[i][1] * jq[i][1] for i in range(3))
@@ -63,4 +66,6 @@ def actuation_forces(psi, wrench, params: RobotParams, *, rcond: float = 1e-12):
     y0 = ia * r0 + ib * r1
     y1 = ib * r0 + ic * r1
     tau = [jq[i][0] * y0 + jq[i][1] * y1 for i in range(3)]
+    if all(type(t) is float for t in tau):
+        return np.array(tau)
     return np.stack(np.broadcast_arrays(*tau), axis=-1)

@@ -3,10 +3,13 @@
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
 fsync'd and renamed into place. While the scan runs the HDF5 structure is never
-touched: each finished point's values are written with ``os.pwrite`` straight into its
-row's bytes, flags last, then ``fdatasync``. A ``kill -9`` or power cut at any moment
-therefore leaves a valid HDF5 file in which every row whose flags say "measured" is
-complete. Changes of structure (status, the map, detections) are made on a copy that
+touched: each finished point is written with one ``os.pwrite`` as one row of
+``/entry/samples/journal`` (all its values, its flags and a CRC-32 of the row), then
+``fdatasync``; the per-field datasets are filled from the same values every few dozen
+points (one dirty page per sync instead of seven keeps a durable point at ~0.1 ms).
+A ``kill -9`` or power cut at any moment therefore leaves a valid HDF5 file in which
+every finished point is in the journal; readers and ``--resume`` fill the fields from
+it. Changes of structure (status, the map, detections) are made on a copy that
 replaces the file atomically.
 """
 from __future__ import annotations
@@ -46,6 +49,10 @@ SAMPLE_FIELDS = {
     "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact"),
 }
 _WRITTEN = ["time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"]
+# journal row: x, y, then the written fields flattened, then the CRC-32 of those bytes
+JOURNAL_COLUMNS = (["x", "y", "time"] + [f"tau_free{i}" for i in range(3)] + [f"tau_contact{i}" for i in range(3)]
+                   + [f"wrench{i}" for i in range(6)] + ["normal_force", "stiffness", "flags", "crc32"])
+_NJ = len(JOURNAL_COLUMNS)
 
 
 class ScanFileError(ValueError):
@@ -121,6 +128,9 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
                 if units:
                     ds.attrs["units"] = units
                 ds.attrs["long_name"] = desc
+            j = s.create_dataset("journal", data=np.zeros((n, _NJ)), track_times=False)
+            j.attrs["columns"] = JOURNAL_COLUMNS
+            j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point); see maps.scanfile"
             if sim is not None:
                 write_sim(e, sim)
         with open(tmp, "rb+") as fh:
@@ -148,6 +158,30 @@ def write_sim(entry, sim: dict):
     g.create_dataset("youngs_modulus_mpa", data=float(sim.get("youngs_modulus_mpa", np.nan))).attrs["units"] = "MPa"
 
 
+def _journal_row(x, y, vals) -> np.ndarray:
+    import zlib
+    row = np.concatenate([[x, y, vals["time"]], np.ravel(vals["tau_free"]), np.ravel(vals["tau_contact"]),
+                          np.ravel(vals["wrench"]), [vals["normal_force"], vals["stiffness"], vals["flags"], 0.0]])
+    row = row.astype("<f8")
+    row[-1] = float(zlib.crc32(row[:-1].tobytes()))
+    return row
+
+
+def journal_valid(rows: np.ndarray) -> np.ndarray:
+    """Rows of a journal that hold a complete finished point (flags measured, CRC good)."""
+    import zlib
+    rows = np.ascontiguousarray(rows, dtype="<f8")
+    ok = (rows[:, -2].astype(np.int64) & MEASURED) != 0
+    for i in np.nonzero(ok)[0]:
+        ok[i] = float(zlib.crc32(rows[i, :-1].tobytes())) == rows[i, -1]
+    return ok
+
+
+def _unpack(row) -> dict:
+    return {"time": row[2], "tau_free": row[3:6], "tau_contact": row[6:9], "wrench": row[9:15],
+            "normal_force": row[15], "stiffness": row[16], "flags": int(row[17])}
+
+
 class Recorder:
     """Writes finished points into their preallocated rows (see the module docstring).
 
@@ -156,17 +190,22 @@ class Recorder:
     path : the scan file.
     sync : fdatasync after every point (power-cut safety); False trusts the OS cache,
         which survives kill -9 but not a power cut.
+    field_every : points between writes of the per-field datasets.
     """
 
-    def __init__(self, path, *, sync: bool = True):
+    def __init__(self, path, *, sync: bool = True, field_every: int = 64):
         h5py = _h5()
         self.path = Path(path)
         self.sync = sync
+        self.field_every = int(field_every)
         self._layout = {}
         with h5py.File(self.path, "r") as f:
             s = f["entry/samples"]
             self.n = len(s["flags"])
-            for name in _WRITTEN:
+            for name in _WRITTEN + ["journal"]:
+                if name not in s:
+                    raise ScanFileError(f"{self.path}: /entry/samples/{name} is missing; this file was not written "
+                                        "by palpation scan")
                 ds = s[name]
                 off = ds.id.get_offset()
                 if off is None:
@@ -175,24 +214,44 @@ class Recorder:
                 row = int(np.prod(ds.shape[1:], dtype=int)) * ds.dtype.itemsize
                 self._layout[name] = (off, row, np.dtype(ds.dtype))
             self.flags = s["flags"][...]
+            journal = s["journal"][...]
+            self.xy = np.column_stack([s["x"][...], s["y"][...]])
         self._fd = os.open(self.path, os.O_RDWR)
+        self._pending: list[tuple[int, dict]] = []
+        # repair: points in the journal whose fields were not yet written (a crash)
+        for i in np.nonzero(journal_valid(journal) & ((self.flags & MEASURED) == 0))[0]:
+            self._pending.append((int(i), _unpack(journal[i])))
+            self.flags[i] = int(journal[i, 17])
+        self._flush_fields()
 
     def done(self) -> np.ndarray:
         return (self.flags & MEASURED) != 0
 
     def record(self, i: int, *, time, tau_free, tau_contact, wrench, normal_force, stiffness, flags) -> None:
-        """Write point ``i``; it counts as finished once its flags are on disk."""
+        """Write point ``i``; it counts as finished once its journal row is on disk."""
         vals = dict(time=time, tau_free=tau_free, tau_contact=tau_contact, wrench=wrench,
                     normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED)
-        for name in _WRITTEN:   # flags last
-            off, row, dt = self._layout[name]
-            os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
+        off, row, _ = self._layout["journal"]
+        os.pwrite(self._fd, _journal_row(self.xy[i, 0], self.xy[i, 1], vals).tobytes(), off + i * row)
         if self.sync:
             os.fdatasync(self._fd)
-        self.flags[i] = int(flags) | MEASURED
+        self.flags[i] = vals["flags"]
+        self._pending.append((i, vals))
+        if len(self._pending) >= self.field_every:
+            self._flush_fields()
+
+    def _flush_fields(self):
+        for i, vals in self._pending:
+            for name in _WRITTEN:   # flags last
+                off, row, dt = self._layout[name]
+                os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
+        if self._pending and self.sync:
+            os.fdatasync(self._fd)
+        self._pending.clear()
 
     def close(self):
         if self._fd is not None:
+            self._flush_fields()
             os.close(self._fd)
             self._fd = None
 
@@ -304,6 +363,14 @@ def read_samples(path) -> Samples:
                 want = "(n" + "".join(f", {d}" for d in shape) + ")"
                 raise ScanFileError(f"{path}: /entry/samples/{name} has shape {arr.shape}, expected {want} with n = {n}")
             data[name] = arr
+        if "journal" in s:
+            j = s["journal"][...]
+            if j.shape != (n, _NJ):
+                raise ScanFileError(f"{path}: /entry/samples/journal has shape {j.shape}, expected ({n}, {_NJ})")
+            missing = journal_valid(j) & ((data["flags"] & MEASURED) == 0)
+            for i in np.nonzero(missing)[0]:   # finished points whose fields a crash left unwritten
+                for name, v in _unpack(j[i]).items():
+                    data[name][i] = v
     return Samples(**data)
 
 

@@ -89,11 +89,15 @@ class GridPlan(Plan):
             yield ProbeStep(i, float(x), float(y))
 
     def next_step(self, history):
-        for i in range(len(self.points)):
-            if i not in history:
-                x, y = self.points[i]
-                return ProbeStep(i, float(x), float(y))
-        return None
+        # plan order; the cursor keeps a whole scan O(n) (points before it are done)
+        i = getattr(self, "_cursor", 0)
+        while i < len(self.points) and i in history:
+            i += 1
+        self._cursor = i
+        if i == len(self.points):
+            return None
+        x, y = self.points[i]
+        return ProbeStep(i, float(x), float(y))
 
     def candidate_points(self):
         return self.points

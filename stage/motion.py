@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 
 
 @dataclass(frozen=True)
@@ -22,14 +21,18 @@ class MotionModel:
         its limits; the profile is a trapezoid, or a triangle when the move is too
         short to reach speed: t = d/v + v/a, or 2 sqrt(d/a).
         """
-        delta = np.asarray(end, float) - np.asarray(start, float)
-        d = float(np.linalg.norm(delta))
+        # plain floats: this runs several times per scan point
+        delta = [float(e) - float(s) for s, e in zip(start, end)]
+        d = math.sqrt(sum(c * c for c in delta))
         if d == 0.0:
             return 0.0
-        u = np.abs(delta) / d
-        with np.errstate(divide="ignore"):
-            v = min(feed_mm_min / 60.0, float(np.min(np.where(u > 0, np.array(self.max_rate_mm_min) / 60.0 / u, np.inf))))
-            a = float(np.min(np.where(u > 0, np.array(self.accel_mm_s2) / u, np.inf)))
+        v = feed_mm_min / 60.0
+        a = math.inf
+        for c, vmax, amax in zip(delta, self.max_rate_mm_min, self.accel_mm_s2):
+            u = abs(c) / d
+            if u > 0:
+                v = min(v, vmax / 60.0 / u)
+                a = min(a, amax / u)
         if d >= v * v / a:
             return d / v + v / a
         return 2.0 * math.sqrt(d / a)

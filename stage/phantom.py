@@ -105,25 +105,26 @@ class Phantom:
     def modulus(self, x, y):
         """Local Young's modulus E(x, y), MPa."""
         f = self._field
-        x = np.asarray(x, float)
-        y = np.asarray(y, float)
-        smooth = sum(np.cos(f["k"][i, 0] * x + f["k"][i, 1] * y + f["phase"][i]) for i in range(4)) / 2.0
-        spikes = sum(f["sa"][i] * np.exp(-((x - f["sx"][i]) ** 2 + (y - f["sy"][i]) ** 2) / (2 * 0.3 ** 2))
-                     for i in range(len(f["sa"])))
+        x = np.asarray(x, float)[..., None]
+        y = np.asarray(y, float)[..., None]
+        smooth = np.cos(f["k"][:, 0] * x + f["k"][:, 1] * y + f["phase"]).sum(axis=-1) / 2.0
+        spikes = (f["sa"] * np.exp(-((x - f["sx"]) ** 2 + (y - f["sy"]) ** 2) / (2 * 0.3 ** 2))).sum(axis=-1)
         return self.youngs_modulus_mpa * (1 + self.nonuniformity * np.clip(smooth, -1, 1)) * (1 + spikes)
 
     def layer_thickness(self, x, y):
         """Silicone between surface and the rigid body below, h(x, y), mm."""
         x = np.asarray(x, float)
         y = np.asarray(y, float)
-        h = np.full(np.broadcast(x, y).shape, float(self.size_mm[2]))
-        for inc in self.inclusions:
-            R = inc.diameter_mm / 2
-            r2 = (x - inc.center_mm[0]) ** 2 + (y - inc.center_mm[1]) ** 2
-            inside = r2 < R * R
-            hb = inc.depth_mm + R - np.sqrt(np.where(inside, R * R - r2, 0.0))
-            h = np.where(inside, np.minimum(h, hb), h)
-        return h
+        T = float(self.size_mm[2])
+        if not self.inclusions:
+            return np.full(np.broadcast(x, y).shape, T)
+        c = np.array([i.center_mm for i in self.inclusions], float)
+        R = np.array([i.diameter_mm / 2 for i in self.inclusions])
+        dep = np.array([i.depth_mm for i in self.inclusions])
+        r2 = (x[..., None] - c[:, 0]) ** 2 + (y[..., None] - c[:, 1]) ** 2
+        inside = r2 < R * R
+        hb = np.where(inside, dep + R - np.sqrt(np.where(inside, R * R - r2, 0.0)), T)
+        return np.minimum(hb.min(axis=-1), T)
 
     def _local_stiffness(self, x, y):
         a = self.probe_radius_mm
@@ -135,10 +136,12 @@ class Phantom:
         x = np.asarray(x, float)
         y = np.asarray(y, float)
         a = self.probe_radius_mm
-        # 7-point disk stencil at 0.6 a: centre and a hexagon (equal-area weights)
+        # 7-point disk stencil at 0.6 a: centre and a hexagon (equal weights), evaluated
+        # in one vectorised call along a trailing stencil axis
         ang = np.arange(6) * np.pi / 3
-        pts = [(0.0, 0.0)] + [(0.6 * a * np.cos(t), 0.6 * a * np.sin(t)) for t in ang]
-        k = sum(self._local_stiffness(x + dx, y + dy) for dx, dy in pts) / len(pts)
+        dx = np.concatenate([[0.0], 0.6 * a * np.cos(ang)])
+        dy = np.concatenate([[0.0], 0.6 * a * np.sin(ang)])
+        k = self._local_stiffness(x[..., None] + dx, y[..., None] + dy).mean(axis=-1)
         L, W, _ = self.size_mm
         on = (x >= 0) & (x <= L) & (y >= 0) & (y <= W)
         return np.where(on, k, 0.0)

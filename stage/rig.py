@@ -12,6 +12,7 @@ identical samples at the same grid point.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -22,6 +23,52 @@ import estimator as est
 from .phantom import Phantom
 
 G = 9.80665e-3  # N per gram
+
+
+_M64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+
+
+def _mix(x: int) -> int:
+    """splitmix64's finaliser on a Python int."""
+    x = (x + _GOLDEN) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return x ^ (x >> 31)
+
+
+@functools.lru_cache(maxsize=4096)
+def _key_state(prefix: tuple) -> int:
+    # the key's prefix (seed, position, phase, ...) repeats across a dwell's readings
+    s = 0
+    for k in prefix:
+        s = _mix(s ^ (int(k) & _M64))
+    return s
+
+
+def hashed_uniforms(key, n: int) -> np.ndarray:
+    """n uniforms in (0, 1), a pure function of the integer ``key`` sequence.
+
+    A counter-based generator (splitmix64 over key and counter): each reading's noise
+    depends only on its key, not on any generator state, and costs a few microseconds
+    where seeding a numpy Generator per reading costs tens.
+    """
+    s = _key_state(tuple(key[:-1])) if len(key) > 1 else 0
+    s = _mix(s ^ (int(key[-1]) & _M64)) if key else 0
+    x = np.arange(1, n + 1, dtype=np.uint64) * np.uint64(_GOLDEN) + np.uint64(s)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    return ((x >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0 ** -53
+
+
+def hashed_normals(key, n: int) -> np.ndarray:
+    """n standard normals (Box-Muller on ``hashed_uniforms``)."""
+    m = (n + 1) // 2
+    u = hashed_uniforms(key, 2 * m)
+    r = np.sqrt(-2.0 * np.log(u[:m]))
+    t = 2.0 * np.pi * u[m:]
+    return np.concatenate([r * np.cos(t), r * np.sin(t)])[:n]
 
 
 @dataclass
@@ -92,6 +139,7 @@ class SimRig:
     def moved(self, new_position):
         self.position = np.asarray(new_position, float).copy()
         self.reads_since_move = 0
+        self._tau = None          # noise-free forces at this position, computed on first read
 
     def contact_wrench(self) -> np.ndarray:
         """Wrench of the tissue on the robot at the current stage position, [f; m] N, N mm."""
@@ -111,16 +159,24 @@ class SimRig:
     def read(self, n: int) -> np.ndarray:
         """n raw readings (n, 3), N, as the load cells would report them."""
         lc = self.loadcells
-        tau = est.actuation_forces(self.psi_actual, self.contact_wrench(), self.actual)
-        tau = tau + lc.preload_n + self.extra_load_n
-        wkey = self.external_wrench.tobytes() if self.external_wrench is not None else b""
-        extra = [int.from_bytes(wkey[i:i + 4], "little") for i in range(0, len(wkey), 4)]
-        fric = np.random.default_rng(self._key(1) + extra).uniform(-lc.friction_n, lc.friction_n, 3)
-        rng = np.random.default_rng(self._key(2) + extra + [self.reads_since_move])
-        raw = (tau + fric) * np.asarray(lc.gains) + rng.normal(0.0, lc.noise_n, (n, 3))
+        if getattr(self, "_tau", None) is None:   # once per dwell: forces, friction, noise key
+            wkey = self.external_wrench.tobytes() if self.external_wrench is not None else b""
+            extra = [int.from_bytes(wkey[i:i + 8], "little") for i in range(0, len(wkey), 8)]
+            w = self.contact_wrench()
+            if not w.any():   # free space: the same forces at every position
+                if getattr(self, "_tau_free", None) is None:
+                    self._tau_free = est.actuation_forces(self.psi_actual, w, self.actual)
+                self._tau = self._tau_free
+            else:
+                self._tau = est.actuation_forces(self.psi_actual, w, self.actual)
+            self._fric = lc.friction_n * (2.0 * hashed_uniforms(self._key(1) + extra, 3) - 1.0)
+            self._noise_key = self._key(2) + extra
+        base = (self._tau + lc.preload_n + self.extra_load_n + self._fric) * np.asarray(lc.gains)
+        noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
         self.reads_since_move += n
         q = lc.quantum_n
-        raw = np.clip(np.round(raw / q) * q, -lc.range_n, lc.range_n - q)
+        raw = np.rint((base + lc.noise_n * noise) * (1.0 / q)) * q
+        np.clip(raw, -lc.range_n, lc.range_n - q, out=raw)
         return raw - self.tare_offset_n
 
     def free_space_tau(self) -> np.ndarray:

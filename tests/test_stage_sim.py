@@ -159,3 +159,15 @@ def test_sim_devices_share_the_real_constructors():
         assert set(r) - {"poll_s", "motion"} <= set(shared), (sim, set(r) - set(shared))
         for name in ("connect", "close"):
             assert hasattr(sim, name) and hasattr(real, name)
+
+
+def test_hashed_noise_is_a_pure_function_and_well_distributed():
+    from stage.rig import hashed_normals, hashed_uniforms
+    a = hashed_uniforms([1, 2, 3], 100000)
+    np.testing.assert_array_equal(a, hashed_uniforms([1, 2, 3], 100000))
+    assert not np.array_equal(a[:10], hashed_uniforms([1, 2, 4], 10))
+    assert 0 < a.min() and a.max() < 1
+    assert abs(a.mean() - 0.5) < 0.005 and abs(a.var() - 1 / 12) < 0.002
+    z = hashed_normals([9], 100001)
+    assert len(z) == 100001 and abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
+    assert abs(np.corrcoef(z[:-1], z[1:])[0, 1]) < 0.01
