@@ -36,12 +36,18 @@ class DetectParams:
     """[detect] thresholds. A point is stiff when it exceeds background + threshold_mad
     robust sigmas *and* min_contrast x background; a stiff region is an inclusion when
     its equivalent diameter is at least min_diameter_mm (smaller ones are the
-    silicone's spikes). Regions closer than merge_mm are joined."""
+    silicone's spikes). Regions closer than merge_mm are joined. The size of an inclusion
+    is measured on its extent: the connected area around its peak where the stiffness
+    exceeds the background by size_fraction of the peak's excess (limited to the part
+    nearer this peak than any other). A threshold at a fixed stiffness would make deeper
+    balls look smaller (their peaks are lower); near the foot of the peak the width
+    follows the ball's radius much more closely."""
 
     threshold_mad: float = 8.0
     min_contrast: float = 1.5
     min_diameter_mm: float = 2.5
     merge_mm: float = 0.0
+    size_fraction: float = 0.05
 
 
 def background(m: StiffnessMap) -> tuple[float, float]:
@@ -84,19 +90,29 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, **ove
         labels = np.where(mask, labels, 0)
     else:
         labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
-    out = []
     X, Y = np.meshgrid(m.x, m.y)
+    cores = []
     for lab in range(1, n + 1):
         sel = labels == lab
-        area = float(sel.sum()) * dx * dy
-        diameter = 2 * np.sqrt(area / np.pi)
-        if diameter < p.min_diameter_mm:
-            continue
+        if 2 * np.sqrt(float(sel.sum()) * dx * dy / np.pi) < p.min_diameter_mm:
+            continue   # a spike
         w = K[sel] - bg
         cx = float(np.sum(w * X[sel]) / np.sum(w))
         cy = float(np.sum(w * Y[sel]) / np.sum(w))
-        peak = float(K[sel].max())
-        out.append(Inclusion((cx, cy), float(diameter), peak, peak / bg if bg > 0 else float("inf"), area))
+        flat = np.flatnonzero(sel)[np.argmax(K[sel])]
+        cores.append((cx, cy, float(K.flat[flat]), np.unravel_index(flat, K.shape)))
+    out = []
+    if cores:
+        # each map point belongs to its nearest core (so neighbouring extents do not merge)
+        d2 = np.stack([(X - c[0]) ** 2 + (Y - c[1]) ** 2 for c in cores])
+        owner = np.argmin(d2, axis=0)
+    for i, (cx, cy, peak, at) in enumerate(cores):
+        level_i = bg + max(p.size_fraction * (peak - bg), 3 * spread)
+        lab_i, _ = ndimage.label((K > level_i) & (owner == i), structure=np.ones((3, 3)))
+        ext = lab_i == lab_i[at]
+        area = float(ext.sum()) * dx * dy
+        out.append(Inclusion((cx, cy), float(2 * np.sqrt(area / np.pi)), peak,
+                             peak / bg if bg > 0 else float("inf"), area))
     out.sort(key=lambda i: -i.peak_n_per_mm)
     m.inclusions = out
     return out

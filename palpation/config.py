@@ -136,6 +136,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "min_contrast": Key(1.5, "peak / background needed for an inclusion", "float", _pos),
         "min_diameter_mm": Key(2.5, "smaller stiff regions are spikes, not inclusions, mm", "float", _nonneg),
         "merge_mm": Key(0.0, "join regions whose edges are closer than this, mm", "float", _nonneg),
+        "size_fraction": Key(0.05, "an inclusion's extent: where it exceeds background by this share of its peak's excess", "float",
+                             lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
     },
 }
 

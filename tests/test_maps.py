@@ -80,6 +80,8 @@ def test_detection_finds_balls_not_spikes():
     assert sc["mean_center_error_mm"] < 0.3
     by_x = sorted(found, key=lambda i: i.center_mm[0])
     assert by_x[0].diameter_mm < by_x[1].diameter_mm < by_x[2].diameter_mm
+    for det, inc in zip(by_x, incs):   # sized on the peak's foot: near the true diameter
+        assert abs(det.diameter_mm - inc.diameter_mm) < 0.25 * inc.diameter_mm
     assert m.background_n_per_mm == pytest.approx(0.22, rel=0.1)
     for inc in found:
         assert inc.contrast == pytest.approx(inc.peak_n_per_mm / m.background_n_per_mm)
