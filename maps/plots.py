@@ -81,10 +81,11 @@ def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path")
     if len(x):
         ax.plot(x[0], y[0], "g^", ms=8, label="start", zorder=3)
-    sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
+    if done.any():
+        sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
+        fig.colorbar(sc, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
     if (~done).any():
         ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
-    fig.colorbar(sc, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
     ax.set_aspect("equal")
     ax.set_xlabel("stage X (mm)")
     ax.set_ylabel("stage Y (mm)")

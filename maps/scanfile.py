@@ -92,9 +92,8 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
     path = Path(path)
     xy = np.asarray(xy, float)
     n = len(xy)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+
+    def build(tmp):
         with h5py.File(tmp, "w", track_order=True) as f:
             f.attrs["default"] = "entry"
             f.attrs["creator"] = f"{program} {version}"
@@ -133,6 +132,16 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point); see maps.scanfile"
             if sim is not None:
                 write_sim(e, sim)
+    _atomic_replace(path, build)
+
+
+def _atomic_replace(path: Path, build) -> None:
+    """Write a new version of ``path`` with ``build(tmp_path)`` beside it, fsync it, and
+    rename it into place: readers see the old file or the new one, never a partial one."""
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        build(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -266,20 +275,12 @@ def rewrite(path, edit) -> None:
     """Apply ``edit(h5py.File)`` to a copy of the file and replace the file atomically."""
     h5py = _h5()
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+
+    def build(tmp):
         shutil.copyfile(path, tmp)
         with h5py.File(tmp, "r+") as f:
             edit(f)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic_replace(path, build)
 
 
 def set_status(path, status: str, *, end: bool = False, pid: int | None = None) -> None:

@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="overwrite an existing output file")
     s.add_argument("--dry-run", action="store_true", help="plan and check only; nothing moves")
     s.add_argument("--no-plot", action="store_true", help="do not save the map picture")
+    s.add_argument("--plot", metavar="PLAN.png", help="with --dry-run: draw the planned path")
 
     s = sub.add_parser("map", help="rebuild the map from a scan file's samples")
     s.add_argument("scan", help="scan file (HDF5)")

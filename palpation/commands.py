@@ -112,6 +112,13 @@ def cmd_scan(args):
         print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
               f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])})")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
+        if args.plot:
+            from maps.plots import plot_path
+            from .run import make_plan
+            pts = make_plan(cfg)[0].candidate_points()
+            plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
+                      title="Planned scan path")
+            print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
     try:

@@ -119,7 +119,8 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig
         if diff:
             raise BadInput(f"{out}: cannot resume, the config differs: " + "; ".join(diff[:4])
                            + (f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""))
-        if len(samples.x) != len(plan) or not np.allclose(np.column_stack([samples.x, samples.y]), plan.points):
+        pts = plan.candidate_points()
+        if len(samples.x) != len(pts) or not np.allclose(np.column_stack([samples.x, samples.y]), pts):
             raise BadInput(f"{out}: cannot resume, the file's grid differs from the config's")
         scanfile.set_status(out, "running", pid=__import__("os").getpid())
         return
@@ -129,7 +130,7 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig
         raise BadInput(f"{out}: directory {out.parent} does not exist")
     sim = rig.phantom.to_dict() if rig is not None and cfg["stage"]["driver"] == "sim" else None
     try:
-        scanfile.create(out, plan.points, config_text=cfg.text, program="palpation", version=__version__, sim=sim,
+        scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__, sim=sim,
                         extra={"surface_normal": cfg["probe"]["surface_normal"]})
     except OSError as exc:
         raise BadInput(f"{out}: cannot create the scan file: {exc}") from None

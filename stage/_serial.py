@@ -62,3 +62,12 @@ class LineReader:
         while self.readline(time.monotonic() + quiet_s) is not None:
             pass
         self._buf = b""
+
+
+def close_port(ser) -> None:
+    """Close a port, ignoring a transport that is already gone."""
+    if ser is not None:
+        try:
+            ser.close()
+        except Exception:
+            pass

@@ -43,10 +43,8 @@ class Limits:
         return [list(self.x), list(self.y), list(self.z)]
 
 
-class Stage(abc.ABC):
-    """An XYZ stage. ``move_to`` returns only once the stage has arrived."""
-
-    limits: Limits
+class Device(abc.ABC):
+    """A connectable device; ``with device:`` connects and always closes."""
 
     def __enter__(self):
         self.connect()
@@ -58,11 +56,17 @@ class Stage(abc.ABC):
 
     @abc.abstractmethod
     def connect(self) -> str:
-        """Open the port, bring the controller to a ready state; return its banner/identity."""
+        """Open the port, bring the device to a ready state; return its banner/identity."""
 
     @abc.abstractmethod
     def close(self) -> None:
         """Release the port (idempotent)."""
+
+
+class Stage(Device):
+    """An XYZ stage. ``move_to`` returns only once the stage has arrived."""
+
+    limits: Limits
 
     @abc.abstractmethod
     def home(self) -> None:
@@ -77,28 +81,16 @@ class Stage(abc.ABC):
         """Current machine position [x, y, z], mm."""
 
     @abc.abstractmethod
+    def dwell(self, seconds: float) -> None:
+        """Wait ``seconds`` with the stage where it is (the simulation scales it)."""
+
+    @abc.abstractmethod
     def stop(self) -> None:
         """Stop at once: feed hold, then reset. Safe to call at any time."""
 
 
-class LoadCells(abc.ABC):
+class LoadCells(Device):
     """Three actuator load cells."""
-
-    def __enter__(self):
-        self.connect()
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
-
-    @abc.abstractmethod
-    def connect(self) -> str:
-        """Open the port and check the device's identity; return it."""
-
-    @abc.abstractmethod
-    def close(self) -> None:
-        """Release the port (idempotent)."""
 
     @abc.abstractmethod
     def identify(self) -> str:

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ._serial import LineReader, open_port
+from ._serial import LineReader, close_port, open_port
 from .base import Limits, Stage
 from .errors import GrblError, StageAlarm, StageDisconnected, StageError, StageTimeout
 from .motion import MotionModel
@@ -103,11 +103,7 @@ class GrblStage(Stage):
                 log.debug("before banner: %r", line)
 
     def close(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception:
-                pass
+        close_port(self._ser)
         self._ser = None
 
     # -- line handling ----------------------------------------------------------------

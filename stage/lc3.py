@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from ._serial import LineReader, open_port
+from ._serial import LineReader, close_port, open_port
 from .base import LoadCells
 from .errors import LoadCellError
 
@@ -45,11 +45,7 @@ class Lc3LoadCells(LoadCells):
         return ident
 
     def close(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception:
-                pass
+        close_port(self._ser)
         self._ser = self._io = None
 
     def _ask(self, cmd: str) -> str:
