@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._checks import as_unit_vector
+from ._checks import as_last_dim, as_unit_vector
 from .kinematics import jacobian_x_psi
 
 
@@ -86,11 +86,11 @@ class Sensibility:
 
 
 def sensibility(psi, length_mm, normal=None, *, rcond: float = 1e-9) -> Sensibility:
-    """SVD-based sensibility analysis of one configuration, eqs (23)-(31).
+    """SVD-based sensibility analysis, eqs (23)-(31).
 
     Parameters
     ----------
-    psi : array_like, shape (2,)
+    psi : array_like, shape (..., 2)
         [theta_L, delta], rad.
     length_mm : float
         Backbone length L, mm.
@@ -98,23 +98,39 @@ def sensibility(psi, length_mm, normal=None, *, rcond: float = 1e-9) -> Sensibil
         A surface normal in BDS; reports how well a force along it is sensed.
     rcond : float
         d_2 / d_1 below this counts as rank 1.
+
+    Returns
+    -------
+    Sensibility
+        For one configuration (psi of shape (2,)), ``sensible``/``insensible`` have
+        ``rank`` and ``6 - rank`` columns and ``screws`` lists the six screws. For a
+        batch every field gains the leading dimensions: ``rank`` is an int array,
+        ``sensible`` is U[..., :, :2] and ``insensible`` U[..., :, 2:] (at a rank-1
+        configuration the second "sensible" column is insensible; ``rank`` says so),
+        and ``screws`` is None (``screw_of`` decomposes any column).
     """
-    psi = np.asarray(psi, dtype=float)
-    if psi.shape != (2,):
-        raise ValueError(f"psi must have shape (2,) for sensibility, got {psi.shape}")
+    psi = as_last_dim(psi, "psi", 2)
     jx = jacobian_x_psi(psi, length_mm)
     U, d, Vt = np.linalg.svd(jx, full_matrices=True)
-    V = Vt.T
-    for k in range(2):  # sign convention: largest |entry| of each V column positive
-        if V[np.argmax(np.abs(V[:, k])), k] < 0:
-            V[:, k] *= -1
-            U[:, k] *= -1
-    rank = int(np.sum(d > rcond * d[0])) if d[0] > 0 else 0
+    V = np.swapaxes(Vt, -1, -2).copy()
+    # sign convention: the largest |entry| of each V column is positive (U follows)
+    idx = np.argmax(np.abs(V), axis=-2)                                   # (..., 2)
+    big = np.take_along_axis(V, idx[..., None, :], axis=-2)[..., 0, :]    # (..., 2)
+    sign = np.where(big < 0, -1.0, 1.0)
+    V *= sign[..., None, :]
+    U[..., :, :2] *= sign[..., None, :]
+    rank = np.where(d[..., 0] > 0, (d > rcond * d[..., :1]).sum(axis=-1), 0)
     nf = ng = None
     if normal is not None:
         n = as_unit_vector(normal, "normal")
         f = np.concatenate([n, np.zeros(3)])
-        nf = float(np.linalg.norm(U[:, :rank].T @ f))
-        ng = float(np.linalg.norm(jx.T @ f))
-    return Sensibility(jx, d, U, V, rank, U[:, :rank].copy(), U[:, rank:].copy(),
-                       [screw_of(U[:, k]) for k in range(6)], nf, ng)
+        proj = np.einsum("...ij,i->...j", U[..., :, :2], f)                # (..., 2)
+        proj = np.where(np.arange(2) < rank[..., None], proj, 0.0)
+        nf = np.sqrt((proj ** 2).sum(axis=-1))
+        ng = np.linalg.norm(np.einsum("...ij,i->...j", jx, f), axis=-1)
+    if psi.ndim == 1:
+        r = int(rank)
+        return Sensibility(jx, d, U, V, r, U[:, :r].copy(), U[:, r:].copy(),
+                           [screw_of(U[:, k]) for k in range(6)],
+                           None if nf is None else float(nf), None if ng is None else float(ng))
+    return Sensibility(jx, d, U, V, rank, U[..., :, :2].copy(), U[..., :, 2:].copy(), None, nf, ng)

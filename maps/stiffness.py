@@ -9,8 +9,8 @@ samples off any lattice, are filled by a local ``RBFInterpolator`` (thin-plate s
 ``neighbors=16``); then a smoothing ``RectBivariateSpline`` with s = m sigma^2 (m
 values of noise sigma, FITPACK's own recommendation) is evaluated on the map grid.
 sigma is measured from the data: the robust spread of each node's difference from the
-mean of its four neighbours. Map points farther than one lattice step from a measured
-node are NaN.
+mean of its four neighbours. Map points are NaN unless their nearest lattice node was
+measured, or is a single gap between measured nodes.
 """
 from __future__ import annotations
 
@@ -75,7 +75,6 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     StiffnessMap
         With ``metadata["noise_sigma_n_per_mm"]`` and ``metadata["smoothing"]``.
     """
-    from scipy import ndimage
     from scipy.interpolate import RBFInterpolator, RectBivariateSpline
 
     x = np.asarray(x, float).ravel()
@@ -128,9 +127,12 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     xf = x0 + spacing_mm * np.arange(int(np.floor((xs[-1] - x0) / spacing_mm + 1e-9)) + 1)
     yf = y0 + spacing_mm * np.arange(int(np.floor((ys[-1] - y0) / spacing_mm + 1e-9)) + 1)
     M = spline(yf, xf)
-    # inside = nearest lattice node within one step of a measured node
-    dist = ndimage.distance_transform_edt(~measured)
-    inside_node = dist <= 1.0
+    # inside: measured nodes, and single gaps with measured nodes on both sides (an
+    # interior flagged point); never beyond the measured area's edge
+    pad = np.pad(measured, 1)
+    lr = pad[1:-1, :-2] & pad[1:-1, 2:]
+    ud = pad[:-2, 1:-1] & pad[2:, 1:-1]
+    inside_node = measured | lr | ud
     jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
     inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
     inside = inside_node[np.ix_(jn, inn)]

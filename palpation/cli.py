@@ -33,7 +33,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Stiffness mapping by intrinsic force sensing of a continuum robot.")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks instead of one-line errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _add = sub.add_parser
+
+    def add_parser(name, **kw):
+        return _add(name, parents=[common], **kw)
+    sub.add_parser = add_parser
 
     s = sub.add_parser("scan", help="run a scan job (no CONFIG: the built-in simulated demo)")
     s.add_argument("config", nargs="?", help="config TOML (default: the paper's setup, simulated)")
@@ -69,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("calibrate", help="calibration and validation")
     csub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
+    _cadd = csub.add_parser
+    csub.add_parser = lambda name, **kw: _cadd(name, parents=[common], **kw)
     c = csub.add_parser("kinematics", help="fit the eq (32) correction from desired/actual theta_L")
     c.add_argument("data", help="CSV with columns desired_deg,actual_deg")
     c.add_argument("--json", action="store_true")
@@ -86,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("hardware", help="hardware checks")
     hsub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
+    _hadd = hsub.add_parser
+    hsub.add_parser = lambda name, **kw: _hadd(name, parents=[common], **kw)
     h = hsub.add_parser("check", help="connect the configured stage and load cells and report")
     h.add_argument("config", nargs="?", help="config TOML (default: simulated rig)")
 

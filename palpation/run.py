@@ -165,7 +165,21 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     out = Path(out)
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
-    _prepare_file(cfg, out, plan, resume, force, rig)
+    if out.exists() and not (resume or force):   # before touching any hardware
+        raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
+    try:
+        stage.connect()
+        loadcells.connect()
+    except HardwareError as exc:
+        for dev in (loadcells, stage):
+            dev.close()
+        raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
+    try:
+        _prepare_file(cfg, out, plan, resume, force, rig)
+    except BaseException:
+        for dev in (loadcells, stage):
+            dev.close()
+        raise
     p = cfg["probe"]
     params = robot_params(cfg)
     psi = probe_psi(cfg)
@@ -185,11 +199,6 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     bar = Progress(len(plan), int(done.sum()), progress_stream)
     baseline_once = None
     try:
-        try:
-            stage.connect()
-            loadcells.connect()
-        except HardwareError as exc:
-            raise RunFailed(f"cannot start the scan: {exc}") from None
         stage.move_to(z=levels.travel, feed=feed)
         if p["baseline"] == "once":
             baseline_once = loadcells.read(p["samples"]).mean(axis=0)

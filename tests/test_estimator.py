@@ -381,3 +381,19 @@ def test_inequalities_need_cvxpy():
     prior = ContactPrior.point_contact([1, 0, 0], [0, 1, 0])
     with pytest.raises(ValueError, match="method='cvxpy'"):
         est.sense_wrench([1.0, 0.0], [0, 0, 0], PAPER, prior, unilateral=True)
+
+
+def test_sensibility_broadcasts(rng):
+    psi = np.stack([rng.uniform(0.2, 1.5, 12), rng.uniform(-3, 3, 12)], -1).reshape(3, 4, 2)
+    psi[0, 0] = [np.pi / 2, 0.4]
+    b = est.sensibility(psi, 50.0, normal=[1, 0, 0])
+    assert b.U.shape == (3, 4, 6, 6) and b.singular_values.shape == (3, 4, 2) and b.rank.shape == (3, 4)
+    for i in range(3):
+        for j in range(4):
+            one = est.sensibility(psi[i, j], 50.0, normal=[1, 0, 0])
+            np.testing.assert_allclose(b.singular_values[i, j], one.singular_values, atol=1e-12)
+            np.testing.assert_allclose(b.U[i, j, :, : one.rank], one.sensible, atol=1e-10)
+            np.testing.assert_allclose(b.V[i, j], one.V, atol=1e-12)
+            assert b.rank[i, j] == one.rank
+            assert b.normal_fraction[i, j] == pytest.approx(one.normal_fraction, abs=1e-12)
+    assert b.rank[0, 0] == 1

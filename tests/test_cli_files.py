@@ -1,0 +1,92 @@
+"""map / detect / show / info on real scan files, the progress bar, and a scan that
+cannot reach its hardware."""
+import io
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from palpation.run import Progress
+from tests.helpers import cli, one_line_error, small_config
+
+
+@pytest.fixture(scope="module")
+def scanned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scan")
+    out = d / "s.h5"
+    r = cli("scan", small_config(d), "-o", out, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_detect_json_has_the_design_fields_and_a_score(scanned):
+    d = json.loads(cli("detect", scanned, "--json").stdout)
+    assert set(d) == {"background_n_per_mm", "inclusions", "score"}
+    (inc,) = d["inclusions"]
+    assert set(inc) == {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2"}
+    assert np.hypot(inc["center_mm"][0] - 12, inc["center_mm"][1] - 9) < 0.5
+    assert d["score"]["recall"] == 1.0 and d["score"]["precision"] == 1.0
+
+
+def test_map_rebuild_with_another_spacing(tmp_path, scanned):
+    f = tmp_path / "copy.h5"
+    f.write_bytes(scanned.read_bytes())
+    r = cli("map", f, "--spacing-mm", "0.5")
+    assert r.returncode == 0, r.stderr
+    m = maps.load(f)
+    assert m.spacing_mm == pytest.approx(0.5) and m.stiffness.shape == (21, 33)
+    assert maps.read_meta(f)["status"] == "complete"
+    assert "--spacing-mm must be a positive" in one_line_error(cli("map", f, "--spacing-mm", "0"))
+
+
+@pytest.mark.parametrize("kind", ["surface", "heatmap", "path"])
+def test_show_writes_each_kind(tmp_path, scanned, kind):
+    out = tmp_path / f"{kind}.png"
+    r = cli("show", scanned, "--kind", kind, "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20000
+
+
+def test_info_summarises(scanned):
+    r = cli("info", scanned)
+    assert "status:     complete" in r.stdout and "187 of 187 measured" in r.stdout
+    assert "inclusions: 1" in r.stdout and "simulation: phantom" in r.stdout
+
+
+def test_map_of_an_interrupted_scan_is_built_from_samples(tmp_path):
+    cfg = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 240\n")
+    out = tmp_path / "part.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 1
+    m = maps.load(out)
+    assert m.metadata["map_source"] == "samples"
+    assert np.isnan(m.stiffness).any() and np.isfinite(m.stiffness).any()   # NaN where unmeasured
+    with h5py.File(out, "r") as f:
+        assert "map" not in f["entry"]
+
+
+def test_progress_bar_on_a_terminal_only():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+    s = Tty()
+    p = Progress(100, 10, s)
+    p.update(50, 0.25)
+    p.close()
+    out = s.getvalue()
+    assert "50/100" in out and "pt/s" in out and "ETA" in out and "k = 0.250 N/mm" in out
+    quiet = io.StringIO()
+    q = Progress(100, 0, quiet)
+    q.update(50, 0.25)
+    q.close()
+    assert quiet.getvalue() == ""
+
+
+def test_scan_without_its_hardware_writes_nothing(tmp_path):
+    cfg = tmp_path / "hw.toml"
+    cfg.write_text('[stage]\ndriver = "grbl"\nport = "/dev/no-such-port"\n')
+    out = tmp_path / "never.h5"
+    line = one_line_error(cli("scan", cfg, "-o", out), code=1)
+    assert "cannot start the scan, nothing was written" in line and "/dev/no-such-port" in line
+    assert not out.exists()
