@@ -113,7 +113,10 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             s = e.create_group("samples")
             s.attrs["NX_class"] = "NXdata"
             s.attrs["signal"] = "stiffness"
-            s.attrs["axes"] = ["x", "y"]   # a 1-D signal with two axes: viewers draw a scatter
+            # NeXus "2D scatter": a 1-D signal whose points have coordinates x and y
+            # (both index dimension 0; @axes is omitted, as NXdata prescribes)
+            s.attrs["x_indices"] = [0]
+            s.attrs["y_indices"] = [0]
             for name, (shape, dtype, units, desc) in SAMPLE_FIELDS.items():
                 if name == "index":
                     data = np.arange(n, dtype=dtype)

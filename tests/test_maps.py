@@ -162,3 +162,14 @@ def test_bad_files_exit_2_naming_file(tmp_path, kind, needle, command):
 
 def test_missing_file_exit_2(tmp_path):
     assert "no such file" in one_line_error(cli("detect", tmp_path / "none.h5"))
+
+
+def test_samples_group_is_a_nexus_2d_scatter(tmp_path):
+    path = tmp_path / "n.h5"
+    scanfile.create(path, np.column_stack(lattice(3, 3)), config_text="", program="p", version="v")
+    with h5py.File(path, "r") as f:
+        s = f["entry/samples"]
+        assert s.attrs["NX_class"] == "NXdata" and s.attrs["signal"] == "stiffness"
+        assert list(s.attrs["x_indices"]) == [0] and list(s.attrs["y_indices"]) == [0]
+        assert "axes" not in s.attrs
+        assert s["x"].shape == s["y"].shape == s["stiffness"].shape == (9,)
