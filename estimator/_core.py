@@ -54,7 +54,8 @@ def _series_c(e):
 
 
 def arc_terms(e):
-    """The three shape functions of eq (6) in e = theta_L - theta_0 (rad).
+    """The three shape functions of eq (6) in e = theta_L - theta_0 (rad), and sin e and
+    1 - cos e, as (a, b, c, sin_e, one_minus_cos_e).
 
     With s_thetaL = cos e and c_thetaL = -sin e, eq (6) reads
     J11 = L c_delta a(e), J31 = L b(e), J12 = -L s_delta c(e) with
@@ -63,27 +64,30 @@ def arc_terms(e):
     for |e| < SERIES_BELOW the series are used; at e = 0 they give eq (7).
     """
     if isinstance(e, float):
-        if abs(e) < SERIES_BELOW:
-            return _series_a(e), _series_b(e), _series_c(e)
         h = math.sin(0.5 * e)
         omc = 2.0 * h * h
-        se, ce = math.sin(e), math.cos(e)
-        return (omc - e * se) / (e * e), (e * ce - se) / (e * e), -omc / e
+        se = math.sin(e)
+        if abs(e) < SERIES_BELOW:
+            return _series_a(e), _series_b(e), _series_c(e), se, omc
+        ce = math.cos(e)
+        return (omc - e * se) / (e * e), (e * ce - se) / (e * e), -omc / e, se, omc
     e = np.asarray(e, dtype=float)
+    h = np.sin(0.5 * e)
+    omc = 2.0 * h * h
+    se = np.sin(e)
+    ce = 1.0 - omc
     small = np.abs(e) < SERIES_BELOW
     es = np.where(small, 1.0, e)
-    h = np.sin(0.5 * es)
-    omc = 2.0 * h * h
-    se, ce = np.sin(es), np.cos(es)
-    inv2 = 1.0 / (es * es)
-    a = (omc - es * se) * inv2
-    b = (es * ce - se) * inv2
-    c = -omc / es
+    inv = 1.0 / es
+    inv2 = inv * inv
+    a = (omc - e * se) * inv2
+    b = (e * ce - se) * inv2
+    c = -omc * inv
     if small.any():
         # series only where needed: evaluating them everywhere would triple the cost
         es_small = e[small]
         a[small], b[small], c[small] = _series_a(es_small), _series_b(es_small), _series_c(es_small)
-    return a, b, c
+    return a, b, c, se, omc
 
 
 def _trig(x):
@@ -92,15 +96,16 @@ def _trig(x):
     return np.sin(x), np.cos(x)
 
 
-def jx_components(tl, d, length):
-    """The 12 entries of J_x_psi, eq (6)/(7), row-major ((J11, J12), ..., (J61, J62))."""
+def jx_components(tl, d, length, sc=None):
+    """The 12 entries of J_x_psi, eq (6)/(7), row-major ((J11, J12), ..., (J61, J62)).
+
+    ``sc`` = (sin delta, cos delta) when the caller has them already.
+    """
     e = tl - THETA_0
-    a, b, c = arc_terms(e)
-    sd, cd = _trig(d)
-    se, _ = _trig(e)
-    sh, _ = _trig(0.5 * e)
+    a, b, c, se, omc = arc_terms(e)
+    sd, cd = _trig(d) if sc is None else sc
     c_tl = -se                       # cos(theta_L)
-    s_tl_m1 = -2.0 * sh * sh         # sin(theta_L) - 1, without cancellation
+    s_tl_m1 = -omc                   # sin(theta_L) - 1, without cancellation
     zero = 0.0 * e
     return ((length * cd * a, -length * sd * c),
             (-length * sd * a, -length * cd * c),
@@ -115,12 +120,34 @@ def bend_commanded(tl, p: RobotParams):
     return p.kappa * tl - p.theta_c - THETA_0
 
 
-def _delta_i(d):
-    sd, cd = _trig(d)
+def _delta_i(d, sc=None):
+    sd, cd = _trig(d) if sc is None else sc
     # cos(d + i beta), sin(d + i beta) by the angle-sum rule: one sin/cos pair for all i.
     cos_i = tuple(cd * _COS_D[i] - sd * _SIN_D[i] for i in range(3))
     sin_i = tuple(sd * _COS_D[i] + cd * _SIN_D[i] for i in range(3))
     return cos_i, sin_i
+
+
+def jq_and_gradient(tl, d, p: RobotParams, *, gradient=True, sc=None):
+    """``jq_components`` and the energy gradient together, sharing the trigonometry."""
+    ep = bend_commanded(tl, p)
+    cos_i, sin_i = _delta_i(d, sc)
+    r = p.pitch_radius_mm
+    jq = tuple((p.kappa * r * cos_i[i], -r * ep * sin_i[i]) for i in range(3))
+    if not gradient:
+        return jq, None
+    return jq, _gradient(tl - THETA_0, ep, cos_i, sin_i, p)
+
+
+def _gradient(e, ep, cos_i, sin_i, p):
+    L, r, ei = p.length_mm, p.pitch_radius_mm, p.bending_stiffness_nmm2
+    inv = tuple(1.0 / (L + r * cos_i[i] * ep) for i in range(3))
+    s_inv = inv[0] + inv[1] + inv[2]
+    s_cos = cos_i[0] * inv[0] * inv[0] + cos_i[1] * inv[1] * inv[1] + cos_i[2] * inv[2] * inv[2]
+    s_sin = sin_i[0] * inv[0] * inv[0] + sin_i[1] * inv[1] * inv[1] + sin_i[2] * inv[2] * inv[2]
+    g_t = e * (ei / L + ei * s_inv) - 0.5 * e * e * ei * r * p.kappa * s_cos
+    g_d = 0.5 * e * e * ei * r * ep * s_sin
+    return g_t, g_d
 
 
 def jq_components(tl, d, p: RobotParams):
@@ -158,17 +185,11 @@ def energy_and_gradient(tl, d, p: RobotParams, *, gradient=True):
     ep = bend_commanded(tl, p)
     cos_i, sin_i = _delta_i(d)
     L, r, ei = p.length_mm, p.pitch_radius_mm, p.bending_stiffness_nmm2
-    Li = tuple(L + r * cos_i[i] * ep for i in range(3))
-    inv = tuple(1.0 / Li[i] for i in range(3))
-    s_inv = inv[0] + inv[1] + inv[2]
+    s_inv = sum(1.0 / (L + r * cos_i[i] * ep) for i in range(3))
     energy = e * e * 0.5 * (ei / L + ei * s_inv)
     if not gradient:
         return energy, None
-    s_cos = cos_i[0] * inv[0] ** 2 + cos_i[1] * inv[1] ** 2 + cos_i[2] * inv[2] ** 2
-    s_sin = sin_i[0] * inv[0] ** 2 + sin_i[1] * inv[1] ** 2 + sin_i[2] * inv[2] ** 2
-    g_t = e * (ei / L + ei * s_inv) - 0.5 * e * e * ei * r * p.kappa * s_cos
-    g_d = 0.5 * e * e * ei * r * ep * s_sin
-    return energy, (g_t, g_d)
+    return energy, _gradient(e, ep, cos_i, sin_i, p)
 
 
 def sym2_pinv(a, b, c, rcond):

@@ -111,9 +111,8 @@ def tip_position(psi, length_mm):
     _, tl, d = _split_psi(psi)
     L = positive(length_mm, "length_mm")
     e = tl - THETA_0
-    _, b, c = _core.arc_terms(e)
+    _, _, c, se, _ = _core.arc_terms(e)
     # 1p = L [sin(tl) - 1, 0, -cos(tl)] / e = L [c(e), 0, sin(e)/e]
-    se = np.sin(e)
     sinc = np.where(np.abs(e) < 1e-8, 1.0 - e * e / 6.0, se / np.where(e == 0, 1.0, e))
     x1 = L * c
     z1 = L * sinc

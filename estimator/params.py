@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 from ._checks import positive
 
@@ -74,12 +75,12 @@ class RobotParams:
         return cls(float(length_mm), float(pitch_radius_mm), float(youngs_modulus_mpa),
                    float(tube_outer_mm), float(tube_inner_mm), float(kappa), float(theta_c))
 
-    @property
+    @cached_property
     def second_moment_mm4(self) -> float:
         """Cross-sectional second moment of one tube, I = pi (d_o^4 - d_i^4) / 64, mm^4."""
         return math.pi * (self.tube_outer_mm ** 4 - self.tube_inner_mm ** 4) / 64.0
 
-    @property
+    @cached_property
     def bending_stiffness_nmm2(self) -> float:
         """E I of one backbone, N mm^2 (E_p I_p = E_s I_s here)."""
         return self.youngs_modulus_mpa * self.second_moment_mm4

@@ -50,6 +50,9 @@ class ContactPrior:
             arr.setflags(write=False)
         self._k_rows = tuple(tuple(float(v) for v in row) for row in null) if null.shape[1] == 2 else None
         self._w_rows = tuple(float(v) for v in self.wrench)
+        # the rows that enter the 2x2 solve (exact zeros are skipped: most priors are axis-aligned)
+        self._k_nonzero = tuple(j for j in range(6) if self._k_rows and any(self._k_rows[j]))
+        self._w_nonzero = tuple(j for j in range(6) if self._w_rows[j] != 0.0)
 
     @classmethod
     def point_contact(cls, normal, tangent, c_n: float = 0.0, c_t: float = 0.0) -> "ContactPrior":
@@ -80,20 +83,20 @@ class ContactPrior:
                 f"normal={None if self.normal is None else self.normal.tolist()})")
 
 
-def _generalized_force(tl, d, tau, tau_free, params):
+def _generalized_force(tl, d, tau, tau_free, params, sc=None):
     """g = J_x^T W_e from eq (16): grad E - J_q^T tau, or J_q^T (tau_free - tau).
 
     A free-space reading at the same configuration obeys J_q^T tau_free = grad E
     (eq 13 with W_e = 0) for the *real* robot, so the difference cancels both the
     elastic-model error and any common-mode preload (J_q^T 1 = 0).
     """
-    jq = _core.jq_components(tl, d, params)
+    jq, grad = _core.jq_and_gradient(tl, d, params, gradient=tau_free is None, sc=sc)
     if tau_free is None:
-        _, (g_t, g_d) = _core.energy_and_gradient(tl, d, params)
-        dt = tuple(-tau[i] for i in range(3))
+        g_t, g_d = grad
+        dt = (-tau[0], -tau[1], -tau[2])
     else:
         g_t = g_d = 0.0
-        dt = tuple(tau_free[i] - tau[i] for i in range(3))
+        dt = (tau_free[0] - tau[0], tau_free[1] - tau[1], tau_free[2] - tau[2])
     g0 = g_t + jq[0][0] * dt[0] + jq[1][0] * dt[1] + jq[2][0] * dt[2]
     g1 = g_d + jq[0][1] * dt[0] + jq[1][1] * dt[1] + jq[2][1] * dt[2]
     return g0, g1
@@ -124,12 +127,11 @@ def _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d):
     the contact force cannot be sensed.
     """
     K, w = prior._k_rows, prior._w_rows
-    rows = [j for j in range(6) if K[j][0] != 0.0 or K[j][1] != 0.0]
+    rows, wrows = prior._k_nonzero, prior._w_nonzero
     m00 = sum(jx[j][0] * K[j][0] for j in rows)
     m01 = sum(jx[j][0] * K[j][1] for j in rows)
     m10 = sum(jx[j][1] * K[j][0] for j in rows)
     m11 = sum(jx[j][1] * K[j][1] for j in rows)
-    wrows = [j for j in range(6) if w[j] != 0.0]
     r0 = g0 - sum(jx[j][0] * w[j] for j in wrows)
     r1 = g1 - sum(jx[j][1] * w[j] for j in wrows)
     det = m00 * m11 - m01 * m10
@@ -206,6 +208,16 @@ def sense_wrench(psi, tau, params: RobotParams, prior: ContactPrior | None = Non
         raise ValueError("unilateral and mu need a prior with a surface normal (ContactPrior.point_contact)")
 
     shared = psi.ndim == 1
+    if shared and method == "closed" and (tau.ndim > 1 or (tau_free is not None and tau_free.ndim > 1)) \
+            and (prior is None or prior._k_rows is not None):
+        # one configuration, many readings: W is affine in tau (eqs 16-20 are linear), so
+        # build W = b + A (tau - tau_free) from four single-reading solves, then one matmul
+        z = np.zeros(3)
+        tf0 = None if tau_free is None else z
+        b = sense_wrench(psi, z, params, prior, tf0, rcond=rcond)
+        A = np.stack([sense_wrench(psi, e, params, prior, tf0, rcond=rcond) - b for e in np.eye(3)], axis=-1)
+        dt = tau if tau_free is None else tau - tau_free
+        return dt @ A.T + b
     if shared:   # one configuration: its terms are Python floats, broadcast over readings
         tl, d = float(psi[0]), float(psi[1])
     else:
@@ -217,10 +229,11 @@ def sense_wrench(psi, tau, params: RobotParams, prior: ContactPrior | None = Non
     tf_c = None
     if tau_free is not None:
         tf_c = tuple(float(v) for v in tau_free) if tau_free.ndim == 1 else tuple(tau_free[..., i] for i in range(3))
-    g0, g1 = _generalized_force(tl, d, tau_c, tf_c, params)
+    sc = _core._trig(d)   # sin/cos delta, shared by J_q, grad E and J_x
+    g0, g1 = _generalized_force(tl, d, tau_c, tf_c, params, sc)
 
     if method == "closed" and (prior is None or prior._k_rows is not None):
-        jx = _core.jx_components(tl, d, params.length_mm)
+        jx = _core.jx_components(tl, d, params.length_mm, sc)
         if prior is None:
             w = _sense_minimum_norm(jx, g0, g1, rcond)
         else:

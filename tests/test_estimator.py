@@ -260,6 +260,11 @@ def test_batched_equals_one_by_one(rng):
     # one shared configuration broadcast over readings, and a 2-D batch
     shared = est.sense_wrench(psi[0], tau, PAPER, prior)
     np.testing.assert_allclose(shared, est.sense_wrench(np.broadcast_to(psi[0], (n, 2)), tau, PAPER, prior), atol=1e-12)
+    for kw in ({}, {"tau_free": tf}, {"tau_free": tf[0]}):   # the affine shared-configuration path
+        for pr in (prior, None):
+            got = est.sense_wrench(psi[0], tau, PAPER, pr, **kw)
+            want = est.sense_wrench(np.broadcast_to(psi[0], (n, 2)), tau, PAPER, pr, **kw)
+            np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     grid = est.sense_wrench(psi.reshape(4, 10, 2), tau.reshape(4, 10, 3), PAPER, prior)
     np.testing.assert_allclose(grid.reshape(n, 6), est.sense_wrench(psi, tau, PAPER, prior), atol=1e-12)
     np.testing.assert_allclose(est.joint_values(psi, PAPER)[3], est.joint_values(psi[3], PAPER))
