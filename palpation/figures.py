@@ -29,6 +29,10 @@ def plot_sensibility(psi, length_mm, path, *, n_lines: int = 24):
     t = np.linspace(0, 1, 40)[:, None]
     backbone = arc * t * length_mm - tip
     ax.plot(*backbone.T, color="0.6", lw=3, label="primary backbone")
+    ax.scatter(*backbone[0], color="0.3", s=30)
+    ax.text(*backbone[0], "  base disk", fontsize=8, color="0.3")
+    ax.scatter(0, 0, 0, color="k", s=30)
+    ax.text(0, 0, 0, "  end disk", fontsize=8)
     half = 0.35 * length_mm
     for k in range(n_lines if s.rank == 2 else 1):
         phi = np.pi * k / max(n_lines, 1)
