@@ -121,10 +121,7 @@ def cmd_scan(args):
             print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
-    try:
-        res = run_scan(cfg, out, resume=args.resume, force=args.force, save_picture=not args.no_plot)
-    except ValueError as exc:  # estimator / maps input errors surfacing from the job's inputs
-        raise BadInput(f"{cfg.source}: {exc}") from None
+    res = run_scan(cfg, out, resume=args.resume, force=args.force, save_picture=not args.no_plot)
     print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
     _print_detections(res.inclusions, out)
     if res.picture:
