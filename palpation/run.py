@@ -53,6 +53,10 @@ def make_plan(cfg) -> tuple[GridPlan, Levels]:
 def validate_job(cfg, stage_limits):
     """Everything that must hold before anything moves; BadInput otherwise."""
     plan, levels = make_plan(cfg)
+    st, lc = cfg["stage"]["driver"], cfg["loadcells"]["driver"]
+    if (st == "sim") != (lc == "sim"):
+        raise BadInput(f"{cfg.source}: [stage] driver = '{st}' with [loadcells] driver = '{lc}': simulated load "
+                       "cells can only read the simulated stage; set both to sim, or both to real devices")
     try:
         check_limits(plan, levels, stage_limits)
     except ValueError as exc:

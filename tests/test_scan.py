@@ -225,3 +225,9 @@ def test_default_config_round_trip():
     assert config.parse(text).comparable() == config.defaults().comparable()
     assert dict(config.parse(text)) == dict(config.defaults())
     assert "# " in text and "[[sim.phantom.inclusions]]" in text
+
+
+def test_mixed_sim_and_real_devices_are_refused(tmp_path):
+    cfg = small_config(tmp_path, extra='\n[loadcells]\ndriver = "lc3"\nport = "/dev/null"\n')
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "x.h5"))
+    assert "[stage] driver = 'sim' with [loadcells] driver = 'lc3'" in line
