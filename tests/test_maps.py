@@ -173,3 +173,35 @@ def test_samples_group_is_a_nexus_2d_scatter(tmp_path):
         assert list(s.attrs["x_indices"]) == [0] and list(s.attrs["y_indices"]) == [0]
         assert "axes" not in s.attrs
         assert s["x"].shape == s["y"].shape == s["stiffness"].shape == (9,)
+
+
+def test_journal_alone_recovers_points_and_rejects_torn_rows(tmp_path):
+    """A crash between syncs: rows are only in the journal (fields not yet written)."""
+    path = tmp_path / "j.h5"
+    scanfile.create(path, np.column_stack(lattice(5, 4)), config_text="", program="p", version="v")
+    rec = scanfile.Recorder(path, field_every=10_000)
+    for i in range(7):
+        rec.record(i, time=float(i), tau_free=[1, 1, 1], tau_contact=[2, 2, i], wrench=[i, 0, 0, 0, 0, 0],
+                   normal_force=0.1 * i, stiffness=0.2 * i, flags=0)
+    import os
+    os.close(rec._fd)          # the process dies: no field flush, no close()
+    rec._fd = None
+    with h5py.File(path, "r") as f:
+        assert (f["entry/samples/flags"][...] & 1).sum() == 0      # fields never written
+    s = maps.read_samples(path)
+    assert s.done.sum() == 7
+    np.testing.assert_array_equal(s.stiffness[:7], 0.2 * np.arange(7))
+    np.testing.assert_array_equal(s.tau_contact[6], [2, 2, 6])
+    # a torn journal row (its CRC no longer matches) is not a finished point
+    with h5py.File(path, "r+") as f:
+        j = f["entry/samples/journal"]
+        row = j[3]
+        row[5] += 1.0
+        j[3] = row
+    s = maps.read_samples(path)
+    assert s.done.sum() == 6 and not s.done[3]
+    # resuming repairs the fields from the journal
+    rec = scanfile.Recorder(path)
+    rec.close()
+    with h5py.File(path, "r") as f:
+        assert (f["entry/samples/flags"][...] & 1).sum() == 6

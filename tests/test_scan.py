@@ -231,3 +231,21 @@ def test_mixed_sim_and_real_devices_are_refused(tmp_path):
     cfg = small_config(tmp_path, extra='\n[loadcells]\ndriver = "lc3"\nport = "/dev/null"\n')
     line = one_line_error(cli("scan", cfg, "-o", tmp_path / "x.h5"))
     assert "[stage] driver = 'sim' with [loadcells] driver = 'lc3'" in line
+
+
+def test_sigterm_is_handled_like_ctrl_c(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "t.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    while measured(out) < 5:
+        time.sleep(0.02)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 1 and "terminated (SIGTERM)" in err
+    assert maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM)"
+
+
+def test_dry_run_draws_the_plan(tmp_path):
+    png = tmp_path / "plan.png"
+    r = cli("scan", small_config(tmp_path), "--dry-run", "--plot", png, cwd=tmp_path)
+    assert r.returncode == 0 and png.read_bytes()[:4] == b"\x89PNG"

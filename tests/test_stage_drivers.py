@@ -213,3 +213,19 @@ def test_lc3_over_tcp_url():
         url = fake.serve_tcp()
         with Lc3LoadCells(url) as lc:
             np.testing.assert_allclose(lc.read(1), [[1, 2, 3]])
+
+
+def test_grbl_home_mode_sends_dollar_h(fake_grbl):
+    fake, path = fake_grbl(start_in_alarm=True)
+    fake.pos[:] = [5.0, 5.0, 0.0]
+    with GrblStage(path, timeout_s=2.0, home="home") as st:
+        np.testing.assert_allclose(st.position(), [0, 0, 0], atol=1e-9)
+    assert "$H" in fake.lines and "$X" not in fake.lines
+
+
+def test_grbl_error_for_gcode_in_alarm_from_fake(fake_grbl):
+    fake, path = fake_grbl()
+    with GrblStage(path, timeout_s=1.0) as st:
+        fake.state = "Alarm"
+        with pytest.raises(GrblError, match=r"error:9 \(G-code lock"):
+            st._command("G1 X1 F100")
