@@ -4,7 +4,8 @@ Protocol used: wake with ``\\r\\n\\r\\n`` and wait for ``Grbl 1.1x ['$' for help
 provoke it with a soft reset, 0x18); confirm a ``?`` status report before any command;
 leave alarm with ``$X`` or ``$H``; ``G21 G90``; moves ``G1 X.. Y.. Z.. F..``. Every line
 answers ``ok`` or ``error:N``; ``ok`` means accepted, not arrived, so arrival is confirmed
-only by a status report ``<Idle|MPos:...>`` at the target within tolerance.
+only by a status report ``<Idle|MPos:...>`` at the target within tolerance. Positions
+and limits are in work coordinates (WPos = MPos - WCO), the frame of the G-code targets.
 """
 from __future__ import annotations
 
@@ -141,8 +142,10 @@ class GrblStage(Stage):
         w = WCO.search(m.group("rest") or "")
         if w:
             self._wco = np.array([float(v) for v in w.group(1).split(",")])
-        if m.group("kind") == "WPos":
-            pos = pos + self._wco
+        # positions are kept in work coordinates, the frame G-code targets are in
+        # (G90): WPos = MPos - WCO; GRBL sends WCO every few reports, and it is 0 until set
+        if m.group("kind") == "MPos":
+            pos = pos - self._wco
         self.state = m.group("state")
         self._pos = pos
         return True

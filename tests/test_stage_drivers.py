@@ -229,3 +229,14 @@ def test_grbl_error_for_gcode_in_alarm_from_fake(fake_grbl):
         fake.state = "Alarm"
         with pytest.raises(GrblError, match=r"error:9 \(G-code lock"):
             st._command("G1 X1 F100")
+
+
+def test_grbl_positions_are_work_coordinates():
+    script = [(b"\r\n\r\n", BANNER), (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0|WCO:10.000,20.000,-5.000>\r\n"),
+              (b"G21 G90\n", b"ok\r\n"), (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0>\r\n"),
+              (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
+              (b"G1 X1.000 F600\n", b"ok\r\n"), (b"G4 P0\n", b"ok\r\n"),
+              (b"?", b"<Idle|MPos:11.000,20.000,-5.000|FS:0,0>\r\n")]
+    st = GrblStage(ScriptedSerial(script), timeout_s=0.3)
+    st.connect()
+    np.testing.assert_allclose(st.move_to(x=1.0), [1.0, 0.0, 0.0])
