@@ -171,6 +171,9 @@ def cmd_map(args):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg["map"]["smoothing"] = args.smoothing
     meta = scanfile.read_meta(args.scan)
+    if meta["status"] == "running" and scanfile.process_alive(meta):
+        # rewriting would swap the file under the running scan's open descriptor
+        raise BadInput(f"{args.scan}: a scan (pid {meta['pid']}) is still writing it; map it when it has finished")
     m, found = finish_map(args.scan, cfg, status=meta["status"], end=False)
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")

@@ -249,3 +249,17 @@ def test_dry_run_draws_the_plan(tmp_path):
     png = tmp_path / "plan.png"
     r = cli("scan", small_config(tmp_path), "--dry-run", "--plot", png, cwd=tmp_path)
     assert r.returncode == 0 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_map_refuses_a_file_being_scanned(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "busy.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    try:
+        while measured(out) < 5:
+            time.sleep(0.02)
+        line = one_line_error(cli("map", out))
+        assert "is still writing it" in line
+    finally:
+        p.kill()
+        p.wait()
