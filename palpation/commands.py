@@ -171,6 +171,7 @@ def cmd_map(args):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg["map"]["smoothing"] = args.smoothing
     meta = scanfile.read_meta(args.scan)
+    scanfile.read_samples(args.scan)   # a damaged file is reported as such first
     if meta["status"] == "running" and scanfile.process_alive(meta):
         # rewriting would swap the file under the running scan's open descriptor
         raise BadInput(f"{args.scan}: a scan (pid {meta['pid']}) is still writing it; map it when it has finished")

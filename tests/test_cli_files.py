@@ -85,7 +85,8 @@ def test_progress_bar_on_a_terminal_only():
 
 def test_scan_without_its_hardware_writes_nothing(tmp_path):
     cfg = tmp_path / "hw.toml"
-    cfg.write_text('[stage]\ndriver = "grbl"\nport = "/dev/no-such-port"\n')
+    cfg.write_text('[stage]\ndriver = "grbl"\nport = "/dev/no-such-port"\n[loadcells]\ndriver = "lc3"\n'
+                   'port = "/dev/no-such-lc3"\n')
     out = tmp_path / "never.h5"
     line = one_line_error(cli("scan", cfg, "-o", out), code=1)
     assert "cannot start the scan, nothing was written" in line and "/dev/no-such-port" in line
