@@ -399,7 +399,7 @@ def _cal_forces(args):
 
     if bool(args.sim) == bool(args.data):
         raise BadInput("calibrate forces takes either DATA.csv or --sim")
-    cfg = config.defaults()
+    cfg = config.load(args.config)
     params = robot_params(cfg)
     if args.sim:
         cfg["sim"]["seed"] = args.seed

@@ -104,3 +104,12 @@ def test_loadcell_gains_recovered(tmp_path):
     snippet = r.stdout.split("Paste into your config:\n", 1)[1]
     gains = config.parse(snippet)["loadcells"]["gains"]
     np.testing.assert_allclose(gains, [1 / 1.1, 1 / 0.9, 1.0], rtol=3e-3)
+
+
+def test_forces_uses_the_configured_robot(tmp_path):
+    base = json.loads(cli("calibrate", "forces", "--sim", "--json").stdout)
+    p = tmp_path / "mis.toml"
+    p.write_text("[sim]\nstiffness_scale = 1.05\ntheta_c_offset_deg = 1.0\n")
+    mis = json.loads(cli("calibrate", "forces", "--sim", "--config", p, "--json").stdout)
+    assert mis["std_error_g"] > 3 * base["std_error_g"]          # the model no longer matches the robot
+    assert mis["with_tau_free"]["std_error_g"] <= 2 * 0.83
