@@ -24,7 +24,7 @@ def main(quick: bool = False) -> bool:
         cfg = config.defaults()
         cfg["sim"]["stiffness_scale"] = scale
         cfg["sim"]["theta_c_offset_deg"] = dtc
-        trials = simulate_experiment_one(lambda psi: build_rig(cfg, psi))
+        trials = simulate_experiment_one(lambda psi, cfg=cfg: build_rig(cfg, psi))
         params = robot_params(cfg)
         for est_name, free in (("model", False), ("tau_free", True)):
             e = error_table(trials, estimate_forces(trials, params, use_free=free))

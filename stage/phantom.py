@@ -84,7 +84,6 @@ class Phantom:
             raise ValueError(f"size_mm must be three positive lengths, got {list(self.size_mm)}")
         for i, inc in enumerate(self.inclusions):
             x, y = inc.center_mm
-            R = inc.diameter_mm / 2
             where = f"inclusions[{i}]"
             if inc.diameter_mm <= 0 or inc.depth_mm <= 0:
                 raise ValueError(f"{where}: diameter_mm and depth_mm must be positive")

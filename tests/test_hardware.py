@@ -6,7 +6,7 @@ import maps
 from stage.phantom import Phantom
 from stage.rig import SimRig, paper_probe_psi
 from stage.testing import FakeGrbl, FakeLc3
-from tests.helpers import cli, one_line_error
+from tests.helpers import cli
 
 
 @pytest.fixture

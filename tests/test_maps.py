@@ -5,7 +5,6 @@ import pytest
 
 import maps
 from maps import scanfile
-from maps.detect import DetectParams
 from stage.phantom import Inclusion, Phantom
 from tests.helpers import cli, one_line_error
 

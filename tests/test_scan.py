@@ -195,7 +195,6 @@ def test_missing_config_file(tmp_path):
 
 
 def test_dry_run_predicts_the_simulated_duration(tmp_path):
-    from palpation.hardware import open_devices
     from palpation.run import dry_run, run_scan
     cfg = config.load(small_config(tmp_path))
     d = dry_run(cfg)

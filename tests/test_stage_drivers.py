@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from stage import GrblStage, Lc3LoadCells
-from stage.errors import GrblError, LimitError, LoadCellError, StageAlarm, StageDisconnected, StageTimeout
+from stage.errors import (GrblError, LimitError, LoadCellError, StageAlarm, StageDisconnected, StageError,
+                          StageTimeout)
 from stage.testing import FakeGrbl, FakeLc3
 from tests.scripted import ScriptedSerial
 
@@ -148,11 +149,20 @@ def test_grbl_stop_mid_move_holds_and_resets(fake_grbl):
     fake, path = fake_grbl(speed_scale=0.5)
     st = GrblStage(path, timeout_s=5.0)
     st.connect()
-    t = threading.Thread(target=lambda: pytest.raises(Exception, st.move_to, 40, 0, 0, 600))
+    raised = []
+
+    def move():
+        try:
+            st.move_to(40, 0, 0, 600)
+        except Exception as exc:   # collected for the assertion below
+            raised.append(exc)
+    t = threading.Thread(target=move)
     t.start()
     time.sleep(0.3)
     st.stop()
     t.join(5)
+    # the reset's banner mid-move tells the waiting driver the controller was reset
+    assert len(raised) == 1 and isinstance(raised[0], StageError) and "reset" in str(raised[0])
     assert b"!" in fake.rx and fake.rx.index(b"!") < fake.rx.index(b"\x18")
     # held to a stop first, so the reset keeps position (no ALARM:3) and clears the queue
     assert fake.state == "Idle" and not fake._motion
