@@ -191,6 +191,8 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     depth = p["depth_mm"]
     feed = cfg["stage"]["feed_mm_min"]
     t_start = time.monotonic()
+    # row times count from the file's start_time, across resumed runs too
+    t_offset = _seconds_since(scanfile.read_meta(out)["start_time"])
     measured_now = 0
     reason = None
 
@@ -225,7 +227,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                 stage.move_to(z=levels.travel, feed=feed)
                 reason = (f"normal force {fn_first:.3f} N exceeded probe.max_force_n = {p['max_force_n']:g} N "
                           f"at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted")
-                rec.record(step.index, time=time.monotonic() - t_start, tau_free=_nan3(tau_free),
+                rec.record(step.index, time=t_offset + time.monotonic() - t_start, tau_free=_nan3(tau_free),
                            tau_contact=first, wrench=np.full(6, np.nan), normal_force=fn_first,
                            stiffness=np.nan, flags=flags | scanfile.FORCE_LIMIT)
                 break
@@ -244,7 +246,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                           f"at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted")
             if _saturated(readings, rig):
                 flags |= scanfile.SATURATED
-            rec.record(step.index, time=time.monotonic() - t_start, tau_free=_nan3(tau_free), tau_contact=tau,
+            rec.record(step.index, time=t_offset + time.monotonic() - t_start, tau_free=_nan3(tau_free), tau_contact=tau,
                        wrench=w, normal_force=fn, stiffness=k, flags=flags)
             history[step.index] = k
             measured_now += 1
@@ -281,6 +283,14 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         picture = out.with_suffix(".png")
         plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
     return ScanResult(out, len(history), len(plan), measured_now, duration, found, "complete", picture)
+
+
+def _seconds_since(iso: str) -> float:
+    from datetime import datetime, timezone
+    try:
+        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
+    except ValueError:
+        return 0.0
 
 
 def _nan3(v):

@@ -262,3 +262,14 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
     finally:
         p.kill()
         p.wait()
+
+
+def test_row_times_count_from_the_file_start_across_resume(tmp_path):
+    faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="a.toml")
+    out = tmp_path / "t.h5"
+    assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1
+    time.sleep(1.2)
+    assert cli("scan", small_config(tmp_path, name="b.toml"), "-o", out, "--resume", "--no-plot").returncode == 0
+    s = maps.read_samples(out)
+    t = s.time[np.argsort(s.index)]
+    assert np.all(np.diff(t) >= 0) and t[-1] - t[0] >= 1.0     # the pause between runs shows
