@@ -36,12 +36,15 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show tracebacks instead of one-line errors")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    _add = sub.add_parser
 
-    def add_parser(name, **kw):
-        return _add(name, parents=[common], **kw)
-    sub.add_parser = add_parser
+    def subcommands(parser, dest, **kw):
+        """Subparsers whose every command also takes --debug."""
+        group = parser.add_subparsers(dest=dest, parser_class=_Parser, **kw)
+        add = group.add_parser
+        group.add_parser = lambda name, **k: add(name, parents=[common], **k)
+        return group
+
+    sub = subcommands(p, "command", metavar="COMMAND")
 
     s = sub.add_parser("scan", help="run a scan job (no CONFIG: the built-in simulated demo)")
     s.add_argument("config", nargs="?", help="config TOML (default: the paper's setup, simulated)")
@@ -76,9 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="OUT.png", help="save the Fig. 6 picture")
 
     s = sub.add_parser("calibrate", help="calibration and validation")
-    csub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
-    _cadd = csub.add_parser
-    csub.add_parser = lambda name, **kw: _cadd(name, parents=[common], **kw)
+    csub = subcommands(s, "what", metavar="WHAT", required=True)
     c = csub.add_parser("kinematics", help="fit the eq (32) correction from desired/actual theta_L")
     c.add_argument("data", help="CSV with columns desired_deg,actual_deg")
     c.add_argument("--json", action="store_true")
@@ -96,9 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--plot", metavar="OUT.png", help="save the Fig. 13 picture")
 
     s = sub.add_parser("hardware", help="hardware checks")
-    hsub = s.add_subparsers(dest="what", metavar="WHAT", parser_class=_Parser, required=True)
-    _hadd = hsub.add_parser
-    hsub.add_parser = lambda name, **kw: _hadd(name, parents=[common], **kw)
+    hsub = subcommands(s, "what", metavar="WHAT", required=True)
     h = hsub.add_parser("check", help="connect the configured stage and load cells and report")
     h.add_argument("config", nargs="?", help="config TOML (default: simulated rig)")
 

@@ -268,44 +268,44 @@ def cmd_info(args):
 # -- hardware ----------------------------------------------------------------------------
 
 def cmd_hardware(args):
-    from stage.errors import HardwareError
-
     from . import config
     from .hardware import open_devices
 
     cfg = config.load(args.config)
     stage, loadcells, rig = open_devices(cfg)
-    ok = True
-    print(f"Stage: driver {cfg['stage']['driver']}, port {cfg['stage']['port'] or '(simulated)'}, "
-          f"{cfg['stage']['baudrate']} baud")
-    try:
-        banner = stage.connect()
-        print(f"  connected: {banner}")
+
+    def report_stage():
         pos = stage.position()
         print(f"  position: X {pos[0]:.3f}  Y {pos[1]:.3f}  Z {pos[2]:.3f} mm")
         print(f"  soft limits: {stage.limits.as_list()} mm")
-    except HardwareError as exc:
-        ok = False
-        print(f"  PROBLEM: {exc}")
-    finally:
-        stage.close()
-    print(f"Load cells: driver {cfg['loadcells']['driver']}, port {cfg['loadcells']['port'] or '(simulated)'}, "
-          f"{cfg['loadcells']['baudrate']} baud")
-    try:
-        ident = loadcells.connect()
-        print(f"  connected: {ident}")
+
+    def report_loadcells():
         r = loadcells.read(1)[0]
         print(f"  reading: tau = [{r[0]:.4f}, {r[1]:.4f}, {r[2]:.4f}] N")
-    except HardwareError as exc:
-        ok = False
-        print(f"  PROBLEM: {exc}")
-    finally:
-        loadcells.close()
+
+    ok = _check_device("Stage", cfg["stage"], stage, report_stage)
+    ok &= _check_device("Load cells", cfg["loadcells"], loadcells, report_loadcells)
     if not ok:
         from .errors import RunFailed
         raise RunFailed("hardware check found a problem (see above)")
     print("Hardware check passed.")
     return 0
+
+
+def _check_device(title, section, device, report) -> bool:
+    """Connect, print the identity and what ``report`` prints, or the problem; always close."""
+    from stage.errors import HardwareError
+
+    print(f"{title}: driver {section['driver']}, port {section['port'] or '(simulated)'}, {section['baudrate']} baud")
+    try:
+        print(f"  connected: {device.connect()}")
+        report()
+        return True
+    except HardwareError as exc:
+        print(f"  PROBLEM: {exc}")
+        return False
+    finally:
+        device.close()
 
 
 # -- calibration ------------------------------------------------------------------------
