@@ -69,12 +69,17 @@ def _uninterrupted(tmp_path, cfg):
     return maps.read_samples(ref)
 
 
-def _kill_when(proc, path, at_least, timeout=60):
+def _wait_rows(proc, path, at_least, timeout=60):
+    """Wait until the running scan has finished ``at_least`` points."""
     t0 = time.monotonic()
     while measured(path) < at_least:
-        assert proc.poll() is None, f"scan ended before the kill: {proc.communicate()}"
+        assert proc.poll() is None, f"scan ended before the signal: {proc.communicate()}"
         assert time.monotonic() - t0 < timeout
         time.sleep(0.02)
+
+
+def _kill_when(proc, path, at_least):
+    _wait_rows(proc, path, at_least)
     proc.kill()          # SIGKILL: no cleanup at all
     proc.wait()
 
@@ -105,8 +110,7 @@ def test_ctrl_c_marks_interrupted_and_resumes(tmp_path):
     cfg = small_config(tmp_path, time_scale=0.02)
     out = tmp_path / "c.h5"
     p = popen("scan", cfg, "-o", out, "--no-plot")
-    while measured(out) < 10:
-        time.sleep(0.02)
+    _wait_rows(p, out, 10)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 1
@@ -236,8 +240,7 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
     cfg = small_config(tmp_path, time_scale=0.02)
     out = tmp_path / "t.h5"
     p = popen("scan", cfg, "-o", out, "--no-plot")
-    while measured(out) < 5:
-        time.sleep(0.02)
+    _wait_rows(p, out, 5)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 1 and "terminated (SIGTERM)" in err
@@ -255,8 +258,7 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
     out = tmp_path / "busy.h5"
     p = popen("scan", cfg, "-o", out, "--no-plot")
     try:
-        while measured(out) < 5:
-            time.sleep(0.02)
+        _wait_rows(p, out, 5)
         line = one_line_error(cli("map", out))
         assert "is still writing it" in line
     finally:
