@@ -1,4 +1,4 @@
-"""The scan file: one NeXus-compatible HDF5 file per scan (DESIGN.md).
+"""The scan file: one NeXus-compatible HDF5 file per scan.
 
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
@@ -30,29 +30,48 @@ MEASURED = 1          # the row holds a finished point
 BASELINE_REUSED = 2   # tau_free is the run's single baseline, not this point's own
 FORCE_LIMIT = 4       # the normal force exceeded probe.max_force_n; the probe retracted
 SATURATED = 8         # a load-cell reading hit full scale
-NO_CONTACT = 16       # normal force <= 0: the probe did not meet the surface
+NO_CONTACT = 16       # the normal force never rose above the noise: the probe met no surface
 
 FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LIMIT: "force_limit",
               SATURATED: "saturated", NO_CONTACT: "no_contact"}
 
-# name: (trailing shape, dtype, units, description)
-SAMPLE_FIELDS = {
-    "index": ((), "<i8", None, "grid index in plan order"),
-    "x": ((), "<f8", "mm", "stage X of the point"),
-    "y": ((), "<f8", "mm", "stage Y of the point"),
-    "time": ((), "<f8", "s", "seconds since start_time when the point finished"),
-    "tau_free": ((3,), "<f8", "N", "free-space actuator forces (mean)"),
-    "tau_contact": ((3,), "<f8", "N", "actuator forces while indenting (mean)"),
-    "wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS"),
-    "normal_force": ((), "<f8", "N", "f . n, positive when the tissue pushes back"),
-    "stiffness": ((), "<f8", "N/mm", "normal force / indentation depth"),
-    "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact"),
-}
-_WRITTEN = ["time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"]
-# journal row: x, y, then the written fields flattened, then the CRC-32 of those bytes
-JOURNAL_COLUMNS = (["x", "y", "time"] + [f"tau_free{i}" for i in range(3)] + [f"tau_contact{i}" for i in range(3)]
-                   + [f"wrench{i}" for i in range(6)] + ["normal_force", "stiffness", "flags", "crc32"])
-_NJ = len(JOURNAL_COLUMNS)
+#: the layout version written to /entry@format_version
+FORMAT_VERSION = 2
+
+
+def sample_fields(depth_steps: int = 1) -> dict:
+    """The /entry/samples datasets of a file whose points have ``depth_steps`` force-depth
+    points each: {name: (trailing shape, dtype, units, description)}."""
+    k = int(depth_steps)
+    return {
+        "index": ((), "<i8", None, "grid index in plan order"),
+        "x": ((), "<f8", "mm", "stage X of the point"),
+        "y": ((), "<f8", "mm", "stage Y of the point"),
+        "time": ((), "<f8", "s", "seconds since start_time when the point finished"),
+        "tau_free": ((3,), "<f8", "N", "free-space actuator forces (mean)"),
+        "tau_contact": ((3,), "<f8", "N", "actuator forces at full indentation (mean)"),
+        "wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS at full indentation"),
+        "normal_force": ((), "<f8", "N", "f . n at full indentation, positive when the tissue pushes back"),
+        "stiffness": ((), "<f8", "N/mm", "slope of normal force over indentation (fixed surface: force / depth)"),
+        "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact"),
+        "surface_z": ((), "<f8", "mm", "stage Z where the force-depth line meets zero force (surface search)"),
+        "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
+        "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
+        "fit_rms": ((), "<f8", "N", "rms residual of the force-depth line"),
+    }
+
+
+#: the fields a finished point writes (index, x and y are fixed at creation)
+WRITTEN = ("time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags", "surface_z",
+           "depths", "forces", "fit_rms")
+
+
+def journal_dtype(depth_steps: int = 1) -> np.dtype:
+    """One journal row: the point's position, every written field, and a CRC-32 of the
+    bytes before it (packed, little-endian: the row is the unit of a durable write)."""
+    f = sample_fields(depth_steps)
+    cols = [("x", "<f8"), ("y", "<f8")] + [(n, f[n][1], f[n][0]) for n in WRITTEN] + [("crc32", "<u4")]
+    return np.dtype(cols)
 
 
 class ScanFileError(ValueError):
@@ -86,12 +105,14 @@ def _fsync_dir(path: Path):
 
 
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
-           extra: dict | None = None) -> None:
-    """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically."""
+           extra: dict | None = None, depth_steps: int = 1) -> None:
+    """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
+    ``depth_steps`` force-depth points per sample."""
     h5py = _h5()
     path = Path(path)
     xy = np.asarray(xy, float)
     n = len(xy)
+    fields = sample_fields(depth_steps)
 
     def build(tmp):
         with h5py.File(tmp, "w", track_order=True) as f:
@@ -100,6 +121,7 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             e = f.create_group("entry")
             e.attrs["NX_class"] = "NXentry"
             e.attrs["default"] = "map"
+            e.attrs["format_version"] = FORMAT_VERSION
             e.attrs["pid"] = os.getpid()
             e.attrs["host"] = socket.gethostname()
             _str(e, "status", "running")
@@ -117,7 +139,7 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             # (both index dimension 0; @axes is omitted, as NXdata prescribes)
             s.attrs["x_indices"] = [0]
             s.attrs["y_indices"] = [0]
-            for name, (shape, dtype, units, desc) in SAMPLE_FIELDS.items():
+            for name, (shape, dtype, units, desc) in fields.items():
                 if name == "index":
                     data = np.arange(n, dtype=dtype)
                 elif name in ("x", "y"):
@@ -130,9 +152,8 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
                 if units:
                     ds.attrs["units"] = units
                 ds.attrs["long_name"] = desc
-            j = s.create_dataset("journal", data=np.zeros((n, _NJ)), track_times=False)
-            j.attrs["columns"] = JOURNAL_COLUMNS
-            j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point); see maps.scanfile"
+            j = s.create_dataset("journal", data=np.zeros(n, journal_dtype(depth_steps)), track_times=False)
+            j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point, CRC-32 per row)"
             if sim is not None:
                 write_sim(e, sim)
     _atomic_replace(path, build)
@@ -170,28 +191,29 @@ def write_sim(entry, sim: dict):
     g.create_dataset("youngs_modulus_mpa", data=float(sim.get("youngs_modulus_mpa", np.nan))).attrs["units"] = "MPa"
 
 
-def _journal_row(x, y, vals) -> np.ndarray:
+def _crc(rows: np.ndarray) -> np.ndarray:
+    """CRC-32 of each journal row's bytes before its crc32 field."""
     import zlib
-    row = np.concatenate([[x, y, vals["time"]], np.ravel(vals["tau_free"]), np.ravel(vals["tau_contact"]),
-                          np.ravel(vals["wrench"]), [vals["normal_force"], vals["stiffness"], vals["flags"], 0.0]])
-    row = row.astype("<f8")
-    row[-1] = float(zlib.crc32(row[:-1].tobytes()))
+    raw = np.ascontiguousarray(rows).view(np.uint8).reshape(len(rows), rows.dtype.itemsize)[:, :-4]
+    return np.array([zlib.crc32(r) for r in raw], dtype="<u4")
+
+
+def journal_row(x, y, vals: dict, dtype: np.dtype) -> np.ndarray:
+    """The journal row of one finished point (CRC filled in): a structured array of one."""
+    row = np.zeros(1, dtype)
+    row["x"], row["y"] = x, y
+    for name in WRITTEN:
+        row[name] = vals[name]
+    row["crc32"] = _crc(row)
     return row
 
 
 def journal_valid(rows: np.ndarray) -> np.ndarray:
     """Rows of a journal that hold a complete finished point (flags measured, CRC good)."""
-    import zlib
-    rows = np.ascontiguousarray(rows, dtype="<f8")
-    ok = (rows[:, -2].astype(np.int64) & MEASURED) != 0
-    for i in np.nonzero(ok)[0]:
-        ok[i] = float(zlib.crc32(rows[i, :-1].tobytes())) == rows[i, -1]
+    ok = (rows["flags"] & MEASURED) != 0
+    idx = np.nonzero(ok)[0]
+    ok[idx] = _crc(rows[idx]) == rows["crc32"][idx]
     return ok
-
-
-def _unpack(row) -> dict:
-    return {"time": row[2], "tau_free": row[3:6], "tau_contact": row[6:9], "wrench": row[9:15],
-            "normal_force": row[15], "stiffness": row[16], "flags": int(row[17])}
 
 
 class Recorder:
@@ -214,10 +236,10 @@ class Recorder:
         with h5py.File(self.path, "r") as f:
             s = f["entry/samples"]
             self.n = len(s["flags"])
-            for name in _WRITTEN + ["journal"]:
+            for name in WRITTEN + ("journal",):
                 if name not in s:
                     raise ScanFileError(f"{self.path}: /entry/samples/{name} is missing; this file was not written "
-                                        "by palpation scan")
+                                        "by this version of palpation scan")
                 ds = s[name]
                 off = ds.id.get_offset()
                 if off is None:
@@ -225,26 +247,32 @@ class Recorder:
                                         "this file was not written by palpation scan")
                 row = int(np.prod(ds.shape[1:], dtype=int)) * ds.dtype.itemsize
                 self._layout[name] = (off, row, np.dtype(ds.dtype))
+            self.depth_steps = int(s["depths"].shape[1])
             self.flags = s["flags"][...]
             journal = s["journal"][...]
             self.xy = np.column_stack([s["x"][...], s["y"][...]])
+        self.dtype = journal.dtype
         self._fd = os.open(self.path, os.O_RDWR)
         self._pending: list[tuple[int, dict]] = []
         # repair: points in the journal whose fields were not yet written (a crash)
         for i in np.nonzero(journal_valid(journal) & ((self.flags & MEASURED) == 0))[0]:
-            self._pending.append((int(i), _unpack(journal[i])))
-            self.flags[i] = int(journal[i, 17])
+            self._pending.append((int(i), {n: journal[n][i] for n in WRITTEN}))
+            self.flags[i] = int(journal["flags"][i])
         self._flush_fields()
 
     def done(self) -> np.ndarray:
         return (self.flags & MEASURED) != 0
 
-    def record(self, i: int, *, time, tau_free, tau_contact, wrench, normal_force, stiffness, flags) -> None:
+    def record(self, i: int, *, time, tau_free, tau_contact, wrench, normal_force, stiffness, flags,
+               surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan) -> None:
         """Write point ``i``; it counts as finished once its journal row is on disk."""
+        k = self.depth_steps
         vals = dict(time=time, tau_free=tau_free, tau_contact=tau_contact, wrench=wrench,
-                    normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED)
+                    normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED,
+                    surface_z=surface_z, depths=np.full(k, np.nan) if depths is None else depths,
+                    forces=np.full(k, np.nan) if forces is None else forces, fit_rms=fit_rms)
         off, row, _ = self._layout["journal"]
-        os.pwrite(self._fd, _journal_row(self.xy[i, 0], self.xy[i, 1], vals).tobytes(), off + i * row)
+        os.pwrite(self._fd, journal_row(self.xy[i, 0], self.xy[i, 1], vals, self.dtype).tobytes(), off + i * row)
         if self.sync:
             os.fdatasync(self._fd)
         self.flags[i] = vals["flags"]
@@ -254,7 +282,7 @@ class Recorder:
 
     def _flush_fields(self):
         for i, vals in self._pending:
-            for name in _WRITTEN:   # flags last
+            for name in WRITTEN:   # flags is not last, but the journal row is the durable record
                 off, row, dt = self._layout[name]
                 os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
         if self._pending and self.sync:
@@ -300,7 +328,9 @@ def set_status(path, status: str, *, end: bool = False, pid: int | None = None) 
 
 @dataclass
 class Samples:
-    """The recorded rows of a scan file (all planned rows; ``done`` marks finished ones)."""
+    """The recorded rows of a scan file (all planned rows; ``done`` marks finished ones).
+    Shapes: (n,) each, but tau_free, tau_contact (n, 3), wrench (n, 6), depths and
+    forces (n, K)."""
 
     index: np.ndarray
     x: np.ndarray
@@ -312,6 +342,10 @@ class Samples:
     normal_force: np.ndarray
     stiffness: np.ndarray
     flags: np.ndarray
+    surface_z: np.ndarray
+    depths: np.ndarray
+    forces: np.ndarray
+    fit_rms: np.ndarray
 
     @property
     def done(self) -> np.ndarray:
@@ -319,7 +353,7 @@ class Samples:
 
     @property
     def usable(self) -> np.ndarray:
-        """Finished rows fit for the map: measured, finite, not force-limited or saturated."""
+        """Finished rows fit for the map: measured, finite, not force-limited, saturated or without contact."""
         bad = FORCE_LIMIT | SATURATED | NO_CONTACT
         return self.done & ((self.flags & bad) == 0) & np.isfinite(self.stiffness)
 
@@ -348,13 +382,16 @@ def open_checked(path):
 
 
 def read_samples(path) -> Samples:
+    """Every row of /entry/samples; finished points that only the journal holds (a crash
+    between syncs) are filled in from it."""
     with open_checked(path) as f:
         if "entry/samples" not in f:
             raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
         s = f["entry/samples"]
+        k = int(s["depths"].shape[1]) if "depths" in s and len(s["depths"].shape) == 2 else 1
         data = {}
         n = None
-        for name, (shape, _, _, _) in SAMPLE_FIELDS.items():
+        for name, (shape, _, _, _) in sample_fields(k).items():
             if name not in s:
                 raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
             try:
@@ -369,12 +406,13 @@ def read_samples(path) -> Samples:
             data[name] = arr
         if "journal" in s:
             j = s["journal"][...]
-            if j.shape != (n, _NJ):
-                raise ScanFileError(f"{path}: /entry/samples/journal has shape {j.shape}, expected ({n}, {_NJ})")
+            if j.shape != (n,) or j.dtype != journal_dtype(k):
+                raise ScanFileError(f"{path}: /entry/samples/journal has shape {j.shape} and type {j.dtype}, "
+                                    f"expected ({n},) rows of {journal_dtype(k)}")
             missing = journal_valid(j) & ((data["flags"] & MEASURED) == 0)
             for i in np.nonzero(missing)[0]:   # finished points whose fields a crash left unwritten
-                for name, v in _unpack(j[i]).items():
-                    data[name][i] = v
+                for name in WRITTEN:
+                    data[name][i] = j[name][i]
     return Samples(**data)
 
 
@@ -392,13 +430,14 @@ def read_meta(path) -> dict:
             return v.decode() if isinstance(v, bytes) else str(v)
         meta = {k: s(k) for k in ("status", "start_time", "end_time", "program_name", "config")}
         meta["version"] = e["program_name"].attrs.get("version", "") if "program_name" in e else ""
+        meta["format_version"] = int(e.attrs.get("format_version", 1))
         meta["pid"] = int(e.attrs.get("pid", -1))
         meta["host"] = str(e.attrs.get("host", ""))
         meta["sim"] = json.loads(e["sim"].attrs["phantom_json"]) if "sim" in e else None
         meta["has_map"] = "map" in e and "stiffness" in e["map"]
         meta["has_inclusions"] = "inclusions" in e
         meta.update({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in e.attrs.items()
-                     if k not in ("NX_class", "default", "pid", "host")})
+                     if k not in ("NX_class", "default", "pid", "host", "format_version")})
     return meta
 
 

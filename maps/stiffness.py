@@ -143,38 +143,59 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     return StiffnessMap(xf, yf, M, meta)
 
 
-def write_map(f, m: StiffnessMap):
-    """/entry/map as NXdata: @signal, @axes, @*_indices, @units on every dataset."""
+def _write_nxdata(f, group: str, signal: str, m: StiffnessMap, units: str, long_name: str):
+    """/entry/<group> as NXdata: @signal, @axes, @*_indices, @units on every dataset."""
     e = f["entry"]
-    if "map" in e:
-        del e["map"]
-    g = e.create_group("map")
+    if group in e:
+        del e[group]
+    g = e.create_group(group)
     g.attrs["NX_class"] = "NXdata"
-    g.attrs["signal"] = "stiffness"
+    g.attrs["signal"] = signal
     g.attrs["axes"] = ["y", "x"]
     g.attrs["y_indices"] = 0
     g.attrs["x_indices"] = 1
-    d = g.create_dataset("stiffness", data=m.stiffness, compression="gzip", shuffle=True)
-    d.attrs["units"] = "N/mm"
-    d.attrs["long_name"] = "stiffness (N/mm)"
+    d = g.create_dataset(signal, data=m.stiffness, compression="gzip", shuffle=True)
+    d.attrs["units"] = units
+    d.attrs["long_name"] = long_name
     g.create_dataset("x", data=m.x).attrs.update({"units": "mm", "long_name": "stage X (mm)"})
     g.create_dataset("y", data=m.y).attrs.update({"units": "mm", "long_name": "stage Y (mm)"})
     for k, v in m.metadata.items():
         if isinstance(v, (int, float, str, np.integer, np.floating)):
             g.attrs[k] = v
-    e.attrs["default"] = "map"
+
+
+def write_map(f, m: StiffnessMap):
+    """/entry/map: the stiffness map (N/mm), the file's default plot."""
+    _write_nxdata(f, "map", "stiffness", m, "N/mm", "stiffness (N/mm)")
+    f["entry"].attrs["default"] = "map"
     f.attrs["default"] = "entry"
 
 
-def read_map(f, path) -> StiffnessMap:
+def write_surface(f, m: StiffnessMap):
+    """/entry/surface: the measured surface height, as the stage Z of contact (mm), a map
+    built like the stiffness map (its values in ``m.stiffness``)."""
+    _write_nxdata(f, "surface", "surface_z", m, "mm", "stage Z of the surface (mm)")
+
+
+def _read_nxdata(f, path, group: str, signal: str) -> StiffnessMap:
     from .scanfile import ScanFileError
-    g = f["entry/map"]
-    for name in ("stiffness", "x", "y"):
+    g = f[f"entry/{group}"]
+    for name in (signal, "x", "y"):
         if name not in g:
-            raise ScanFileError(f"{path}: /entry/map/{name} is missing")
-    k, x, y = g["stiffness"][...], g["x"][...], g["y"][...]
+            raise ScanFileError(f"{path}: /entry/{group}/{name} is missing")
+    k, x, y = g[signal][...], g["x"][...], g["y"][...]
     if x.ndim != 1 or y.ndim != 1 or k.shape != (len(y), len(x)):
-        raise ScanFileError(f"{path}: /entry/map/stiffness has shape {k.shape}, expected (ny, nx) = ({len(y)}, {len(x)})")
+        raise ScanFileError(f"{path}: /entry/{group}/{signal} has shape {k.shape}, expected (ny, nx) = "
+                            f"({len(y)}, {len(x)})")
     meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
             if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices")}
     return StiffnessMap(x, y, k, meta)
+
+
+def read_map(f, path) -> StiffnessMap:
+    return _read_nxdata(f, path, "map", "stiffness")
+
+
+def read_surface(f, path) -> StiffnessMap:
+    """/entry/surface as a StiffnessMap whose values are surface Z, mm."""
+    return _read_nxdata(f, path, "surface", "surface_z")

@@ -11,7 +11,7 @@ PROG = "palpation"
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with DESIGN.md's one-line error: ``palpation: error: ...``, exit 2."""
+    """argparse with the project's one-line error: ``palpation: error: ...``, exit 2."""
 
     def error(self, message):
         raise BadInput(f"{message} (see '{self.prog} --help')")

@@ -100,7 +100,7 @@ def cmd_scan(args):
     from pathlib import Path
 
     from . import config
-    from .run import dry_run, run_scan
+    from .run import _hms, dry_run, run_scan
 
     cfg = config.load(args.config)
     out = Path(args.output or "scan.h5")
@@ -108,9 +108,17 @@ def cmd_scan(args):
         d = dry_run(cfg)
         print(f"Plan: {d['points']} points ({d['grid']} grid, {cfg['scan']['order']}), "
               f"step {cfg['scan']['step_mm']:g} mm")
-        print(f"  travel at Z = {d['z_travel_mm']:g} mm, indent to Z = {d['z_indent_mm']:g} mm")
+        if d["surface"] == "search":
+            print(f"  surface search from travel at Z = {d['z_travel_mm']:g} mm; contact expected near Z = "
+                  f"{cfg['scan']['surface_z_mm']:g} mm, searched to Z = {d['z_search_mm']:g} mm at most")
+        else:
+            print(f"  travel at Z = {d['z_travel_mm']:g} mm, indent to Z = {d['z_indent_mm']:g} mm")
+        how = "" if d["exact"] else f" (the first {d['priced']} points priced, the rest extrapolated)"
         print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
-              f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])})")
+              f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
+        if cfg["stage"]["driver"] == "grbl":
+            print("  (with the default motion model: a scan uses the controller's own $110-$122 rates and "
+                  "accelerations, which 'palpation hardware check' prints)")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
         if args.plot:
             from maps.plots import plot_path
@@ -127,11 +135,6 @@ def cmd_scan(args):
     if res.picture:
         print(f"Map picture: {res.picture}")
     return 0
-
-
-def _hms(s):
-    s = int(round(s))
-    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def _print_detections(found, path):
@@ -278,6 +281,13 @@ def cmd_hardware(args):
         pos = stage.position()
         print(f"  position: X {pos[0]:.3f}  Y {pos[1]:.3f}  Z {pos[2]:.3f} mm")
         print(f"  soft limits: {stage.limits.as_list()} mm")
+        describe = getattr(stage, "describe_settings", None)
+        if describe is not None:
+            print("  controller settings:")
+            for line in describe():
+                print(f"    {line}")
+        m = stage.motion
+        print(f"  motion model: max rates {list(m.max_rate_mm_min)} mm/min, accelerations {list(m.accel_mm_s2)} mm/s^2")
 
     def report_loadcells():
         r = loadcells.read(1)[0]

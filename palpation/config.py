@@ -71,9 +71,19 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "surface_tangent": Key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", "vec3", _nonzero3),
         "samples": Key(10, "load-cell readings averaged per point", "int", _pos),
         "settle_s": Key(0.2, "wait after indenting before reading, s", "float", _nonneg),
-        "max_force_n": Key(2.0, "normal force that aborts the scan (safety), N", "float", _pos),
+        "max_force_n": Key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", "float", _pos),
+        "on_force_limit": Key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on", "str",
+                              choices=("stop", "skip")),
         "baseline": Key("each", "free-space reading for tau_free: each point, once per run, or none (model only)", "str",
                         choices=("each", "once", "none")),
+        "surface": Key("search", "find the surface at each point (force-depth slope), or trust [scan] surface_z_mm (force / depth)", "str",
+                       choices=("search", "fixed")),
+        "contact_force_n": Key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", "float", _pos),
+        "search_range_mm": Key(2.0, "how far past the predicted surface to search for contact, mm", "float", _pos),
+        "depth_steps": Key(5, "force-depth points from contact to depth_mm (surface search)", "int",
+                           lambda v: None if v >= 2 else "must be >= 2 (a slope needs two depths)"),
+        "approach_feed_mm_min": Key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", "float", _pos),
+        "approach_margin_mm": Key(0.1, "the slow approach starts this far above the predicted surface, mm", "float", _pos),
     },
     "scan": {
         "x_mm": Key([0.0, 62.0], "scan region along stage X, mm", "vec2", _range),
@@ -99,6 +109,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "baudrate": Key(115200, "serial baud rate", "int", _pos),
         "timeout_s": Key(1.0, "reply timeout, s", "float", _pos),
         "gains": Key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", "vec3", _positive3),
+        "range_n": Key(20.0, "full scale of each channel, +/- N (a reading there is flagged saturated)", "float", _pos),
     },
     "sim": {
         "seed": Key(0, "seed of every simulated draw", "int", _nonneg),
@@ -106,7 +117,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "loadcell_noise_n": Key(0.0196133, "white noise per reading, N (std; 2 g)", "float", _nonneg),
         "friction_n": Key(0.0490333, "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
         "preload_n": Key(5.0, "common-mode backbone preload, N", "float"),
-        "range_n": Key(20.0, "load-cell full scale +/-, N (12-bit quantisation)", "float", _pos),
         "loadcell_gains": Key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", "vec3", _positive3),
         "stiffness_scale": Key(1.0, "real robot's E relative to the model (robot mismatch)", "float", _pos),
         "kappa_offset": Key(0.0, "real robot's kappa minus the model's", "float"),
@@ -125,6 +135,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "spikes": Key(6, "number of small stiff spots (hand-mixed silicone)", "int", _nonneg),
         "spike_amplitude": Key(0.35, "relative height of the spots", "float", _nonneg),
         "probe_radius_mm": Key(0.75, "contact radius of the probe tip, mm", "float", _pos),
+        "surface_tilt_deg": Key([0.0, 0.0], "the real surface's tilt [about X, about Y], degrees (not told to the scan)", "vec2",
+                                lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees"),
+        "surface_bow_mm": Key(0.0, "the strip's centre stands this much nearer the probe than its ends, mm", "float"),
     },
     "map": {
         "spacing_mm": Key(0.1, "map grid spacing, mm", "float", _pos),
@@ -140,6 +153,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
     },
 }
+
+#: keys of earlier versions, and where they live now
+MOVED = {("sim", "range_n"): "[loadcells] range_n (the simulated load cells use it too)"}
 
 INCLUSION_KEYS = {
     "center_mm": Key(None, "inclusion centre [x, y] in stage mm", "vec2"),
@@ -262,6 +278,8 @@ def parse(text: str, source: str = "<string>") -> Config:
             raise BadInput(f"{source}: unknown section [{sec}]{_suggest(sec, SCHEMA)}")
         for k, v in values.items():
             if k not in SCHEMA[sec]:
+                if (sec, k) in MOVED:
+                    raise BadInput(f"{source}: [{sec}] {k} has moved: set it as {MOVED[sec, k]}")
                 raise BadInput(f"{source}: [{sec}] unknown key '{k}'{_suggest(k, SCHEMA[sec])}")
             cfg[sec][k] = _check_value(source, f"[{sec}] {k}", SCHEMA[sec][k], v)
     if incl is not None:

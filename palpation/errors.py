@@ -1,4 +1,4 @@
-"""The CLI's error convention (DESIGN.md): exit 2 for bad input, exit 1 for a failed run."""
+"""The CLI's error convention: exit 2 for bad input, exit 1 for a failed run."""
 
 
 class BadInput(Exception):

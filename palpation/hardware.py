@@ -50,23 +50,26 @@ def build_phantom(cfg: Config) -> Phantom:
         return Phantom(size_mm=tuple(ph["size_mm"]), youngs_modulus_mpa=ph["youngs_modulus_mpa"],
                        nonuniformity=ph["nonuniformity"], spikes=ph["spikes"],
                        spike_amplitude=ph["spike_amplitude"], inclusions=incs, seed=cfg["sim"]["seed"],
-                       probe_radius_mm=ph["probe_radius_mm"])
+                       probe_radius_mm=ph["probe_radius_mm"], surface_tilt_deg=tuple(ph["surface_tilt_deg"]),
+                       surface_bow_mm=ph["surface_bow_mm"])
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim.phantom] {exc}") from None
 
 
-def build_rig(cfg: Config, psi=None) -> SimRig:
-    """The simulated rig of a config (at its probing configuration, or ``psi``)."""
+def build_rig(cfg: Config, psi=None, sample=None) -> SimRig:
+    """The simulated rig of a config (at its probing configuration, or ``psi``; on its
+    phantom, or on ``sample``)."""
     s = cfg["sim"]
     nominal = robot_params(cfg)
     actual = nominal.replace(youngs_modulus_mpa=nominal.youngs_modulus_mpa * s["stiffness_scale"],
                              kappa=nominal.kappa + s["kappa_offset"],
                              theta_c=nominal.theta_c + math.radians(s["theta_c_offset_deg"]))
     lc = LoadCellModel(noise_n=s["loadcell_noise_n"], friction_n=s["friction_n"], preload_n=s["preload_n"],
-                       range_n=s["range_n"], gains=tuple(s["loadcell_gains"]))
+                       range_n=cfg["loadcells"]["range_n"], gains=tuple(s["loadcell_gains"]))
     z0 = cfg["scan"]["surface_z_mm"] - cfg["scan"]["safe_z_mm"]
     try:
-        rig = SimRig(build_phantom(cfg), probe_psi(cfg) if psi is None else psi, cfg["probe"]["surface_normal"],
+        rig = SimRig(build_phantom(cfg) if sample is None else sample, probe_psi(cfg) if psi is None else psi,
+                     cfg["probe"]["surface_normal"],
                      cfg["probe"]["surface_tangent"], cfg["scan"]["surface_z_mm"], nominal=nominal,
                      actual=actual, loadcells=lc, seed=s["seed"])
     except ValueError as exc:
@@ -93,15 +96,28 @@ def make_stage(cfg: Config, rig: SimRig | None):
 def make_loadcells(cfg: Config, rig: SimRig | None):
     lc = cfg["loadcells"]
     if lc["driver"] == "lc3":
-        return stage.Lc3LoadCells(lc["port"], lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"])
+        return stage.Lc3LoadCells(lc["port"], lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"],
+                                  range_n=lc["range_n"])
     n = cfg["sim.faults"]["loadcell_fail_after_reads"]
     return stage.SimLoadCells(lc["port"] or "sim", lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"],
-                              sim_rig=rig, sim_time_scale=cfg["sim"]["time_scale"],
+                              range_n=lc["range_n"], sim_rig=rig, sim_time_scale=cfg["sim"]["time_scale"],
                               sim_fail_after_reads=None if n < 0 else n)
 
 
 def uses_sim(cfg: Config) -> bool:
     return cfg["stage"]["driver"] == "sim" or cfg["loadcells"]["driver"] == "sim"
+
+
+def pricing_devices(cfg: Config, motion):
+    """A stage and load cells that run a plan instantly on a simulated rig, keeping the
+    time it would take with ``motion`` (the stage's motion model): the config's own rig
+    when it is simulated, else a flat uniform sample at ``surface_z_mm``. No faults."""
+    from stage.phantom import UniformSample
+    rig = build_rig(cfg, sample=None if uses_sim(cfg) else UniformSample())
+    s = cfg["stage"]
+    st = stage.SimStage(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], motion=motion, sim_rig=rig)
+    lc = stage.SimLoadCells(gains=cfg["loadcells"]["gains"], range_n=cfg["loadcells"]["range_n"], sim_rig=rig)
+    return st, lc
 
 
 def open_devices(cfg: Config):

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from stage.base import Limits
-from stage.motion import MotionModel
 
 
 @dataclass(frozen=True)
@@ -28,11 +27,13 @@ class ProbeStep:
 
 @dataclass(frozen=True)
 class Levels:
-    """Stage Z levels of one probe, mm: travel, surface and indentation."""
+    """Stage Z levels of a probe at the configured surface, mm: travel, indentation, and
+    the deepest a surface search may go (``search_mm`` past the surface, then the depth)."""
 
     surface_z_mm: float
     safe_z_mm: float
     depth_mm: float
+    search_mm: float = 0.0
 
     @property
     def travel(self) -> float:
@@ -41,6 +42,10 @@ class Levels:
     @property
     def indent(self) -> float:
         return self.surface_z_mm + self.depth_mm
+
+    @property
+    def deepest(self) -> float:
+        return self.surface_z_mm + self.search_mm + self.depth_mm
 
 
 class Plan(abc.ABC):
@@ -102,19 +107,13 @@ class GridPlan(Plan):
     def candidate_points(self):
         return self.points
 
-    def moves(self, levels: Levels, start=None):
-        """The stage targets of the whole plan, in order: (n_moves, 3) mm."""
-        out = []
-        for x, y in self.points:
-            out += [(x, y, levels.travel), (x, y, levels.indent), (x, y, levels.travel)]
-        return np.array(out) if out else np.zeros((0, 3))
-
 
 def check_limits(plan: Plan, levels: Levels, limits: Limits):
     """Raise ValueError naming the first target outside the stage's soft limits."""
     pts = plan.candidate_points()
-    for z, what in ((levels.travel, "travel height surface_z_mm - safe_z_mm"),
-                    (levels.indent, "indentation surface_z_mm + depth_mm")):
+    deepest = ((levels.deepest, "deepest search surface_z_mm + search_range_mm + depth_mm") if levels.search_mm > 0
+               else (levels.indent, "indentation surface_z_mm + depth_mm"))
+    for z, what in ((levels.travel, "travel height surface_z_mm - safe_z_mm"), deepest):
         try:
             limits.check(z=z)
         except ValueError as exc:
@@ -125,28 +124,3 @@ def check_limits(plan: Plan, levels: Levels, limits: Limits):
             i = int(np.argmax(bad))
             raise ValueError(f"grid point {i} at {axis}={pts[i, col]:g} mm is outside the stage's soft limits "
                              f"[{lo:g}, {hi:g}] mm ([scan] x_mm/y_mm vs [stage] limits_mm)")
-
-
-@dataclass
-class PlanSummary:
-    points: int
-    path_length_mm: float
-    duration_s: float
-    motion_s: float
-
-
-def summarize(plan: GridPlan, levels: Levels, motion: MotionModel, feed_mm_min: float, *, settle_s: float,
-              samples: int, read_s: float, baseline: str, start=None) -> PlanSummary:
-    """Points, path length and predicted duration from the stage's motion model."""
-    moves = plan.moves(levels)
-    pos = np.asarray(start if start is not None else (moves[0] if len(moves) else np.zeros(3)), float)
-    length = 0.0
-    t = 0.0
-    for target in moves:
-        length += float(np.linalg.norm(target - pos))
-        t += motion.move_time(pos, target, feed_mm_min)
-        pos = target
-    n = len(plan)
-    reads = samples * (2 if baseline == "each" else 1) + 1
-    total = t + n * (settle_s + reads * read_s)
-    return PlanSummary(n, length, total, t)

@@ -1,22 +1,25 @@
-"""The scan engine: executes a plan on a stage and load cells, estimates, records.
+"""The scan engine: executes a plan's per-point procedures on a stage and load cells,
+and records every point durably.
 
-Per point: travel at safe height, a free-space baseline when ``probe.baseline`` asks
-for one, indent to surface + depth, a first reading to check the force limit, settle,
-average ``probe.samples`` readings, retract; then wrench, normal force and stiffness
-through the estimator, and a durable write of the row.
+The procedure of a point (``palpation.procedure``) is data: a generator of steps. The
+``Executor`` is the only code that turns steps into device calls; ``run_scan`` walks the
+plan, records each point's result and owns the failure handling: any exception, expected
+or not, stops the stage (feed hold, reset), retracts the probe, marks the file
+``interrupted: <reason>`` and leaves the scan resumable. ``price`` runs the same
+procedures on a simulated rig to predict a plan's duration.
 """
 from __future__ import annotations
 
 import math
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-import estimator as est
 import maps
 from maps import scanfile
 from stage.errors import HardwareError
@@ -24,8 +27,11 @@ from stage.errors import HardwareError
 from . import __version__
 from . import config as config_mod
 from .errors import BadInput, RunFailed
-from .hardware import check_sensible, contact_prior, open_devices, probe_psi, robot_params, uses_sim
-from .plan import GridPlan, Levels, check_limits, summarize
+from .hardware import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
+                       uses_sim)
+from .plan import GridPlan, Levels, check_limits
+from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
+    SurfacePredictor
 
 
 class _Terminate(Exception):
@@ -42,12 +48,14 @@ class ScanResult:
     inclusions: list
     status: str
     picture: Path | None = None
+    predicted_s: float | None = None
 
 
 def make_plan(cfg) -> tuple[GridPlan, Levels]:
     s, p = cfg["scan"], cfg["probe"]
     plan = GridPlan(s["x_mm"], s["y_mm"], s["step_mm"], s["order"])
-    return plan, Levels(s["surface_z_mm"], s["safe_z_mm"], p["depth_mm"])
+    return plan, Levels(s["surface_z_mm"], s["safe_z_mm"], p["depth_mm"],
+                        p["search_range_mm"] if p["surface"] == "search" else 0.0)
 
 
 def validate_job(cfg, stage_limits):
@@ -65,15 +73,198 @@ def validate_job(cfg, stage_limits):
     return plan, levels
 
 
-class Progress:
-    """A one-line progress bar on a terminal; silent otherwise."""
+# -- executing steps ----------------------------------------------------------------------
 
-    def __init__(self, total: int, done: int, stream=None):
+class Executor:
+    """Executes a procedure's steps on a stage and load cells.
+
+    A guarded ``Move`` reads one load-cell reading per position report and stops the
+    stage when the watch says so: the force limit (or a saturated cell, which hides the
+    force) first, then contact on ``consecutive`` readings above ``contact_n``.
+    """
+
+    def __init__(self, stage, loadcells, sensor: ForceSensor, clock=None):
+        self.stage, self.loadcells, self.sensor = stage, loadcells, sensor
+        self.travel_z = None     # the last travel height: where an emergency retract goes
+        self.clock = clock       # with a clock: seconds spent per step kind, in ``spent``
+        self.spent: dict[str, float] = {}
+
+    def run(self, procedure):
+        """Drive the generator ``procedure`` to its end; returns its value."""
+        outcome = None
+        while True:
+            try:
+                step = procedure.send(outcome)
+            except StopIteration as done:
+                return done.value
+            if self.clock is None:
+                outcome = self.do(step)
+            else:
+                t0 = self.clock()
+                outcome = self.do(step)
+                kind = step.kind if isinstance(step, Move) else type(step).__name__.lower()
+                self.spent[kind] = self.spent.get(kind, 0.0) + self.clock() - t0
+
+    def do(self, step):
+        if isinstance(step, Move):
+            if step.kind == "travel":
+                self.travel_z = step.z
+            if step.watch is None:
+                return MoveResult(self.stage.move_to(step.x, step.y, step.z, step.feed))
+            return self._guarded(step)
+        if isinstance(step, Read):
+            return self.loadcells.read(step.n)
+        if isinstance(step, Dwell):
+            self.stage.dwell(step.seconds)
+            return None
+        raise TypeError(f"unknown procedure step {step!r}")
+
+    def _guarded(self, step: Move) -> MoveResult:
+        w = step.watch
+        lc, normal_force = self.loadcells, self.sensor.normal_force
+        trace = [] if w.record else None
+        out = MoveResult(position=None)
+        ref, above, deep_at = [], 0, None
+
+        def monitor(pos):
+            nonlocal above, deep_at
+            tau = lc.read(1)[0]
+            fn = float(normal_force(tau, w.tau_free))
+            out.last_force_n = fn
+            if trace is not None:
+                trace.append((pos[2], tau[0], tau[1], tau[2]))
+            if lc.saturated(tau):
+                out.stopped = "saturated"
+            elif fn > w.limit_n:
+                out.stopped = "limit"
+            elif deep_at is not None:
+                if pos[2] >= deep_at:
+                    out.stopped = "depth"
+            elif w.contact_n is not None:
+                if len(ref) < w.reference:
+                    ref.append(fn)
+                    return False
+                above = above + 1 if fn - sum(ref) / len(ref) > w.contact_n else 0
+                if above >= w.consecutive:
+                    out.contact = pos
+                    if w.then_mm is None:
+                        out.stopped = "contact"
+                    else:
+                        deep_at = pos[2] + w.then_mm
+            return out.stopped is not None
+
+        res = self.stage.guarded_move(step.x, step.y, step.z, step.feed, monitor=monitor)
+        out.position = res.position
+        if trace is not None:
+            out.trace = np.array(trace, float).reshape(-1, 4)
+        return out
+
+    def retract(self):
+        """After a fault: stop the stage, then raise the probe to the travel height.
+        Returns what went wrong, or ""."""
+        self.stage.stop()
+        if self.travel_z is None:
+            return ""
+        try:
+            self.stage.move_to(z=self.travel_z)
+            return ""
+        except Exception as exc:   # the stage may be the fault: say so, never hide the first error
+            return f"; could not retract the probe ({exc}): raise Z by hand before touching the sample"
+
+
+# -- pricing ------------------------------------------------------------------------------
+
+@dataclass
+class Pricing:
+    """A plan's predicted cost: points, seconds in all and moving, stage path length."""
+
+    points: int
+    duration_s: float
+    motion_s: float
+    path_length_mm: float
+    exact: bool           # every point was priced (else the first ``PRICE_POINTS`` and a mean)
+
+    @property
+    def per_point_s(self) -> float:
+        return self.duration_s / max(self.points, 1)
+
+
+#: a plan longer than this is priced on its first points and extrapolated
+PRICE_POINTS = 200
+
+
+def price(cfg, motion=None, *, points: int | None = None) -> Pricing:
+    """Run the plan's procedures on a simulated rig (``hardware.pricing_devices``) and add
+    up the time with the stage's motion model ``motion`` (default: the config's stage's).
+
+    The first ``PRICE_POINTS`` points (or ``points``) are executed; the rest of a longer
+    plan cost the mean probing time of those points plus their exact travel between grid
+    points at travel height.
+    """
+    from .hardware import make_stage
+    plan, levels = make_plan(cfg)
+    if motion is None:
+        motion = make_stage(cfg, None).motion
+    stage, loadcells = pricing_devices(cfg, motion)
+    settings = ProbeSettings.from_config(cfg)
+    ctx = _context(cfg, settings, loadcells)
+    ex = Executor(stage, loadcells, ctx.sensor, clock=lambda: stage.elapsed_s + loadcells.elapsed_s)
+    stage.connect()
+    loadcells.connect()
+    n = len(plan)
+    m = min(n, PRICE_POINTS if points is None else int(points))
+    procedure = PROCEDURES[settings.surface]
+    ex.run(_steps(Move(z=levels.travel, feed=settings.feed_mm_min, kind="start")))
+    for x, y in plan.points[:m]:
+        res = ex.run(procedure(float(x), float(y), ctx))
+        ctx.predictor.add(float(x), float(y), res.surface_z)
+    moving = sum(v for k, v in ex.spent.items() if k not in ("read", "dwell"))
+    total = sum(ex.spent.values())
+    length = stage.path_mm
+    if m < n:
+        travel = ex.spent.get("travel", 0.0)
+        xy_prefix = float(np.sum(np.linalg.norm(np.diff(plan.points[:m], axis=0), axis=1)))
+        probe_s, probe_motion_s = (total - travel) / m, (moving - travel) / m
+        probe_path = (length - xy_prefix) / m
+        rest = plan.points[m - 1:]
+        z = np.full((len(rest) - 1, 1), levels.travel)
+        starts, ends = np.hstack([rest[:-1], z]), np.hstack([rest[1:], z])
+        t_rest = float(np.sum(motion.move_times(starts, ends, settings.feed_mm_min)))
+        total += (n - m) * probe_s + t_rest
+        moving += (n - m) * probe_motion_s + t_rest
+        length += (n - m) * probe_path + float(np.sum(np.linalg.norm(ends - starts, axis=1)))
+    return Pricing(n, total, moving, length, m == n)
+
+
+def _steps(*steps):
+    """A procedure of fixed steps."""
+    for step in steps:
+        yield step
+
+
+def _context(cfg, settings: ProbeSettings, loadcells) -> PointContext:
+    sensor = ForceSensor(probe_psi(cfg), robot_params(cfg), contact_prior(cfg))
+    return PointContext(settings, sensor, SurfacePredictor(cfg["scan"]["step_mm"], settings), loadcells.saturated)
+
+
+# -- the scan -------------------------------------------------------------------------
+
+class Progress:
+    """A one-line progress bar on a terminal; silent otherwise. The ETA is the predicted
+    time per point until ten points of this run give a measured rate."""
+
+    def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None):
         self.stream = stream or sys.stderr
         self.enabled = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.total, self.done0, self.done = total, done, done
+        self.predicted = predicted_s_per_point
         self.t0 = time.monotonic()
         self._last = 0.0
+
+    def say(self, text: str):
+        if self.enabled:
+            self.stream.write(text + "\n")
+            self.stream.flush()
 
     def update(self, done: int, stiffness: float):
         self.done = done
@@ -81,13 +272,16 @@ class Progress:
         if not self.enabled or (now - self._last < 0.1 and done < self.total):
             return
         self._last = now
-        rate = (done - self.done0) / max(now - self.t0, 1e-9)
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        n = done - self.done0
+        rate = n / max(now - self.t0, 1e-9)
+        per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
+        eta = (self.total - done) * per if per else float("inf")
         w = 30
         fill = int(w * done / max(self.total, 1))
         eta_s = "--:--" if not math.isfinite(eta) else f"{int(eta // 60):d}:{int(eta % 60):02d}"
+        k = "  -  " if not math.isfinite(stiffness) else f"{stiffness:.3f}"
         self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {done}/{self.total} {rate:6.1f} pt/s "
-                          f"ETA {eta_s}  k = {stiffness:.3f} N/mm ")
+                          f"ETA {eta_s}  k = {k} N/mm ")
         self.stream.flush()
 
     def close(self):
@@ -107,7 +301,7 @@ def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
-def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig):
+def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig, depth_steps: int):
     if resume:
         if not out.exists():
             raise BadInput(f"{out}: nothing to resume (no such file); run without --resume to start a scan")
@@ -134,26 +328,31 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig
         raise BadInput(f"{out}: directory {out.parent} does not exist")
     sim = rig.phantom.to_dict() if rig is not None and cfg["stage"]["driver"] == "sim" else None
     try:
-        scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__, sim=sim,
-                        extra={"surface_normal": cfg["probe"]["surface_normal"]})
+        scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
+                        sim=sim, extra={"surface_normal": cfg["probe"]["surface_normal"]}, depth_steps=depth_steps)
     except OSError as exc:
         raise BadInput(f"{out}: cannot create the scan file: {exc}") from None
 
 
 def finish_map(out: Path, cfg, *, status="complete", end=True):
-    """Build the map and detections from the file's samples and store them (atomically)."""
+    """Build the map, the surface height map and the detections from the file's samples
+    and store them (atomically)."""
     samples = scanfile.read_samples(out)
     u = samples.usable
-    m, found = None, []
+    m, found, height = None, [], None
     if u.sum() >= 4:
         smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=cfg["map"]["spacing_mm"],
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
         found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+        z = u & np.isfinite(samples.surface_z)
+        if z.sum() >= 4:
+            height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
+                                    spacing_mm=cfg["map"]["spacing_mm"], step_mm=cfg["scan"]["step_mm"])
 
     def edit(f):
         from maps.detect import write_inclusions
-        from maps.stiffness import write_map
+        from maps.stiffness import write_map, write_surface
         e = f["entry"]
         scanfile._str(e, "status", status)
         if end:
@@ -161,11 +360,50 @@ def finish_map(out: Path, cfg, *, status="complete", end=True):
         if m is not None:
             write_map(f, m)
             write_inclusions(f, found, m.background_n_per_mm)
+        if height is not None:
+            write_surface(f, height)
     scanfile.rewrite(out, edit)
     return m, found
 
 
+def _seconds_since(iso: str) -> float:
+    from datetime import datetime, timezone
+    try:
+        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
+    except ValueError:
+        return 0.0
+
+
+def _main_thread():
+    return threading.current_thread() is threading.main_thread()
+
+
+def _diagnose(s: scanfile.Samples, cfg) -> str:
+    """The likeliest reason why the finished points are unusable."""
+    done = s.done
+    counts = {bit: int(((s.flags & bit) != 0)[done].sum())
+              for bit in (scanfile.NO_CONTACT, scanfile.SATURATED, scanfile.FORCE_LIMIT)}
+    bit = max(counts, key=counts.get)
+    n = counts[bit]
+    if bit == scanfile.NO_CONTACT:
+        where = (f"[probe] search_range_mm = {cfg['probe']['search_range_mm']:g} mm past it"
+                 if cfg["probe"]["surface"] == "search" else "[probe] surface = \"search\" finds it at each point")
+        return (f"the probe met no surface at {n} of them: check [scan] surface_z_mm = {cfg['scan']['surface_z_mm']:g} "
+                f"(the stage Z where the probe touches the sample), {where}, and that [scan] x_mm/y_mm lie on the sample")
+    if bit == scanfile.SATURATED:
+        return (f"a load cell was at full scale at {n} of them: check [loadcells] range_n = "
+                f"{cfg['loadcells']['range_n']:g} N and the backbone preload")
+    return (f"the force limit stopped {n} of them: [probe] max_force_n = {cfg['probe']['max_force_n']:g} N, "
+            f"depth_mm = {cfg['probe']['depth_mm']:g} mm")
+
+
 def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_picture=True) -> ScanResult:
+    """Run (or ``resume``) the scan job ``cfg`` into the scan file ``out``.
+
+    Raises BadInput before anything moves when the job or the file is wrong, RunFailed
+    (file marked interrupted, resumable) when the run stops early, and RunFailed after a
+    complete run whose points are mostly unusable.
+    """
     out = Path(out)
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
@@ -178,91 +416,77 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         for dev in (loadcells, stage):
             dev.close()
         raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
+    settings = ProbeSettings.from_config(cfg)
     try:
-        _prepare_file(cfg, out, plan, resume, force, rig)
+        _prepare_file(cfg, out, plan, resume, force, rig, settings.depth_steps)
     except BaseException:
         for dev in (loadcells, stage):
             dev.close()
         raise
-    p = cfg["probe"]
-    params = robot_params(cfg)
-    psi = probe_psi(cfg)
-    prior = contact_prior(cfg)
-    depth = p["depth_mm"]
-    feed = cfg["stage"]["feed_mm_min"]
+    ctx = _context(cfg, settings, loadcells)
+    ex = Executor(stage, loadcells, ctx.sensor)
+    procedure = PROCEDURES[settings.surface]
     t_start = time.monotonic()
     # row times count from the file's start_time, across resumed runs too
     t_offset = _seconds_since(scanfile.read_meta(out)["start_time"])
     measured_now = 0
     reason = None
+    bug = None
 
     def on_term(signum, frame):
         raise _Terminate()
     old_term = signal.signal(signal.SIGTERM, on_term) if _main_thread() else None
     rec = scanfile.Recorder(out)
     done = rec.done()
-    history = {int(i): 0.0 for i in np.nonzero(done)[0]}
-    bar = Progress(len(plan), int(done.sum()), progress_stream)
-    baseline_once = None
+    prior = scanfile.read_samples(out) if done.any() else None
+    history = {}
+    for i in np.nonzero(done)[0]:       # a resumed scan predicts from the points already probed
+        history[int(i)] = None
+        ctx.predictor.add(float(prior.x[i]), float(prior.y[i]), float(prior.surface_z[i]))
+    predicted = None
     try:
-        stage.move_to(z=levels.travel, feed=feed)
-        if p["baseline"] == "once":
-            baseline_once = loadcells.read(p["samples"]).mean(axis=0)
+        predicted = price(cfg, stage.motion).per_point_s
+    except Exception:   # a prediction is a nicety; never let it stop a scan
+        pass
+    bar = Progress(len(plan), int(done.sum()), progress_stream, predicted)
+    if predicted:
+        left = len(plan) - int(done.sum())
+        bar.say(f"Scanning {left} of {len(plan)} points into {out}; predicted {_hms(left * predicted)}")
+    try:
+        ex.do(Move(z=levels.travel, feed=settings.feed_mm_min, kind="travel"))
         while True:
             step = plan.next_step(history)
             if step is None:
                 break
-            stage.move_to(x=step.x, y=step.y, z=levels.travel, feed=feed)
-            flags = 0
-            if p["baseline"] == "each":
-                tau_free = loadcells.read(p["samples"]).mean(axis=0)
-            elif p["baseline"] == "once":
-                tau_free, flags = baseline_once, scanfile.BASELINE_REUSED
-            else:
-                tau_free = None
-            stage.move_to(z=levels.indent, feed=feed)
-            first = loadcells.read(1)[0]
-            fn_first = float(est.normal_force(psi, first, params, prior, tau_free=tau_free))
-            if fn_first > p["max_force_n"]:
-                stage.move_to(z=levels.travel, feed=feed)
-                reason = (f"normal force {fn_first:.3f} N exceeded probe.max_force_n = {p['max_force_n']:g} N "
-                          f"at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted")
-                rec.record(step.index, time=t_offset + time.monotonic() - t_start, tau_free=_nan3(tau_free),
-                           tau_contact=first, wrench=np.full(6, np.nan), normal_force=fn_first,
-                           stiffness=np.nan, flags=flags | scanfile.FORCE_LIMIT)
+            res = ex.run(procedure(step.x, step.y, ctx))
+            try:
+                rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
+            except OSError as exc:
+                reason = f"cannot write the scan file ({exc.strerror or exc}); the points before this one are kept"
+                ex.retract()
                 break
-            stage.dwell(p["settle_s"])
-            readings = loadcells.read(p["samples"])
-            stage.move_to(z=levels.travel, feed=feed)
-            tau = readings.mean(axis=0)
-            w = est.sense_wrench(psi, tau, params, prior, tau_free=tau_free)
-            fn = float(w[:3] @ prior.normal)
-            k = fn / depth
-            if fn <= 0:
-                flags |= scanfile.NO_CONTACT
-            if fn > p["max_force_n"]:
-                flags |= scanfile.FORCE_LIMIT
-                reason = (f"normal force {fn:.3f} N exceeded probe.max_force_n = {p['max_force_n']:g} N "
-                          f"at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted")
-            if _saturated(readings, rig):
-                flags |= scanfile.SATURATED
-            rec.record(step.index, time=t_offset + time.monotonic() - t_start, tau_free=_nan3(tau_free), tau_contact=tau,
-                       wrench=w, normal_force=fn, stiffness=k, flags=flags)
-            history[step.index] = k
+            history[step.index] = res
+            ctx.predictor.add(step.x, step.y, res.surface_z)
             measured_now += 1
-            bar.update(len(history), k)
-            if reason:
+            bar.update(len(history), res.stiffness)
+            if res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note \
+                    and cfg["probe"]["on_force_limit"] == "stop":
+                reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
                 break
     except (KeyboardInterrupt, _Terminate) as exc:
-        reason = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
-        _retract(stage, levels, feed)
+        reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
+        reason += ex.retract()
     except HardwareError as exc:
-        reason = f"hardware fault: {exc}"
-        stage.stop()
-        _retract(stage, levels, feed)
+        reason = f"hardware fault: {exc}" + ex.retract()
+    except Exception as exc:   # a bug: the stage is still made safe and the file marked
+        bug = exc
+        reason = f"internal error: {type(exc).__name__}: {exc}" + ex.retract()
     finally:
         bar.close()
-        rec.close()
+        try:
+            rec.close()
+        except OSError as exc:
+            reason = reason or f"cannot write the scan file ({exc.strerror or exc})"
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
         for dev in (loadcells, stage):
@@ -272,7 +496,12 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                 pass
     duration = time.monotonic() - t_start
     if reason:
-        scanfile.set_status(out, f"interrupted: {reason}", end=True)
+        try:
+            scanfile.set_status(out, f"interrupted: {reason}", end=True)
+        except OSError as exc:
+            reason += f" (and the status could not be written: {exc.strerror or exc})"
+        if bug is not None:
+            raise bug
         raise RunFailed(f"scan stopped: {reason}. {len(history)} of {len(plan)} points kept in {out}; "
                         f"resume with: palpation scan {'' if cfg.source == '<defaults>' else cfg.source + ' '}-o {out} --resume")
     m, found = finish_map(out, cfg)
@@ -282,48 +511,28 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
         picture = out.with_suffix(".png")
         plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
-    return ScanResult(out, len(history), len(plan), measured_now, duration, found, "complete", picture)
+    s = scanfile.read_samples(out)
+    n_done, n_use = int(s.done.sum()), int(s.usable.sum())
+    if n_use == 0 or n_use < 0.5 * n_done:
+        what = "no point is usable" if n_use == 0 else f"only {n_use} of {n_done} points are usable"
+        raise RunFailed(f"scan finished but {what} ({out}): {_diagnose(s, cfg)}")
+    return ScanResult(out, len(history), len(plan), measured_now, duration, found, "complete", picture,
+                      None if predicted is None else predicted * len(plan))
 
 
-def _seconds_since(iso: str) -> float:
-    from datetime import datetime, timezone
-    try:
-        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
-    except ValueError:
-        return 0.0
-
-
-def _nan3(v):
-    return np.full(3, np.nan) if v is None else v
-
-
-def _saturated(readings, rig):
-    if rig is None:
-        return False
-    r = rig.loadcells.range_n
-    return bool(np.any(np.abs(readings) >= r - 2 * rig.loadcells.quantum_n))
-
-
-def _retract(stage, levels, feed):
-    try:
-        stage.move_to(z=levels.travel, feed=feed)
-    except Exception:
-        pass
-
-
-def _main_thread():
-    import threading
-    return threading.current_thread() is threading.main_thread()
+def _hms(s):
+    s = int(round(s))
+    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def dry_run(cfg):
-    """Plan and check; return a summary dict. Nothing connects or moves."""
+    """Plan, check and price; return a summary dict. Nothing connects or moves."""
     from .hardware import make_stage
     stage = make_stage(cfg, None)
     plan, levels = validate_job(cfg, stage.limits)
-    p = cfg["probe"]
-    s = summarize(plan, levels, stage.motion, cfg["stage"]["feed_mm_min"], settle_s=p["settle_s"],
-                  samples=p["samples"], read_s=0.005, baseline=p["baseline"])
-    return {"points": s.points, "grid": f"{plan.shape[1]} x {plan.shape[0]}", "path_length_mm": s.path_length_mm,
-            "predicted_duration_s": s.duration_s, "motion_s": s.motion_s, "limits": stage.limits.as_list(),
-            "z_travel_mm": levels.travel, "z_indent_mm": levels.indent}
+    pr = price(cfg, stage.motion)
+    return {"points": pr.points, "grid": f"{plan.shape[1]} x {plan.shape[0]}", "path_length_mm": pr.path_length_mm,
+            "predicted_duration_s": pr.duration_s, "motion_s": pr.motion_s, "limits": stage.limits.as_list(),
+            "z_travel_mm": levels.travel, "z_indent_mm": levels.indent, "exact": pr.exact,
+            "priced": min(pr.points, PRICE_POINTS),
+            "surface": cfg["probe"]["surface"], "z_search_mm": levels.deepest}

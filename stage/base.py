@@ -1,17 +1,22 @@
-"""The Stage and LoadCells interfaces that the scan runner drives.
+"""The Stage and LoadCells interfaces that the scan engine drives.
 
 Both are context managers: ``with stage: ...`` connects and always closes. The stage
-frame is the sample's (DESIGN.md): X/Y across the surface, Z along its normal, into the
-probe when Z increases. Units: mm, mm/min for feeds, N for forces, s for time.
+frame is the sample's: X/Y across the surface, Z along its normal, into the probe when
+Z increases. Units: mm, mm/min for feeds, N for forces, s for time.
 """
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from .errors import LimitError
+from .motion import MotionModel
+
+#: Soft limits of a stage whose config gives none, mm: [[x0, x1], [y0, y1], [z0, z1]].
+DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
 
 
 @dataclass(frozen=True)
@@ -43,6 +48,20 @@ class Limits:
         return [list(self.x), list(self.y), list(self.z)]
 
 
+@dataclass(frozen=True)
+class GuardedMoveResult:
+    """Where a guarded move ended: ``position`` [x, y, z] mm; ``stopped`` is True when the
+    monitor stopped it before the target."""
+
+    position: np.ndarray
+    stopped: bool
+
+
+#: A guarded move's monitor: called with the stage position [x, y, z] (mm) as often as
+#: the stage can report it while moving; returns True to stop the move at once.
+Monitor = Callable[[np.ndarray], bool]
+
+
 class Device(abc.ABC):
     """A connectable device; ``with device:`` connects and always closes."""
 
@@ -64,9 +83,14 @@ class Device(abc.ABC):
 
 
 class Stage(Device):
-    """An XYZ stage. ``move_to`` returns only once the stage has arrived."""
+    """An XYZ stage. ``move_to`` returns only once the stage has arrived.
+
+    ``motion`` is the stage's motion model (rates, accelerations): the controller's own
+    settings once connected, where the controller reports them.
+    """
 
     limits: Limits
+    motion: MotionModel
 
     @abc.abstractmethod
     def home(self) -> None:
@@ -77,8 +101,14 @@ class Stage(Device):
         """Move to the target (mm; None keeps an axis) at ``feed`` mm/min; return the arrived position."""
 
     @abc.abstractmethod
+    def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor: Monitor) -> GuardedMoveResult:
+        """Move toward the target calling ``monitor(position)`` while moving; stop as soon
+        as it returns True (GRBL: a jog and its real-time cancel). Returns where the stage
+        came to rest and whether the monitor stopped it."""
+
+    @abc.abstractmethod
     def position(self) -> np.ndarray:
-        """Current machine position [x, y, z], mm."""
+        """Current position [x, y, z], mm."""
 
     @abc.abstractmethod
     def dwell(self, seconds: float) -> None:
@@ -86,11 +116,16 @@ class Stage(Device):
 
     @abc.abstractmethod
     def stop(self) -> None:
-        """Stop at once: feed hold, then reset. Safe to call at any time."""
+        """Stop at once: feed hold, then reset. Safe to call at any time; never raises."""
 
 
 class LoadCells(Device):
-    """Three actuator load cells."""
+    """Three actuator load cells with full scale +/- ``range_n`` N per channel."""
+
+    range_n: float
+    gains: np.ndarray
+    #: a raw reading within this share of full scale counts as saturated
+    saturation_fraction: float = 0.999
 
     @abc.abstractmethod
     def identify(self) -> str:
@@ -98,8 +133,14 @@ class LoadCells(Device):
 
     @abc.abstractmethod
     def read(self, n: int = 1) -> np.ndarray:
-        """``n`` consecutive readings, shape (n, 3), N."""
+        """``n`` consecutive readings, shape (n, 3), N (gains applied)."""
 
     @abc.abstractmethod
     def tare(self) -> None:
         """Zero the three channels at the present load."""
+
+    def saturated(self, readings) -> bool:
+        """Whether any of ``readings`` (n, 3) N, as ``read`` returns them (gains applied), is
+        at full scale: |reading / gain| >= saturation_fraction * range_n."""
+        limit = self.saturation_fraction * self.range_n * np.abs(self.gains)
+        return bool((np.abs(np.asarray(readings, float)) >= limit).any())

@@ -1,33 +1,55 @@
-"""GRBL 1.1 stage driver (gnea/grbl doc/markdown/interface.md).
+"""GRBL 1.1 stage driver (gnea/grbl doc/markdown/interface.md, jogging.md).
 
 Protocol used: wake with ``\\r\\n\\r\\n`` and wait for ``Grbl 1.1x ['$' for help]`` (or
 provoke it with a soft reset, 0x18); confirm a ``?`` status report before any command;
-leave alarm with ``$X`` or ``$H``; ``G21 G90``; moves ``G1 X.. Y.. Z.. F..``. Every line
-answers ``ok`` or ``error:N``; ``ok`` means accepted, not arrived, so arrival is confirmed
-only by a status report ``<Idle|MPos:...>`` at the target within tolerance. Positions
-and limits are in work coordinates (WPos = MPos - WCO), the frame of the G-code targets.
+leave alarm with ``$X`` or ``$H``; read the settings (``$$``); ``G21 G90``. Moves are
+``G1 X.. Y.. Z.. F..``; guarded moves are jogs (``$J=G90 G21 ...``) stopped by the
+real-time jog cancel 0x85. Every line answers ``ok`` or ``error:N``; ``ok`` means
+accepted, not arrived, so arrival is confirmed only by status reports ``<Idle|MPos:...>``
+at the target, two in a row. Positions and limits are in work coordinates
+(WPos = MPos - WCO), the frame of the G-code targets.
+
+The serial line is not trusted. A status report arrives with a byte lost or changed now
+and then (the firmware under rapid polling, electrical noise on a bench): a report that
+does not parse is asked for again, never waited out, and a report that parses but is
+wrong in a digit cannot fool an arrival check that needs two agreeing reports. A line's
+reply that is lost or garbled is re-sent (every line this driver sends is idempotent:
+absolute moves, modes, unlock, settings), within bounded retries and the timeout.
+``stats`` counts every recovery.
 """
 from __future__ import annotations
 
 import logging
 import re
 import time
+from collections import Counter
 
 import numpy as np
 
 from ._serial import LineReader, close_port, open_port
-from .base import Limits, Stage
+from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, Stage
 from .errors import GrblError, StageAlarm, StageDisconnected, StageError, StageTimeout
 from .motion import MotionModel
-from .sim import DEFAULT_LIMITS
 
 log = logging.getLogger("stage.grbl")
 
 BANNER = re.compile(r"^Grbl (1\.1\w*) \['\$' for help\]$")
-_NUM = r"[-+]?\d+(?:\.\d*)?"
-STATUS = re.compile(r"^<(?P<state>[A-Za-z]+)(?::\d)?\|(?P<kind>MPos|WPos):(?P<pos>" + _NUM + "," + _NUM + "," + _NUM
-                    + r")(?P<rest>(?:\|[^|<>]*)*)>$")
-WCO = re.compile(r"\|WCO:(" + _NUM + "," + _NUM + "," + _NUM + r")")
+# GRBL prints positions with 3 decimals in mm (4 in inches): anything else is garbled
+_NUM = r"-?\d+\.\d{3,4}"
+_VEC = _NUM + "," + _NUM + "," + _NUM
+STATES = ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep")
+STATUS = re.compile(r"^<(?P<state>" + "|".join(STATES) + r")(?::\d)?\|(?P<kind>MPos|WPos):(?P<pos>" + _VEC
+                    + r")(?P<rest>(?:\|[A-Za-z]+:[-0-9.,A-Za-z]*)*)>$")
+WCO = re.compile(r"\|WCO:(" + _VEC + r")(?:\||$)")
+SETTING = re.compile(r"^\$(\d+)=(-?\d+(?:\.\d+)?)$")
+JOG_CANCEL = b"\x85"
+
+# settings shown by ``describe_settings`` (GRBL 1.1 numbering)
+SETTING_NAMES = {100: "X steps/mm", 101: "Y steps/mm", 102: "Z steps/mm",
+                 110: "X max rate mm/min", 111: "Y max rate mm/min", 112: "Z max rate mm/min",
+                 120: "X accel mm/s^2", 121: "Y accel mm/s^2", 122: "Z accel mm/s^2",
+                 130: "X max travel mm", 131: "Y max travel mm", 132: "Z max travel mm",
+                 20: "soft limits", 21: "hard limits", 22: "homing cycle"}
 
 
 class GrblStage(Stage):
@@ -42,14 +64,17 @@ class GrblStage(Stage):
     limits_mm : soft limits [[x0, x1], [y0, y1], [z0, z1]], checked before sending.
     feed_mm_min : default feed for moves.
     home : "unlock" ($X) or "home" ($H), how connect() leaves an alarm.
-    timeout_s : wait for a line's ``ok`` and for the banner.
+    timeout_s : budget for one line's reply (all its retries) and for the banner, s.
     tolerance_mm : arrival tolerance on every axis.
-    motion : MotionModel, to size the arrival deadline of each move.
-    poll_s : status polling period while waiting for arrival.
+    motion : MotionModel for arrival deadlines until the controller's settings are read.
+    poll_s : status polling period while waiting for arrival, s.
+    retries : re-sends of a line whose reply is lost or garbled.
+    status_wait_s : how long one ``?`` may take before it is asked again, s.
     """
 
     def __init__(self, port, baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0, home="unlock",
-                 timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.02):
+                 timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.02, retries=3,
+                 status_wait_s=0.1):
         if home not in ("unlock", "home"):
             raise ValueError(f"home must be 'unlock' or 'home', got {home!r}")
         self.port, self.baudrate = port, int(baudrate)
@@ -57,13 +82,20 @@ class GrblStage(Stage):
         self.feed_mm_min = float(feed_mm_min)
         self.home_mode = home
         self.timeout_s, self.tolerance_mm, self.poll_s = float(timeout_s), float(tolerance_mm), float(poll_s)
+        self.retries, self.status_wait_s = int(retries), float(status_wait_s)
         self.motion = motion or MotionModel()
+        self.settings: dict[int, float] = {}
+        self.stats: Counter = Counter()
         self.version = None
         self.state = None
         self._pos = None
         self._wco = np.zeros(3)
         self._io = None
         self._ser = None
+        self._awaiting = None       # the line whose reply is outstanding
+        self._stops = 0             # stop() count: an operation in flight when it changes fails
+        self._reset_sent = False    # stop() reset the controller: its banner is still to come
+        self._reinit = False        # ... and it must be brought back before the next command
 
     # -- connection ---------------------------------------------------------------
     def connect(self) -> str:
@@ -80,16 +112,24 @@ class GrblStage(Stage):
             raise StageTimeout(f"no GRBL banner from {self.port!r} at {self.baudrate} baud within "
                                f"{self.timeout_s:g} s: check [stage] port and baudrate, and that the controller is powered")
         self.version = banner
+        self._ready()
+        return f"Grbl {banner}"
+
+    def _ready(self):
+        """After a banner: confirm status, leave alarm, read the settings, set the modes."""
         self._io.drain()
-        state = self._status(self.timeout_s)
-        if state is None:
-            self.close()
+        self._awaiting = None
+        if self._status(self.timeout_s) is None:
             raise StageTimeout(f"GRBL on {self.port!r} printed its banner but answers no status query '?'")
         if self.state == "Alarm":
-            self._command("$H" if self.home_mode == "home" else "$X", timeout=120.0 if self.home_mode == "home" else None)
+            if self.home_mode == "home":
+                self._command("$H", timeout=120.0, retries=0)
+            else:
+                self._command("$X")
+        self.settings = self._read_settings()
+        self.motion = MotionModel.from_grbl_settings(self.settings, self.motion)
         self._command("G21 G90")
         self._status(self.timeout_s)
-        return f"Grbl {banner}"
 
     def _wait_banner(self):
         deadline = time.monotonic() + self.timeout_s
@@ -107,36 +147,78 @@ class GrblStage(Stage):
         close_port(self._ser)
         self._ser = None
 
-    # -- line handling ----------------------------------------------------------------
-    def _handle_async(self, line: str) -> bool:
-        """Handle a line that is not the reply awaited. Returns True if consumed."""
-        s = line.strip()
-        if not s:
-            return True
-        if s.startswith("ALARM:"):
+    def _read_settings(self) -> dict[int, float]:
+        """``$$``: every ``$N=value`` line up to its ``ok``; asked again (bounded) when a line
+        came garbled or a setting the motion model needs is missing."""
+        need = {110, 111, 112, 120, 121, 122}
+        got: dict[int, float] = {}
+        for attempt in range(self.retries + 1):
+            self._collect = {}
             try:
-                code = int(s[6:])
-            except ValueError:
-                log.warning("garbled alarm line skipped: %r", line)
-                return True
+                self._command("$$", retries=0)
+            except StageTimeout:
+                if attempt == self.retries:
+                    raise
+                continue
+            finally:
+                got.update(self._collect)
+                self._collect = None
+            if need <= set(got):
+                return got
+            self.stats["settings_reread"] += 1
+            log.warning("GRBL settings incomplete (missing %s); asking again", sorted(need - set(got)))
+        log.warning("GRBL did not report settings %s; using the default motion model for them", sorted(need - set(got)))
+        return got
+
+    _collect = None
+
+    def describe_settings(self) -> list[str]:
+        """The settings that matter for a scan, one ``$N = value (meaning)`` line each."""
+        return [f"${k} = {self.settings[k]:g} ({name})" for k, name in SETTING_NAMES.items() if k in self.settings]
+
+    # -- line handling ----------------------------------------------------------------
+    def _line(self, raw: str) -> str:
+        """Classify and handle one received line; returns its kind: "ok", "error", "status",
+        "garbled_status", "garbled", "message", "setting" or "blank". Alarms and an
+        unexpected reset raise."""
+        s = raw.strip()
+        if not s:
+            return "blank"
+        if s == "ok":
+            return "ok"
+        if s.startswith("error:") and s[6:].isdigit():
+            return "error"
+        if s.startswith("ALARM:") and s[6:].isdigit():
             self.state = "Alarm"
-            raise StageAlarm(code)
-        if s.startswith("<"):
-            self._parse_status(s)
-            return True
+            raise StageAlarm(int(s[6:]))
+        if s.startswith("<") or s.endswith(">") or "Pos:" in s:
+            if self._parse_status(s):
+                return "status"
+            self.stats["garbled_status"] += 1
+            log.warning("garbled status report skipped: %r", raw)
+            return "garbled_status"
         if s.startswith("[") and s.endswith("]"):
             log.info("GRBL message: %s", s)
-            return True
+            return "message"
+        m = SETTING.match(s)
+        if m:
+            if self._collect is not None:
+                self._collect[int(m.group(1))] = float(m.group(2))
+            return "setting"
         if BANNER.match(s):
+            if self._reset_sent:     # the banner of stop()'s own reset
+                self._reset_sent = False
+                self._reinit = True
+                return "blank"
             self.state = "Alarm"
             raise StageError("GRBL reset unexpectedly (banner mid-session); position may be lost, re-home")
-        log.warning("unexpected line from GRBL skipped: %r", line)
-        return True
+        self.stats["garbled_line"] += 1
+        log.warning("garbled line from GRBL: %r", raw)
+        return "garbled"
 
     def _parse_status(self, s: str) -> bool:
         m = STATUS.match(s)
         if not m:
-            log.warning("garbled status report skipped: %r", s)
             return False
         pos = np.array([float(v) for v in m.group("pos").split(",")])
         w = WCO.search(m.group("rest") or "")
@@ -150,59 +232,98 @@ class GrblStage(Stage):
         self._pos = pos
         return True
 
-    def _command(self, line: str, timeout: float | None = None) -> None:
-        """Send one line and wait for its ``ok``; ``error:N`` raises GrblError."""
+    def _command(self, line: str, timeout: float | None = None, retries: int | None = None) -> None:
+        """Send one line and wait for its ``ok``; ``error:N`` raises GrblError. A reply that
+        is lost or garbled gets the line re-sent, ``retries`` times within ``timeout``."""
         self._require()
-        self._io.write(line.encode("ascii") + b"\n")
-        deadline = time.monotonic() + (self.timeout_s if timeout is None else timeout)
-        while True:
-            reply = self._io.readline(deadline)
-            if reply is None:
-                raise StageTimeout(f"no reply from GRBL to {line!r} within {timeout or self.timeout_s:g} s")
-            s = reply.strip()
-            if s == "ok":
+        total = self.timeout_s if timeout is None else float(timeout)
+        retries = self.retries if retries is None else retries
+        per_try = total / (retries + 1)
+        gen = self._stops
+        for attempt in range(retries + 1):
+            self._io.write(line.encode("ascii") + b"\n")
+            self._awaiting = line
+            outcome = self._await_reply(time.monotonic() + per_try)
+            self._awaiting = None
+            self._check_stops(gen, line)   # never re-send a line across a stop
+            if outcome == "ok":
                 return
-            if s.startswith("error:"):
-                try:
-                    code = int(s[6:])
-                except ValueError:
-                    log.warning("garbled error line skipped: %r", reply)
-                    continue
-                raise GrblError(code, line)
-            self._handle_async(reply)
+            if attempt < retries:
+                self.stats["resent"] += 1
+                log.warning("%s reply to %r; sending it again", "no" if outcome is None else "a garbled", line)
+        raise StageTimeout(f"no reply from GRBL to {line!r} within {total:g} s ({retries + 1} attempts)")
+
+    def _await_reply(self, deadline: float):
+        """"ok", "garbled" (a reply that might have been either), or None at the deadline."""
+        while True:
+            raw = self._io.readline(deadline)
+            if raw is None:
+                return None
+            kind = self._line(raw)
+            if kind == "ok":
+                return "ok"
+            if kind == "error":
+                raise GrblError(int(raw.strip()[6:]), self._awaiting or "?")
+            if kind == "garbled":
+                return "garbled"
 
     def _status(self, timeout: float):
-        """Send ``?`` and wait for a well-formed report; returns the state or None."""
+        """Send ``?`` until a well-formed report comes (re-asking after ``status_wait_s`` or
+        a garbled report); returns the state, or None after ``timeout``. Replies to lines
+        that arrive meanwhile are strays (their line was given up on) and are skipped."""
         self._require()
-        self._io.write(b"?")
         deadline = time.monotonic() + timeout
         while True:
-            reply = self._io.readline(deadline)
-            if reply is None:
+            now = time.monotonic()
+            if now >= deadline:
                 return None
-            s = reply.strip()
-            if s.startswith("<"):
-                if self._parse_status(s):
+            self._io.write(b"?")
+            ask_deadline = min(deadline, now + self.status_wait_s)
+            while True:
+                raw = self._io.readline(ask_deadline)
+                if raw is None:
+                    self.stats["status_reasked"] += 1
+                    break
+                kind = self._line(raw)
+                if kind == "status":
                     return self.state
-                continue
-            if s == "ok":
-                log.debug("stray 'ok' while waiting for status")
-                continue
-            self._handle_async(reply)
+                if kind == "garbled_status":
+                    self.stats["status_reasked"] += 1
+                    break
+                if kind in ("ok", "error", "garbled"):
+                    log.debug("stray reply while polling status: %r", raw)
 
     def _require(self):
         if self._io is None or self._ser is None:
             raise StageDisconnected("stage is not connected (call connect() or use 'with stage:')")
 
+    def _begin(self) -> int:
+        """Start of a public operation: connected, and re-initialised after a stop().
+        Returns the stop count, which the operation's waits check."""
+        self._require()
+        if self._reset_sent:
+            self._reset_sent = False
+            if self._wait_banner() is None:
+                raise StageTimeout(f"GRBL printed no banner within {self.timeout_s:g} s after the stop's reset")
+            self._reinit = True
+        if self._reinit:
+            self._reinit = False
+            log.warning("re-initialising GRBL after the stop")
+            self._ready()
+        return self._stops
+
+    def _check_stops(self, gen: int, cmd: str):
+        if self._stops != gen:
+            raise StageError(f"the stage was stopped (feed hold and reset) during {cmd!r}")
+
     # -- motion -----------------------------------------------------------------------
     def home(self) -> None:
-        self._command("$H", timeout=120.0)
+        self._begin()
+        self._command("$H", timeout=120.0, retries=0)
         self._status(self.timeout_s)
 
-    def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
+    def _target(self, x, y, z):
         self.limits.check(x, y, z)
-        self._require()
-        feed = float(feed or self.feed_mm_min)
         start = self.position()
         target = start.copy()
         words = []
@@ -210,38 +331,132 @@ class GrblStage(Stage):
             if v is not None:
                 target[i] = float(v)
                 words.append(f"{axis}{float(v):.3f}")
-        if not words:
+        return start, target, " ".join(words)
+
+    def _at(self, target) -> bool:
+        return bool(np.all(np.abs(self._pos - target) <= self.tolerance_mm))
+
+    def _deadline(self, start, target, feed) -> float:
+        return time.monotonic() + 2.0 * self.motion.move_time(start, target, feed) + self.timeout_s
+
+    def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
+        feed = float(feed or self.feed_mm_min)
+        start, target, words = self._target(x, y, z)
+        if not words or self._at(target):
             return start
-        cmd = "G1 " + " ".join(words) + f" F{feed:.0f}"
-        self._command(cmd)
-        budget = 2.0 * self.motion.move_time(start, target, feed) + self.timeout_s
-        # 'ok' means accepted; G4 P0's 'ok' comes only once the planner has emptied.
-        self._command("G4 P0", timeout=budget)
-        state = self._status(self.timeout_s)
-        if state is None:
-            raise StageTimeout(f"no status report from GRBL after {cmd!r}")
-        if state == "Alarm":
-            raise StageAlarm(0, f"controller in alarm after {cmd!r}")
-        if state != "Idle" or np.any(np.abs(self._pos - target) > self.tolerance_mm):
-            raise StageError(f"stage not at target after {cmd!r}: state {state}, at "
-                             f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
-        return self._pos.copy()
+        gen = self._stops
+        cmd = f"G1 {words} F{feed:.0f}"
+        for attempt in range(2):
+            self._command(cmd)
+            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen)
+            if outcome == "arrived":
+                return self._pos.copy()
+            if attempt == 0:
+                self.stats["move_resent"] += 1
+                log.warning("stage idle at %s, not at the target of %r: sending it again",
+                            np.round(self._pos, 3).tolist(), cmd)
+        raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
+                         f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+
+    def _wait_arrival(self, target, deadline, cmd, gen, monitor=None):
+        """Poll until two reports in a row say Idle at ``target`` ("arrived"); "elsewhere" when
+        the stage stays idle away from it (the move was never executed); "stopped" when
+        ``monitor(position)`` asks to stop."""
+        agree = 0
+        idle_since = None
+        while True:
+            got = self._status(min(self.timeout_s, max(0.0, deadline - time.monotonic()) + self.status_wait_s))
+            self._check_stops(gen, cmd)
+            if got is None:
+                raise StageTimeout(f"no status report from GRBL while waiting for {cmd!r}")
+            if self.state == "Alarm":
+                raise StageAlarm(0, f"controller in alarm after {cmd!r}")
+            if monitor is not None and monitor(self._pos.copy()):
+                return "stopped"
+            idle = self.state == "Idle"
+            if idle and self._at(target):
+                agree += 1
+                if agree >= 2:
+                    return "arrived"
+                continue   # confirm at once
+            agree = 0
+            # a move is planned within ms of its 'ok': idle away from the target for a
+            # quarter second means it was lost (or refused in a garbled reply)
+            now = time.monotonic()
+            idle_since = (idle_since or now) if idle else None
+            if idle_since is not None and now - idle_since > 0.25:
+                return "elsewhere"
+            if time.monotonic() > deadline:
+                raise StageTimeout(f"stage did not arrive after {cmd!r} in time: state {self.state}, at "
+                                   f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+            if monitor is None:
+                time.sleep(self.poll_s)
+
+    def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:
+        """A jog toward the target, calling ``monitor(position)`` on every status report;
+        when it returns True the jog is cancelled (0x85: decelerate, flush, Idle)."""
+        feed = float(feed or self.feed_mm_min)
+        start, target, words = self._target(x, y, z)
+        if not words or self._at(target):
+            return GuardedMoveResult(start, bool(monitor(start.copy())))
+        gen = self._stops
+        cmd = f"$J=G90 G21 {words} F{feed:.0f}"
+        for attempt in range(2):
+            self._command(cmd)
+            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen, monitor)
+            if outcome == "arrived":
+                return GuardedMoveResult(self._pos.copy(), False)
+            if outcome == "stopped":
+                self._io.write(JOG_CANCEL)
+                self._wait_still(cmd, gen)
+                return GuardedMoveResult(self._pos.copy(), True)
+            if attempt == 0:
+                self.stats["move_resent"] += 1
+                log.warning("stage idle at %s, not at the target of %r: sending it again",
+                            np.round(self._pos, 3).tolist(), cmd)
+        raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
+                         f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+
+    def _wait_still(self, cmd, gen):
+        """After a jog cancel: two reports in a row Idle at the same place."""
+        deadline = time.monotonic() + self.timeout_s
+        last = None
+        while time.monotonic() < deadline:
+            got = self._status(self.timeout_s)
+            self._check_stops(gen, cmd)
+            if got is None:
+                break
+            if self.state == "Idle":
+                if last is not None and np.all(np.abs(self._pos - last) <= self.tolerance_mm):
+                    return
+                last = self._pos.copy()
+                continue
+            last = None
+            time.sleep(self.poll_s)
+        raise StageTimeout(f"stage did not come to rest after cancelling {cmd!r}")
 
     def dwell(self, seconds: float) -> None:
         time.sleep(max(0.0, float(seconds)))
 
     def position(self) -> np.ndarray:
+        self._begin()
         if self._status(self.timeout_s) is None:
-            raise StageTimeout("no status report from GRBL to '?'")
+            raise StageTimeout(f"no status report from GRBL to '?' within {self.timeout_s:g} s")
         return self._pos.copy()
 
     def stop(self) -> None:
-        """Feed hold (``!``), then soft reset (0x18). Never raises."""
+        """Jog cancel (0x85), feed hold (``!``), and once the hold has had time to
+        decelerate the axes, soft reset (0x18): a reset after the hold keeps the position.
+        Never raises; the next command re-initialises the controller."""
         if self._io is None:
             return
+        self._stops += 1
         try:
-            self._io.write(b"!")
-            time.sleep(0.05)
+            self._io.write(JOG_CANCEL + b"!")
+            # the longest deceleration from full speed on any axis
+            hold = max(r / 60.0 / a for r, a in zip(self.motion.max_rate_mm_min, self.motion.accel_mm_s2))
+            time.sleep(min(hold, 2.0) + 0.05)
             self._io.write(b"\x18")
+            self._reset_sent = True
         except StageError as exc:
             log.warning("stop could not reach the controller: %s", exc)

@@ -65,6 +65,11 @@ class Phantom:
     seed : seeds the nonuniformity and spikes.
     probe_radius_mm : contact radius a of the probe tip, mm.
     poisson : Poisson ratio of the silicone.
+    surface_tilt_deg : (about_x, about_y), degrees: the strip lies tilted about its
+        centre; about_x raises the surface toward the probe by tan(about_x) mm per mm of
+        +Y, about_y lowers it by tan(about_y) mm per mm of +X.
+    surface_bow_mm : the strip's centre stands this much nearer the probe than its two
+        ends (a parabolic bow along its length, X).
     """
 
     size_mm: tuple[float, float, float] = (62.0, 20.0, 15.0)
@@ -76,6 +81,8 @@ class Phantom:
     seed: int = 0
     probe_radius_mm: float = 0.75
     poisson: float = 0.5
+    surface_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    surface_bow_mm: float = 0.0
     _field: dict = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -93,6 +100,10 @@ class Phantom:
             if inc.depth_mm + inc.diameter_mm > T:
                 raise ValueError(f"{where}: depth {inc.depth_mm:g} + diameter {inc.diameter_mm:g} mm "
                                  f"exceeds the strip thickness {T:g} mm")
+        if len(self.surface_tilt_deg) != 2 or not all(abs(float(a)) < 45 for a in self.surface_tilt_deg):
+            raise ValueError(f"surface_tilt_deg must be two angles within +/-45 degrees, got {list(self.surface_tilt_deg)}")
+        if not np.isfinite(self.surface_bow_mm):
+            raise ValueError(f"surface_bow_mm must be a finite length, got {self.surface_bow_mm}")
         rng = np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x5EED])
         k = rng.uniform(2 * np.pi / 45, 2 * np.pi / 15, (4, 2)) * rng.choice([-1, 1], (4, 2))
         phase = rng.uniform(0, 2 * np.pi, 4)
@@ -109,6 +120,16 @@ class Phantom:
         smooth = np.cos(f["k"][:, 0] * x + f["k"][:, 1] * y + f["phase"]).sum(axis=-1) / 2.0
         spikes = (f["sa"] * np.exp(-((x - f["sx"]) ** 2 + (y - f["sy"]) ** 2) / (2 * 0.3 ** 2))).sum(axis=-1)
         return self.youngs_modulus_mpa * (1 + self.nonuniformity * np.clip(smooth, -1, 1)) * (1 + spikes)
+
+    def surface_height(self, x, y):
+        """How far the surface at (x, y) stands nearer the probe than the plane the strip's
+        centre lies in, mm: tilt and bow (the stage touches it at ``surface_z - height``)."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        L, W, _ = (float(v) for v in self.size_mm)
+        tx, ty = (np.tan(np.radians(float(a))) for a in self.surface_tilt_deg)
+        u = 2.0 * (x - L / 2) / L
+        return tx * (y - W / 2) - ty * (x - L / 2) + self.surface_bow_mm * (1.0 - u * u)
 
     def layer_thickness(self, x, y):
         """Silicone between surface and the rigid body below, h(x, y), mm."""
@@ -150,5 +171,27 @@ class Phantom:
                 "nonuniformity": self.nonuniformity, "spikes": self.spikes,
                 "spike_amplitude": self.spike_amplitude, "seed": self.seed,
                 "probe_radius_mm": self.probe_radius_mm, "poisson": self.poisson,
+                "surface_tilt_deg": [float(a) for a in self.surface_tilt_deg], "surface_bow_mm": self.surface_bow_mm,
                 "inclusions": [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm,
                                 "depth_mm": i.depth_mm} for i in self.inclusions]}
+
+
+@dataclass(frozen=True)
+class UniformSample:
+    """A flat, uniform sample under the whole stage: the world a plan is priced in when
+    the real sample is unknown (a dry run for real hardware). Same interface as Phantom.
+
+    stiffness_n_per_mm : its contact stiffness everywhere, N/mm.
+    """
+
+    stiffness_n_per_mm: float = 0.2
+    inclusions: tuple = ()
+
+    def stiffness(self, x, y):
+        return np.full(np.broadcast(np.asarray(x, float), np.asarray(y, float)).shape, self.stiffness_n_per_mm)
+
+    def surface_height(self, x, y):
+        return np.zeros(np.broadcast(np.asarray(x, float), np.asarray(y, float)).shape)
+
+    def to_dict(self) -> dict:
+        return {"uniform_stiffness_n_per_mm": self.stiffness_n_per_mm, "inclusions": []}

@@ -64,11 +64,36 @@ def hashed_uniforms(key, n: int) -> np.ndarray:
 
 def hashed_normals(key, n: int) -> np.ndarray:
     """n standard normals (Box-Muller on ``hashed_uniforms``)."""
-    m = (n + 1) // 2
-    u = hashed_uniforms(key, 2 * m)
-    r = np.sqrt(-2.0 * np.log(u[:m]))
-    t = 2.0 * np.pi * u[m:]
-    return np.concatenate([r * np.cos(t), r * np.sin(t)])[:n]
+    return _box_muller(hashed_uniforms(key, 2 * ((n + 1) // 2))[None], n)[0]
+
+
+def _box_muller(u: np.ndarray, n: int) -> np.ndarray:
+    m = u.shape[-1] // 2
+    r = np.sqrt(-2.0 * np.log(u[..., :m]))
+    t = 2.0 * np.pi * u[..., m:]
+    return np.concatenate([r * np.cos(t), r * np.sin(t)], axis=-1)[..., :n]
+
+
+def _mix_rows(x: np.ndarray) -> np.ndarray:
+    """``_mix`` on a uint64 array (wrapping arithmetic, as the Python ints are masked)."""
+    x = x + np.uint64(_GOLDEN)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def hashed_uniforms_rows(keys, n: int) -> np.ndarray:
+    """``hashed_uniforms`` of every row of ``keys`` (m, L) non-negative integers < 2^64:
+    (m, n), each row bit for bit what the scalar function gives for that key."""
+    keys = np.asarray(keys, np.uint64)
+    s = np.zeros(len(keys), np.uint64)
+    for j in range(keys.shape[1]):
+        s = _mix_rows(s ^ keys[:, j])
+    x = np.arange(1, n + 1, dtype=np.uint64)[None, :] * np.uint64(_GOLDEN) + s[:, None]
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    return ((x >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0 ** -53
 
 
 @dataclass
@@ -105,7 +130,8 @@ class SimRig:
     phantom : the sample.
     psi : probing configuration [theta_L, delta], rad.
     normal, tangent : the tissue's outward normal and a tangent, BDS.
-    surface_z_mm : stage Z at which the probe touches the surface.
+    surface_z_mm : stage Z at which the probe touches the surface at the strip's centre
+        (the phantom's tilt and bow move the surface elsewhere: ``surface_z_at``).
     nominal : the robot model the estimator uses.
     actual : the simulated real robot (default: the nominal one).
     loadcells : the load-cell chain.
@@ -127,6 +153,7 @@ class SimRig:
     tare_offset_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
     external_wrench: np.ndarray | None = None
     trial: int = 0      # distinguishes repeated trials at one position (Experiment I)
+    in_motion: bool = False   # a guarded move is under way (readings overlap the motion)
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
@@ -136,48 +163,114 @@ class SimRig:
         # the configuration the (possibly different) real robot takes for those q
         self.psi_actual = est.configuration(q, self.actual) if self.actual != self.nominal else self.psi
 
-    def moved(self, new_position):
+    def moved(self, new_position, reading=None):
+        """The stage is at ``new_position`` (mm). ``reading``: the first reading there, as
+        ``path_readings`` computed it ahead (a guarded move's positions)."""
         self.position = np.asarray(new_position, float).copy()
         self.reads_since_move = 0
         self._tau = None          # noise-free forces at this position, computed on first read
+        self._next = reading
+
+    def surface_z_at(self, x, y):
+        """Stage Z at which the probe touches the surface at (x, y), mm."""
+        return self.surface_z_mm - self.phantom.surface_height(x, y)
+
+    def contact_force(self, positions) -> np.ndarray:
+        """The tissue's push along the normal at stage positions (m, 3): k (z - surface) where
+        the probe is below the surface, else 0; (m,) N."""
+        p = np.asarray(positions, float).reshape(-1, 3)
+        depth = p[:, 2] - self.surface_z_at(p[:, 0], p[:, 1])
+        f = np.zeros(len(p))
+        inside = depth > 0
+        if inside.any():   # the stiffness is the costly part: only where the probe is in, once per (x, y)
+            xy = p[inside, :2]
+            if np.all(xy == xy[0]):
+                key = (float(xy[0, 0]), float(xy[0, 1]))
+                if getattr(self, "_k_at", (None,))[0] != key:
+                    self._k_at = (key, float(self.phantom.stiffness(xy[:1, 0], xy[:1, 1])[0]))
+                f[inside] = self._k_at[1] * depth[inside]
+            else:
+                f[inside] = self.phantom.stiffness(xy[:, 0], xy[:, 1]) * depth[inside]
+        return f
 
     def contact_wrench(self) -> np.ndarray:
         """Wrench of the tissue on the robot at the current stage position, [f; m] N, N mm."""
         if self.external_wrench is not None:   # Experiment I: weights on a thread
             return np.asarray(self.external_wrench, float)
-        x, y, z = self.position
-        depth = z - self.surface_z_mm
         w = np.zeros(6)
-        if depth > 0:
-            w[:3] = float(self.phantom.stiffness(x, y)) * depth * self.normal
+        w[:3] = float(self.contact_force(self.position)[0]) * self.normal
         return w
 
-    def _key(self, phase: int):
-        lattice = [int(round(v * 1000.0)) & 0xFFFFFFFF for v in self.position]
-        return [int(self.seed) & 0xFFFFFFFF, *lattice, phase, int(self.trial) & 0xFFFFFFFF]
+    def _affine(self):
+        """(tau at no contact, tau per N of normal push): eq (15) is affine in the wrench at
+        one configuration, so a contact force f gives tau = t0 + f tn."""
+        if getattr(self, "_t_affine", None) is None:
+            t0 = est.actuation_forces(self.psi_actual, np.zeros(6), self.actual)
+            tn = est.actuation_forces(self.psi_actual, np.concatenate([self.normal, np.zeros(3)]), self.actual) - t0
+            self._t_affine = (t0, tn)
+        return self._t_affine
 
-    def read(self, n: int) -> np.ndarray:
-        """n raw readings (n, 3), N, as the load cells would report them."""
+    def _keys(self, positions, phase: int, *extra) -> np.ndarray:
+        """Noise keys of stage positions (m, 3): seed, position on a micrometre lattice,
+        phase, trial, extra."""
+        p = np.asarray(positions, float).reshape(-1, 3)
+        lattice = (np.rint(p * 1000.0).astype(np.int64) & 0xFFFFFFFF).astype(np.uint64)
+        m = len(p)
+
+        def const(v):
+            return np.full(m, int(v) & _M64, dtype=np.uint64)
+        cols = [const(int(self.seed) & 0xFFFFFFFF), lattice[:, 0], lattice[:, 1], lattice[:, 2], const(phase),
+                const(int(self.trial) & 0xFFFFFFFF)] + [const(e) for e in extra]
+        return np.column_stack(cols)
+
+    def _raw(self, tau, fric, noise) -> np.ndarray:
+        """Readings from noise-free tau (..., 3), friction (..., 3) and unit noise (..., 3)."""
         lc = self.loadcells
-        if getattr(self, "_tau", None) is None:   # once per dwell: forces, friction, noise key
-            wkey = self.external_wrench.tobytes() if self.external_wrench is not None else b""
-            extra = [int.from_bytes(wkey[i:i + 8], "little") for i in range(0, len(wkey), 8)]
-            w = self.contact_wrench()
-            if not w.any():   # free space: the same forces at every position
-                if getattr(self, "_tau_free", None) is None:
-                    self._tau_free = est.actuation_forces(self.psi_actual, w, self.actual)
-                self._tau = self._tau_free
-            else:
-                self._tau = est.actuation_forces(self.psi_actual, w, self.actual)
-            self._fric = lc.friction_n * (2.0 * hashed_uniforms(self._key(1) + extra, 3) - 1.0)
-            self._noise_key = self._key(2) + extra
-        base = (self._tau + lc.preload_n + self.extra_load_n + self._fric) * np.asarray(lc.gains)
-        noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
-        self.reads_since_move += n
+        base = (tau + lc.preload_n + self.extra_load_n + fric) * np.asarray(lc.gains)
         q = lc.quantum_n
         raw = np.rint((base + lc.noise_n * noise) * (1.0 / q)) * q
         np.clip(raw, -lc.range_n, lc.range_n - q, out=raw)
         return raw - self.tare_offset_n
+
+    def path_readings(self, positions, moving_from=None) -> np.ndarray:
+        """The first reading at each of the stage positions (m, 3), all at once: (m, 3) N.
+
+        Without ``moving_from``, each is bit for bit what ``moved(p); read(1)`` gives.
+        With it, the readings of one continuous move from that position: the friction in
+        the actuation lines is Coulomb's while they slide one way, one draw for the whole
+        move (keyed by its start) instead of a new one per dwell.
+        """
+        p = np.asarray(positions, float).reshape(-1, 3)
+        t0, tn = self._affine()
+        tau = t0 + self.contact_force(p)[:, None] * tn
+        if moving_from is None:
+            u = hashed_uniforms_rows(self._keys(p, 1), 3)
+        else:
+            u = hashed_uniforms_rows(self._keys(moving_from, 3), 3)
+        fric = self.loadcells.friction_n * (2.0 * u - 1.0)
+        noise = _box_muller(hashed_uniforms_rows(self._keys(p, 2, 0), 4), 3)
+        return self._raw(tau, fric, noise)
+
+    def read(self, n: int) -> np.ndarray:
+        """n raw readings (n, 3), N, as the load cells would report them."""
+        if n == 1 and self.reads_since_move == 0 and getattr(self, "_next", None) is not None:
+            out, self._next = self._next[None], None
+            self.reads_since_move = 1
+            return out
+        if getattr(self, "_tau", None) is None:   # once per dwell: forces, friction, noise key
+            if self.external_wrench is not None:
+                wkey = self.external_wrench.tobytes()
+                extra = [int.from_bytes(wkey[i:i + 8], "little") for i in range(0, len(wkey), 8)]
+                self._tau = est.actuation_forces(self.psi_actual, self.contact_wrench(), self.actual)
+            else:
+                extra = []
+                t0, tn = self._affine()
+                self._tau = t0 + self.contact_force(self.position)[0] * tn
+            self._fric = self.loadcells.friction_n * (2.0 * hashed_uniforms_rows(self._keys(self.position, 1, *extra), 3)[0] - 1.0)
+            self._noise_key = [int(k) for k in self._keys(self.position, 2, *extra)[0]]
+        noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
+        self.reads_since_move += n
+        return self._raw(self._tau, self._fric, noise)
 
     def free_space_tau(self) -> np.ndarray:
         """Noise-free actuator forces at the probing configuration with no contact, N."""

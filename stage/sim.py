@@ -1,16 +1,21 @@
 """Simulated stage and load cells: the same constructors and methods as ``GrblStage``
-and ``Lc3LoadCells``. Simulation-only knobs are the keyword arguments named ``sim_*``."""
+and ``Lc3LoadCells``. Simulation-only knobs are the keyword arguments named ``sim_*``.
+
+Both keep a simulated clock (``elapsed_s``): the stage's moves and dwells by its motion
+model, the load cells' readings at their sample rate, except readings taken while the
+stage moves (a guarded move's monitor), which overlap the motion. ``sim_time_scale``
+paces the same clock against the wall clock.
+"""
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
-from .base import Limits, LoadCells, Stage
+from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, LoadCells, Stage
 from .errors import LoadCellError, StageAlarm, StageDisconnected, StageTimeout
 from .motion import MotionModel
-
-DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
 
 
 class SimStage(Stage):
@@ -24,6 +29,7 @@ class SimStage(Stage):
     home : "unlock" or "home", how connect() leaves the alarm state.
     timeout_s, tolerance_mm : as GrblStage.
     motion : MotionModel used for pacing and plan durations.
+    poll_s, retries, status_wait_s : ignored (the serial line's; nothing to poll or lose).
 
     Simulation only
     ---------------
@@ -31,11 +37,15 @@ class SimStage(Stage):
     sim_time_scale : 0 = no sleeping; 1 = real time against the motion model.
     sim_faults : {"alarm_after_moves": N, "disconnect_after_moves": N,
                   "timeout_after_moves": N}: the fault is raised on move N+1.
+    sim_monitor_period_s : how often a guarded move reports its position to the
+        monitor, s (on the bench: one GRBL status report and one LC3 reading at 115200
+        baud, about 10 ms).
     """
 
     def __init__(self, port="sim", baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0,
-                 home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None,
-                 sim_rig=None, sim_time_scale=0.0, sim_faults=None):
+                 home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.02,
+                 retries=3, status_wait_s=0.1, sim_rig=None, sim_time_scale=0.0, sim_faults=None,
+                 sim_monitor_period_s=0.01):
         self.port, self.baudrate = port, baudrate
         self.limits = limits_mm if isinstance(limits_mm, Limits) else Limits.from_list(limits_mm)
         self.feed_mm_min = float(feed_mm_min)
@@ -45,8 +55,10 @@ class SimStage(Stage):
         self.rig = sim_rig
         self.time_scale = float(sim_time_scale)
         self.faults = dict(sim_faults or {})
+        self.monitor_period_s = float(sim_monitor_period_s)
         self.moves = 0
         self.elapsed_s = 0.0   # simulated time spent moving and dwelling
+        self.path_mm = 0.0     # distance travelled
         self._pos = np.zeros(3) if sim_rig is None else np.asarray(sim_rig.position, float).copy()
         self._connected = False
         self.stopped = False
@@ -75,7 +87,8 @@ class SimStage(Stage):
         """Wait ``seconds`` (scaled by sim_time_scale)."""
         self._sleep(float(seconds))
 
-    def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
+    def _begin_move(self, x, y, z) -> np.ndarray:
+        """Checks and injected faults of one move; returns the target."""
         self._require()
         self.limits.check(x, y, z)
         n = self.moves
@@ -91,12 +104,62 @@ class SimStage(Stage):
         for i, v in enumerate((x, y, z)):
             if v is not None:
                 target[i] = float(v)
-        self._sleep(self.motion.move_time(self._pos, target, feed or self.feed_mm_min))
-        self._pos = target
         self.moves += 1
+        return target
+
+    def _arrive(self, p):
+        self.path_mm += float(np.linalg.norm(p - self._pos))
+        self._pos = p
         if self.rig is not None:
-            self.rig.moved(target)
+            self.rig.moved(p)
+
+    def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
+        target = self._begin_move(x, y, z)
+        self._sleep(self.motion.move_time(self._pos, target, feed or self.feed_mm_min))
+        self._arrive(target)
         return target.copy()
+
+    def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:
+        """Move in increments of one monitor period at the move's cruise speed, calling
+        ``monitor`` after each; once it says stop, the stage decelerates over v^2 / 2a
+        (or reaches the target first), as a cancelled GRBL jog does."""
+        target = self._begin_move(x, y, z)
+        feed = feed or self.feed_mm_min
+        start = self._pos.copy()
+        d = float(np.linalg.norm(target - start))
+        stopped = False
+        end = target
+        if d > 0:
+            v, a = self.motion.cruise(start, target, feed)
+            step = v * self.monitor_period_s
+            n = max(1, math.ceil(d / step))
+            s = np.minimum(d, step * np.arange(1, n + 1))
+            path = start + (target - start) * (s / d)[:, None]
+            rig = self.rig
+            # the readings along the path, computed at once (bit for bit the ones read one by one)
+            ahead = (rig.path_readings(path, moving_from=start) if rig is not None and rig.external_wrench is None
+                     else None)
+            if rig is not None:
+                rig.in_motion = True
+            try:
+                for i in range(n):
+                    self._pos = path[i]
+                    if rig is not None:
+                        rig.moved(path[i], None if ahead is None else ahead[i])
+                    if monitor(path[i].copy()):
+                        stopped = True
+                        s_end = min(d, s[i] + v * v / (2 * a))
+                        end = start + (target - start) * (s_end / d)
+                        break
+            finally:
+                if rig is not None:
+                    rig.in_motion = False
+        self._sleep(self.motion.move_time(start, end, feed))
+        self.path_mm += float(np.linalg.norm(end - start))
+        self._pos = start
+        self._arrive(end)
+        self.path_mm -= float(np.linalg.norm(end - start))
+        return GuardedMoveResult(end.copy(), stopped)
 
     def position(self) -> np.ndarray:
         self._require()
@@ -109,7 +172,9 @@ class SimStage(Stage):
 class SimLoadCells(LoadCells):
     """Simulated LC3 load cells reading the SimRig.
 
-    Parameters (shared with Lc3LoadCells): port, baudrate, timeout_s, gains.
+    Parameters (shared with Lc3LoadCells): port, baudrate, timeout_s, gains, range_n
+    (full scale; None: the simulated chain's, from the rig's LoadCellModel), retries
+    (ignored).
 
     Simulation only
     ---------------
@@ -119,17 +184,19 @@ class SimLoadCells(LoadCells):
     sim_fail_after_reads : raise LoadCellError on the read call after this many.
     """
 
-    def __init__(self, port="sim", baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0),
+    def __init__(self, port="sim", baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0), range_n=None, retries=3,
                  sim_rig=None, sim_sample_rate_hz=200.0, sim_time_scale=0.0, sim_fail_after_reads=None):
         if sim_rig is None:
             raise ValueError("SimLoadCells needs sim_rig")
         self.port, self.baudrate, self.timeout_s = port, baudrate, timeout_s
         self.gains = np.asarray(gains, float)
         self.rig = sim_rig
+        self.range_n = float(sim_rig.loadcells.range_n if range_n is None else range_n)
         self.rate = float(sim_sample_rate_hz)
         self.time_scale = float(sim_time_scale)
         self.fail_after = sim_fail_after_reads
         self.calls = 0
+        self.elapsed_s = 0.0   # simulated time spent reading with the stage at rest
         self._connected = False
 
     def connect(self) -> str:
@@ -148,8 +215,11 @@ class SimLoadCells(LoadCells):
         if self.fail_after is not None and self.calls >= self.fail_after:
             raise LoadCellError(f"simulated load-cell timeout on read {self.calls + 1}: no reply to 'READ'")
         self.calls += 1
-        if self.time_scale > 0:
-            time.sleep(n / self.rate * self.time_scale)
+        if not getattr(self.rig, "in_motion", False):
+            dt = n / self.rate
+            self.elapsed_s += dt
+            if self.time_scale > 0:
+                time.sleep(dt * self.time_scale)
         return self.rig.read(int(n)) * self.gains
 
     def tare(self) -> None:

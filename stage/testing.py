@@ -1,6 +1,11 @@
 """Protocol-faithful fakes of a GRBL 1.1 controller and an LC3 load-cell interface, for
 tests and for trying the drivers without hardware (``serve_pty`` gives a device path,
-``serve_tcp`` a ``socket://`` URL)."""
+``serve_tcp`` a ``socket://`` URL).
+
+Both inject the faults a real serial line has, seeded (``LineFaults``): lines garbled (a
+byte lost, changed or added; now and then the line end itself, which merges two lines),
+dropped, or late (held back, and everything after it, since a line keeps its order).
+"""
 from __future__ import annotations
 
 import os
@@ -10,11 +15,75 @@ import socket
 import threading
 import time
 import tty
+from dataclasses import dataclass
 
 import numpy as np
 
 BANNER = b"\r\nGrbl 1.1h ['$' for help]\r\n"
 _WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
+
+#: a GRBL 1.1 ``$$`` listing (the settings a scan uses, and a few more)
+GRBL_SETTINGS = {0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0, 20: 0, 21: 0,
+                 22: 1, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
+                 100: 800.0, 101: 800.0, 102: 1600.0, 110: 1500.0, 111: 1500.0, 112: 600.0,
+                 120: 200.0, 121: 200.0, 122: 100.0, 130: 200.0, 131: 200.0, 132: 100.0}
+
+
+@dataclass
+class LineFaults:
+    """Seeded faults on the lines a fake sends.
+
+    garble, drop, late : probability per line of each fault.
+    late_s : how long a late line (and all after it) is held back, s.
+    kinds : which lines are affected: "status" (GRBL ``<...>`` reports), "reply" (``ok``,
+        ``error:N``, LC3 answers), "all".
+    seed : seeds the fault generator (its own; nothing global).
+    """
+
+    garble: float = 0.0
+    drop: float = 0.0
+    late: float = 0.0
+    late_s: float = 0.3
+    kinds: tuple[str, ...] = ("all",)
+    seed: int = 0
+
+    def __post_init__(self):
+        self._rng = np.random.default_rng([int(self.seed), 0xFA17])
+        self.counts = {"garbled": 0, "dropped": 0, "late": 0, "lines": 0}
+
+    def applies(self, kind: str) -> bool:
+        return "all" in self.kinds or kind in self.kinds
+
+    def apply(self, line: bytes) -> tuple[bytes | None, float]:
+        """(the bytes to send or None, extra delay s) for one line (ending in \\r\\n or \\n)."""
+        self.counts["lines"] += 1
+        u = self._rng.random(3)
+        if u[0] < self.drop:
+            self.counts["dropped"] += 1
+            return None, 0.0
+        delay = 0.0
+        if u[1] < self.late:
+            self.counts["late"] += 1
+            delay = self.late_s
+        if u[2] < self.garble:
+            self.counts["garbled"] += 1
+            line = self._garble(line)
+        return line, delay
+
+    def _garble(self, line: bytes) -> bytes:
+        b = bytearray(line)
+        body = len(b.rstrip(b"\r\n"))
+        r = self._rng.random()
+        if r < 0.1 or body == 0:          # the line end is hit: the next line is glued on
+            return bytes(b[:body])
+        i = int(self._rng.integers(0, body))
+        if r < 0.5:
+            del b[i]                        # a byte lost
+        elif r < 0.9:
+            b[i] = int(self._rng.integers(0x20, 0x100))   # a byte changed
+        else:
+            b.insert(i, int(self._rng.integers(0x20, 0x7F)))  # a byte added
+        return bytes(b)
 
 
 class _Link:
@@ -84,13 +153,15 @@ class _Link:
 
 
 class _FakeDevice:
-    def __init__(self):
+    def __init__(self, faults: LineFaults | None = None):
         self.link = _Link()
         self.rx = bytearray()     # every byte received
         self.tx = bytearray()     # every byte sent
         self._stop = threading.Event()
         self._thread = None
         self.silent = False
+        self.faults = faults
+        self._outq: list[tuple[float, bytes]] = []   # (when due, bytes), in order
 
     def serve_pty(self) -> str:
         path = self.link.pty()
@@ -106,20 +177,36 @@ class _FakeDevice:
         self._thread = threading.Thread(target=self._run, daemon=True, name=type(self).__name__)
         self._thread.start()
 
-    def _out(self, text: str | bytes):
+    def _out(self, text: str | bytes, kind: str = "reply"):
+        """Queue one line (or bytes) for sending, through the fault injector."""
         data = text.encode() if isinstance(text, str) else text
         if self.silent:
             return
-        self.tx += data
-        self.link.send(data)
+        delay = 0.0
+        if self.faults is not None and self.faults.applies(kind) and data.strip():
+            data, delay = self.faults.apply(data)
+            if data is None:
+                return
+        now = time.monotonic()
+        due = max(now + delay, self._outq[-1][0] if self._outq else now)
+        self._outq.append((due, data))
+        self._pump()
+
+    def _pump(self):
+        now = time.monotonic()
+        while self._outq and self._outq[0][0] <= now:
+            data = self._outq.pop(0)[1]
+            self.tx += data
+            self.link.send(data)
 
     def _run(self):
         while not self._stop.is_set():
-            data = self.link.poll(0.002)
+            data = self.link.poll(0.001 if self._outq else 0.002)
             if data:
                 self.rx += data
                 self.feed(data)
             self.tick()
+            self._pump()
 
     def feed(self, data: bytes):  # pragma: no cover - overridden
         raise NotImplementedError
@@ -153,15 +240,20 @@ class FakeGrbl(_FakeDevice):
         on open); False: only after a soft reset (0x18).
     speed_scale : multiplies the feed, so tests need not wait for real motion.
     travel_mm : machine travel; a target outside raises ALARM:2.
+    settings : the ``$$`` listing, {number: value} (default ``GRBL_SETTINGS``).
     Fault injection: ``alarm_after_moves``, ``silent_after_moves``,
     ``disconnect_after_moves`` (on move N+1), ``garble_status`` (the next N status
-    reports are preceded by a garbled line and one corrupt report).
+    reports are preceded by a garbled line and one corrupt report), ``faults``
+    (a LineFaults on the lines it sends).
     """
 
     def __init__(self, *, start_in_alarm=False, banner_on_wake=True, speed_scale=20.0,
                  travel_mm=((-10, 200), (-10, 200), (-50, 50)), alarm_after_moves=None,
-                 silent_after_moves=None, disconnect_after_moves=None, garble_status=0):
-        super().__init__()
+                 silent_after_moves=None, disconnect_after_moves=None, garble_status=0,
+                 settings=None, faults: LineFaults | None = None):
+        super().__init__(faults)
+        self.settings = dict(GRBL_SETTINGS if settings is None else settings)
+        self.jogging = False
         self.pos = np.zeros(3)
         self.state = "Alarm" if start_in_alarm else "Idle"
         self._alarm_at_start = start_in_alarm
@@ -199,6 +291,12 @@ class FakeGrbl(_FakeDevice):
                     self.state = "Run" if self._motion else "Idle"
             elif c == b"\x18":
                 self._reset()
+            elif c == b"\x85":
+                if self.jogging:     # jog cancel: stop, flush the jogs, Idle
+                    self._motion.clear()
+                    self._queue = [q for q in self._queue if not q.strip().upper().startswith("$J=")]
+                    self.jogging = False
+                    self.state = "Idle"
             elif c in (b"\n", b"\r"):
                 if not self._woke and self.banner_on_wake:
                     self._woke = True
@@ -212,19 +310,20 @@ class FakeGrbl(_FakeDevice):
         self._execute()
 
     def _banner(self):
-        self._out(BANNER)
+        self._out(BANNER, "banner")
         if self.state == "Alarm":
-            self._out("[MSG:'$H'|'$X' to unlock]\r\n")
+            self._out("[MSG:'$H'|'$X' to unlock]\r\n", "message")
 
     def _reset(self):
-        moving = bool(self._motion) and not self._hold or self.state == "Run"
+        moving = bool(self._motion) and not self._hold or self.state in ("Run", "Jog")
+        self.jogging = False
         self._motion.clear()
         self._queue.clear()
         self._hold = False
         self._line = bytearray()
         self._woke = True
         if moving:   # reset in motion loses position (GRBL: ALARM:3); after a hold it does not
-            self._out("ALARM:3\r\n")
+            self._out("ALARM:3\r\n", "alarm")
             self.state = "Alarm"
         elif self.state != "Alarm":
             self.state = "Idle"
@@ -233,10 +332,10 @@ class FakeGrbl(_FakeDevice):
     def _report(self):
         if self.garble_status > 0:
             self.garble_status -= 1
-            self._out(b"<Idle|MPos:\xff\xfe1.0\r\n")
-            self._out("<Idle|MPos:999.000,abc,0.000|FS:0,0>\r\n")
+            self._out(b"<Idle|MPos:\xff\xfe1.0\r\n", "status")
+            self._out("<Idle|MPos:999.000,abc,0.000|FS:0,0>\r\n", "status")
         p = self.pos
-        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{self.feed_rate:.0f},0>\r\n")
+        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{self.feed_rate:.0f},0>\r\n", "status")
 
     def _execute(self):
         while self._queue:
@@ -251,11 +350,17 @@ class FakeGrbl(_FakeDevice):
     def _line_reply(self, line: str) -> str:
         if not line:
             return "ok"
+        if line.startswith("$J="):
+            return self._jog(line[3:])
         if line.startswith("$"):
+            if line == "$$":
+                for k, v in sorted(self.settings.items()):
+                    self._out(f"${k}={v:.3f}\r\n" if isinstance(v, float) else f"${k}={v}\r\n", "setting")
+                return "ok"
             if line == "$X":
                 if self.state == "Alarm":
                     self.state = "Idle"
-                    self._out("[MSG:Caution: Unlocked]\r\n")
+                    self._out("[MSG:Caution: Unlocked]\r\n", "message")
                 return "ok"
             if line == "$H":
                 self.pos = np.zeros(3)
@@ -299,25 +404,63 @@ class FakeGrbl(_FakeDevice):
             if np.any(target < self.travel[:, 0]) or np.any(target > self.travel[:, 1]):
                 self._motion.clear()
                 self.state = "Alarm"
-                self._out("ALARM:2\r\n")
+                self._out("ALARM:2\r\n", "alarm")
                 return "ok"
-            self.moves += 1
-            n = self.moves - 1
-            if self.disconnect_after_moves is not None and n >= self.disconnect_after_moves:
-                self.disconnect()
-                return ""
-            if self.silent_after_moves is not None and n >= self.silent_after_moves:
-                self.silent = True
-                return ""
-            rate = self.feed_rate if self.modal_g == 1 else 1500.0
-            self._motion.append((target, rate))
-            self.state = "Run"
-            if self.alarm_after_moves is not None and n >= self.alarm_after_moves:
-                self._motion.clear()
-                self.state = "Alarm"
-                self._out("ok\r\n")
-                return "ALARM:1"
+            return self._plan(target, self.feed_rate if self.modal_g == 1 else 1500.0, "Run")
         return "ok"
+
+    def _plan(self, target, rate, state) -> str:
+        """Count one move and plan it, or inject the fault configured for it; the reply."""
+        self.moves += 1
+        n = self.moves - 1
+        if self.disconnect_after_moves is not None and n >= self.disconnect_after_moves:
+            self.disconnect()
+            return ""
+        if self.silent_after_moves is not None and n >= self.silent_after_moves:
+            self.silent = True
+            return ""
+        self._motion.append((target, rate))
+        self.state = state
+        self.jogging = state == "Jog"
+        if self.alarm_after_moves is not None and n >= self.alarm_after_moves:
+            self._motion.clear()
+            self.state = "Alarm"
+            self.jogging = False
+            self._out("ok\r\n")
+            return "ALARM:1"
+        return "ok"
+
+    def _jog(self, body: str) -> str:
+        """``$J=``: like G1 (G90/G91, G20/G21 allowed for this line only), F required;
+        accepted only when Idle or jogging."""
+        if self.state == "Alarm":
+            return "error:9"
+        if self.state not in ("Idle", "Jog"):
+            return "error:8"
+        words = _WORD.findall(body)
+        if "".join(a + b for a, b in words) != body:
+            return "error:2"
+        vals, absolute = {}, True
+        for letter, num in words:
+            if letter == "G":
+                g = float(num)
+                if g == 91:
+                    absolute = False
+                elif g not in (90, 21):
+                    return "error:16"
+            elif letter in vals:
+                return "error:25"
+            else:
+                vals[letter] = float(num)
+        if "F" not in vals or vals["F"] <= 0:
+            return "error:16"
+        target = (self._motion[-1][0] if self._motion else self.pos).copy()
+        for i, k in enumerate("XYZ"):
+            if k in vals:
+                target[i] = vals[k] if absolute else target[i] + vals[k]
+        if np.any(target < self.travel[:, 0]) or np.any(target > self.travel[:, 1]):
+            return "error:15"   # a jog beyond travel is refused, not an alarm
+        return self._plan(target, vals["F"], "Jog")
 
     def tick(self):
         now = time.monotonic()
@@ -333,6 +476,7 @@ class FakeGrbl(_FakeDevice):
             self._motion.pop(0)
             if not self._motion:
                 self.state = "Idle"
+                self.jogging = False
                 self._execute()
         else:
             self.pos = self.pos + d / dist * step
@@ -347,10 +491,12 @@ class FakeLc3(_FakeDevice):
     firmware : the version in the ``ID`` reply.
     reply_override : a dict of command -> raw reply line, for malformed-reply tests.
     silent_after_reads : stop answering after this many READs.
+    faults : a LineFaults on its replies.
     """
 
-    def __init__(self, source=(0.0, 0.0, 0.0), firmware="2.1", reply_override=None, silent_after_reads=None):
-        super().__init__()
+    def __init__(self, source=(0.0, 0.0, 0.0), firmware="2.1", reply_override=None, silent_after_reads=None,
+                 faults: LineFaults | None = None):
+        super().__init__(faults)
         self.source = source if callable(source) else (lambda v=np.asarray(source, float): v)
         self.firmware = firmware
         self.override = dict(reply_override or {})

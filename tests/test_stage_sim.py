@@ -156,7 +156,7 @@ def test_sim_devices_share_the_real_constructors():
         s = inspect.signature(sim).parameters
         r = inspect.signature(real).parameters
         shared = [k for k in s if not k.startswith("sim_")]
-        assert set(r) - {"poll_s", "motion"} <= set(shared), (sim, set(r) - set(shared))
+        assert set(r) <= set(shared), (sim, set(r) - set(shared))
         for name in ("connect", "close"):
             assert hasattr(sim, name) and hasattr(real, name)
 

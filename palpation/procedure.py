@@ -1,0 +1,368 @@
+"""The per-point probing procedure, as data.
+
+A procedure is a generator that yields steps (``Move``, ``Read``, ``Dwell``) and receives
+each step's outcome; it returns the point's ``PointResult``. It touches no device: the
+engine (``palpation.run``) executes the steps on a stage and load cells, a dry run
+executes the same steps on a nominal simulated rig to price them with the motion model,
+and tests drive it step by step. So there is one definition of what a probe does.
+
+Two procedures ([probe] surface):
+
+``fixed``: travel at ``surface_z - safe_z``, a free-space baseline, a guarded descent to
+``surface_z + depth`` (the force limit is checked at every reading on the way), settle,
+average the readings, retract; stiffness = force / depth (the paper's Experiment II).
+
+``search``: the surface is found at each point. The approach starts just above the
+surface predicted from the points already probed (a plane through the neighbours'
+contacts) and moves slowly toward it, reading the load cells all the way; contact is
+declared when the normal force exceeds both ``contact_force_n`` and 5 noise sigmas of
+the point's own baseline on two readings in a row. From there the probe indents
+``depth_mm`` more at the same slow feed, recording force and depth; the readings are
+reduced to ``depth_steps`` equally spaced force-depth points and the stiffness is the
+least-squares slope through them (which cancels the contact-threshold offset), and the
+surface Z where that line meets zero force. Then it holds (settle, averaged readings: the
+static force at full depth) and retracts. No contact within ``search_range_mm`` past the
+prediction: the point is flagged ``no_contact`` and the scan goes on.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import estimator as est
+from maps import scanfile
+from maps.forcedepth import bin_force_depth, fit_force_depth
+
+NAN3 = np.full(3, np.nan)
+
+
+class ForceSensor:
+    """Contact wrench and normal force from actuator forces at one probing configuration.
+
+    At a fixed configuration psi, eqs (16)-(20) are linear in tau: with a free-space
+    reading, W = A (tau - tau_free); without one, W = b + A tau, b carrying the elastic
+    model's grad E (eq 16). A and b are found once from ``estimator.sense_wrench`` (four
+    solves), so a reading costs one 6x3 product: a guarded move reads the load cells
+    hundreds of times per point.
+    """
+
+    def __init__(self, psi, params: est.RobotParams, prior: est.ContactPrior):
+        z = np.zeros(3)
+        self.b = est.sense_wrench(psi, z, params, prior)
+        self.A = np.stack([est.sense_wrench(psi, e, params, prior, tau_free=z) for e in np.eye(3)], axis=-1)
+        self.normal = prior.normal
+        self._an = self.normal @ self.A[:3]      # normal force per N of tau
+        self._bn = float(self.normal @ self.b[:3])
+
+    def wrench(self, tau, tau_free=None) -> np.ndarray:
+        """Sensed wrench [f; m] (..., 6), N and N mm, for readings tau (..., 3) N."""
+        tau = np.asarray(tau, float)
+        if tau_free is None:
+            return tau @ self.A.T + self.b
+        return (tau - tau_free) @ self.A.T
+
+    def normal_force(self, tau, tau_free=None):
+        """f . n_n (...), N: positive when the tissue pushes back."""
+        tau = np.asarray(tau, float)
+        if tau_free is None:
+            return tau @ self._an + self._bn
+        return (tau - tau_free) @ self._an
+
+
+@dataclass(frozen=True)
+class ProbeSettings:
+    """What a procedure needs of the config, in mm, mm/min, N and s."""
+
+    surface: str                 # "search" | "fixed"
+    surface_z_mm: float
+    safe_z_mm: float
+    depth_mm: float
+    depth_steps: int
+    samples: int
+    settle_s: float
+    max_force_n: float
+    contact_force_n: float
+    search_range_mm: float
+    approach_margin_mm: float
+    feed_mm_min: float
+    approach_feed_mm_min: float
+    baseline: str                # "each" | "once" | "none"
+
+    @classmethod
+    def from_config(cls, cfg) -> "ProbeSettings":
+        p, s = cfg["probe"], cfg["scan"]
+        return cls(surface=p["surface"], surface_z_mm=s["surface_z_mm"], safe_z_mm=s["safe_z_mm"],
+                   depth_mm=p["depth_mm"], depth_steps=p["depth_steps"] if p["surface"] == "search" else 1,
+                   samples=p["samples"], settle_s=p["settle_s"], max_force_n=p["max_force_n"],
+                   contact_force_n=p["contact_force_n"], search_range_mm=p["search_range_mm"],
+                   approach_margin_mm=p["approach_margin_mm"], feed_mm_min=cfg["stage"]["feed_mm_min"],
+                   approach_feed_mm_min=p["approach_feed_mm_min"], baseline=p["baseline"])
+
+
+# -- steps ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Watch:
+    """Conditions that stop a guarded move, judged on every reading taken while it moves.
+
+    tau_free : the free-space reading forces are measured against (None: the model's).
+    limit_n : stop when the normal force exceeds this (the safety limit), N.
+    contact_n : contact is the normal force rising more than this above the mean of the
+        move's first ``reference`` readings (taken in free space), on ``consecutive``
+        readings in a row, N. Measuring the rise, not the level, makes contact immune to
+        the offset a moving actuation line's friction adds to every reading of the move.
+    then_mm : after contact, go on this much deeper and stop there ("depth"); None: stop
+        at contact ("contact").
+    record : keep every reading with its stage Z (the force-depth ramp).
+    """
+
+    tau_free: np.ndarray | None
+    limit_n: float
+    contact_n: float | None = None
+    consecutive: int = 2
+    reference: int = 3
+    then_mm: float | None = None
+    record: bool = False
+
+
+@dataclass(frozen=True)
+class Move:
+    """Move the stage (None keeps an axis) at ``feed`` mm/min; guarded when ``watch`` is given.
+    ``kind`` names the move for pricing and logs: travel, descend, approach, indent, retract."""
+
+    x: float | None = None
+    y: float | None = None
+    z: float | None = None
+    feed: float = 600.0
+    watch: Watch | None = None
+    kind: str = "move"
+
+
+@dataclass(frozen=True)
+class Read:
+    """Take ``n`` load-cell readings; the outcome is an (n, 3) array, N."""
+
+    n: int
+
+
+@dataclass(frozen=True)
+class Dwell:
+    seconds: float
+
+
+@dataclass
+class MoveResult:
+    """Outcome of a Move: where it came to rest (mm); why it stopped early (None,
+    "contact", "depth", "limit" or "saturated"); the normal force of the last reading (N);
+    where contact was declared (mm, or None); and with ``record`` the readings as (m, 4)
+    [z mm, tau1, tau2, tau3 N]."""
+
+    position: np.ndarray
+    stopped: str | None = None
+    last_force_n: float = np.nan
+    contact: np.ndarray | None = None
+    trace: np.ndarray | None = None
+
+
+@dataclass
+class PointResult:
+    """One probed point as the scan file records it (units as ``maps.scanfile``)."""
+
+    tau_free: np.ndarray = field(default_factory=lambda: NAN3.copy())
+    tau_contact: np.ndarray = field(default_factory=lambda: NAN3.copy())
+    wrench: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    normal_force: float = np.nan
+    stiffness: float = np.nan
+    flags: int = 0
+    surface_z: float = np.nan
+    depths: np.ndarray | None = None
+    forces: np.ndarray | None = None
+    fit_rms: float = np.nan
+    note: str = ""            # why a point is flagged, for the run's message
+
+    def fields(self) -> dict:
+        return {k: getattr(self, k) for k in ("tau_free", "tau_contact", "wrench", "normal_force", "stiffness",
+                                              "flags", "surface_z", "depths", "forces", "fit_rms")}
+
+
+# -- surface prediction ----------------------------------------------------------------------
+
+class SurfacePredictor:
+    """Predicts the stage Z of the surface at a grid point from the contacts found so far.
+
+    A least-squares plane through the contacts within ``radius_steps`` lattice steps (three
+    or more, not on one line), whose rms residual sets the approach margin; one or two
+    neighbours give their mean; none, the configured ``surface_z_mm`` with the whole
+    ``search_range_mm`` as margin. Points enter in lattice order, so the prediction is a
+    pure function of the set of contacts: a resumed scan predicts what the uninterrupted
+    one did.
+    """
+
+    def __init__(self, step_mm: float, settings: ProbeSettings, radius_steps: int = 2):
+        self.step = float(step_mm)
+        self.s = settings
+        self.r = int(radius_steps)
+        self._z: dict[tuple[int, int], tuple[float, float, float]] = {}
+
+    def _key(self, x, y):
+        return (int(round(x / self.step)), int(round(y / self.step)))
+
+    def add(self, x: float, y: float, surface_z: float) -> None:
+        if math.isfinite(surface_z):
+            self._z[self._key(x, y)] = (float(x), float(y), float(surface_z))
+
+    def predict(self, x: float, y: float) -> tuple[float, float]:
+        """(predicted surface Z, approach margin above it), mm."""
+        s = self.s
+        ix, iy = self._key(x, y)
+        near = [self._z[k] for k in ((ix + i, iy + j) for j in range(-self.r, self.r + 1)
+                                     for i in range(-self.r, self.r + 1)) if k in self._z]
+        if not near:
+            return s.surface_z_mm, s.search_range_mm
+        p = np.array(near)
+        if len(p) >= 3:
+            a = np.column_stack([np.ones(len(p)), p[:, 0] - x, p[:, 1] - y])
+            coef, _, rank, _ = np.linalg.lstsq(a, p[:, 2], rcond=None)
+            if rank == 3:
+                rms = float(np.sqrt(np.mean((a @ coef - p[:, 2]) ** 2))) if len(p) > 3 else s.approach_margin_mm
+                return float(coef[0]), s.approach_margin_mm + 4.0 * rms
+        return float(p[:, 2].mean()), 2.0 * s.approach_margin_mm
+
+
+# -- procedures ---------------------------------------------------------------------------
+
+@dataclass
+class PointContext:
+    """What a procedure reads besides its settings: the force sensor, the predictor, and
+    the run's single baseline (``baseline = "once"``)."""
+
+    settings: ProbeSettings
+    sensor: ForceSensor
+    predictor: SurfacePredictor
+    saturated: callable          # readings (n, 3) -> bool
+    baseline_once: tuple | None = None
+
+
+def _baseline(ctx: PointContext):
+    """(tau_free, reading noise of the normal force N, flags) by ``settings.baseline``."""
+    s = ctx.settings
+    if s.baseline == "none":
+        return None, 0.0, 0
+    if s.baseline == "once" and ctx.baseline_once is not None:
+        tau, sigma = ctx.baseline_once
+        return tau, sigma, scanfile.BASELINE_REUSED
+    r = yield Read(s.samples)
+    tau = r.mean(axis=0)
+    fn = ctx.sensor.normal_force(r, tau)
+    sigma = float(np.std(fn, ddof=1)) if len(fn) > 1 else 0.0
+    flags = scanfile.SATURATED if ctx.saturated(r) else 0
+    if s.baseline == "once":
+        ctx.baseline_once = (tau, sigma)
+    return tau, sigma, flags
+
+
+def _limited(res: PointResult, move: MoveResult, where: str, s: ProbeSettings) -> PointResult:
+    if move.stopped == "saturated":
+        res.flags |= scanfile.SATURATED
+        res.note = f"a load cell reached full scale during the {where}: the force cannot be measured"
+    else:
+        res.flags |= scanfile.FORCE_LIMIT
+        res.note = (f"normal force {move.last_force_n:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N "
+                    f"during the {where}")
+    res.normal_force = move.last_force_n
+    return res
+
+
+def probe_fixed(x: float, y: float, ctx: PointContext):
+    """The fixed-surface procedure (see the module docstring); returns a PointResult."""
+    s = ctx.settings
+    travel = s.surface_z_mm - s.safe_z_mm
+    yield Move(x, y, travel, s.feed_mm_min, kind="travel")
+    tau_free, sigma, flags = yield from _baseline(ctx)
+    res = PointResult(tau_free=NAN3.copy() if tau_free is None else tau_free, flags=flags)
+    down = yield Move(z=s.surface_z_mm + s.depth_mm, feed=s.feed_mm_min, kind="descend",
+                      watch=Watch(tau_free, s.max_force_n))
+    if down.stopped:
+        yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+        return _limited(res, down, "descent", s)
+    yield Dwell(s.settle_s)
+    r = yield Read(s.samples)
+    yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+    tau = r.mean(axis=0)
+    res.tau_contact = tau
+    res.wrench = ctx.sensor.wrench(tau, tau_free)
+    fn = float(res.wrench[:3] @ ctx.sensor.normal)
+    res.normal_force = fn
+    res.stiffness = fn / s.depth_mm
+    res.depths, res.forces = np.array([s.depth_mm]), np.array([fn])
+    if ctx.saturated(r):
+        res.flags |= scanfile.SATURATED
+    if fn < max(s.contact_force_n, 5.0 * sigma):
+        res.flags |= scanfile.NO_CONTACT
+    if fn > s.max_force_n:
+        res.flags |= scanfile.FORCE_LIMIT
+        res.note = f"normal force {fn:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
+    return res
+
+
+def probe_search(x: float, y: float, ctx: PointContext):
+    """The surface-search procedure (see the module docstring); returns a PointResult."""
+    s = ctx.settings
+    z_pred, margin = ctx.predictor.predict(x, y)
+    travel = z_pred - s.safe_z_mm
+    yield Move(x, y, travel, s.feed_mm_min, kind="travel")
+    tau_free, sigma, flags = yield from _baseline(ctx)
+    res = PointResult(tau_free=NAN3.copy() if tau_free is None else tau_free, flags=flags)
+    threshold = max(s.contact_force_n, 5.0 * sigma)
+    start = max(travel, z_pred - margin)
+    # fast to just above the predicted surface, watching for a surface that is higher
+    down = yield Move(z=start, feed=s.feed_mm_min, kind="descend",
+                      watch=Watch(tau_free, s.max_force_n, contact_n=threshold))
+    if down.stopped in ("limit", "saturated"):
+        yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+        return _limited(res, down, "descent", s)
+    if down.stopped == "contact":
+        # touched early: back off well above where it touched, and approach from there
+        start = max(travel, float(down.contact[2]) - 4.0 * s.approach_margin_mm)
+        yield Move(z=start, feed=s.feed_mm_min, kind="backoff")
+    # one slow continuous ramp: approach until contact, then depth_mm deeper, recording
+    ramp = yield Move(z=z_pred + s.search_range_mm + s.depth_mm, feed=s.approach_feed_mm_min, kind="ramp",
+                      watch=Watch(tau_free, s.max_force_n, contact_n=threshold, then_mm=s.depth_mm, record=True))
+    if ramp.stopped in ("limit", "saturated"):
+        yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+        return _limited(res, ramp, "indentation" if ramp.contact is not None else "approach", s)
+    if ramp.contact is None or float(ramp.contact[2]) > z_pred + s.search_range_mm:
+        yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+        res.flags |= scanfile.NO_CONTACT
+        res.note = f"no contact within {s.search_range_mm:g} mm past the predicted surface Z {z_pred:.3f} mm"
+        return res
+    z_c = float(ramp.contact[2])
+    trace = ramp.trace
+    fn = ctx.sensor.normal_force(trace[:, 1:], tau_free)
+    res.depths, res.forces = bin_force_depth(trace[:, 0] - z_c, fn, s.depth_mm, s.depth_steps)
+    yield Dwell(s.settle_s)
+    hold = yield Read(s.samples)
+    yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+    tau = hold.mean(axis=0)
+    res.tau_contact = tau
+    res.wrench = ctx.sensor.wrench(tau, tau_free)
+    res.normal_force = float(res.wrench[:3] @ ctx.sensor.normal)
+    fit = fit_force_depth(res.depths, res.forces)
+    res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
+    if math.isfinite(fit.zero_depth_mm):
+        res.surface_z = z_c + fit.zero_depth_mm
+    if ctx.saturated(hold) or ctx.saturated(trace[:, 1:]):
+        res.flags |= scanfile.SATURATED
+    if not (fit.stiffness * s.depth_mm > threshold):
+        # contact was declared, but the force does not rise with depth above the noise
+        res.flags |= scanfile.NO_CONTACT
+        res.note = "the force did not rise with depth"
+    if res.normal_force > s.max_force_n:
+        res.flags |= scanfile.FORCE_LIMIT
+        res.note = f"normal force {res.normal_force:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
+    return res
+
+
+PROCEDURES = {"fixed": probe_fixed, "search": probe_search}
