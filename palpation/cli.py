@@ -32,10 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog=PROG, description="Stiffness mapping by intrinsic force sensing of a continuum robot.")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    p.add_argument("--debug", action="store_true", help="show tracebacks and the device logs")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show tracebacks instead of one-line errors")
+                        help="show tracebacks and the device logs")
 
     def subcommands(parser, dest, **kw):
         """Subparsers whose every command also takes --debug."""
@@ -118,6 +118,9 @@ def _dispatch(args) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv
+    if debug:   # with --debug, also every recovery of the serial lines and every device exchange
+        import logging
+        logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

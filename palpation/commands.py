@@ -131,6 +131,8 @@ def cmd_scan(args):
         return 0
     res = run_scan(cfg, out, resume=args.resume, force=args.force, save_picture=not args.no_plot)
     print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
+    for device, stats in (res.recoveries or {}).items():
+        print(f"  {device}: the serial line needed " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(stats.items())))
     _print_detections(res.inclusions, out)
     if res.picture:
         print(f"Map picture: {res.picture}")

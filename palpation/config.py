@@ -102,6 +102,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
         "timeout_s": Key(5.0, "reply timeout, s", "float", _pos),
         "tolerance_mm": Key(0.01, "arrival tolerance, mm", "float", _pos),
+        "poll_s": Key(0.01, "status polling period while moving, s (GRBL)", "float", _pos),
     },
     "loadcells": {
         "driver": Key("sim", "sim or lc3", "str", choices=("sim", "lc3")),
@@ -216,14 +217,15 @@ class Config(dict):
 
     def comparable(self) -> dict:
         """What must be equal for --resume to continue a scan: everything that decides
-        the grid, the motion and the readings (not pacing, faults, transport or the
-        post-processing sections)."""
+        the grid, the motion and the readings (not pacing, faults, transport, what to do
+        at the force limit, or the post-processing sections)."""
         out = copy.deepcopy(dict(self))
         for sec in ("map", "detect", "sim.faults"):
             out.pop(sec, None)
         out["sim"].pop("time_scale", None)
+        out["probe"].pop("on_force_limit", None)   # resuming past a stiff point with "skip" is the way on
         for sec in ("stage", "loadcells"):
-            for k in ("port", "baudrate", "timeout_s"):
+            for k in ("port", "baudrate", "timeout_s", "poll_s"):
                 out[sec].pop(k, None)
         return out
 

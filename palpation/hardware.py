@@ -86,7 +86,7 @@ def _faults(cfg):
 def make_stage(cfg: Config, rig: SimRig | None):
     s = cfg["stage"]
     common = dict(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], home=s["home"],
-                  timeout_s=s["timeout_s"], tolerance_mm=s["tolerance_mm"])
+                  timeout_s=s["timeout_s"], tolerance_mm=s["tolerance_mm"], poll_s=s["poll_s"])
     if s["driver"] == "grbl":
         return stage.GrblStage(s["port"], s["baudrate"], **common)
     return stage.SimStage(s["port"] or "sim", s["baudrate"], **common, sim_rig=rig,

@@ -10,6 +10,7 @@ procedures on a simulated rig to predict a plan's duration.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
@@ -49,6 +50,7 @@ class ScanResult:
     status: str
     picture: Path | None = None
     predicted_s: float | None = None
+    recoveries: dict | None = None   # per device: what its serial line needed (re-asks, re-sends, ...)
 
 
 def make_plan(cfg) -> tuple[GridPlan, Levels]:
@@ -125,6 +127,7 @@ class Executor:
         trace = [] if w.record else None
         out = MoveResult(position=None)
         ref, above, deep_at = [], 0, None
+        over = {"saturated": 0, "limit": 0}
 
         def monitor(pos):
             nonlocal above, deep_at
@@ -133,9 +136,14 @@ class Executor:
             out.last_force_n = fn
             if trace is not None:
                 trace.append((pos[2], tau[0], tau[1], tau[2]))
-            if lc.saturated(tau):
+            # the limits hold on two readings in a row: a reading garbled on the line (the
+            # LC3 protocol has no checksum) does not stop a scan, an overload stops it one
+            # reading later
+            over["saturated"] = over["saturated"] + 1 if lc.saturated(tau) else 0
+            over["limit"] = over["limit"] + 1 if fn > w.limit_n else 0
+            if over["saturated"] >= 2:
                 out.stopped = "saturated"
-            elif fn > w.limit_n:
+            elif over["limit"] >= 2:
                 out.stopped = "limit"
             elif deep_at is not None:
                 if pos[2] >= deep_at:
@@ -397,112 +405,129 @@ def _diagnose(s: scanfile.Samples, cfg) -> str:
             f"depth_mm = {cfg['probe']['depth_mm']:g} mm")
 
 
+@contextlib.contextmanager
+def _sigterm_as_exception():
+    """SIGTERM raises _Terminate in the main thread while the block runs (then Ctrl+C and
+    SIGTERM take the same clean path)."""
+    if not _main_thread():
+        yield
+        return
+
+    def on_term(signum, frame):
+        raise _Terminate()
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+class _Scan:
+    """One run of a scan job over an open file: probes every pending point and records
+    it; any failure becomes ``self.reason`` after the stage was made safe."""
+
+    def __init__(self, cfg, out: Path, plan: GridPlan, levels: Levels, stage, loadcells, settings: ProbeSettings):
+        self.cfg, self.out, self.plan, self.levels, self.settings = cfg, out, plan, levels, settings
+        self.ctx = _context(cfg, settings, loadcells)
+        self.ex = Executor(stage, loadcells, self.ctx.sensor)
+        self.procedure = PROCEDURES[settings.surface]
+        self.history: dict[int, object] = {}
+        self.measured_now = 0
+        self.reason = None
+        self.bug = None
+
+    def _load(self, rec):
+        """Points already recorded (a resumed scan) are done, and seed the surface prediction."""
+        done = rec.done()
+        if done.any():
+            prior = scanfile.read_samples(self.out)
+            for i in np.nonzero(done)[0]:
+                self.history[int(i)] = None
+                self.ctx.predictor.add(float(prior.x[i]), float(prior.y[i]), float(prior.surface_z[i]))
+
+    def run(self, progress_stream, predicted):
+        rec = scanfile.Recorder(self.out)
+        bar = None
+        try:
+            self._load(rec)
+            bar = Progress(len(self.plan), len(self.history), progress_stream, predicted)
+            if predicted:
+                left = len(self.plan) - len(self.history)
+                bar.say(f"Scanning {left} of {len(self.plan)} points into {self.out}; predicted {_hms(left * predicted)}")
+            self._probe_all(rec, bar)
+        except (KeyboardInterrupt, _Terminate) as exc:
+            self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
+            self.reason += self.ex.retract()
+        except HardwareError as exc:
+            self.reason = f"hardware fault: {exc}" + self.ex.retract()
+        except OSError as exc:   # the scan file (disk full, gone): the points before are on disk
+            self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self.ex.retract()
+        except Exception as exc:   # a bug: the stage is still made safe and the file marked
+            self.bug = exc
+            self.reason = f"internal error: {type(exc).__name__}: {exc}" + self.ex.retract()
+        finally:
+            if bar is not None:
+                bar.close()
+            try:
+                rec.close()
+            except OSError as exc:
+                self.reason = self.reason or f"cannot write the scan file ({exc.strerror or exc})"
+
+    def _probe_all(self, rec, bar):
+        s, cfg = self.settings, self.cfg
+        t_start = time.monotonic()
+        # row times count from the file's start_time, across resumed runs too
+        t_offset = _seconds_since(scanfile.read_meta(self.out)["start_time"])
+        self.ex.do(Move(z=self.levels.travel, feed=s.feed_mm_min, kind="travel"))
+        while (step := self.plan.next_step(self.history)) is not None:
+            res = self.ex.run(self.procedure(step.x, step.y, self.ctx))
+            rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
+            self.history[step.index] = res
+            self.ctx.predictor.add(step.x, step.y, res.surface_z)
+            self.measured_now += 1
+            bar.update(len(self.history), res.stiffness)
+            if res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note \
+                    and cfg["probe"]["on_force_limit"] == "stop":
+                self.reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
+                return
+
+
 def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_picture=True) -> ScanResult:
     """Run (or ``resume``) the scan job ``cfg`` into the scan file ``out``.
 
-    Raises BadInput before anything moves when the job or the file is wrong, RunFailed
-    (file marked interrupted, resumable) when the run stops early, and RunFailed after a
-    complete run whose points are mostly unusable.
+    Raises BadInput before anything moves when the job or the file is wrong; RunFailed
+    when the run stops early (the file marked interrupted, every finished point kept,
+    resumable), and after a complete run whose points are mostly unusable.
     """
     out = Path(out)
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
     if out.exists() and not (resume or force):   # before touching any hardware
         raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
-    try:
-        stage.connect()
-        loadcells.connect()
-    except HardwareError as exc:
-        for dev in (loadcells, stage):
-            dev.close()
-        raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
     settings = ProbeSettings.from_config(cfg)
+    t0 = time.monotonic()
     try:
-        _prepare_file(cfg, out, plan, resume, force, rig, settings.depth_steps)
-    except BaseException:
-        for dev in (loadcells, stage):
-            dev.close()
-        raise
-    ctx = _context(cfg, settings, loadcells)
-    ex = Executor(stage, loadcells, ctx.sensor)
-    procedure = PROCEDURES[settings.surface]
-    t_start = time.monotonic()
-    # row times count from the file's start_time, across resumed runs too
-    t_offset = _seconds_since(scanfile.read_meta(out)["start_time"])
-    measured_now = 0
-    reason = None
-    bug = None
-
-    def on_term(signum, frame):
-        raise _Terminate()
-    old_term = signal.signal(signal.SIGTERM, on_term) if _main_thread() else None
-    rec = scanfile.Recorder(out)
-    done = rec.done()
-    prior = scanfile.read_samples(out) if done.any() else None
-    history = {}
-    for i in np.nonzero(done)[0]:       # a resumed scan predicts from the points already probed
-        history[int(i)] = None
-        ctx.predictor.add(float(prior.x[i]), float(prior.y[i]), float(prior.surface_z[i]))
-    predicted = None
-    try:
-        predicted = price(cfg, stage.motion).per_point_s
-    except Exception:   # a prediction is a nicety; never let it stop a scan
-        pass
-    bar = Progress(len(plan), int(done.sum()), progress_stream, predicted)
-    if predicted:
-        left = len(plan) - int(done.sum())
-        bar.say(f"Scanning {left} of {len(plan)} points into {out}; predicted {_hms(left * predicted)}")
-    try:
-        ex.do(Move(z=levels.travel, feed=settings.feed_mm_min, kind="travel"))
-        while True:
-            step = plan.next_step(history)
-            if step is None:
-                break
-            res = ex.run(procedure(step.x, step.y, ctx))
-            try:
-                rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
-            except OSError as exc:
-                reason = f"cannot write the scan file ({exc.strerror or exc}); the points before this one are kept"
-                ex.retract()
-                break
-            history[step.index] = res
-            ctx.predictor.add(step.x, step.y, res.surface_z)
-            measured_now += 1
-            bar.update(len(history), res.stiffness)
-            if res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note \
-                    and cfg["probe"]["on_force_limit"] == "stop":
-                reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
-                break
-    except (KeyboardInterrupt, _Terminate) as exc:
-        reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
-        reason += ex.retract()
-    except HardwareError as exc:
-        reason = f"hardware fault: {exc}" + ex.retract()
-    except Exception as exc:   # a bug: the stage is still made safe and the file marked
-        bug = exc
-        reason = f"internal error: {type(exc).__name__}: {exc}" + ex.retract()
-    finally:
-        bar.close()
         try:
-            rec.close()
-        except OSError as exc:
-            reason = reason or f"cannot write the scan file ({exc.strerror or exc})"
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+            stage.connect()
+            loadcells.connect()
+        except HardwareError as exc:
+            raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
+        predicted = _prediction(cfg, stage.motion)
+        with _sigterm_as_exception():
+            _prepare_file(cfg, out, plan, resume, force, rig, settings.depth_steps)
+            scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
+            scan.run(progress_stream, predicted)
+    finally:
         for dev in (loadcells, stage):
             try:
                 dev.close()
-            except Exception:
+            except Exception:   # closing a port that already failed
                 pass
-    duration = time.monotonic() - t_start
-    if reason:
-        try:
-            scanfile.set_status(out, f"interrupted: {reason}", end=True)
-        except OSError as exc:
-            reason += f" (and the status could not be written: {exc.strerror or exc})"
-        if bug is not None:
-            raise bug
-        raise RunFailed(f"scan stopped: {reason}. {len(history)} of {len(plan)} points kept in {out}; "
+    if scan.reason:
+        _mark_interrupted(out, scan)
+        if scan.bug is not None:
+            raise scan.bug
+        raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {out}; "
                         f"resume with: palpation scan {'' if cfg.source == '<defaults>' else cfg.source + ' '}-o {out} --resume")
     m, found = finish_map(out, cfg)
     picture = None
@@ -511,13 +536,35 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
         picture = out.with_suffix(".png")
         plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
+    _refuse_unusable(out, cfg)
+    recoveries = {name: dict(dev.stats) for name, dev in (("stage", stage), ("load cells", loadcells))
+                  if getattr(dev, "stats", None)}
+    return ScanResult(out, len(scan.history), len(plan), scan.measured_now, time.monotonic() - t0, found, "complete",
+                      picture, None if predicted is None else predicted * len(plan), recoveries)
+
+
+def _prediction(cfg, motion) -> float | None:
+    """Predicted seconds per point with the connected stage's motion model."""
+    try:
+        return price(cfg, motion).per_point_s
+    except Exception:   # a prediction is a nicety; it never stops a scan
+        return None
+
+
+def _mark_interrupted(out: Path, scan: _Scan):
+    try:
+        scanfile.set_status(out, f"interrupted: {scan.reason}", end=True)
+    except OSError as exc:
+        scan.reason += f" (and the status could not be written: {exc.strerror or exc})"
+
+
+def _refuse_unusable(out: Path, cfg):
+    """A finished scan with no usable point, or most points unusable, is a failed run."""
     s = scanfile.read_samples(out)
     n_done, n_use = int(s.done.sum()), int(s.usable.sum())
     if n_use == 0 or n_use < 0.5 * n_done:
         what = "no point is usable" if n_use == 0 else f"only {n_use} of {n_done} points are usable"
         raise RunFailed(f"scan finished but {what} ({out}): {_diagnose(s, cfg)}")
-    return ScanResult(out, len(history), len(plan), measured_now, duration, found, "complete", picture,
-                      None if predicted is None else predicted * len(plan))
 
 
 def _hms(s):

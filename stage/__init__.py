@@ -1,5 +1,12 @@
 """Hardware: the Stage and LoadCells interfaces, the simulated rig, and the GRBL 1.1 and
-LC3 serial drivers."""
+LC3 serial drivers.
+
+The drivers log each recovery of the serial line (a report asked again, a line re-sent)
+to the ``stage`` loggers; as a library, ``stage`` leaves it to the application whether
+they are shown.
+"""
+import logging
+
 from .base import Limits, LoadCells, Stage
 from .errors import (GrblError, HardwareError, LimitError, LoadCellError, StageAlarm, StageDisconnected,
                      StageError, StageTimeout)
@@ -9,6 +16,8 @@ from .motion import MotionModel
 from .phantom import Inclusion, Phantom
 from .rig import LoadCellModel, SimRig
 from .sim import SimLoadCells, SimStage
+
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 __all__ = ["GrblError", "GrblStage", "HardwareError", "Inclusion", "Lc3LoadCells", "LimitError", "Limits",
            "LoadCellError", "LoadCellModel", "LoadCells", "MotionModel", "Phantom", "SimLoadCells", "SimRig",

@@ -67,14 +67,15 @@ class GrblStage(Stage):
     timeout_s : budget for one line's reply (all its retries) and for the banner, s.
     tolerance_mm : arrival tolerance on every axis.
     motion : MotionModel for arrival deadlines until the controller's settings are read.
-    poll_s : status polling period while waiting for arrival, s.
+    poll_s : status polling period while waiting for arrival, and of a guarded move's
+        monitor calls, s (100 Hz: a report every 10 ms keeps half the 115200-baud line free).
     retries : re-sends of a line whose reply is lost or garbled.
     status_wait_s : how long one ``?`` may take before it is asked again, s.
     """
 
     def __init__(self, port, baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0, home="unlock",
-                 timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.02, retries=3,
-                 status_wait_s=0.1):
+                 timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.01, retries=3,
+                 status_wait_s=0.03):
         if home not in ("unlock", "home"):
             raise ValueError(f"home must be 'unlock' or 'home', got {home!r}")
         self.port, self.baudrate = port, int(baudrate)
@@ -365,6 +366,7 @@ class GrblStage(Stage):
         agree = 0
         idle_since = None
         while True:
+            t_loop = time.monotonic()
             got = self._status(min(self.timeout_s, max(0.0, deadline - time.monotonic()) + self.status_wait_s))
             self._check_stops(gen, cmd)
             if got is None:
@@ -389,8 +391,7 @@ class GrblStage(Stage):
             if time.monotonic() > deadline:
                 raise StageTimeout(f"stage did not arrive after {cmd!r} in time: state {self.state}, at "
                                    f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
-            if monitor is None:
-                time.sleep(self.poll_s)
+            time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:
         """A jog toward the target, calling ``monitor(position)`` on every status report;

@@ -80,7 +80,13 @@ class Lc3LoadCells(LoadCells):
             if self._dirty and not self._resync(deadline, per_try):
                 break
             self._io.write(cmd.encode("ascii") + b"\n")
-            line = self._io.readline(min(deadline, time.monotonic() + per_try))
+            until = min(deadline, time.monotonic() + per_try)
+            line = self._io.readline(until)
+            while line is not None and cmd != "ID" and line.startswith("LC3 "):
+                # the answer to a resynchronisation's extra ID (one sent while the first
+                # was still on its way): stale, and before our reply on the line
+                self.stats["late_discarded"] += 1
+                line = self._io.readline(until)
             if line is None:
                 self.stats["lost"] += 1
                 log.warning("no reply from LC3 to %r (attempt %d)", cmd, attempt + 1)

@@ -43,8 +43,8 @@ class SimStage(Stage):
     """
 
     def __init__(self, port="sim", baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0,
-                 home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.02,
-                 retries=3, status_wait_s=0.1, sim_rig=None, sim_time_scale=0.0, sim_faults=None,
+                 home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.01,
+                 retries=3, status_wait_s=0.03, sim_rig=None, sim_time_scale=0.0, sim_faults=None,
                  sim_monitor_period_s=0.01):
         self.port, self.baudrate = port, baudrate
         self.limits = limits_mm if isinstance(limits_mm, Limits) else Limits.from_list(limits_mm)

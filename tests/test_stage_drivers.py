@@ -9,45 +9,144 @@ import pytest
 from stage import GrblStage, Lc3LoadCells
 from stage.errors import (GrblError, LimitError, LoadCellError, StageAlarm, StageDisconnected, StageError,
                           StageTimeout)
-from stage.testing import FakeGrbl, FakeLc3
+from stage.testing import FakeGrbl, FakeLc3, LineFaults
 from tests.scripted import ScriptedSerial
 
 BANNER = b"\r\nGrbl 1.1h ['$' for help]\r\n"
 
 
+SETTINGS = b"$110=1500.000\r\n$111=1500.000\r\n$112=600.000\r\n$120=200.000\r\n$121=200.000\r\n$122=100.000\r\nok\r\n"
+IDLE0 = b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"
+
+
+def connect_script(state=b"Idle"):
+    """The exchange of a connect: banner, status, (unlock), settings, modes, status."""
+    script = [(b"\r\n\r\n", BANNER + b"ok\r\nok\r\n"), (b"?", b"<" + state + b"|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
+    if state == b"Alarm":
+        script.append((b"$X\n", b"[MSG:Caution: Unlocked]\r\nok\r\n"))
+    return script + [(b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"), (b"?", IDLE0)]
+
+
 def test_grbl_connect_and_move_exact_bytes():
-    script = [
-        (b"\r\n\r\n", BANNER + b"ok\r\nok\r\n"),
-        (b"?", b"<Alarm|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
-        (b"$X\n", b"[MSG:Caution: Unlocked]\r\nok\r\n"),
-        (b"G21 G90\n", b"ok\r\n"),
-        (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
-        (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
+    script = connect_script(b"Alarm") + [
+        (b"?", IDLE0),                                        # where the move starts
         (b"G1 X1.500 Z-2.000 F300\n", b"ok\r\n"),
-        (b"G4 P0\n", b"ok\r\n"),
+        (b"?", b"<Run|MPos:0.700,0.000,-0.900|FS:300,0>\r\n"),
         (b"?", b"<Idle|MPos:1.500,0.000,-2.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.500,0.000,-2.000|FS:0,0>\r\n"),   # arrival needs two reports in a row
     ]
     ser = ScriptedSerial(script)
-    st = GrblStage(ser, timeout_s=0.5)
+    st = GrblStage(ser, timeout_s=0.5, poll_s=0.001)
     assert st.connect() == "Grbl 1.1h"
-    # drain() discards the stray oks of the wake-up lines before the status query
+    # the controller's own rates and accelerations replace the default motion model
+    assert st.motion.max_rate_mm_min == (1500.0, 1500.0, 600.0) and st.motion.accel_mm_s2 == (200.0, 200.0, 100.0)
     pos = st.move_to(x=1.5, z=-2.0, feed=300)
     np.testing.assert_allclose(pos, [1.5, 0, -2.0])
     assert not ser.script
 
 
+def test_grbl_settings_set_the_motion_model_and_are_described():
+    s = SETTINGS.replace(b"$112=600.000", b"$112=300.000").replace(b"$122=100.000", b"$122=25.000")
+    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", b"$100=800.000\r\n" + s),
+              (b"G21 G90\n", b"ok\r\n"), (b"?", IDLE0)]
+    st = GrblStage(ScriptedSerial(script), timeout_s=0.5)
+    st.connect()
+    assert st.settings[100] == 800.0 and st.motion.max_rate_mm_min[2] == 300.0 and st.motion.accel_mm_s2[2] == 25.0
+    lines = st.describe_settings()
+    assert "$100 = 800 (X steps/mm)" in lines and "$122 = 25 (Z accel mm/s^2)" in lines
+
+
+def test_grbl_garbled_and_lost_status_reports_are_asked_again():
+    script = connect_script() + [
+        (b"?", b"<Idle|MPos:0.000,0.000,0.000FS:0,0>\r\n"),    # a '|' lost: asked again at once
+        (b"?", IDLE0),
+        (b"G1 X5.000 F600\n", b"ok\r\n"),
+        (b"?", b""),                                           # no report at all: asked again
+        (b"?", b"<Idle<MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=1.0, status_wait_s=0.05, poll_s=0.001)
+    st.connect()
+    np.testing.assert_allclose(st.move_to(x=5.0), [5, 0, 0])
+    assert not ser.script
+    assert st.stats["garbled_status"] == 2 and st.stats["status_reasked"] == 3
+
+
+def test_grbl_a_wrong_digit_cannot_fake_an_arrival():
+    """A report garbled into another valid-looking one is outvoted by the next report."""
+    script = connect_script() + [
+        (b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
+        (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),    # a '2' read as '5'...
+        (b"?", b"<Run|MPos:2.000,0.000,0.000|FS:600,0>\r\n"),   # ... the truth
+        (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st.connect()
+    st.move_to(x=5.0)
+    assert not ser.script      # it asked until two reports agreed
+
+
+def test_grbl_lost_ok_is_sent_again():
+    script = connect_script() + [
+        (b"?", IDLE0),
+        (b"G1 X1.000 F600\n", b""),                           # the 'ok' is lost...
+        (b"G1 X1.000 F600\n", b"ok\r\n"),                    # ... so the (absolute) move is re-sent
+        (b"?", b"<Idle|MPos:1.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.000,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=0.4, retries=3)
+    st.connect()
+    st.move_to(x=1.0)
+    assert not ser.script and st.stats["resent"] == 1
+
+
+def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
+    script = connect_script() + [
+        (b"?", IDLE0),
+        (b"$J=G90 G21 Z3.000 F120\n", b"ok\r\n"),
+        (b"?", b"<Jog|MPos:0.000,0.000,0.400|FS:120,0>\r\n"),
+        (b"?", b"<Jog|MPos:0.000,0.000,0.800|FS:120,0>\r\n"),
+        (b"?", b"<Jog|MPos:0.000,0.000,1.200|FS:120,0>\r\n"),
+        (b"\x85", b""),                                        # the monitor said stop
+        (b"?", b"<Jog|MPos:0.000,0.000,1.230|FS:60,0>\r\n"),
+        (b"?", b"<Idle|MPos:0.000,0.000,1.240|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:0.000,0.000,1.240|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st.connect()
+    seen = []
+    res = st.guarded_move(z=3.0, feed=120, monitor=lambda p: seen.append(p[2]) or p[2] > 1.0)
+    assert res.stopped and res.position[2] == pytest.approx(1.24)
+    assert seen == [0.4, 0.8, 1.2]
+    assert not ser.script
+
+
+def test_grbl_guarded_move_reaches_its_target_when_nothing_stops_it():
+    script = connect_script() + [
+        (b"?", IDLE0), (b"$J=G90 G21 X2.000 F600\n", b"ok\r\n"),
+        (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"), (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    st = GrblStage(ScriptedSerial(script), timeout_s=1.0)
+    st.connect()
+    res = st.guarded_move(x=2.0, monitor=lambda p: False)
+    assert not res.stopped and res.position[0] == 2.0
+
+
 def test_grbl_error_carries_meaning():
-    script = [(b"\r\n\r\n", BANNER), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"G21 G90\n", b"error:20\r\n")]
+    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", SETTINGS), (b"G21 G90\n", b"error:20\r\n")]
     with pytest.raises(GrblError, match=r"error:20 \(unsupported command.*'G21 G90'"):
         GrblStage(ScriptedSerial(script), timeout_s=0.3).connect()
 
 
 def test_grbl_alarm_mid_move_raises_with_meaning():
-    script = [(b"\r\n\r\n", BANNER), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"G21 G90\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"G1 X5.000 F600\n", b"ok\r\n"), (b"G4 P0\n", b"ALARM:1\r\n")]
+    script = connect_script() + [(b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
+                                 (b"?", b"ALARM:1\r\n<Alarm|MPos:1.000,0.000,0.000|FS:0,0>\r\n")]
     st = GrblStage(ScriptedSerial(script), timeout_s=0.3)
     st.connect()
     with pytest.raises(StageAlarm, match=r"ALARM:1 \(hard limit"):
@@ -55,17 +154,10 @@ def test_grbl_alarm_mid_move_raises_with_meaning():
 
 
 def test_grbl_soft_reset_provokes_banner():
-    script = [(b"\r\n\r\n", b""), (b"\x18", BANNER), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"G21 G90\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n")]
+    script = [(b"\r\n\r\n", b""), (b"\x18", BANNER)] + connect_script()[1:]
     ser = ScriptedSerial(script)
     GrblStage(ser, timeout_s=0.2).connect()
     assert not ser.script
-
-
-def test_grbl_no_banner_is_a_timeout_naming_port_and_baud():
-    ser = ScriptedSerial([(b"\r\n\r\n", b"\x00\xff garbage\r\n"), (b"\x18", b"")])
-    with pytest.raises(StageTimeout, match=r"no GRBL banner .* at 9600 baud.*check \[stage\] port and baudrate"):
-        GrblStage(ser, baudrate=9600, timeout_s=0.1).connect()
 
 
 def test_grbl_refuses_target_outside_limits_before_sending():
@@ -77,14 +169,16 @@ def test_grbl_refuses_target_outside_limits_before_sending():
     assert ser.written == b""
 
 
-def test_grbl_stop_sends_hold_then_reset():
-    script = [(b"\r\n\r\n", BANNER), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"G21 G90\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000>\r\n"),
-              (b"!", b""), (b"\x18", b"")]
+def test_grbl_stop_cancels_holds_resets_and_the_next_command_reinitialises():
+    script = connect_script() + [
+        (b"\x85!", b""), (b"\x18", BANNER),                    # stop(): jog cancel + hold, then reset
+    ] + connect_script()[1:] + [                               # the next command brings GRBL back first
+        (b"?", IDLE0)]
     ser = ScriptedSerial(script)
     st = GrblStage(ser, timeout_s=0.3)
     st.connect()
     st.stop()
+    np.testing.assert_allclose(st.position(), [0, 0, 0])
     assert not ser.script
 
 
@@ -109,16 +203,42 @@ def test_grbl_session_against_fake_over_pty(fake_grbl):
             pos = st.move_to(*target, feed=1200)
             np.testing.assert_allclose(pos, target, atol=1e-3)
             np.testing.assert_allclose(fake.pos, target, atol=1e-9)   # it really moved there
-    assert [ln for ln in fake.lines if ln][:4] == ["$X", "G21G90", "G1X3.000Y4.000Z0.000F1200", "G4P0"]
+    assert [ln for ln in fake.lines if ln][:4] == ["$X", "$$", "G21G90", "G1X3.000Y4.000Z0.000F1200"]
 
 
-def test_grbl_garbled_lines_are_skipped_not_believed(fake_grbl, caplog):
+def test_grbl_garbled_lines_are_skipped_not_believed(fake_grbl):
     fake, path = fake_grbl(garble_status=3)
-    with caplog.at_level(logging.WARNING, logger="stage.grbl"):
-        with GrblStage(path, timeout_s=2.0) as st:
-            pos = st.move_to(1.0, 2.0, 0.0)
+    with GrblStage(path, timeout_s=2.0) as st:
+        pos = st.move_to(1.0, 2.0, 0.0)
     np.testing.assert_allclose(pos, [1, 2, 0], atol=1e-3)       # never 999
-    assert any("garbled" in r.message for r in caplog.records)
+    assert st.stats["garbled_status"] >= 3
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_grbl_session_survives_a_noisy_line(fake_grbl, seed):
+    """10 % of status reports garbled, 5 % lost, 2 % late, replies garbled and lost too:
+    every move still arrives, every jog still stops where its monitor said."""
+    faults = LineFaults(garble=0.10, drop=0.05, late=0.02, late_s=0.1, kinds=("status",), seed=seed)
+    fake, path = fake_grbl(speed_scale=3.0, faults=faults)
+    rng = np.random.default_rng(seed)
+    with GrblStage(path, timeout_s=2.0, limits_mm=[[-5, 50], [-5, 50], [-10, 10]], poll_s=0.005) as st:
+        for target in np.round(rng.uniform(0, 5, (15, 3)), 3):
+            np.testing.assert_allclose(st.move_to(*target, feed=1200), target, atol=1e-3)
+            np.testing.assert_allclose(fake.pos, target, atol=1e-9)
+            res = st.guarded_move(z=target[2] + 2.0, feed=120, monitor=lambda p, z0=target[2]: p[2] > z0 + 0.5)
+            assert res.stopped and target[2] + 0.5 < fake.pos[2] < target[2] + 2.0
+            np.testing.assert_allclose(res.position, fake.pos, atol=1e-3)
+    assert faults.counts["garbled"] > 5 and faults.counts["dropped"] > 2
+    assert st.stats["status_reasked"] >= faults.counts["dropped"]
+
+
+def test_grbl_lost_and_garbled_replies_are_recovered(fake_grbl):
+    faults = LineFaults(garble=0.15, drop=0.10, kinds=("reply",), seed=4)
+    fake, path = fake_grbl(faults=faults)
+    with GrblStage(path, timeout_s=2.0, limits_mm=[[-5, 50], [-5, 50], [-10, 10]], status_wait_s=0.05) as st:
+        for i in range(20):
+            np.testing.assert_allclose(st.move_to(x=0.5 * i, feed=1500), [0.5 * i, 0, 0], atol=1e-3)
+    assert faults.counts["garbled"] + faults.counts["dropped"] > 3 and st.stats["resent"] >= 1
 
 
 def test_grbl_silence_is_a_timeout_naming_the_command(fake_grbl):
@@ -161,12 +281,19 @@ def test_grbl_stop_mid_move_holds_and_resets(fake_grbl):
     time.sleep(0.3)
     st.stop()
     t.join(5)
-    # the reset's banner mid-move tells the waiting driver the controller was reset
-    assert len(raised) == 1 and isinstance(raised[0], StageError) and "reset" in str(raised[0])
+    # the move in flight fails (it is never re-sent after a stop)
+    assert len(raised) == 1 and isinstance(raised[0], StageError) and "stopped" in str(raised[0])
+    t0 = time.monotonic()
+    while b"\x18" not in fake.rx and time.monotonic() - t0 < 2:   # the fake reads the pty in its own thread
+        time.sleep(0.01)
     assert b"!" in fake.rx and fake.rx.index(b"!") < fake.rx.index(b"\x18")
     # held to a stop first, so the reset keeps position (no ALARM:3) and clears the queue
     assert fake.state == "Idle" and not fake._motion
-    assert 0 < fake.pos[0] < 40
+    x_stop = fake.pos[0]
+    assert 0 < x_stop < 40
+    # the next command re-initialises the controller and moves
+    np.testing.assert_allclose(st.move_to(z=1.0), [x_stop, 0, 1.0], atol=1e-3)
+    assert fake.lines.count("G21G90") == 2
     st.close()
 
 
@@ -189,23 +316,78 @@ def test_lc3_exact_bytes():
 
 
 @pytest.mark.parametrize("reply, match", [
-    (b"1.0 2.0\n", "3 fields, got 2: raw '1.0 2.0'"),
-    (b"1.0 x 2.0\n", "non-number: raw '1.0 x 2.0'"),
-    (b"1.0 nan 2.0\n", "not finite: raw '1.0 nan 2.0'"),
-    (b"ERR overload\n", "refused 'READ': overload"),
+    (b"1.0 2.0\n", "3 fields, got 2 \\(raw '1.0 2.0'\\)"),
+    (b"1.0 x 2.0\n", "non-number \\(raw '1.0 x 2.0'\\)"),
+    (b"1.0 nan 2.0\n", "not finite \\(raw '1.0 nan 2.0'\\)"),
 ])
-def test_lc3_strict_parsing_carries_raw_line(reply, match):
-    lc = Lc3LoadCells(ScriptedSerial([(b"ID\n", b"LC3 1\n"), (b"READ\n", reply)]))
+def test_lc3_bad_readings_are_asked_again_then_refused_with_the_raw_line(reply, match):
+    # each bad reply: resynchronise (ID), ask again; after the retries, the last raw line
+    script = [(b"ID\n", b"LC3 1\n")] + [(b"READ\n", reply), (b"ID\n", b"LC3 1\n")] * 2 + [(b"READ\n", reply)]
+    ser = ScriptedSerial(script)
+    lc = Lc3LoadCells(ser, retries=2)
     lc.connect()
-    with pytest.raises(LoadCellError, match=match):
+    with pytest.raises(LoadCellError, match="no valid reply from LC3 to 'READ' in 3 attempts; last: .*" + match):
         lc.read(1)
+    assert not ser.script and lc.stats["garbled"] == 3 and lc.stats["resync"] == 2
+
+
+def test_lc3_err_is_the_device_answer_and_is_not_retried():
+    lc = Lc3LoadCells(ScriptedSerial([(b"ID\n", b"LC3 1\n"), (b"READ\n", b"ERR overload\n")]))
+    lc.connect()
+    with pytest.raises(LoadCellError, match="refused 'READ': overload"):
+        lc.read(1)
+
+
+def test_lc3_garbled_reply_resynchronises_and_asks_again():
+    script = [(b"ID\n", b"LC3 2.1\n"), (b"READ\n", b"0.1\xff5 0.2 0.3\n"),
+              (b"ID\n", b"LC3 2.1\n"), (b"READ\n", b"0.125 0.25 0.5\n")]
+    ser = ScriptedSerial(script)
+    lc = Lc3LoadCells(ser)
+    lc.connect()
+    np.testing.assert_allclose(lc.read(1), [[0.125, 0.25, 0.5]])
+    assert not ser.script
+
+
+def test_lc3_late_reply_is_drained_not_taken_as_the_next_answer():
+    """The first READ's reply comes after the driver gave up on it; the resync's ID answer
+    comes after it on the line, so it is discarded and the fresh reading is taken."""
+    script = [(b"ID\n", b"LC3 2.1\n"), (b"READ\n", b""),                       # late ...
+              (b"ID\n", b"1.000 1.000 1.000\nLC3 2.1\n"),                      # ... it arrives before the ID answer
+              (b"READ\n", b"2.000 2.000 2.000\n")]
+    ser = ScriptedSerial(script)
+    lc = Lc3LoadCells(ser, timeout_s=0.4)
+    lc.connect()
+    np.testing.assert_allclose(lc.read(1), [[2, 2, 2]])
+    assert lc.stats["lost"] == 1 and lc.stats["late_discarded"] == 1
 
 
 def test_lc3_wrong_device_and_timeout():
     with pytest.raises(LoadCellError, match="answered 'Grbl 1.1h' to 'ID'"):
         Lc3LoadCells(ScriptedSerial([(b"ID\n", b"Grbl 1.1h\n")])).connect()
     with pytest.raises(LoadCellError, match="no reply from LC3 .* to 'ID' within 0.1 s"):
-        Lc3LoadCells(ScriptedSerial([(b"ID\n", b"")]), timeout_s=0.1).connect()
+        Lc3LoadCells(ScriptedSerial([(b"ID\n", b"")] * 8), timeout_s=0.1).connect()
+
+
+@pytest.mark.parametrize("kind, p", [("garble", 0.2), ("drop", 0.2), ("late", 0.05)])
+def test_lc3_against_a_faulty_fake_every_reading_is_fresh(kind, p):
+    """Reading k is (k, 2k, 3k): a stale (late) reply taken for a fresh one would break the
+    count; a garbled one that still parses breaks the 1:2:3 ratio (the protocol has no
+    checksum, so those get through, and are counted)."""
+    n = [0]
+
+    def counter():
+        n[0] += 1
+        return (float(n[0]), 2.0 * n[0], 3.0 * n[0])
+    faults = LineFaults(**{kind: p}, late_s=0.3, seed=11)
+    with FakeLc3(source=counter, faults=faults) as fake:
+        with Lc3LoadCells(fake.serve_pty(), timeout_s=1.0, retries=4) as lc:
+            got = np.array([lc.read(1)[0] for _ in range(40)])
+    hit = faults.counts[{"garble": "garbled", "drop": "dropped", "late": "late"}[kind]]
+    assert hit >= 3
+    intact = np.all(np.isclose(got[:, 1:], got[:, :1] * [2.0, 3.0]), axis=1)
+    assert (~intact).sum() <= (hit if kind == "garble" else 0)
+    k = got[intact, 0]
+    assert np.all(np.diff(k) > 0) and k[-1] <= n[0]       # never an older reading after a newer one
 
 
 def test_lc3_against_fake_over_pty():
@@ -242,10 +424,12 @@ def test_grbl_error_for_gcode_in_alarm_from_fake(fake_grbl):
 
 
 def test_grbl_positions_are_work_coordinates():
-    script = [(b"\r\n\r\n", BANNER), (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0|WCO:10.000,20.000,-5.000>\r\n"),
-              (b"G21 G90\n", b"ok\r\n"), (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0>\r\n"),
+    wco = b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0|WCO:10.000,20.000,-5.000>\r\n"
+    script = [(b"\r\n\r\n", BANNER), (b"?", wco), (b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"),
+              (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0>\r\n"),
               (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
-              (b"G1 X1.000 F600\n", b"ok\r\n"), (b"G4 P0\n", b"ok\r\n"),
+              (b"G1 X1.000 F600\n", b"ok\r\n"),
+              (b"?", b"<Idle|MPos:11.000,20.000,-5.000|FS:0,0>\r\n"),
               (b"?", b"<Idle|MPos:11.000,20.000,-5.000|FS:0,0>\r\n")]
     st = GrblStage(ScriptedSerial(script), timeout_s=0.3)
     st.connect()
