@@ -94,6 +94,7 @@ class GrblStage(Stage):
         self._io = None
         self._ser = None
         self._awaiting = None       # the line whose reply is outstanding
+        self._t_report = 0.0        # when the last status report was made (time.monotonic)
         self._stops = 0             # stop() count: an operation in flight when it changes fails
         self._reset_sent = False    # stop() reset the controller: its banner is still to come
         self._reinit = False        # ... and it must be brought back before the next command
@@ -287,6 +288,8 @@ class GrblStage(Stage):
                     break
                 kind = self._line(raw)
                 if kind == "status":
+                    # the report was made between the question and its arrival
+                    self._t_report = 0.5 * (now + time.monotonic())
                     return self.state
                 if kind == "garbled_status":
                     self.stats["status_reasked"] += 1
@@ -365,6 +368,8 @@ class GrblStage(Stage):
         ``monitor(position)`` asks to stop."""
         agree = 0
         idle_since = None
+        last = None          # (time, position) of the previous report, for the velocity
+        call_s = 0.0         # how long the monitor's last call took (its load-cell reading)
         while True:
             t_loop = time.monotonic()
             got = self._status(min(self.timeout_s, max(0.0, deadline - time.monotonic()) + self.status_wait_s))
@@ -373,8 +378,19 @@ class GrblStage(Stage):
                 raise StageTimeout(f"no status report from GRBL while waiting for {cmd!r}")
             if self.state == "Alarm":
                 raise StageAlarm(0, f"controller in alarm after {cmd!r}")
-            if monitor is not None and monitor(self._pos.copy()):
-                return "stopped"
+            if monitor is not None:
+                # the monitor reads the load cells after this report: give it the position
+                # predicted for the middle of that reading, from the velocity between the
+                # last two reports (at 2.5 mm/s a 10 ms lag would be 0.025 mm of depth)
+                t_rep = self._t_report
+                v = (self._pos - last[1]) / (t_rep - last[0]) if last is not None and t_rep > last[0] else 0.0
+                last = (t_rep, self._pos.copy())
+                t0 = time.monotonic()
+                ahead = self._pos + v * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos
+                stop = monitor(ahead)
+                call_s = time.monotonic() - t0
+                if stop:
+                    return "stopped"
             idle = self.state == "Idle"
             if idle and self._at(target):
                 agree += 1
@@ -440,10 +456,19 @@ class GrblStage(Stage):
         time.sleep(max(0.0, float(seconds)))
 
     def position(self) -> np.ndarray:
+        """Where the stage is: two status reports in a row that agree (a report garbled into
+        a valid-looking one, "18.000" read as "1.000", must not become a move's start)."""
         self._begin()
-        if self._status(self.timeout_s) is None:
-            raise StageTimeout(f"no status report from GRBL to '?' within {self.timeout_s:g} s")
-        return self._pos.copy()
+        deadline = time.monotonic() + self.timeout_s
+        last = None
+        while time.monotonic() < deadline:
+            if self._status(max(0.0, deadline - time.monotonic())) is None:
+                break
+            if self.state in ("Run", "Jog", "Home") or (
+                    last is not None and np.all(np.abs(self._pos - last) <= self.tolerance_mm)):
+                return self._pos.copy()   # still, and confirmed; or moving (no one place to confirm)
+            last = self._pos.copy()
+        raise StageTimeout(f"no two agreeing status reports from GRBL within {self.timeout_s:g} s")
 
     def stop(self) -> None:
         """Jog cancel (0x85), feed hold (``!``), and once the hold has had time to

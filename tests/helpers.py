@@ -36,13 +36,21 @@ def _sections(text):
     return out
 
 
-def small_config(tmp_path: Path, time_scale=0.0, extra="", name="job.toml") -> Path:
-    """The small test job, with ``extra``'s keys added to (or replacing) its sections."""
-    base = _sections(SMALL.format(time_scale=time_scale))
+def _merge(base: dict, extra: str) -> dict:
+    """``extra``'s keys added to (or replacing) the sections of ``base``."""
     for sec, lines in _sections(extra).items():
         keys = {ln.split("=")[0].strip() for ln in lines if "=" in ln}
         kept = [ln for ln in base.get(sec, []) if ln.split("=")[0].strip() not in keys]
-        base[sec] = kept + lines
+        base[sec] = kept + [ln for i, ln in enumerate(lines)
+                            if "=" not in ln or ln.split("=")[0].strip() not in
+                            {x.split("=")[0].strip() for x in lines[i + 1:] if "=" in x}]
+    return base
+
+
+def small_config(tmp_path: Path, time_scale=0.0, extra="", name="job.toml") -> Path:
+    """The small test job, with ``extra``'s keys added to (or replacing) its sections
+    (a key given twice in ``extra``: the later one)."""
+    base = _merge(_sections(SMALL.format(time_scale=time_scale)), extra)
     if not extra.strip().startswith("[") and extra.strip():
         base.setdefault("[scan]", []).append(extra)  # malformed on purpose
     text = "\n".join(f"{sec}\n" + "\n".join(lines) + "\n" for sec, lines in base.items())

@@ -5,15 +5,15 @@ import pytest
 import maps
 from stage.phantom import Phantom
 from stage.rig import SimRig, paper_probe_psi
-from stage.testing import FakeGrbl, FakeLc3
-from tests.helpers import cli
+from stage.testing import FakeGrbl, FakeLc3, LineFaults
+from tests.helpers import cli, small_config
 
 
-@pytest.fixture
-def rigged(tmp_path):
-    """A FakeGrbl and a FakeLc3 whose readings follow the fake stage over the simulated sample."""
-    rig = SimRig(Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
-    grbl = FakeGrbl(start_in_alarm=True, speed_scale=50.0)
+def bench(tmp_path, *, phantom=None, faults=None, speed_scale=50.0, extra=""):
+    """A FakeGrbl and a FakeLc3 on ptys whose readings follow the fake stage over a
+    simulated sample, and a config that drives them."""
+    rig = SimRig(phantom or Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
+    grbl = FakeGrbl(start_in_alarm=True, speed_scale=speed_scale, faults=faults)
 
     def reading():
         if not np.array_equal(rig.position, grbl.pos):
@@ -21,25 +21,28 @@ def rigged(tmp_path):
         return rig.read(1)[0]
     lc3 = FakeLc3(source=reading)
     gport, lport = grbl.serve_pty(), lc3.serve_pty()
-    cfg = tmp_path / "hw.toml"
-    cfg.write_text(f"""
+    cfg = small_config(tmp_path, name="hw.toml", extra=f"""
 [stage]
 driver = "grbl"
 port = "{gport}"
 feed_mm_min = 1200.0
+poll_s = 0.002
 
 [loadcells]
 driver = "lc3"
 port = "{lport}"
 
-[scan]
-x_mm = [10.0, 14.0]
-y_mm = [8.0, 11.0]
-
 [probe]
 samples = 3
 settle_s = 0.0
-""")
+""" + extra)
+    return cfg, grbl, lc3, rig
+
+
+@pytest.fixture
+def rigged(tmp_path):
+    # a search-mode ramp needs the fake to move slowly enough for a dozen readings
+    cfg, grbl, lc3, rig = bench(tmp_path, speed_scale=5.0, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 11.0]\n")
     yield cfg, grbl, lc3
     grbl.close()
     lc3.close()
@@ -52,6 +55,9 @@ def test_hardware_check_reports_banner_position_reading(rigged):
     assert "connected: Grbl 1.1h" in r.stdout and "connected: LC3 2.1" in r.stdout
     assert "position: X 0.000  Y 0.000  Z 0.000 mm" in r.stdout and "reading: tau = [" in r.stdout
     assert "$X" in grbl.lines       # it left the alarm state as configured
+    # the controller's settings, and the motion model they give
+    assert "$110 = 1500 (X max rate mm/min)" in r.stdout and "$122 = 100 (Z accel mm/s^2)" in r.stdout
+    assert "motion model: max rates [1500.0, 1500.0, 600.0] mm/min, accelerations [200.0, 200.0, 100.0]" in r.stdout
 
 
 def test_hardware_check_says_what_is_wrong(tmp_path):
@@ -79,10 +85,46 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     r = cli("scan", cfg, "-o", out, "--no-plot", timeout=300)
     assert r.returncode == 0, r.stderr
     s = maps.read_samples(out)
-    assert s.done.all() and len(s.x) == 20
+    assert s.done.all() and s.usable.all() and len(s.x) == 20
     # the map over the small ball: stiffer at its centre (12, 10) than at the corner
     k = dict(zip(zip(s.x, s.y), s.stiffness))
     assert k[(12.0, 10.0)] > 3 * k[(10.0, 8.0)]
+    # the surface was found where the sample is (Z = 10), within the ramp's resolution
+    np.testing.assert_allclose(s.surface_z, 10.0, atol=0.06)
     assert maps.read_meta(out)["sim"] is None
-    moves = [ln for ln in grbl.lines if ln.startswith("G1")]
-    assert len(moves) == 1 + 3 * 20
+    # each point: a descent and a ramp, both jogs (but the first point's descent: with no
+    # neighbour to predict from, its slow search starts at travel height); every ramp ends
+    # with a jog cancel at depth
+    jogs = [ln for ln in grbl.lines if ln.startswith("$J=")]
+    assert len(jogs) == 2 * 20 - 1 and grbl.rx.count(b"\x85") >= 20
+
+
+def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path):
+    """The real-protocol drivers against fakes whose status reports are 2 % garbled and
+    1 % lost: the scan completes in one run with every point, near the true stiffness."""
+    faults = LineFaults(garble=0.02, drop=0.01, kinds=("status",), seed=5)
+    ph = Phantom(size_mm=(40.0, 30.0, 15.0), inclusions=())
+    cfg, grbl, lc3, rig = bench(tmp_path, phantom=ph, faults=faults, extra="""
+[scan]
+x_mm = [2.0, 26.0]
+y_mm = [2.0, 21.0]
+
+[probe]
+surface = "fixed"
+samples = 2
+""")
+    out = tmp_path / "noisy.h5"
+    try:
+        r = cli("scan", cfg, "-o", out, "--no-plot", timeout=600)
+    finally:
+        grbl.close()
+        lc3.close()
+    assert r.returncode == 0, r.stderr
+    s = maps.read_samples(out)
+    assert len(s.x) == 500 and s.done.all() and s.usable.all()
+    assert maps.read_meta(out)["status"] == "complete"
+    truth = ph.stiffness(s.x, s.y)
+    assert np.median(np.abs(s.stiffness / truth - 1)) < 0.1
+    # the faults were there, and the driver saw (and recovered from) them
+    assert faults.counts["garbled"] > 40 and faults.counts["dropped"] > 20
+    assert "stage: the serial line needed" in r.stdout and "status reasked" in r.stdout

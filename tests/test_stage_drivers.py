@@ -29,7 +29,7 @@ def connect_script(state=b"Idle"):
 
 def test_grbl_connect_and_move_exact_bytes():
     script = connect_script(b"Alarm") + [
-        (b"?", IDLE0),                                        # where the move starts
+        (b"?", IDLE0), (b"?", IDLE0),                         # where the move starts: two reports agree
         (b"G1 X1.500 Z-2.000 F300\n", b"ok\r\n"),
         (b"?", b"<Run|MPos:0.700,0.000,-0.900|FS:300,0>\r\n"),
         (b"?", b"<Idle|MPos:1.500,0.000,-2.000|FS:0,0>\r\n"),
@@ -59,7 +59,7 @@ def test_grbl_settings_set_the_motion_model_and_are_described():
 def test_grbl_garbled_and_lost_status_reports_are_asked_again():
     script = connect_script() + [
         (b"?", b"<Idle|MPos:0.000,0.000,0.000FS:0,0>\r\n"),    # a '|' lost: asked again at once
-        (b"?", IDLE0),
+        (b"?", IDLE0), (b"?", IDLE0),
         (b"G1 X5.000 F600\n", b"ok\r\n"),
         (b"?", b""),                                           # no report at all: asked again
         (b"?", b"<Idle<MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
@@ -77,7 +77,7 @@ def test_grbl_garbled_and_lost_status_reports_are_asked_again():
 def test_grbl_a_wrong_digit_cannot_fake_an_arrival():
     """A report garbled into another valid-looking one is outvoted by the next report."""
     script = connect_script() + [
-        (b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
+        (b"?", IDLE0), (b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
         (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),    # a '2' read as '5'...
         (b"?", b"<Run|MPos:2.000,0.000,0.000|FS:600,0>\r\n"),   # ... the truth
         (b"?", b"<Idle|MPos:5.000,0.000,0.000|FS:0,0>\r\n"),
@@ -92,7 +92,7 @@ def test_grbl_a_wrong_digit_cannot_fake_an_arrival():
 
 def test_grbl_lost_ok_is_sent_again():
     script = connect_script() + [
-        (b"?", IDLE0),
+        (b"?", IDLE0), (b"?", IDLE0),
         (b"G1 X1.000 F600\n", b""),                           # the 'ok' is lost...
         (b"G1 X1.000 F600\n", b"ok\r\n"),                    # ... so the (absolute) move is re-sent
         (b"?", b"<Idle|MPos:1.000,0.000,0.000|FS:0,0>\r\n"),
@@ -107,7 +107,7 @@ def test_grbl_lost_ok_is_sent_again():
 
 def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
     script = connect_script() + [
-        (b"?", IDLE0),
+        (b"?", IDLE0), (b"?", IDLE0),
         (b"$J=G90 G21 Z3.000 F120\n", b"ok\r\n"),
         (b"?", b"<Jog|MPos:0.000,0.000,0.400|FS:120,0>\r\n"),
         (b"?", b"<Jog|MPos:0.000,0.000,0.800|FS:120,0>\r\n"),
@@ -123,13 +123,15 @@ def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
     seen = []
     res = st.guarded_move(z=3.0, feed=120, monitor=lambda p: seen.append(p[2]) or p[2] > 1.0)
     assert res.stopped and res.position[2] == pytest.approx(1.24)
-    assert seen == [0.4, 0.8, 1.2]
+    # the monitor sees each report's position, carried forward by the jog's velocity to the
+    # moment of its reading (the first report has no velocity yet)
+    assert len(seen) == 3 and seen[0] == 0.4 and 0.8 <= seen[1] < 1.2 and 1.2 <= seen[2] < 1.6
     assert not ser.script
 
 
 def test_grbl_guarded_move_reaches_its_target_when_nothing_stops_it():
     script = connect_script() + [
-        (b"?", IDLE0), (b"$J=G90 G21 X2.000 F600\n", b"ok\r\n"),
+        (b"?", IDLE0), (b"?", IDLE0), (b"$J=G90 G21 X2.000 F600\n", b"ok\r\n"),
         (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"), (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"),
     ]
     st = GrblStage(ScriptedSerial(script), timeout_s=1.0)
@@ -145,7 +147,7 @@ def test_grbl_error_carries_meaning():
 
 
 def test_grbl_alarm_mid_move_raises_with_meaning():
-    script = connect_script() + [(b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
+    script = connect_script() + [(b"?", IDLE0), (b"?", IDLE0), (b"G1 X5.000 F600\n", b"ok\r\n"),
                                  (b"?", b"ALARM:1\r\n<Alarm|MPos:1.000,0.000,0.000|FS:0,0>\r\n")]
     st = GrblStage(ScriptedSerial(script), timeout_s=0.3)
     st.connect()
@@ -173,7 +175,7 @@ def test_grbl_stop_cancels_holds_resets_and_the_next_command_reinitialises():
     script = connect_script() + [
         (b"\x85!", b""), (b"\x18", BANNER),                    # stop(): jog cancel + hold, then reset
     ] + connect_script()[1:] + [                               # the next command brings GRBL back first
-        (b"?", IDLE0)]
+        (b"?", IDLE0), (b"?", IDLE0)]
     ser = ScriptedSerial(script)
     st = GrblStage(ser, timeout_s=0.3)
     st.connect()
@@ -427,6 +429,7 @@ def test_grbl_positions_are_work_coordinates():
     wco = b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0|WCO:10.000,20.000,-5.000>\r\n"
     script = [(b"\r\n\r\n", BANNER), (b"?", wco), (b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"),
               (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0>\r\n"),
+              (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
               (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
               (b"G1 X1.000 F600\n", b"ok\r\n"),
               (b"?", b"<Idle|MPos:11.000,20.000,-5.000|FS:0,0>\r\n"),
