@@ -139,6 +139,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "surface_tilt_deg": Key([0.0, 0.0], "the real surface's tilt [about X, about Y], degrees (not told to the scan)", "vec2",
                                 lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees"),
         "surface_bow_mm": Key(0.0, "the strip's centre stands this much nearer the probe than its ends, mm", "float"),
+        "surface_offset_mm": Key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm", "float"),
     },
     "map": {
         "spacing_mm": Key(0.1, "map grid spacing, mm", "float", _pos),

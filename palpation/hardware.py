@@ -69,8 +69,9 @@ def build_rig(cfg: Config, psi=None, sample=None) -> SimRig:
     z0 = cfg["scan"]["surface_z_mm"] - cfg["scan"]["safe_z_mm"]
     try:
         rig = SimRig(build_phantom(cfg) if sample is None else sample, probe_psi(cfg) if psi is None else psi,
-                     cfg["probe"]["surface_normal"],
-                     cfg["probe"]["surface_tangent"], cfg["scan"]["surface_z_mm"], nominal=nominal,
+                     cfg["probe"]["surface_normal"], cfg["probe"]["surface_tangent"],
+                     cfg["scan"]["surface_z_mm"] + (cfg["sim.phantom"]["surface_offset_mm"] if sample is None else 0.0),
+                     nominal=nominal,
                      actual=actual, loadcells=lc, seed=s["seed"])
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim] robot mismatch: {exc}") from None

@@ -171,3 +171,49 @@ def test_hashed_noise_is_a_pure_function_and_well_distributed():
     z = hashed_normals([9], 100001)
     assert len(z) == 100001 and abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
     assert abs(np.corrcoef(z[:-1], z[1:])[0, 1]) < 0.01
+
+
+def test_path_readings_are_the_readings_one_by_one(rng):
+    rig = make_rig(seed=3)
+    rig.phantom = Phantom(surface_tilt_deg=(1.0, -0.6), surface_bow_mm=0.2)
+    P = np.column_stack([rng.uniform(-2, 64, 400), rng.uniform(-2, 22, 400), rng.uniform(9.0, 11.5, 400)])
+    one_by_one = []
+    for p in P:
+        rig.moved(p)
+        one_by_one.append(rig.read(1)[0])
+    np.testing.assert_array_equal(rig.path_readings(P), np.array(one_by_one))
+
+
+def test_guarded_move_stops_after_its_deceleration_and_keeps_one_friction():
+    rig = make_rig()
+    m = MotionModel(max_rate_mm_min=(600, 600, 600), accel_mm_s2=(100, 100, 100))
+    st = SimStage(sim_rig=rig, motion=m, sim_monitor_period_s=0.01)
+    with st:
+        st.move_to(12.0, 10.0, 9.0)
+        t0 = st.elapsed_s
+        seen = []
+
+        def monitor(p):
+            seen.append((p[2], rig.read(1)[0]))
+            return p[2] >= 10.2
+        res = st.guarded_move(z=12.0, feed=120, monitor=monitor)     # 2 mm/s: 0.02 mm per report
+    assert res.stopped
+    z = np.array([s[0] for s in seen])
+    np.testing.assert_allclose(np.diff(z), 0.02, atol=1e-9)
+    assert res.position[2] == pytest.approx(z[-1] + 2.0 ** 2 / (2 * 100))   # v^2 / 2a past the trigger
+    # in free space the readings of one move differ by noise alone (one friction draw)
+    free = np.array([s[1] for s, zz in zip(seen, z) if zz < 9.9])
+    lc = rig.loadcells
+    assert np.std(free, axis=0).max() < 2 * lc.noise_n
+    assert st.elapsed_s - t0 == pytest.approx(m.move_time([12, 10, 9], res.position, 120))
+
+
+def test_surface_tilt_and_bow():
+    ph = Phantom(surface_tilt_deg=(1.0, -0.6), surface_bow_mm=0.2)
+    L, W = 62.0, 20.0
+    assert ph.surface_height(L / 2, W / 2) == pytest.approx(0.2)                      # the bow, at the centre
+    assert ph.surface_height(0, W / 2) == pytest.approx(-math.tan(math.radians(-0.6)) * (-L / 2))
+    assert ph.surface_height(L / 2, W) - ph.surface_height(L / 2, 0) == pytest.approx(math.tan(math.radians(1.0)) * W)
+    rig = make_rig()
+    rig.phantom = ph
+    assert rig.surface_z_at(L / 2, W / 2) == pytest.approx(10.0 - 0.2)

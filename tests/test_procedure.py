@@ -1,0 +1,271 @@
+"""The probing procedure and the engine on the simulated rig: force sensing at a fixed
+configuration, the force-depth fit, surface prediction, surface search on a tilted and
+bowed sample, contact and no contact, the force limit at every reading, failures inside
+a point, honest outcomes, and pricing by the same procedure."""
+import os
+
+import numpy as np
+import pytest
+
+import estimator as est
+import maps
+from maps import scanfile
+from maps.forcedepth import bin_force_depth, fit_force_depth
+from palpation import config, run
+from palpation.errors import RunFailed
+from palpation.procedure import ForceSensor, ProbeSettings, SurfacePredictor
+from stage.phantom import Phantom
+from tests.helpers import cli, one_line_error, small_config
+
+QUIET = open(os.devnull, "w")
+
+
+def job(tmp_path, extra="", name="job.toml"):
+    return config.load(small_config(tmp_path, extra=extra, name=name))
+
+
+def scan(cfg, path, **kw):
+    return run.run_scan(cfg, path, save_picture=False, progress_stream=QUIET, **kw)
+
+
+def true_stiffness(cfg, s):
+    from palpation.hardware import build_phantom
+    return build_phantom(cfg).stiffness(s.x, s.y)
+
+
+def test_force_sensor_is_the_estimator_at_its_configuration(rng):
+    params = est.RobotParams.paper()
+    psi = np.radians([60.0, 20.0])
+    prior = est.ContactPrior.point_contact([-1, 0, 0], [0, 1, 0])
+    fs = ForceSensor(psi, params, prior)
+    tau = rng.normal(0, 2, (50, 3))
+    free = rng.normal(0, 2, (50, 3))
+    np.testing.assert_allclose(fs.wrench(tau, free), est.sense_wrench(psi, tau, params, prior, tau_free=free),
+                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(fs.wrench(tau), est.sense_wrench(psi, tau, params, prior), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(fs.normal_force(tau, free), est.normal_force(psi, tau, params, prior, tau_free=free),
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_force_depth_fit_slope_zero_and_residual(rng):
+    d = np.linspace(0.0, 0.5, 6)
+    fit = fit_force_depth(d, 0.3 * (d + 0.07))          # F = k (d - d0), d0 = -0.07
+    assert fit.stiffness == pytest.approx(0.3) and fit.zero_depth_mm == pytest.approx(-0.07)
+    assert fit.rms_n == pytest.approx(0.0, abs=1e-15) and fit.points == 6
+    # a shift of every depth moves the zero, never the slope (the contact-threshold offset)
+    shifted = fit_force_depth(d + 0.1, 0.3 * (d + 0.07))
+    assert shifted.stiffness == pytest.approx(0.3) and shifted.zero_depth_mm == pytest.approx(0.03)
+    noisy = fit_force_depth(d, 0.3 * d + rng.normal(0, 0.002, d.shape))
+    assert noisy.rms_n == pytest.approx(0.002, rel=0.8) and noisy.stiffness == pytest.approx(0.3, rel=0.05)
+    # non-finite points are skipped; one point, or one depth, is no line
+    assert fit_force_depth([0.1, np.nan, 0.3], [1.0, 2.0, 3.0]).stiffness == pytest.approx(10.0)
+    assert np.isnan(fit_force_depth([0.1], [1.0]).stiffness)
+    assert np.isnan(fit_force_depth([0.2, 0.2], [1.0, 2.0]).stiffness)
+    with pytest.raises(ValueError, match="same length"):
+        fit_force_depth([0, 1], [1])
+
+
+def test_bin_force_depth_means_per_interval():
+    d = np.array([0.01, 0.04, 0.12, 0.13, 0.5, 0.6, -0.1])
+    f = np.array([1.0, 3.0, 5.0, 7.0, 9.0, 100.0, 100.0])
+    depths, forces = bin_force_depth(d, f, 0.5, 5)
+    np.testing.assert_allclose(depths[[0, 1, 4]], [0.025, 0.125, 0.5])
+    np.testing.assert_allclose(forces[[0, 1, 4]], [2.0, 6.0, 9.0])     # beyond the range: left out
+    assert np.isnan(depths[2]) and np.isnan(forces[3])
+
+
+def _settings(**kw):
+    base = dict(surface="search", surface_z_mm=10.0, safe_z_mm=2.0, depth_mm=0.5, depth_steps=5, samples=10,
+                settle_s=0.2, max_force_n=2.0, contact_force_n=0.02, search_range_mm=2.0, approach_margin_mm=0.1,
+                feed_mm_min=600.0, approach_feed_mm_min=150.0, baseline="each")
+    base.update(kw)
+    return ProbeSettings(**base)
+
+
+def test_surface_predictor_plane_margin_and_fallback(rng):
+    p = SurfacePredictor(1.0, _settings())
+    assert p.predict(5, 5) == (10.0, 2.0)                     # nothing probed: the config, the whole range
+    plane = lambda x, y: 9.5 + 0.017 * x - 0.01 * y          # a 1 degree tilt
+    for x in range(3, 8):
+        p.add(x, 4.0, plane(x, 4.0))
+    p.add(3, 5.0, plane(3, 5.0))
+    z, margin = p.predict(4.0, 5.0)
+    assert z == pytest.approx(plane(4.0, 5.0), abs=1e-12) and margin == pytest.approx(0.1)
+    noisy = SurfacePredictor(1.0, _settings())
+    for x in range(3, 8):
+        for y in (3.0, 4.0):
+            noisy.add(x, y, plane(x, y) + rng.normal(0, 0.01))
+    z, margin = noisy.predict(5.0, 5.0)
+    assert abs(z - plane(5.0, 5.0)) < 0.05 and 0.1 < margin < 0.2   # the scatter widens the margin
+    far = SurfacePredictor(1.0, _settings())
+    far.add(0, 0, 9.0)
+    assert far.predict(10, 10) == (10.0, 2.0)                 # no neighbour within two steps
+
+
+TILTED = """
+[scan]
+x_mm = [2.0, 58.0]
+y_mm = [4.0, 16.0]
+step_mm = 2.0
+
+[sim.phantom]
+size_mm = [62.0, 20.0, 15.0]
+surface_tilt_deg = [1.0, -0.6]
+surface_bow_mm = 0.2
+"""
+
+
+def test_surface_search_on_a_tilted_bowed_sample_measures_stiffness_and_height(tmp_path):
+    cfg = job(tmp_path, TILTED)
+    res = scan(cfg, tmp_path / "search.h5")
+    s = maps.read_samples(res.path)
+    assert s.usable.all()
+    err = np.abs(s.stiffness / true_stiffness(cfg, s) - 1)
+    assert np.median(err) <= 0.05
+    from palpation.hardware import build_rig
+    z_true = build_rig(cfg).surface_z_at(s.x, s.y)
+    assert np.median(np.abs(s.surface_z - z_true)) <= 0.05
+    # the stored force-depth points reproduce the stored stiffness (one fit for both)
+    i = len(s.x) // 2
+    assert fit_force_depth(s.depths[i], s.forces[i]).stiffness == pytest.approx(s.stiffness[i], rel=1e-12)
+    assert s.depths.shape == (len(s.x), cfg["probe"]["depth_steps"])
+    # the height map is stored beside the stiffness map
+    import h5py
+    with h5py.File(res.path, "r") as f:
+        g = f["entry/surface"]
+        assert g.attrs["NX_class"] == "NXdata" and g.attrs["signal"] == "surface_z"
+        assert g["surface_z"].attrs["units"] == "mm"
+        zmap = g["surface_z"][...]
+    assert np.nanmax(zmap) - np.nanmin(zmap) > 0.8               # the 1 degree tilt over 56 mm
+
+
+def test_fixed_surface_on_the_same_sample_is_wrong_by_the_tilt(tmp_path):
+    cfg = job(tmp_path, TILTED + '\n[probe]\nsurface = "fixed"\n')
+    s = maps.read_samples(scan(cfg, tmp_path / "fixed.h5").path)
+    err = np.abs(s.stiffness / true_stiffness(cfg, s) - 1)
+    assert np.nanmax(err[s.usable]) > 0.5 and np.nanmedian(err[s.usable]) > 0.15
+    assert np.isnan(s.surface_z).all()
+
+
+def test_off_the_sample_is_no_contact_and_the_scan_goes_on(tmp_path):
+    # the strip ends at X = 24; the region goes 6 mm past it
+    cfg = job(tmp_path, "[scan]\nx_mm = [14.0, 30.0]\ny_mm = [4.0, 8.0]\n")
+    res = scan(cfg, tmp_path / "edge.h5")
+    s = maps.read_samples(res.path)
+    off = s.x > 24.5
+    assert ((s.flags[off] & scanfile.NO_CONTACT) != 0).all() and not s.usable[off].any()
+    assert s.usable[s.x < 23.5].all()
+    assert np.isnan(s.stiffness[off]).all()
+
+
+def test_noise_alone_is_no_contact_in_fixed_mode(tmp_path):
+    cfg = job(tmp_path, '[scan]\nx_mm = [18.0, 26.0]\ny_mm = [4.0, 8.0]\n[probe]\nsurface = "fixed"\n')
+    s = maps.read_samples(scan(cfg, tmp_path / "fixed_edge.h5").path)
+    off = s.x > 24.5
+    assert ((s.flags[off] & scanfile.NO_CONTACT) != 0).all()
+    assert np.all(np.abs(s.normal_force[off]) < 0.02)    # the force there is noise
+
+
+def test_a_scan_that_touches_nothing_fails_naming_the_cause(tmp_path):
+    cfg = small_config(tmp_path, extra="[sim.phantom]\nsurface_offset_mm = 5.0\n")
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "none.h5", "--no-plot"), code=1)
+    assert "no point is usable" in line and "surface_z_mm = 10" in line and "search_range_mm = 2 mm" in line
+    assert maps.read_meta(tmp_path / "none.h5")["status"] == "complete"
+
+
+def test_a_higher_surface_than_told_is_found_by_the_descent(tmp_path):
+    cfg = job(tmp_path, "[scan]\nx_mm = [6.0, 10.0]\ny_mm = [6.0, 8.0]\n[sim.phantom]\nsurface_offset_mm = -1.5\n")
+    s = maps.read_samples(scan(cfg, tmp_path / "high.h5").path)
+    assert s.usable.all()
+    assert np.median(np.abs(s.surface_z - 8.5)) < 0.03 and np.max(np.abs(s.surface_z - 8.5)) < 0.1
+    assert np.median(np.abs(s.stiffness / true_stiffness(cfg, s) - 1)) < 0.05
+
+
+def test_force_limit_in_the_fixed_descent_stops_before_pressing_on(tmp_path):
+    # the surface is 1.5 mm nearer than told: the fixed descent would press 2 mm into a ball
+    cfg = job(tmp_path, '[scan]\nx_mm = [12.0, 13.0]\ny_mm = [9.0, 10.0]\n[probe]\nsurface = "fixed"\nmax_force_n = 0.5\n'
+                        "[sim.phantom]\nsurface_offset_mm = -1.5\n")
+    with pytest.raises(RunFailed, match="exceeded probe.max_force_n = 0.5 N during the descent"):
+        scan(cfg, tmp_path / "limit.h5")
+    s = maps.read_samples(tmp_path / "limit.h5")
+    assert s.flags[0] & scanfile.FORCE_LIMIT
+    # stopped within two readings (0.1 mm each at the descent's feed) and the deceleration
+    k = true_stiffness(cfg, s)[0]
+    assert 0.5 < s.normal_force[0] < 0.5 + k * 2 * 0.1 + 0.05
+
+
+@pytest.mark.parametrize("policy", ["stop", "skip"])
+def test_force_limit_policy(tmp_path, policy):
+    extra = f'[scan]\nx_mm = [8.0, 16.0]\ny_mm = [9.0, 10.0]\n[probe]\nmax_force_n = 0.5\non_force_limit = "{policy}"\n'
+    cfg = job(tmp_path, extra)
+    out = tmp_path / f"{policy}.h5"
+    if policy == "stop":
+        with pytest.raises(RunFailed, match="exceeded probe.max_force_n = 0.5 N during the indentation at point"):
+            scan(cfg, out)
+        s = maps.read_samples(out)
+        assert 0 < s.done.sum() < len(s.x) and ((s.flags & scanfile.FORCE_LIMIT) != 0).sum() == 1
+        assert maps.read_meta(out)["status"].startswith("interrupted: normal force")
+        # resumable, and "skip" is allowed on resume to get past the stiff point
+        skip = job(tmp_path, extra.replace('"stop"', '"skip"'), name="skip.toml")
+        scan(skip, out, resume=True)
+    else:
+        scan(cfg, out)
+    s = maps.read_samples(out)
+    limited = (s.flags & scanfile.FORCE_LIMIT) != 0
+    assert s.done.all() and limited.sum() >= 3 and not s.usable[limited].any()
+    assert (np.abs(s.x[limited] - 12.0) <= 3.2).all()            # over the ball only
+
+
+def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path, monkeypatch):
+    cfg = job(tmp_path, "[scan]\nx_mm = [4.0, 8.0]\ny_mm = [4.0, 6.0]\n")
+    devices = {}
+    real_open = run.open_devices
+
+    def spy(c):
+        devices["all"] = real_open(c)
+        return devices["all"]
+    monkeypatch.setattr(run, "open_devices", spy)
+    monkeypatch.setattr(run, "_prediction", lambda cfg, motion: None)   # pricing runs the sensor too
+    calls = {"n": 0}
+    real = ForceSensor.wrench
+
+    def flaky(self, tau, tau_free=None):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise ZeroDivisionError("injected")
+        return real(self, tau, tau_free)
+    monkeypatch.setattr(ForceSensor, "wrench", flaky)
+    with pytest.raises(ZeroDivisionError):
+        scan(cfg, tmp_path / "bug.h5")
+    stage, _, rig = devices["all"]
+    assert stage.stopped                                      # feed hold and reset
+    assert rig.position[2] == pytest.approx(8.0, abs=0.05)    # the probe raised to travel height
+    meta = maps.read_meta(tmp_path / "bug.h5")
+    assert meta["status"].startswith("interrupted: internal error: ZeroDivisionError: injected")
+    assert maps.read_samples(tmp_path / "bug.h5").done.sum() == 3   # the finished points are kept
+
+
+def test_dry_run_prices_the_same_procedure_the_scan_runs(tmp_path, monkeypatch):
+    cfg = job(tmp_path, TILTED + "[scan]\ny_mm = [4.0, 14.0]\n")
+    d = run.dry_run(cfg)
+    assert d["exact"] and d["points"] == 29 * 6
+    clocks = {}
+    real_open = run.open_devices
+
+    def spy(c):
+        clocks["dev"] = real_open(c)
+        return clocks["dev"]
+    monkeypatch.setattr(run, "open_devices", spy)
+    scan(cfg, tmp_path / "priced.h5")
+    stage, loadcells, _ = clocks["dev"]
+    assert d["predicted_duration_s"] == pytest.approx(stage.elapsed_s + loadcells.elapsed_s, rel=1e-9)
+    assert d["path_length_mm"] == pytest.approx(stage.path_mm, rel=1e-9)
+
+
+def test_dry_run_of_a_long_plan_extrapolates_from_its_first_points(tmp_path):
+    cfg = job(tmp_path, "[scan]\nx_mm = [0.0, 20.0]\ny_mm = [0.0, 15.0]\n[sim.phantom]\nsize_mm = [24.0, 18.0, 15.0]\n")
+    full = run.price(cfg, points=10_000)
+    part = run.price(cfg, points=120)
+    assert full.exact and not part.exact
+    assert part.duration_s == pytest.approx(full.duration_s, rel=0.03)
+    assert part.path_length_mm == pytest.approx(full.path_length_mm, rel=0.03)
