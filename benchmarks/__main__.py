@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ["estimator", "scan", "maps", "detection", "calibration"]
+ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration"]
 
 
 def main(argv=None) -> int:

@@ -223,9 +223,12 @@ class SurfacePredictor:
             return s.surface_z_mm, s.search_range_mm
         p = np.array(near)
         if len(p) >= 3:
+            # the plane z = c0 + c1 (x' - x) + c2 (y' - y) by its normal equations; collinear
+            # points (one row of neighbours) leave them singular
             a = np.column_stack([np.ones(len(p)), p[:, 0] - x, p[:, 1] - y])
-            coef, _, rank, _ = np.linalg.lstsq(a, p[:, 2], rcond=None)
-            if rank == 3:
+            ata = a.T @ a
+            if np.linalg.cond(ata) < 1e8:
+                coef = np.linalg.solve(ata, a.T @ p[:, 2])
                 rms = float(np.sqrt(np.mean((a @ coef - p[:, 2]) ** 2))) if len(p) > 3 else s.approach_margin_mm
                 return float(coef[0]), s.approach_margin_mm + 4.0 * rms
         return float(p[:, 2].mean()), 2.0 * s.approach_margin_mm

@@ -124,7 +124,7 @@ class Executor:
     def _guarded(self, step: Move) -> MoveResult:
         w = step.watch
         lc, normal_force = self.loadcells, self.sensor.normal_force
-        trace = [] if w.record else None
+        zs, taus = [], []
         out = MoveResult(position=None)
         ref, above, deep_at = [], 0, None
         over = {"saturated": 0, "limit": 0}
@@ -134,8 +134,9 @@ class Executor:
             tau = lc.read(1)[0]
             fn = float(normal_force(tau, w.tau_free))
             out.last_force_n = fn
-            if trace is not None:
-                trace.append((pos[2], tau[0], tau[1], tau[2]))
+            if w.record:
+                zs.append(pos[2])
+                taus.append(tau)
             # the limits hold on two readings in a row: a reading garbled on the line (the
             # LC3 protocol has no checksum) does not stop a scan, an overload stops it one
             # reading later
@@ -163,8 +164,8 @@ class Executor:
 
         res = self.stage.guarded_move(step.x, step.y, step.z, step.feed, monitor=monitor)
         out.position = res.position
-        if trace is not None:
-            out.trace = np.array(trace, float).reshape(-1, 4)
+        if w.record:
+            out.trace = np.column_stack([np.array(zs, float), np.array(taus, float).reshape(-1, 3)])
         return out
 
     def retract(self):
@@ -263,7 +264,7 @@ class Progress:
 
     def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None):
         self.stream = stream or sys.stderr
-        self.enabled = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.enabled = _is_terminal(self.stream)
         self.total, self.done0, self.done = total, done, done
         self.predicted = predicted_s_per_point
         self.t0 = time.monotonic()
@@ -512,7 +513,8 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
             loadcells.connect()
         except HardwareError as exc:
             raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
-        predicted = _prediction(cfg, stage.motion)
+        # the prediction is for the progress display: priced only when there is one
+        predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
         with _sigterm_as_exception():
             _prepare_file(cfg, out, plan, resume, force, rig, settings.depth_steps)
             scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
@@ -541,6 +543,11 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                   if getattr(dev, "stats", None)}
     return ScanResult(out, len(scan.history), len(plan), scan.measured_now, time.monotonic() - t0, found, "complete",
                       picture, None if predicted is None else predicted * len(plan), recoveries)
+
+
+def _is_terminal(stream) -> bool:
+    stream = stream or sys.stderr
+    return hasattr(stream, "isatty") and stream.isatty()
 
 
 def _prediction(cfg, motion) -> float | None:

@@ -12,7 +12,6 @@ identical samples at the same grid point.
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 
@@ -37,29 +36,16 @@ def _mix(x: int) -> int:
     return x ^ (x >> 31)
 
 
-@functools.lru_cache(maxsize=4096)
-def _key_state(prefix: tuple) -> int:
-    # the key's prefix (seed, position, phase, ...) repeats across a dwell's readings
-    s = 0
-    for k in prefix:
-        s = _mix(s ^ (int(k) & _M64))
-    return s
-
-
 def hashed_uniforms(key, n: int) -> np.ndarray:
     """n uniforms in (0, 1), a pure function of the integer ``key`` sequence.
 
-    A counter-based generator (splitmix64 over key and counter): each reading's noise
-    depends only on its key, not on any generator state, and costs a few microseconds
-    where seeding a numpy Generator per reading costs tens.
+    A counter-based generator: each reading's noise depends only on its key (seed,
+    position, phase, reading), not on any generator state, so a rerun or a resumed run
+    reads the same noise, and it costs microseconds where seeding a numpy Generator per
+    reading costs tens. ``hashed_uniforms_rows`` is the same function on many keys.
     """
-    s = _key_state(tuple(key[:-1])) if len(key) > 1 else 0
-    s = _mix(s ^ (int(key[-1]) & _M64)) if key else 0
-    x = np.arange(1, n + 1, dtype=np.uint64) * np.uint64(_GOLDEN) + np.uint64(s)
-    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    x = x ^ (x >> np.uint64(31))
-    return ((x >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0 ** -53
+    key = [int(k) & _M64 for k in key]
+    return hashed_uniforms_rows(np.array([key], dtype=np.uint64).reshape(1, len(key)), n)[0]
 
 
 def hashed_normals(key, n: int) -> np.ndarray:
@@ -75,20 +61,25 @@ def _box_muller(u: np.ndarray, n: int) -> np.ndarray:
 
 
 def _mix_rows(x: np.ndarray) -> np.ndarray:
-    """``_mix`` on a uint64 array (wrapping arithmetic, as the Python ints are masked)."""
+    """splitmix64's finaliser on a uint64 array (wrapping arithmetic)."""
     x = x + np.uint64(_GOLDEN)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     return x ^ (x >> np.uint64(31))
 
 
+#: one odd 64-bit multiplier per key column (splitmix64 of its number)
+_COLUMN_MULT = np.array([_mix(j + 1) | 1 for j in range(32)], dtype=np.uint64)
+
+
 def hashed_uniforms_rows(keys, n: int) -> np.ndarray:
-    """``hashed_uniforms`` of every row of ``keys`` (m, L) non-negative integers < 2^64:
-    (m, n), each row bit for bit what the scalar function gives for that key."""
+    """``hashed_uniforms`` of every row of ``keys`` (m, L), non-negative integers < 2^64
+    and L <= 32: (m, n). Each row is folded into one word by a multilinear hash (the sum
+    of key_j times an odd constant_j, modulo 2^64), stirred by two rounds of splitmix64's
+    finaliser, and counted out: u_i = finalise(s + i * golden), i = 1..n."""
     keys = np.asarray(keys, np.uint64)
-    s = np.zeros(len(keys), np.uint64)
-    for j in range(keys.shape[1]):
-        s = _mix_rows(s ^ keys[:, j])
+    s = (keys * _COLUMN_MULT[:keys.shape[1]]).sum(axis=1, dtype=np.uint64)
+    s = _mix_rows(_mix_rows(s))
     x = np.arange(1, n + 1, dtype=np.uint64)[None, :] * np.uint64(_GOLDEN) + s[:, None]
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
