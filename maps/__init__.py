@@ -38,5 +38,16 @@ def load(path) -> StiffnessMap:
     return m
 
 
+def load_surface(path) -> StiffnessMap | None:
+    """The measured surface height map of a scan file (values in ``.stiffness``: the stage
+    Z of contact, mm), or None when the scan did not search the surface."""
+    from .scanfile import open_checked
+    from .stiffness import read_surface
+    with open_checked(path) as f:
+        if "entry/surface" not in f:
+            return None
+        return read_surface(f, path)
+
+
 __all__ = ["DetectParams", "Inclusion", "ScanFileError", "StiffnessMap", "build_map", "detect_inclusions",
-           "load", "read_meta", "read_samples", "score"]
+           "load", "load_surface", "read_meta", "read_samples", "score"]

@@ -95,3 +95,25 @@ def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_height(h, path, *, title="Surface height"):
+    """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
+    mm), as the surface search found it. Its slope is the sample's tilt, its curvature the
+    bow; the scan followed it point by point."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(h.y) / max(np.ptp(h.x), 1e-9) + 1.2))))
+    Z = np.ma.masked_invalid(h.stiffness)
+    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=[h.x[0], h.x[-1], h.y[0], h.y[-1]],
+                   interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="stage Z of the surface (mm)", fraction=0.025, pad=0.02)
+    if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
+        cs = ax.contour(h.x, h.y, Z, levels=8, colors="k", linewidths=0.6)
+        ax.clabel(cs, fmt="%.2f", fontsize=7)
+    ax.set_xlabel("stage X (mm)")
+    ax.set_ylabel("stage Y (mm)")
+    ax.set_title(f"{title}: {float(Z.min()):.3f} to {float(Z.max()):.3f} mm" if Z.count() else title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -67,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", help="PNG to write (default: SCAN_<kind>.png)")
-    s.add_argument("--kind", choices=["surface", "heatmap", "path"], default="surface")
+    s.add_argument("--kind", choices=["surface", "heatmap", "path", "height"], default="surface",
+                   help="surface: Fig. 15; heatmap: map and detections; path: the scan path; "
+                        "height: the measured surface height (surface search)")
 
     s = sub.add_parser("analyze", help="sensibility analysis of a configuration (Table III, Fig. 6)")
     s.add_argument("--theta-l", type=float, required=True, metavar="DEG", help="theta_L, degrees (90 = straight)")

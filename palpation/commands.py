@@ -221,6 +221,12 @@ def cmd_show(args):
     if args.kind == "path":
         s = maps.read_samples(args.scan)
         plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: scan path")
+    elif args.kind == "height":
+        h = maps.load_surface(args.scan)
+        if h is None:
+            raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): the scan used "
+                           "[probe] surface = \"fixed\", or has not been mapped yet (palpation map)")
+        plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height")
     else:
         cfg = _file_config(args.scan)
         m = maps.load(args.scan)
@@ -258,6 +264,10 @@ def cmd_info(args):
         if len(k):
             print(f"  stiffness:  {np.nanmin(k):.3f} .. {np.nanmax(k):.3f} N/mm (median {np.nanmedian(k):.3f})")
         print(f"  region:     X {s.x.min():g}..{s.x.max():g} mm, Y {s.y.min():g}..{s.y.max():g} mm")
+    z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
+    if len(z):
+        print(f"  surface:    stage Z {z.min():.3f} .. {z.max():.3f} mm where the probe met it "
+              f"({s.depths.shape[1]} force-depth points a sample)")
     if meta["has_map"]:
         m = maps.load(args.scan)
         print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm")

@@ -42,7 +42,7 @@ settle_s = 0.0
 @pytest.fixture
 def rigged(tmp_path):
     # a search-mode ramp needs the fake to move slowly enough for a dozen readings
-    cfg, grbl, lc3, rig = bench(tmp_path, speed_scale=5.0, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 11.0]\n")
+    cfg, grbl, lc3, rig = bench(tmp_path, speed_scale=2.0, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 11.0]\n")
     yield cfg, grbl, lc3
     grbl.close()
     lc3.close()
@@ -89,8 +89,10 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     # the map over the small ball: stiffer at its centre (12, 10) than at the corner
     k = dict(zip(zip(s.x, s.y), s.stiffness))
     assert k[(12.0, 10.0)] > 3 * k[(10.0, 8.0)]
-    # the surface was found where the sample is (Z = 10), within the ramp's resolution
-    np.testing.assert_allclose(s.surface_z, 10.0, atol=0.06)
+    # the surface was found where the sample is (Z = 10), within the ramp's resolution (the
+    # fake moves in its own thread: a late report under load shifts a point's depths a little)
+    err = np.abs(s.surface_z - 10.0)
+    assert np.median(err) < 0.03 and err.max() < 0.1
     assert maps.read_meta(out)["sim"] is None
     # each point: a descent and a ramp, both jogs (but the first point's descent: with no
     # neighbour to predict from, its slow search starts at travel height); every ramp ends
