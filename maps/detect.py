@@ -1,22 +1,65 @@
-"""Inclusion detection in a stiffness map, and scoring against simulation truth."""
+"""Inclusion detection in a stiffness scan, and scoring against simulation truth.
+
+Method
+------
+Everything happens on the sample lattice (the scan grid), where the noise is the
+measurement's own and independent from point to point; the smoothed map is used only
+when no samples are given.
+
+1. Background from the tissue alone. The silicone's stiffness is a smooth trend
+   B(x, y) (a low-order Legendre polynomial, one degree per ``trend_mm`` of field,
+   at most cubic) fitted with iterative 3-sigma clipping to the samples outside the
+   candidate regions, which are masked and dilated (the approach of photutils'
+   background estimation); three rounds of mask and fit. The noise sigma is the robust
+   spread of each sample's difference from its four neighbours, on the unmasked
+   lattice (``maps.stiffness.noise_sigma``).
+2. Detection on significance. The relative excess C = k / B - 1 is matched-filtered
+   with a bank of bump templates (``maps.bump``: balls of 3 to 13 mm at 0.5 to 3 mm
+   depth), normalised for gaps; each template's output is its least-squares
+   amplitude over its standard error, so the significance map S (best template) is
+   in sigmas of the sample noise. Local maxima of S (``skimage.feature.peak_local_max``)
+   are candidates; close ones are split by a watershed of the lightly smoothed excess
+   from markers at those maxima (``skimage.segmentation.watershed``), and each segment
+   is measured with ``skimage.measure.regionprops``.
+3. Size and depth. The balls of each cluster of touching segments are fitted jointly
+   with the bump model to the samples around them (``maps.bump.fit_balls``), giving
+   centre, diameter and depth with standard errors.
+4. A candidate whose significance reaches ``threshold_sigma`` and whose fitted
+   diameter reaches ``min_diameter_mm`` (smaller ones are the silicone's stiff spots)
+   is an inclusion; the rest are listed as candidates.
+
+The thresholds and the bump model were tuned and calibrated on phantom seeds
+1000-1099 (``benchmarks.calibrate_bump``); the benchmark and the tests score on
+seeds 0-99 and on hand-placed phantoms.
+"""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from .stiffness import StiffnessMap
+from .bump import BumpModel, fit_balls
+from .stiffness import StiffnessMap, noise_sigma
+
+CLIP_SIGMA = 3.0           # sigma clipping of the background fit
+MASK_DILATE_MM = 1.5       # candidate regions are masked this far beyond their size
+TEMPLATE_DIAMETERS_MM = (3.0, 4.5, 6.5, 9.0, 13.0)
+TEMPLATE_DEPTHS_MM = (0.5, 1.0, 2.0, 3.0)
 
 
 @dataclass(frozen=True)
 class Inclusion:
     """A detected hard inclusion.
 
-    center_mm : (x, y), stiffness-weighted centre of the region, mm.
-    diameter_mm : equivalent diameter 2 sqrt(area / pi), mm.
-    peak_n_per_mm : highest stiffness in the region, N/mm.
-    contrast : peak / background.
-    area_mm2 : region area, mm^2.
+    center_mm : (x, y), the fitted ball centre, mm.
+    diameter_mm, diameter_std_mm : the fitted ball diameter and its standard error, mm.
+    peak_n_per_mm : highest stiffness over the ball, N/mm.
+    contrast : peak / background there.
+    area_mm2 : area of its segment (where it stands out of the noise), mm^2.
+    snr : matched-filter significance, sigmas of the sample noise.
+    depth_mm, depth_std_mm : the fitted depth (surface to the ball's top) and its
+        standard error, mm.
     """
 
     center_mm: tuple[float, float]
@@ -24,107 +67,400 @@ class Inclusion:
     peak_n_per_mm: float
     contrast: float
     area_mm2: float
+    snr: float = float("nan")
+    diameter_std_mm: float = float("nan")
+    depth_mm: float = float("nan")
+    depth_std_mm: float = float("nan")
 
-    def to_dict(self):
-        d = asdict(self)
-        d["center_mm"] = list(self.center_mm)
+    def to_dict(self) -> dict:
+        d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+        d["center_mm"] = [float(v) for v in self.center_mm]
         return d
 
 
 @dataclass(frozen=True)
+class Candidate:
+    """A peak that is not reported as an inclusion: centre (mm), significance (sigmas),
+    fitted diameter (mm, NaN when not fitted) and why it was not kept."""
+
+    center_mm: tuple[float, float]
+    snr: float
+    diameter_mm: float
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"center_mm": [float(v) for v in self.center_mm], "snr": float(self.snr),
+                "diameter_mm": float(self.diameter_mm) if math.isfinite(self.diameter_mm) else None,
+                "reason": self.reason}
+
+
+@dataclass(frozen=True)
 class DetectParams:
-    """[detect] thresholds. A point is stiff when it exceeds background + threshold_mad
-    robust sigmas *and* min_contrast x background; a stiff region is an inclusion when
-    its equivalent diameter is at least min_diameter_mm (smaller ones are the
-    silicone's spikes). Regions closer than merge_mm are joined. The size of an inclusion
-    is measured on its extent: the connected area around its peak where the stiffness
-    exceeds the background by size_fraction of the peak's excess (limited to the part
-    nearer this peak than any other). A threshold at a fixed stiffness would make deeper
-    balls look smaller (their peaks are lower); near the foot of the peak the width
-    follows the ball's radius much more closely."""
+    """[detect] parameters.
 
-    threshold_mad: float = 8.0
-    min_contrast: float = 1.5
+    threshold_sigma : an inclusion's matched-filter significance must reach this many
+        sigmas of the sample noise.
+    candidate_sigma : peaks from this significance on are candidates (masked from the
+        background, listed by ``palpation detect --candidates``); a threshold_sigma
+        below it lowers it too.
+    min_diameter_mm : a smaller fitted ball is a stiff spot of the silicone, mm.
+    trend_mm : the background trend gains one polynomial degree per this length of
+        field (at most cubic), mm.
+    """
+
+    threshold_sigma: float = 7.0
+    candidate_sigma: float = 3.5
     min_diameter_mm: float = 2.5
-    merge_mm: float = 0.0
-    size_fraction: float = 0.05
+    trend_mm: float = 15.0
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{f.name} must be a finite number, got {v!r}")
+        if self.threshold_sigma <= 0 or self.candidate_sigma <= 0:
+            raise ValueError("threshold_sigma and candidate_sigma must be > 0")
+        if self.min_diameter_mm < 0:
+            raise ValueError(f"min_diameter_mm must be >= 0, got {self.min_diameter_mm}")
+        if self.trend_mm <= 0:
+            raise ValueError(f"trend_mm must be > 0, got {self.trend_mm}")
 
 
-def background(m: StiffnessMap) -> tuple[float, float]:
-    """Robust background (median) and spread (1.4826 MAD) of the map, N/mm."""
-    v = m.stiffness[np.isfinite(m.stiffness)]
-    if not len(v):
-        raise ValueError("the map has no finite values")
-    med = float(np.median(v))
-    return med, float(1.4826 * np.median(np.abs(v - med)))
+class Trend:
+    """The background: a 2-D Legendre polynomial B(x, y) in N/mm over a box (mm)."""
+
+    def __init__(self, coef: np.ndarray, box: tuple[float, float, float, float]):
+        self.coef = np.asarray(coef, float)
+        self.box = box
+
+    def _uv(self, x, y):
+        x0, x1, y0, y1 = self.box
+        u = 2 * (np.asarray(x, float) - x0) / max(x1 - x0, 1e-9) - 1
+        v = 2 * (np.asarray(y, float) - y0) / max(y1 - y0, 1e-9) - 1
+        return u, v
+
+    def __call__(self, x, y) -> np.ndarray:
+        """B at points (x, y) (mm, any matching shapes), N/mm."""
+        from numpy.polynomial import legendre
+        u, v = self._uv(x, y)
+        return legendre.legval2d(u, v, self.coef)
+
+    @classmethod
+    def fit(cls, x, y, k, degrees, box, clip=CLIP_SIGMA, rounds=5) -> "Trend":
+        """Least squares with iterative ``clip``-sigma clipping (robust MAD sigma)."""
+        from numpy.polynomial import legendre
+        t = cls(np.zeros((degrees[0] + 1, degrees[1] + 1)), box)
+        u, v = t._uv(x, y)
+        A = legendre.legvander2d(u, v, degrees)
+        keep = np.ones(len(k), bool)
+        for _ in range(rounds):
+            c, *_ = np.linalg.lstsq(A[keep], k[keep], rcond=None)
+            r = k - A @ c
+            s = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
+            new = np.abs(r) <= clip * max(s, 1e-12)
+            if np.array_equal(new, keep):
+                break
+            keep = new
+        t.coef = c.reshape(degrees[0] + 1, degrees[1] + 1)
+        return t
 
 
-def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, **overrides) -> list[Inclusion]:
-    """Find hard inclusions: robust background, threshold, connected regions.
+@dataclass
+class DetectionResult:
+    """What ``detect_inclusions`` found. Iterating, ``len`` and indexing go over the
+    inclusions (largest peak first), so it reads like the list it used to be.
+
+    inclusions : list of Inclusion.
+    candidates : list of Candidate (peaks not reported as inclusions, strongest first).
+    background_n_per_mm : median of the background over the field, N/mm.
+    noise_n_per_mm : sample noise sigma, N/mm.
+    params : the DetectParams used.
+    background : Trend, the background B(x, y), N/mm.
+    """
+
+    inclusions: list
+    candidates: list
+    background_n_per_mm: float
+    noise_n_per_mm: float
+    params: DetectParams
+    background: Trend | None = field(default=None, repr=False)
+
+    def __iter__(self):
+        return iter(self.inclusions)
+
+    def __len__(self):
+        return len(self.inclusions)
+
+    def __getitem__(self, i):
+        return self.inclusions[i]
+
+    def to_dict(self, candidates: bool = False) -> dict:
+        out = {"background_n_per_mm": self.background_n_per_mm, "noise_n_per_mm": self.noise_n_per_mm,
+               "inclusions": [i.to_dict() for i in self.inclusions], "parameters": asdict(self.params)}
+        if candidates:
+            out["candidates"] = [c.to_dict() for c in self.candidates]
+        return out
+
+
+# -- the lattice ---------------------------------------------------------------------
+
+def _lattice_from_samples(x, y, k, step):
+    x = np.asarray(x, float).ravel()
+    y = np.asarray(y, float).ravel()
+    k = np.asarray(k, float).ravel()
+    if not (x.shape == y.shape == k.shape):
+        raise ValueError(f"samples: x, y and stiffness must have the same length, got {x.shape}, {y.shape}, {k.shape}")
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(k)
+    if ok.sum() < 9:
+        raise ValueError(f"samples: need at least 9 usable samples, got {int(ok.sum())}")
+    x, y, k = x[ok], y[ok], k[ok]
+    if step is None:
+        from .stiffness import _lattice_step
+        step = min(_lattice_step(x), _lattice_step(y))
+    x0, y0 = x.min(), y.min()
+    ix = np.rint((x - x0) / step).astype(int)
+    iy = np.rint((y - y0) / step).astype(int)
+    acc = np.zeros((iy.max() + 1, ix.max() + 1))
+    cnt = np.zeros_like(acc)
+    np.add.at(acc, (iy, ix), k)
+    np.add.at(cnt, (iy, ix), 1)
+    Z = np.where(cnt > 0, acc / np.maximum(cnt, 1), np.nan)
+    return x0 + step * np.arange(Z.shape[1]), y0 + step * np.arange(Z.shape[0]), Z, float(step)
+
+
+def _lattice_from_map(m: StiffnessMap):
+    h = float(m.metadata.get("lattice_step_mm", 1.0))
+    sp = m.spacing_mm if len(m.x) > 1 else h
+    n = max(1, int(round(h / sp)))
+    return m.x[::n], m.y[::n], np.asarray(m.stiffness, float)[::n, ::n], float(sp * n)
+
+
+# -- matched filter ------------------------------------------------------------------
+
+def _templates(model: BumpModel, h: float):
+    out = []
+    for d in TEMPLATE_DIAMETERS_MM:
+        for z in TEMPLATE_DEPTHS_MM:
+            r = int(np.ceil((d / 2 + model.rho_mm) / h))
+            o = h * np.arange(-r, r + 1)
+            X, Y = np.meshgrid(o, o)
+            g = model.excess(X.ravel(), Y.ravel(), [[0.0, 0.0, d, z]]).reshape(X.shape)
+            out.append((d, z, g))
+    return out
+
+
+def _significance(C, valid, sigma_c, templates):
+    """(S, best): best-template significance (sigmas) and that template's index."""
+    from scipy import ndimage
+    Cv = np.where(valid, C, 0.0)
+    v = valid.astype(float)
+    S = np.full(C.shape, -np.inf)
+    best = np.zeros(C.shape, int)
+    for t, (_, _, g) in enumerate(templates):
+        num = ndimage.correlate(Cv, g, mode="constant")
+        den = ndimage.correlate(v, g * g, mode="constant")
+        s = np.where(den > 0, num / (sigma_c * np.sqrt(np.maximum(den, 1e-300))), -np.inf)
+        better = s > S
+        S[better] = s[better]
+        best[better] = t
+    S[~valid] = -np.inf
+    return S, best
+
+
+def _peaks(S, floor):
+    from skimage.feature import peak_local_max
+    img = np.where(np.isfinite(S), S, floor - 1)
+    return peak_local_max(img, min_distance=1, threshold_abs=floor, exclude_border=False)
+
+
+def _disk_mask(shape, xs, ys, centres):
+    """True within radius of each (x, y, radius) centre."""
+    X, Y = np.meshgrid(xs, ys)
+    m = np.zeros(shape, bool)
+    for cx, cy, r in centres:
+        m |= (X - cx) ** 2 + (Y - cy) ** 2 <= r * r
+    return m
+
+
+# -- the detector --------------------------------------------------------------------
+
+def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, samples=None,
+                      model: BumpModel | None = None, **overrides) -> DetectionResult:
+    """Find hard inclusions in a stiffness scan (see the module docstring).
 
     Parameters
     ----------
     m : StiffnessMap
-    params : DetectParams, optional; keyword overrides of its fields are accepted.
+        The map (x (nx,), y (ny,) mm; stiffness (ny, nx) N/mm). Not modified.
+    params : DetectParams, optional
+        Keyword overrides of its fields are accepted (``threshold_sigma=6``).
+    samples : (x, y, stiffness), optional
+        The measured samples, each (n,) in mm, mm, N/mm (usable ones; non-finite are
+        ignored). Strongly recommended: without them the map is read at its lattice
+        nodes, and the map's smoothing flattens the faint bumps of deep balls.
+    model : BumpModel, optional
+        Bump model; default the stored calibration.
 
     Returns
     -------
-    list of Inclusion, largest peak first. ``m.background_n_per_mm`` is set.
+    DetectionResult
+        Inclusions largest peak first, sub-threshold candidates, the background and
+        noise, and the parameters used.
     """
     from scipy import ndimage
+    from skimage.measure import regionprops
+    from skimage.segmentation import watershed
 
+    if not isinstance(m, StiffnessMap):
+        raise TypeError(f"m must be a StiffnessMap, got {type(m).__name__}")
     p = params or DetectParams()
+    if not isinstance(p, DetectParams):
+        raise TypeError(f"params must be a DetectParams, got {type(p).__name__}")
     if overrides:
+        unknown = set(overrides) - {f.name for f in fields(DetectParams)}
+        if unknown:
+            raise TypeError(f"unknown detection parameter(s): {', '.join(sorted(unknown))}")
         p = DetectParams(**{**asdict(p), **overrides})
-    bg, spread = background(m)
-    m.background_n_per_mm = bg
-    level = max(bg + p.threshold_mad * spread, p.min_contrast * bg)
-    K = np.where(np.isfinite(m.stiffness), m.stiffness, -np.inf)
-    mask = K > level
-    dx = m.spacing_mm if len(m.x) > 1 else 1.0
-    dy = float(m.y[1] - m.y[0]) if len(m.y) > 1 else dx
-    if p.merge_mm > 0:
-        r = max(1, int(round(p.merge_mm / 2 / dx)))
-        joined = ndimage.binary_dilation(mask, iterations=r)
-        labels, n = ndimage.label(joined, structure=np.ones((3, 3)))
-        labels = np.where(mask, labels, 0)
+    model = model or BumpModel.stored()
+    if samples is not None:
+        if len(samples) != 3:
+            raise ValueError("samples must be (x, y, stiffness)")
+        xs, ys, Z, h = _lattice_from_samples(*samples, m.metadata.get("lattice_step_mm"))
+        sigma0 = None
     else:
-        labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
-    X, Y = np.meshgrid(m.x, m.y)
-    cores = []
-    for lab in range(1, n + 1):
-        sel = labels == lab
-        if 2 * np.sqrt(float(sel.sum()) * dx * dy / np.pi) < p.min_diameter_mm:
-            continue   # a spike
-        w = K[sel] - bg
-        cx = float(np.sum(w * X[sel]) / np.sum(w))
-        cy = float(np.sum(w * Y[sel]) / np.sum(w))
-        flat = np.flatnonzero(sel)[np.argmax(K[sel])]
-        cores.append((cx, cy, float(K.flat[flat]), np.unravel_index(flat, K.shape)))
-    out = []
-    if cores:
-        # each map point belongs to its nearest core (so neighbouring extents do not merge)
-        d2 = np.stack([(X - c[0]) ** 2 + (Y - c[1]) ** 2 for c in cores])
-        owner = np.argmin(d2, axis=0)
-    for i, (cx, cy, peak, at) in enumerate(cores):
-        level_i = bg + max(p.size_fraction * (peak - bg), 3 * spread)
-        lab_i, _ = ndimage.label((K > level_i) & (owner == i), structure=np.ones((3, 3)))
-        ext = lab_i == lab_i[at]
-        area = float(ext.sum()) * dx * dy
-        out.append(Inclusion((cx, cy), float(2 * np.sqrt(area / np.pi)), peak,
-                             peak / bg if bg > 0 else float("inf"), area))
-    out.sort(key=lambda i: -i.peak_n_per_mm)
-    m.inclusions = out
-    return out
+        xs, ys, Z, h = _lattice_from_map(m)
+        sigma0 = m.metadata.get("noise_sigma_n_per_mm")
+    valid = np.isfinite(Z)
+    if valid.sum() < 9:
+        raise ValueError(f"the map has only {int(valid.sum())} finite lattice values; need at least 9")
+    X, Y = np.meshgrid(xs, ys)
+    box = (float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1]))
+    degrees = tuple(int(min(3, (hi - lo) // p.trend_mm)) for lo, hi in ((box[0], box[1]), (box[2], box[3])))
+    templates = _templates(model, h)
+    floor = min(p.candidate_sigma, p.threshold_sigma)
+
+    # 1. background and noise from the tissue alone: mask candidates, fit, repeat
+    zv = Z[valid]
+    med = float(np.median(zv))
+    trend = Trend(np.array([[med]]), box)
+    mask = np.zeros(Z.shape, bool)
+    for _ in range(3):
+        sigma = sigma0 if sigma0 else noise_sigma(np.where(mask, np.nan, Z))
+        if not sigma > 0:
+            sigma = noise_sigma(Z) or 1e-6 * max(abs(med), 1e-12)
+        B = trend(X, Y)
+        bref = float(np.median(B[valid]))
+        S, best = _significance(Z / B - 1, valid, sigma / bref, templates)
+        pk = _peaks(S, floor)
+        mask = _disk_mask(Z.shape, xs, ys, [(xs[c], ys[r], templates[best[r, c]][0] / 2 + MASK_DILATE_MM)
+                                            for r, c in pk])
+        free = valid & ~mask
+        deg = degrees
+        while deg != (0, 0) and free.sum() < 4 * (deg[0] + 1) * (deg[1] + 1):
+            deg = (max(0, deg[0] - 1), max(0, deg[1] - 1))   # too little tissue left for this trend
+        if free.sum() >= 3:
+            trend = Trend.fit(X[free], Y[free], Z[free], deg, box)
+    B = trend(X, Y)
+    bref = float(np.median(B[valid]))
+    sigma_c = sigma / bref
+    C = Z / B - 1
+    S, best = _significance(C, valid, sigma_c, templates)
+
+    # 2. candidates: significance maxima, strongest first; a weaker maximum inside the
+    # core of a stronger one's template is the same bump
+    pk = sorted(_peaks(S, floor).tolist(), key=lambda rc: -S[rc[0], rc[1]])
+    kept = []
+    for r, c in pk:
+        if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.5 * templates[best[r2, c2]][0] for r2, c2 in kept):
+            kept.append((r, c))
+    # segments: watershed of the lightly smoothed excess from markers at the maxima
+    w = ndimage.gaussian_filter(valid.astype(float), 1.0, mode="constant")
+    Cs = np.where(valid, ndimage.gaussian_filter(np.where(valid, C, 0.0), 1.0, mode="constant") / np.maximum(w, 1e-9), 0.0)
+    cs_sigma = sigma_c / (2 * np.sqrt(np.pi))         # noise of a unit-sigma Gaussian mean
+    markers = np.zeros(Z.shape, int)
+    for i, (r, c) in enumerate(kept):
+        markers[r, c] = i + 1
+    seg_mask = (Cs > 2 * cs_sigma) & valid | (ndimage.binary_dilation(markers > 0) & valid)
+    labels = watershed(-Cs, markers, mask=seg_mask) if kept else np.zeros(Z.shape, int)
+    props = {rp.label: rp for rp in regionprops(labels, intensity_image=np.clip(Cs, 0, None))}
+
+    # 3. fit each cluster of touching segments jointly
+    clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
+    fitted = {}
+    for cl in range(1, n_cl + 1):
+        members = [i for i in range(len(kept)) if clusters[kept[i][0], kept[i][1]] == cl]
+        if not members:
+            continue
+        support = ndimage.binary_dilation(clusters == cl, iterations=max(1, int(round(2.0 / h)))) & valid
+        guess = []
+        for i in members:
+            r, c = kept[i]
+            d0, z0, _ = templates[best[r, c]]
+            guess.append([xs[c], ys[r], d0, z0])
+        fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
+        # two markers that converged on one ball (members are strongest first): keep
+        # the stronger, refit
+        P = fit.params
+        drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
+                if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
+        if drop:
+            members = [i for j, i in enumerate(members) if j not in drop]
+            guess = [g for j, g in enumerate(guess) if j not in drop]
+            fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
+        for j, i in enumerate(members):
+            fitted[i] = (fit.params[j], fit.std[j], fit.ok)
+
+    # 4. classify and measure
+    inclusions, candidates = [], []
+    finite_map = np.isfinite(m.stiffness)
+    MX, MY = np.meshgrid(m.x, m.y)
+    for i, (r, c) in enumerate(kept):
+        snr = float(S[r, c])
+        if i not in fitted:
+            continue
+        (x0, y0, d, z), std, ok = fitted[i]
+        if snr < p.threshold_sigma:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "below threshold_sigma"))
+            continue
+        if d < p.min_diameter_mm:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "smaller than min_diameter_mm"))
+            continue
+        if not ok:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "bump model fit failed"))
+            continue
+        near = finite_map & ((MX - x0) ** 2 + (MY - y0) ** 2 <= max(d / 2, h) ** 2)
+        if near.any():
+            peak = float(np.max(m.stiffness[near]))
+        else:
+            peak = float(np.nanmax(np.where(labels == i + 1, Z, np.nan)))
+        b0 = float(trend(x0, y0))
+        rp = props.get(i + 1)
+        area = float(rp.area) * h * h if rp is not None else 0.0
+        inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
+                                    area, snr, float(std[2]), float(z), float(std[3])))
+    inclusions.sort(key=lambda i: -i.peak_n_per_mm)
+    candidates.sort(key=lambda c: -c.snr)
+    return DetectionResult(inclusions, candidates, bref, float(sigma), p, trend)
 
 
-def score(found: list[Inclusion], truth: list[dict], *, match_mm: float | None = None) -> dict:
-    """Recall, precision, centre error and diameter error of detections against truth.
+# -- scoring -------------------------------------------------------------------------
 
-    A detection matches a true inclusion when its centre lies within that ball's
-    radius (or ``match_mm``); each true ball matches at most one detection (greedy,
-    nearest first).
+def score(found, truth: list[dict], *, match_mm: float | None = None) -> dict:
+    """Recall, precision, centre and diameter errors of detections against truth.
+
+    A detection matches a true inclusion when its centre lies within that ball's radius
+    (or ``match_mm``); each true ball matches at most one detection (greedy, nearest
+    first). ``missed`` names each true ball without a detection, ``false`` each
+    detection without a ball. Precision is None when nothing was detected, recall None
+    when there is no true ball.
+
+    Parameters
+    ----------
+    found : iterable of Inclusion (a DetectionResult is one)
+    truth : list of dict with ``center_mm`` [x, y] and ``diameter_mm`` (``depth_mm``
+        optional), mm.
     """
+    found = list(found)
     pairs = []
     for i, t in enumerate(truth):
         for j, d in enumerate(found):
@@ -139,36 +475,80 @@ def score(found: list[Inclusion], truth: list[dict], *, match_mm: float | None =
             continue
         used_t.add(i)
         used_d.add(j)
-        matches.append({"truth": i, "detection": j, "center_error_mm": dist,
-                        "diameter_error_mm": found[j].diameter_mm - truth[i]["diameter_mm"]})
+        mt = {"truth": i, "detection": j, "center_error_mm": dist,
+              "diameter_error_mm": found[j].diameter_mm - truth[i]["diameter_mm"]}
+        if "depth_mm" in truth[i] and math.isfinite(getattr(found[j], "depth_mm", float("nan"))):
+            mt["depth_error_mm"] = found[j].depth_mm - truth[i]["depth_mm"]
+        matches.append(mt)
     nt, nd, nm = len(truth), len(found), len(matches)
+
+    def mean(key, f=lambda v: v):
+        vals = [f(x[key]) for x in matches if key in x]
+        return float(np.mean(vals)) if vals else None
     return {
-        "recall": nm / nt if nt else 1.0,
-        "precision": nm / nd if nd else 1.0,
+        "recall": nm / nt if nt else None,
+        "precision": nm / nd if nd else None,
         "true": nt, "detected": nd, "matched": nm,
-        "mean_center_error_mm": float(np.mean([x["center_error_mm"] for x in matches])) if matches else None,
-        "mean_diameter_error_mm": float(np.mean([x["diameter_error_mm"] for x in matches])) if matches else None,
+        "mean_center_error_mm": mean("center_error_mm"),
+        "mean_diameter_error_mm": mean("diameter_error_mm"),
+        "mean_abs_diameter_error_mm": mean("diameter_error_mm", abs),
         "matches": matches,
+        "missed": [{"truth": i, **{k: truth[i][k] for k in ("center_mm", "diameter_mm", "depth_mm") if k in truth[i]}}
+                   for i in range(nt) if i not in used_t],
+        "false": [{"detection": j, "center_mm": [float(v) for v in found[j].center_mm],
+                   "diameter_mm": float(found[j].diameter_mm)} for j in range(nd) if j not in used_d],
     }
 
 
-def write_inclusions(f, found: list[Inclusion], bg: float):
+# -- the scan file -------------------------------------------------------------------
+
+_FIELDS = {"diameter_mm": "mm", "peak_n_per_mm": "N/mm", "contrast": None, "area_mm2": "mm^2", "snr": None,
+           "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm"}
+
+
+def write_inclusions(f, found, bg: float | None = None):
+    """/entry/inclusions: one dataset per field (same names as ``Inclusion``), the
+    background, the noise and the parameters used (group ``parameters``).
+
+    ``found`` is a DetectionResult (``bg`` then defaults to its background) or a list
+    of Inclusion with ``bg`` given.
+    """
+    res = found if isinstance(found, DetectionResult) else None
+    incs = list(found)
+    bg = res.background_n_per_mm if bg is None and res is not None else bg
+    if bg is None:
+        raise ValueError("write_inclusions: give the background (bg) with a plain list of inclusions")
     e = f["entry"]
     if "inclusions" in e:
         del e["inclusions"]
     g = e.create_group("inclusions")
     g.attrs["NX_class"] = "NXcollection"
-    g.create_dataset("background_n_per_mm", data=bg).attrs["units"] = "N/mm"
-    g.create_dataset("center_mm", data=np.array([i.center_mm for i in found], float).reshape(-1, 2)).attrs["units"] = "mm"
-    g.create_dataset("diameter_mm", data=np.array([i.diameter_mm for i in found], float)).attrs["units"] = "mm"
-    g.create_dataset("peak_n_per_mm", data=np.array([i.peak_n_per_mm for i in found], float)).attrs["units"] = "N/mm"
-    g.create_dataset("contrast", data=np.array([i.contrast for i in found], float))
-    g.create_dataset("area_mm2", data=np.array([i.area_mm2 for i in found], float)).attrs["units"] = "mm^2"
+    g.create_dataset("background_n_per_mm", data=float(bg)).attrs["units"] = "N/mm"
+    g.create_dataset("center_mm", data=np.array([i.center_mm for i in incs], float).reshape(-1, 2)).attrs["units"] = "mm"
+    for name, unit in _FIELDS.items():
+        d = g.create_dataset(name, data=np.array([getattr(i, name) for i in incs], float))
+        if unit:
+            d.attrs["units"] = unit
+    if res is not None:
+        g.create_dataset("noise_n_per_mm", data=res.noise_n_per_mm).attrs["units"] = "N/mm"
+        pg = g.create_group("parameters")
+        pg.attrs["NX_class"] = "NXparameters"
+        for k, v in asdict(res.params).items():
+            pg.create_dataset(k, data=v)
 
 
 def read_inclusions(f) -> tuple[list[Inclusion], float]:
+    """The stored detections and background (fields a file lacks read as NaN)."""
     g = f["entry/inclusions"]
     c = g["center_mm"][...].reshape(-1, 2)
-    out = [Inclusion((float(c[i, 0]), float(c[i, 1])), float(g["diameter_mm"][i]), float(g["peak_n_per_mm"][i]),
-                     float(g["contrast"][i]), float(g["area_mm2"][i])) for i in range(len(c))]
+    cols = {name: (g[name][...] if name in g else np.full(len(c), np.nan)) for name in _FIELDS}
+    out = [Inclusion((float(c[i, 0]), float(c[i, 1])), *(float(cols[n][i]) for n in _FIELDS)) for i in range(len(c))]
     return out, float(g["background_n_per_mm"][()])
+
+
+def read_parameters(f) -> dict | None:
+    """The detection parameters stored with the detections, or None (older files)."""
+    g = f["entry/inclusions"]
+    if "parameters" not in g:
+        return None
+    return {k: float(v[()]) for k, v in g["parameters"].items()}

@@ -132,12 +132,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                          lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic"),
     },
     "detect": {
-        "threshold_mad": Key(8.0, "a point is stiff when above background + this many robust sigmas", "float", _pos),
-        "min_contrast": Key(1.5, "peak / background needed for an inclusion", "float", _pos),
-        "min_diameter_mm": Key(2.5, "smaller stiff regions are spikes, not inclusions, mm", "float", _nonneg),
-        "merge_mm": Key(0.0, "join regions whose edges are closer than this, mm", "float", _nonneg),
-        "size_fraction": Key(0.05, "an inclusion's extent: where it exceeds background by this share of its peak's excess", "float",
-                             lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
+        "threshold_sigma": Key(7.0, "an inclusion's matched-filter significance, in sigmas of the sample noise", "float", _pos),
+        "candidate_sigma": Key(3.5, "peaks from this significance on are candidates (masked from the background; detect --candidates)", "float", _pos),
+        "min_diameter_mm": Key(2.5, "a smaller fitted ball is a stiff spot of the silicone, not an inclusion, mm", "float", _nonneg),
+        "trend_mm": Key(15.0, "the background trend gains one polynomial degree per this length of field (at most cubic), mm", "float", _pos),
     },
 }
 

@@ -149,7 +149,7 @@ def finish_map(out: Path, cfg, *, status="complete", end=True):
         smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=cfg["map"]["spacing_mm"],
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
-        found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+        found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]), samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
 
     def edit(f):
         from maps.detect import write_inclusions

@@ -1,0 +1,121 @@
+"""Calibrate the bump model (``maps.bump``) on the simulated rig and write
+``maps/bump_table.py``: ``python -m benchmarks.calibrate_bump [--quick] [--dry-run]``.
+
+Phantoms of calibration seeds 1000-1039 (``benchmarks._sim.CALIBRATION_SEEDS``; the
+benchmark never scores them): 60 x 40 mm strips with up to six balls of 3-13 mm at
+0.5-3 mm depth, 4 mm or more apart, scanned end to end on a 1 mm grid. The
+coefficients are fitted to the samples near the true balls, over a background fitted
+to the rest (as the detector does, with the true balls masked). The systematic errors
+are then measured by running the detector with the new coefficients on seeds 1040-1059
+and comparing its fitted diameters and depths with the truth: the systematic term
+makes the errors' spread match the stated standard errors. Seeds 1060-1079
+(inclusion-free, with more spikes) give the largest false-candidate significance, to
+check the threshold against.
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+import maps
+from maps import bump
+from maps.detect import DetectParams, Trend, _lattice_from_samples, detect_inclusions
+from maps.stiffness import noise_sigma
+
+from ._sim import CALIBRATION_SEEDS, random_layout, scan, usable
+
+SIZE = (60.0, 40.0, 20.0)
+TABLE = Path(__file__).resolve().parents[1] / "maps" / "bump_table.py"
+
+
+def layout(seed):
+    rng = np.random.default_rng([seed, 11])
+    return random_layout(rng, SIZE, 6, (3.0, 13.0), (0.5, 3.0), gap_mm=4.0)
+
+
+def true_background(x, y, k, balls, trend_mm):
+    """Trend fitted outside the true balls (+1.5 mm) and the noise there."""
+    xs, ys, Z, _ = _lattice_from_samples(x, y, k, 1.0)
+    X, Y = np.meshgrid(xs, ys)
+    out = np.zeros(Z.shape, bool)
+    for x0, y0, d, _ in balls:
+        out |= np.hypot(X - x0, Y - y0) < d / 2 + 1.5
+    free = np.isfinite(Z) & ~out
+    box = (xs[0], xs[-1], ys[0], ys[-1])
+    deg = tuple(int(min(3, (hi - lo) // trend_mm)) for lo, hi in ((box[0], box[1]), (box[2], box[3])))
+    t = Trend.fit(X[free], Y[free], Z[free], deg, box)
+    return t(x, y), noise_sigma(np.where(free, Z, np.nan))
+
+
+def main(quick: bool = False, write: bool = True) -> bool:
+    n_fit, n_sys, n_free = (8, 6, 4) if quick else (40, 20, 20)
+    seeds = list(CALIBRATION_SEEDS)
+    fit_seeds = seeds[:n_fit]
+    sys_seeds = seeds[40:40 + n_sys]
+    free_seeds = seeds[60:60 + n_free]
+    p = DetectParams()
+    with tempfile.TemporaryDirectory() as d:
+        scans = []
+        for s in fit_seeds:
+            incs = layout(s)
+            _, smp = scan(s, SIZE, incs, Path(d) / "c.h5")
+            x, y, k = usable(smp)
+            balls = np.array([[*i["center_mm"], i["diameter_mm"], i["depth_mm"]] for i in incs])
+            bg, sg = true_background(x, y, k, balls, p.trend_mm)
+            scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls))
+        n_balls = sum(len(s["balls"]) for s in scans)
+        model = bump.calibrate(scans)
+        print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls")
+        print(f"  coefficients c0..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
+        # systematic errors, on other seeds, through the whole detector
+        errs, stats = [], []
+        for s in sys_seeds:
+            incs = layout(s)
+            _, smp = scan(s, SIZE, incs, Path(d) / "s.h5")
+            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model)
+            sc = maps.score(res, incs)
+            for mt in sc["matches"]:
+                det, t = res[mt["detection"]], incs[mt["truth"]]
+                errs.append((det.diameter_mm - t["diameter_mm"], det.depth_mm - t["depth_mm"]))
+                stats.append((det.diameter_std_mm, det.depth_std_mm))
+        errs, stats = np.array(errs), np.array(stats)
+        sys_ = np.sqrt(np.clip(np.mean(errs ** 2, axis=0) - np.mean(stats ** 2, axis=0), 0, None))
+        print(f"  held-out seeds {sys_seeds[0]}-{sys_seeds[-1]}: {len(errs)} balls; diameter error mean {errs[:, 0].mean():+.3f}"
+              f" rms {np.sqrt(np.mean(errs[:, 0] ** 2)):.3f} mm, depth error mean {errs[:, 1].mean():+.3f}"
+              f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")
+        print(f"  systematic terms: diameter {sys_[0]:.3f} mm, depth {sys_[1]:.3f} mm")
+        model = bump.BumpModel(model.coeffs, model.rho_mm, float(sys_[0]), float(sys_[1]), (3.0, 13.0), (0.5, 3.0),
+                               f"fitted by benchmarks.calibrate_bump on {len(scans)} simulated phantoms (seeds "
+                               f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-13 mm at 0.5-3 mm); systematic "
+                               f"terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
+        worst = 0.0
+        for s in free_seeds:
+            _, smp = scan(s, SIZE, [], Path(d) / "f.h5", phantom={"spikes": 12, "nonuniformity": 0.08})
+            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model,
+                                    threshold_sigma=1e9)
+            big = [c.snr for c in res.candidates if np.isfinite(c.diameter_mm) and c.diameter_mm >= p.min_diameter_mm]
+            worst = max([worst] + big)
+        print(f"  inclusion-free seeds {free_seeds[0]}-{free_seeds[-1]}: strongest false candidate of "
+              f">= {p.min_diameter_mm:g} mm at {worst:.2f} sigma (threshold_sigma {p.threshold_sigma:g})")
+    if write:
+        TABLE.write_text(
+            '"""The bump model\'s calibration table. Generated by ``python -m benchmarks.calibrate_bump``;\n'
+            'do not edit by hand (rerun it, on the lab\'s own phantoms for real silicone)."""\n'
+            "TABLE = {\n"
+            f"    \"coeffs\": ({', '.join(repr(round(c, 6)) for c in model.coeffs)}),\n"
+            f"    \"rho_mm\": {round(model.rho_mm, 6)!r},\n"
+            f"    \"diameter_sys_mm\": {round(model.diameter_sys_mm, 4)!r},\n"
+            f"    \"depth_sys_mm\": {round(model.depth_sys_mm, 4)!r},\n"
+            f"    \"diameter_range_mm\": {model.diameter_range_mm!r},\n"
+            f"    \"depth_range_mm\": {model.depth_range_mm!r},\n"
+            f"    \"note\": {model.note!r},\n"
+            "}\n")
+        print(f"  wrote {TABLE}")
+    return True
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main("--quick" in sys.argv, write="--dry-run" not in sys.argv) else 1)

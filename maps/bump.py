@@ -1,0 +1,222 @@
+"""The stiffness bump over a rigid ball, as a function of its diameter and depth.
+
+Why this form
+-------------
+Pressing a flat probe into silicone above a ball deforms the layer between the probe
+and the ball's top, so the measured stiffness rises as that layer thins: the bonded
+thin-layer contact law (Dimitriadis et al., Biophys. J. 2002) is a low-order polynomial
+in 1/h, with h(r) = z + R - sqrt(R^2 - r^2) the silicone above a ball of radius R whose
+top is z below the surface, at lateral distance r < R from its centre. The map shows
+the relative excess over the local background,
+
+    e(x, y) = mean over the probe footprint of  c0 + c1/h + c2/h^2 + c3/h^3 + c4/h^4  (r < R),
+              0 beyond the ball,
+
+with the footprint a 7-point disk stencil (centre and hexagon) of radius ``rho_mm``.
+Several balls combine through the thinnest layer (the smallest h), as in the contact
+law, so touching balls are one model. The coefficients c0..c4 and rho_mm are not taken
+from any simulator's source: they are fitted (``calibrate``) to scans of phantoms with
+known balls, and a lab recalibrates them on its own phantoms the same way. The stored
+table (``bump_table.py``) was produced by ``python -m benchmarks.calibrate_bump`` on
+the simulated rig with calibration seeds that the benchmark never scores.
+
+Peak height fixes the depth (the thinnest layer, z), the width where the layer stays
+thin fixes the radius; so one fit gives both, with error bars from the sample noise.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# 7-point disk stencil (unit radius): centre and hexagon
+_ANG = np.arange(6) * np.pi / 3
+_STENCIL = np.column_stack([np.concatenate([[0.0], np.cos(_ANG)]), np.concatenate([[0.0], np.sin(_ANG)])])
+
+
+@dataclass(frozen=True)
+class BumpModel:
+    """Calibrated bump model.
+
+    Attributes
+    ----------
+    coeffs : (5,) float
+        c0..c4 of the excess polynomial in 1/h (h in mm; ck in mm^k).
+    rho_mm : float
+        Radius of the footprint stencil, mm.
+    diameter_sys_mm, depth_sys_mm : float
+        Systematic (model) error of a fitted diameter and depth, mm, measured on the
+        calibration phantoms; added in quadrature to the statistical error.
+    diameter_range_mm, depth_range_mm : (2,) float
+        The ranges it was calibrated over.
+    note : str
+        How the table was produced.
+    """
+
+    coeffs: tuple
+    rho_mm: float
+    diameter_sys_mm: float = 0.0
+    depth_sys_mm: float = 0.0
+    diameter_range_mm: tuple = (3.0, 13.0)
+    depth_range_mm: tuple = (0.5, 3.0)
+    note: str = ""
+
+    @classmethod
+    def stored(cls) -> "BumpModel":
+        """The table committed with the package (see ``bump_table.py``)."""
+        from .bump_table import TABLE
+        return cls(**TABLE)
+
+    def excess(self, x, y, balls) -> np.ndarray:
+        """Relative stiffness excess e over the background at points (x, y).
+
+        Parameters
+        ----------
+        x, y : array_like, shape (n,)
+            Positions, mm.
+        balls : array_like, shape (k, 4)
+            Rows (x0, y0, diameter, depth), mm.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            Dimensionless excess (stiffness / background - 1).
+        """
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        b = np.atleast_2d(np.asarray(balls, float))
+        px = x[:, None] + self.rho_mm * _STENCIL[:, 0]          # (n, 7)
+        py = y[:, None] + self.rho_mm * _STENCIL[:, 1]
+        h = np.full(px.shape, np.inf)
+        for x0, y0, d, z in b:
+            R = d / 2
+            r2 = (px - x0) ** 2 + (py - y0) ** 2
+            inside = r2 < R * R
+            hb = np.where(inside, z + R - np.sqrt(np.where(inside, R * R - r2, 0.0)), np.inf)
+            h = np.minimum(h, hb)
+        u = np.where(np.isfinite(h), 1.0 / np.maximum(h, 1e-3), 0.0)
+        c = self.coeffs
+        p = c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * c[4])))
+        return np.where(np.isfinite(h), p, 0.0).mean(axis=1)
+
+
+@dataclass(frozen=True)
+class BallFit:
+    """Fitted balls of one cluster: params (k, 4) rows (x0, y0, diameter, depth) mm,
+    their standard errors (k, 4) mm (statistical and systematic), the fitted
+    background scale and the reduced chi-square of the fit."""
+
+    params: np.ndarray
+    std: np.ndarray
+    scale: float
+    chi2_red: float
+    ok: bool
+
+
+def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, bounds_mm=None) -> BallFit:
+    """Fit ``len(guess)`` balls jointly to samples: k = background * s * (1 + e).
+
+    Parameters
+    ----------
+    model : BumpModel
+    x, y : array_like, shape (n,)
+        Sample positions, mm.
+    k : array_like, shape (n,)
+        Measured stiffness, N/mm.
+    background : array_like, shape (n,)
+        Background stiffness at the samples, N/mm.
+    sigma : float
+        Sample noise, N/mm (std).
+    guess : array_like, shape (m, 4)
+        Starting rows (x0, y0, diameter, depth), mm.
+    bounds_mm : (lo, hi), each (4,), optional
+        Bounds on (centre offset from the guess, -, diameter, depth); defaults allow the
+        centre to move by half the guessed diameter.
+
+    Returns
+    -------
+    BallFit
+        Standard errors are sqrt(diag((J^T J)^-1)) scaled by the reduced chi-square
+        when it exceeds 1, and the model's systematic errors added in quadrature.
+    """
+    from scipy.optimize import least_squares
+
+    x, y, k, bg = (np.asarray(v, float).ravel() for v in (x, y, k, background))
+    g = np.atleast_2d(np.asarray(guess, float)).copy()
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive noise level in N/mm, got {sigma}")
+    m = len(g)
+    lo_d, hi_d = 1.0, 40.0
+    lo_z, hi_z = 0.05, 10.0
+    g[:, 2] = np.clip(g[:, 2], lo_d + 1e-6, hi_d - 1e-6)
+    g[:, 3] = np.clip(g[:, 3], lo_z + 1e-6, hi_z - 1e-6)
+    shift = np.maximum(1.5, g[:, 2] / 2)
+    lo = np.column_stack([g[:, 0] - shift, g[:, 1] - shift, np.full(m, lo_d), np.full(m, lo_z)]).ravel()
+    hi = np.column_stack([g[:, 0] + shift, g[:, 1] + shift, np.full(m, hi_d), np.full(m, hi_z)]).ravel()
+    p0 = np.concatenate([g.ravel(), [1.0]])
+    lo = np.concatenate([lo, [0.5]])
+    hi = np.concatenate([hi, [2.0]])
+
+    def resid(p):
+        e = model.excess(x, y, p[:-1].reshape(m, 4))
+        return (k - bg * p[-1] * (1 + e)) / sigma
+
+    try:
+        sol = least_squares(resid, p0, bounds=(lo, hi), x_scale=np.concatenate([np.tile([0.3, 0.3, 0.5, 0.1], m), [0.01]]),
+                            diff_step=1e-4, max_nfev=200 * len(p0))
+        ok = bool(sol.success)
+        p = sol.x
+        J = sol.jac
+        dof = max(1, len(k) - len(p))
+        chi2 = float(np.sum(sol.fun ** 2) / dof)
+        cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2)
+        stat = np.sqrt(np.clip(np.diag(cov)[:-1], 0, None)).reshape(m, 4)
+    except (ValueError, np.linalg.LinAlgError):
+        ok, p, chi2, stat = False, p0, float("nan"), np.full((m, 4), np.nan)
+    sys_ = np.array([0.0, 0.0, model.diameter_sys_mm, model.depth_sys_mm])
+    std = np.sqrt(stat ** 2 + sys_ ** 2)
+    return BallFit(p[:-1].reshape(m, 4), std, float(p[-1]), chi2, ok)
+
+
+def calibrate(scans, *, start: BumpModel | None = None, support_mm: float = 2.5) -> BumpModel:
+    """Fit the model's coefficients to scans of phantoms whose balls are known.
+
+    Parameters
+    ----------
+    scans : iterable of dict
+        Each with ``x, y, k`` (n,) sample positions (mm) and stiffness (N/mm),
+        ``background`` (n,) N/mm, ``sigma`` N/mm, and ``balls`` (m, 4) true rows
+        (x0, y0, diameter, depth), mm.
+    start : BumpModel, optional
+        Starting coefficients (default: a rough thin-layer guess).
+    support_mm : float
+        Samples within a ball's radius + this are used.
+
+    Returns
+    -------
+    BumpModel
+        Coefficients and footprint radius; the systematic errors are left at 0 (the
+        caller measures them on held-out fits, see ``benchmarks.calibrate_bump``).
+    """
+    from scipy.optimize import least_squares
+
+    start = start or BumpModel((0.0, 0.8, 0.8, 0.4, 0.05), 0.45)
+    data = []
+    for s in scans:
+        balls = np.atleast_2d(np.asarray(s["balls"], float))
+        x, y = np.asarray(s["x"], float), np.asarray(s["y"], float)
+        near = np.zeros(len(x), bool)
+        for x0, y0, d, _ in balls:
+            near |= np.hypot(x - x0, y - y0) < d / 2 + support_mm
+        data.append((x[near], y[near], np.asarray(s["k"], float)[near], np.asarray(s["background"], float)[near],
+                     float(s["sigma"]), balls))
+    if not data:
+        raise ValueError("calibrate needs at least one scan")
+
+    def resid(p):
+        mod = BumpModel(tuple(p[:5]), float(p[5]))
+        return np.concatenate([(k - bg * (1 + mod.excess(x, y, balls))) / sg for x, y, k, bg, sg, balls in data])
+
+    p0 = np.array(list(start.coeffs) + [start.rho_mm])
+    sol = least_squares(resid, p0, bounds=([-1, -10, -10, -10, -10, 0.0], [1, 10, 10, 10, 10, 2.0]), x_scale="jac")
+    return BumpModel(tuple(float(v) for v in sol.x[:5]), float(sol.x[5]))
