@@ -44,6 +44,7 @@ from .stiffness import StiffnessMap, noise_sigma
 
 CLIP_SIGMA = 3.0           # sigma clipping of the background fit
 MASK_DILATE_MM = 1.5       # candidate regions are masked this far beyond their size
+WINDOW_RING_MM = 3.0       # the matched filter fits a local constant this far beyond each template
 TEMPLATE_DIAMETERS_MM = (3.0, 4.5, 6.5, 9.0, 13.0)
 TEMPLATE_DEPTHS_MM = (0.5, 1.0, 2.0, 3.0)
 
@@ -81,17 +82,18 @@ class Inclusion:
 @dataclass(frozen=True)
 class Candidate:
     """A peak that is not reported as an inclusion: centre (mm), significance (sigmas),
-    fitted diameter (mm, NaN when not fitted) and why it was not kept."""
+    fitted diameter and depth (mm) and why it was not kept."""
 
     center_mm: tuple[float, float]
     snr: float
     diameter_mm: float
+    depth_mm: float
     reason: str
 
     def to_dict(self) -> dict:
-        return {"center_mm": [float(v) for v in self.center_mm], "snr": float(self.snr),
-                "diameter_mm": float(self.diameter_mm) if math.isfinite(self.diameter_mm) else None,
-                "reason": self.reason}
+        d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+        d["center_mm"] = [float(v) for v in self.center_mm]
+        return d
 
 
 @dataclass(frozen=True)
@@ -104,14 +106,22 @@ class DetectParams:
         background, listed by ``palpation detect --candidates``); a threshold_sigma
         below it lowers it too.
     min_diameter_mm : a smaller fitted ball is a stiff spot of the silicone, mm.
+    max_diameter_mm, max_depth_mm : a fitted ball larger or deeper than these is the
+        silicone's slow variation (the bump model is calibrated on balls of 3-13 mm
+        at 0.5-3 mm), mm.
     trend_mm : the background trend gains one polynomial degree per this length of
         field (at most cubic), mm.
+    background_mm : scale of the masked smoothing that follows the drift the trend
+        cannot, mm.
     """
 
-    threshold_sigma: float = 7.0
+    threshold_sigma: float = 5.0
     candidate_sigma: float = 3.5
     min_diameter_mm: float = 2.5
+    max_diameter_mm: float = 16.0
+    max_depth_mm: float = 4.0
     trend_mm: float = 15.0
+    background_mm: float = 5.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -122,8 +132,9 @@ class DetectParams:
             raise ValueError("threshold_sigma and candidate_sigma must be > 0")
         if self.min_diameter_mm < 0:
             raise ValueError(f"min_diameter_mm must be >= 0, got {self.min_diameter_mm}")
-        if self.trend_mm <= 0:
-            raise ValueError(f"trend_mm must be > 0, got {self.trend_mm}")
+        for name in ("trend_mm", "background_mm", "max_diameter_mm", "max_depth_mm"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class Trend:
@@ -165,6 +176,37 @@ class Trend:
         return t
 
 
+class Background:
+    """The background B(x, y) = trend(x, y) * (1 + correction(x, y)), N/mm: the
+    low-order trend and the smooth drift beyond it (on the lattice, interpolated
+    bilinearly between nodes)."""
+
+    def __init__(self, trend: Trend, xs, ys, correction):
+        from scipy.interpolate import RegularGridInterpolator
+        self.trend = trend
+        self.correction = np.asarray(correction, float)
+        self._interp = RegularGridInterpolator((np.asarray(ys, float), np.asarray(xs, float)), self.correction,
+                                               bounds_error=False, fill_value=None) if min(self.correction.shape) > 1 else None
+
+    def __call__(self, x, y) -> np.ndarray:
+        """B at points (x, y) (mm, matching shapes), N/mm."""
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        c = self._interp(np.column_stack([y.ravel(), x.ravel()])).reshape(x.shape) if self._interp else 0.0
+        return self.trend(x, y) * (1 + c)
+
+
+def _smooth_residual(R, free, sigma_c, scale_px):
+    """Masked Gaussian smoothing (normalised convolution) of the relative residual R
+    over the free nodes, spikes (beyond CLIP_SIGMA) left out: the drift under and
+    around the masked candidates is interpolated from the tissue around them."""
+    from scipy import ndimage
+    use = free & (np.abs(R) <= CLIP_SIGMA * sigma_c)
+    w = ndimage.gaussian_filter(use.astype(float), scale_px, mode="constant")
+    num = ndimage.gaussian_filter(np.where(use, R, 0.0), scale_px, mode="constant")
+    # far from any free node the weight vanishes: no correction there
+    return np.where(w > 1e-3, num / np.maximum(w, 1e-3), 0.0) * np.clip(w / 0.05, 0, 1)
+
+
 @dataclass
 class DetectionResult:
     """What ``detect_inclusions`` found. Iterating, ``len`` and indexing go over the
@@ -175,7 +217,7 @@ class DetectionResult:
     background_n_per_mm : median of the background over the field, N/mm.
     noise_n_per_mm : sample noise sigma, N/mm.
     params : the DetectParams used.
-    background : Trend, the background B(x, y), N/mm.
+    background : Background, callable B(x, y) (mm) in N/mm.
     """
 
     inclusions: list
@@ -183,7 +225,7 @@ class DetectionResult:
     background_n_per_mm: float
     noise_n_per_mm: float
     params: DetectParams
-    background: Trend | None = field(default=None, repr=False)
+    background: Background | None = field(default=None, repr=False)
 
     def __iter__(self):
         return iter(self.inclusions)
@@ -238,31 +280,75 @@ def _lattice_from_map(m: StiffnessMap):
 # -- matched filter ------------------------------------------------------------------
 
 def _templates(model: BumpModel, h: float):
+    """(diameter, depth, g, window): each template on lattice offsets, and the window
+    (template plus a ring of WINDOW_RING_MM) over which a local constant is fitted."""
     out = []
     for d in TEMPLATE_DIAMETERS_MM:
         for z in TEMPLATE_DEPTHS_MM:
-            r = int(np.ceil((d / 2 + model.rho_mm) / h))
+            r = int(np.ceil((d / 2 + model.rho_mm + WINDOW_RING_MM) / h))
             o = h * np.arange(-r, r + 1)
             X, Y = np.meshgrid(o, o)
             g = model.excess(X.ravel(), Y.ravel(), [[0.0, 0.0, d, z]]).reshape(X.shape)
-            out.append((d, z, g))
+            win = (np.hypot(X, Y) <= r * h).astype(float)
+            out.append((d, z, g * win, win))
     return out
 
 
-def _significance(C, valid, sigma_c, templates):
-    """(S, best): best-template significance (sigmas) and that template's index."""
+def _filter(C, valid, sigma_c, templates):
+    """Matched filter bank with a local background: at each node, each template and a
+    constant are fitted by least squares to the valid nodes of its window. Returns the
+    template amplitudes A (T, ny, nx) and their white-noise std W (from sigma_c).
+
+    The local constant makes the filter blind to what the background trend left over
+    (an offset across the window), at a small cost in noise."""
     from scipy import ndimage
     Cv = np.where(valid, C, 0.0)
     v = valid.astype(float)
-    S = np.full(C.shape, -np.inf)
-    best = np.zeros(C.shape, int)
-    for t, (_, _, g) in enumerate(templates):
-        num = ndimage.correlate(Cv, g, mode="constant")
-        den = ndimage.correlate(v, g * g, mode="constant")
-        s = np.where(den > 0, num / (sigma_c * np.sqrt(np.maximum(den, 1e-300))), -np.inf)
-        better = s > S
-        S[better] = s[better]
-        best[better] = t
+    A = np.empty((len(templates),) + C.shape)
+    W = np.empty_like(A)
+    for t, (_, _, g, win) in enumerate(templates):
+        s_gg = ndimage.correlate(v, g * g, mode="constant")
+        s_g1 = ndimage.correlate(v, g, mode="constant")
+        s_11 = ndimage.correlate(v, win, mode="constant")
+        b_g = ndimage.correlate(Cv, g, mode="constant")
+        b_1 = ndimage.correlate(Cv, win, mode="constant")
+        det = s_11 * s_gg - s_g1 ** 2
+        ok = det > 1e-9 * np.maximum(s_11 * s_gg, 1e-300)
+        det = np.where(ok, det, np.inf)
+        A[t] = np.where(ok, (s_11 * b_g - s_g1 * b_1) / det, 0.0)
+        W[t] = np.where(ok, sigma_c * np.sqrt(np.maximum(s_11, 0) / det), np.inf)
+    return A, W
+
+
+def _structure(A, W, valid, cores, templates):
+    """The tissue's own fluctuation of each filter's output beyond the white noise.
+
+    Inclusions only ever raise the stiffness, while the silicone's drift raises and
+    lowers it alike; so the spread is measured on the lower half of each filter's
+    output (robustly: 1.4826 x the median distance below the median), over nodes whose
+    window does not touch a candidate's core, and the white part is taken out in
+    quadrature. A filter with too few such nodes takes the largest value found."""
+    from scipy import ndimage
+    out = np.full(len(templates), np.nan)
+    for t, (_, _, _, win) in enumerate(templates):
+        touch = ndimage.correlate(cores.astype(float), win, mode="constant") / win.sum()
+        clean = valid & (touch < 0.1)
+        if clean.sum() < max(20, 2 * int(win.sum())):
+            continue
+        a = A[t][clean]
+        med = np.median(a)
+        low = med - a[a < med]
+        spread = 1.4826 * float(np.median(low)) if len(low) else 0.0
+        out[t] = np.sqrt(max(0.0, spread ** 2 - float(np.median(W[t][clean] ** 2))))
+    return np.where(np.isfinite(out), out, np.nanmax(out) if np.isfinite(out).any() else 0.0)
+
+
+def _significance(A, W, struct, valid):
+    """(S, best): the best template's significance (sigmas of the white noise and the
+    tissue's structure in quadrature) and its index."""
+    Sall = A / np.sqrt(W ** 2 + struct[:, None, None] ** 2)
+    best = np.argmax(Sall, axis=0)
+    S = np.take_along_axis(Sall, best[None], 0)[0]
     S[~valid] = -np.inf
     return S, best
 
@@ -271,6 +357,29 @@ def _peaks(S, floor):
     from skimage.feature import peak_local_max
     img = np.where(np.isfinite(S), S, floor - 1)
     return peak_local_max(img, min_distance=1, threshold_abs=floor, exclude_border=False)
+
+
+def _smoothed(C, valid):
+    """C smoothed by a unit-node Gaussian over the valid nodes (normalised
+    convolution), and the white-noise std factor of that mean."""
+    from scipy import ndimage
+    w = ndimage.gaussian_filter(valid.astype(float), 1.0, mode="constant")
+    Cs = ndimage.gaussian_filter(np.where(valid, C, 0.0), 1.0, mode="constant") / np.maximum(w, 1e-9)
+    return np.where(valid, Cs, 0.0), 1 / (2 * np.sqrt(np.pi))
+
+
+def _source_mask(C, valid, sigma_c, peaks, h):
+    """Nodes of the significant (2 sigma, smoothed) excess connected to a candidate
+    peak, dilated by MASK_DILATE_MM: the candidates' whole footprint, not just a core."""
+    from scipy import ndimage
+    if not len(peaks):
+        return np.zeros(C.shape, bool)
+    Cs, f = _smoothed(C, valid)
+    lab, _ = ndimage.label(Cs > 2 * f * sigma_c, structure=np.ones((3, 3)))
+    ids = np.unique(lab[tuple(np.asarray(peaks).T)])
+    src = np.isin(lab, ids[ids > 0])
+    r = max(1, int(round(MASK_DILATE_MM / h)))
+    return ndimage.binary_dilation(src, iterations=r)
 
 
 def _disk_mask(shape, xs, ys, centres):
@@ -343,28 +452,37 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     zv = Z[valid]
     med = float(np.median(zv))
     trend = Trend(np.array([[med]]), box)
-    mask = np.zeros(Z.shape, bool)
-    for _ in range(3):
+    mask = cores = np.zeros(Z.shape, bool)
+    background = Background(trend, xs, ys, np.zeros(Z.shape))
+    for it in range(4):
         sigma = sigma0 if sigma0 else noise_sigma(np.where(mask, np.nan, Z))
         if not sigma > 0:
             sigma = noise_sigma(Z) or 1e-6 * max(abs(med), 1e-12)
-        B = trend(X, Y)
+        B = background(X, Y)
         bref = float(np.median(B[valid]))
-        S, best = _significance(Z / B - 1, valid, sigma / bref, templates)
+        A, W = _filter(Z / B - 1, valid, sigma / bref, templates)
+        struct = _structure(A, W, valid, cores, templates)
+        S, best = _significance(A, W, struct, valid)
         pk = _peaks(S, floor)
-        mask = _disk_mask(Z.shape, xs, ys, [(xs[c], ys[r], templates[best[r, c]][0] / 2 + MASK_DILATE_MM)
-                                            for r, c in pk])
+        cores = _disk_mask(Z.shape, xs, ys, [(xs[c], ys[r], templates[best[r, c]][0] / 2 + MASK_DILATE_MM)
+                                             for r, c in pk])
+        mask = cores | _source_mask(Z / B - 1, valid, sigma / bref, pk, h)
         free = valid & ~mask
         deg = degrees
         while deg != (0, 0) and free.sum() < 4 * (deg[0] + 1) * (deg[1] + 1):
             deg = (max(0, deg[0] - 1), max(0, deg[1] - 1))   # too little tissue left for this trend
         if free.sum() >= 3:
             trend = Trend.fit(X[free], Y[free], Z[free], deg, box)
-    B = trend(X, Y)
+        # once the candidates are masked, the drift the trend cannot follow
+        corr = _smooth_residual(Z / trend(X, Y) - 1, free, sigma / bref, p.background_mm / h) if it >= 1 else 0 * Z
+        background = Background(trend, xs, ys, corr)
+    B = background(X, Y)
     bref = float(np.median(B[valid]))
     sigma_c = sigma / bref
     C = Z / B - 1
-    S, best = _significance(C, valid, sigma_c, templates)
+    A, W = _filter(C, valid, sigma_c, templates)
+    struct = _structure(A, W, valid, cores, templates)
+    S, best = _significance(A, W, struct, valid)
 
     # 2. candidates: significance maxima, strongest first; a weaker maximum inside the
     # core of a stronger one's template is the same bump
@@ -374,9 +492,8 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.5 * templates[best[r2, c2]][0] for r2, c2 in kept):
             kept.append((r, c))
     # segments: watershed of the lightly smoothed excess from markers at the maxima
-    w = ndimage.gaussian_filter(valid.astype(float), 1.0, mode="constant")
-    Cs = np.where(valid, ndimage.gaussian_filter(np.where(valid, C, 0.0), 1.0, mode="constant") / np.maximum(w, 1e-9), 0.0)
-    cs_sigma = sigma_c / (2 * np.sqrt(np.pi))         # noise of a unit-sigma Gaussian mean
+    Cs, f = _smoothed(C, valid)
+    cs_sigma = f * sigma_c
     markers = np.zeros(Z.shape, int)
     for i, (r, c) in enumerate(kept):
         markers[r, c] = i + 1
@@ -395,7 +512,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         guess = []
         for i in members:
             r, c = kept[i]
-            d0, z0, _ = templates[best[r, c]]
+            d0, z0 = templates[best[r, c]][:2]
             guess.append([xs[c], ys[r], d0, z0])
         fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
         # two markers that converged on one ball (members are strongest first): keep
@@ -420,27 +537,34 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
             continue
         (x0, y0, d, z), std, ok = fitted[i]
         if snr < p.threshold_sigma:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "below threshold_sigma"))
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "below threshold_sigma"))
             continue
         if d < p.min_diameter_mm:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "smaller than min_diameter_mm"))
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "smaller than min_diameter_mm"))
+            continue
+        if d > p.max_diameter_mm or z > p.max_depth_mm:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z),
+                                        "larger or deeper than max_diameter_mm / max_depth_mm"))
+            continue
+        if not (box[0] <= x0 <= box[1] and box[2] <= y0 <= box[3]):
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "centre outside the scan"))
             continue
         if not ok:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), "bump model fit failed"))
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "bump model fit failed"))
             continue
         near = finite_map & ((MX - x0) ** 2 + (MY - y0) ** 2 <= max(d / 2, h) ** 2)
         if near.any():
             peak = float(np.max(m.stiffness[near]))
         else:
             peak = float(np.nanmax(np.where(labels == i + 1, Z, np.nan)))
-        b0 = float(trend(x0, y0))
+        b0 = float(background(x0, y0))
         rp = props.get(i + 1)
         area = float(rp.area) * h * h if rp is not None else 0.0
         inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
                                     area, snr, float(std[2]), float(z), float(std[3])))
     inclusions.sort(key=lambda i: -i.peak_n_per_mm)
     candidates.sort(key=lambda c: -c.snr)
-    return DetectionResult(inclusions, candidates, bref, float(sigma), p, trend)
+    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
 
 
 # -- scoring -------------------------------------------------------------------------
