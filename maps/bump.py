@@ -113,7 +113,7 @@ class BallFit:
     ok: bool
 
 
-def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, bounds_mm=None) -> BallFit:
+def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, others=None) -> BallFit:
     """Fit ``len(guess)`` balls jointly to samples: k = background * s * (1 + e).
 
     Parameters
@@ -129,9 +129,8 @@ def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, bounds_mm=
         Sample noise, N/mm (std).
     guess : array_like, shape (m, 4)
         Starting rows (x0, y0, diameter, depth), mm.
-    bounds_mm : (lo, hi), each (4,), optional
-        Bounds on (centre offset from the guess, -, diameter, depth); defaults allow the
-        centre to move by half the guessed diameter.
+    others : array_like, shape (j, 4), optional
+        Neighbouring balls held fixed (their bumps are part of the model).
 
     Returns
     -------
@@ -146,7 +145,7 @@ def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, bounds_mm=
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a positive noise level in N/mm, got {sigma}")
     m = len(g)
-    lo_d, hi_d = 1.0, 40.0
+    lo_d, hi_d = 1.0, 24.0
     lo_z, hi_z = 0.05, 10.0
     g[:, 2] = np.clip(g[:, 2], lo_d + 1e-6, hi_d - 1e-6)
     g[:, 3] = np.clip(g[:, 3], lo_z + 1e-6, hi_z - 1e-6)
@@ -157,8 +156,10 @@ def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, bounds_mm=
     lo = np.concatenate([lo, [0.5]])
     hi = np.concatenate([hi, [2.0]])
 
+    fixed = np.zeros((0, 4)) if others is None or not len(others) else np.atleast_2d(np.asarray(others, float))
+
     def resid(p):
-        e = model.excess(x, y, p[:-1].reshape(m, 4))
+        e = model.excess(x, y, np.vstack([p[:-1].reshape(m, 4), fixed]))
         return (k - bg * p[-1] * (1 + e)) / sigma
 
     try:

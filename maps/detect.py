@@ -315,6 +315,8 @@ def _filter(C, valid, sigma_c, templates):
         det = s_11 * s_gg - s_g1 ** 2
         ok = det > 1e-9 * np.maximum(s_11 * s_gg, 1e-300)
         det = np.where(ok, det, np.inf)
+        # the template's core must lie mostly on measured nodes (not off a corner)
+        ok &= s_gg >= 0.5 * float(np.sum(g * g))
         A[t] = np.where(ok, (s_11 * b_g - s_g1 * b_1) / det, 0.0)
         W[t] = np.where(ok, sigma_c * np.sqrt(np.maximum(s_11, 0) / det), np.inf)
     return A, W
@@ -389,6 +391,16 @@ def _disk_mask(shape, xs, ys, centres):
     for cx, cy, r in centres:
         m |= (X - cx) ** 2 + (Y - cy) ** 2 <= r * r
     return m
+
+
+def _implausible(ball, p: DetectParams, box) -> str | None:
+    """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
+    x0, y0, d, z = ball
+    if d > p.max_diameter_mm or z > p.max_depth_mm:
+        return "larger or deeper than max_diameter_mm / max_depth_mm"
+    if not (box[0] <= x0 <= box[1] and box[2] <= y0 <= box[3]):
+        return "centre outside the scan"
+    return None
 
 
 # -- the detector --------------------------------------------------------------------
@@ -484,12 +496,13 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     struct = _structure(A, W, valid, cores, templates)
     S, best = _significance(A, W, struct, valid)
 
-    # 2. candidates: significance maxima, strongest first; a weaker maximum inside the
-    # core of a stronger one's template is the same bump
+    # 2. candidates: significance maxima, strongest first; a weaker maximum within a
+    # quarter of a stronger one's template diameter is the same bump (a broad template
+    # straddling two small balls must not hide them: the fit sorts them out)
     pk = sorted(_peaks(S, floor).tolist(), key=lambda rc: -S[rc[0], rc[1]])
     kept = []
     for r, c in pk:
-        if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.5 * templates[best[r2, c2]][0] for r2, c2 in kept):
+        if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.25 * min(templates[best[r2, c2]][0], templates[best[r, c]][0]) for r2, c2 in kept):
             kept.append((r, c))
     # segments: watershed of the lightly smoothed excess from markers at the maxima
     Cs, f = _smoothed(C, valid)
@@ -515,14 +528,23 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
             d0, z0 = templates[best[r, c]][:2]
             guess.append([xs[c], ys[r], d0, z0])
         fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
-        # two markers that converged on one ball (members are strongest first): keep
-        # the stronger, refit
-        P = fit.params
-        drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
-                if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
-        if drop:
+        for _ in range(2):
+            # refit without the markers that converged on a stronger one's ball (members
+            # are strongest first) and without fits no ball explains (they would bend
+            # their neighbours' fits); the latter stay candidates
+            P = fit.params
+            drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
+                    if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
+            for j, i in enumerate(members):
+                if j not in drop and _implausible(P[j], p, box):
+                    fitted[i] = (P[j], fit.std[j], fit.ok)
+                    drop.add(j)
+            if not drop:
+                break
             members = [i for j, i in enumerate(members) if j not in drop]
             guess = [g for j, g in enumerate(guess) if j not in drop]
+            if not members:
+                break
             fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
@@ -542,12 +564,9 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         if d < p.min_diameter_mm:
             candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "smaller than min_diameter_mm"))
             continue
-        if d > p.max_diameter_mm or z > p.max_depth_mm:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z),
-                                        "larger or deeper than max_diameter_mm / max_depth_mm"))
-            continue
-        if not (box[0] <= x0 <= box[1] and box[2] <= y0 <= box[3]):
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "centre outside the scan"))
+        why = _implausible((x0, y0, d, z), p, box)
+        if why:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), why))
             continue
         if not ok:
             candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "bump model fit failed"))
