@@ -1,7 +1,8 @@
 """Scan files, spline stiffness maps, inclusion detection and plots."""
 from __future__ import annotations
 
-from .detect import DetectParams, Inclusion, detect_inclusions, score
+from .bump import BumpModel
+from .detect import Candidate, DetectionResult, DetectParams, Inclusion, detect_inclusions, score
 from .scanfile import ScanFileError, read_meta, read_samples
 from .stiffness import StiffnessMap, build_map
 
@@ -38,5 +39,5 @@ def load(path) -> StiffnessMap:
     return m
 
 
-__all__ = ["DetectParams", "Inclusion", "ScanFileError", "StiffnessMap", "build_map", "detect_inclusions",
+__all__ = ["BumpModel", "Candidate", "DetectParams", "DetectionResult", "Inclusion", "ScanFileError", "StiffnessMap", "build_map", "detect_inclusions",
            "load", "read_meta", "read_samples", "score"]

@@ -12,7 +12,8 @@ when no samples are given.
    candidate regions, which are masked and dilated (the approach of photutils'
    background estimation); three rounds of mask and fit. The noise sigma is the robust
    spread of each sample's difference from its four neighbours, on the unmasked
-   lattice (``maps.stiffness.noise_sigma``).
+   lattice (``maps.stiffness.noise_sigma``). Single-node stiff spots (the
+   silicone's spikes: no neighbour shares their excess) are left out first.
 2. Detection on significance. The relative excess C = k / B - 1 is matched-filtered
    with a bank of bump templates (``maps.bump``: balls of 3 to 13 mm at 0.5 to 3 mm
    depth), normalised for gaps; each template's output is its least-squares
@@ -393,6 +394,20 @@ def _disk_mask(shape, xs, ys, centres):
     return m
 
 
+def _spikes(Z, valid, sigma):
+    """Single-node stiff spots of the silicone: a node far (6 sigma) above its 5 x 5
+    median whose four neighbours all stay below 15 % of its excess. The bump of a
+    ball, even a small shallow one, spreads over its neighbours; these nodes are left
+    out as if unmeasured."""
+    from scipy import ndimage
+    if not sigma > 0:
+        return np.zeros(Z.shape, bool)
+    F = np.where(valid, Z, np.median(Z[valid]))
+    e = F - ndimage.median_filter(F, size=5, mode="nearest")
+    nb = ndimage.maximum_filter(e, footprint=np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], bool), mode="nearest")
+    return valid & (e > 6 * sigma) & (nb < 0.15 * e)
+
+
 def _implausible(ball, p: DetectParams, box) -> str | None:
     """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
     x0, y0, d, z = ball
@@ -452,6 +467,8 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         xs, ys, Z, h = _lattice_from_map(m)
         sigma0 = m.metadata.get("noise_sigma_n_per_mm")
     valid = np.isfinite(Z)
+    if valid.sum() >= 9:
+        valid &= ~_spikes(Z, valid, sigma0 or noise_sigma(Z))
     if valid.sum() < 9:
         raise ValueError(f"the map has only {int(valid.sum())} finite lattice values; need at least 9")
     X, Y = np.meshgrid(xs, ys)

@@ -60,9 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spacing-mm", type=float, help="map grid spacing, mm (default from the file's config)")
     s.add_argument("--smoothing", type=float, help="spline smoothing (default: from the measured noise)")
 
-    s = sub.add_parser("detect", help="list detected inclusions")
+    s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning) and store them")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--config", help="config TOML whose [detect] to use (default: the file's own)")
+    s.add_argument("--threshold-sigma", type=float, metavar="X", help="significance an inclusion needs, sigmas")
+    s.add_argument("--min-diameter-mm", type=float, metavar="D", help="smallest fitted diameter of an inclusion, mm")
+    s.add_argument("--candidates", action="store_true", help="also list the peaks not reported, with their SNR")
 
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")

@@ -134,24 +134,47 @@ def _hms(s):
     return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def _print_detections(found, path):
+def _print_detections(found, path, *, candidates=False):
+    """Print detections (a DetectionResult or a list of Inclusion) and, for a
+    simulated scan, the score naming each missed ball and each false detection."""
     from maps import read_meta
-    if not found:
+    if not len(found):
         print("No inclusions detected.")
     else:
         print(f"{len(found)} inclusion(s):")
-        print("   #   x (mm)   y (mm)   diameter (mm)   peak (N/mm)   contrast   area (mm^2)")
+        print("   #   x (mm)   y (mm)   diameter (mm)     depth (mm)   peak (N/mm)  contrast  area (mm^2)    SNR")
         for k, i in enumerate(found):
-            print(f"  {k + 1:>2} {i.center_mm[0]:8.2f} {i.center_mm[1]:8.2f} {i.diameter_mm:15.2f} "
-                  f"{i.peak_n_per_mm:13.3f} {i.contrast:10.2f} {i.area_mm2:13.1f}")
+            print(f"  {k + 1:>2} {i.center_mm[0]:8.2f} {i.center_mm[1]:8.2f} {_pm(i.diameter_mm, i.diameter_std_mm):>15} "
+                  f"{_pm(i.depth_mm, i.depth_std_mm):>14} {i.peak_n_per_mm:13.3f} {i.contrast:9.2f} {i.area_mm2:12.1f} "
+                  f"{i.snr:6.1f}")
+    if candidates:
+        cands = getattr(found, "candidates", [])
+        print(f"{len(cands)} candidate(s) not reported:" if cands else "No other candidates.")
+        for c in cands:
+            d = "-" if not math.isfinite(c.diameter_mm) else f"{c.diameter_mm:.1f} mm"
+            print(f"      ({c.center_mm[0]:.2f}, {c.center_mm[1]:.2f}) mm  SNR {c.snr:5.1f}  diameter {d}: {c.reason}")
     meta = read_meta(path)
     if meta["sim"]:
         from maps import score
         sc = score(found, meta["sim"]["inclusions"])
         ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
         de = "n/a" if sc["mean_diameter_error_mm"] is None else f"{sc['mean_diameter_error_mm']:+.2f} mm"
-        print(f"Against the simulation truth: recall {sc['recall']:.2f}, precision {sc['precision']:.2f}, "
+        rc = "n/a" if sc["recall"] is None else f"{sc['recall']:.2f}"
+        pr = "n/a" if sc["precision"] is None else f"{sc['precision']:.2f}"
+        print(f"Against the simulation truth: recall {rc}, precision {pr}, "
               f"mean centre error {ce}, mean diameter error {de}")
+        for t in sc["missed"]:
+            print(f"  missed: the {t['diameter_mm']:g} mm ball at ({t['center_mm'][0]:g}, {t['center_mm'][1]:g}) mm, "
+                  f"{t.get('depth_mm', float('nan')):g} mm deep")
+        for f_ in sc["false"]:
+            print(f"  false detection #{f_['detection'] + 1}: {f_['diameter_mm']:.1f} mm at "
+                  f"({f_['center_mm'][0]:.2f}, {f_['center_mm'][1]:.2f}) mm")
+
+
+def _pm(v, s):
+    if not math.isfinite(v):
+        return "-"
+    return f"{v:.2f} +/- {s:.2f}" if math.isfinite(s) else f"{v:.2f}"
 
 
 @_scan_errors
@@ -187,20 +210,50 @@ def cmd_map(args):
 
 @_scan_errors
 def cmd_detect(args):
+    """Detect again from the file's samples with the file's [detect] (or --config's,
+    or the flags'), print, and store the detections and parameters in the file."""
     import maps
+    from maps import scanfile
+    from maps.detect import write_inclusions
 
-    cfg = _file_config(args.scan)
+    from . import config
+
+    cfg = config.load(args.config) if args.config else _file_config(args.scan)
+    det = dict(cfg["detect"])
+    for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
+                                ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
+        v = getattr(args, key)
+        if v is not None:
+            if not (math.isfinite(v) and ok(v)):
+                raise BadInput(f"{flag} must be {need}, got {v}")
+            det[key] = v
+    try:
+        params = maps.DetectParams(**det)
+    except ValueError as exc:
+        raise BadInput(f"{args.config or args.scan}: [detect] {exc}") from None
+    meta = scanfile.read_meta(args.scan)
+    s = scanfile.read_samples(args.scan)
     m = maps.load(args.scan)
-    found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
-    meta = maps.read_meta(args.scan)
+    u = s.usable
+    if u.sum() < 9:
+        raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
+    found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
+    stored = meta["has_map"] and not (meta["status"] == "running" and scanfile.process_alive(meta))
+    if stored:
+        scanfile.rewrite(args.scan, lambda f: write_inclusions(f, found))
     if args.json:
-        out = {"background_n_per_mm": m.background_n_per_mm, "inclusions": [i.to_dict() for i in found]}
+        out = found.to_dict(candidates=args.candidates)
+        out["stored"] = bool(stored)
         if meta["sim"]:
             out["score"] = maps.score(found, meta["sim"]["inclusions"])
         print(json.dumps(out))
     else:
-        print(f"Background stiffness {m.background_n_per_mm:.3f} N/mm ({args.scan})")
-        _print_detections(found, args.scan)
+        print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "
+              f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
+        pr = found.params
+        print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
+              f"({'stored in the file' if stored else 'not stored: the file has no map yet or a scan is writing it'})")
+        _print_detections(found, args.scan, candidates=args.candidates)
     return 0
 
 

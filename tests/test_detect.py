@@ -1,0 +1,240 @@
+"""Detection: known blobs, a background the inclusions do not move, touching balls split,
+sizes and depths with error bars, the input left alone, the bump model, scoring, and
+`palpation detect` re-tuning a scan file without rescanning.
+
+Phantoms here use seeds 0-99 and hand-placed balls; the detector was tuned and its bump
+model calibrated on seeds 1000-1099 (benchmarks.calibrate_bump)."""
+import copy
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from maps.bump import BumpModel, fit_balls
+from stage.phantom import Inclusion, Phantom
+from tests.helpers import cli, one_line_error, small_config
+
+NOISE = 0.015   # N/mm, about the simulated rig's
+
+
+def samples(incs, *, seed, size=(40.0, 30.0, 15.0), noise=NOISE, **kw):
+    """Samples of a phantom on a 1 mm lattice with white noise: (x, y, k) and the map."""
+    ph = Phantom(size_mm=size, inclusions=tuple(incs), seed=seed, **kw)
+    X, Y = np.meshgrid(np.arange(size[0] + 1), np.arange(size[1] + 1))
+    x, y = X.ravel().astype(float), Y.ravel().astype(float)
+    k = ph.stiffness(x, y) + np.random.default_rng([seed, 1]).normal(0, noise, x.shape)
+    return (x, y, k), maps.build_map(x, y, k)
+
+
+def truth(incs):
+    return [dict(center_mm=list(i.center_mm), diameter_mm=i.diameter_mm, depth_mm=i.depth_mm) for i in incs]
+
+
+THREE = [Inclusion((10, 10), 5.0, 0.8), Inclusion((27, 9), 9.0, 1.5), Inclusion((20, 22), 7.0, 2.2)]
+
+
+@pytest.fixture(scope="module")
+def three():
+    smp, m = samples(THREE, seed=3)
+    return smp, m, maps.detect_inclusions(m, samples=smp)
+
+
+def test_finds_known_blobs_with_sizes_and_depths_that_cover_the_truth(three):
+    _, _, res = three
+    sc = maps.score(res, truth(THREE))
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
+    assert sc["mean_center_error_mm"] < 0.5
+    for mt in sc["matches"]:
+        det, t = res[mt["detection"]], THREE[mt["truth"]]
+        assert det.diameter_std_mm > 0 and det.depth_std_mm > 0
+        assert abs(det.diameter_mm - t.diameter_mm) <= 3 * det.diameter_std_mm, (det, t)
+        assert abs(det.depth_mm - t.depth_mm) <= 3 * det.depth_std_mm, (det, t)
+        assert abs(det.diameter_mm - t.diameter_mm) < 1.0
+        assert det.snr >= res.params.threshold_sigma
+        assert det.contrast == pytest.approx(det.peak_n_per_mm / float(res.background(*det.center_mm)), rel=1e-6)
+
+
+def test_the_result_reads_like_the_list_of_detections(three):
+    _, _, res = three
+    assert len(res) == 3 and list(res) == res.inclusions and res[0] is res.inclusions[0]
+    peaks = [i.peak_n_per_mm for i in res]
+    assert peaks == sorted(peaks, reverse=True)
+    d = res.to_dict(candidates=True)
+    assert set(d["inclusions"][0]) >= {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2", "snr",
+                                       "diameter_std_mm", "depth_mm", "depth_std_mm"}
+    assert d["parameters"]["threshold_sigma"] == res.params.threshold_sigma
+    json.dumps(d)
+
+
+def test_detection_leaves_the_map_alone(three):
+    smp, m, _ = three
+    before = copy.deepcopy(m)
+    maps.detect_inclusions(m, samples=smp)
+    maps.detect_inclusions(m)                      # the map-only path too
+    np.testing.assert_array_equal(m.stiffness, before.stiffness)
+    np.testing.assert_array_equal(m.x, before.x)
+    assert m.metadata == before.metadata
+    assert m.inclusions is None and m.background_n_per_mm is None
+
+
+def test_background_and_noise_are_the_tissues_not_the_inclusions():
+    crowded = [Inclusion((8, 8), 8.0, 0.5), Inclusion((20, 8), 9.0, 0.5), Inclusion((32, 9), 8.0, 0.6),
+               Inclusion((9, 21), 9.5, 0.5), Inclusion((22, 21), 8.0, 0.5), Inclusion((33, 22), 7.0, 0.7)]
+    smp_free, m_free = samples([], seed=11)
+    smp, m = samples(crowded, seed=11)             # the same silicone and noise, a third of it over balls
+    cover = sum(np.pi * i.diameter_mm ** 2 / 4 for i in crowded) / (40 * 30)
+    assert cover > 0.3
+    free = maps.detect_inclusions(m_free, samples=smp_free)
+    res = maps.detect_inclusions(m, samples=smp)
+    assert res.noise_n_per_mm == pytest.approx(free.noise_n_per_mm, rel=0.15)
+    assert res.noise_n_per_mm == pytest.approx(NOISE, rel=0.15)
+    assert res.background_n_per_mm == pytest.approx(free.background_n_per_mm, rel=0.03)
+    # the whole-map median and spread (inclusions included) would be far off
+    assert np.nanmedian(m.stiffness) > 1.1 * free.background_n_per_mm
+    sc = maps.score(res, truth(crowded))
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
+
+
+def test_touching_balls_are_split():
+    pair = [Inclusion((15, 15), 7.0, 1.0), Inclusion((23, 15), 7.0, 1.0)]    # 1 mm apart, edge to edge
+    smp, m = samples(pair, seed=5, size=(38.0, 30.0, 15.0))
+    res = maps.detect_inclusions(m, samples=smp)
+    sc = maps.score(res, truth(pair))
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
+    assert all(abs(mt["diameter_error_mm"]) < 1.0 for mt in sc["matches"])
+
+
+def test_nothing_on_plain_silicone_and_spikes_are_no_inclusions():
+    smp, m = samples([], seed=9, spikes=12, spike_amplitude=2.0)
+    res = maps.detect_inclusions(m, samples=smp)
+    assert len(res) == 0
+    assert all(c.snr < res.params.threshold_sigma or c.reason != "below threshold_sigma" for c in res.candidates)
+
+
+def test_a_lower_threshold_admits_more():
+    deep = [Inclusion((20, 15), 4.0, 3.0)]
+    smp, m = samples(deep, seed=21)
+    hi = maps.detect_inclusions(m, samples=smp, threshold_sigma=50)
+    lo = maps.detect_inclusions(m, samples=smp, threshold_sigma=3, candidate_sigma=3)
+    assert len(hi) == 0 and any(c.reason == "below threshold_sigma" for c in hi.candidates)
+    assert len(lo) >= 1 and lo.params.threshold_sigma == 3
+
+
+def test_bad_parameters_name_themselves():
+    m = samples([], seed=1)[1]
+    with pytest.raises(ValueError, match="threshold_sigma"):
+        maps.DetectParams(threshold_sigma=-1)
+    with pytest.raises(TypeError, match="no_such"):
+        maps.detect_inclusions(m, no_such=1)
+    with pytest.raises(ValueError, match="samples"):
+        maps.detect_inclusions(m, samples=([0, 1], [0, 1], [1.0, 2.0]))
+
+
+def test_bump_model_inverts():
+    """fit(simulate(d, z)) recovers d and z within the stated errors."""
+    model = BumpModel.stored()
+    X, Y = np.meshgrid(np.arange(30.0), np.arange(30.0))
+    x, y = X.ravel(), Y.ravel()
+    rng = np.random.default_rng(7)
+    for d, z in [(4.0, 1.0), (8.0, 2.0), (12.0, 0.7)]:
+        bg = np.full(x.shape, 0.21)
+        k = bg * (1 + model.excess(x, y, [[15.3, 14.6, d, z]])) + rng.normal(0, NOISE, x.shape)
+        fit = fit_balls(model, x, y, k, bg, NOISE, [[15.0, 15.0, d * 0.8, z * 1.3]])
+        (fx, fy, fd, fz), s = fit.params[0], fit.std[0]
+        assert fit.ok
+        assert abs(fd - d) <= 3 * s[2] and abs(fz - z) <= 3 * s[3]
+        assert abs(fx - 15.3) < 0.3 and abs(fy - 14.6) < 0.3
+
+
+def test_stored_bump_table_agrees_with_a_quick_refit():
+    """Refit the coefficients on two phantoms (noise-free layer model, known balls) and
+    compare the bump the two tables predict."""
+    from maps.bump import calibrate
+    scans = []
+    for seed, incs in [(31, [Inclusion((10, 10), 5.0, 0.6), Inclusion((26, 12), 10.0, 1.5), Inclusion((15, 24), 7.0, 2.5)]),
+                       (32, [Inclusion((10, 12), 12.0, 1.0), Inclusion((27, 10), 4.0, 1.2), Inclusion((28, 23), 8.0, 3.0)])]:
+        (x, y, k), _ = samples(incs, seed=seed, spikes=0)
+        bg = Phantom(size_mm=(40.0, 30.0, 15.0), inclusions=(), seed=seed, spikes=0).stiffness(x, y)
+        scans.append(dict(x=x, y=y, k=k, background=bg, sigma=NOISE,
+                          balls=[[*i.center_mm, i.diameter_mm, i.depth_mm] for i in incs]))
+    refit, stored = calibrate(scans), BumpModel.stored()
+    r = np.array([0.0, 1.0, 2.0])
+    for d, z in [(6.0, 1.0), (10.0, 2.0)]:
+        a = refit.excess(r, 0 * r, [[0, 0, d, z]])
+        b = stored.excess(r, 0 * r, [[0, 0, d, z]])
+        np.testing.assert_allclose(a, b, rtol=0.15)
+
+
+def test_score_names_misses_and_false_detections_and_precision_na():
+    from maps.detect import Inclusion as Det
+    t = [dict(center_mm=[10, 10], diameter_mm=6.0, depth_mm=1.0), dict(center_mm=[30, 10], diameter_mm=6.0, depth_mm=2.0)]
+    found = [Det((10.3, 10.0), 5.5, 1.0, 4.0, 20.0), Det((50, 10), 3.0, 1.0, 4.0, 7.0)]
+    sc = maps.score(found, t)
+    assert sc["recall"] == 0.5 and sc["precision"] == 0.5
+    assert sc["missed"] == [{"truth": 1, "center_mm": [30, 10], "diameter_mm": 6.0, "depth_mm": 2.0}]
+    assert sc["false"] == [{"detection": 1, "center_mm": [50.0, 10.0], "diameter_mm": 3.0}]
+    assert sc["mean_abs_diameter_error_mm"] == pytest.approx(0.5)
+    none = maps.score([], t)
+    assert none["precision"] is None and none["recall"] == 0.0 and len(none["missed"]) == 2
+
+
+# -- palpation detect on a scan file ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def scanned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("det")
+    out = d / "s.h5"
+    r = cli("scan", small_config(d), "-o", out, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_detect_json_keys_and_stored_parameters(scanned, tmp_path):
+    f = tmp_path / "a.h5"
+    f.write_bytes(scanned.read_bytes())
+    d = json.loads(cli("detect", f, "--json", "--candidates").stdout)
+    assert {"background_n_per_mm", "noise_n_per_mm", "inclusions", "parameters", "candidates", "score"} <= set(d)
+    (inc,) = d["inclusions"]
+    assert {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2", "snr", "diameter_std_mm",
+            "depth_mm", "depth_std_mm"} <= set(inc)
+    assert abs(inc["diameter_mm"] - 8.0) <= 3 * inc["diameter_std_mm"]
+    assert d["score"]["recall"] == 1.0 and d["score"]["missed"] == [] and d["score"]["false"] == []
+    with h5py.File(f, "r") as h:
+        g = h["entry/inclusions"]
+        assert g["parameters/threshold_sigma"][()] == d["parameters"]["threshold_sigma"]
+        assert g["depth_mm"].shape == (1,) and g["depth_mm"].attrs["units"] == "mm"
+
+
+def test_threshold_flag_retunes_without_rescanning(scanned, tmp_path):
+    f = tmp_path / "b.h5"
+    f.write_bytes(scanned.read_bytes())
+    rows = maps.read_samples(f).stiffness.copy()
+    d = json.loads(cli("detect", f, "--json", "--threshold-sigma", "1e6").stdout)
+    assert d["inclusions"] == [] and d["parameters"]["threshold_sigma"] == 1e6
+    assert d["score"]["precision"] is None and d["score"]["recall"] == 0.0
+    assert len(d["score"]["missed"]) == 1
+    np.testing.assert_array_equal(maps.read_samples(f).stiffness, rows)    # no rescan, samples untouched
+    with h5py.File(f, "r") as h:                                            # stored with the detections
+        assert h["entry/inclusions/parameters/threshold_sigma"][()] == 1e6
+        assert h["entry/inclusions/center_mm"].shape == (0, 2)
+    assert maps.load(f).inclusions == []
+    text = cli("detect", f, "--threshold-sigma", "1e6", "--candidates").stdout
+    assert "No inclusions detected." in text and "precision n/a" in text and "missed: the 8 mm ball" in text
+    assert "below threshold_sigma" in text
+    again = json.loads(cli("detect", f, "--json").stdout)                  # the file's own [detect] again
+    assert len(again["inclusions"]) == 1
+
+
+def test_detect_config_and_flag_errors_are_one_line(scanned, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[detect]\nthreshold_sigma = -1\n")
+    assert "threshold_sigma" in one_line_error(cli("detect", scanned, "--config", bad))
+    assert "--threshold-sigma must be a positive" in one_line_error(cli("detect", scanned, "--threshold-sigma", "0"))
+    assert "--min-diameter-mm must be" in one_line_error(cli("detect", scanned, "--min-diameter-mm", "-2"))
+    assert "invalid float value" in one_line_error(cli("detect", scanned, "--threshold-sigma", "abc"))
+    good = tmp_path / "good.toml"
+    good.write_text("[detect]\nmin_diameter_mm = 20.0\n")
+    d = json.loads(cli("detect", scanned, "--json", "--config", good).stdout)
+    assert d["inclusions"] == [] and d["parameters"]["min_diameter_mm"] == 20.0
