@@ -1,111 +1,190 @@
-"""Detection on 20 seeded random phantoms (balls 4 to 13 mm, 0.5 to 1 mm deep), scanned on
-the simulated rig end to end: every ball found, no false detection, mean centre error
-<= 0.5 mm, sizes in the right order. Beside a naive detector (mean + 3 std on the raw
-samples, 4-connected regions) on the same scans."""
+"""Detection on phantoms scanned end to end on the simulated rig, beside the previous
+detector (``legacy``: whole-map median/MAD threshold, connected regions, sizes on the
+peak's foot; kept here as the baseline) on the same scans.
+
+- detectability: balls of 4, 6, 8, 10 and 13 mm in a row at one depth (0.5 to 3 mm),
+  detection rate per depth and diameter;
+- false positives per 1000 mm^2 on inclusion-free phantoms with more spikes and drift;
+- crowded phantoms: up to 35 % of the field covered, 0.5-2 mm deep, gaps down to 2 mm:
+  recall, precision, centre error, mean |diameter error|, and how often the stated
+  diameter and depth errors (1 sigma) cover the truth;
+- the demo (the paper's strip) and a small two-ball field (a third of it covered).
+
+Every phantom here uses evaluation seeds 0-99; the thresholds and the bump model were
+tuned and calibrated on seeds 1000-1099 (``benchmarks.calibrate_bump``).
+"""
 from __future__ import annotations
 
-import os
 import sys
 import tempfile
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import maps
-from maps import scanfile
 
 from ._common import report
+from ._sim import EVALUATION_SEEDS, random_layout, scan
 
-STEP_MM = 1.0
-
-
-def random_phantom(seed: int):
-    rng = np.random.default_rng([seed, 77])
-    L, W = 70.0, 40.0
-    incs = []
-    tries = 0
-    while len(incs) < rng.integers(2, 5) and tries < 1000:
-        tries += 1
-        d = float(rng.uniform(4, 13))
-        x, y = float(rng.uniform(d / 2 + 3, L - d / 2 - 3)), float(rng.uniform(d / 2 + 3, W - d / 2 - 3))
-        if all(np.hypot(x - i["center_mm"][0], y - i["center_mm"][1]) > (d + i["diameter_mm"]) / 2 + 4 for i in incs):
-            incs.append({"center_mm": [round(x, 2), round(y, 2)], "diameter_mm": round(d, 2),
-                         "depth_mm": round(float(rng.uniform(0.5, 1.0)), 2)})
-    return L, W, incs
+DEPTHS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+DIAMETERS = (4.0, 6.0, 8.0, 10.0, 13.0)
+ROW_X = (8.0, 21.0, 36.0, 53.0, 72.0)       # ball centres along the row, >= 6 mm apart edge to edge
 
 
-def naive(s):
+@dataclass(frozen=True)
+class _Found:
+    center_mm: tuple
+    diameter_mm: float
+
+
+def legacy(m, threshold_mad=8.0, min_contrast=1.5, min_diameter_mm=2.5, size_fraction=0.05):
+    """The detector this one replaces: median/MAD of the whole map, threshold, regions."""
     from scipy import ndimage
-    u = s.usable
-    k = s.stiffness[u]
-    thr = k.mean() + 3 * k.std()
-    xs, ys = np.unique(s.x), np.unique(s.y)
-    grid = np.zeros((len(ys), len(xs)), bool)
-    ix = np.searchsorted(xs, s.x[u])
-    iy = np.searchsorted(ys, s.y[u])
-    grid[iy, ix] = k > thr
-    lab, n = ndimage.label(grid)
+    v = m.stiffness[np.isfinite(m.stiffness)]
+    bg = float(np.median(v))
+    spread = float(1.4826 * np.median(np.abs(v - bg)))
+    level = max(bg + threshold_mad * spread, min_contrast * bg)
+    K = np.where(np.isfinite(m.stiffness), m.stiffness, -np.inf)
+    labels, n = ndimage.label(K > level, structure=np.ones((3, 3)))
+    dx = m.spacing_mm
+    X, Y = np.meshgrid(m.x, m.y)
+    cores = []
+    for lab in range(1, n + 1):
+        sel = labels == lab
+        if 2 * np.sqrt(float(sel.sum()) * dx * dx / np.pi) < min_diameter_mm:
+            continue
+        w = K[sel] - bg
+        flat = np.flatnonzero(sel)[np.argmax(K[sel])]
+        cores.append((float(np.sum(w * X[sel]) / np.sum(w)), float(np.sum(w * Y[sel]) / np.sum(w)),
+                      float(K.flat[flat]), np.unravel_index(flat, K.shape)))
     out = []
-    for j in range(1, n + 1):
-        jj, ii = np.nonzero(lab == j)
-        out.append(maps.Inclusion((float(xs[ii].mean()), float(ys[jj].mean())), 2 * np.sqrt(len(ii) / np.pi), 0, 0, len(ii)))
+    if cores:
+        owner = np.argmin(np.stack([(X - c[0]) ** 2 + (Y - c[1]) ** 2 for c in cores]), axis=0)
+    for i, (cx, cy, peak, at) in enumerate(cores):
+        lab_i, _ = ndimage.label((K > bg + max(size_fraction * (peak - bg), 3 * spread)) & (owner == i),
+                                 structure=np.ones((3, 3)))
+        out.append(_Found((cx, cy), float(2 * np.sqrt(float((lab_i == lab_i[at]).sum()) * dx * dx / np.pi))))
     return out
 
 
-def main(quick: bool = False) -> bool:
-    from palpation import config
-    from palpation.run import run_scan
+def _run(seed, size, incs, d, **kw):
+    t0 = time.perf_counter()
+    res, _ = scan(seed, size, incs, Path(d) / "p.h5", **kw)
+    m = maps.load(Path(d) / "p.h5")
+    return res.inclusions, legacy(m), time.perf_counter() - t0
 
-    seeds = range(5 if quick else 20)
-    rows = []
-    print("detection: random phantoms scanned on the simulated rig (1 mm grid)")
-    print("   seed  balls  found  false  centre err (mm)  diameters true -> detected          order  | naive: found false")
-    with tempfile.TemporaryDirectory() as d:
-        for seed in seeds:
-            L, W, incs = random_phantom(seed)
-            cfg = config.defaults()
-            cfg["sim"]["seed"] = seed
-            cfg["sim.phantom"]["size_mm"] = [L, W, 15.0]
-            cfg["sim.phantom.inclusions"] = incs
-            cfg["scan"]["x_mm"] = [0.0, L]
-            cfg["scan"]["y_mm"] = [0.0, W]
-            out = Path(d) / f"p{seed}.h5"
-            res = run_scan(cfg, out, save_picture=False, progress_stream=open(os.devnull, "w"))
-            sc = maps.score(res.inclusions, incs)
-            order_ok = True
-            pairs = sorted((incs[mt["truth"]]["diameter_mm"], res.inclusions[mt["detection"]].diameter_mm)
-                           for mt in sc["matches"])
-            # sizes closer than the 1 mm scan step are not resolvable, more so with the
-            # depth varying too (a deeper ball reads a little wider): only pairs at least
-            # one step apart must come out in order
-            order_ok = all(pb[1] > pa[1] for ia, pa in enumerate(pairs) for pb in pairs[ia + 1:]
-                           if pb[0] - pa[0] >= STEP_MM)
-            strict = all(pb[1] > pa[1] for ia, pa in enumerate(pairs) for pb in pairs[ia + 1:])
-            nv = maps.score(naive(scanfile.read_samples(out)), incs)
-            rows.append((sc, order_ok, nv, strict))
-            ce = sc["mean_center_error_mm"]
-            sizes = ", ".join(f"{a:.1f}->{b:.1f}" for a, b in pairs)
-            print(f"  {seed:5d} {sc['true']:6d} {sc['matched']:6d} {sc['detected'] - sc['matched']:6d} "
-                  f"{(ce if ce is not None else float('nan')):16.2f}  {sizes:<36} {('yes' if strict else 'yes*') if order_ok else 'NO':>5}  |"
-                  f" {nv['matched']:5d} {nv['detected'] - nv['matched']:5d}")
-    found_all = all(r[0]["recall"] == 1.0 for r in rows)
-    no_false = all(r[0]["detected"] == r[0]["matched"] for r in rows)
-    ce = float(np.mean([r[0]["mean_center_error_mm"] for r in rows if r[0]["mean_center_error_mm"] is not None]))
-    order = all(r[1] for r in rows)
-    nv_recall = np.mean([r[2]["recall"] for r in rows])
-    nv_false = sum(r[2]["detected"] - r[2]["matched"] for r in rows)
-    nv_ce = float(np.nanmean([r[2]["mean_center_error_mm"] or np.nan for r in rows]))
+
+def crowded_layout(seed):
+    rng = np.random.default_rng([seed, 35])
+    size = (40.0, 30.0)
+    for _ in range(50):
+        incs = random_layout(rng, size, 16, (4.0, 12.0), (0.5, 2.0), gap_mm=2.0, edge_mm=2.0)
+        if sum(np.pi * i["diameter_mm"] ** 2 / 4 for i in incs) / (size[0] * size[1]) <= 0.35:
+            return size, incs
+    return size, incs[:-1]
+
+
+def _cover(size, incs):
+    return sum(np.pi * i["diameter_mm"] ** 2 / 4 for i in incs) / (size[0] * size[1])
+
+
+def main(quick: bool = False) -> bool:
+    seeds = list(EVALUATION_SEEDS)
+    n_rows, n_free, n_crowd = (1, 10, 4) if quick else (3, 12, 12)
     ok = True
-    ok &= report("every ball found", f"recall {np.mean([r[0]['recall'] for r in rows]):.3f}", f"recall {nv_recall:.3f}",
-                 np.mean([r[0]['recall'] for r in rows]) / max(nv_recall, 1e-9), "recall 1", found_all)
-    total_false = sum(r[0]["detected"] - r[0]["matched"] for r in rows)
-    ok &= report("no false detection", f"{total_false} false", f"{nv_false} false",
-                 (nv_false + 1) / (total_false + 1), "0", no_false)
-    ok &= report("mean centre error", f"{ce:.3f} mm", f"{nv_ce:.3f} mm", nv_ce / ce, "<= 0.5 mm", ce <= 0.5)
-    n_strict = sum(r[3] for r in rows)
-    print(f"  (yes*: sizes less than {STEP_MM:g} mm apart came out swapped; strictly ordered on "
-          f"{n_strict} of {len(rows)} phantoms)")
-    ok &= report("sizes in the right order", "yes" if order else "no", "-", 1.0, f">= {STEP_MM:g} mm apart", order)
+    with tempfile.TemporaryDirectory() as d:
+        # -- detectability -------------------------------------------------------------
+        hit = np.zeros((len(DEPTHS), len(DIAMETERS)))
+        hit0 = np.zeros_like(hit)
+        for a, z in enumerate(DEPTHS):
+            for r in range(n_rows):
+                seed = seeds[10 * a + r]
+                incs = [{"center_mm": [x, 10.0], "diameter_mm": D, "depth_mm": z} for x, D in zip(ROW_X, DIAMETERS)]
+                new, old, _ = _run(seed, (80.0, 20.0, 20.0), incs, d)
+                for j, t in enumerate(incs):
+                    hit[a, j] += any(np.hypot(f.center_mm[0] - t["center_mm"][0], f.center_mm[1] - 10) <= t["diameter_mm"] / 2 for f in new)
+                    hit0[a, j] += any(np.hypot(f.center_mm[0] - t["center_mm"][0], f.center_mm[1] - 10) <= t["diameter_mm"] / 2 for f in old)
+        hit /= n_rows
+        hit0 /= n_rows
+        print(f"detection: detectability on the simulated rig (rows of balls at one depth, {n_rows} phantom(s) per depth)")
+        print("   rate: new (legacy)  " + "".join(f"{D:>6g} mm    " for D in DIAMETERS))
+        for a, z in enumerate(DEPTHS):
+            print(f"   depth {z:3.1f} mm        " + "".join(f"  {hit[a, j]:4.2f} ({hit0[a, j]:4.2f})" for j in range(len(DIAMETERS))))
+        big_deep = hit[[DEPTHS.index(z) for z in DEPTHS if z <= 2.5]][:, [j for j, D in enumerate(DIAMETERS) if D >= 6]]
+        big_deep0 = hit0[[DEPTHS.index(z) for z in DEPTHS if z <= 2.5]][:, [j for j, D in enumerate(DIAMETERS) if D >= 6]]
+        ok &= report(">= 6 mm found down to 2.5 mm deep", f"rate {big_deep.min():.2f}", f"rate {big_deep0.min():.2f}",
+                     big_deep.mean() / max(big_deep0.mean(), 1e-9), "1.00 in every cell", bool(big_deep.min() == 1.0))
+        ok &= report("detection rate over the whole table", f"{hit.mean():.2f}", f"{hit0.mean():.2f}",
+                     hit.mean() / max(hit0.mean(), 1e-9), "(reported)", True)
+
+        # -- inclusion-free ------------------------------------------------------------
+        fp = fp0 = 0
+        area = 0.0
+        for k in range(n_free):
+            new, old, _ = _run(seeds[60 + k], (60.0, 40.0, 20.0), [], d, phantom={"spikes": 12, "nonuniformity": 0.08})
+            fp += len(new)
+            fp0 += len(old)
+            area += 60.0 * 40.0
+        print(f"detection: {n_free} inclusion-free phantoms (60 x 40 mm, 12 spikes, 8 % drift)")
+        ok &= report("false positives per 1000 mm^2", f"{1000 * fp / area:.3f} ({fp})", f"{1000 * fp0 / area:.3f} ({fp0})",
+                     (fp0 + 1) / (fp + 1), "0", fp == 0)
+
+        # -- crowded -------------------------------------------------------------------
+        print(f"detection: {n_crowd} crowded phantoms (40 x 30 mm, balls 4-12 mm, 0.5-2 mm deep, gaps >= 2 mm)")
+        print("   seed  cover  balls  found  false  centre (mm)  |d err| (mm)  covered by 1 sd: d, z   | legacy: found false |d err|")
+        tot = dict(t=0, m=0, d=0, ce=[], de=[], cd=[], cz=[], t0m=0, t0d=0, de0=[])
+        for k in range(n_crowd):
+            seed = seeds[80 + k]
+            size, incs = crowded_layout(seed)
+            new, old, _ = _run(seed, (*size, 20.0), incs, d)
+            sc, sc0 = maps.score(new, incs), maps.score(old, incs)
+            cd = [abs(mt["diameter_error_mm"]) <= new[mt["detection"]].diameter_std_mm for mt in sc["matches"]]
+            cz = [abs(mt["depth_error_mm"]) <= new[mt["detection"]].depth_std_mm for mt in sc["matches"]]
+            tot["t"] += sc["true"]
+            tot["m"] += sc["matched"]
+            tot["d"] += sc["detected"]
+            tot["ce"] += [mt["center_error_mm"] for mt in sc["matches"]]
+            tot["de"] += [abs(mt["diameter_error_mm"]) for mt in sc["matches"]]
+            tot["cd"] += cd
+            tot["cz"] += cz
+            tot["t0m"] += sc0["matched"]
+            tot["t0d"] += sc0["detected"]
+            tot["de0"] += [abs(mt["diameter_error_mm"]) for mt in sc0["matches"]]
+            missed = "; ".join(f"missed {t['diameter_mm']:g} mm at {t['depth_mm']:g} mm" for t in sc["missed"])
+            print(f"  {seed:5d}  {_cover(size, incs):5.2f} {sc['true']:6d} {sc['matched']:6d} {sc['detected'] - sc['matched']:6d}"
+                  f" {sc['mean_center_error_mm'] or float('nan'):12.2f} {sc['mean_abs_diameter_error_mm'] or float('nan'):13.2f}"
+                  f"        {np.mean(cd) if cd else float('nan'):4.2f}  {np.mean(cz) if cz else float('nan'):4.2f}"
+                  f"     | {sc0['matched']:5d} {sc0['detected'] - sc0['matched']:5d} {sc0['mean_abs_diameter_error_mm'] or float('nan'):6.2f}"
+                  f"  {missed}")
+        rec, prec = tot["m"] / tot["t"], tot["m"] / max(tot["d"], 1)
+        rec0, prec0 = tot["t0m"] / tot["t"], tot["t0m"] / max(tot["t0d"], 1)
+        ce, de = float(np.mean(tot["ce"])), float(np.mean(tot["de"]))
+        de0 = float(np.mean(tot["de0"])) if tot["de0"] else float("nan")
+        ok &= report("crowded: recall", f"{rec:.3f}", f"{rec0:.3f}", rec / max(rec0, 1e-9), "1", rec == 1.0)
+        ok &= report("crowded: precision", f"{prec:.3f}", f"{prec0:.3f}", prec / max(prec0, 1e-9), "1", prec == 1.0)
+        ok &= report("crowded: mean centre error", f"{ce:.3f} mm", "-", 1.0, "<= 0.5 mm", ce <= 0.5)
+        ok &= report("crowded: mean |diameter error|", f"{de:.3f} mm", f"{de0:.3f} mm", de0 / de, "<= 1.0 mm", de <= 1.0)
+        print(f"  (stated 1-sigma errors cover the truth for {np.mean(tot['cd']):.0%} of diameters and "
+              f"{np.mean(tot['cz']):.0%} of depths; 68 % expected)")
+
+        # -- the demo and a small field ----------------------------------------------------
+        from palpation import config
+        demo = config.defaults()
+        for name, size, incs in (("demo (the paper's strip)", demo["sim.phantom"]["size_mm"], demo.inclusions),
+                                 ("22 x 14 mm, two balls", (22.0, 14.0, 15.0),
+                                  [{"center_mm": [6.0, 7.0], "diameter_mm": 6.34, "depth_mm": 0.5},
+                                   {"center_mm": [15.0, 7.0], "diameter_mm": 9.51, "depth_mm": 0.5}])):
+            new, old, _ = _run(0, size, incs, d)
+            sc, sc0 = maps.score(new, incs), maps.score(old, incs)
+            print(f"detection: {name}: diameters true -> found "
+                  + ", ".join(f"{incs[mt['truth']]['diameter_mm']:g} -> {new[mt['detection']].diameter_mm:.2f}"
+                              f" +/- {new[mt['detection']].diameter_std_mm:.2f}" for mt in sc["matches"]))
+            good = sc["recall"] == 1.0 and sc["precision"] == 1.0
+            ok &= report(f"{name}: recall, precision", f"{sc['recall']:.2f}, {sc['precision'] or 0:.2f}",
+                         f"{sc0['recall']:.2f}, {sc0['precision'] if sc0['precision'] is not None else float('nan'):.2f}",
+                         sc["recall"] / max(sc0["recall"], 1e-9), "1, 1", good)
     return ok
 
 
