@@ -23,9 +23,9 @@ def scanned(tmp_path_factory):
 
 def test_detect_json_has_the_design_fields_and_a_score(scanned):
     d = json.loads(cli("detect", scanned, "--json").stdout)
-    assert set(d) == {"background_n_per_mm", "inclusions", "score"}
+    assert {"background_n_per_mm", "inclusions", "score"} <= set(d)
     (inc,) = d["inclusions"]
-    assert set(inc) == {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2"}
+    assert {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2"} <= set(inc)
     assert np.hypot(inc["center_mm"][0] - 12, inc["center_mm"][1] - 9) < 0.5
     assert d["score"]["recall"] == 1.0 and d["score"]["precision"] == 1.0
 

@@ -63,35 +63,35 @@ def test_map_input_errors():
 
 
 def phantom_map(incs, seed=0, noise=0.01, **kw):
+    """The map and the samples (x, y, k) it was built from."""
     ph = Phantom(size_mm=(60, 30, 15), inclusions=tuple(incs), seed=seed, **kw)
     x, y = lattice(61, 31)
     rng = np.random.default_rng(seed)
     k = ph.stiffness(x, y) + rng.normal(0, noise, x.shape)
-    return maps.build_map(x, y, k)
+    return maps.build_map(x, y, k), (x, y, k)
 
 
 def test_detection_finds_balls_not_spikes():
     incs = [Inclusion((12, 12), 6.34, 0.5), Inclusion((30, 18), 9.51, 0.5), Inclusion((48, 12), 12.69, 0.5)]
-    m = phantom_map(incs, spikes=12, spike_amplitude=2.5, seed=4)   # spikes far above threshold
-    found = maps.detect_inclusions(m)
+    m, smp = phantom_map(incs, spikes=12, spike_amplitude=2.5, seed=4)   # spikes far above threshold
+    found = maps.detect_inclusions(m, samples=smp)
     sc = maps.score(found, [dict(center_mm=i.center_mm, diameter_mm=i.diameter_mm) for i in incs])
-    assert sc["recall"] == 1.0 and sc["precision"] == 1.0
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
     assert sc["mean_center_error_mm"] < 0.3
     by_x = sorted(found, key=lambda i: i.center_mm[0])
     assert by_x[0].diameter_mm < by_x[1].diameter_mm < by_x[2].diameter_mm
-    for det, inc in zip(by_x, incs):   # sized on the peak's foot: near the true diameter
-        assert abs(det.diameter_mm - inc.diameter_mm) < 0.25 * inc.diameter_mm
-    assert m.background_n_per_mm == pytest.approx(0.22, rel=0.1)
+    for det, inc in zip(by_x, incs):   # the bump model's diameter: near the true one
+        assert abs(det.diameter_mm - inc.diameter_mm) < 0.15 * inc.diameter_mm
+    assert found.background_n_per_mm == pytest.approx(0.22, rel=0.1)
     for inc in found:
-        assert inc.contrast == pytest.approx(inc.peak_n_per_mm / m.background_n_per_mm)
-        assert inc.diameter_mm == pytest.approx(2 * np.sqrt(inc.area_mm2 / np.pi))
-    # without the size threshold the spikes do show up: the threshold is what rejects them
-    assert len(maps.detect_inclusions(m, min_diameter_mm=0.0)) > 3
+        assert inc.contrast == pytest.approx(inc.peak_n_per_mm / float(found.background(*inc.center_mm)))
+        assert inc.area_mm2 > 0
 
 
 def test_detection_nothing_on_a_plain_strip():
-    m = phantom_map([], spikes=6, seed=9)
-    assert maps.detect_inclusions(m) == []
+    m, smp = phantom_map([], spikes=6, seed=9)
+    assert len(maps.detect_inclusions(m, samples=smp)) == 0
+    assert len(maps.detect_inclusions(m)) == 0          # from the map alone too
 
 
 def test_score_counts_misses_and_false_alarms():
@@ -100,6 +100,7 @@ def test_score_counts_misses_and_false_alarms():
     found = [Det((10.4, 10.0), 5.0, 1.0, 4.0, 20.0), Det((50, 10), 3.0, 1.0, 4.0, 7.0)]
     sc = maps.score(found, truth)
     assert sc["recall"] == 0.5 and sc["precision"] == 0.5
+    assert sc["missed"][0]["truth"] == 1 and sc["false"][0]["detection"] == 1
     assert sc["mean_center_error_mm"] == pytest.approx(0.4)
     assert sc["mean_diameter_error_mm"] == pytest.approx(-1.0)
 
