@@ -7,8 +7,8 @@ benchmark never scores them): 60 x 40 mm strips with up to six balls of 3-13 mm 
 coefficients are fitted to the samples near the true balls, over a background fitted
 to the rest (as the detector does, with the true balls masked). The systematic errors
 are then measured by running the detector with the new coefficients on seeds 1040-1059
-and comparing its fitted diameters and depths with the truth: the systematic term
-makes the errors' spread match the stated standard errors. Seeds 1060-1079
+and comparing its fitted diameters and depths with the truth: the systematic term is
+their rms error, added in quadrature to each fit's own. Seeds 1060-1079
 (inclusion-free, with more spikes) give the largest false-candidate significance, to
 check the threshold against.
 """
@@ -82,7 +82,10 @@ def main(quick: bool = False, write: bool = True) -> bool:
                 errs.append((det.diameter_mm - t["diameter_mm"], det.depth_mm - t["depth_mm"]))
                 stats.append((det.diameter_std_mm, det.depth_std_mm))
         errs, stats = np.array(errs), np.array(stats)
-        sys_ = np.sqrt(np.clip(np.mean(errs ** 2, axis=0) - np.mean(stats ** 2, axis=0), 0, None))
+        # the held-out rms error itself (not less the statistical part): the fit's own
+        # error can collapse where the model's edge is steep, and the stated error must
+        # still cover the truth
+        sys_ = np.sqrt(np.mean(errs ** 2, axis=0))
         print(f"  held-out seeds {sys_seeds[0]}-{sys_seeds[-1]}: {len(errs)} balls; diameter error mean {errs[:, 0].mean():+.3f}"
               f" rms {np.sqrt(np.mean(errs[:, 0] ** 2)):.3f} mm, depth error mean {errs[:, 1].mean():+.3f}"
               f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")

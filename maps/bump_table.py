@@ -3,8 +3,8 @@ do not edit by hand (rerun it, on the lab's own phantoms for real silicone)."""
 TABLE = {
     "coeffs": (-0.034393, 0.775415, 0.755824, 0.314794, 0.002027),
     "rho_mm": 0.439269,
-    "diameter_sys_mm": 0.0,
-    "depth_sys_mm": 0.1842,
+    "diameter_sys_mm": 0.458,
+    "depth_sys_mm": 0.223,
     "diameter_range_mm": (3.0, 13.0),
     "depth_range_mm": (0.5, 3.0),
     "note": 'fitted by benchmarks.calibrate_bump on 40 simulated phantoms (seeds 1000-1039, 240 balls of 3-13 mm at 0.5-3 mm); systematic terms from seeds 1040-1059',
