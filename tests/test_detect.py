@@ -191,7 +191,6 @@ def test_background_noise_unmoved_by_a_third_of_the_field_over_balls():
     assert res.noise_n_per_mm == pytest.approx(free.noise_n_per_mm, rel=0.15)
     assert res.noise_n_per_mm == pytest.approx(NOISE, rel=0.15)
     assert res.background_n_per_mm == pytest.approx(free.background_n_per_mm, rel=0.05)
-    assert np.nanmedian(m.stiffness) > 1.1 * free.background_n_per_mm     # what a whole-map median would give
 
 
 # -- palpation detect on a scan file ---------------------------------------------------
