@@ -14,25 +14,21 @@ def load(path) -> StiffnessMap:
     a map (an interrupted scan) gets one built from its samples, not written back
     (``metadata["map_source"] == "samples"``).
     """
-    from .detect import read_inclusions
-    from .scanfile import open_checked
-    from .stiffness import read_map
+    from .scanfile import load_map
 
     meta = read_meta(path)
-    with open_checked(path) as f:
-        if meta["has_map"]:
-            m = read_map(f, path)
-            m.metadata["map_source"] = "file"
-            if meta["has_inclusions"]:
-                m.inclusions, m.background_n_per_mm = read_inclusions(f)
-        else:
-            m = None
-    if m is None:
+    m = load_map(path) if meta["has_map"] else None
+    if m is not None:
+        m.metadata["map_source"] = "file"
+    else:
         s = read_samples(path)
         u = s.usable
         if u.sum() < 4:
             raise ScanFileError(f"{path}: no map stored and only {int(u.sum())} usable samples to build one")
-        m = build_map(s.x[u], s.y[u], s.stiffness[u])
+        try:
+            m = build_map(s.x[u], s.y[u], s.stiffness[u])
+        except ValueError as exc:
+            raise ScanFileError(f"{path}: no map stored, and none can be built from its samples: {exc}") from None
         m.metadata["map_source"] = "samples"
     m.metadata.update({k: meta[k] for k in ("status", "start_time", "end_time", "program_name", "version")})
     m.metadata["sim"] = meta["sim"]
@@ -42,12 +38,8 @@ def load(path) -> StiffnessMap:
 def load_surface(path) -> StiffnessMap | None:
     """The measured surface height map of a scan file (values in ``.stiffness``: the stage
     Z of contact, mm), or None when the scan did not search the surface."""
-    from .scanfile import open_checked
-    from .stiffness import read_surface
-    with open_checked(path) as f:
-        if "entry/surface" not in f:
-            return None
-        return read_surface(f, path)
+    from .scanfile import load_surface as _load
+    return _load(path)
 
 
 __all__ = ["BumpModel", "Candidate", "DetectParams", "DetectionResult", "Inclusion", "ScanFileError", "StiffnessMap",

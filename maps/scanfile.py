@@ -1,24 +1,51 @@
-"""The scan file: one NeXus-compatible HDF5 file per scan.
+"""The scan file: one NeXus-compatible HDF5 file per scan, and every read and write of it.
+
+Layout (``/entry@format_version`` = 2): ``/entry`` (NXentry: status, start_time,
+end_time, program_name, config), ``/entry/samples`` (one row per planned point, and the
+``journal``), ``/entry/map`` and ``/entry/surface`` (NXdata), ``/entry/inclusions``,
+``/entry/sim``. Nothing else in the project touches HDF5.
 
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
 fsync'd and renamed into place. While the scan runs the HDF5 structure is never
 touched: each finished point is written with one ``os.pwrite`` as one row of
-``/entry/samples/journal`` (all its values, its flags and a CRC-32 of the row), then
+``/entry/samples/journal`` (a structured row: all its values and a CRC-32 of them), then
 ``fdatasync``; the per-field datasets are filled from the same values every few dozen
-points (one dirty page per sync instead of seven keeps a durable point at ~0.1 ms).
-A ``kill -9`` or power cut at any moment therefore leaves a valid HDF5 file in which
-every finished point is in the journal; readers and ``--resume`` fill the fields from
-it. Changes of structure (status, the map, detections) are made on a copy that
-replaces the file atomically.
+points. A ``kill -9`` or power cut at any moment therefore leaves a valid HDF5 file in
+which every finished point is in the journal; readers and ``--resume`` fill the fields
+from it. Changes of structure (status, the map, detections) are made on a copy that
+replaces the file atomically. (A plain h5py resize + flush + fsync per point is about as
+fast, but it rewrites HDF5 metadata on every point, so a crash in the middle of one can
+leave the whole file unreadable; the journal never can.)
+
+Ownership. Every command that writes holds ``WriterLock`` for its whole run: a POSIX
+lock on ``<file>.lock`` beside it, which the kernel releases when its process ends (or
+the machine reboots), so a writer that is gone can never block the next one, and a live
+one is named (pid, host, command, since when).
+
+Integrity. Metadata is written in the HDF5 1.10 format, whose superblock, object headers
+and B-trees carry checksums: a flipped byte there is an error, not a crash. The datasets
+written whole (strings, the maps, the detections, the grid) carry a ``crc32`` attribute
+of their bytes; journal rows carry their own. Readers check every dataset's type, shape
+and checksum and report the first damaged one (``ScanFileError``, one line); a field
+value that disagrees with its journal row is replaced by the journal's, with a warning.
+
+The path. Only regular files are replaced (a symlink's target is what gets replaced);
+an existing file keeps its mode and owner, a new one honours the umask; the space (and
+the file-size limit) a write needs is checked before anything is written.
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import shutil
 import socket
+import stat
 import tempfile
+import warnings
+import zlib
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -37,6 +64,8 @@ FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LI
 
 #: the layout version written to /entry@format_version
 FORMAT_VERSION = 2
+#: HDF5 1.10 file format: checksummed superblock, object headers and B-trees
+_LIBVER = ("v110", "latest")
 
 
 def sample_fields(depth_steps: int = 1) -> dict:
@@ -64,6 +93,7 @@ def sample_fields(depth_steps: int = 1) -> dict:
 #: the fields a finished point writes (index, x and y are fixed at creation)
 WRITTEN = ("time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags", "surface_z",
            "depths", "forces", "fit_rms")
+_FIXED = ("index", "x", "y")
 
 
 def journal_dtype(depth_steps: int = 1) -> np.dtype:
@@ -78,6 +108,14 @@ class ScanFileError(ValueError):
     """A file that is not a readable scan file; the message names the file and the problem."""
 
 
+class FileBusy(ScanFileError):
+    """Another live process is writing the file."""
+
+
+class ScanFileWarning(UserWarning):
+    """Something in the file was damaged and has been worked around (the message says how)."""
+
+
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
@@ -87,10 +125,128 @@ def _h5():
     return h5py
 
 
-def _str(group, name, value):
+def _damaged(path, what: str, exc: BaseException | None = None) -> ScanFileError:
+    why = f" ({str(exc).splitlines()[0]})" if exc is not None and str(exc) else ""
+    return ScanFileError(f"{path}: {what}{why}: the file is damaged")
+
+
+# -- checksummed datasets ------------------------------------------------------------------
+
+def _crc_of(data: np.ndarray) -> int:
+    return zlib.crc32(np.ascontiguousarray(data).tobytes())
+
+
+def _put(group, name: str, data, *, units: str | None = None, long_name: str | None = None, **kw):
+    """A dataset written whole, with the CRC-32 of its bytes as @crc32."""
     if name in group:
         del group[name]
-    group.create_dataset(name, data=value, dtype=_h5().string_dtype())
+    data = np.asarray(data)
+    ds = group.create_dataset(name, data=data, **kw)
+    ds.attrs["crc32"] = np.uint32(_crc_of(data))
+    if units:
+        ds.attrs["units"] = units
+    if long_name:
+        ds.attrs["long_name"] = long_name
+    return ds
+
+
+def _put_str(group, name: str, text: str):
+    """A string as a fixed-length UTF-8 dataset (its bytes in the file, no global heap),
+    with its CRC-32."""
+    b = text.encode("utf-8")
+    if name in group:
+        del group[name]
+    ds = group.create_dataset(name, data=np.array(b, dtype=_h5().string_dtype("utf-8", max(1, len(b)))))
+    ds.attrs["crc32"] = np.uint32(zlib.crc32(b))
+    return ds
+
+
+def _get(group, name: str, path, *, kind: str = "f", ndim: int | None = None, shape=None, checked=True):
+    """Read a dataset written by ``_put``, checking its type (numpy kind), rank or shape, and
+    checksum; ScanFileError naming it otherwise."""
+    where = f"{group.name.rstrip('/')}/{name}"
+    try:
+        ds = group[name]
+        data = ds[()]
+        crc = ds.attrs.get("crc32") if checked else None
+    except Exception as exc:   # h5py: OSError, KeyError, TypeError... on a damaged file
+        raise _damaged(path, f"{where} cannot be read", exc) from None
+    data = np.asarray(data)
+    if data.dtype.kind not in kind:
+        raise _damaged(path, f"{where} has type {data.dtype}, expected {kind!r}")
+    if ndim is not None and data.ndim != ndim:
+        raise _damaged(path, f"{where} has shape {data.shape}, expected {ndim} dimension(s)")
+    if shape is not None and data.shape != tuple(shape):
+        raise _damaged(path, f"{where} has shape {data.shape}, expected {tuple(shape)}")
+    if checked and (crc is None or int(crc) != _crc_of(data)):
+        raise _damaged(path, f"{where} fails its checksum")
+    return data
+
+
+def _get_str(group, name: str, path) -> str:
+    where = f"{group.name.rstrip('/')}/{name}"
+    try:
+        ds = group[name]
+        raw = ds[()]
+        crc = ds.attrs.get("crc32")
+    except Exception as exc:
+        raise _damaged(path, f"{where} cannot be read", exc) from None
+    if isinstance(raw, str):
+        raw = raw.encode("utf-8")
+    if not isinstance(raw, (bytes, np.bytes_)):
+        raise _damaged(path, f"{where} is not a string")
+    raw = bytes(raw).rstrip(b"\0")
+    if crc is None or int(crc) != zlib.crc32(raw):
+        raise _damaged(path, f"{where} fails its checksum")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _damaged(path, f"{where} is not UTF-8", exc) from None
+
+
+# -- the path ---------------------------------------------------------------------------------
+
+def resolve(path) -> Path:
+    """The file a write to ``path`` replaces: the symlink's target, checked to be a
+    regular file or not yet there, in a directory that exists."""
+    p = Path(path)
+    if str(path) == "":
+        raise ScanFileError("the output path is empty: give a file name such as scan.h5")
+    target = Path(os.path.realpath(p))
+    if target.exists() and not target.is_file():
+        kind = "a directory" if target.is_dir() else "not a regular file (a device, pipe or socket)"
+        raise ScanFileError(f"{p}: is {kind}; give the path of a scan file")
+    if not target.parent.is_dir():
+        raise ScanFileError(f"{p}: directory {target.parent} does not exist")
+    return target
+
+
+def _umask() -> int:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    m = os.umask(0o022)   # no /proc: read it by setting it (and put it back at once)
+    os.umask(m)
+    return m
+
+
+def check_space(path, need_bytes: int) -> None:
+    """Refuse (OSError ENOSPC / EFBIG) a write of ``need_bytes`` that the file system's
+    free space or the file-size limit (``ulimit -f``) cannot hold."""
+    import resource
+    target = Path(path)
+    free = shutil.disk_usage(target.parent).free
+    if need_bytes > free:
+        raise OSError(errno.ENOSPC, f"needs {need_bytes / 1e6:.1f} MB, {free / 1e6:.1f} MB free on "
+                                    f"{target.parent}: free some space or write elsewhere")
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft != resource.RLIM_INFINITY and need_bytes > soft:
+        raise OSError(errno.EFBIG, f"needs a {need_bytes / 1e6:.1f} MB file, over the file-size limit "
+                                   f"of {soft / 1e6:.1f} MB (ulimit -f)")
 
 
 def _fsync_dir(path: Path):
@@ -104,18 +260,158 @@ def _fsync_dir(path: Path):
         pass
 
 
+def _tmp_pattern(target: Path) -> str:
+    return f"{target.name}.*.tmp"
+
+
+def _atomic_replace(path, build, need_bytes: int) -> None:
+    """Write a new version of ``path`` with ``build(tmp_path)`` beside it, fsync it, and
+    rename it into place: readers see the old file or the new one, never a partial one."""
+    target = resolve(path)
+    check_space(target, need_bytes)
+    old = os.stat(target) if target.exists() else None
+    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        build(tmp)
+        if old is not None:   # the file keeps its mode and, where allowed, its owner
+            os.chmod(tmp, stat.S_IMODE(old.st_mode))
+            try:
+                os.chown(tmp, old.st_uid, old.st_gid)
+            except PermissionError:
+                pass
+        else:
+            os.chmod(tmp, 0o666 & ~_umask())
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+        _fsync_dir(target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# -- ownership -------------------------------------------------------------------------
+
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
+class WriterLock:
+    """Exclusive right to write a scan file, for one command's whole run.
+
+    A POSIX record lock (``fcntl.lockf``, which NFS passes between hosts too) on
+    ``<target>.lock``, holding who took it. The kernel drops the lock when its process
+    ends, however it ends, so a lock left by a dead writer, a previous boot or a crashed
+    host is no lock at all. Entering also removes the temporary files a killed writer
+    may have left beside the file (no one else can be writing them).
+    """
+
+    def __init__(self, path, command: str):
+        self.target = resolve(path)
+        self.lock_path = self.target.with_name(self.target.name + ".lock")
+        self.command = command
+        self._fd = None
+
+    def __enter__(self):
+        for _ in range(10):
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            try:
+                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EACCES, errno.EAGAIN):
+                    os.close(fd)
+                    raise
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise FileBusy(f"{self.target}: is being written by {holder}; wait for it to finish "
+                               "or stop it (Ctrl+C) first") from None
+            try:   # the lock file may have been removed and made anew while we waited
+                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        else:
+            raise FileBusy(f"{self.target}: its lock file keeps changing; another writer is starting")
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "boot_id": _boot_id(), "since": now_iso(),
+                "command": self.command}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self._fd = fd
+        for stale in self.target.parent.glob(_tmp_pattern(self.target)):
+            try:
+                stale.unlink()
+            except OSError:
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        if self._fd is not None:
+            try:
+                os.unlink(self.lock_path)   # while still holding it; waiters check the inode
+            except OSError:
+                pass
+            os.close(self._fd)
+            self._fd = None
+        return False
+
+
+def _read_holder(fd) -> str:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+        return (f"pid {info.get('pid', '?')} on {info.get('host', '?')} ({info.get('command', '?')}, "
+                f"since {info.get('since', '?')})")
+    except (OSError, ValueError):
+        return "another process"
+
+
+def writer(path) -> str | None:
+    """Who holds the write lock of ``path`` now (a description), or None."""
+    try:
+        target = Path(os.path.realpath(path))
+    except OSError:
+        return None
+    lock_path = target.with_name(target.name + ".lock")
+    try:
+        fd = os.open(lock_path, os.O_RDWR)
+    except OSError:
+        return None          # no lock file: no writer (every writer makes one)
+    try:
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return _read_holder(fd)
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+# -- creating ------------------------------------------------------------------------------
+
+def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0) -> int:
+    """Bytes a new scan file of ``n`` points takes (rows, journal, fixed overhead)."""
+    row = sum(int(np.prod(s, dtype=int)) * np.dtype(d).itemsize for s, d, _, _ in sample_fields(depth_steps).values())
+    return int(n * (row + journal_dtype(depth_steps).itemsize) + text_bytes + 256 * 1024)
+
+
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
            extra: dict | None = None, depth_steps: int = 1) -> None:
     """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
     ``depth_steps`` force-depth points per sample."""
     h5py = _h5()
-    path = Path(path)
     xy = np.asarray(xy, float)
     n = len(xy)
     fields = sample_fields(depth_steps)
 
     def build(tmp):
-        with h5py.File(tmp, "w", track_order=True) as f:
+        with h5py.File(tmp, "w", libver=_LIBVER, track_order=True) as f:
             f.attrs["default"] = "entry"
             f.attrs["creator"] = f"{program} {version}"
             e = f.create_group("entry")
@@ -124,12 +420,12 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             e.attrs["format_version"] = FORMAT_VERSION
             e.attrs["pid"] = os.getpid()
             e.attrs["host"] = socket.gethostname()
-            _str(e, "status", "running")
-            _str(e, "start_time", now_iso())
-            _str(e, "end_time", "")
-            _str(e, "program_name", program)
+            _put_str(e, "status", "running")
+            _put_str(e, "start_time", now_iso())
+            _put_str(e, "end_time", "")
+            _put_str(e, "program_name", program)
             e["program_name"].attrs["version"] = version
-            _str(e, "config", config_text)
+            _put_str(e, "config", config_text)
             for k, v in (extra or {}).items():
                 e.attrs[k] = v
             s = e.create_group("samples")
@@ -141,59 +437,42 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             s.attrs["y_indices"] = [0]
             for name, (shape, dtype, units, desc) in fields.items():
                 if name == "index":
-                    data = np.arange(n, dtype=dtype)
+                    ds = _put(s, name, np.arange(n, dtype=dtype), units=units, long_name=desc, track_times=False)
                 elif name in ("x", "y"):
-                    data = xy[:, 0 if name == "x" else 1].astype(dtype)
-                elif name == "flags":
-                    data = np.zeros(n, dtype)
-                else:
-                    data = np.full((n,) + shape, np.nan, dtype)
-                ds = s.create_dataset(name, data=data, track_times=False)   # contiguous, allocated
-                if units:
-                    ds.attrs["units"] = units
-                ds.attrs["long_name"] = desc
+                    ds = _put(s, name, xy[:, 0 if name == "x" else 1].astype(dtype), units=units, long_name=desc,
+                              track_times=False)
+                else:   # contiguous and allocated: the scan writes these rows in place
+                    data = np.zeros(n, dtype) if name == "flags" else np.full((n,) + shape, np.nan, dtype)
+                    ds = s.create_dataset(name, data=data, track_times=False)
+                    if units:
+                        ds.attrs["units"] = units
+                    ds.attrs["long_name"] = desc
             j = s.create_dataset("journal", data=np.zeros(n, journal_dtype(depth_steps)), track_times=False)
             j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point, CRC-32 per row)"
             if sim is not None:
-                write_sim(e, sim)
-    _atomic_replace(path, build)
+                _write_sim(e, sim)
+    _atomic_replace(path, build, estimated_size(n, depth_steps, len(config_text.encode())))
 
 
-def _atomic_replace(path: Path, build) -> None:
-    """Write a new version of ``path`` with ``build(tmp_path)`` beside it, fsync it, and
-    rename it into place: readers see the old file or the new one, never a partial one."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        build(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_sim(entry, sim: dict):
+def _write_sim(entry, sim: dict):
     """/entry/sim: the phantom as simulated, its true inclusions as datasets."""
     if "sim" in entry:
         del entry["sim"]
     g = entry.create_group("sim")
     g.attrs["NX_class"] = "NXcollection"
-    g.attrs["phantom_json"] = json.dumps(sim)
+    _put_str(g, "phantom_json", json.dumps(sim))
     inc = sim.get("inclusions", [])
-    g.create_dataset("center_mm", data=np.array([i["center_mm"] for i in inc], float).reshape(-1, 2)).attrs["units"] = "mm"
-    g.create_dataset("diameter_mm", data=np.array([i["diameter_mm"] for i in inc], float)).attrs["units"] = "mm"
-    g.create_dataset("depth_mm", data=np.array([i["depth_mm"] for i in inc], float)).attrs["units"] = "mm"
-    g.create_dataset("size_mm", data=np.array(sim.get("size_mm", [np.nan] * 3), float)).attrs["units"] = "mm"
-    g.create_dataset("youngs_modulus_mpa", data=float(sim.get("youngs_modulus_mpa", np.nan))).attrs["units"] = "MPa"
+    _put(g, "center_mm", np.array([i["center_mm"] for i in inc], float).reshape(-1, 2), units="mm")
+    _put(g, "diameter_mm", np.array([i["diameter_mm"] for i in inc], float), units="mm")
+    _put(g, "depth_mm", np.array([i["depth_mm"] for i in inc], float), units="mm")
+    _put(g, "size_mm", np.array(sim.get("size_mm", [np.nan] * 3), float), units="mm")
+    _put(g, "youngs_modulus_mpa", np.array(float(sim.get("youngs_modulus_mpa", np.nan))), units="MPa")
 
+
+# -- recording ---------------------------------------------------------------------------------
 
 def _crc(rows: np.ndarray) -> np.ndarray:
     """CRC-32 of each journal row's bytes before its crc32 field."""
-    import zlib
     raw = np.ascontiguousarray(rows).view(np.uint8).reshape(len(rows), rows.dtype.itemsize)[:, :-4]
     return np.array([zlib.crc32(r) for r in raw], dtype="<u4")
 
@@ -216,48 +495,70 @@ def journal_valid(rows: np.ndarray) -> np.ndarray:
     return ok
 
 
+def _reconcile(path, data: dict, journal: np.ndarray) -> list[int]:
+    """Make ``data`` (the per-field arrays, edited in place) agree with the journal: a
+    finished point is what its CRC-checked journal row says. Returns the rows changed.
+
+    Fields written but not in the journal's valid rows (a torn row: the journal says
+    measured, the CRC disagrees) are not trusted: the point becomes pending again."""
+    valid = journal_valid(journal)
+    torn = ((journal["flags"] & MEASURED) != 0) & ~valid
+    measured_fields = (data["flags"] & MEASURED) != 0    # before the journal's values go in
+    fixed = []
+    for i in np.nonzero(valid)[0]:
+        for name in WRITTEN:
+            a, b = data[name][i], journal[name][i]
+            if not np.array_equal(a, b, equal_nan=True):
+                data[name][i] = b
+                fixed.append(int(i))
+    fixed = sorted(set(fixed))
+    lost = np.nonzero(torn | (measured_fields & ~valid))[0]
+    for i in lost:
+        data["flags"][i] = 0
+        for name in WRITTEN:
+            if name != "flags":
+                data[name][i] = np.nan
+    repaired = [i for i in fixed if (journal["flags"][i] & MEASURED)]
+    was_written = [i for i in repaired if measured_fields[i]]
+    if was_written:
+        warnings.warn(ScanFileWarning(
+            f"{path}: {len(was_written)} point(s) whose recorded values disagree with their checksummed journal "
+            f"rows (first: point {was_written[0]}); the journal's values are used"), stacklevel=3)
+    if len(lost):
+        warnings.warn(ScanFileWarning(
+            f"{path}: {len(lost)} point(s) whose journal rows fail their checksum (first: point {int(lost[0])}) "
+            "are not trusted: they count as not measured, and --resume measures them again"), stacklevel=3)
+    return repaired
+
+
 class Recorder:
     """Writes finished points into their preallocated rows (see the module docstring).
 
     Parameters
     ----------
-    path : the scan file.
+    path : the scan file (the caller holds its WriterLock).
     sync : fdatasync after every point (power-cut safety); False trusts the OS cache,
         which survives kill -9 but not a power cut.
     field_every : points between writes of the per-field datasets.
     """
 
     def __init__(self, path, *, sync: bool = True, field_every: int = 64):
-        h5py = _h5()
         self.path = Path(path)
         self.sync = sync
         self.field_every = int(field_every)
-        self._layout = {}
-        with h5py.File(self.path, "r") as f:
-            s = f["entry/samples"]
-            self.n = len(s["flags"])
-            for name in WRITTEN + ("journal",):
-                if name not in s:
-                    raise ScanFileError(f"{self.path}: /entry/samples/{name} is missing; this file was not written "
-                                        "by this version of palpation scan")
-                ds = s[name]
-                off = ds.id.get_offset()
-                if off is None:
-                    raise ScanFileError(f"{self.path}: /entry/samples/{name} has no contiguous storage; "
-                                        "this file was not written by palpation scan")
-                row = int(np.prod(ds.shape[1:], dtype=int)) * ds.dtype.itemsize
-                self._layout[name] = (off, row, np.dtype(ds.dtype))
-            self.depth_steps = int(s["depths"].shape[1])
-            self.flags = s["flags"][...]
-            journal = s["journal"][...]
-            self.xy = np.column_stack([s["x"][...], s["y"][...]])
+        samples, journal, self._layout = _read_rows(self.path, layout=True)
+        self.depth_steps = int(samples["depths"].shape[1])
+        self.xy = np.column_stack([samples["x"], samples["y"]])
         self.dtype = journal.dtype
         self._fd = os.open(self.path, os.O_RDWR)
-        self._pending: list[tuple[int, dict]] = []
-        # repair: points in the journal whose fields were not yet written (a crash)
-        for i in np.nonzero(journal_valid(journal) & ((self.flags & MEASURED) == 0))[0]:
-            self._pending.append((int(i), {n: journal[n][i] for n in WRITTEN}))
-            self.flags[i] = int(journal["flags"][i])
+        # repair: points in the journal whose fields were not yet written (a crash), or
+        # disagree with it (damage); untrusted points were reset to pending
+        before = samples["flags"].copy()
+        repaired = _reconcile(self.path, samples, journal)
+        self.flags = samples["flags"]
+        reset = np.nonzero((before & MEASURED) & ~(self.flags & MEASURED))[0]
+        self._pending: list[tuple[int, dict]] = [(i, {n: samples[n][i] for n in WRITTEN})
+                                                 for i in sorted(set(repaired) | set(int(i) for i in reset))]
         self._flush_fields()
 
     def done(self) -> np.ndarray:
@@ -282,7 +583,7 @@ class Recorder:
 
     def _flush_fields(self):
         for i, vals in self._pending:
-            for name in WRITTEN:   # flags is not last, but the journal row is the durable record
+            for name in WRITTEN:   # the journal row is the durable record; these follow it
                 off, row, dt = self._layout[name]
                 os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
         if self._pending and self.sync:
@@ -291,9 +592,11 @@ class Recorder:
 
     def close(self):
         if self._fd is not None:
-            self._flush_fields()
-            os.close(self._fd)
-            self._fd = None
+            try:
+                self._flush_fields()
+            finally:
+                os.close(self._fd)
+                self._fd = None
 
     def __enter__(self):
         return self
@@ -302,29 +605,189 @@ class Recorder:
         self.close()
 
 
-def rewrite(path, edit) -> None:
-    """Apply ``edit(h5py.File)`` to a copy of the file and replace the file atomically."""
+# -- rewriting ------------------------------------------------------------------------------
+
+def rewrite(path, edit, *, extra_bytes: int = 0) -> None:
+    """Apply ``edit(h5py.File)`` to a copy of the file and replace the file atomically
+    (``extra_bytes``: what the edit adds, for the space check)."""
     h5py = _h5()
-    path = Path(path)
+    target = resolve(path)
 
     def build(tmp):
-        shutil.copyfile(path, tmp)
-        with h5py.File(tmp, "r+") as f:
+        shutil.copyfile(target, tmp)
+        with h5py.File(tmp, "r+", libver=_LIBVER) as f:
             edit(f)
-    _atomic_replace(path, build)
+    _atomic_replace(target, build, os.path.getsize(target) + int(extra_bytes) + 256 * 1024)
 
 
-def set_status(path, status: str, *, end: bool = False, pid: int | None = None) -> None:
+def set_status(path, status: str, *, end: bool = False, pid: int | None = None, config_text: str | None = None):
+    """Record a status (and the end time, the writer, the config as run)."""
     def edit(f):
         e = f["entry"]
-        _str(e, "status", status)
+        _put_str(e, "status", status)
         if end:
-            _str(e, "end_time", now_iso())
+            _put_str(e, "end_time", now_iso())
         if pid is not None:
             e.attrs["pid"] = pid
             e.attrs["host"] = socket.gethostname()
-    rewrite(path, edit)
+        if config_text is not None:
+            _put_str(e, "config", config_text)
+    rewrite(path, edit, extra_bytes=len((config_text or "").encode()))
 
+
+def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_map=None, detections=None) -> None:
+    """One atomic rewrite: the status, the maps and the detections of a scan."""
+    def edit(f):
+        e = f["entry"]
+        _put_str(e, "status", status)
+        if end:
+            _put_str(e, "end_time", now_iso())
+        if stiffness_map is not None:
+            write_map(f, stiffness_map)
+        if surface_map is not None:
+            write_surface(f, surface_map)
+        if detections is not None:
+            write_inclusions(f, detections)
+    extra = sum(m.stiffness.nbytes + m.x.nbytes + m.y.nbytes for m in (stiffness_map, surface_map) if m is not None)
+    rewrite(path, edit, extra_bytes=extra + 64 * 1024)
+
+
+# -- maps and detections -----------------------------------------------------------------------
+
+def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
+    """/entry/<group> as NXdata: @signal, @axes, @*_indices, @units on every dataset."""
+    e = f["entry"]
+    if group in e:
+        del e[group]
+    g = e.create_group(group)
+    g.attrs["NX_class"] = "NXdata"
+    g.attrs["signal"] = signal
+    g.attrs["axes"] = ["y", "x"]
+    g.attrs["y_indices"] = 0
+    g.attrs["x_indices"] = 1
+    _put(g, signal, m.stiffness, units=units, long_name=long_name, compression="gzip", shuffle=True)
+    _put(g, "x", m.x, units="mm", long_name="stage X (mm)")
+    _put(g, "y", m.y, units="mm", long_name="stage Y (mm)")
+    for k, v in m.metadata.items():
+        if isinstance(v, (int, float, str, np.integer, np.floating)):
+            g.attrs[k] = v
+
+
+def write_map(f, m):
+    """/entry/map: the stiffness map (N/mm), the file's default plot."""
+    _write_nxdata(f, "map", "stiffness", m, "N/mm", "stiffness (N/mm)")
+    f["entry"].attrs["default"] = "map"
+    f.attrs["default"] = "entry"
+
+
+def write_surface(f, m):
+    """/entry/surface: the measured surface height, as the stage Z of contact (mm), a map
+    built like the stiffness map (its values in ``m.stiffness``)."""
+    _write_nxdata(f, "surface", "surface_z", m, "mm", "stage Z of the surface (mm)")
+
+
+def _read_nxdata(f, path, group: str, signal: str):
+    from .stiffness import StiffnessMap
+    g = f[f"entry/{group}"]
+    k = _get(g, signal, path, ndim=2)
+    x = _get(g, "x", path, ndim=1)
+    y = _get(g, "y", path, ndim=1)
+    if k.shape != (len(y), len(x)):
+        raise _damaged(path, f"/entry/{group}/{signal} has shape {k.shape}, expected (ny, nx) = ({len(y)}, {len(x)})")
+    meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
+            if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices")}
+    return StiffnessMap(x, y, k, meta)
+
+
+def _inclusion_fields():
+    from .detect import _FIELDS
+    return _FIELDS
+
+
+def write_inclusions(f, found, bg: float | None = None):
+    """/entry/inclusions: one dataset per field (same names as ``Inclusion``), the
+    background, the noise and the parameters used (group ``parameters``).
+
+    ``found`` is a DetectionResult (``bg`` then defaults to its background) or a list
+    of Inclusion with ``bg`` given.
+    """
+    from dataclasses import asdict
+
+    from .detect import DetectionResult
+    res = found if isinstance(found, DetectionResult) else None
+    incs = list(found)
+    bg = res.background_n_per_mm if bg is None and res is not None else bg
+    if bg is None:
+        raise ValueError("write_inclusions: give the background (bg) with a plain list of inclusions")
+    e = f["entry"]
+    if "inclusions" in e:
+        del e["inclusions"]
+    g = e.create_group("inclusions")
+    g.attrs["NX_class"] = "NXcollection"
+    _put(g, "background_n_per_mm", np.array(float(bg)), units="N/mm")
+    _put(g, "center_mm", np.array([i.center_mm for i in incs], float).reshape(-1, 2), units="mm")
+    for name, unit in _inclusion_fields().items():
+        _put(g, name, np.array([getattr(i, name) for i in incs], float), units=unit)
+    if res is not None:
+        _put(g, "noise_n_per_mm", np.array(float(res.noise_n_per_mm)), units="N/mm")
+        pg = g.create_group("parameters")
+        pg.attrs["NX_class"] = "NXparameters"
+        for k, v in asdict(res.params).items():
+            _put(pg, k, np.array(v))
+
+
+def read_inclusions(f, path="scan file"):
+    """The stored detections and background."""
+    from .detect import Inclusion
+    g = f["entry/inclusions"]
+    c = _get(g, "center_mm", path, ndim=2)
+    if c.shape[1:] != (2,):
+        raise _damaged(path, f"/entry/inclusions/center_mm has shape {c.shape}, expected (n, 2)")
+    cols = {name: _get(g, name, path, shape=(len(c),)) for name in _inclusion_fields()}
+    out = [Inclusion((float(c[i, 0]), float(c[i, 1])), *(float(cols[n][i]) for n in _inclusion_fields()))
+           for i in range(len(c))]
+    return out, float(_get(g, "background_n_per_mm", path, ndim=0))
+
+
+def read_parameters(f, path="scan file") -> dict | None:
+    """The detection parameters stored with the detections, or None."""
+    g = f["entry/inclusions"]
+    if "parameters" not in g:
+        return None
+    return {k: float(_get(g["parameters"], k, path, kind="fiub", ndim=0)) for k in g["parameters"]}
+
+
+def load_map(path):
+    """The stored stiffness map with its stored detections (``inclusions``,
+    ``background_n_per_mm``), or None when the file has none."""
+    with open_checked(path) as f:
+        if "entry/map" not in f:
+            return None
+        try:
+            m = _read_nxdata(f, path, "map", "stiffness")
+            if "entry/inclusions" in f:
+                m.inclusions, m.background_n_per_mm = read_inclusions(f, path)
+        except ScanFileError:
+            raise
+        except Exception as exc:   # h5py on a damaged object
+            raise _damaged(path, "/entry/map cannot be read", exc) from None
+    return m
+
+
+def load_surface(path):
+    """The stored surface height map (values in ``.stiffness``: stage Z, mm), or None."""
+    with open_checked(path) as f:
+        if "entry/surface" not in f:
+            return None
+        try:
+            return _read_nxdata(f, path, "surface", "surface_z")
+        except ScanFileError:
+            raise
+        except Exception as exc:
+            raise _damaged(path, "/entry/surface cannot be read", exc) from None
+
+
+# -- reading ------------------------------------------------------------------------------------
 
 @dataclass
 class Samples:
@@ -366,6 +829,8 @@ def open_checked(path):
         raise ScanFileError(f"{p}: no such file")
     if p.is_dir():
         raise ScanFileError(f"{p}: is a directory, not a scan file")
+    if not p.is_file():
+        raise ScanFileError(f"{p}: is not a regular file")
     try:
         is_h5 = h5py.is_hdf5(p)
     except OSError as exc:
@@ -373,82 +838,121 @@ def open_checked(path):
     if not is_h5:
         raise ScanFileError(f"{p}: not an HDF5 file (expected a scan file written by 'palpation scan')")
     try:
-        return h5py.File(p, "r")
-    except OSError as exc:
-        msg = str(exc).splitlines()[0]
+        return h5py.File(p, "r", locking=False)
+    except Exception as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if "truncated" in msg.lower() or "eof" in msg.lower():
             raise ScanFileError(f"{p}: the HDF5 file is truncated or damaged ({msg})") from None
-        raise ScanFileError(f"{p}: cannot open as HDF5 ({msg})") from None
+        raise ScanFileError(f"{p}: cannot open as HDF5 ({msg}): the file is damaged") from None
+
+
+def _read_rows(path, layout=False):
+    """(per-field arrays, journal) of /entry/samples, every dataset's type and shape
+    checked (and the fixed ones' checksums); with ``layout``, also each written dataset's
+    (file offset, row bytes, dtype) for in-place writes."""
+    with open_checked(path) as f:
+        try:
+            if "entry/samples" not in f:
+                raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
+            s = f["entry/samples"]
+            if "depths" not in s:
+                raise ScanFileError(f"{path}: /entry/samples/depths is missing: not a scan file of this version "
+                                    f"(format {FORMAT_VERSION})")
+            k_shape = s["depths"].shape
+            k = int(k_shape[1]) if len(k_shape) == 2 and k_shape[1] >= 1 else 0
+            if k == 0:
+                raise _damaged(path, f"/entry/samples/depths has shape {k_shape}, expected (n, K)")
+            data, offsets = {}, {}
+            n = None
+            for name, (shape, dtype, _, _) in sample_fields(k).items():
+                if name not in s:
+                    raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
+                ds = s[name]
+                if ds.dtype != np.dtype(dtype):
+                    raise _damaged(path, f"/entry/samples/{name} has type {ds.dtype}, expected {np.dtype(dtype)}")
+                n = ds.shape[0] if n is None and ds.shape else n
+                if ds.shape != (n,) + shape:
+                    want = "(n" + "".join(f", {d}" for d in shape) + ")"
+                    raise ScanFileError(f"{path}: /entry/samples/{name} has shape {ds.shape}, expected {want} "
+                                        f"with n = {n}")
+                if name in _FIXED:
+                    data[name] = _get(s, name, path, kind="if", shape=(n,))
+                else:
+                    data[name] = ds[...]
+                if layout and name in WRITTEN:
+                    off = ds.id.get_offset()
+                    if off is None:
+                        raise ScanFileError(f"{path}: /entry/samples/{name} has no contiguous storage; this file was "
+                                            "not written by palpation scan")
+                    offsets[name] = (off, int(np.prod(shape, dtype=int)) * ds.dtype.itemsize, np.dtype(ds.dtype))
+            if "journal" not in s:
+                raise ScanFileError(f"{path}: /entry/samples/journal is missing")
+            j = s["journal"]
+            if j.shape != (n,) or j.dtype != journal_dtype(k):
+                raise _damaged(path, f"/entry/samples/journal has shape {j.shape} and type {j.dtype}, expected "
+                                     f"({n},) rows of {journal_dtype(k)}")
+            journal = j[...]
+            if layout:
+                off = j.id.get_offset()
+                if off is None:
+                    raise ScanFileError(f"{path}: /entry/samples/journal has no contiguous storage")
+                offsets["journal"] = (off, j.dtype.itemsize, j.dtype)
+        except ScanFileError:
+            raise
+        except Exception as exc:   # h5py on a damaged object header, heap or B-tree
+            raise _damaged(path, "/entry/samples cannot be read", exc) from None
+    return (data, journal, offsets) if layout else (data, journal)
 
 
 def read_samples(path) -> Samples:
-    """Every row of /entry/samples; finished points that only the journal holds (a crash
-    between syncs) are filled in from it."""
-    with open_checked(path) as f:
-        if "entry/samples" not in f:
-            raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
-        s = f["entry/samples"]
-        k = int(s["depths"].shape[1]) if "depths" in s and len(s["depths"].shape) == 2 else 1
-        data = {}
-        n = None
-        for name, (shape, _, _, _) in sample_fields(k).items():
-            if name not in s:
-                raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
-            try:
-                arr = s[name][...]
-            except OSError as exc:
-                raise ScanFileError(f"{path}: /entry/samples/{name} cannot be read ({str(exc).splitlines()[0]}): "
-                                    "the file is truncated or damaged") from None
-            n = len(arr) if n is None else n
-            if arr.shape != (n,) + shape:
-                want = "(n" + "".join(f", {d}" for d in shape) + ")"
-                raise ScanFileError(f"{path}: /entry/samples/{name} has shape {arr.shape}, expected {want} with n = {n}")
-            data[name] = arr
-        if "journal" in s:
-            j = s["journal"][...]
-            if j.shape != (n,) or j.dtype != journal_dtype(k):
-                raise ScanFileError(f"{path}: /entry/samples/journal has shape {j.shape} and type {j.dtype}, "
-                                    f"expected ({n},) rows of {journal_dtype(k)}")
-            missing = journal_valid(j) & ((data["flags"] & MEASURED) == 0)
-            for i in np.nonzero(missing)[0]:   # finished points whose fields a crash left unwritten
-                for name in WRITTEN:
-                    data[name][i] = j[name][i]
+    """Every row of /entry/samples, as the checksummed journal says: finished points that
+    only the journal holds (a crash between syncs) are filled in from it, values that
+    disagree with it are replaced by its (with a ScanFileWarning)."""
+    data, journal = _read_rows(path)
+    _reconcile(path, data, journal)
     return Samples(**data)
 
 
 def read_meta(path) -> dict:
-    """Status, times, program, config text, pid/host, and the simulation truth if any."""
+    """Status, times, program, config text, writer, format, what the file holds, and the
+    simulation truth if any."""
     with open_checked(path) as f:
-        if "entry" not in f:
-            raise ScanFileError(f"{path}: has no /entry group: not a palpation scan file")
-        e = f["entry"]
-
-        def s(name):
-            if name not in e:
-                return ""
-            v = e[name][()]
-            return v.decode() if isinstance(v, bytes) else str(v)
-        meta = {k: s(k) for k in ("status", "start_time", "end_time", "program_name", "config")}
-        meta["version"] = e["program_name"].attrs.get("version", "") if "program_name" in e else ""
-        meta["format_version"] = int(e.attrs.get("format_version", 1))
-        meta["pid"] = int(e.attrs.get("pid", -1))
-        meta["host"] = str(e.attrs.get("host", ""))
-        meta["sim"] = json.loads(e["sim"].attrs["phantom_json"]) if "sim" in e else None
-        meta["has_map"] = "map" in e and "stiffness" in e["map"]
-        meta["has_inclusions"] = "inclusions" in e
-        meta.update({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in e.attrs.items()
-                     if k not in ("NX_class", "default", "pid", "host", "format_version")})
+        try:
+            if "entry" not in f:
+                raise ScanFileError(f"{path}: has no /entry group: not a palpation scan file")
+            e = f["entry"]
+            if "samples" not in e:
+                raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
+            fmt = int(e.attrs.get("format_version", 1))
+            if fmt != FORMAT_VERSION:
+                raise ScanFileError(f"{path}: is scan file format {fmt}; this version reads format {FORMAT_VERSION} "
+                                    "(rescan, or use the palpation version that wrote it)")
+            meta = {k: (_get_str(e, k, path) if k in e else "")
+                    for k in ("status", "start_time", "end_time", "program_name", "config")}
+            meta["version"] = str(e["program_name"].attrs.get("version", "")) if "program_name" in e else ""
+            meta["format_version"] = fmt
+            meta["pid"] = int(e.attrs.get("pid", -1))
+            meta["host"] = str(e.attrs.get("host", ""))
+            meta["sim"] = json.loads(_get_str(e["sim"], "phantom_json", path)) if "sim" in e else None
+            meta["has_map"] = "map" in e and "stiffness" in e["map"]
+            meta["has_surface"] = "surface" in e
+            meta["has_inclusions"] = "inclusions" in e
+            meta.update({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in e.attrs.items()
+                         if k not in ("NX_class", "default", "pid", "host", "format_version")})
+        except ScanFileError:
+            raise
+        except Exception as exc:
+            raise _damaged(path, "/entry cannot be read", exc) from None
     return meta
 
 
-def process_alive(meta: dict) -> bool:
-    """Whether the scan process that wrote 'running' is still alive on this host."""
-    if meta.get("host") != socket.gethostname() or meta.get("pid", -1) <= 0:
-        return False
-    try:
-        os.kill(meta["pid"], 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def describe_status(path, meta: dict) -> str:
+    """The status as a user should read it: a file marked running whose writer is gone
+    was interrupted."""
+    status = meta["status"]
+    if status != "running":
+        return status
+    holder = writer(path)
+    if holder is not None:
+        return f"running ({holder})"
+    return "interrupted (writer gone: the scan process ended without closing the file; complete it with --resume)"

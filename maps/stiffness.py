@@ -53,6 +53,56 @@ def noise_sigma(Z: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r))) / np.sqrt(1.25))
 
 
+#: the largest map a scan file holds (pixels); beyond it the spacing is too fine to be useful
+MAX_MAP_PIXELS = 10 ** 8
+#: the largest sample lattice (nodes) a map is built on
+MAX_LATTICE_NODES = 10 ** 7
+
+
+def _available_memory() -> float:
+    """Bytes of memory available to a new allocation (inf where the system does not say)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float("inf")
+
+
+def _axis(lo: float, hi: float, spacing: float) -> np.ndarray:
+    return lo + spacing * np.arange(int(np.floor((hi - lo) / spacing + 1e-9)) + 1)
+
+
+def map_shape(x, y, spacing_mm: float, step_mm: float | None = None) -> tuple[int, int]:
+    """(ny, nx) of the map ``build_map`` makes of samples at x, y (mm); ValueError, with the
+    figures and what to change, when it or its sample lattice is too large to build."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if not (np.isfinite(spacing_mm) and spacing_mm > 0):
+        raise ValueError(f"spacing_mm must be positive, got {spacing_mm}")
+    span_x, span_y = float(np.ptp(x)), float(np.ptp(y))
+    nx = int(np.floor(span_x / spacing_mm + 1e-9)) + 1
+    ny = int(np.floor(span_y / spacing_mm + 1e-9)) + 1
+    pixels = nx * ny
+    if pixels > MAX_MAP_PIXELS:
+        raise ValueError(f"a map of {span_x:g} x {span_y:g} mm at spacing {spacing_mm:g} mm is {nx} x {ny} = {pixels:.3g} "
+                         f"pixels, over the limit of {MAX_MAP_PIXELS:.0e}: use a larger [map] spacing_mm "
+                         f"(or palpation map --spacing-mm), e.g. {max(spacing_mm, np.sqrt(span_x * span_y / 1e6)):.2g}")
+    need = 4 * 8 * pixels        # the map, its mask and the spline's evaluation
+    avail = _available_memory()
+    if need > 0.5 * avail:
+        raise ValueError(f"a map of {nx} x {ny} pixels needs about {need / 2**30:.1f} GiB, more than half the "
+                         f"{avail / 2**30:.1f} GiB this machine has free: use a larger [map] spacing_mm")
+    if step_mm:
+        nodes = (int(round(span_x / step_mm)) + 1) * (int(round(span_y / step_mm)) + 1)
+        if nodes > MAX_LATTICE_NODES:
+            raise ValueError(f"the samples span {span_x:g} x {span_y:g} mm at a {step_mm:g} mm step: {nodes:.3g} lattice "
+                             f"nodes, over the limit of {MAX_LATTICE_NODES:.0e}")
+    return ny, nx
+
+
 def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | None = None,
               step_mm: float | None = None, metadata: dict | None = None) -> StiffnessMap:
     """Interpolate stiffness samples onto a regular map grid.
@@ -73,7 +123,15 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     Returns
     -------
     StiffnessMap
-        With ``metadata["noise_sigma_n_per_mm"]`` and ``metadata["smoothing"]``.
+        With ``metadata["noise_sigma_n_per_mm"]`` and ``metadata["smoothing"]``. Samples
+        on one line (a one-row or one-column scan) give a map of one row or column: a
+        1-D smoothing spline along it.
+
+    Raises
+    ------
+    ValueError
+        Bad inputs, fewer than 4 usable samples, or a map too large to build
+        (``map_shape``), each message naming the figure and what to change.
     """
     from scipy.interpolate import RBFInterpolator, RectBivariateSpline
 
@@ -91,6 +149,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
         raise ValueError(f"need at least 4 usable samples for a map, got {int(ok.sum())}")
     xv, yv, kv = x[ok], y[ok], k[ok]
     h = float(step_mm) if step_mm else min(_lattice_step(xv), _lattice_step(yv))
+    map_shape(xv, yv, spacing_mm, h)
     x0, y0 = xv.min(), yv.min()
     nx = int(round((xv.max() - x0) / h)) + 1
     ny = int(round((yv.max() - y0) / h)) + 1
@@ -99,6 +158,8 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     on_lattice = np.all(np.abs(xv - x0 - ix * h) < 1e-6 * h) and np.all(np.abs(yv - y0 - iy * h) < 1e-6 * h)
     xs = x0 + h * np.arange(nx)
     ys = y0 + h * np.arange(ny)
+    if ny == 1 or nx == 1:
+        return _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata)
     Z = np.full((ny, nx), np.nan)
     measured = np.zeros((ny, nx), bool)
     if on_lattice:
@@ -124,8 +185,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     s = m * sigma ** 2 if smoothing is None else float(smoothing)
     kx, ky = min(3, nx - 1), min(3, ny - 1)
     spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s)
-    xf = x0 + spacing_mm * np.arange(int(np.floor((xs[-1] - x0) / spacing_mm + 1e-9)) + 1)
-    yf = y0 + spacing_mm * np.arange(int(np.floor((ys[-1] - y0) / spacing_mm + 1e-9)) + 1)
+    xf, yf = _axis(x0, xs[-1], spacing_mm), _axis(y0, ys[-1], spacing_mm)
     M = spline(yf, xf)
     # inside: measured nodes, and single gaps with measured nodes on both sides (an
     # interior flagged point); never beyond the measured area's edge
@@ -143,59 +203,33 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     return StiffnessMap(xf, yf, M, meta)
 
 
-def _write_nxdata(f, group: str, signal: str, m: StiffnessMap, units: str, long_name: str):
-    """/entry/<group> as NXdata: @signal, @axes, @*_indices, @units on every dataset."""
-    e = f["entry"]
-    if group in e:
-        del e[group]
-    g = e.create_group(group)
-    g.attrs["NX_class"] = "NXdata"
-    g.attrs["signal"] = signal
-    g.attrs["axes"] = ["y", "x"]
-    g.attrs["y_indices"] = 0
-    g.attrs["x_indices"] = 1
-    d = g.create_dataset(signal, data=m.stiffness, compression="gzip", shuffle=True)
-    d.attrs["units"] = units
-    d.attrs["long_name"] = long_name
-    g.create_dataset("x", data=m.x).attrs.update({"units": "mm", "long_name": "stage X (mm)"})
-    g.create_dataset("y", data=m.y).attrs.update({"units": "mm", "long_name": "stage Y (mm)"})
-    for k, v in m.metadata.items():
-        if isinstance(v, (int, float, str, np.integer, np.floating)):
-            g.attrs[k] = v
+def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> StiffnessMap:
+    """The map of samples on one line (along X when ``ys`` has one value, else along Y):
+    a 1-D smoothing spline with s = m sigma^2, sigma from second differences; the map is
+    one row (or column), NaN beyond the measured nodes and across gaps of more than one."""
+    from scipy.interpolate import UnivariateSpline
 
-
-def write_map(f, m: StiffnessMap):
-    """/entry/map: the stiffness map (N/mm), the file's default plot."""
-    _write_nxdata(f, "map", "stiffness", m, "N/mm", "stiffness (N/mm)")
-    f["entry"].attrs["default"] = "map"
-    f.attrs["default"] = "entry"
-
-
-def write_surface(f, m: StiffnessMap):
-    """/entry/surface: the measured surface height, as the stage Z of contact (mm), a map
-    built like the stiffness map (its values in ``m.stiffness``)."""
-    _write_nxdata(f, "surface", "surface_z", m, "mm", "stage Z of the surface (mm)")
-
-
-def _read_nxdata(f, path, group: str, signal: str) -> StiffnessMap:
-    from .scanfile import ScanFileError
-    g = f[f"entry/{group}"]
-    for name in (signal, "x", "y"):
-        if name not in g:
-            raise ScanFileError(f"{path}: /entry/{group}/{name} is missing")
-    k, x, y = g[signal][...], g["x"][...], g["y"][...]
-    if x.ndim != 1 or y.ndim != 1 or k.shape != (len(y), len(x)):
-        raise ScanFileError(f"{path}: /entry/{group}/{signal} has shape {k.shape}, expected (ny, nx) = "
-                            f"({len(y)}, {len(x)})")
-    meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
-            if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices")}
-    return StiffnessMap(x, y, k, meta)
-
-
-def read_map(f, path) -> StiffnessMap:
-    return _read_nxdata(f, path, "map", "stiffness")
-
-
-def read_surface(f, path) -> StiffnessMap:
-    """/entry/surface as a StiffnessMap whose values are surface Z, mm."""
-    return _read_nxdata(f, path, "surface", "surface_z")
+    along_x = len(ys) == 1
+    t, grid = (xv, xs) if along_x else (yv, ys)
+    idx = np.rint((t - grid[0]) / h).astype(int)
+    acc = np.bincount(idx, weights=kv, minlength=len(grid))
+    cnt = np.bincount(idx, minlength=len(grid))
+    measured = cnt > 0
+    tz, z = grid[measured], acc[measured] / cnt[measured]
+    if len(z) < 4:
+        raise ValueError(f"need at least 4 measured points along the line for a map, got {len(z)}")
+    r = z[1:-1] - 0.5 * (z[:-2] + z[2:])   # white noise: var(r) = 1.5 sigma^2
+    sigma = float(1.4826 * np.median(np.abs(r - np.median(r))) / np.sqrt(1.5)) if len(r) >= 8 else 0.0
+    s = len(z) * sigma ** 2 if smoothing is None else float(smoothing)
+    spline = UnivariateSpline(tz, z, k=3, s=s)
+    fine = _axis(grid[0], grid[-1], spacing_mm)
+    values = spline(fine)
+    pad = np.pad(measured, 1)
+    inside_node = measured | (pad[:-2] & pad[2:])
+    values[~inside_node[np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)]] = np.nan
+    meta = dict(metadata or {})
+    meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=len(kv),
+                method="UnivariateSpline along the one line of samples")
+    if along_x:
+        return StiffnessMap(fine, ys[:1].copy(), values[None, :], meta)
+    return StiffnessMap(xs[:1].copy(), fine, values[:, None], meta)

@@ -31,7 +31,7 @@ def read_csv(path, columns: list[str], *, min_rows: int, optional: tuple = ()) -
     """Read numeric columns from a CSV with a header; BadInput names the file and row."""
     p = Path(path)
     try:
-        fh = p.open(newline="", encoding="utf-8")
+        fh = p.open(newline="", encoding="utf-8-sig")   # a BOM (Excel writes one) is no error
     except FileNotFoundError:
         raise BadInput(f"{p}: no such file") from None
     except OSError as exc:

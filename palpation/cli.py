@@ -121,9 +121,18 @@ def _dispatch(args) -> int:
     return handler(args) or 0
 
 
+def _warn(message, category, filename, lineno, file=None, line=None):
+    """Warnings reach the user as one line each, like errors."""
+    print(f"{PROG}: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
+
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv
+    if not debug:
+        warnings.showwarning = _warn
     if debug:   # with --debug, also every recovery of the serial lines and every device exchange
         import logging
         logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(levelname)s %(message)s")

@@ -7,11 +7,17 @@ import sys
 
 import numpy as np
 
-from .errors import BadInput
+from .errors import BadInput, RunFailed
+
+
+def _num(v, fmt="{:.4f}") -> str:
+    """``fmt`` of v, but never "-0.0000": a value that rounds to zero prints as zero."""
+    text = fmt.format(v)
+    return fmt.format(0.0) if float(text) == 0.0 else text
 
 
 def _fmt_matrix(m, fmt="{:9.4f}"):
-    return "\n".join("    [" + " ".join(fmt.format(v) for v in row) + " ]" for row in np.atleast_2d(m))
+    return "\n".join("    [" + " ".join(_num(v, fmt) for v in row) + " ]" for row in np.atleast_2d(m))
 
 
 def cmd_analyze(args):
@@ -48,9 +54,9 @@ def cmd_analyze(args):
         print("    col  kind        direction                   point (mm)                  pitch (mm)")
         for k, sc in enumerate(s.screws):
             kind = "sensible" if k < s.rank else "insensible"
-            pt = "       (none)" if np.isnan(sc.point).any() else " ".join(f"{v:8.3f}" for v in sc.point)
-            pitch = "inf" if math.isinf(sc.pitch) else f"{sc.pitch:.4f}"
-            print(f"    {k + 1:>3}  {kind:<10} " + " ".join(f"{v:7.4f}" for v in sc.direction)
+            pt = "       (none)" if np.isnan(sc.point).any() else " ".join(_num(v, "{:8.3f}") for v in sc.point)
+            pitch = "inf" if math.isinf(sc.pitch) else _num(sc.pitch)
+            print(f"    {k + 1:>3}  {kind:<10} " + " ".join(_num(v, "{:7.4f}") for v in sc.direction)
                   + f"   {pt:<27} {pitch}")
         if s.normal_fraction is not None:
             verdict = "insensible" if s.normal_fraction < 1e-6 else "sensible"
@@ -102,8 +108,10 @@ def cmd_scan(args):
     from . import config
     from .run import _hms, dry_run, run_scan
 
+    if args.output is not None and not args.output.strip():
+        raise BadInput("-o/--output is empty: give the scan file's name, such as scan.h5")
     cfg = config.load(args.config)
-    out = Path(args.output or "scan.h5")
+    out = Path("scan.h5" if args.output is None else args.output)
     if args.dry_run:
         d = dry_run(cfg)
         print(f"Plan: {d['points']} points ({d['grid']} grid, {cfg['scan']['order']}), "
@@ -130,6 +138,10 @@ def cmd_scan(args):
         print("  dry run: nothing moved")
         return 0
     res = run_scan(cfg, out, resume=args.resume, force=args.force, save_picture=not args.no_plot)
+    if res.status == "already complete":
+        print(f"{out}: the scan is already complete ({res.points_done} points); nothing was moved. "
+              f"Rebuild its map with 'palpation map {out}', or detect again with 'palpation detect {out}'.")
+        return 0
     print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
     for device, stats in (res.recoveries or {}).items():
         print(f"  {device}: the serial line needed " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(stats.items())))
@@ -182,6 +194,29 @@ def _pm(v, s):
     return f"{v:.2f} +/- {s:.2f}" if math.isfinite(s) else f"{v:.2f}"
 
 
+def _writing(path, command):
+    from .run import _writing as writing
+    return writing(path, command)
+
+
+def _status_after_writer(path, meta) -> str:
+    """The status a rewrite keeps: "running" only while a writer lives (the caller holds
+    the lock, so none does): a gone writer's file was interrupted."""
+    if meta["status"] != "running":
+        return meta["status"]
+    return "interrupted: the scan process ended without closing the file (writer gone)"
+
+
+def _check_map_size(samples, cfg, path):
+    from maps.stiffness import map_shape
+    u = samples.usable
+    if u.sum() >= 4:
+        try:
+            map_shape(samples.x[u], samples.y[u], cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"])
+        except ValueError as exc:
+            raise BadInput(f"{path}: {exc}") from None
+
+
 @_scan_errors
 def cmd_map(args):
     import math as _m
@@ -198,12 +233,14 @@ def cmd_map(args):
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg["map"]["smoothing"] = args.smoothing
-    meta = scanfile.read_meta(args.scan)
-    scanfile.read_samples(args.scan)   # a damaged file is reported as such first
-    if meta["status"] == "running" and scanfile.process_alive(meta):
-        # rewriting would swap the file under the running scan's open descriptor
-        raise BadInput(f"{args.scan}: a scan (pid {meta['pid']}) is still writing it; map it when it has finished")
-    m, found = finish_map(args.scan, cfg, status=meta["status"], end=False)
+    with _writing(args.scan, "palpation map"):
+        meta = scanfile.read_meta(args.scan)
+        samples = scanfile.read_samples(args.scan)   # a damaged file is reported as such first
+        _check_map_size(samples, cfg, args.scan)
+        try:
+            m, found = finish_map(args.scan, cfg, status=_status_after_writer(args.scan, meta), end=False)
+        except OSError as exc:
+            raise RunFailed(f"{args.scan}: could not store the map ({exc.strerror or exc}); the file is unchanged") from None
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
     print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {cfg['map']['spacing_mm']:g} mm "
@@ -219,7 +256,6 @@ def cmd_detect(args):
     or the flags'), print, and store the detections and parameters in the file."""
     import maps
     from maps import scanfile
-    from maps.detect import write_inclusions
 
     from . import config
 
@@ -243,9 +279,14 @@ def cmd_detect(args):
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
-    stored = meta["has_map"] and not (meta["status"] == "running" and scanfile.process_alive(meta))
-    if stored:
-        scanfile.rewrite(args.scan, lambda f: write_inclusions(f, found))
+    stored = False
+    if meta["has_map"] and scanfile.writer(args.scan) is None:
+        try:
+            with _writing(args.scan, "palpation detect"):
+                scanfile.rewrite(args.scan, lambda f: scanfile.write_inclusions(f, found))
+            stored = True
+        except (BadInput, OSError):
+            stored = False   # a scan took the file meanwhile, or no space: the detections are printed only
     if args.json:
         out = found.to_dict(candidates=args.candidates)
         out["stored"] = bool(stored)
@@ -300,9 +341,7 @@ def cmd_info(args):
 
     meta = maps.read_meta(args.scan)
     s = maps.read_samples(args.scan)
-    status = meta["status"]
-    if status == "running" and not scanfile.process_alive(meta):
-        status += " (stale: the scan process is gone; complete it with --resume)"
+    status = scanfile.describe_status(args.scan, meta)
     print(f"{args.scan}")
     print(f"  status:     {status}")
     print(f"  program:    {meta['program_name']} {meta['version']}")
@@ -356,12 +395,12 @@ def cmd_hardware(args):
 
     def report_loadcells():
         r = loadcells.read(1)[0]
-        print(f"  reading: tau = [{r[0]:.4f}, {r[1]:.4f}, {r[2]:.4f}] N")
+        print(f"  reading: tau = [{', '.join(_num(v) for v in r)}] N")
 
     ok = _check_device("Stage", cfg["stage"], stage, report_stage)
     ok &= _check_device("Load cells", cfg["loadcells"], loadcells, report_loadcells)
     if not ok:
-        from .errors import RunFailed
+
         raise RunFailed("hardware check found a problem (see above)")
     print("Hardware check passed.")
     return 0
@@ -450,7 +489,7 @@ def _cal_loadcells(args):
             gains[i] = old[i] * load_n / r[i]
             print(f"  channel {i + 1}: read {r[i] / G_N_PER_G:.2f} g -> gain {gains[i]:.5f}")
     except HardwareError as exc:
-        from .errors import RunFailed
+
         raise RunFailed(f"load-cell calibration failed: {exc}") from None
     finally:
         lc.close()

@@ -34,6 +34,18 @@ def _nonneg(v):
     return None if v >= 0 else "must be >= 0"
 
 
+def _within(lo, hi, open_low=False):
+    def check(v):
+        if (v > lo if open_low else v >= lo) and v <= hi:
+            return None
+        return f"must be {'>' if open_low else '>='} {lo:g} and <= {hi:g}"
+    return check
+
+
+def _upto(hi):
+    return lambda v: None if 1 <= v <= hi else f"must be 1 to {hi:,}"
+
+
 def _range(v):
     return None if v[0] < v[1] else f"must be [low, high] with low < high, got {v}"
 
@@ -69,8 +81,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "depth_mm": Key(0.5, "indentation depth below the surface, mm", "float", _pos),
         "surface_normal": Key([-1.0, 0.0, 0.0], "tissue's outward normal in BDS (normal force = f . n > 0 when it pushes back)", "vec3", _nonzero3),
         "surface_tangent": Key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", "vec3", _nonzero3),
-        "samples": Key(10, "load-cell readings averaged per point", "int", _pos),
-        "settle_s": Key(0.2, "wait after indenting before reading, s", "float", _nonneg),
+        "samples": Key(10, "load-cell readings averaged per point", "int", _upto(10_000)),
+        "settle_s": Key(0.2, "wait after indenting before reading, s", "float", _within(0.0, 600.0)),
         "max_force_n": Key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", "float", _pos),
         "on_force_limit": Key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on", "str",
                               choices=("stop", "skip")),
@@ -81,7 +93,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "contact_force_n": Key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", "float", _pos),
         "search_range_mm": Key(2.0, "how far past the predicted surface to search for contact, mm", "float", _pos),
         "depth_steps": Key(5, "force-depth points from contact to depth_mm (surface search)", "int",
-                           lambda v: None if v >= 2 else "must be >= 2 (a slope needs two depths)"),
+                           lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)"),
         "approach_feed_mm_min": Key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", "float", _pos),
         "approach_margin_mm": Key(0.1, "the slow approach starts this far above the predicted surface, mm", "float", _pos),
     },
@@ -100,21 +112,21 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "feed_mm_min": Key(600.0, "feed for moves, mm/min", "float", _pos),
         "limits_mm": Key([[-5.0, 100.0], [-5.0, 100.0], [-20.0, 30.0]], "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", "limits", _limits),
         "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
-        "timeout_s": Key(5.0, "reply timeout, s", "float", _pos),
+        "timeout_s": Key(5.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
         "tolerance_mm": Key(0.01, "arrival tolerance, mm", "float", _pos),
-        "poll_s": Key(0.01, "status polling period while moving, s (GRBL)", "float", _pos),
+        "poll_s": Key(0.01, "status polling period while moving, s (GRBL)", "float", _within(0.0, 10.0, open_low=True)),
     },
     "loadcells": {
         "driver": Key("sim", "sim or lc3", "str", choices=("sim", "lc3")),
         "port": Key("", "pyserial URL of the LC3 interface", "str"),
         "baudrate": Key(115200, "serial baud rate", "int", _pos),
-        "timeout_s": Key(1.0, "reply timeout, s", "float", _pos),
+        "timeout_s": Key(1.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
         "gains": Key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", "vec3", _positive3),
         "range_n": Key(20.0, "full scale of each channel, +/- N (a reading there is flagged saturated)", "float", _pos),
     },
     "sim": {
         "seed": Key(0, "seed of every simulated draw", "int", _nonneg),
-        "time_scale": Key(0.0, "0 = as fast as possible, 1 = real time", "float", _nonneg),
+        "time_scale": Key(0.0, "0 = as fast as possible, 1 = real time", "float", _within(0.0, 100.0)),
         "loadcell_noise_n": Key(0.0196133, "white noise per reading, N (std; 2 g)", "float", _nonneg),
         "friction_n": Key(0.0490333, "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
         "preload_n": Key(5.0, "common-mode backbone preload, N", "float"),
@@ -261,6 +273,7 @@ def _suggest(word, options):
 
 def parse(text: str, source: str = "<string>") -> Config:
     """Parse TOML text into a validated Config. Raises BadInput naming source and key."""
+    text = text.removeprefix("\ufeff")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -348,7 +361,7 @@ def load(path: str | Path | None) -> Config:
         return defaults()
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")   # a BOM (some Windows editors write one) is no error
     except FileNotFoundError:
         raise BadInput(f"{p}: config file not found (palpation config > {p.name} writes the defaults)") from None
     except (OSError, UnicodeDecodeError) as exc:

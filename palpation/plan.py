@@ -16,6 +16,10 @@ import numpy as np
 from stage.base import Limits
 
 
+#: the most points one scan (and one scan file) holds
+MAX_POINTS = 1_000_000
+
+
 @dataclass(frozen=True)
 class ProbeStep:
     """Probe grid point ``index`` at stage (x, y), mm."""
@@ -76,6 +80,10 @@ class GridPlan(Plan):
         self.x_mm, self.y_mm, self.step_mm, self.order = tuple(x_mm), tuple(y_mm), float(step_mm), order
         nx = int(math.floor((x_mm[1] - x_mm[0]) / step_mm + 1e-9)) + 1
         ny = int(math.floor((y_mm[1] - y_mm[0]) / step_mm + 1e-9)) + 1
+        if nx * ny > MAX_POINTS:   # sized before anything is allocated
+            raise ValueError(f"[scan] step_mm = {step_mm:g} over {x_mm[1] - x_mm[0]:g} x {y_mm[1] - y_mm[0]:g} mm is "
+                             f"{nx} x {ny} = {nx * ny:.3g} points, over the limit of {MAX_POINTS:,} (a scan of "
+                             f"weeks): use a larger step_mm or a smaller x_mm / y_mm")
         xs = x_mm[0] + step_mm * np.arange(nx)
         ys = y_mm[0] + step_mm * np.arange(ny)
         rows = []

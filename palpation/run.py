@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import shlex
 import signal
 import sys
 import threading
@@ -22,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import maps
+import maps.stiffness
 from maps import scanfile
 from stage.errors import HardwareError
 
@@ -61,8 +64,14 @@ def make_plan(cfg) -> tuple[GridPlan, Levels]:
 
 
 def validate_job(cfg, stage_limits):
-    """Everything that must hold before anything moves; BadInput otherwise."""
-    plan, levels = make_plan(cfg)
+    """Everything that must hold before anything moves (the grid's and the map's size
+    included, so that nothing fails after the scan); BadInput otherwise."""
+    try:
+        plan, levels = make_plan(cfg)
+        s = cfg["scan"]
+        maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]), cfg["map"]["spacing_mm"], s["step_mm"])
+    except ValueError as exc:
+        raise BadInput(f"{cfg.source}: {exc}") from None
     st, lc = cfg["stage"]["driver"], cfg["loadcells"]["driver"]
     if (st == "sim") != (lc == "sim"):
         raise BadInput(f"{cfg.source}: [stage] driver = '{st}' with [loadcells] driver = '{lc}': simulated load "
@@ -310,69 +319,64 @@ def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
-def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, force: bool, rig, depth_steps: int):
-    if resume:
-        if not out.exists():
-            raise BadInput(f"{out}: nothing to resume (no such file); run without --resume to start a scan")
-        try:
-            meta = scanfile.read_meta(out)
-            samples = scanfile.read_samples(out)
-        except scanfile.ScanFileError as exc:
-            raise BadInput(str(exc)) from None
-        if meta["status"] == "running" and scanfile.process_alive(meta):
-            raise BadInput(f"{out}: is being written by a running scan (pid {meta['pid']}); wait for it or stop it")
+def _check_resumable(cfg, out: Path, plan: GridPlan):
+    """The file may be resumed with ``cfg``: BadInput naming what differs otherwise.
+    Returns the file's samples."""
+    if not out.exists():
+        raise BadInput(f"{out}: nothing to resume (no such file); run without --resume to start a scan")
+    meta = scanfile.read_meta(out)
+    samples = scanfile.read_samples(out)
+    try:
         old = config_mod.parse(meta["config"], f"{out}:/entry/config")
-        diff = _config_diff(old.comparable(), cfg.comparable())
-        if diff:
-            raise BadInput(f"{out}: cannot resume, the config differs: " + "; ".join(diff[:4])
-                           + (f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""))
-        pts = plan.candidate_points()
-        if len(samples.x) != len(pts) or not np.allclose(np.column_stack([samples.x, samples.y]), pts):
-            raise BadInput(f"{out}: cannot resume, the file's grid differs from the config's")
-        scanfile.set_status(out, "running", pid=__import__("os").getpid())
+    except BadInput as exc:
+        raise BadInput(f"cannot resume: the file's own config does not load: {exc}") from None
+    diff = _config_diff(old.comparable(), cfg.comparable())
+    if diff:
+        raise BadInput(f"{out}: cannot resume, the config differs: " + "; ".join(diff[:4])
+                       + (f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""))
+    pts = plan.candidate_points()
+    if len(samples.x) != len(pts) or not np.allclose(np.column_stack([samples.x, samples.y]), pts):
+        raise BadInput(f"{out}: cannot resume, the file's grid differs from the config's")
+    return meta, samples
+
+
+def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps: int):
+    if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
+        scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text)
         return
-    if out.exists() and not force:
-        raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
-    if out.parent and not out.parent.exists():
-        raise BadInput(f"{out}: directory {out.parent} does not exist")
     sim = rig.phantom.to_dict() if rig is not None and cfg["stage"]["driver"] == "sim" else None
     try:
         scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
                         sim=sim, extra={"surface_normal": cfg["probe"]["surface_normal"]}, depth_steps=depth_steps)
     except OSError as exc:
-        raise BadInput(f"{out}: cannot create the scan file: {exc}") from None
+        raise BadInput(f"{out}: cannot create the scan file: {exc.strerror or exc}") from None
 
 
-def finish_map(out: Path, cfg, *, status="complete", end=True):
-    """Build the map, the surface height map and the detections from the file's samples
-    and store them (atomically)."""
-    samples = scanfile.read_samples(out)
+def build_results(samples: scanfile.Samples, cfg):
+    """The stiffness map, its detections and the surface height map of the samples (each
+    None when there are too few usable points for it)."""
     u = samples.usable
-    m, found, height = None, [], None
+    m = found = height = None
     if u.sum() >= 4:
         smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=cfg["map"]["spacing_mm"],
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
-        found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
-                                       samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
+        if min(m.stiffness.shape) > 1:      # a single row or column: a 1-D map, nothing to detect in
+            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
+                                           samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
             height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
                                     spacing_mm=cfg["map"]["spacing_mm"], step_mm=cfg["scan"]["step_mm"])
+    return m, found, height
 
-    def edit(f):
-        from maps.detect import write_inclusions
-        from maps.stiffness import write_map, write_surface
-        e = f["entry"]
-        scanfile._str(e, "status", status)
-        if end:
-            scanfile._str(e, "end_time", scanfile.now_iso())
-        if m is not None:
-            write_map(f, m)
-            write_inclusions(f, found, m.background_n_per_mm)
-        if height is not None:
-            write_surface(f, height)
-    scanfile.rewrite(out, edit)
+
+def finish_map(out: Path, cfg, *, status="complete", end=True):
+    """Build the map, the surface height map and the detections from the file's samples
+    and store them with ``status`` in one atomic rewrite. The caller holds the file's
+    WriterLock."""
+    m, found, height = build_results(scanfile.read_samples(out), cfg)
+    scanfile.store_results(out, status=status, end=end, stiffness_map=m, surface_map=height, detections=found)
     return m, found
 
 
@@ -497,53 +501,106 @@ class _Scan:
 def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_picture=True) -> ScanResult:
     """Run (or ``resume``) the scan job ``cfg`` into the scan file ``out``.
 
-    Raises BadInput before anything moves when the job or the file is wrong; RunFailed
-    when the run stops early (the file marked interrupted, every finished point kept,
-    resumable), and after a complete run whose points are mostly unusable.
+    Raises BadInput before anything moves when the job or the file is wrong (or another
+    process is writing the file); RunFailed when the run stops early (the file marked
+    interrupted, every finished point kept, resumable), and after a complete run whose
+    points are mostly unusable.
     """
     out = Path(out)
+    picture = out.with_suffix(".png") if save_picture else None
+    try:
+        target = scanfile.resolve(out)
+        if picture is not None and scanfile.resolve(picture) == target:
+            raise BadInput(f"{out}: the map picture would be written over the scan file itself; name the scan "
+                           "file .h5 (or pass --no-plot)")
+    except scanfile.ScanFileError as exc:
+        raise BadInput(str(exc)) from None
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
-    if out.exists() and not (resume or force):   # before touching any hardware
-        raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
-    settings = ProbeSettings.from_config(cfg)
-    t0 = time.monotonic()
-    try:
+    with _sigterm_as_exception(), _writing(out, "palpation scan" + (" --resume" if resume else "")):
+        if resume:
+            meta, samples = _check_resumable(cfg, out, plan)
+            if meta["status"] == "complete" and samples.done.all():
+                return ScanResult(out, int(samples.done.sum()), len(plan), 0, 0.0, [], "already complete")
+        elif out.exists() and not force:   # before touching any hardware
+            raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
+        settings = ProbeSettings.from_config(cfg)
+        t0 = time.monotonic()
         try:
-            stage.connect()
-            loadcells.connect()
-        except HardwareError as exc:
-            raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
-        # the prediction is for the progress display: priced only when there is one
-        predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
-        with _sigterm_as_exception():
-            _prepare_file(cfg, out, plan, resume, force, rig, settings.depth_steps)
+            try:
+                stage.connect()
+                loadcells.connect()
+            except HardwareError as exc:
+                raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
+            # the prediction is for the progress display: priced only when there is one
+            predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
+            _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
             scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
             scan.run(progress_stream, predicted)
-    finally:
-        for dev in (loadcells, stage):
-            try:
-                dev.close()
-            except Exception:   # closing a port that already failed
-                pass
-    if scan.reason:
-        _mark_interrupted(out, scan)
-        if scan.bug is not None:
-            raise scan.bug
-        raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {out}; "
-                        f"resume with: palpation scan {'' if cfg.source == '<defaults>' else cfg.source + ' '}-o {out} --resume")
-    m, found = finish_map(out, cfg)
-    picture = None
-    if save_picture and m is not None:
-        from maps.plots import plot_heatmap
-        truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
-        picture = out.with_suffix(".png")
-        plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
-    _refuse_unusable(out, cfg)
+        finally:
+            for dev in (loadcells, stage):
+                try:
+                    dev.close()
+                except Exception:   # closing a port that already failed
+                    pass
+        if scan.reason:
+            _mark_interrupted(out, scan.reason)
+            if scan.bug is not None:
+                raise scan.bug
+            raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {out}; "
+                            f"resume with: {_resume_hint(cfg, out)}")
+        m, found = _finish(out, cfg, len(plan))
+        if picture is not None and m is not None:
+            from maps.plots import plot_heatmap
+            truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
+            plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
+        else:
+            picture = None
+        _refuse_unusable(out, cfg)
     recoveries = {name: dict(dev.stats) for name, dev in (("stage", stage), ("load cells", loadcells))
                   if getattr(dev, "stats", None)}
-    return ScanResult(out, len(scan.history), len(plan), scan.measured_now, time.monotonic() - t0, found, "complete",
-                      picture, None if predicted is None else predicted * len(plan), recoveries)
+    return ScanResult(out, len(scan.history), len(plan), scan.measured_now, time.monotonic() - t0,
+                      found if found is not None else [], "complete", picture,
+                      None if predicted is None else predicted * len(plan), recoveries)
+
+
+@contextlib.contextmanager
+def _writing(path, command: str):
+    """Hold the file's WriterLock for the block; a busy file is BadInput naming its writer."""
+    try:
+        lock = scanfile.WriterLock(path, command)
+        lock.__enter__()
+    except scanfile.ScanFileError as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        yield lock
+    finally:
+        lock.__exit__(None, None, None)
+
+
+def _finish(out: Path, cfg, n: int):
+    """The map phase of a finished scan: one rewrite with the maps, the detections and
+    status "complete". Interrupted (Ctrl+C, SIGTERM) or failed, it leaves the file whole
+    (no temporary file), marks why, and says how to build the map later."""
+    try:
+        return finish_map(out, cfg)
+    except (KeyboardInterrupt, _Terminate) as exc:
+        why = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
+        _mark_interrupted(out, f"{why} while building the map")
+        raise RunFailed(f"{why} while building the map; all {n} points are kept in {out}; build the map with: "
+                        f"palpation map {shlex.quote(str(out))}") from None
+    except OSError as exc:
+        _mark_interrupted(out, f"could not store the map ({exc.strerror or exc})")
+        raise RunFailed(f"could not store the map in {out} ({exc.strerror or exc}); all {n} points are kept; "
+                        f"build the map later with: palpation map {shlex.quote(str(out))}") from None
+    except Exception as exc:   # a bug in the map or the detector: the points are safe, say so
+        _mark_interrupted(out, f"internal error while building the map: {type(exc).__name__}: {exc}")
+        raise
+
+
+def _resume_hint(cfg, out: Path) -> str:
+    parts = ["palpation", "scan"] + ([] if cfg.source == "<defaults>" else [cfg.source]) + ["-o", str(out), "--resume"]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def _is_terminal(stream) -> bool:
@@ -559,11 +616,13 @@ def _prediction(cfg, motion) -> float | None:
         return None
 
 
-def _mark_interrupted(out: Path, scan: _Scan):
+def _mark_interrupted(out: Path, reason: str):
+    """Best effort: the status says why the run ended (a full disk may refuse even that;
+    the lock, released with the process, then tells readers the writer is gone)."""
     try:
-        scanfile.set_status(out, f"interrupted: {scan.reason}", end=True)
-    except OSError as exc:
-        scan.reason += f" (and the status could not be written: {exc.strerror or exc})"
+        scanfile.set_status(out, f"interrupted: {reason}", end=True)
+    except OSError:
+        pass
 
 
 def _refuse_unusable(out: Path, cfg):

@@ -92,7 +92,7 @@ def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
     first = measured(out)
     assert 25 <= first < N_SMALL
     r = cli("info", out)                       # the file opens after kill -9
-    assert r.returncode == 0 and "stale" in r.stdout
+    assert r.returncode == 0 and "interrupted (writer gone" in r.stdout
     p = popen("scan", cfg, "-o", out, "--resume", "--no-plot")
     _kill_when(p, out, first + 25)
     assert measured(out) < N_SMALL
@@ -242,7 +242,7 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
     try:
         _wait_rows(p, out, 5)
         line = one_line_error(cli("map", out))
-        assert "is still writing it" in line
+        assert f"is being written by pid {p.pid}" in line and "(palpation scan, since" in line
     finally:
         p.kill()
         p.wait()

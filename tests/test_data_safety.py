@@ -1,0 +1,254 @@
+"""Data safety: one writer per file (raced for real), nothing destroyed at the path, every
+failure a clean stop (SIGTERM in the map, a full disk), corruption detected, work bounded
+before anything is allocated, and the small things (BOM, quoting, -0, absurd values)."""
+import os
+import resource
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from maps import scanfile
+from tests.helpers import cli, one_line_error, popen, small_config
+
+N_SMALL = 17 * 11
+
+
+def measured(path):
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            return int((f["entry/samples/journal"]["flags"][...] & 1).sum())
+    except (OSError, KeyError):
+        return 0
+
+
+def wait_for(cond, timeout=60):
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.02)
+
+
+def test_two_scans_of_one_file_race_and_one_wins(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.01)
+    out = tmp_path / "same.h5"
+    procs = [popen("scan", cfg, "-o", out, "--no-plot") for _ in range(2)]
+    results = [p.communicate(timeout=300) + (p.returncode,) for p in procs]
+    codes = sorted(r[2] for r in results)
+    assert codes == [0, 2], results
+    loser = next(r for r in results if r[2] == 2)
+    assert "is being written by pid" in loser[1] and "already exists" not in loser[1]
+    ref = tmp_path / "ref.h5"
+    assert cli("scan", small_config(tmp_path, name="ref.toml"), "-o", ref, "--no-plot").returncode == 0
+    got, want = maps.read_samples(out), maps.read_samples(ref)
+    assert got.done.all() and maps.read_meta(out)["status"] == "complete"
+    np.testing.assert_array_equal(got.stiffness, want.stiffness)
+    assert not list(tmp_path.glob("same.h5.*"))        # no lock file, no temporary file left
+
+
+def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "busy.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    try:
+        wait_for(lambda: measured(out) >= 5)
+        for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out),
+                     ("detect", out)):
+            r = cli(*args)
+            if args[0] == "detect":   # a reader: it prints, and does not store while a scan writes
+                assert r.returncode == 0 and "not stored" in r.stdout
+                continue
+            line = one_line_error(r)
+            assert f"is being written by pid {p.pid}" in line, args
+        assert "running (pid" in cli("info", out).stdout
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+    # the scan that was refused nothing: it resumes to the end
+    assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
+    assert maps.read_samples(out).done.all()
+
+
+def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "dead.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    wait_for(lambda: measured(out) >= 5)
+    p.kill()
+    p.wait()
+    # the pid the file records now belongs to a live process (ours): still not a writer
+    with h5py.File(out, "r+") as f:
+        f["entry"].attrs["pid"] = os.getpid()
+    assert "interrupted (writer gone" in cli("info", out).stdout
+    r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert maps.read_meta(out)["status"] == "complete"
+
+
+def test_output_paths_that_would_destroy_something_are_refused(tmp_path):
+    cfg = small_config(tmp_path)
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "data.png"))
+    assert "the map picture would be written over the scan file itself" in line
+    assert not (tmp_path / "data.png").exists()
+    fifo = tmp_path / "pipe.h5"
+    os.mkfifo(fifo)
+    assert "is not a regular file" in one_line_error(cli("scan", cfg, "-o", fifo, "--force"))
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    d = tmp_path / "dir.h5"
+    d.mkdir()
+    assert "is a directory" in one_line_error(cli("scan", cfg, "-o", d, "--force"))
+    assert "-o/--output is empty" in one_line_error(cli("scan", cfg, "-o", ""))
+
+
+def test_a_symlink_keeps_pointing_at_the_replaced_file_and_modes_are_kept(tmp_path):
+    faulty = small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 40\n", name="f.toml")
+    real = tmp_path / "data" / "real.h5"
+    real.parent.mkdir()
+    assert cli("scan", faulty, "-o", real, "--no-plot").returncode == 1
+    os.chmod(real, 0o664)
+    link = tmp_path / "link.h5"
+    link.symlink_to(real)
+    r = cli("scan", small_config(tmp_path, name="ok.toml"), "-o", link, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert link.is_symlink() and os.readlink(link) == str(real)
+    assert maps.read_meta(real)["status"] == "complete"
+    assert stat.S_IMODE(os.stat(real).st_mode) == 0o664           # kept through the rewrites
+    assert cli("map", link).returncode == 0 and stat.S_IMODE(os.stat(real).st_mode) == 0o664
+
+
+def test_new_files_honour_the_umask(tmp_path):
+    out = tmp_path / "u.h5"
+    r = subprocess.run([sys.executable, "-m", "palpation", "scan", small_config(tmp_path), "-o", str(out), "--no-plot"],
+                       capture_output=True, text=True, preexec_fn=lambda: os.umask(0o027), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o640
+
+
+def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path):
+    # a fine map (3201 x 2001) makes the map phase seconds long: 0.3 s into it is inside it
+    cfg = small_config(tmp_path, extra="[map]\nspacing_mm = 0.005\n")
+    out = tmp_path / "t.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    wait_for(lambda: measured(out) == N_SMALL)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1, err and "terminated (SIGTERM) while building the map" in err and "palpation map" in err
+    assert not list(tmp_path.glob("t.h5.*"))
+    assert maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM) while building the map"
+    assert maps.read_samples(out).done.all()
+    assert cli("map", out).returncode == 0 and maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM) while building the map"
+
+
+def test_a_full_disk_is_one_line_and_every_point_is_kept(tmp_path):
+    """A file-size limit (ulimit -f) just above the new file's size: the scan runs (its
+    rows are preallocated), the map cannot be stored."""
+    cfg = small_config(tmp_path)
+    out = tmp_path / "full.h5"
+    limit = scanfile.estimated_size(N_SMALL, 5, 4096) + 100_000
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)     # a write past the limit fails (EFBIG), no signal
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    r = subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg), "-o", str(out), "--no-plot"],
+                       capture_output=True, text=True, preexec_fn=small_files, timeout=120)
+    line = one_line_error(r, code=1)
+    assert "could not store the map" in line and "file-size limit" in line and f"all {N_SMALL} points are kept" in line
+    assert maps.read_samples(out).done.all()
+    assert not list(tmp_path.glob("full.h5.*"))
+    assert cli("map", out).returncode == 0            # without the limit, the map is built
+
+
+def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
+    out = tmp_path / "flip.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    good = maps.read_samples(out).stiffness[7]
+    with h5py.File(out, "r+") as f:
+        f["entry/samples/stiffness"][7] = 99.0
+    with pytest.warns(scanfile.ScanFileWarning, match="disagree with their checksummed journal rows"):
+        assert maps.read_samples(out).stiffness[7] == good
+    r = cli("info", out)
+    assert r.returncode == 0 and r.stderr.startswith("palpation: warning: ") and "journal's values are used" in r.stderr
+
+
+def test_damaged_map_and_strings_fail_their_checksums(tmp_path):
+    out = tmp_path / "crc.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    with h5py.File(out, "r+") as f:
+        f["entry/map/x"][3] += 0.5                      # raw data: no HDF5 checksum, ours
+    assert "/entry/map/x fails its checksum" in one_line_error(cli("show", out, "--kind", "heatmap"))
+    with h5py.File(out, "r+") as f:
+        raw = f["entry/config"][()]
+        f["entry/config"][()] = raw.replace(b"seed = 7", b"seed = 8")
+    assert "/entry/config fails its checksum" in one_line_error(cli("info", out))
+
+
+def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
+    row = small_config(tmp_path, extra="[scan]\ny_mm = [9.0, 9.5]\n", name="row.toml")
+    r = cli("scan", row, "-o", tmp_path / "row.h5", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    m = maps.load(tmp_path / "row.h5")
+    assert m.stiffness.shape == (1, 161) and np.isfinite(m.stiffness).all()
+    col = small_config(tmp_path, extra="[scan]\nx_mm = [12.0, 12.2]\n", name="col.toml")
+    assert cli("scan", col, "-o", tmp_path / "col.h5", "--no-plot").returncode == 0
+    assert maps.load(tmp_path / "col.h5").stiffness.shape == (101, 1)
+
+
+def test_sizes_are_checked_before_anything_is_allocated(tmp_path):
+    t0 = time.monotonic()
+    line = one_line_error(cli("scan", small_config(tmp_path, extra="[scan]\nstep_mm = 0.001\n"), "--dry-run"))
+    assert "16001 x 10001" in line and "over the limit of 1,000,000" in line
+    line = one_line_error(cli("scan", small_config(tmp_path, extra="[map]\nspacing_mm = 0.0001\n", name="m.toml"),
+                              "-o", tmp_path / "m.h5"))
+    assert "[map] spacing_mm" in line and "pixels" in line and not (tmp_path / "m.h5").exists()
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path, name="s.toml"), "-o", out, "--no-plot").returncode == 0
+    assert "over the limit" in one_line_error(cli("map", out, "--spacing-mm", "1e-5"))
+    assert time.monotonic() - t0 < 60                  # no attempt to allocate gigabytes
+
+
+def test_a_dry_run_of_the_largest_grid_is_quick(tmp_path):
+    cfg = small_config(tmp_path, extra="[scan]\nx_mm = [0.0, 99.9]\ny_mm = [0.0, 99.9]\nstep_mm = 0.1\n"
+                                       "[stage]\nlimits_mm = [[-5.0, 120.0], [-5.0, 120.0], [-20.0, 30.0]]\n"
+                                       "[map]\nspacing_mm = 0.1\n")
+    t0 = time.monotonic()
+    r = cli("scan", cfg, "--dry-run")
+    assert r.returncode == 0 and "Plan: 1000000 points" in r.stdout
+    assert time.monotonic() - t0 < 15    # (a second of work; the rest is starting Python)
+
+
+def test_resuming_a_complete_file_moves_nothing_and_changed_detect_is_recorded(tmp_path):
+    cfg = small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 40\n", name="f.toml")
+    out = tmp_path / "r.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 1
+    changed = small_config(tmp_path, extra="[detect]\nthreshold_sigma = 7.0\n", name="d.toml")
+    assert cli("scan", changed, "-o", out, "--resume", "--no-plot").returncode == 0
+    assert "threshold_sigma = 7.0" in maps.read_meta(out)["config"]
+    before = maps.read_meta(out)
+    mtime = os.stat(out).st_mtime_ns
+    r = cli("scan", changed, "-o", out, "--resume", "--no-plot")
+    assert r.returncode == 0 and "already complete" in r.stdout and "nothing was moved" in r.stdout
+    assert os.stat(out).st_mtime_ns == mtime and maps.read_meta(out)["end_time"] == before["end_time"]
+
+
+def test_small_things(tmp_path):
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + small_config(tmp_path).read_bytes())
+    assert cli("scan", bom, "--dry-run").returncode == 0
+    spaced = tmp_path / "a b"
+    spaced.mkdir()
+    faulty = small_config(spaced, extra="[sim.faults]\nalarm_after_moves = 30\n", name="my job.toml")
+    line = one_line_error(cli("scan", faulty, "-o", spaced / "my scan.h5", "--no-plot"), code=1)
+    assert f"resume with: palpation scan '{faulty}' -o '{spaced / 'my scan.h5'}' --resume" in line
+    r = cli("analyze", "--theta-l", "89.999", "--delta", "0")
+    assert r.returncode == 0 and "-0.0000" not in r.stdout and "-0.000 " not in r.stdout
+    for extra, needle in (("[probe]\nsettle_s = 1e300\n", "[probe] settle_s must be >= 0 and <= 600"),
+                          ("[sim]\ntime_scale = 1e9\n", "[sim] time_scale must be >= 0 and <= 100"),
+                          ("[stage]\ntimeout_s = 1e12\n", "[stage] timeout_s must be > 0 and <= 3600")):
+        assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra, name="x.toml"), "--dry-run"))
