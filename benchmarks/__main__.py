@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration"]
+ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration", "integrity"]
 
 
 def main(argv=None) -> int:

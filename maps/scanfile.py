@@ -615,8 +615,15 @@ def rewrite(path, edit, *, extra_bytes: int = 0) -> None:
 
     def build(tmp):
         shutil.copyfile(target, tmp)
-        with h5py.File(tmp, "r+", libver=_LIBVER) as f:
-            edit(f)
+        try:
+            with h5py.File(tmp, "r+", libver=_LIBVER) as f:
+                edit(f)
+        except (ScanFileError, OSError) as exc:
+            if isinstance(exc, ScanFileError) or exc.errno in (errno.ENOSPC, errno.EFBIG):
+                raise
+            raise _damaged(path, "cannot be updated", exc) from None
+        except Exception as exc:   # HDF5 meets damaged metadata while rewriting it
+            raise _damaged(path, "cannot be updated", exc) from None
     _atomic_replace(target, build, os.path.getsize(target) + int(extra_bytes) + 256 * 1024)
 
 
@@ -838,12 +845,30 @@ def open_checked(path):
     if not is_h5:
         raise ScanFileError(f"{p}: not an HDF5 file (expected a scan file written by 'palpation scan')")
     try:
-        return h5py.File(p, "r", locking=False)
+        return _Reading(h5py.File(p, "r", locking=False), p)
     except Exception as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if "truncated" in msg.lower() or "eof" in msg.lower():
             raise ScanFileError(f"{p}: the HDF5 file is truncated or damaged ({msg})") from None
         raise ScanFileError(f"{p}: cannot open as HDF5 ({msg}): the file is damaged") from None
+
+
+class _Reading:
+    """An open h5py.File for reading whose close, too, reports damage as ScanFileError."""
+
+    def __init__(self, f, path):
+        self.f, self.path = f, path
+
+    def __enter__(self):
+        return self.f
+
+    def __exit__(self, kind, exc, tb):
+        try:
+            self.f.close()
+        except Exception as close_exc:
+            if kind is None:
+                raise _damaged(self.path, "cannot be closed", close_exc) from None
+        return False
 
 
 def _read_rows(path, layout=False):

@@ -279,14 +279,16 @@ def cmd_detect(args):
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
-    stored = False
-    if meta["has_map"] and scanfile.writer(args.scan) is None:
-        try:
+    stored, why = False, "the file has no map yet"
+    if meta["has_map"]:
+        try:   # best effort: the detections are printed whatever happens
             with _writing(args.scan, "palpation detect"):
                 scanfile.rewrite(args.scan, lambda f: scanfile.write_inclusions(f, found))
             stored = True
-        except (BadInput, OSError):
-            stored = False   # a scan took the file meanwhile, or no space: the detections are printed only
+        except BadInput:
+            why = "a scan is writing it"
+        except (OSError, scanfile.ScanFileError) as exc:
+            why = f"it cannot be updated ({getattr(exc, 'strerror', None) or exc})"
     if args.json:
         out = found.to_dict(candidates=args.candidates)
         out["stored"] = bool(stored)
@@ -298,7 +300,7 @@ def cmd_detect(args):
               f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
         pr = found.params
         print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
-              f"({'stored in the file' if stored else 'not stored: the file has no map yet or a scan is writing it'})")
+              f"({'stored in the file' if stored else 'not stored: ' + why})")
         _print_detections(found, args.scan, candidates=args.candidates)
     return 0
 

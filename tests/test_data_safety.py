@@ -252,3 +252,21 @@ def test_small_things(tmp_path):
                           ("[sim]\ntime_scale = 1e9\n", "[sim] time_scale must be >= 0 and <= 100"),
                           ("[stage]\ntimeout_s = 1e12\n", "[stage] timeout_s must be > 0 and <= 3600")):
         assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra, name="x.toml"), "--dry-run"))
+
+
+def test_byte_flips_in_the_metadata_never_crash_or_raise_internal_errors(tmp_path):
+    """40 single-byte flips (seeded) in the HDF5 metadata of a small scan file with a map
+    and detections: every read by info, detect and show either succeeds or is one line
+    naming the file, exit 2; no crash, no internal error, no traceback."""
+    from tests.flipsweep import metadata_offsets, sweep, verdict
+    cfg = small_config(tmp_path, extra="[scan]\nx_mm = [8.0, 16.0]\ny_mm = [5.0, 12.0]\n")
+    out = tmp_path / "f.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    offsets = metadata_offsets(out)
+    assert 10_000 < len(offsets) < os.path.getsize(out)
+    pick = np.sort(np.random.default_rng(20081217).choice(offsets, 40, replace=False))
+    records = sweep(out, pick)
+    verdicts = [verdict(r, "flipped.h5") for r in records]
+    bad = [r for r, v in zip(records, verdicts) if v == "bad"]
+    assert not bad, bad[:2]
+    assert verdicts.count("caught") >= 10             # the checksums do catch damage

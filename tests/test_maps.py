@@ -199,10 +199,12 @@ def test_journal_alone_recovers_points_and_rejects_torn_rows(tmp_path):
         row = j[3]
         row[5] += 1.0
         j[3] = row
-    s = maps.read_samples(path)
+    with pytest.warns(scanfile.ScanFileWarning, match="fail their checksum .*first: point 3"):
+        s = maps.read_samples(path)
     assert s.done.sum() == 6 and not s.done[3]
-    # resuming repairs the fields from the journal
-    rec = scanfile.Recorder(path)
+    # resuming repairs the fields from the journal (and the torn point is measured again)
+    with pytest.warns(scanfile.ScanFileWarning, match="--resume measures them again"):
+        rec = scanfile.Recorder(path)
     rec.close()
     with h5py.File(path, "r") as f:
         assert (f["entry/samples/flags"][...] & 1).sum() == 6
