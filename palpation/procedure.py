@@ -278,6 +278,20 @@ def _limited(res: PointResult, move: MoveResult, where: str, s: ProbeSettings) -
     return res
 
 
+def _hold(ctx: PointContext, res: PointResult, tau_free, travel: float):
+    """At full depth: settle, average ``samples`` readings (the static contact force, as
+    the paper measures it), retract. Fills the result's tau_contact, wrench and normal
+    force; returns the readings."""
+    s = ctx.settings
+    yield Dwell(s.settle_s)
+    r = yield Read(s.samples)
+    yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
+    res.tau_contact = r.mean(axis=0)
+    res.wrench = ctx.sensor.wrench(res.tau_contact, tau_free)
+    res.normal_force = float(res.wrench[:3] @ ctx.sensor.normal)
+    return r
+
+
 def probe_fixed(x: float, y: float, ctx: PointContext):
     """The fixed-surface procedure (see the module docstring); returns a PointResult."""
     s = ctx.settings
@@ -290,14 +304,8 @@ def probe_fixed(x: float, y: float, ctx: PointContext):
     if down.stopped:
         yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
         return _limited(res, down, "descent", s)
-    yield Dwell(s.settle_s)
-    r = yield Read(s.samples)
-    yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
-    tau = r.mean(axis=0)
-    res.tau_contact = tau
-    res.wrench = ctx.sensor.wrench(tau, tau_free)
-    fn = float(res.wrench[:3] @ ctx.sensor.normal)
-    res.normal_force = fn
+    r = yield from _hold(ctx, res, tau_free, travel)
+    fn = res.normal_force
     res.stiffness = fn / s.depth_mm
     res.depths, res.forces = np.array([s.depth_mm]), np.array([fn])
     if ctx.saturated(r):
@@ -345,13 +353,7 @@ def probe_search(x: float, y: float, ctx: PointContext):
     trace = ramp.trace
     fn = ctx.sensor.normal_force(trace[:, 1:], tau_free)
     res.depths, res.forces = bin_force_depth(trace[:, 0] - z_c, fn, s.depth_mm, s.depth_steps)
-    yield Dwell(s.settle_s)
-    hold = yield Read(s.samples)
-    yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
-    tau = hold.mean(axis=0)
-    res.tau_contact = tau
-    res.wrench = ctx.sensor.wrench(tau, tau_free)
-    res.normal_force = float(res.wrench[:3] @ ctx.sensor.normal)
+    hold = yield from _hold(ctx, res, tau_free, travel)
     fit = fit_force_depth(res.depths, res.forces)
     res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
     if math.isfinite(fit.zero_depth_mm):

@@ -348,13 +348,18 @@ class GrblStage(Stage):
         start, target, words = self._target(x, y, z)
         if not words or self._at(target):
             return start
+        self._move(f"G1 {words} F{feed:.0f}", start, target, feed)
+        return self._pos.copy()
+
+    def _move(self, cmd, start, target, feed, monitor=None) -> str:
+        """Send a move line and wait for it ("arrived" or "stopped" by ``monitor``); a move
+        that leaves the stage idle elsewhere (never executed) is sent once more."""
         gen = self._stops
-        cmd = f"G1 {words} F{feed:.0f}"
         for attempt in range(2):
             self._command(cmd)
-            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen)
-            if outcome == "arrived":
-                return self._pos.copy()
+            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen, monitor)
+            if outcome != "elsewhere":
+                return outcome
             if attempt == 0:
                 self.stats["move_resent"] += 1
                 log.warning("stage idle at %s, not at the target of %r: sending it again",
@@ -418,21 +423,11 @@ class GrblStage(Stage):
             return GuardedMoveResult(start, bool(monitor(start.copy())))
         gen = self._stops
         cmd = f"$J=G90 G21 {words} F{feed:.0f}"
-        for attempt in range(2):
-            self._command(cmd)
-            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen, monitor)
-            if outcome == "arrived":
-                return GuardedMoveResult(self._pos.copy(), False)
-            if outcome == "stopped":
-                self._io.write(JOG_CANCEL)
-                self._wait_still(cmd, gen)
-                return GuardedMoveResult(self._pos.copy(), True)
-            if attempt == 0:
-                self.stats["move_resent"] += 1
-                log.warning("stage idle at %s, not at the target of %r: sending it again",
-                            np.round(self._pos, 3).tolist(), cmd)
-        raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
-                         f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+        if self._move(cmd, start, target, feed, monitor) == "arrived":
+            return GuardedMoveResult(self._pos.copy(), False)
+        self._io.write(JOG_CANCEL)
+        self._wait_still(cmd, gen)
+        return GuardedMoveResult(self._pos.copy(), True)
 
     def _wait_still(self, cmd, gen):
         """After a jog cancel: two reports in a row Idle at the same place."""

@@ -216,15 +216,21 @@ def test_force_limit_policy(tmp_path, policy):
     assert (np.abs(s.x[limited] - 12.0) <= 3.2).all()            # over the ball only
 
 
-def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path, monkeypatch):
-    cfg = job(tmp_path, "[scan]\nx_mm = [4.0, 8.0]\ny_mm = [4.0, 6.0]\n")
-    devices = {}
+@pytest.fixture
+def devices(monkeypatch):
+    """The (stage, load cells, rig) the next run_scan opens, under "all"."""
+    seen = {}
     real_open = run.open_devices
 
     def spy(c):
-        devices["all"] = real_open(c)
-        return devices["all"]
+        seen["all"] = real_open(c)
+        return seen["all"]
     monkeypatch.setattr(run, "open_devices", spy)
+    return seen
+
+
+def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path, monkeypatch, devices):
+    cfg = job(tmp_path, "[scan]\nx_mm = [4.0, 8.0]\ny_mm = [4.0, 6.0]\n")
     monkeypatch.setattr(run, "_prediction", lambda cfg, motion: None)   # pricing runs the sensor too
     calls = {"n": 0}
     real = ForceSensor.wrench
@@ -245,19 +251,12 @@ def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path,
     assert maps.read_samples(tmp_path / "bug.h5").done.sum() == 3   # the finished points are kept
 
 
-def test_dry_run_prices_the_same_procedure_the_scan_runs(tmp_path, monkeypatch):
+def test_dry_run_prices_the_same_procedure_the_scan_runs(tmp_path, devices):
     cfg = job(tmp_path, TILTED + "[scan]\ny_mm = [4.0, 14.0]\n")
     d = run.dry_run(cfg)
     assert d["exact"] and d["points"] == 29 * 6
-    clocks = {}
-    real_open = run.open_devices
-
-    def spy(c):
-        clocks["dev"] = real_open(c)
-        return clocks["dev"]
-    monkeypatch.setattr(run, "open_devices", spy)
     scan(cfg, tmp_path / "priced.h5")
-    stage, loadcells, _ = clocks["dev"]
+    stage, loadcells, _ = devices["all"]
     assert d["predicted_duration_s"] == pytest.approx(stage.elapsed_s + loadcells.elapsed_s, rel=1e-9)
     assert d["path_length_mm"] == pytest.approx(stage.path_mm, rel=1e-9)
 
