@@ -4,8 +4,13 @@ flips in its HDF5 metadata, and what ownership and checksums cost per point.
 Flips: a small simulated scan (with map and detections); N seeded single-byte flips of
 the bytes outside its datasets' raw data; each flipped file read by `palpation info`,
 `detect --json` and `show` in a worker process (restarted if a flip crashed it).
+Recording: the journal recorder (one pwrite + fdatasync of a CRC'd row per point) beside
+a plain h5py resize + flush + fsync per point, both durable, on the same disk.
+
 Targets: no crash and no internal error on any flip; the per-point cost of the journal
-row's CRC and the run's lock well under 1 ms.
+row's CRC and the run's lock well under 1 ms; the journal no slower than the plain
+h5py appends (it is kept for crash consistency: the HDF5 structure never changes while
+a scan runs).
 """
 from __future__ import annotations
 
@@ -50,6 +55,7 @@ def main(quick: bool = False) -> bool:
                            number=50)
         t_plain = best_time(lambda: np.zeros(1, dtype), repeat=5, number=2000)
         size = os.path.getsize(out)
+        t_journal, t_h5 = _recording(d)
     print(f"integrity: {len(records)} single-byte flips of {len(offsets)} metadata bytes in a "
           f"{size}-byte scan file, each read by info, detect and show ({t_sweep:.0f} s)")
     print(f"  read as if undamaged {verdicts['ok']}, read with a warning {verdicts['warned']}, "
@@ -60,7 +66,28 @@ def main(quick: bool = False) -> bool:
     ok &= report("journal row with its CRC, per point", f"{t_crc * 1e6:.1f} us", f"{t_plain * 1e6:.1f} us bare row",
                  t_crc / t_plain, "<< 1 ms", t_crc < 1e-4)
     ok &= report("the writer lock, once per run", f"{t_lock * 1e6:.0f} us", "-", 1.0, "<< 1 ms", t_lock < 1e-3)
+    ok &= report("durable recording, per point", f"{t_journal * 1e3:.3f} ms journal", f"{t_h5 * 1e3:.3f} ms h5py",
+                 t_h5 / t_journal, "<= h5py appends", t_journal <= t_h5)
     return ok
+
+
+def _recording(d: Path, n: int = 2000) -> tuple[float, float]:
+    """Seconds per point: the journal Recorder, and the plain h5py append loop."""
+    from maps import scanfile
+
+    from .scan import h5py_append_loop
+    path = d / "rec.h5"
+    xy = np.column_stack([np.arange(n, dtype=float), np.zeros(n)])
+    scanfile.create(path, xy, config_text="", program="bench", version="0", depth_steps=5)
+    vals = dict(time=1.0, tau_free=np.ones(3), tau_contact=np.ones(3), wrench=np.ones(6), normal_force=0.1,
+                stiffness=0.2, flags=0, surface_z=10.0, depths=np.ones(5), forces=np.ones(5), fit_rms=0.001)
+    rec = scanfile.Recorder(path)
+    t0 = time.perf_counter()
+    for i in range(n):
+        rec.record(i, **vals)
+    rec.close()
+    t_journal = (time.perf_counter() - t0) / n
+    return t_journal, h5py_append_loop(d / "h5.h5", n)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,22 @@ class LineReader:
                     self.log.warning("discarding %d bytes without a line end", len(self._buf))
                     self._buf = b""
 
+    def ready_line(self) -> str | None:
+        """A line that has already arrived (complete in the buffer or waiting in the port),
+        without waiting; None if there is none."""
+        if b"\n" not in self._buf:
+            try:
+                waiting = getattr(self.ser, "in_waiting", 0) or 0
+                if waiting:
+                    self._buf += self.ser.read(waiting)
+            except Exception as exc:
+                raise self.disconnect_cls(f"port {getattr(self.ser, 'port', '?')} vanished while reading: {exc}") from None
+        i = self._buf.find(b"\n")
+        if i < 0:
+            return None
+        raw, self._buf = self._buf[:i], self._buf[i + 1:]
+        return raw.rstrip(b"\r").decode("ascii", errors="replace")
+
     def drain(self, quiet_s: float = 0.05):
         """Discard whatever arrives until the line is quiet for ``quiet_s``."""
         while self.readline(time.monotonic() + quiet_s) is not None:

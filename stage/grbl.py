@@ -150,27 +150,52 @@ class GrblStage(Stage):
         self._ser = None
 
     def _read_settings(self) -> dict[int, float]:
-        """``$$``: every ``$N=value`` line up to its ``ok``; asked again (bounded) when a line
-        came garbled or a setting the motion model needs is missing."""
+        """``$$``: the ``$N=value`` lines up to its ``ok``, read until every setting the
+        motion model needs has come the same twice (a line garbled into another number
+        must not become a setting), at most ``retries + 2`` times. A value seen once only
+        is kept when nothing contradicts it; a missing one leaves the default model's."""
         need = {110, 111, 112, 120, 121, 122}
-        got: dict[int, float] = {}
-        for attempt in range(self.retries + 1):
-            self._collect = {}
-            try:
-                self._command("$$", retries=0)
-            except StageTimeout:
-                if attempt == self.retries:
-                    raise
-                continue
-            finally:
-                got.update(self._collect)
-                self._collect = None
-            if need <= set(got):
-                return got
+        reads: list[dict[int, float]] = []
+        per_try = self.timeout_s / (self.retries + 1)
+        for _ in range(self.retries + 2):
+            reads.append(self._settings_once(per_try))
+            agreed = {k: v for k, v in reads[-1].items() if any(r.get(k) == v for r in reads[:-1])}
+            if len(reads) >= 2 and need <= set(agreed):
+                break
             self.stats["settings_reread"] += 1
-            log.warning("GRBL settings incomplete (missing %s); asking again", sorted(need - set(got)))
-        log.warning("GRBL did not report settings %s; using the default motion model for them", sorted(need - set(got)))
-        return got
+        settings = {}
+        for k in sorted(set().union(*reads)):
+            values = [r[k] for r in reads if k in r]
+            twice = [v for v in values if values.count(v) >= 2]
+            if twice:
+                settings[k] = twice[-1]
+            elif len(set(values)) == 1:
+                settings[k] = values[0]
+        missing = need - set(settings)
+        if missing:
+            log.warning("GRBL did not report settings %s consistently; using the default motion model for them",
+                        sorted(missing))
+        return settings
+
+    def _settings_once(self, timeout: float) -> dict[int, float]:
+        """One ``$$``: the settings that came, whatever became of the rest (garbled lines are
+        skipped, a lost ``ok`` ends the read at the deadline)."""
+        self._collect = {}
+        try:
+            self._io.write(b"$$\n")
+            deadline = time.monotonic() + timeout
+            while True:
+                raw = self._io.readline(deadline)
+                if raw is None:
+                    break
+                kind = self._line(raw)
+                if kind == "ok":
+                    break
+                if kind == "error":
+                    raise GrblError(int(raw.strip()[6:]), "$$")
+            return dict(self._collect)
+        finally:
+            self._collect = None
 
     _collect = None
 
@@ -288,14 +313,24 @@ class GrblStage(Stage):
                     break
                 kind = self._line(raw)
                 if kind == "status":
-                    # the report was made between the question and its arrival
+                    # the report was made between the question and its arrival; reports
+                    # already queued behind it (a line held up, then a burst) are newer
                     self._t_report = 0.5 * (now + time.monotonic())
+                    self._catch_up()
                     return self.state
                 if kind == "garbled_status":
                     self.stats["status_reasked"] += 1
                     break
                 if kind in ("ok", "error", "garbled"):
                     log.debug("stray reply while polling status: %r", raw)
+
+    def _catch_up(self):
+        """Handle every line that has already arrived, without waiting: after a late
+        report, the ones behind it are fresher, and the last one is the state now."""
+        while (raw := self._io.ready_line()) is not None:
+            if self._line(raw) == "status":
+                self._t_report = time.monotonic()
+                self.stats["status_caught_up"] += 1
 
     def _require(self):
         if self._io is None or self._ser is None:
@@ -351,15 +386,14 @@ class GrblStage(Stage):
         self._move(f"G1 {words} F{feed:.0f}", start, target, feed)
         return self._pos.copy()
 
-    def _move(self, cmd, start, target, feed, monitor=None) -> str:
-        """Send a move line and wait for it ("arrived" or "stopped" by ``monitor``); a move
-        that leaves the stage idle elsewhere (never executed) is sent once more."""
+    def _move(self, cmd, start, target, feed):
+        """Send a move line and wait until it has arrived; a move that leaves the stage idle
+        elsewhere (never executed) is sent once more."""
         gen = self._stops
         for attempt in range(2):
             self._command(cmd)
-            outcome = self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen, monitor)
-            if outcome != "elsewhere":
-                return outcome
+            if self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen):
+                return
             if attempt == 0:
                 self.stats["move_resent"] += 1
                 log.warning("stage idle at %s, not at the target of %r: sending it again",
@@ -367,14 +401,11 @@ class GrblStage(Stage):
         raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
                          f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
 
-    def _wait_arrival(self, target, deadline, cmd, gen, monitor=None):
-        """Poll until two reports in a row say Idle at ``target`` ("arrived"); "elsewhere" when
-        the stage stays idle away from it (the move was never executed); "stopped" when
-        ``monitor(position)`` asks to stop."""
+    def _wait_arrival(self, target, deadline, cmd, gen) -> bool:
+        """Poll until two reports in a row say Idle at ``target`` (True); False when the
+        stage stays idle away from it (the move was never executed)."""
         agree = 0
         idle_since = None
-        last = None          # (time, position) of the previous report, for the velocity
-        call_s = 0.0         # how long the monitor's last call took (its load-cell reading)
         while True:
             t_loop = time.monotonic()
             got = self._status(min(self.timeout_s, max(0.0, deadline - time.monotonic()) + self.status_wait_s))
@@ -383,24 +414,11 @@ class GrblStage(Stage):
                 raise StageTimeout(f"no status report from GRBL while waiting for {cmd!r}")
             if self.state == "Alarm":
                 raise StageAlarm(0, f"controller in alarm after {cmd!r}")
-            if monitor is not None:
-                # the monitor reads the load cells after this report: give it the position
-                # predicted for the middle of that reading, from the velocity between the
-                # last two reports (at 2.5 mm/s a 10 ms lag would be 0.025 mm of depth)
-                t_rep = self._t_report
-                v = (self._pos - last[1]) / (t_rep - last[0]) if last is not None and t_rep > last[0] else 0.0
-                last = (t_rep, self._pos.copy())
-                t0 = time.monotonic()
-                ahead = self._pos + v * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos
-                stop = monitor(ahead)
-                call_s = time.monotonic() - t0
-                if stop:
-                    return "stopped"
             idle = self.state == "Idle"
             if idle and self._at(target):
                 agree += 1
                 if agree >= 2:
-                    return "arrived"
+                    return True
                 continue   # confirm at once
             agree = 0
             # a move is planned within ms of its 'ok': idle away from the target for a
@@ -408,26 +426,80 @@ class GrblStage(Stage):
             now = time.monotonic()
             idle_since = (idle_since or now) if idle else None
             if idle_since is not None and now - idle_since > 0.25:
-                return "elsewhere"
+                return False
             if time.monotonic() > deadline:
                 raise StageTimeout(f"stage did not arrive after {cmd!r} in time: state {self.state}, at "
                                    f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:
-        """A jog toward the target, calling ``monitor(position)`` on every status report;
-        when it returns True the jog is cancelled (0x85: decelerate, flush, Idle)."""
+        """Jogs toward the target in short segments, calling ``monitor(position)`` on every
+        status report; when it returns True the jogs are cancelled (0x85: decelerate,
+        flush, Idle).
+
+        No more than two segments are ever queued ahead of the report the monitor last
+        saw, each of the larger of two polling periods' travel and the stopping distance
+        v^2 / 2a: a host that stops hearing the load cells (a reply lost and asked again)
+        finds the stage stopped within two segments, not jogging on blind.
+        """
         feed = float(feed or self.feed_mm_min)
         start, target, words = self._target(x, y, z)
         if not words or self._at(target):
             return GuardedMoveResult(start, bool(monitor(start.copy())))
         gen = self._stops
-        cmd = f"$J=G90 G21 {words} F{feed:.0f}"
-        if self._move(cmd, start, target, feed, monitor) == "arrived":
-            return GuardedMoveResult(self._pos.copy(), False)
-        self._io.write(JOG_CANCEL)
-        self._wait_still(cmd, gen)
-        return GuardedMoveResult(self._pos.copy(), True)
+        axes = [i for i, v in enumerate((x, y, z)) if v is not None]
+        d = float(np.linalg.norm(target - start))
+        u = (target - start) / d
+        v, a = self.motion.cruise(start, target, feed)
+        seg = max(2.0 * v * self.poll_s, v * v / (2.0 * a), 0.005)
+        ends = [start + u * min(d, k * seg) for k in range(1, int(np.ceil(d / seg - 1e-9)) + 1)]
+        cmds = ["$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{e[i]:.3f}" for i in axes) + f" F{feed:.0f}" for e in ends]
+        sent = 0
+        deadline = self._deadline(start, target, feed)
+        agree, last, call_s, idle_since = 0, None, 0.0, None
+        while True:
+            t_loop = time.monotonic()
+            if sent < len(cmds) and (sent < 2 or float((self._pos - start) @ u) >= (sent - 1) * seg - 1e-9):
+                # keep two segments queued ahead of where the stage is
+                self._command(cmds[sent])
+                sent += 1
+                if sent < 2 and sent < len(cmds):
+                    continue
+            got = self._status(self.timeout_s)
+            self._check_stops(gen, cmds[sent - 1])
+            if got is None:
+                raise StageTimeout(f"no status report from GRBL while jogging to {np.round(target, 3).tolist()}")
+            if self.state == "Alarm":
+                raise StageAlarm(0, f"controller in alarm while jogging to {np.round(target, 3).tolist()}")
+            t_rep = self._t_report
+            vel = (self._pos - last[1]) / (t_rep - last[0]) if last is not None and t_rep > last[0] else 0.0
+            last = (t_rep, self._pos.copy())
+            t0 = time.monotonic()
+            # the monitor reads the load cells after this report: give it the position
+            # predicted for the middle of that reading (at 2.5 mm/s a 10 ms lag is 0.025 mm)
+            stop = monitor(self._pos + vel * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos.copy())
+            call_s = time.monotonic() - t0
+            if stop:
+                self._io.write(JOG_CANCEL)
+                self._wait_still(cmds[sent - 1], gen)
+                return GuardedMoveResult(self._pos.copy(), True)
+            idle = self.state == "Idle"
+            if idle and sent == len(cmds) and self._at(target):
+                agree += 1
+                if agree >= 2:
+                    return GuardedMoveResult(self._pos.copy(), False)
+                continue
+            agree = 0
+            now = time.monotonic()
+            idle_since = (idle_since or now) if idle and sent == len(cmds) else None
+            if idle_since is not None and now - idle_since > 0.25:   # the last jog was lost: once more
+                self.stats["move_resent"] += 1
+                self._command(cmds[-1])
+                idle_since = None
+            if now > deadline:
+                raise StageTimeout(f"stage did not arrive jogging to {np.round(target, 3).tolist()} in time: state "
+                                   f"{self.state}, at {np.round(self._pos, 3).tolist()}")
+            time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def _wait_still(self, cmd, gen):
         """After a jog cancel: two reports in a row Idle at the same place."""

@@ -270,3 +270,14 @@ def test_byte_flips_in_the_metadata_never_crash_or_raise_internal_errors(tmp_pat
     bad = [r for r, v in zip(records, verdicts) if v == "bad"]
     assert not bad, bad[:2]
     assert verdicts.count("caught") >= 10             # the checksums do catch damage
+
+
+def test_a_csv_with_a_bom_is_read(tmp_path):
+    p = tmp_path / "excel.csv"
+    p.write_bytes(b"\xef\xbb\xbfdesired_deg,actual_deg\n" + b"".join(
+        f"{d},{(d + 15.21) / 1.169}\n".encode() for d in (10.0, 30.0, 50.0, 70.0)))
+    r = cli("calibrate", "kinematics", p, "--json")
+    assert r.returncode == 0, r.stderr
+    import json
+    fit = json.loads(r.stdout)
+    assert fit["kappa"] == pytest.approx(1.169, rel=1e-6) and fit["theta_c_deg"] == pytest.approx(15.21, rel=1e-6)

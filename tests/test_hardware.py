@@ -94,11 +94,14 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     err = np.abs(s.surface_z - 10.0)
     assert np.median(err) < 0.03 and err.max() < 0.1
     assert maps.read_meta(out)["sim"] is None
-    # each point: a descent and a ramp, both jogs (but the first point's descent: with no
-    # neighbour to predict from, its slow search starts at travel height); every ramp ends
-    # with a jog cancel at depth
-    jogs = [ln for ln in grbl.lines if ln.startswith("$J=")]
-    assert len(jogs) == 2 * 20 - 1 and grbl.rx.count(b"\x85") >= 20
+    # each point: a descent and a ramp as jogs in short segments (never more than two
+    # queued ahead of what the monitor has seen); every ramp ends with a jog cancel at depth
+    ramp = [float(ln.split("Z")[1].split("F")[0]) for ln in grbl.lines if ln.startswith("$J=") and ln.endswith("F150")]
+    steps = np.abs(np.diff(ramp))
+    v, a = 150 / 60, 100.0                          # the ramp's feed (mm/s), the Z acceleration
+    assert len(ramp) > 5 * 20 and np.median(steps[steps < 1]) == pytest.approx(max(2 * v * 0.002, v * v / (2 * a)),
+                                                                               abs=0.0011)
+    assert grbl.rx.count(b"\x85") >= 20
 
 
 def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path):

@@ -24,7 +24,8 @@ def connect_script(state=b"Idle"):
     script = [(b"\r\n\r\n", BANNER + b"ok\r\nok\r\n"), (b"?", b"<" + state + b"|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
     if state == b"Alarm":
         script.append((b"$X\n", b"[MSG:Caution: Unlocked]\r\nok\r\n"))
-    return script + [(b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"), (b"?", IDLE0)]
+    # the settings are read until they come the same twice
+    return script + [(b"$$\n", SETTINGS), (b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"), (b"?", IDLE0)]
 
 
 def test_grbl_connect_and_move_exact_bytes():
@@ -47,11 +48,16 @@ def test_grbl_connect_and_move_exact_bytes():
 
 def test_grbl_settings_set_the_motion_model_and_are_described():
     s = SETTINGS.replace(b"$112=600.000", b"$112=300.000").replace(b"$122=100.000", b"$122=25.000")
-    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", b"$100=800.000\r\n" + s),
+    garbled = s.replace(b"$112=300.000", b"$112=3000.000")          # a digit added on the line
+    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", b"$100=800.000\r\n" + garbled),
+              (b"$$\n", b"$100=800.000\r\n" + s.replace(b"$120=200.000\r\n", b"$12\xff=200.000\r\n")),
+              (b"$$\n", b"$100=800.000\r\n" + s),
               (b"G21 G90\n", b"ok\r\n"), (b"?", IDLE0)]
     st = GrblStage(ScriptedSerial(script), timeout_s=0.5)
     st.connect()
+    # the garbled value and the garbled line are outvoted: the settings that came twice
     assert st.settings[100] == 800.0 and st.motion.max_rate_mm_min[2] == 300.0 and st.motion.accel_mm_s2[2] == 25.0
+    assert st.motion.accel_mm_s2[0] == 200.0
     lines = st.describe_settings()
     assert "$100 = 800 (X steps/mm)" in lines and "$122 = 25 (Z accel mm/s^2)" in lines
 
@@ -105,12 +111,15 @@ def test_grbl_lost_ok_is_sent_again():
     assert not ser.script and st.stats["resent"] == 1
 
 
-def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
+def test_grbl_guarded_move_jogs_two_segments_ahead_and_is_cancelled_by_0x85():
+    # at 120 mm/min (2 mm/s) and a 0.1 s poll, segments of 2 polls' travel: 0.4 mm
     script = connect_script() + [
         (b"?", IDLE0), (b"?", IDLE0),
-        (b"$J=G90 G21 Z3.000 F120\n", b"ok\r\n"),
+        (b"$J=G90 G21 Z0.400 F120\n", b"ok\r\n"), (b"$J=G90 G21 Z0.800 F120\n", b"ok\r\n"),
         (b"?", b"<Jog|MPos:0.000,0.000,0.400|FS:120,0>\r\n"),
+        (b"$J=G90 G21 Z1.200 F120\n", b"ok\r\n"),         # the stage is into the second: one more
         (b"?", b"<Jog|MPos:0.000,0.000,0.800|FS:120,0>\r\n"),
+        (b"$J=G90 G21 Z1.600 F120\n", b"ok\r\n"),
         (b"?", b"<Jog|MPos:0.000,0.000,1.200|FS:120,0>\r\n"),
         (b"\x85", b""),                                        # the monitor said stop
         (b"?", b"<Jog|MPos:0.000,0.000,1.230|FS:60,0>\r\n"),
@@ -118,7 +127,7 @@ def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
         (b"?", b"<Idle|MPos:0.000,0.000,1.240|FS:0,0>\r\n"),
     ]
     ser = ScriptedSerial(script)
-    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.1)
     st.connect()
     seen = []
     res = st.guarded_move(z=3.0, feed=120, monitor=lambda p: seen.append(p[2]) or p[2] > 1.0)
@@ -129,19 +138,38 @@ def test_grbl_guarded_move_is_a_jog_cancelled_by_0x85():
     assert not ser.script
 
 
+def test_grbl_guarded_move_never_jogs_far_ahead_of_a_stalled_monitor(fake_grbl):
+    """A monitor that stalls (a load-cell reply lost and asked again) leaves the stage
+    stopped within two segments of where it last looked."""
+    fake, path = fake_grbl(speed_scale=1.0)
+    with GrblStage(path, timeout_s=2.0, poll_s=0.01) as st:
+        seen = []
+
+        def slow(p):
+            seen.append(p[2])
+            if len(seen) == 3:
+                time.sleep(1.0)            # 1 s blind: at 5 mm/s an unsegmented jog would go 5 mm on
+                seen.append(float(fake.pos[2]))
+            return len(seen) > 4
+        st.guarded_move(z=20.0, feed=300, monitor=slow)
+    seg = max(2 * 5.0 * 0.01, 5.0 ** 2 / (2 * 100.0))      # 0.125 mm
+    assert seen[3] - seen[2] <= 2 * seg + 0.05
+
+
 def test_grbl_guarded_move_reaches_its_target_when_nothing_stops_it():
     script = connect_script() + [
         (b"?", IDLE0), (b"?", IDLE0), (b"$J=G90 G21 X2.000 F600\n", b"ok\r\n"),
         (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"), (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"),
     ]
-    st = GrblStage(ScriptedSerial(script), timeout_s=1.0)
+    st = GrblStage(ScriptedSerial(script), timeout_s=1.0, poll_s=0.2)   # one 4 mm segment covers it
     st.connect()
     res = st.guarded_move(x=2.0, monitor=lambda p: False)
     assert not res.stopped and res.position[0] == 2.0
 
 
 def test_grbl_error_carries_meaning():
-    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", SETTINGS), (b"G21 G90\n", b"error:20\r\n")]
+    script = [(b"\r\n\r\n", BANNER), (b"?", IDLE0), (b"$$\n", SETTINGS), (b"$$\n", SETTINGS),
+              (b"G21 G90\n", b"error:20\r\n")]
     with pytest.raises(GrblError, match=r"error:20 \(unsupported command.*'G21 G90'"):
         GrblStage(ScriptedSerial(script), timeout_s=0.3).connect()
 
@@ -205,7 +233,7 @@ def test_grbl_session_against_fake_over_pty(fake_grbl):
             pos = st.move_to(*target, feed=1200)
             np.testing.assert_allclose(pos, target, atol=1e-3)
             np.testing.assert_allclose(fake.pos, target, atol=1e-9)   # it really moved there
-    assert [ln for ln in fake.lines if ln][:4] == ["$X", "$$", "G21G90", "G1X3.000Y4.000Z0.000F1200"]
+    assert [ln for ln in fake.lines if ln][:5] == ["$X", "$$", "$$", "G21G90", "G1X3.000Y4.000Z0.000F1200"]
 
 
 def test_grbl_garbled_lines_are_skipped_not_believed(fake_grbl):
@@ -427,7 +455,7 @@ def test_grbl_error_for_gcode_in_alarm_from_fake(fake_grbl):
 
 def test_grbl_positions_are_work_coordinates():
     wco = b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0|WCO:10.000,20.000,-5.000>\r\n"
-    script = [(b"\r\n\r\n", BANNER), (b"?", wco), (b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"),
+    script = [(b"\r\n\r\n", BANNER), (b"?", wco), (b"$$\n", SETTINGS), (b"$$\n", SETTINGS), (b"G21 G90\n", b"ok\r\n"),
               (b"?", b"<Idle|MPos:10.000,20.000,-5.000|FS:0,0>\r\n"),
               (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
               (b"?", b"<Idle|WPos:0.000,0.000,0.000|FS:0,0>\r\n"),
