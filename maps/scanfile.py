@@ -58,9 +58,10 @@ BASELINE_REUSED = 2   # tau_free is the run's single baseline, not this point's 
 FORCE_LIMIT = 4       # the normal force exceeded probe.max_force_n; the probe retracted
 SATURATED = 8         # a load-cell reading hit full scale
 NO_CONTACT = 16       # the normal force never rose above the noise: the probe met no surface
+UNFIT = 32            # the force-depth points give no line: too few, a gap (a silent line), or no rise
 
 FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LIMIT: "force_limit",
-              SATURATED: "saturated", NO_CONTACT: "no_contact"}
+              SATURATED: "saturated", NO_CONTACT: "no_contact", UNFIT: "unfit"}
 
 #: the layout version written to /entry@format_version
 FORMAT_VERSION = 2
@@ -82,7 +83,8 @@ def sample_fields(depth_steps: int = 1) -> dict:
         "wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS at full indentation"),
         "normal_force": ((), "<f8", "N", "f . n at full indentation, positive when the tissue pushes back"),
         "stiffness": ((), "<f8", "N/mm", "slope of normal force over indentation (fixed surface: force / depth)"),
-        "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact"),
+        "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact, "
+                                   "5 unfit"),
         "surface_z": ((), "<f8", "mm", "stage Z where the force-depth line meets zero force (surface search)"),
         "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
         "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
@@ -823,8 +825,9 @@ class Samples:
 
     @property
     def usable(self) -> np.ndarray:
-        """Finished rows fit for the map: measured, finite, not force-limited, saturated or without contact."""
-        bad = FORCE_LIMIT | SATURATED | NO_CONTACT
+        """Finished rows fit for the map: measured, finite, not force-limited, saturated, without
+        contact or unfit."""
+        bad = FORCE_LIMIT | SATURATED | NO_CONTACT | UNFIT
         return self.done & ((self.flags & bad) == 0) & np.isfinite(self.stiffness)
 
 

@@ -91,10 +91,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "surface": Key("search", "find the surface at each point (force-depth slope), or trust [scan] surface_z_mm (force / depth)", "str",
                        choices=("search", "fixed")),
         "contact_force_n": Key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", "float", _pos),
+        "free_force_n": Key(0.2, "a free-space baseline the robot model reads above this means the probe touches at travel height, N", "float", _pos),
         "search_range_mm": Key(2.0, "how far past the predicted surface to search for contact, mm", "float", _pos),
         "depth_steps": Key(5, "force-depth points from contact to depth_mm (surface search)", "int",
                            lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)"),
-        "approach_feed_mm_min": Key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", "float", _pos),
+        "approach_feed_mm_min": Key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", "float",
+                                    _within(1.0, 6000.0)),
         "approach_margin_mm": Key(0.1, "the slow approach starts this far above the predicted surface, mm", "float", _pos),
     },
     "scan": {
@@ -114,7 +116,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
         "timeout_s": Key(5.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
         "tolerance_mm": Key(0.01, "arrival tolerance, mm", "float", _pos),
-        "poll_s": Key(0.01, "status polling period while moving, s (GRBL)", "float", _within(0.0, 10.0, open_low=True)),
+        "poll_s": Key(0.01, "status polling and load-cell reading period while moving, s", "float",
+                      _within(0.0, 0.05, open_low=True)),
     },
     "loadcells": {
         "driver": Key("sim", "sim or lc3", "str", choices=("sim", "lc3")),
@@ -340,6 +343,10 @@ def _cross_checks(cfg: Config, source: str):
     cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
     if math.hypot(*cross) <= 1e-6 * math.hypot(*n) * math.hypot(*t):
         raise BadInput(f"{source}: [probe] surface_tangent {t} is parallel to surface_normal {n}; give a tangent in the surface plane")
+    for key in ("contact_force_n", "free_force_n"):
+        if p[key] >= p["max_force_n"]:
+            raise BadInput(f"{source}: [probe] {key} = {p[key]:g} N must be below max_force_n = {p['max_force_n']:g} N "
+                           "(the force limit would stop the probe before it could tell)")
     for st, lc in (("stage", "grbl"), ("loadcells", "lc3")):
         if cfg[st]["driver"] == lc and not cfg[st]["port"]:
             raise BadInput(f"{source}: [{st}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")

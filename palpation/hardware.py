@@ -116,7 +116,8 @@ def pricing_devices(cfg: Config, motion):
     from stage.phantom import UniformSample
     rig = build_rig(cfg, sample=None if uses_sim(cfg) else UniformSample())
     s = cfg["stage"]
-    st = stage.SimStage(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], motion=motion, sim_rig=rig)
+    st = stage.SimStage(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], motion=motion, poll_s=s["poll_s"],
+                        sim_rig=rig)
     lc = stage.SimLoadCells(gains=cfg["loadcells"]["gains"], range_n=cfg["loadcells"]["range_n"], sim_rig=rig)
     return st, lc
 

@@ -89,6 +89,8 @@ class ProbeSettings:
     feed_mm_min: float
     approach_feed_mm_min: float
     baseline: str                # "each" | "once" | "none"
+    free_force_n: float = 0.2    # the most a free-space baseline may read by the model alone
+    z_limits_mm: tuple[float, float] = (-np.inf, np.inf)   # the stage's Z soft limits
 
     @classmethod
     def from_config(cls, cfg) -> "ProbeSettings":
@@ -98,7 +100,8 @@ class ProbeSettings:
                    samples=p["samples"], settle_s=p["settle_s"], max_force_n=p["max_force_n"],
                    contact_force_n=p["contact_force_n"], search_range_mm=p["search_range_mm"],
                    approach_margin_mm=p["approach_margin_mm"], feed_mm_min=cfg["stage"]["feed_mm_min"],
-                   approach_feed_mm_min=p["approach_feed_mm_min"], baseline=p["baseline"])
+                   approach_feed_mm_min=p["approach_feed_mm_min"], baseline=p["baseline"],
+                   free_force_n=p["free_force_n"], z_limits_mm=tuple(cfg["stage"]["limits_mm"][2]))
 
 
 # -- steps ------------------------------------------------------------------------------
@@ -109,7 +112,7 @@ class Watch:
 
     tau_free : the free-space reading forces are measured against (None: the model's).
     limit_n : stop when the normal force exceeds this (the safety limit), N.
-    contact_n : contact is the normal force rising more than this above the mean of the
+    contact_n : contact is the normal force rising more than this above the median of the
         move's first ``reference`` readings (taken in free space), on ``consecutive``
         readings in a row, N. Measuring the rise, not the level, makes contact immune to
         the offset a moving actuation line's friction adds to every reading of the move.
@@ -181,6 +184,7 @@ class PointResult:
     forces: np.ndarray | None = None
     fit_rms: float = np.nan
     note: str = ""            # why a point is flagged, for the run's message
+    fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
 
     def fields(self) -> dict:
         return {k: getattr(self, k) for k in ("tau_free", "tau_contact", "wrench", "normal_force", "stiffness",
@@ -248,28 +252,88 @@ class PointContext:
     baseline_once: tuple | None = None
 
 
+def robust_mean(readings) -> np.ndarray:
+    """The mean of load-cell readings (n, 3) N, without the ones more than 5 robust sigmas
+    (1.4826 MAD) from a channel's median: the LC3 protocol has no checksum, and one
+    reading garbled into another number must not move a point's force. Readings with
+    nothing to reject give exactly their mean."""
+    r = np.asarray(readings, float)
+    if len(r) < 3:
+        return r.mean(axis=0)
+    med = np.median(r, axis=0)
+    mad = 1.4826 * np.median(np.abs(r - med), axis=0)
+    bad = np.any(np.abs(r - med) > 5.0 * np.maximum(mad, 1e-12) + 1e-12, axis=1)
+    return r.mean(axis=0) if not bad.any() else r[~bad].mean(axis=0)
+
+
+def _ramp_outliers(depth, fn) -> np.ndarray:
+    """Readings of a force-depth ramp more than 5 robust sigmas off its straight line (a
+    garbled reading), as a mask."""
+    ok = np.isfinite(depth) & np.isfinite(fn)
+    if ok.sum() < 4:
+        return np.zeros(len(fn), bool)
+    k, b = np.polyfit(depth[ok], fn[ok], 1)
+    res = fn - (k * depth + b)
+    mad = 1.4826 * np.median(np.abs(res[ok] - np.median(res[ok])))
+    return ok & (np.abs(res) > 5.0 * max(mad, 1e-12) + 1e-12)
+
+
 def _baseline(ctx: PointContext):
-    """(tau_free, reading noise of the normal force N, flags) by ``settings.baseline``."""
+    """(tau_free, reading noise of the normal force N, flags, the model's normal force of
+    the baseline N) by ``settings.baseline``."""
     s = ctx.settings
-    if s.baseline == "none":
-        return None, 0.0, 0
     if s.baseline == "once" and ctx.baseline_once is not None:
-        tau, sigma = ctx.baseline_once
-        return tau, sigma, scanfile.BASELINE_REUSED
+        tau, sigma, model = ctx.baseline_once
+        return tau, sigma, scanfile.BASELINE_REUSED, model
     r = yield Read(s.samples)
-    tau = r.mean(axis=0)
-    fn = ctx.sensor.normal_force(r, tau)
-    sigma = float(np.std(fn, ddof=1)) if len(fn) > 1 else 0.0
+    tau = robust_mean(r)
+    # by the model alone (eq 16 with grad E) a reading in free space is no force; one that
+    # is, is the probe touching the sample at travel height
+    model = float(ctx.sensor.normal_force(tau))
     flags = scanfile.SATURATED if ctx.saturated(r) else 0
+    if s.baseline == "none":
+        return None, 0.0, flags, model
+    fn = ctx.sensor.normal_force(r, tau)
+    # robust: a garbled reading would widen the contact threshold
+    sigma = float(1.4826 * np.median(np.abs(fn - np.median(fn)))) if len(fn) > 2 else 0.0
     if s.baseline == "once":
-        ctx.baseline_once = (tau, sigma)
-    return tau, sigma, flags
+        ctx.baseline_once = (tau, sigma, model)
+    return tau, sigma, flags, model
+
+
+def _touching(res: PointResult, model_n: float, s: ProbeSettings) -> PointResult | None:
+    """The point's result when its free-space baseline is no such thing, else None."""
+    if abs(model_n) <= s.free_force_n:
+        return None
+    res.flags |= scanfile.FORCE_LIMIT
+    res.normal_force = model_n
+    res.fatal = True
+    res.note = (f"the free-space reading at travel height already shows {model_n:.3f} N (robot model): the probe "
+                "touches the sample there; check [scan] surface_z_mm and safe_z_mm (or raise [probe] free_force_n = "
+                f"{s.free_force_n:g} N if the robot model is off)")
+    return res
+
+
+def _blocked(move: MoveResult, s: ProbeSettings) -> PointResult:
+    """A travel move stopped by the force: something stands higher than the travel height."""
+    res = _limited(PointResult(), move, "travel", s)
+    res.fatal = True
+    res.note += ("; the sample stands higher than the travel height (the surface less [scan] safe_z_mm): check "
+                 "[scan] surface_z_mm")
+    return res
+
+
+def _travel(x, y, z, s: ProbeSettings) -> Move:
+    """The move to a point at travel height, guarded by the model's force (moving over
+    a sample that stands higher than thought must not drag the probe through it)."""
+    return Move(x, y, z, s.feed_mm_min, kind="travel", watch=Watch(None, s.max_force_n))
 
 
 def _limited(res: PointResult, move: MoveResult, where: str, s: ProbeSettings) -> PointResult:
     if move.stopped == "saturated":
         res.flags |= scanfile.SATURATED
-        res.note = f"a load cell reached full scale during the {where}: the force cannot be measured"
+        res.note = (f"a load cell reached its full scale ([loadcells] range_n) during the {where}: the force "
+                    "cannot be measured")
     else:
         res.flags |= scanfile.FORCE_LIMIT
         res.note = (f"normal force {move.last_force_n:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N "
@@ -286,7 +350,7 @@ def _hold(ctx: PointContext, res: PointResult, tau_free, travel: float):
     yield Dwell(s.settle_s)
     r = yield Read(s.samples)
     yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
-    res.tau_contact = r.mean(axis=0)
+    res.tau_contact = robust_mean(r)
     res.wrench = ctx.sensor.wrench(res.tau_contact, tau_free)
     res.normal_force = float(res.wrench[:3] @ ctx.sensor.normal)
     return r
@@ -296,9 +360,13 @@ def probe_fixed(x: float, y: float, ctx: PointContext):
     """The fixed-surface procedure (see the module docstring); returns a PointResult."""
     s = ctx.settings
     travel = s.surface_z_mm - s.safe_z_mm
-    yield Move(x, y, travel, s.feed_mm_min, kind="travel")
-    tau_free, sigma, flags = yield from _baseline(ctx)
+    move = yield _travel(x, y, travel, s)
+    if move.stopped:
+        return _blocked(move, s)
+    tau_free, sigma, flags, model = yield from _baseline(ctx)
     res = PointResult(tau_free=NAN3.copy() if tau_free is None else tau_free, flags=flags)
+    if _touching(res, model, s):
+        return res
     down = yield Move(z=s.surface_z_mm + s.depth_mm, feed=s.feed_mm_min, kind="descend",
                       watch=Watch(tau_free, s.max_force_n))
     if down.stopped:
@@ -321,13 +389,19 @@ def probe_fixed(x: float, y: float, ctx: PointContext):
 def probe_search(x: float, y: float, ctx: PointContext):
     """The surface-search procedure (see the module docstring); returns a PointResult."""
     s = ctx.settings
+    z_lo, z_hi = s.z_limits_mm
     z_pred, margin = ctx.predictor.predict(x, y)
-    travel = z_pred - s.safe_z_mm
-    yield Move(x, y, travel, s.feed_mm_min, kind="travel")
-    tau_free, sigma, flags = yield from _baseline(ctx)
+    # every target within the Z soft limits: a search that would pass them ends there
+    travel = max(z_lo, z_pred - s.safe_z_mm)
+    move = yield _travel(x, y, travel, s)
+    if move.stopped:
+        return _blocked(move, s)
+    tau_free, sigma, flags, model = yield from _baseline(ctx)
     res = PointResult(tau_free=NAN3.copy() if tau_free is None else tau_free, flags=flags)
+    if _touching(res, model, s):
+        return res
     threshold = max(s.contact_force_n, 5.0 * sigma)
-    start = max(travel, z_pred - margin)
+    start = min(z_hi, max(travel, z_pred - margin))
     # fast to just above the predicted surface, watching for a surface that is higher
     down = yield Move(z=start, feed=s.feed_mm_min, kind="descend",
                       watch=Watch(tau_free, s.max_force_n, contact_n=threshold))
@@ -339,20 +413,28 @@ def probe_search(x: float, y: float, ctx: PointContext):
         start = max(travel, float(down.contact[2]) - 4.0 * s.approach_margin_mm)
         yield Move(z=start, feed=s.feed_mm_min, kind="backoff")
     # one slow continuous ramp: approach until contact, then depth_mm deeper, recording
-    ramp = yield Move(z=z_pred + s.search_range_mm + s.depth_mm, feed=s.approach_feed_mm_min, kind="ramp",
+    end = min(z_hi, z_pred + s.search_range_mm + s.depth_mm)
+    ramp = yield Move(z=end, feed=s.approach_feed_mm_min, kind="ramp",
                       watch=Watch(tau_free, s.max_force_n, contact_n=threshold, then_mm=s.depth_mm, record=True))
     if ramp.stopped in ("limit", "saturated"):
         yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
         return _limited(res, ramp, "indentation" if ramp.contact is not None else "approach", s)
+    trace = ramp.trace
+    fn = ctx.sensor.normal_force(trace[:, 1:], tau_free)
     if ramp.contact is None or float(ramp.contact[2]) > z_pred + s.search_range_mm:
         yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
         res.flags |= scanfile.NO_CONTACT
-        res.note = f"no contact within {s.search_range_mm:g} mm past the predicted surface Z {z_pred:.3f} mm"
+        res.normal_force = float(np.max(fn)) if len(fn) else np.nan   # the most it felt
+        limit = " (the Z soft limit)" if end < z_pred + s.search_range_mm + s.depth_mm else ""
+        res.note = (f"no contact (a rise above {threshold:.3f} N) from Z {start:.3f} to {end:.3f} mm{limit}; the force "
+                    f"reached {res.normal_force:.3f} N")
         return res
     z_c = float(ramp.contact[2])
-    trace = ramp.trace
-    fn = ctx.sensor.normal_force(trace[:, 1:], tau_free)
-    res.depths, res.forces = bin_force_depth(trace[:, 0] - z_c, fn, s.depth_mm, s.depth_steps)
+    depth = trace[:, 0] - z_c
+    inside = (depth >= 0) & (depth <= s.depth_mm)
+    odd = np.zeros(len(fn), bool)
+    odd[inside] = _ramp_outliers(depth[inside], fn[inside])
+    res.depths, res.forces = bin_force_depth(depth[~odd], fn[~odd], s.depth_mm, s.depth_steps)
     hold = yield from _hold(ctx, res, tau_free, travel)
     fit = fit_force_depth(res.depths, res.forces)
     res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
@@ -360,14 +442,30 @@ def probe_search(x: float, y: float, ctx: PointContext):
         res.surface_z = z_c + fit.zero_depth_mm
     if ctx.saturated(hold) or ctx.saturated(trace[:, 1:]):
         res.flags |= scanfile.SATURATED
-    if not (fit.stiffness * s.depth_mm > threshold):
-        # contact was declared, but the force does not rise with depth above the noise
-        res.flags |= scanfile.NO_CONTACT
-        res.note = "the force did not rise with depth"
+    why = _unfit(res.depths, depth[inside & ~odd], fit, threshold, s)
+    if why:
+        res.flags |= scanfile.UNFIT
+        res.note = why
     if res.normal_force > s.max_force_n:
         res.flags |= scanfile.FORCE_LIMIT
         res.note = f"normal force {res.normal_force:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
     return res
+
+
+def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings) -> str:
+    """Why a ramp's force-depth points are no line to trust ("" when they are one)."""
+    filled = np.isfinite(depths)
+    if filled.sum() < 2:
+        return (f"only {int(filled.sum())} of {s.depth_steps} depth steps had readings: raise depth_mm or lower "
+                "approach_feed_mm_min (or depth_steps)")
+    d = np.sort(ramp_depths)
+    gap = float(np.max(np.diff(np.concatenate([[0.0], d, [s.depth_mm]])))) if len(d) else s.depth_mm
+    if gap > 1.5 * s.depth_mm / s.depth_steps:
+        return (f"the ramp's readings have a gap of {gap:.3f} mm (the load cells or the stage went silent): "
+                "the slope over it is not trusted")
+    if not (fit.stiffness * s.depth_mm > threshold):
+        return "the force did not rise with depth above the noise"
+    return ""
 
 
 PROCEDURES = {"fixed": probe_fixed, "search": probe_search}

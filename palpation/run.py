@@ -80,6 +80,15 @@ def validate_job(cfg, stage_limits):
         check_limits(plan, levels, stage_limits)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
+    p = cfg["probe"]
+    if p["surface"] == "search":
+        # the ramp reads the load cells once a poll period: the depth must hold its steps
+        readings = p["depth_mm"] / (p["approach_feed_mm_min"] / 60.0 * cfg["stage"]["poll_s"])
+        if readings < p["depth_steps"]:
+            raise BadInput(f"{cfg.source}: [probe] depth_steps = {p['depth_steps']} but the ramp takes about "
+                           f"{int(readings)} readings over depth_mm = {p['depth_mm']:g} mm at approach_feed_mm_min = "
+                           f"{p['approach_feed_mm_min']:g} ([stage] poll_s = {cfg['stage']['poll_s']:g} s): use at most "
+                           f"{max(2, int(readings))} depth steps, a slower approach or a deeper indentation")
     check_sensible(cfg)
     return plan, levels
 
@@ -161,8 +170,10 @@ class Executor:
             elif w.contact_n is not None:
                 if len(ref) < w.reference:
                     ref.append(fn)
+                    if len(ref) == w.reference:   # the median: one garbled reading must not hide the contact
+                        ref.append(float(np.median(ref)))
                     return False
-                above = above + 1 if fn - sum(ref) / len(ref) > w.contact_n else 0
+                above = above + 1 if fn - (ref[-1] if ref else 0.0) > w.contact_n else 0
                 if above >= w.consecutive:
                     out.contact = pos
                     if w.then_mm is None:
@@ -395,20 +406,31 @@ def _main_thread():
 def _diagnose(s: scanfile.Samples, cfg) -> str:
     """The likeliest reason why the finished points are unusable."""
     done = s.done
+    p = cfg["probe"]
     counts = {bit: int(((s.flags & bit) != 0)[done].sum())
-              for bit in (scanfile.NO_CONTACT, scanfile.SATURATED, scanfile.FORCE_LIMIT)}
+              for bit in (scanfile.NO_CONTACT, scanfile.UNFIT, scanfile.SATURATED, scanfile.FORCE_LIMIT)}
     bit = max(counts, key=counts.get)
     n = counts[bit]
     if bit == scanfile.NO_CONTACT:
-        where = (f"[probe] search_range_mm = {cfg['probe']['search_range_mm']:g} mm past it"
-                 if cfg["probe"]["surface"] == "search" else "[probe] surface = \"search\" finds it at each point")
+        sel = done & ((s.flags & scanfile.NO_CONTACT) != 0)
+        felt = float(np.nanmedian(s.normal_force[sel])) if np.isfinite(s.normal_force[sel]).any() else 0.0
+        if p["surface"] == "search" and felt > 0.5 * p["contact_force_n"]:
+            return (f"the probe met no surface at {n} of them by the contact threshold, though the force rose to "
+                    f"{felt:.3f} N (median): [probe] contact_force_n = {p['contact_force_n']:g} N is too high for "
+                    f"this sample")
+        where = (f"[probe] search_range_mm = {p['search_range_mm']:g} mm past it"
+                 if p["surface"] == "search" else "[probe] surface = \"search\" finds it at each point")
         return (f"the probe met no surface at {n} of them: check [scan] surface_z_mm = {cfg['scan']['surface_z_mm']:g} "
                 f"(the stage Z where the probe touches the sample), {where}, and that [scan] x_mm/y_mm lie on the sample")
+    if bit == scanfile.UNFIT:
+        return (f"the force-depth points gave no line at {n} of them (too few readings, a gap, or no rise over "
+                f"depth_mm): check [probe] depth_mm = {p['depth_mm']:g} mm, depth_steps = {p['depth_steps']}, "
+                f"approach_feed_mm_min = {p['approach_feed_mm_min']:g}, and the serial lines")
     if bit == scanfile.SATURATED:
         return (f"a load cell was at full scale at {n} of them: check [loadcells] range_n = "
                 f"{cfg['loadcells']['range_n']:g} N and the backbone preload")
-    return (f"the force limit stopped {n} of them: [probe] max_force_n = {cfg['probe']['max_force_n']:g} N, "
-            f"depth_mm = {cfg['probe']['depth_mm']:g} mm")
+    return (f"the force limit stopped {n} of them: [probe] max_force_n = {p['max_force_n']:g} N, "
+            f"depth_mm = {p['depth_mm']:g} mm")
 
 
 @contextlib.contextmanager
@@ -441,6 +463,7 @@ class _Scan:
         self.measured_now = 0
         self.reason = None
         self.bug = None
+        self.limited = False      # stopped at the force limit (on_force_limit = "stop")
 
     def _load(self, rec):
         """Points already recorded (a resumed scan) are done, and seed the surface prediction."""
@@ -492,9 +515,10 @@ class _Scan:
             self.ctx.predictor.add(step.x, step.y, res.surface_z)
             self.measured_now += 1
             bar.update(len(self.history), res.stiffness)
-            if res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note \
-                    and cfg["probe"]["on_force_limit"] == "stop":
+            if res.fatal or (res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note
+                             and cfg["probe"]["on_force_limit"] == "stop"):
                 self.reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
+                self.limited = not res.fatal
                 return
 
 
@@ -547,8 +571,9 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
             _mark_interrupted(out, scan.reason)
             if scan.bug is not None:
                 raise scan.bug
+            hint = (" (or set [probe] on_force_limit = \"skip\" to flag such points and go on)" if scan.limited else "")
             raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {out}; "
-                            f"resume with: {_resume_hint(cfg, out)}")
+                            f"resume with: {_resume_hint(cfg, out)}{hint}{_line_report(stage, loadcells)}")
         m, found = _finish(out, cfg, len(plan))
         if picture is not None and m is not None:
             from maps.plots import plot_heatmap
@@ -596,6 +621,13 @@ def _finish(out: Path, cfg, n: int):
     except Exception as exc:   # a bug in the map or the detector: the points are safe, say so
         _mark_interrupted(out, f"internal error while building the map: {type(exc).__name__}: {exc}")
         raise
+
+
+def _line_report(*devices) -> str:
+    """What the serial lines needed, for a failure's message ("" when nothing)."""
+    parts = [f"{name}: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(dev.stats.items()))
+             for name, dev in zip(("stage", "load cells"), devices) if getattr(dev, "stats", None)]
+    return f" [serial lines: {'; '.join(parts)}]" if parts else ""
 
 
 def _resume_hint(cfg, out: Path) -> str:

@@ -479,6 +479,7 @@ class GrblStage(Stage):
             # predicted for the middle of that reading (at 2.5 mm/s a 10 ms lag is 0.025 mm)
             stop = monitor(self._pos + vel * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos.copy())
             call_s = time.monotonic() - t0
+            deadline += call_s     # the stage waits at its queue's end while the monitor reads
             if stop:
                 self._io.write(JOG_CANCEL)
                 self._wait_still(cmds[sent - 1], gen)

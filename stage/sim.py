@@ -29,7 +29,9 @@ class SimStage(Stage):
     home : "unlock" or "home", how connect() leaves the alarm state.
     timeout_s, tolerance_mm : as GrblStage.
     motion : MotionModel used for pacing and plan durations.
-    poll_s, retries, status_wait_s : ignored (the serial line's; nothing to poll or lose).
+    poll_s : how often a guarded move reports its position to the monitor, s (on the
+        bench: one GRBL status report and one LC3 reading, about 10 ms at 115200 baud).
+    retries, status_wait_s : ignored (the serial line's; nothing to lose).
 
     Simulation only
     ---------------
@@ -37,15 +39,11 @@ class SimStage(Stage):
     sim_time_scale : 0 = no sleeping; 1 = real time against the motion model.
     sim_faults : {"alarm_after_moves": N, "disconnect_after_moves": N,
                   "timeout_after_moves": N}: the fault is raised on move N+1.
-    sim_monitor_period_s : how often a guarded move reports its position to the
-        monitor, s (on the bench: one GRBL status report and one LC3 reading at 115200
-        baud, about 10 ms).
     """
 
     def __init__(self, port="sim", baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0,
                  home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.01,
-                 retries=3, status_wait_s=0.03, sim_rig=None, sim_time_scale=0.0, sim_faults=None,
-                 sim_monitor_period_s=0.01):
+                 retries=3, status_wait_s=0.03, sim_rig=None, sim_time_scale=0.0, sim_faults=None):
         self.port, self.baudrate = port, baudrate
         self.limits = limits_mm if isinstance(limits_mm, Limits) else Limits.from_list(limits_mm)
         self.feed_mm_min = float(feed_mm_min)
@@ -55,7 +53,7 @@ class SimStage(Stage):
         self.rig = sim_rig
         self.time_scale = float(sim_time_scale)
         self.faults = dict(sim_faults or {})
-        self.monitor_period_s = float(sim_monitor_period_s)
+        self.poll_s = float(poll_s)
         self.moves = 0
         self.elapsed_s = 0.0   # simulated time spent moving and dwelling
         self.path_mm = 0.0     # distance travelled
@@ -131,7 +129,7 @@ class SimStage(Stage):
         end = target
         if d > 0:
             v, a = self.motion.cruise(start, target, feed)
-            step = v * self.monitor_period_s
+            step = v * self.poll_s
             n = max(1, math.ceil(d / step))
             s = np.minimum(d, step * np.arange(1, n + 1))
             path = start + (target - start) * (s / d)[:, None]

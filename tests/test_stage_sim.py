@@ -187,7 +187,7 @@ def test_path_readings_are_the_readings_one_by_one(rng):
 def test_guarded_move_stops_after_its_deceleration_and_keeps_one_friction():
     rig = make_rig()
     m = MotionModel(max_rate_mm_min=(600, 600, 600), accel_mm_s2=(100, 100, 100))
-    st = SimStage(sim_rig=rig, motion=m, sim_monitor_period_s=0.01)
+    st = SimStage(sim_rig=rig, motion=m, poll_s=0.01)
     with st:
         st.move_to(12.0, 10.0, 9.0)
         t0 = st.elapsed_s
