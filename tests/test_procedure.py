@@ -268,3 +268,67 @@ def test_dry_run_of_a_long_plan_extrapolates_from_its_first_points(tmp_path):
     assert full.exact and not part.exact
     assert part.duration_s == pytest.approx(full.duration_s, rel=0.03)
     assert part.path_length_mm == pytest.approx(full.path_length_mm, rel=0.03)
+
+
+@pytest.mark.parametrize("offset", [-10.0, -5.0])
+def test_a_sample_nearer_than_the_travel_height_stops_the_scan(tmp_path, offset):
+    """The probe would travel inside the sample: its 'free-space' baseline is no such
+    thing, and the scan stops at once, whatever on_force_limit says."""
+    cfg = small_config(tmp_path, extra=f'[sim.phantom]\nsurface_offset_mm = {offset}\n[probe]\non_force_limit = "skip"\n')
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "near.h5", "--no-plot"), code=1)
+    assert ("free-space reading at travel height already shows" in line or "the sample stands higher" in line) and \
+        "surface_z_mm" in line
+    assert maps.read_samples(tmp_path / "near.h5").done.sum() <= 1
+
+
+def test_a_tilted_sample_near_the_z_limit_is_searched_within_it(tmp_path):
+    extra = ("[stage]\nlimits_mm = [[-5.0, 100.0], [-5.0, 100.0], [-20.0, 13.0]]\n[scan]\nx_mm = [2.0, 60.0]\n"
+             "y_mm = [2.0, 4.0]\nstep_mm = 2.0\n[sim.phantom]\nsize_mm = [62.0, 20.0, 15.0]\nsurface_tilt_deg = [0.0, -3.0]\n")
+    cfg = small_config(tmp_path, extra=extra)
+    assert cli("scan", cfg, "--dry-run").returncode == 0
+    r = cli("scan", cfg, "-o", tmp_path / "tilt.h5", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    s = maps.read_samples(tmp_path / "tilt.h5")
+    assert s.usable.all() and np.nanmax(s.surface_z) > 11.3          # the far end stands 1.5 mm lower
+
+
+def test_a_contact_threshold_above_what_the_sample_gives_is_named(tmp_path):
+    cfg = small_config(tmp_path, extra="[probe]\ncontact_force_n = 0.6\n")
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "cf.h5", "--no-plot"), code=1)
+    assert "contact_force_n = 0.6 N is too high" in line
+
+
+@pytest.mark.parametrize("extra, needle", [
+    ("[probe]\ndepth_steps = 40\n", "depth_steps = 40 but the ramp takes about 20 readings"),
+    ("[probe]\ncontact_force_n = 2.0\n", "contact_force_n = 2 N must be below max_force_n = 2 N"),
+    ("[stage]\npoll_s = 1000.0\n", "[stage] poll_s must be > 0 and <= 0.05"),
+    ("[probe]\napproach_feed_mm_min = 1e-6\n", "[probe] approach_feed_mm_min must be >= 1 and <= 6000"),
+])
+def test_settings_that_cannot_work_are_refused_before_anything_moves(tmp_path, extra, needle):
+    out = tmp_path / "never.h5"
+    assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra), "-o", out))
+    assert not out.exists()
+
+
+def test_robust_mean_rejects_a_garbled_reading_and_is_the_mean_otherwise(rng):
+    from palpation.procedure import robust_mean
+    r = 5.0 + rng.normal(0, 0.02, (10, 3))
+    np.testing.assert_array_equal(robust_mean(r), r.mean(axis=0))
+    bad = r.copy()
+    bad[4, 1] = 50.0                                  # "5.01" read as "50.1"
+    np.testing.assert_allclose(robust_mean(bad), np.delete(r, 4, axis=0).mean(axis=0))
+
+
+def test_a_ramp_with_a_gap_is_unfit():
+    from palpation.procedure import _unfit
+    s = _settings()
+    d = np.concatenate([np.linspace(0, 0.15, 7), np.linspace(0.4, 0.5, 5)])   # silent from 0.15 to 0.4 mm
+    depths, forces = bin_force_depth(d, 0.3 * d, 0.5, 5)
+    why = _unfit(depths, d, fit_force_depth(depths, forces), 0.02, s)
+    assert "gap of 0.250 mm" in why
+    full = np.linspace(0, 0.5, 20)
+    depths, forces = bin_force_depth(full, 0.3 * full, 0.5, 5)
+    assert _unfit(depths, full, fit_force_depth(depths, forces), 0.02, s) == ""
+    flat = np.full(20, 0.01)
+    depths, forces = bin_force_depth(full, flat, 0.5, 5)
+    assert "did not rise" in _unfit(depths, full, fit_force_depth(depths, forces), 0.02, s)
