@@ -320,8 +320,10 @@ def cmd_show(args):
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
-            raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): the scan used "
-                           "[probe] surface = \"fixed\", or has not been mapped yet (palpation map)")
+            cfg = _file_config(args.scan)
+            why = ("the scan used [probe] surface = \"fixed\"" if cfg["probe"]["surface"] == "fixed" else
+                   "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
+            raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
         plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height")
     else:
         cfg = _file_config(args.scan)

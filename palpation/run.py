@@ -482,7 +482,9 @@ class _Scan:
             bar = Progress(len(self.plan), len(self.history), progress_stream, predicted)
             if predicted:
                 left = len(self.plan) - len(self.history)
-                bar.say(f"Scanning {left} of {len(self.plan)} points into {self.out}; predicted {_hms(left * predicted)}")
+                sim = " (of simulated stage time)" if self.cfg["stage"]["driver"] == "sim" else ""
+                bar.say(f"Scanning {left} of {len(self.plan)} points into {self.out}; predicted "
+                        f"{_hms(left * predicted)}{sim}")
             self._probe_all(rec, bar)
         except (KeyboardInterrupt, _Terminate) as exc:
             self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
