@@ -404,7 +404,7 @@ class GrblStage(Stage):
     def _wait_arrival(self, target, deadline, cmd, gen) -> bool:
         """Poll until two reports in a row say Idle at ``target`` (True); False when the
         stage stays idle away from it (the move was never executed)."""
-        agree = 0
+        agree, seen = 0, None
         idle_since = None
         while True:
             t_loop = time.monotonic()
@@ -416,8 +416,9 @@ class GrblStage(Stage):
                 raise StageAlarm(0, f"controller in alarm after {cmd!r}")
             idle = self.state == "Idle"
             if idle and self._at(target):
-                agree += 1
-                if agree >= 2:
+                agree = agree + 1 if agree and np.array_equal(self._pos, seen) else 1
+                seen = self._pos.copy()
+                if agree >= 2:   # two reports to the digit: a garbled one cannot be the answer
                     return True
                 continue   # confirm at once
             agree = 0
@@ -456,7 +457,7 @@ class GrblStage(Stage):
         cmds = ["$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{e[i]:.3f}" for i in axes) + f" F{feed:.0f}" for e in ends]
         sent = 0
         deadline = self._deadline(start, target, feed)
-        agree, last, call_s, idle_since = 0, None, 0.0, None
+        agree, seen, last, call_s, idle_since = 0, None, None, 0.0, None
         while True:
             t_loop = time.monotonic()
             if sent < len(cmds) and (sent < 2 or float((self._pos - start) @ u) >= (sent - 1) * seg - 1e-9):
@@ -486,7 +487,8 @@ class GrblStage(Stage):
                 return GuardedMoveResult(self._pos.copy(), True)
             idle = self.state == "Idle"
             if idle and sent == len(cmds) and self._at(target):
-                agree += 1
+                agree = agree + 1 if agree and np.array_equal(self._pos, seen) else 1
+                seen = self._pos.copy()
                 if agree >= 2:
                     return GuardedMoveResult(self._pos.copy(), False)
                 continue
@@ -512,7 +514,7 @@ class GrblStage(Stage):
             if got is None:
                 break
             if self.state == "Idle":
-                if last is not None and np.all(np.abs(self._pos - last) <= self.tolerance_mm):
+                if last is not None and np.array_equal(self._pos, last):
                     return
                 last = self._pos.copy()
                 continue
@@ -532,8 +534,7 @@ class GrblStage(Stage):
         while time.monotonic() < deadline:
             if self._status(max(0.0, deadline - time.monotonic())) is None:
                 break
-            if self.state in ("Run", "Jog", "Home") or (
-                    last is not None and np.all(np.abs(self._pos - last) <= self.tolerance_mm)):
+            if self.state in ("Run", "Jog", "Home") or (last is not None and np.array_equal(self._pos, last)):
                 return self._pos.copy()   # still, and confirmed; or moving (no one place to confirm)
             last = self._pos.copy()
         raise StageTimeout(f"no two agreeing status reports from GRBL within {self.timeout_s:g} s")
