@@ -43,7 +43,8 @@ import numpy as np
 from .bump import BumpModel, fit_balls
 from .stiffness import StiffnessMap, noise_sigma
 
-CLIP_SIGMA = 3.0           # sigma clipping of the background fit
+CLIP_SIGMA = 3.0           # sigma clipping of the background fit (above it)
+LOW_CLIP_SIGMA = 5.0       # ... and below it (only the silicone's own dips are there)
 MASK_DILATE_MM = 1.5       # candidate regions are masked this far beyond their size
 WINDOW_RING_MM = 3.0       # the matched filter fits a local constant this far beyond each template
 TEMPLATE_DIAMETERS_MM = (3.0, 4.5, 6.5, 9.0, 13.0)
@@ -158,18 +159,20 @@ class Trend:
         return legendre.legval2d(u, v, self.coef)
 
     @classmethod
-    def fit(cls, x, y, k, degrees, box, clip=CLIP_SIGMA, rounds=5) -> "Trend":
-        """Least squares with iterative ``clip``-sigma clipping (robust MAD sigma)."""
+    def fit(cls, x, y, k, degrees, box, clip=CLIP_SIGMA, rounds=5, start=None) -> "Trend":
+        """Least squares with iterative sigma clipping (robust MAD sigma): ``clip`` sigmas
+        above, LOW_CLIP_SIGMA below; ``start`` the points kept in the first round."""
         from numpy.polynomial import legendre
         t = cls(np.zeros((degrees[0] + 1, degrees[1] + 1)), box)
         u, v = t._uv(x, y)
         A = legendre.legvander2d(u, v, degrees)
-        keep = np.ones(len(k), bool)
+        keep = np.ones(len(k), bool) if start is None else np.asarray(start, bool).copy()
         for _ in range(rounds):
             c, *_ = np.linalg.lstsq(A[keep], k[keep], rcond=None)
             r = k - A @ c
             s = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
-            new = np.abs(r) <= clip * max(s, 1e-12)
+            # inclusions only raise the stiffness: clip the high side harder than the low
+            new = (r <= clip * max(s, 1e-12)) & (r >= -LOW_CLIP_SIGMA * max(s, 1e-12))
             if np.array_equal(new, keep):
                 break
             keep = new
@@ -194,6 +197,22 @@ class Background:
         x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
         c = self._interp(np.column_stack([y.ravel(), x.ravel()])).reshape(x.shape) if self._interp else 0.0
         return self.trend(x, y) * (1 + c)
+
+
+def _clipped_median(v, rounds=10) -> float:
+    """The tissue's level: median of ``v`` after iterative clipping, CLIP_SIGMA above and
+    LOW_CLIP_SIGMA below (robust sigma), so that a field a third covered by inclusions
+    does not lift it (sigma-clipped statistics, as photutils estimates a background)."""
+    keep = np.isfinite(v)
+    med = float(np.median(v[keep]))
+    for _ in range(rounds):
+        s = 1.4826 * float(np.median(np.abs(v[keep] - med)))
+        new = np.isfinite(v) & (v <= med + CLIP_SIGMA * s) & (v >= med - LOW_CLIP_SIGMA * s)
+        med = float(np.median(v[new]))
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return med
 
 
 def _smooth_residual(R, free, sigma_c, scale_px):
@@ -371,20 +390,6 @@ def _smoothed(C, valid):
     return np.where(valid, Cs, 0.0), 1 / (2 * np.sqrt(np.pi))
 
 
-def _source_mask(C, valid, sigma_c, peaks, h):
-    """Nodes of the significant (2 sigma, smoothed) excess connected to a candidate
-    peak, dilated by MASK_DILATE_MM: the candidates' whole footprint, not just a core."""
-    from scipy import ndimage
-    if not len(peaks):
-        return np.zeros(C.shape, bool)
-    Cs, f = _smoothed(C, valid)
-    lab, _ = ndimage.label(Cs > 2 * f * sigma_c, structure=np.ones((3, 3)))
-    ids = np.unique(lab[tuple(np.asarray(peaks).T)])
-    src = np.isin(lab, ids[ids > 0])
-    r = max(1, int(round(MASK_DILATE_MM / h)))
-    return ndimage.binary_dilation(src, iterations=r)
-
-
 def _disk_mask(shape, xs, ys, centres):
     """True within radius of each (x, y, radius) centre."""
     X, Y = np.meshgrid(xs, ys)
@@ -477,61 +482,106 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     templates = _templates(model, h)
     floor = min(p.candidate_sigma, p.threshold_sigma)
 
-    # 1. background and noise from the tissue alone: mask candidates, fit, repeat
-    zv = Z[valid]
-    med = float(np.median(zv))
-    trend = Trend(np.array([[med]]), box)
-    mask = cores = np.zeros(Z.shape, bool)
+    # 1. the tissue alone: mask what stands out of it, fit the background to the rest
+    sigma = sigma0 or noise_sigma(Z)
+    if not sigma > 0:
+        sigma = 1e-6 * max(abs(float(np.median(Z[valid]))), 1e-12)
+    background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, None, p, h)
+    if not sigma0:   # the noise, now from the tissue's own nodes
+        sigma = noise_sigma(np.where(mask, np.nan, Z)) or sigma
+    found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor)
+    # 2. again, with every ball found masked to its fitted edge (its faint rim included)
+    discs = _disk_mask(Z.shape, xs, ys, [(f["ball"][0], f["ball"][1], f["ball"][2] / 2 + MASK_DILATE_MM)
+                                         for f in found if f["reason"] is None])
+    if discs.any():
+        background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, discs, p, h)
+        found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor)
+    B = background(X, Y)
+    bref = float(np.median(B[valid]))
+
+    # 3. classify and measure
+    inclusions, candidates = [], []
+    finite_map = np.isfinite(m.stiffness)
+    MX, MY = np.meshgrid(m.x, m.y)
+    for f in found:
+        (x0, y0, d, z), std, snr = f["ball"], f["std"], f["snr"]
+        if f["reason"]:
+            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), f["reason"]))
+            continue
+        near = finite_map & ((MX - x0) ** 2 + (MY - y0) ** 2 <= max(d / 2, h) ** 2)
+        peak = float(np.max(m.stiffness[near])) if near.any() else float(np.nanmax(np.where(f["segment"], Z, np.nan)))
+        b0 = float(background(x0, y0))
+        inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
+                                    float(f["segment"].sum()) * h * h, snr, float(std[2]), float(z), float(std[3])))
+    inclusions.sort(key=lambda i: -i.peak_n_per_mm)
+    candidates.sort(key=lambda c: -c.snr)
+    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
+
+
+def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams, h: float, rounds: int = 4):
+    """(Background, mask): the tissue's stiffness B(x, y), and the nodes that stand out of
+    it (and ``extra``), iterated: B from the free nodes (a clipped low-order trend and
+    the masked smoothing of the drift beyond it), then the mask: the relative excess
+    above 2 noise sigmas where it reaches 4 somewhere (hysteresis thresholding, so the
+    faint rim of a ball goes with its peak), dilated by MASK_DILATE_MM."""
+    from scipy import ndimage
+    from skimage.filters import apply_hysteresis_threshold
+
+    trend = Trend(np.array([[_clipped_median(Z[valid])]]), box)
     background = Background(trend, xs, ys, np.zeros(Z.shape))
-    for it in range(4):
-        sigma = sigma0 if sigma0 else noise_sigma(np.where(mask, np.nan, Z))
-        if not sigma > 0:
-            sigma = noise_sigma(Z) or 1e-6 * max(abs(med), 1e-12)
+    mask = np.zeros(Z.shape, bool) if extra is None else extra.copy()
+    r = max(1, int(round(MASK_DILATE_MM / h)))
+    for it in range(rounds):
         B = background(X, Y)
-        bref = float(np.median(B[valid]))
-        A, W = _filter(Z / B - 1, valid, sigma / bref, templates)
-        struct = _structure(A, W, valid, cores, templates)
-        S, best = _significance(A, W, struct, valid)
-        pk = _peaks(S, floor)
-        cores = _disk_mask(Z.shape, xs, ys, [(xs[c], ys[r], templates[best[r, c]][0] / 2 + MASK_DILATE_MM)
-                                             for r, c in pk])
-        mask = cores | _source_mask(Z / B - 1, valid, sigma / bref, pk, h)
+        C = np.where(valid, Z / B - 1, 0.0)
+        sigma_c = sigma / B
+        stands = apply_hysteresis_threshold(np.where(valid, C / sigma_c, 0.0), 2.0, 4.0)
+        mask = ndimage.binary_dilation(stands, iterations=r) | (extra if extra is not None else False)
         free = valid & ~mask
         deg = degrees
         while deg != (0, 0) and free.sum() < 4 * (deg[0] + 1) * (deg[1] + 1):
             deg = (max(0, deg[0] - 1), max(0, deg[1] - 1))   # too little tissue left for this trend
-        if free.sum() >= 3:
-            trend = Trend.fit(X[free], Y[free], Z[free], deg, box)
-        # once the candidates are masked, the drift the trend cannot follow
-        corr = _smooth_residual(Z / trend(X, Y) - 1, free, sigma / bref, p.background_mm / h) if it >= 1 else 0 * Z
+        if free.sum() < 3:
+            break
+        trend = Trend.fit(X[free], Y[free], Z[free], deg, box, start=np.ones(int(free.sum()), bool))
+        bref = float(np.median(trend(X[free], Y[free])))
+        corr = _smooth_residual(Z / trend(X, Y) - 1, free, sigma / bref, p.background_mm / h)
         background = Background(trend, xs, ys, corr)
+    return background, mask
+
+
+def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: DetectParams, h, box, floor):
+    """The candidate balls: significance peaks of the matched filter, split by a watershed
+    of the excess, each cluster of touching segments fitted jointly with the bump model.
+    A list of dicts: ball (x0, y0, diameter, depth) mm, std, snr, segment (bool lattice
+    mask), reason (None for an inclusion, else why not)."""
+    from scipy import ndimage
+    from skimage.segmentation import watershed
+
     B = background(X, Y)
     bref = float(np.median(B[valid]))
     sigma_c = sigma / bref
     C = Z / B - 1
     A, W = _filter(C, valid, sigma_c, templates)
-    struct = _structure(A, W, valid, cores, templates)
+    struct = _structure(A, W, valid, mask, templates)
     S, best = _significance(A, W, struct, valid)
-
-    # 2. candidates: significance maxima, strongest first; a weaker maximum within a
-    # quarter of a stronger one's template diameter is the same bump (a broad template
-    # straddling two small balls must not hide them: the fit sorts them out)
+    # strongest first; a weaker maximum within a quarter of a stronger one's template
+    # diameter is the same bump (a broad template straddling two small balls must not
+    # hide them: the fit sorts them out)
     pk = sorted(_peaks(S, floor).tolist(), key=lambda rc: -S[rc[0], rc[1]])
     kept = []
     for r, c in pk:
-        if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.25 * min(templates[best[r2, c2]][0], templates[best[r, c]][0]) for r2, c2 in kept):
+        if all(np.hypot(xs[c] - xs[c2], ys[r] - ys[r2]) > 0.25 * min(templates[best[r2, c2]][0], templates[best[r, c]][0])
+               for r2, c2 in kept):
             kept.append((r, c))
-    # segments: watershed of the lightly smoothed excess from markers at the maxima
+    if not kept:
+        return []
     Cs, f = _smoothed(C, valid)
-    cs_sigma = f * sigma_c
     markers = np.zeros(Z.shape, int)
     for i, (r, c) in enumerate(kept):
         markers[r, c] = i + 1
-    seg_mask = (Cs > 2 * cs_sigma) & valid | (ndimage.binary_dilation(markers > 0) & valid)
-    labels = watershed(-Cs, markers, mask=seg_mask) if kept else np.zeros(Z.shape, int)
-    props = {rp.label: rp for rp in regionprops(labels, intensity_image=np.clip(Cs, 0, None))}
-
-    # 3. fit each cluster of touching segments jointly
+    seg_mask = ((Cs > 2 * f * sigma_c) & valid) | mask & valid | (ndimage.binary_dilation(markers > 0) & valid)
+    labels = watershed(-Cs, markers, mask=seg_mask)
     clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
     fitted = {}
     for cl in range(1, n_cl + 1):
@@ -539,16 +589,12 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         if not members:
             continue
         support = ndimage.binary_dilation(clusters == cl, iterations=max(1, int(round(2.0 / h)))) & valid
-        guess = []
-        for i in members:
-            r, c = kept[i]
-            d0, z0 = templates[best[r, c]][:2]
-            guess.append([xs[c], ys[r], d0, z0])
+        guess = [[xs[kept[i][1]], ys[kept[i][0]], *templates[best[kept[i]]][:2]] for i in members]
         fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
-        for _ in range(2):
+        for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members
             # are strongest first) and without fits no ball explains (they would bend
-            # their neighbours' fits); the latter stay candidates
+            # their neighbours'); the latter stay candidates
             P = fit.params
             drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
                     if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
@@ -565,42 +611,23 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
             fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
-
-    # 4. classify and measure
-    inclusions, candidates = [], []
-    finite_map = np.isfinite(m.stiffness)
-    MX, MY = np.meshgrid(m.x, m.y)
+    out = []
     for i, (r, c) in enumerate(kept):
-        snr = float(S[r, c])
         if i not in fitted:
             continue
-        (x0, y0, d, z), std, ok = fitted[i]
+        ball, std, ok = fitted[i]
+        snr = float(S[r, c])
+        reason = None
         if snr < p.threshold_sigma:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "below threshold_sigma"))
-            continue
-        if d < p.min_diameter_mm:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "smaller than min_diameter_mm"))
-            continue
-        why = _implausible((x0, y0, d, z), p, box)
-        if why:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), why))
-            continue
-        if not ok:
-            candidates.append(Candidate((float(x0), float(y0)), snr, float(d), float(z), "bump model fit failed"))
-            continue
-        near = finite_map & ((MX - x0) ** 2 + (MY - y0) ** 2 <= max(d / 2, h) ** 2)
-        if near.any():
-            peak = float(np.max(m.stiffness[near]))
-        else:
-            peak = float(np.nanmax(np.where(labels == i + 1, Z, np.nan)))
-        b0 = float(background(x0, y0))
-        rp = props.get(i + 1)
-        area = float(rp.area) * h * h if rp is not None else 0.0
-        inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
-                                    area, snr, float(std[2]), float(z), float(std[3])))
-    inclusions.sort(key=lambda i: -i.peak_n_per_mm)
-    candidates.sort(key=lambda c: -c.snr)
-    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
+            reason = "below threshold_sigma"
+        elif ball[2] < p.min_diameter_mm:
+            reason = "smaller than min_diameter_mm"
+        elif _implausible(ball, p, box):
+            reason = _implausible(ball, p, box)
+        elif not ok:
+            reason = "bump model fit failed"
+        out.append({"ball": ball, "std": std, "snr": snr, "segment": labels == i + 1, "reason": reason})
+    return out
 
 
 # -- scoring -------------------------------------------------------------------------

@@ -71,7 +71,6 @@ def phantom_map(incs, seed=0, noise=0.01, **kw):
     return maps.build_map(x, y, k), (x, y, k)
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: a 12.7 mm ball 0.5 mm deep comes out as several detections")
 def test_detection_finds_balls_not_spikes():
     incs = [Inclusion((12, 12), 6.34, 0.5), Inclusion((30, 18), 9.51, 0.5), Inclusion((48, 12), 12.69, 0.5)]
     m, smp = phantom_map(incs, spikes=12, spike_amplitude=2.5, seed=4)   # spikes far above threshold
