@@ -48,6 +48,7 @@ LOW_CLIP_SIGMA = 5.0       # ... and below it (only the silicone's own dips are 
 MASK_DILATE_MM = 1.5       # candidate regions are masked this far beyond their size
 WINDOW_RING_MM = 3.0       # the matched filter fits a local constant this far beyond each template
 TEMPLATE_DIAMETERS_MM = (3.0, 4.5, 6.5, 9.0, 13.0)
+MIN_LATTICE = 7            # the smallest field (points a side) with tissue enough around a ball
 TEMPLATE_DEPTHS_MM = (0.5, 1.0, 2.0, 3.0)
 
 
@@ -59,7 +60,7 @@ class Inclusion:
     diameter_mm, diameter_std_mm : the fitted ball diameter and its standard error, mm.
     peak_n_per_mm : highest stiffness over the ball, N/mm.
     contrast : peak / background there.
-    area_mm2 : area of its segment (where it stands out of the noise), mm^2.
+    area_mm2 : area of the fitted ball's outline, pi diameter^2 / 4, mm^2.
     snr : matched-filter significance, sigmas of the sample noise.
     depth_mm, depth_std_mm : the fitted depth (surface to the ball's top) and its
         standard error, mm.
@@ -333,7 +334,9 @@ def _filter(C, valid, sigma_c, templates):
         b_g = ndimage.correlate(Cv, g, mode="constant")
         b_1 = ndimage.correlate(Cv, win, mode="constant")
         det = s_11 * s_gg - s_g1 ** 2
-        ok = det > 1e-9 * np.maximum(s_11 * s_gg, 1e-300)
+        # the template must differ from a constant over the window (else its amplitude is
+        # the constant's, and its significance a ratio of two vanishing numbers)
+        ok = det > 0.05 * np.maximum(s_11 * s_gg, 1e-300)
         det = np.where(ok, det, np.inf)
         # the template's core must lie mostly on measured nodes (not off a corner)
         ok &= s_gg >= 0.5 * float(np.sum(g * g))
@@ -448,10 +451,6 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         Inclusions largest peak first, sub-threshold candidates, the background and
         noise, and the parameters used.
     """
-    from scipy import ndimage
-    from skimage.measure import regionprops
-    from skimage.segmentation import watershed
-
     if not isinstance(m, StiffnessMap):
         raise TypeError(f"m must be a StiffnessMap, got {type(m).__name__}")
     p = params or DetectParams()
@@ -482,10 +481,14 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     templates = _templates(model, h)
     floor = min(p.candidate_sigma, p.threshold_sigma)
 
+    if min(Z.shape) < MIN_LATTICE:
+        raise ValueError(f"a scan of {Z.shape[1]} x {Z.shape[0]} points is too small to tell an inclusion from the "
+                         f"tissue around it: detection needs at least {MIN_LATTICE} x {MIN_LATTICE}")
     # 1. the tissue alone: mask what stands out of it, fit the background to the rest
     sigma = sigma0 or noise_sigma(Z)
     if not sigma > 0:
-        sigma = 1e-6 * max(abs(float(np.median(Z[valid]))), 1e-12)
+        raise ValueError("the samples' noise cannot be measured (no two neighbours differ): no significance to "
+                         "detect on")
     background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, None, p, h)
     if not sigma0:   # the noise, now from the tissue's own nodes
         sigma = noise_sigma(np.where(mask, np.nan, Z)) or sigma
@@ -512,7 +515,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         peak = float(np.max(m.stiffness[near])) if near.any() else float(np.nanmax(np.where(f["segment"], Z, np.nan)))
         b0 = float(background(x0, y0))
         inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
-                                    float(f["segment"].sum()) * h * h, snr, float(std[2]), float(z), float(std[3])))
+                                    float(np.pi * d * d / 4), snr, float(std[2]), float(z), float(std[3])))
     inclusions.sort(key=lambda i: -i.peak_n_per_mm)
     candidates.sort(key=lambda c: -c.snr)
     return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
@@ -556,6 +559,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
     A list of dicts: ball (x0, y0, diameter, depth) mm, std, snr, segment (bool lattice
     mask), reason (None for an inclusion, else why not)."""
     from scipy import ndimage
+    from skimage.measure import regionprops
     from skimage.segmentation import watershed
 
     B = background(X, Y)
@@ -582,6 +586,10 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         markers[r, c] = i + 1
     seg_mask = ((Cs > 2 * f * sigma_c) & valid) | mask & valid | (ndimage.binary_dilation(markers > 0) & valid)
     labels = watershed(-Cs, markers, mask=seg_mask)
+    # each segment's excess-weighted centroid (as regionprops measures it) starts its fit
+    with np.errstate(invalid="ignore", divide="ignore"):
+        start = {rp.label: rp.centroid_weighted for rp in regionprops(labels, intensity_image=np.clip(Cs, 0, None))}
+    start = {k: v for k, v in start.items() if np.all(np.isfinite(v))}   # a segment with no excess: its marker
     clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
     fitted = {}
     for cl in range(1, n_cl + 1):
@@ -589,7 +597,10 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         if not members:
             continue
         support = ndimage.binary_dilation(clusters == cl, iterations=max(1, int(round(2.0 / h)))) & valid
-        guess = [[xs[kept[i][1]], ys[kept[i][0]], *templates[best[kept[i]]][:2]] for i in members]
+        guess = []
+        for i in members:
+            r, c = start.get(i + 1, kept[i])
+            guess.append([xs[0] + h * float(c), ys[0] + h * float(r), *templates[best[kept[i]]][:2]])
         fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
         for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members

@@ -154,9 +154,11 @@ def cmd_scan(args):
 def _print_detections(found, path, *, candidates=False):
     """Print detections (a DetectionResult or a list of Inclusion) and, for a
     simulated scan, the score naming each missed ball and each false detection."""
+    import maps
     from maps import read_meta
     if not len(found):
-        print("No inclusions detected.")
+        note = maps.load(path).metadata.get("detection", "") if read_meta(path)["has_map"] else ""
+        print(f"No detection: {note[len('none: '):]}." if note.startswith("none: ") else "No inclusions detected.")
     else:
         print(f"{len(found)} inclusion(s):")
         print("   #   x (mm)   y (mm)   diameter (mm)     depth (mm)   peak (N/mm)  contrast  area (mm^2)    SNR")
@@ -246,7 +248,7 @@ def cmd_map(args):
     print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {cfg['map']['spacing_mm']:g} mm "
           f"from {m.metadata['samples_used']} samples (noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, "
           f"smoothing {m.metadata['smoothing']:.4g}) -> {args.scan}")
-    _print_detections(found, args.scan)
+    _print_detections(found if found is not None else [], args.scan)
     return 0
 
 
@@ -278,7 +280,10 @@ def cmd_detect(args):
     u = s.usable
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
-    found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
+    try:
+        found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
+    except ValueError as exc:
+        raise BadInput(f"{args.scan}: {exc}") from None
     stored, why = False, "the file has no map yet"
     if meta["has_map"]:
         try:   # best effort: the detections are printed whatever happens

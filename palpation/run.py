@@ -373,8 +373,11 @@ def build_results(samples: scanfile.Samples, cfg):
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=cfg["map"]["spacing_mm"],
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
         if min(m.stiffness.shape) > 1:      # a single row or column: a 1-D map, nothing to detect in
-            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
-                                           samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
+            try:
+                found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
+                                               samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
+            except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
+                m.metadata["detection"] = f"none: {exc}"
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
             height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],

@@ -14,7 +14,6 @@ from maps.forcedepth import bin_force_depth, fit_force_depth
 from palpation import config, run
 from palpation.errors import RunFailed
 from palpation.procedure import ForceSensor, ProbeSettings, SurfacePredictor
-from stage.phantom import Phantom
 from tests.helpers import cli, one_line_error, small_config
 
 QUIET = open(os.devnull, "w")

@@ -1,5 +1,4 @@
 """GRBL and LC3 drivers: exact byte exchanges, and sessions against the protocol fakes."""
-import logging
 import threading
 import time
 
