@@ -108,7 +108,8 @@ class DetectParams:
     candidate_sigma : peaks from this significance on are candidates (masked from the
         background, listed by ``palpation detect --candidates``); a threshold_sigma
         below it lowers it too.
-    min_diameter_mm : a smaller fitted ball is a stiff spot of the silicone, mm.
+    min_diameter_mm : a smaller fitted ball is a stiff spot of the silicone (the bump model is
+        calibrated on balls from 3 mm), mm.
     max_diameter_mm, max_depth_mm : a fitted ball larger or deeper than these is the
         silicone's slow variation (the bump model is calibrated on balls of 3-13 mm
         at 0.5-3 mm), mm.
@@ -120,7 +121,7 @@ class DetectParams:
 
     threshold_sigma: float = 5.0
     candidate_sigma: float = 3.5
-    min_diameter_mm: float = 2.5
+    min_diameter_mm: float = 3.0
     max_diameter_mm: float = 16.0
     max_depth_mm: float = 4.0
     trend_mm: float = 15.0

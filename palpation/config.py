@@ -164,7 +164,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "detect": {
         "threshold_sigma": Key(5.0, "an inclusion's matched-filter significance, in sigmas of the sample noise", "float", _pos),
         "candidate_sigma": Key(3.5, "peaks from this significance on are candidates (masked from the background; detect --candidates)", "float", _pos),
-        "min_diameter_mm": Key(2.5, "a smaller fitted ball is a stiff spot of the silicone, not an inclusion, mm", "float", _nonneg),
+        "min_diameter_mm": Key(3.0, "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", "float", _nonneg),
         "max_diameter_mm": Key(16.0, "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", "float", _pos),
         "max_depth_mm": Key(4.0, "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", "float", _pos),
         "trend_mm": Key(15.0, "the background trend gains one polynomial degree per this length of field (at most cubic), mm", "float", _pos),
