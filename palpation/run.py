@@ -681,7 +681,10 @@ def dry_run(cfg):
     from .hardware import make_stage
     stage = make_stage(cfg, None)
     plan, levels = validate_job(cfg, stage.limits)
-    pr = price(cfg, stage.motion)
+    try:
+        pr = price(cfg, stage.motion)
+    except HardwareError as exc:   # a target the checks before could not foresee
+        raise BadInput(f"{cfg.source}: the plan cannot run: {exc}") from None
     return {"points": pr.points, "grid": f"{plan.shape[1]} x {plan.shape[0]}", "path_length_mm": pr.path_length_mm,
             "predicted_duration_s": pr.duration_s, "motion_s": pr.motion_s, "limits": stage.limits.as_list(),
             "z_travel_mm": levels.travel, "z_indent_mm": levels.indent, "exact": pr.exact,
