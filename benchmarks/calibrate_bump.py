@@ -99,7 +99,12 @@ def main(quick: bool = False, write: bool = True) -> bool:
             _, smp = scan(s, SIZE, [], Path(d) / "f.h5", phantom={"spikes": 12, "nonuniformity": 0.08})
             res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model,
                                     threshold_sigma=1e9)
-            big = [c.snr for c in res.candidates if c.reason == "below threshold_sigma"]   # would pass every other test
+            # the threshold is checked first, so every candidate says "below": judge the
+            # rest here, as the detector would
+            x, y, _ = usable(smp)
+            big = [c.snr for c in res.candidates
+                   if p.min_diameter_mm <= c.diameter_mm <= p.max_diameter_mm and c.depth_mm <= p.max_depth_mm
+                   and x.min() <= c.center_mm[0] <= x.max() and y.min() <= c.center_mm[1] <= y.max()]
             worst = max([worst] + big)
         print(f"  inclusion-free seeds {free_seeds[0]}-{free_seeds[-1]}: strongest false candidate of "
               f"plausible size and depth at {worst:.2f} sigma (threshold_sigma {p.threshold_sigma:g})")
