@@ -186,21 +186,45 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     kx, ky = min(3, nx - 1), min(3, ny - 1)
     spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s)
     xf, yf = _axis(x0, xs[-1], spacing_mm), _axis(y0, ys[-1], spacing_mm)
+    jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
+    inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
     M = spline(yf, xf)
+    method = "RectBivariateSpline on the sample lattice (RBF gap fill)"
+    nodes = spline(ys, xs)
+    if not _within_nodes(M, nodes, jn, inn, sigma):
+        # FITPACK's regrid can put a knot at every node near an edge, where the
+        # spline then has more freedom than data and swings between the nodes
+        # (seen: +-10 N/mm over samples of 0.13-0.41). Its values at the nodes are
+        # sound; the interpolating spline through them is well posed.
+        M = RectBivariateSpline(ys, xs, nodes, kx=ky, ky=kx, s=0)(yf, xf)
+        method = "RectBivariateSpline on the sample lattice (RBF gap fill), interpolated through its node values"
+        if not _within_nodes(M, nodes, jn, inn, sigma):
+            raise ValueError("the spline through the samples is unstable (it swings far beyond them between "
+                             "the nodes); try a larger smoothing")
     # inside: measured nodes, and single gaps with measured nodes on both sides (an
     # interior flagged point); never beyond the measured area's edge
     pad = np.pad(measured, 1)
     lr = pad[1:-1, :-2] & pad[1:-1, 2:]
     ud = pad[:-2, 1:-1] & pad[2:, 1:-1]
     inside_node = measured | lr | ud
-    jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
-    inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
     inside = inside_node[np.ix_(jn, inn)]
     M[~inside] = np.nan
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=int(ok.sum()),
-                method="RectBivariateSpline on the sample lattice (RBF gap fill)")
+                method=method)
     return StiffnessMap(xf, yf, M, meta)
+
+
+def _within_nodes(M, nodes, jn, inn, sigma) -> bool:
+    """Whether every map pixel lies within the values of the nodes around it (the 5 x 5
+    nodes about its nearest), widened by their range and 3 sigma: a cubic through
+    the nodes overshoots by a fraction of their range, an unstable fit by far more."""
+    from scipy import ndimage
+    lo = ndimage.minimum_filter(nodes, size=5, mode="nearest")
+    hi = ndimage.maximum_filter(nodes, size=5, mode="nearest")
+    pad = (hi - lo) + 3 * (sigma if np.isfinite(sigma) else 0.0)
+    lo, hi = (lo - pad)[np.ix_(jn, inn)], (hi + pad)[np.ix_(jn, inn)]
+    return bool(np.all((M >= lo) & (M <= hi)))
 
 
 def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> StiffnessMap:
@@ -224,9 +248,14 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> Stiff
     spline = UnivariateSpline(tz, z, k=3, s=s)
     fine = _axis(grid[0], grid[-1], spacing_mm)
     values = spline(fine)
+    near = np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)
+    nodes = spline(grid)[None, :]
+    if not _within_nodes(values[None, :], nodes, [0], near, sigma):   # as in build_map
+        from scipy.interpolate import make_interp_spline
+        values = make_interp_spline(grid, nodes[0], k=3)(fine)
     pad = np.pad(measured, 1)
     inside_node = measured | (pad[:-2] & pad[2:])
-    values[~inside_node[np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)]] = np.nan
+    values[~inside_node[near]] = np.nan
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=len(kv),
                 method="UnivariateSpline along the one line of samples")

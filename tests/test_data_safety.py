@@ -62,6 +62,9 @@ def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path)
                      ("detect", out)):
             r = cli(*args)
             if args[0] == "detect":   # a reader: it prints, and does not store while a scan writes
+                assert r.returncode == 2 and "too small to tell" in r.stderr   # 5 points: no field yet
+                wait_for(lambda: measured(out) >= 17 * 7 + 1)
+                r = cli(*args)
                 assert r.returncode == 0 and "not stored" in r.stdout
                 continue
             line = one_line_error(r)
