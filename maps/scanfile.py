@@ -43,6 +43,7 @@ import os
 import shutil
 import socket
 import stat
+import struct
 import tempfile
 import warnings
 import zlib
@@ -112,6 +113,16 @@ class ScanFileError(ValueError):
 
 class FileBusy(ScanFileError):
     """Another live process is writing the file."""
+
+
+class ScanFileMoved(ScanFileError):
+    """The scan file was renamed or deleted under a running scan. ``where`` is the file
+    that now holds every finished point (its new name, or the copy restored in its
+    place), or None."""
+
+    def __init__(self, message: str, where: Path | None):
+        super().__init__(message)
+        self.where = where
 
 
 class ScanFileWarning(UserWarning):
@@ -262,8 +273,23 @@ def _fsync_dir(path: Path):
         pass
 
 
-def _tmp_pattern(target: Path) -> str:
-    return f"{target.name}.*.tmp"
+def _tmp_prefix(target: Path) -> str:
+    return f"{target.name}.palpation-{os.getpid()}-"
+
+
+def _stale_tmps(target: Path):
+    """Temporary files of ``target`` left by writers of this host that are gone (named
+    ``<file>.palpation-<pid>-<random>.tmp``: nobody else's file matches)."""
+    for tmp in target.parent.glob(f"{target.name}.palpation-*-*.tmp"):
+        pid = tmp.name[len(target.name) + len(".palpation-"):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            yield tmp
+        except OSError:   # alive, someone else's
+            pass
 
 
 def _atomic_replace(path, build, need_bytes: int) -> None:
@@ -272,7 +298,7 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
     target = resolve(path)
     check_space(target, need_bytes)
     old = os.stat(target) if target.exists() else None
-    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(target), suffix=".tmp", dir=target.parent)
     os.close(fd)
     try:
         build(tmp)
@@ -286,6 +312,9 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
             os.chmod(tmp, 0o666 & ~_umask())
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        held = _HELD.get(target)
+        if held is not None:   # the new inode is locked before it takes the name
+            held.relock(tmp)
         os.replace(tmp, target)
         _fsync_dir(target)
     except BaseException:
@@ -303,14 +332,44 @@ def _boot_id() -> str:
         return ""
 
 
+#: struct flock (Linux, 64-bit off_t): l_type, l_whence, l_start, l_len, l_pid
+_FLOCK = "hhqqi4x"
+#: open-file-description locks (Linux): owned by one open file, so h5py or a Recorder
+#: opening and closing the same file in this process never drops them
+_OFD_SETLK = getattr(fcntl, "F_OFD_SETLK", None)
+_OFD_GETLK = getattr(fcntl, "F_OFD_GETLK", None)
+#: this process's WriterLocks by target (the kernel's locks are per process too)
+_HELD: dict = {}
+
+
+def _flock(kind) -> bytes:
+    return struct.pack(_FLOCK, kind, os.SEEK_SET, 0, 0, 0)
+
+
+def _write_locked_elsewhere(fd, ofd: bool) -> bool:
+    """Whether another process (another open file, for ``ofd``) holds a lock on ``fd``'s
+    file: asked, not taken, so a look never blocks a writer, and read-only will do."""
+    cmd = _OFD_GETLK if ofd else fcntl.F_GETLK
+    if cmd is None:
+        return False
+    got = fcntl.fcntl(fd, cmd, _flock(fcntl.F_WRLCK))
+    return struct.unpack(_FLOCK, got)[0] != fcntl.F_UNLCK
+
+
 class WriterLock:
     """Exclusive right to write a scan file, for one command's whole run.
 
-    A POSIX record lock (``fcntl.lockf``, which NFS passes between hosts too) on
-    ``<target>.lock``, holding who took it. The kernel drops the lock when its process
-    ends, however it ends, so a lock left by a dead writer, a previous boot or a crashed
-    host is no lock at all. Entering also removes the temporary files a killed writer
-    may have left beside the file (no one else can be writing them).
+    Two locks, both released by the kernel when their process ends, however it ends (so
+    a lock left by a dead writer, a previous boot or a crashed host is no lock at all):
+
+    - a POSIX record lock (``fcntl.lockf``, which NFS passes between hosts too) on
+      ``<target>.lock``, which holds who took it (pid, host, command, since when);
+    - a lock on the scan file itself (an open-file-description lock, on Linux), which
+      goes with the file when it is renamed or reached by a hard link: a second writer
+      under another name is refused too. It is moved to each new version of the file
+      (``relock``) before that version takes the name.
+
+    Entering also removes the temporary files this file's dead writers left beside it.
     """
 
     def __init__(self, path, command: str):
@@ -318,10 +377,17 @@ class WriterLock:
         self.lock_path = self.target.with_name(self.target.name + ".lock")
         self.command = command
         self._fd = None
+        self._data_fd = None
 
     def __enter__(self):
+        if self.target in _HELD:
+            raise FileBusy(f"{self.target}: is already being written by this process")
         for _ in range(10):
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            except OSError as exc:
+                raise ScanFileError(f"{self.target}: cannot write beside it ({self.lock_path}: "
+                                    f"{exc.strerror}); write the scan file somewhere writable") from None
             try:
                 fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
@@ -341,27 +407,79 @@ class WriterLock:
             os.close(fd)
         else:
             raise FileBusy(f"{self.target}: its lock file keeps changing; another writer is starting")
+        if not _is_holder_record(os.pread(fd, 4096, 0)):
+            os.close(fd)
+            raise ScanFileError(f"{self.lock_path}: exists and is not a palpation lock file; move it away "
+                                "(palpation keeps the name of who writes the scan file there)")
+        self._fd = fd
+        try:
+            if self.target.exists():
+                self.relock(self.target)
+        except BaseException:
+            self._release()
+            raise
         info = {"pid": os.getpid(), "host": socket.gethostname(), "boot_id": _boot_id(), "since": now_iso(),
                 "command": self.command}
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(info).encode(), 0)
-        self._fd = fd
-        for stale in self.target.parent.glob(_tmp_pattern(self.target)):
+        _HELD[self.target] = self
+        for stale in _stale_tmps(self.target):
             try:
                 stale.unlink()
             except OSError:
                 pass
         return self
 
-    def __exit__(self, *exc):
-        if self._fd is not None:
+    def relock(self, path) -> None:
+        """Hold the file-identity lock on ``path`` (the file, or its next version) instead."""
+        try:
+            fd = os.open(path, os.O_RDWR)
+            kind = fcntl.F_WRLCK
+        except PermissionError:   # a read-only file, replaced (not written) by a rewrite
+            fd = os.open(path, os.O_RDONLY)
+            kind = fcntl.F_RDLCK
+        if _OFD_SETLK is not None:
             try:
-                os.unlink(self.lock_path)   # while still holding it; waiters check the inode
-            except OSError:
-                pass
-            os.close(self._fd)
-            self._fd = None
+                fcntl.fcntl(fd, _OFD_SETLK, _flock(kind))
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno not in (errno.EACCES, errno.EAGAIN):
+                    raise
+                raise FileBusy(f"{self.target}: is being written by another process under another name "
+                               "(the file was renamed while scanning, or is a hard link); wait for it to "
+                               "finish or stop it first") from None
+        if self._data_fd is not None:
+            os.close(self._data_fd)
+        self._data_fd = fd
+
+    def _release(self):
+        for attr in ("_data_fd", "_fd"):
+            fd = getattr(self, attr)
+            if fd is not None:
+                if attr == "_fd":
+                    try:
+                        os.unlink(self.lock_path)   # while still holding it; waiters check the inode
+                    except OSError:
+                        pass
+                os.close(fd)
+                setattr(self, attr, None)
+
+    def __exit__(self, *exc):
+        if _HELD.get(self.target) is self:
+            del _HELD[self.target]
+        self._release()
         return False
+
+
+def _is_holder_record(raw: bytes) -> bool:
+    """Empty (new) or a holder record of ours."""
+    if not raw.strip():
+        return True
+    try:
+        info = json.loads(raw.decode())
+    except (UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(info, dict) and {"pid", "command"} <= set(info)
 
 
 def _read_holder(fd) -> str:
@@ -369,30 +487,31 @@ def _read_holder(fd) -> str:
         info = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
         return (f"pid {info.get('pid', '?')} on {info.get('host', '?')} ({info.get('command', '?')}, "
                 f"since {info.get('since', '?')})")
-    except (OSError, ValueError):
+    except (OSError, ValueError, AttributeError):
         return "another process"
 
 
 def writer(path) -> str | None:
-    """Who holds the write lock of ``path`` now (a description), or None."""
+    """Who holds the write lock of ``path`` now (a description), or None. Only asks the
+    kernel (F_GETLK): a read-only look, which never holds up a writer."""
     try:
         target = Path(os.path.realpath(path))
     except OSError:
         return None
     lock_path = target.with_name(target.name + ".lock")
-    try:
-        fd = os.open(lock_path, os.O_RDWR)
-    except OSError:
-        return None          # no lock file: no writer (every writer makes one)
-    try:
+    for where, ofd in ((lock_path, False), (target, True)):
         try:
-            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fd = os.open(where, os.O_RDONLY)
         except OSError:
-            return _read_holder(fd)
-        fcntl.lockf(fd, fcntl.LOCK_UN)
-        return None
-    finally:
-        os.close(fd)
+            continue          # no lock file: no writer by this name (every writer makes one)
+        try:
+            if _write_locked_elsewhere(fd, ofd):
+                return _read_holder(fd) if not ofd else "another process, under another name"
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+    return None
 
 
 # -- creating ------------------------------------------------------------------------------
@@ -582,6 +701,55 @@ class Recorder:
         self._pending.append((i, vals))
         if len(self._pending) >= self.field_every:
             self._flush_fields()
+        self._check_place()
+
+    def _check_place(self):
+        """Raise ScanFileMoved when the file under ``path`` is no longer the one being
+        written (renamed, deleted, replaced): the points so far are kept, and said where."""
+        mine = os.fstat(self._fd)
+        try:
+            there = os.stat(self.path)
+        except FileNotFoundError:
+            there = None
+        if there is not None and (there.st_dev, there.st_ino) == (mine.st_dev, mine.st_ino):
+            return
+        self._flush_fields()
+        n = int(self.done().sum())
+        if mine.st_nlink > 0:
+            try:
+                where = Path(os.readlink(f"/proc/self/fd/{self._fd}"))
+            except OSError:
+                where = None
+            raise ScanFileMoved(f"{self.path}: was moved away during the scan" +
+                                (f" (to {where}); its {n} finished points went with it" if where else
+                                 f"; its {n} finished points went with it"), where)
+        dest = self.path if there is None else self.path.with_name(self.path.stem + ".recovered" + self.path.suffix)
+        try:
+            self._restore(dest)
+        except OSError as exc:
+            raise ScanFileMoved(f"{self.path}: was deleted during the scan, and its {n} finished points could not "
+                                f"be restored ({exc.strerror or exc})", None) from None
+        raise ScanFileMoved(f"{self.path}: was deleted during the scan; its {n} finished points are restored "
+                            f"to {dest}", dest)
+
+    def _restore(self, dest: Path):
+        """Copy the (unlinked) file being written to ``dest``, which must not exist."""
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(dest), suffix=".tmp", dir=dest.parent)
+        try:
+            size, off = os.fstat(self._fd).st_size, 0
+            while off < size:
+                chunk = os.pread(self._fd, min(1 << 20, size - off), off)
+                if not chunk:
+                    break
+                os.write(fd, chunk)
+                off += len(chunk)
+            os.fchmod(fd, 0o666 & ~_umask())
+            os.fsync(fd)
+            os.link(tmp, dest)   # never over a file that appeared there meanwhile
+            _fsync_dir(dest)
+        finally:
+            os.close(fd)
+            os.unlink(tmp)
 
     def _flush_fields(self):
         for i, vals in self._pending:

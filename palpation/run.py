@@ -467,6 +467,7 @@ class _Scan:
         self.reason = None
         self.bug = None
         self.limited = False      # stopped at the force limit (on_force_limit = "stop")
+        self.moved = None         # the file was renamed or deleted under the scan (ScanFileMoved)
 
     def _load(self, rec):
         """Points already recorded (a resumed scan) are done, and seed the surface prediction."""
@@ -496,6 +497,9 @@ class _Scan:
             self.reason = f"hardware fault: {exc}" + self.ex.retract()
         except OSError as exc:   # the scan file (disk full, gone): the points before are on disk
             self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self.ex.retract()
+        except scanfile.ScanFileMoved as exc:
+            self.moved = exc
+            self.reason = str(exc) + self.ex.retract()
         except Exception as exc:   # a bug: the stage is still made safe and the file marked
             self.bug = exc
             self.reason = f"internal error: {type(exc).__name__}: {exc}" + self.ex.retract()
@@ -515,7 +519,11 @@ class _Scan:
         self.ex.do(Move(z=self.levels.travel, feed=s.feed_mm_min, kind="travel"))
         while (step := self.plan.next_step(self.history)) is not None:
             res = self.ex.run(self.procedure(step.x, step.y, self.ctx))
-            rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
+            try:
+                rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
+            except scanfile.ScanFileMoved:   # recorded, in the file wherever it went
+                self.history[step.index] = res
+                raise
             self.history[step.index] = res
             self.ctx.predictor.add(step.x, step.y, res.surface_z)
             self.measured_now += 1
@@ -573,12 +581,16 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                 except Exception:   # closing a port that already failed
                     pass
         if scan.reason:
-            _mark_interrupted(out, scan.reason)
+            kept = out if scan.moved is None else scan.moved.where
+            if kept is not None and Path(kept) == target:   # not a file moved out of our lock's name
+                _mark_interrupted(out, scan.reason)
             if scan.bug is not None:
                 raise scan.bug
             hint = (" (or set [probe] on_force_limit = \"skip\" to flag such points and go on)" if scan.limited else "")
-            raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {out}; "
-                            f"resume with: {_resume_hint(cfg, out)}{hint}{_line_report(stage, loadcells)}")
+            if kept is None:
+                raise RunFailed(f"scan stopped: {scan.reason}{_line_report(stage, loadcells)}")
+            raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {kept}; "
+                            f"resume with: {_resume_hint(cfg, kept)}{hint}{_line_report(stage, loadcells)}")
         m, found = _finish(out, cfg, len(plan))
         if picture is not None and m is not None:
             from maps.plots import plot_heatmap
@@ -618,11 +630,11 @@ def _finish(out: Path, cfg, n: int):
         why = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
         _mark_interrupted(out, f"{why} while building the map")
         raise RunFailed(f"{why} while building the map; all {n} points are kept in {out}; build the map with: "
-                        f"palpation map {shlex.quote(str(out))}") from None
+                        f"palpation map {_shell_arg(out)}") from None
     except OSError as exc:
         _mark_interrupted(out, f"could not store the map ({exc.strerror or exc})")
         raise RunFailed(f"could not store the map in {out} ({exc.strerror or exc}); all {n} points are kept; "
-                        f"build the map later with: palpation map {shlex.quote(str(out))}") from None
+                        f"build the map later with: palpation map {_shell_arg(out)}") from None
     except Exception as exc:   # a bug in the map or the detector: the points are safe, say so
         _mark_interrupted(out, f"internal error while building the map: {type(exc).__name__}: {exc}")
         raise
@@ -635,9 +647,15 @@ def _line_report(*devices) -> str:
     return f" [serial lines: {'; '.join(parts)}]" if parts else ""
 
 
+def _shell_arg(path) -> str:
+    """``path`` as one shell word that no command reads as an option."""
+    p = str(path)
+    return shlex.quote("./" + p if p.startswith("-") else p)
+
+
 def _resume_hint(cfg, out: Path) -> str:
-    parts = ["palpation", "scan"] + ([] if cfg.source == "<defaults>" else [cfg.source]) + ["-o", str(out), "--resume"]
-    return " ".join(shlex.quote(p) for p in parts)
+    config = [] if cfg.source == "<defaults>" else [_shell_arg(cfg.source)]
+    return " ".join(["palpation", "scan", *config, "-o", _shell_arg(out), "--resume"])
 
 
 def _is_terminal(stream) -> bool:
@@ -658,7 +676,7 @@ def _mark_interrupted(out: Path, reason: str):
     the lock, released with the process, then tells readers the writer is gone)."""
     try:
         scanfile.set_status(out, f"interrupted: {reason}", end=True)
-    except OSError:
+    except (OSError, scanfile.ScanFileError):
         pass
 
 

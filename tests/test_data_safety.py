@@ -94,6 +94,109 @@ def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
     assert maps.read_meta(out)["status"] == "complete"
 
 
+def test_a_file_renamed_under_a_scan_stops_it_and_keeps_every_point_there(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out, moved = tmp_path / "mv.h5", tmp_path / "moved.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    wait_for(lambda: measured(out) >= 5)
+    os.rename(out, moved)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1, err
+    line = err.strip().splitlines()[-1]
+    assert f"was moved away during the scan (to {moved})" in line
+    n = measured(moved)
+    assert f"{n} of {N_SMALL} points kept in {moved}; resume with: palpation scan {cfg} -o {moved} --resume" in line
+    assert not out.exists() and not list(tmp_path.glob("*.tmp"))
+    r = cli("scan", cfg, "-o", moved, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert f"{N_SMALL} points ({N_SMALL - n} this run)" in r.stdout
+
+
+def test_a_file_deleted_under_a_scan_is_restored_with_its_points(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out = tmp_path / "d.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    wait_for(lambda: measured(out) >= 5)
+    out.unlink()
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1, err
+    line = err.strip().splitlines()[-1]
+    n = measured(out)
+    assert n >= 5 and f"was deleted during the scan; its {n} finished points are restored to {out}" in line
+    assert maps.read_meta(out)["status"].startswith("interrupted: ")
+    assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
+    assert maps.read_samples(out).done.all()
+
+
+def test_a_hard_link_to_a_file_being_scanned_is_refused(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.02)
+    out, link = tmp_path / "a.h5", tmp_path / "b.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot")
+    try:
+        wait_for(lambda: measured(out) >= 5)
+        os.link(out, link)
+        for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
+            line = one_line_error(cli(*args))
+            assert "is being written by another process under another name" in line, args
+        assert "running (another process, under another name" in cli("info", link).stdout
+        assert os.stat(link).st_ino == os.stat(out).st_ino
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+
+
+def test_looking_at_a_file_never_takes_its_lock(tmp_path):
+    """`info` asks the kernel who holds the lock (F_GETLK), read-only: a writer
+    starting meanwhile is never refused, and a read-only view sees a live writer."""
+    cfg = small_config(tmp_path)
+    out = tmp_path / "a.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    poll = subprocess.Popen([sys.executable, "-c", f"""
+import time
+from maps import scanfile
+t = time.monotonic()
+while time.monotonic() - t < 8:
+    assert scanfile.writer({str(out)!r}) is None
+"""])
+    try:
+        for _ in range(40):
+            with scanfile.WriterLock(out, "test"):
+                pass
+    finally:
+        poll.wait(timeout=60)
+    assert poll.returncode == 0
+    with scanfile.WriterLock(out, "test"):
+        code = ("import os; from maps import scanfile; "
+                f"fd = os.open({str(out)!r} + '.lock', os.O_RDONLY); print(scanfile.writer({str(out)!r}))")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert f"pid {os.getpid()}" in r.stdout and "(test, since" in r.stdout, r.stderr
+
+
+def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "scan.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    notes, backup = tmp_path / "scan.h5.notes.tmp", tmp_path / "scan.h5.backup.tmp"
+    notes.write_text("notes")
+    backup.write_bytes(out.read_bytes())
+    dead = tmp_path / "scan.h5.palpation-999999999-abc.tmp"      # a dead writer's: ours to clean
+    dead.write_text("")
+    assert cli("map", out).returncode == 0
+    assert notes.read_text() == "notes" and backup.exists() and not dead.exists()
+    mine = tmp_path / "scan.h5.lock"
+    mine.write_text("my own notes about the lock\n")
+    line = one_line_error(cli("map", out))
+    assert "scan.h5.lock: exists and is not a palpation lock file; move it away" in line
+    assert mine.read_text() == "my own notes about the lock\n"
+
+
+def test_a_resume_hint_for_a_name_like_an_option_can_be_pasted(tmp_path):
+    faulty = small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 40\n", name="f.toml")
+    r = cli("scan", faulty, "-o=-dash.h5", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 1
+    assert r.stderr.strip().endswith(f"resume with: palpation scan {faulty} -o ./-dash.h5 --resume")
+
+
 def test_output_paths_that_would_destroy_something_are_refused(tmp_path):
     cfg = small_config(tmp_path)
     line = one_line_error(cli("scan", cfg, "-o", tmp_path / "data.png"))
