@@ -139,6 +139,9 @@ class DetectParams:
         for name in ("trend_mm", "background_mm", "max_diameter_mm", "max_depth_mm"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.min_diameter_mm >= self.max_diameter_mm:
+            raise ValueError(f"min_diameter_mm ({self.min_diameter_mm:g}) must be below max_diameter_mm "
+                             f"({self.max_diameter_mm:g}), or nothing can ever be detected")
 
 
 class Trend:
@@ -222,6 +225,9 @@ def _smooth_residual(R, free, sigma_c, scale_px):
     over the free nodes, spikes (beyond CLIP_SIGMA) left out: the drift under and
     around the masked candidates is interpolated from the tissue around them."""
     from scipy import ndimage
+    # beyond twice the field a wider Gaussian is the same weighted mean (and its
+    # kernel, 4 sigma each way, only costs memory and time)
+    scale_px = min(scale_px, 2.0 * max(R.shape))
     use = free & (np.abs(R) <= CLIP_SIGMA * sigma_c)
     w = ndimage.gaussian_filter(use.astype(float), scale_px, mode="constant")
     num = ndimage.gaussian_filter(np.where(use, R, 0.0), scale_px, mode="constant")
@@ -422,7 +428,8 @@ def _implausible(ball, p: DetectParams, box) -> str | None:
     x0, y0, d, z = ball
     if d > p.max_diameter_mm or z > p.max_depth_mm:
         return "larger or deeper than max_diameter_mm / max_depth_mm"
-    if not (box[0] <= x0 <= box[1] and box[2] <= y0 <= box[3]):
+    m = d / 4   # a ball on the scan's edge or corner shows enough of its bump to fit
+    if not (box[0] - m <= x0 <= box[1] + m and box[2] - m <= y0 <= box[3] + m):
         return "centre outside the scan"
     return None
 
@@ -644,7 +651,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
 
 # -- scoring -------------------------------------------------------------------------
 
-def score(found, truth: list[dict], *, match_mm: float | None = None) -> dict:
+def score(found, truth: list[dict], *, match_mm: float | None = None, region=None) -> dict:
     """Recall, precision, centre and diameter errors of detections against truth.
 
     A detection matches a true inclusion when its centre lies within that ball's radius
@@ -658,8 +665,17 @@ def score(found, truth: list[dict], *, match_mm: float | None = None) -> dict:
     found : iterable of Inclusion (a DetectionResult is one)
     truth : list of dict with ``center_mm`` [x, y] and ``diameter_mm`` (``depth_mm``
         optional), mm.
+    region : (x0, x1, y0, y1), optional
+        The scanned area, mm: true balls centred outside it (beyond a quarter diameter,
+        as the detector allows) are not counted; ``outside`` says how many.
     """
     found = list(found)
+    outside = 0
+    if region is not None:
+        x0, x1, y0, y1 = region
+        keep = [t for t in truth if x0 - t["diameter_mm"] / 4 <= t["center_mm"][0] <= x1 + t["diameter_mm"] / 4
+                and y0 - t["diameter_mm"] / 4 <= t["center_mm"][1] <= y1 + t["diameter_mm"] / 4]
+        outside, truth = len(truth) - len(keep), keep
     pairs = []
     for i, t in enumerate(truth):
         for j, d in enumerate(found):
@@ -687,7 +703,7 @@ def score(found, truth: list[dict], *, match_mm: float | None = None) -> dict:
     return {
         "recall": nm / nt if nt else None,
         "precision": nm / nd if nd else None,
-        "true": nt, "detected": nd, "matched": nm,
+        "true": nt, "detected": nd, "matched": nm, "outside": outside,
         "mean_center_error_mm": mean("center_error_mm"),
         "mean_diameter_error_mm": mean("diameter_error_mm"),
         "mean_abs_diameter_error_mm": mean("diameter_error_mm", abs),

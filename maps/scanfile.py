@@ -825,6 +825,10 @@ def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_m
             write_surface(f, surface_map)
         if detections is not None:
             write_inclusions(f, detections)
+        if stiffness_map is not None:   # a new map: what the old one had and this one has not goes
+            for name, new in (("inclusions", detections), ("surface", surface_map)):
+                if new is None and name in e:
+                    del e[name]
     extra = sum(m.stiffness.nbytes + m.x.nbytes + m.y.nbytes for m in (stiffness_map, surface_map) if m is not None)
     rewrite(path, edit, extra_bytes=extra + 64 * 1024)
 

@@ -32,7 +32,10 @@ class StiffnessMap:
 
     @property
     def spacing_mm(self) -> float:
-        return float(self.x[1] - self.x[0]) if len(self.x) > 1 else float("nan")
+        for axis in (self.x, self.y):   # a one-column map has its spacing along y
+            if len(axis) > 1:
+                return float(axis[1] - axis[0])
+        return float("nan")
 
 
 def _lattice_step(v):
@@ -87,9 +90,10 @@ def map_shape(x, y, spacing_mm: float, step_mm: float | None = None) -> tuple[in
     ny = int(np.floor(span_y / spacing_mm + 1e-9)) + 1
     pixels = nx * ny
     if pixels > MAX_MAP_PIXELS:
-        raise ValueError(f"a map of {span_x:g} x {span_y:g} mm at spacing {spacing_mm:g} mm is {nx} x {ny} = {pixels:.3g} "
-                         f"pixels, over the limit of {MAX_MAP_PIXELS:.0e}: use a larger [map] spacing_mm "
-                         f"(or palpation map --spacing-mm), e.g. {max(spacing_mm, np.sqrt(span_x * span_y / 1e6)):.2g}")
+        fits = spacing_mm * np.sqrt(pixels / (MAX_MAP_PIXELS / 4))   # a quarter of the limit
+        raise ValueError(f"a map of {span_x:g} x {span_y:g} mm at spacing {spacing_mm:g} mm is {nx:,} x {ny:,} = {pixels:,} "
+                         f"pixels, over the limit of {MAX_MAP_PIXELS:,}: use a larger [map] spacing_mm "
+                         f"(or palpation map --spacing-mm), e.g. {float(f'{fits:.2g}'):g}")
     need = 4 * 8 * pixels        # the map, its mask and the spline's evaluation
     avail = _available_memory()
     if need > 0.5 * avail:
@@ -149,6 +153,9 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
         raise ValueError(f"need at least 4 usable samples for a map, got {int(ok.sum())}")
     xv, yv, kv = x[ok], y[ok], k[ok]
     h = float(step_mm) if step_mm else min(_lattice_step(xv), _lattice_step(yv))
+    if spacing_mm > h * (1 + 1e-9):
+        raise ValueError(f"spacing_mm = {spacing_mm:g} is coarser than the samples' {h:g} mm step: the map would "
+                         f"fall between measured points; use {h:g} mm or less")
     map_shape(xv, yv, spacing_mm, h)
     x0, y0 = xv.min(), yv.min()
     nx = int(round((xv.max() - x0) / h)) + 1

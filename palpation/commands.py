@@ -102,6 +102,7 @@ def cmd_config(args):
     return 0
 
 
+@_scan_errors
 def cmd_scan(args):
     from pathlib import Path
 
@@ -175,19 +176,30 @@ def _print_detections(found, path, *, candidates=False):
     meta = read_meta(path)
     if meta["sim"]:
         from maps import score
-        sc = score(found, meta["sim"]["inclusions"])
+        sc = score(found, meta["sim"]["inclusions"], region=_scanned_region(path))
         ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
         de = "n/a" if sc["mean_diameter_error_mm"] is None else f"{sc['mean_diameter_error_mm']:+.2f} mm"
         rc = "n/a" if sc["recall"] is None else f"{sc['recall']:.2f}"
         pr = "n/a" if sc["precision"] is None else f"{sc['precision']:.2f}"
+        out = f" ({sc['outside']} true ball(s) outside the scanned area not counted)" if sc["outside"] else ""
         print(f"Against the simulation truth: recall {rc}, precision {pr}, "
-              f"mean centre error {ce}, mean diameter error {de}")
+              f"mean centre error {ce}, mean diameter error {de}{out}")
         for t in sc["missed"]:
             print(f"  missed: the {t['diameter_mm']:g} mm ball at ({t['center_mm'][0]:g}, {t['center_mm'][1]:g}) mm, "
                   f"{t.get('depth_mm', float('nan')):g} mm deep")
         for f_ in sc["false"]:
             print(f"  false detection #{f_['detection'] + 1}: {f_['diameter_mm']:.1f} mm at "
                   f"({f_['center_mm'][0]:.2f}, {f_['center_mm'][1]:.2f}) mm")
+
+
+def _scanned_region(path):
+    """(x0, x1, y0, y1) mm of the measured points, or None."""
+    from maps import read_samples
+    s = read_samples(path)
+    if not s.done.any():
+        return None
+    x, y = s.x[s.done], s.y[s.done]
+    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
 
 
 def _pm(v, s):
@@ -214,7 +226,7 @@ def _check_map_size(samples, cfg, path):
     u = samples.usable
     if u.sum() >= 4:
         try:
-            map_shape(samples.x[u], samples.y[u], cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"])
+            map_shape(samples.x[u], samples.y[u], min(cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"]), cfg["scan"]["step_mm"])
         except ValueError as exc:
             raise BadInput(f"{path}: {exc}") from None
 
@@ -230,6 +242,9 @@ def cmd_map(args):
     if args.spacing_mm is not None:
         if not (_m.isfinite(args.spacing_mm) and args.spacing_mm > 0):
             raise BadInput(f"--spacing-mm must be a positive spacing in mm, got {args.spacing_mm}")
+        if args.spacing_mm > cfg["scan"]["step_mm"]:
+            raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg['scan']['step_mm']:g} mm "
+                           f"step: the map would fall between measured points; use {cfg['scan']['step_mm']:g} or less")
         cfg["map"]["spacing_mm"] = args.spacing_mm
     if args.smoothing is not None:
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
@@ -245,7 +260,7 @@ def cmd_map(args):
             raise RunFailed(f"{args.scan}: could not store the map ({exc.strerror or exc}); the file is unchanged") from None
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
-    print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {cfg['map']['spacing_mm']:g} mm "
+    print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm "
           f"from {m.metadata['samples_used']} samples (noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, "
           f"smoothing {m.metadata['smoothing']:.4g}) -> {args.scan}")
     _print_detections(found if found is not None else [], args.scan)
@@ -298,7 +313,7 @@ def cmd_detect(args):
         out = found.to_dict(candidates=args.candidates)
         out["stored"] = bool(stored)
         if meta["sim"]:
-            out["score"] = maps.score(found, meta["sim"]["inclusions"])
+            out["score"] = maps.score(found, meta["sim"]["inclusions"], region=_scanned_region(args.scan))
         print(json.dumps(out))
     else:
         print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "

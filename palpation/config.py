@@ -102,7 +102,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "scan": {
         "x_mm": Key([0.0, 62.0], "scan region along stage X, mm", "vec2", _range),
         "y_mm": Key([0.0, 20.0], "scan region along stage Y, mm", "vec2", _range),
-        "step_mm": Key(1.0, "grid step, mm", "float", _pos),
+        "step_mm": Key(1.0, "grid step, mm", "float", _within(0.01, 1000.0)),
         "order": Key("serpentine", "visiting order", "str", choices=("serpentine", "raster")),
         "safe_z_mm": Key(2.0, "retract height above the surface for travel, mm", "float", _pos),
         "surface_z_mm": Key(10.0, "stage Z at which the probe just touches the surface, mm", "float"),
@@ -111,7 +111,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "driver": Key("sim", "sim or grbl", "str", choices=("sim", "grbl")),
         "port": Key("", "pyserial URL: /dev/ttyUSB0, socket://host:port, loop://", "str"),
         "baudrate": Key(115200, "serial baud rate", "int", _pos),
-        "feed_mm_min": Key(600.0, "feed for moves, mm/min", "float", _pos),
+        "feed_mm_min": Key(600.0, "feed for moves, mm/min", "float", _within(10.0, 60000.0)),
         "limits_mm": Key([[-5.0, 100.0], [-5.0, 100.0], [-20.0, 30.0]], "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", "limits", _limits),
         "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
         "timeout_s": Key(5.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
@@ -157,7 +157,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "surface_offset_mm": Key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm", "float"),
     },
     "map": {
-        "spacing_mm": Key(0.1, "map grid spacing, mm", "float", _pos),
+        "spacing_mm": Key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", "float", _pos),
         "smoothing": Key(-1.0, "spline smoothing; -1 = from the measured noise", "float",
                          lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic"),
     },
@@ -350,6 +350,10 @@ def _cross_checks(cfg: Config, source: str):
     for st, lc in (("stage", "grbl"), ("loadcells", "lc3")):
         if cfg[st]["driver"] == lc and not cfg[st]["port"]:
             raise BadInput(f"{source}: [{st}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
+    d = cfg["detect"]
+    if d["min_diameter_mm"] >= d["max_diameter_mm"]:
+        raise BadInput(f"{source}: [detect] min_diameter_mm = {d['min_diameter_mm']:g} must be below max_diameter_mm = "
+                       f"{d['max_diameter_mm']:g}, or nothing can ever be detected")
     size = cfg["sim.phantom"]["size_mm"]
     for i, inc in enumerate(cfg.inclusions):
         x, y = inc["center_mm"]

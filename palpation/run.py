@@ -69,7 +69,7 @@ def validate_job(cfg, stage_limits):
     try:
         plan, levels = make_plan(cfg)
         s = cfg["scan"]
-        maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]), cfg["map"]["spacing_mm"], s["step_mm"])
+        maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]), min(cfg["map"]["spacing_mm"], s["step_mm"]), s["step_mm"])
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
     st, lc = cfg["stage"]["driver"], cfg["loadcells"]["driver"]
@@ -368,9 +368,11 @@ def build_results(samples: scanfile.Samples, cfg):
     None when there are too few usable points for it)."""
     u = samples.usable
     m = found = height = None
+    # a map never coarser than its samples (a fine scan step refines the default spacing)
+    spacing = min(cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"])
     if u.sum() >= 4:
         smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
-        m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=cfg["map"]["spacing_mm"],
+        m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing,
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
         if min(m.stiffness.shape) > 1:      # a single row or column: a 1-D map, nothing to detect in
             try:
@@ -381,7 +383,7 @@ def build_results(samples: scanfile.Samples, cfg):
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
             height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
-                                    spacing_mm=cfg["map"]["spacing_mm"], step_mm=cfg["scan"]["step_mm"])
+                                    spacing_mm=spacing, step_mm=cfg["scan"]["step_mm"])
     return m, found, height
 
 

@@ -308,8 +308,8 @@ def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
 
 def test_sizes_are_checked_before_anything_is_allocated(tmp_path):
     t0 = time.monotonic()
-    line = one_line_error(cli("scan", small_config(tmp_path, extra="[scan]\nstep_mm = 0.001\n"), "--dry-run"))
-    assert "16001 x 10001" in line and "over the limit of 1,000,000" in line
+    line = one_line_error(cli("scan", small_config(tmp_path, extra="[scan]\nstep_mm = 0.01\n"), "--dry-run"))
+    assert "1601 x 1001" in line and "over the limit of 1,000,000" in line
     line = one_line_error(cli("scan", small_config(tmp_path, extra="[map]\nspacing_mm = 0.0001\n", name="m.toml"),
                               "-o", tmp_path / "m.h5"))
     assert "[map] spacing_mm" in line and "pixels" in line and not (tmp_path / "m.h5").exists()
@@ -356,7 +356,11 @@ def test_small_things(tmp_path):
     assert r.returncode == 0 and "-0.0000" not in r.stdout and "-0.000 " not in r.stdout
     for extra, needle in (("[probe]\nsettle_s = 1e300\n", "[probe] settle_s must be >= 0 and <= 600"),
                           ("[sim]\ntime_scale = 1e9\n", "[sim] time_scale must be >= 0 and <= 100"),
-                          ("[stage]\ntimeout_s = 1e12\n", "[stage] timeout_s must be > 0 and <= 3600")):
+                          ("[stage]\ntimeout_s = 1e12\n", "[stage] timeout_s must be > 0 and <= 3600"),
+                          ("[stage]\nfeed_mm_min = 1e-6\n", "[stage] feed_mm_min must be >= 10 and <= 60000"),
+                          ("[scan]\nstep_mm = 1e-300\n", "[scan] step_mm must be >= 0.01 and <= 1000"),
+                          ("[detect]\nmax_diameter_mm = 1.0\n",
+                           "[detect] min_diameter_mm = 3 must be below max_diameter_mm = 1, or nothing can ever be")):
         assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra, name="x.toml"), "--dry-run"))
 
 
@@ -387,3 +391,38 @@ def test_a_csv_with_a_bom_is_read(tmp_path):
     import json
     fit = json.loads(r.stdout)
     assert fit["kappa"] == pytest.approx(1.169, rel=1e-6) and fit["theta_c_deg"] == pytest.approx(15.21, rel=1e-6)
+
+
+def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp_path):
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    with h5py.File(out, "r") as f:
+        assert "inclusions" in f["entry"] and "surface" in f["entry"]
+    m = maps.load(out)
+    with scanfile.WriterLock(out, "test"):
+        scanfile.store_results(out, status="complete", end=False, stiffness_map=m)
+    with h5py.File(out, "r") as f:
+        assert "inclusions" not in f["entry"] and "surface" not in f["entry"] and "map" in f["entry"]
+    line = one_line_error(cli("map", out, "--spacing-mm", "30"))
+    assert "--spacing-mm 30 is coarser than the scan's 1 mm step" in line
+
+
+def test_resuming_a_damaged_file_is_one_line(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "t.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    os.truncate(out, os.path.getsize(out) - 1)
+    line = one_line_error(cli("scan", cfg, "-o", out, "--resume"))
+    assert f"{out}: the HDF5 file is truncated or damaged" in line
+
+
+def test_a_huge_background_scale_is_the_fields_own(tmp_path):
+    """The drift smoothing wider than twice the field is a weighted mean: 1e9 mm gives
+    what 1e5 mm gives, without a kernel of 4e9 mm."""
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    s, m = maps.read_samples(out), maps.load(out)
+    u = s.usable
+    res = [maps.detect_inclusions(m, maps.DetectParams(background_mm=b), samples=(s.x[u], s.y[u], s.stiffness[u]))
+           for b in (1e5, 1e9)]
+    assert [i.center_mm for i in res[0]] == [i.center_mm for i in res[1]] and len(res[0]) == 1

@@ -246,7 +246,13 @@ def test_detect_config_and_flag_errors_are_one_line(scanned, tmp_path):
     assert "--threshold-sigma must be a positive" in one_line_error(cli("detect", scanned, "--threshold-sigma", "0"))
     assert "--min-diameter-mm must be" in one_line_error(cli("detect", scanned, "--min-diameter-mm", "-2"))
     assert "invalid float value" in one_line_error(cli("detect", scanned, "--threshold-sigma", "abc"))
+    never = tmp_path / "never.toml"
+    never.write_text("[detect]\nmin_diameter_mm = 20.0\n")
+    assert ("[detect] min_diameter_mm = 20 must be below max_diameter_mm = 16, or nothing can ever be detected"
+            in one_line_error(cli("detect", scanned, "--config", never)))
+    assert ("min_diameter_mm (20) must be below max_diameter_mm (16), or nothing can ever be detected"
+            in one_line_error(cli("detect", scanned, "--min-diameter-mm", "20")))
     good = tmp_path / "good.toml"
-    good.write_text("[detect]\nmin_diameter_mm = 20.0\n")
+    good.write_text("[detect]\nmin_diameter_mm = 15.0\n")
     d = json.loads(cli("detect", scanned, "--json", "--config", good).stdout)
-    assert d["inclusions"] == [] and d["parameters"]["min_diameter_mm"] == 20.0
+    assert d["inclusions"] == [] and d["parameters"]["min_diameter_mm"] == 15.0

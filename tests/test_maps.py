@@ -230,3 +230,22 @@ def test_map_of_ordinary_silicone_is_the_smoothing_spline_itself():
     x, y = lattice(61, 21)
     m = maps.build_map(x, y, ph.stiffness(x, y) + np.random.default_rng(3).normal(0, 0.005, x.shape))
     assert m.metadata["method"] == "RectBivariateSpline on the sample lattice (RBF gap fill)"
+
+
+def test_balls_on_the_scans_edge_and_corner_are_found():
+    incs = [Inclusion((30, 0), 6.34, 0.5), Inclusion((0, 0), 9.51, 0.5), Inclusion((60, 15), 8.0, 1.0)]
+    m, smp = phantom_map(incs, seed=5)
+    found = maps.detect_inclusions(m, samples=smp)
+    sc = maps.score(found, [dict(center_mm=i.center_mm, diameter_mm=i.diameter_mm) for i in incs])
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, (sc, found.candidates)
+    assert sc["mean_center_error_mm"] < 0.5
+
+
+def test_score_leaves_out_balls_beyond_the_scanned_area():
+    truth = [dict(center_mm=[10, 10], diameter_mm=6.0), dict(center_mm=[50, 10], diameter_mm=6.0),
+             dict(center_mm=[21, 10], diameter_mm=6.0)]          # 1 mm beyond the edge: a quarter diameter is 1.5
+    found = [maps.Inclusion((10.1, 10.0), 6.2, 0.3, 1.5, 28.0, 9.0)]
+    sc = maps.score(found, truth, region=(0, 20, 0, 14))
+    assert (sc["true"], sc["outside"], sc["matched"]) == (2, 1, 1) and sc["recall"] == 0.5
+    assert sc["missed"][0]["center_mm"] == [21, 10]
+    assert maps.score(found, truth)["true"] == 3

@@ -170,7 +170,7 @@ def test_resume_refuses_a_different_config(tmp_path):
 BAD_CONFIGS = [
     ("[probe]\ndept_mm = 0.5\n", "[probe] unknown key 'dept_mm' (did you mean 'depth_mm'?)"),
     ("[scan]\nstep_mm = \"1\"\n", "[scan] step_mm must be a number, got '1'"),
-    ("[scan]\nstep_mm = -1.0\n", "[scan] step_mm must be > 0"),
+    ("[scan]\nstep_mm = -1.0\n", "[scan] step_mm must be >= 0.01 and <= 1000"),
     ("[probe]\ndepth_mm = 0\n", "[probe] depth_mm must be > 0"),
     ("[scan]\nx_mm = [5.0, 5.0]\n", "[scan] x_mm must be [low, high] with low < high"),
     ("[probe]\nsurface_normal = [0, 0, 0]\n", "[probe] surface_normal is the zero vector"),
