@@ -423,12 +423,19 @@ def _spikes(Z, valid, sigma):
     return valid & (e > 6 * sigma) & (nb < 0.15 * e)
 
 
+#: how far beyond the scanned area a fitted centre may lie (and at most a quarter diameter), mm
+EDGE_MM = 1.0
+
+
 def _implausible(ball, p: DetectParams, box) -> str | None:
     """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
     x0, y0, d, z = ball
     if d > p.max_diameter_mm or z > p.max_depth_mm:
         return "larger or deeper than max_diameter_mm / max_depth_mm"
-    m = d / 4   # a ball on the scan's edge or corner shows enough of its bump to fit
+    # a ball centred on the scan's edge or corner shows enough of its bump to fit, and
+    # fits within a fraction of a millimetre of it; a wide fit further out is the
+    # background's edge
+    m = min(d / 4, EDGE_MM)
     if not (box[0] - m <= x0 <= box[1] + m and box[2] - m <= y0 <= box[3] + m):
         return "centre outside the scan"
     return None
@@ -666,15 +673,17 @@ def score(found, truth: list[dict], *, match_mm: float | None = None, region=Non
     truth : list of dict with ``center_mm`` [x, y] and ``diameter_mm`` (``depth_mm``
         optional), mm.
     region : (x0, x1, y0, y1), optional
-        The scanned area, mm: true balls centred outside it (beyond a quarter diameter,
-        as the detector allows) are not counted; ``outside`` says how many.
+        The scanned area, mm: true balls centred outside it (beyond what the detector
+        allows, ``EDGE_MM``) are not counted; ``outside`` says how many.
     """
     found = list(found)
     outside = 0
     if region is not None:
         x0, x1, y0, y1 = region
-        keep = [t for t in truth if x0 - t["diameter_mm"] / 4 <= t["center_mm"][0] <= x1 + t["diameter_mm"] / 4
-                and y0 - t["diameter_mm"] / 4 <= t["center_mm"][1] <= y1 + t["diameter_mm"] / 4]
+        def near(t):
+            m = min(t["diameter_mm"] / 4, EDGE_MM)
+            return x0 - m <= t["center_mm"][0] <= x1 + m and y0 - m <= t["center_mm"][1] <= y1 + m
+        keep = [t for t in truth if near(t)]
         outside, truth = len(truth) - len(keep), keep
     pairs = []
     for i, t in enumerate(truth):

@@ -243,9 +243,9 @@ def test_balls_on_the_scans_edge_and_corner_are_found():
 
 def test_score_leaves_out_balls_beyond_the_scanned_area():
     truth = [dict(center_mm=[10, 10], diameter_mm=6.0), dict(center_mm=[50, 10], diameter_mm=6.0),
-             dict(center_mm=[21, 10], diameter_mm=6.0)]          # 1 mm beyond the edge: a quarter diameter is 1.5
+             dict(center_mm=[20.8, 10], diameter_mm=6.0)]        # 0.8 mm beyond the edge: within EDGE_MM
     found = [maps.Inclusion((10.1, 10.0), 6.2, 0.3, 1.5, 28.0, 9.0)]
     sc = maps.score(found, truth, region=(0, 20, 0, 14))
     assert (sc["true"], sc["outside"], sc["matched"]) == (2, 1, 1) and sc["recall"] == 0.5
-    assert sc["missed"][0]["center_mm"] == [21, 10]
+    assert sc["missed"][0]["center_mm"] == [20.8, 10]
     assert maps.score(found, truth)["true"] == 3
