@@ -3,7 +3,61 @@ Headless (Agg); axes labelled with units; every figure has a colour bar where co
 carries a value."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+
+#: picture formats by extension, and how each file begins (to never overwrite a
+#: file that is not a picture of that kind)
+FORMATS = {".png": (b"\x89PNG",), ".pdf": (b"%PDF",), ".svg": (b"<?xml", b"<svg"), ".jpg": (b"\xff\xd8",),
+           ".jpeg": (b"\xff\xd8",)}
+
+
+def check_picture_path(path) -> Path:
+    """The file a picture written to ``path`` replaces (a symlink's target), checked:
+    a known extension, a directory that exists and is writable, and nothing there but
+    a picture of that format. ValueError (one line, naming the path) otherwise."""
+    import os
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in FORMATS:
+        raise ValueError(f"{p}: a picture needs one of the extensions {', '.join(FORMATS)}"
+                         + (f" (not {p.suffix})" if p.suffix else ""))
+    target = Path(os.path.realpath(p))
+    if not target.parent.is_dir():
+        raise ValueError(f"{p}: directory {target.parent} does not exist")
+    if target.exists():
+        if not target.is_file():
+            raise ValueError(f"{p}: is {'a directory' if target.is_dir() else 'not a regular file'}; "
+                             "give the path of a picture")
+        with open(target, "rb") as fh:
+            head = fh.read(8)
+        if head and not head.lstrip().startswith(FORMATS[ext]):
+            raise ValueError(f"{p}: exists and is not a {ext[1:].upper()} picture"
+                             + (f" (it is {target})" if target != p.absolute() else "") + "; not overwritten")
+    if not os.access(target.parent, os.W_OK):
+        raise ValueError(f"{p}: cannot write in {target.parent} (read-only); give another -o")
+    return target
+
+
+def save_figure(fig, path, **kw):
+    """Save atomically beside the (checked) target: an interrupted save leaves the old
+    picture, or none."""
+    import os
+    import tempfile
+
+    from .scanfile import _umask
+    target = check_picture_path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120, **kw)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _plt():
@@ -13,8 +67,47 @@ def _plt():
     return plt
 
 
+def plot_profile(m, path, *, label="stiffness (N/mm)", inclusions=None, truth=None, title="Stiffness profile"):
+    """A one-row (or one-column) map as a line over its axis; detections and true balls
+    (simulation) as spans. A 1-D map has no surface or heatmap to draw."""
+    plt = _plt()
+    along_x = len(m.y) == 1
+    t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(t, v, "-", color="C0", lw=1.5)
+    for inc in inclusions or []:
+        c = inc.center_mm[0 if along_x else 1]
+        ax.axvspan(c - inc.diameter_mm / 2, c + inc.diameter_mm / 2, color="red", alpha=0.15)
+    for k, tr in enumerate(truth or []):
+        c = tr["center_mm"][0 if along_x else 1]
+        ax.axvspan(c - tr["diameter_mm"] / 2, c + tr["diameter_mm"] / 2, fill=False, ec="0.4", ls="--",
+                   label="true ball (simulation)" if k == 0 else None)
+    if inclusions:
+        ax.axvspan(np.nan, np.nan, color="red", alpha=0.15, label="detected")
+    if inclusions or truth:
+        ax.legend(loc="upper right", fontsize=8)
+    where = f"Y = {m.y[0]:g} mm" if along_x else f"X = {m.x[0]:g} mm"
+    ax.set_xlabel(f"stage {'X' if along_x else 'Y'} (mm)")
+    ax.set_ylabel(label)
+    ax.set_title(f"{title} (one line, at {where})")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def is_line(m) -> bool:
+    """Whether ``m`` is a one-row or one-column map (drawn as a profile)."""
+    return min(m.stiffness.shape) == 1
+
+
 def plot_surface(m, path, *, title="Stiffness map", stride: int | None = None):
     """Fig. 15: the stiffness surface with its contour projected beneath it."""
+    if is_line(m):
+        return plot_profile(m, path, title=title)
     plt = _plt()
     K = m.stiffness
     X, Y = np.meshgrid(m.x, m.y)
@@ -38,13 +131,17 @@ def plot_surface(m, path, *, title="Stiffness map", stride: int | None = None):
     ax.set_title(title)
     fig.colorbar(surf, ax=ax, shrink=0.6, label="stiffness (N/mm)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
     return path
 
 
 def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map and detections"):
     """Heatmap with every detection outlined and labelled, and the true balls (simulation) dashed."""
+    if is_line(m):
+        return plot_profile(m, path, inclusions=inclusions, truth=truth, title=title)
     plt = _plt()
     from matplotlib.patches import Circle
     inclusions = m.inclusions if inclusions is None else inclusions
@@ -69,8 +166,10 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
     ax.set_ylabel("stage Y (mm)")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        save_figure(fig, path, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -92,8 +191,10 @@ def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     ax.set_title(f"{title}: {int(done.sum())} of {len(x)} points measured")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -101,6 +202,8 @@ def plot_height(h, path, *, title="Surface height"):
     """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
     mm), as the surface search found it. Its slope is the sample's tilt, its curvature the
     bow; the scan followed it point by point."""
+    if is_line(h):
+        return plot_profile(h, path, label="stage Z of the surface (mm)", title=title)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(h.y) / max(np.ptp(h.x), 1e-9) + 1.2))))
     Z = np.ma.masked_invalid(h.stiffness)
@@ -114,6 +217,8 @@ def plot_height(h, path, *, title="Surface height"):
     ax.set_ylabel("stage Y (mm)")
     ax.set_title(f"{title}: {float(Z.min()):.3f} to {float(Z.max()):.3f} mm" if Z.count() else title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
     return path

@@ -64,7 +64,8 @@ def cmd_analyze(args):
                   f"gain {s.normal_gain_mm:.4f} N mm/N ({verdict})")
     if args.plot:
         from .figures import plot_sensibility
-        plot_sensibility(psi, length, args.plot)
+        with _drawing(_picture(args.plot)):
+            plot_sensibility(psi, length, args.plot)
         if not args.json:
             print(f"  Fig. 6 picture: {args.plot}")
     return 0
@@ -84,6 +85,33 @@ def _scan_errors(fn):
         except ScanFileError as exc:
             raise BadInput(str(exc)) from None
     return wrapper
+
+
+def _picture(path):
+    """Check a picture's path before any work (BadInput, one line, when it cannot be written)."""
+    from maps.plots import check_picture_path
+    try:
+        check_picture_path(path)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    return path
+
+
+def _drawing(path):
+    """A context in which a failed write of the picture ``path`` is one line (exit 2)."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def guard():
+        try:
+            yield
+        except OSError as exc:
+            raise BadInput(f"{path}: cannot write the picture ({exc.strerror or exc})") from None
+        except ValueError as exc:   # the path changed under us (check_picture_path again)
+            if str(path) in str(exc):
+                raise BadInput(str(exc)) from None
+            raise
+    return guard()
 
 
 def _file_config(path):
@@ -133,8 +161,9 @@ def cmd_scan(args):
             from maps.plots import plot_path
             from .run import make_plan
             pts = make_plan(cfg)[0].candidate_points()
-            plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
-                      title="Planned scan path")
+            with _drawing(_picture(args.plot)):
+                plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
+                          title="Planned scan path")
             print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
@@ -330,10 +359,22 @@ def cmd_show(args):
     from pathlib import Path
 
     import maps
-    from maps import plots
 
     out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + f"_{args.kind}.png")
+    _picture(out)
     meta = maps.read_meta(args.scan)
+    with _drawing(out):
+        _draw(args, out, meta)
+    print(f"Wrote {out}")
+    return 0
+
+
+def _draw(args, out, meta):
+    from pathlib import Path
+
+    import maps
+    from maps import plots
+
     if args.kind == "path":
         s = maps.read_samples(args.scan)
         plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: scan path")
@@ -351,11 +392,14 @@ def cmd_show(args):
         if args.kind == "surface":
             plots.plot_surface(m, out, title=f"{Path(args.scan).name}: stiffness surface (Fig. 15)")
         else:
-            found = m.inclusions if m.inclusions is not None else maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+            found = m.inclusions
+            if found is None and not plots.is_line(m):
+                try:
+                    found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+                except ValueError:   # too small a field to detect in: the map alone
+                    found = []
             truth = meta["sim"]["inclusions"] if meta["sim"] else None
             plots.plot_heatmap(m, out, inclusions=found, truth=truth, title=f"{Path(args.scan).name}: stiffness and detections")
-    print(f"Wrote {out}")
-    return 0
 
 
 @_scan_errors

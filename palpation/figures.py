@@ -67,6 +67,7 @@ def plot_sensibility(psi, length_mm, path, *, n_lines: int = 24):
     ax.set_zlim(-1.05 * length_mm, 0.4 * lim)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from maps.plots import save_figure
+    save_figure(fig, path)
     plt.close(fig)
     return path

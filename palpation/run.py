@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -552,8 +553,12 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         if picture is not None and scanfile.resolve(picture) == target:
             raise BadInput(f"{out}: the map picture would be written over the scan file itself; name the scan "
                            "file .h5 (or pass --no-plot)")
-    except scanfile.ScanFileError as exc:
-        raise BadInput(str(exc)) from None
+        if picture is not None:
+            from maps.plots import check_picture_path
+            check_picture_path(picture)
+    except ValueError as exc:   # ScanFileError too
+        raise BadInput(f"{exc} (the map picture; or pass --no-plot)" if picture is not None and str(picture) in str(exc)
+                       else str(exc)) from None
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
     with _sigterm_as_exception(), _writing(out, "palpation scan" + (" --resume" if resume else "")):
@@ -597,7 +602,12 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         if picture is not None and m is not None:
             from maps.plots import plot_heatmap
             truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
-            plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
+            try:
+                plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
+            except (OSError, ValueError) as exc:   # the scan is done and stored: a picture is no reason to fail
+                warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
+                              f"draw it with: palpation show {_shell_arg(out)}", stacklevel=1)
+                picture = None
         else:
             picture = None
         _refuse_unusable(out, cfg)

@@ -426,3 +426,43 @@ def test_a_huge_background_scale_is_the_fields_own(tmp_path):
     res = [maps.detect_inclusions(m, maps.DetectParams(background_mm=b), samples=(s.x[u], s.y[u], s.stiffness[u]))
            for b in (1e5, 1e9)]
     assert [i.center_mm for i in res[0]] == [i.center_mm for i in res[1]] and len(res[0]) == 1
+
+
+def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path):
+    cfg = small_config(tmp_path)
+    base = tmp_path / "base.h5"
+    assert cli("scan", cfg, "-o", base, "--no-plot").returncode == 0
+    victim = tmp_path / "victim.h5"
+    victim.write_bytes(base.read_bytes())
+    (tmp_path / "q.png").symlink_to(victim)
+    line = one_line_error(cli("scan", cfg, "-o", tmp_path / "q.h5"))
+    assert f"q.png: exists and is not a PNG picture (it is {victim}); not overwritten" in line
+    assert not (tmp_path / "q.h5").exists() and victim.read_bytes() == base.read_bytes()
+    (tmp_path / "d").mkdir()
+    os.mkfifo(tmp_path / "ff.png")
+    for out, needle in (("d", "a picture needs one of the extensions .png, .pdf, .svg"),
+                        ("v.h5", "(not .h5)"), ("ff.png", "ff.png: is not a regular file"),
+                        ("base.h5.png", None)):
+        r = cli("show", base, "-o", tmp_path / out)
+        if needle is None:
+            assert r.returncode == 0 and (tmp_path / out).read_bytes().startswith(b"\x89PNG")
+        else:
+            assert needle in one_line_error(r), out
+    pdf = tmp_path / "m.pdf"
+    assert cli("show", base, "--kind", "surface", "-o", pdf).returncode == 0 and pdf.read_bytes().startswith(b"%PDF")
+    assert not list(tmp_path.glob(".*.png")) and not list(tmp_path.glob(".*.pdf"))   # no temporary left
+
+
+def test_a_one_row_scan_is_drawn_as_profiles(tmp_path):
+    row = small_config(tmp_path, extra="[scan]\ny_mm = [9.0, 9.5]\n", name="row.toml")
+    out = tmp_path / "row.h5"
+    assert cli("scan", row, "-o", out).returncode == 0
+    assert (tmp_path / "row.png").read_bytes().startswith(b"\x89PNG")
+    for kind in ("surface", "height", "heatmap", "path"):
+        r = cli("show", out, "--kind", kind)
+        assert r.returncode == 0, (kind, r.stderr)
+        assert (tmp_path / f"row_{kind}.png").read_bytes().startswith(b"\x89PNG")
+    assert "map:        161 x 1 at 0.1 mm" in cli("info", out).stdout
+    col = small_config(tmp_path, extra="[scan]\nx_mm = [12.0, 12.2]\n", name="col.toml")
+    assert cli("scan", col, "-o", tmp_path / "col.h5", "--no-plot").returncode == 0
+    assert "map:        1 x 101 at 0.1 mm" in cli("info", tmp_path / "col.h5").stdout
