@@ -247,18 +247,20 @@ def _umask() -> int:
     return m
 
 
-def check_space(path, need_bytes: int) -> None:
-    """Refuse (OSError ENOSPC / EFBIG) a write of ``need_bytes`` that the file system's
-    free space or the file-size limit (``ulimit -f``) cannot hold."""
+def check_space(path, need_bytes: int, *, file_bytes: int | None = None) -> None:
+    """Refuse (OSError ENOSPC / EFBIG) writes of ``need_bytes`` that the file system's
+    free space cannot hold, or a file of ``file_bytes`` (default: all of it) over the
+    file-size limit (``ulimit -f``)."""
     import resource
     target = Path(path)
+    file_bytes = need_bytes if file_bytes is None else file_bytes
     free = shutil.disk_usage(target.parent).free
     if need_bytes > free:
         raise OSError(errno.ENOSPC, f"needs {need_bytes / 1e6:.1f} MB, {free / 1e6:.1f} MB free on "
                                     f"{target.parent}: free some space or write elsewhere")
     soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    if soft != resource.RLIM_INFINITY and need_bytes > soft:
-        raise OSError(errno.EFBIG, f"needs a {need_bytes / 1e6:.1f} MB file, over the file-size limit "
+    if soft != resource.RLIM_INFINITY and file_bytes > soft:
+        raise OSError(errno.EFBIG, f"needs a {file_bytes / 1e6:.1f} MB file, over the file-size limit "
                                    f"of {soft / 1e6:.1f} MB (ulimit -f)")
 
 

@@ -352,6 +352,22 @@ def _check_resumable(cfg, out: Path, plan: GridPlan):
     return meta, samples
 
 
+def _check_room(cfg, out: Path, plan: GridPlan, depth_steps: int, resume: bool):
+    """Refuse, before anything moves, a scan whose file and map phase the disk (or the
+    file-size limit) cannot hold: the map phase writes a copy of the file with both
+    maps (counted uncompressed: an upper bound) beside the file itself."""
+    rows = scanfile.estimated_size(len(plan), depth_steps, len(cfg.text.encode()))
+    s = cfg["scan"]
+    ny, nx = maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]),
+                                      min(cfg["map"]["spacing_mm"], s["step_mm"]), s["step_mm"])
+    copy = rows + 2 * 8 * (nx * ny + nx + ny) + 2 * 64 * 1024 + 256 * 1024   # as store_results asks
+    new = (0 if resume else rows) + copy
+    try:
+        scanfile.check_space(scanfile.resolve(out), new, file_bytes=copy)
+    except OSError as exc:
+        raise BadInput(f"{out}: not started, the scan file and its map phase: {exc.strerror}") from None
+
+
 def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps: int):
     if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
         scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text)
@@ -569,25 +585,15 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         elif out.exists() and not force:   # before touching any hardware
             raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
         settings = ProbeSettings.from_config(cfg)
+        _check_room(cfg, out, plan, settings.depth_steps, resume)
         t0 = time.monotonic()
-        try:
-            try:
-                stage.connect()
-                loadcells.connect()
-            except HardwareError as exc:
-                raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
-            # the prediction is for the progress display: priced only when there is one
-            predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
+        scan = predicted = None
+        if resume and samples.done.all():   # only the map phase was left: no device is touched
             _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
-            scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
-            scan.run(progress_stream, predicted)
-        finally:
-            for dev in (loadcells, stage):
-                try:
-                    dev.close()
-                except Exception:   # closing a port that already failed
-                    pass
-        if scan.reason:
+        else:
+            scan, predicted = _run_points(cfg, out, plan, levels, (stage, loadcells, rig), settings, resume,
+                                          progress_stream)
+        if scan is not None and scan.reason:
             kept = out if scan.moved is None else scan.moved.where
             if kept is not None and Path(kept) == target:   # not a file moved out of our lock's name
                 _mark_interrupted(out, scan.reason)
@@ -613,9 +619,35 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         _refuse_unusable(out, cfg)
     recoveries = {name: dict(dev.stats) for name, dev in (("stage", stage), ("load cells", loadcells))
                   if getattr(dev, "stats", None)}
-    return ScanResult(out, len(scan.history), len(plan), scan.measured_now, time.monotonic() - t0,
+    done, now = (len(scan.history), scan.measured_now) if scan is not None else (len(plan), 0)
+    return ScanResult(out, done, len(plan), now, time.monotonic() - t0,
                       found if found is not None else [], "complete", picture,
                       None if predicted is None else predicted * len(plan), recoveries)
+
+
+def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stream):
+    """Connect, prepare the file and probe every pending point; the devices are closed
+    however it ends. Returns the _Scan (its ``reason`` says why it stopped early) and
+    the predicted seconds per point (None without a progress display)."""
+    stage, loadcells, rig = devices
+    try:
+        try:
+            stage.connect()
+            loadcells.connect()
+        except HardwareError as exc:
+            raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
+        # the prediction is for the progress display: priced only when there is one
+        predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
+        _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
+        scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
+        scan.run(progress_stream, predicted)
+        return scan, predicted
+    finally:
+        for dev in (loadcells, stage):
+            try:
+                dev.close()
+            except Exception:   # closing a port that already failed
+                pass
 
 
 @contextlib.contextmanager

@@ -245,30 +245,70 @@ def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path
     time.sleep(0.3)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=120)
-    assert p.returncode == 1, err and "terminated (SIGTERM) while building the map" in err and "palpation map" in err
+    assert p.returncode == 1, err
+    assert "terminated (SIGTERM) while building the map" in err and f"build the map with: palpation map {out}" in err
     assert not list(tmp_path.glob("t.h5.*"))
     assert maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM) while building the map"
     assert maps.read_samples(out).done.all()
     assert cli("map", out).returncode == 0 and maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM) while building the map"
+    # --resume of it only builds the map: a stage that alarms on its first move is never moved
+    alarm = small_config(tmp_path, extra="[map]\nspacing_mm = 0.1\n[sim.faults]\nalarm_after_moves = 0\n", name="a.toml")
+    r = cli("scan", alarm, "-o", out, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert f"Scan complete: {N_SMALL} points (0 this run)" in r.stdout and maps.read_meta(out)["status"] == "complete"
 
 
-def test_a_full_disk_is_one_line_and_every_point_is_kept(tmp_path):
-    """A file-size limit (ulimit -f) just above the new file's size: the scan runs (its
-    rows are preallocated), the map cannot be stored."""
-    cfg = small_config(tmp_path)
-    out = tmp_path / "full.h5"
-    limit = scanfile.estimated_size(N_SMALL, 5, 4096) + 100_000
-
+def _limited(limit):
     def small_files():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)     # a write past the limit fails (EFBIG), no signal
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return small_files
+
+
+def test_a_scan_the_disk_cannot_hold_is_refused_before_anything_moves(tmp_path):
+    """A file-size limit (ulimit -f) just above the scan file's own size: its rows fit,
+    the map phase's copy with the maps would not, so nothing starts."""
+    cfg = small_config(tmp_path)
+    out = tmp_path / "full.h5"
+    limit = scanfile.estimated_size(N_SMALL, 5, 4096) + 100_000
     r = subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg), "-o", str(out), "--no-plot"],
-                       capture_output=True, text=True, preexec_fn=small_files, timeout=120)
-    line = one_line_error(r, code=1)
-    assert "could not store the map" in line and "file-size limit" in line and f"all {N_SMALL} points are kept" in line
+                       capture_output=True, text=True, preexec_fn=_limited(limit), timeout=120)
+    line = one_line_error(r)
+    assert f"{out}: not started, the scan file and its map phase: needs a" in line and "over the file-size limit" in line
+    assert not out.exists() and not list(tmp_path.glob("full.h5*"))
+
+
+def test_a_disk_full_in_the_map_phase_is_one_line_and_every_point_is_kept(tmp_path, monkeypatch):
+    """The disk filling during the scan (by someone else): the map cannot be stored."""
+    import errno
+
+    from palpation import config
+    from palpation.errors import RunFailed
+    from palpation.run import run_scan
+
+    def full(*a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    out = tmp_path / "full.h5"
+    monkeypatch.setattr(scanfile, "store_results", full)
+    with pytest.raises(RunFailed) as exc:
+        run_scan(config.load(small_config(tmp_path)), out, save_picture=False)
+    assert f"could not store the map in {out} (No space left on device); all {N_SMALL} points are kept" in str(exc.value)
+    monkeypatch.undo()
     assert maps.read_samples(out).done.all()
+    assert maps.read_meta(out)["status"] == "interrupted: could not store the map (No space left on device)"
     assert not list(tmp_path.glob("full.h5.*"))
-    assert cli("map", out).returncode == 0            # without the limit, the map is built
+    assert cli("map", out).returncode == 0
+
+
+def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_path):
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    before = out.read_bytes()
+    r = subprocess.run([sys.executable, "-m", "palpation", "map", str(out), "--spacing-mm", "0.01"],
+                       capture_output=True, text=True, preexec_fn=_limited(len(before) + 10_000), timeout=120)
+    line = one_line_error(r, code=1)
+    assert "could not store the map" in line and "file-size limit" in line and "the file is unchanged" in line
+    assert out.read_bytes() == before and not list(tmp_path.glob("s.h5.*"))
 
 
 def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
