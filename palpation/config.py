@@ -47,7 +47,8 @@ def _upto(hi):
 
 
 def _range(v):
-    return None if v[0] < v[1] else f"must be [low, high] with low < high, got {v}"
+    return None if v[0] < v[1] else "must be [low, high] with low < high (one row or column: a span " \
+                                    "shorter than step_mm, such as [10.0, 10.5])"
 
 
 def _nonzero3(v):

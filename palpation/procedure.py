@@ -256,13 +256,17 @@ def robust_mean(readings) -> np.ndarray:
     """The mean of load-cell readings (n, 3) N, without the ones more than 5 robust sigmas
     (1.4826 MAD) from a channel's median: the LC3 protocol has no checksum, and one
     reading garbled into another number must not move a point's force. Readings with
-    nothing to reject give exactly their mean."""
+    nothing to reject give exactly their mean; when every reading is off in some channel
+    (a few quantised readings: a channel's MAD is 0 and each channel rejects another
+    reading) the channels' medians."""
     r = np.asarray(readings, float)
     if len(r) < 3:
         return r.mean(axis=0)
     med = np.median(r, axis=0)
     mad = 1.4826 * np.median(np.abs(r - med), axis=0)
     bad = np.any(np.abs(r - med) > 5.0 * np.maximum(mad, 1e-12) + 1e-12, axis=1)
+    if bad.all():
+        return med
     return r.mean(axis=0) if not bad.any() else r[~bad].mean(axis=0)
 
 
@@ -303,6 +307,11 @@ def _baseline(ctx: PointContext):
 
 def _touching(res: PointResult, model_n: float, s: ProbeSettings) -> PointResult | None:
     """The point's result when its free-space baseline is no such thing, else None."""
+    if not math.isfinite(model_n):   # never read as contact: the cells gave no number
+        res.flags |= scanfile.SATURATED
+        res.fatal = True
+        res.note = "the load cells gave no usable free-space reading (not a number); check the load-cell device"
+        return res
     if abs(model_n) <= s.free_force_n:
         return None
     res.flags |= scanfile.FORCE_LIMIT

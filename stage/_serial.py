@@ -18,7 +18,8 @@ def open_port(port, baudrate: int, error_cls: type[HardwareError], what: str):
     try:
         return serial.serial_for_url(port, baudrate=baudrate, timeout=0.02, write_timeout=2.0)
     except (serial.SerialException, OSError, ValueError) as exc:
-        raise error_cls(f"cannot open {what} port {port!r}: {exc}; check [..].port "
+        section = {"stage": "[stage]", "load-cell": "[loadcells]"}.get(what, f"the {what}")
+        raise error_cls(f"cannot open {what} port {port!r}: {exc}; check {section} port "
                         "(a device such as /dev/ttyUSB0, or socket://host:port)") from None
 
 

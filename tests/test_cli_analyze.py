@@ -59,3 +59,13 @@ def test_readme_quick_start_and_config_reference_are_current():
     assert len(block) == 2 and block[0].endswith("palpation scan") and "pytest" in block[1]
     assert block[1] in (root / ".ci" / "run").read_text()       # CI runs the README's test command
     assert default_toml().strip() in readme
+
+
+def test_a_negative_normal_can_follow_its_option_with_a_space():
+    from tests.helpers import cli
+    spaced = cli("analyze", "--theta-l", "30", "--delta", "45", "--normal", "-1,0,0", "--json")
+    joined = cli("analyze", "--theta-l", "30", "--delta", "45", "--normal=-1,0,0", "--json")
+    assert spaced.returncode == 0, spaced.stderr
+    assert spaced.stdout == joined.stdout
+    other = cli("analyze", "--theta-l", "30", "--delta", "45", "--normal", "-0.6,0.8,0", "--json")
+    assert other.returncode == 0 and other.stdout != spaced.stdout

@@ -331,3 +331,20 @@ def test_a_ramp_with_a_gap_is_unfit():
     flat = np.full(20, 0.01)
     depths, forces = bin_force_depth(full, flat, 0.5, 5)
     assert "did not rise" in _unfit(depths, full, fit_force_depth(depths, forces), 0.02, s)
+
+
+def test_robust_mean_of_a_few_quantised_readings_is_never_nan():
+    # three readings one quantum apart: each channel's MAD is 0 and each channel rejects
+    # a different reading; seen on the LC3 fake as a NaN baseline reported as contact
+    from palpation.procedure import robust_mean
+    r = np.array([[1.0, 2.0, 3.0], [1.0, 2.01, 3.01], [1.01, 2.01, 3.0]])
+    got = robust_mean(r)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_array_equal(got, np.median(r, axis=0))
+
+
+def test_a_baseline_that_is_not_a_number_is_not_read_as_contact():
+    from palpation.procedure import PointResult, _touching
+    res = _touching(PointResult(), float("nan"), _settings())
+    assert res is not None and res.fatal
+    assert "no usable free-space reading" in res.note and "touches" not in res.note

@@ -126,7 +126,7 @@ def test_ctrl_c_marks_interrupted_and_resumes(tmp_path):
 def test_stage_fault_mid_scan_is_exit_1_and_resumable(tmp_path):
     faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="faulty.toml")
     out = tmp_path / "f.h5"
-    r = cli("scan", faulty, "-o", out, "--no-plot")
+    r = cli("scan", faulty, "-o", "f.h5", "--no-plot", cwd=tmp_path)   # relative, as users type it
     line = one_line_error(r, code=1)
     assert "hardware fault: stage ALARM:1 (hard limit" in line
     meta = maps.read_meta(out)
