@@ -87,7 +87,7 @@ def plot_profile(m, path, *, label="stiffness (N/mm)", inclusions=None, truth=No
     if inclusions or truth:
         ax.legend(loc="upper right", fontsize=8)
     where = f"Y = {m.y[0]:g} mm" if along_x else f"X = {m.x[0]:g} mm"
-    ax.set_xlabel(f"stage {'X' if along_x else 'Y'} (mm)")
+    ax.set_xlabel(_axes_names(m)[0 if along_x else 1])
     ax.set_ylabel(label)
     ax.set_title(f"{title} (one line, at {where})")
     ax.grid(alpha=0.3)
@@ -97,6 +97,13 @@ def plot_profile(m, path, *, label="stiffness (N/mm)", inclusions=None, truth=No
     finally:
         plt.close(fig)
     return path
+
+
+def _axes_names(m) -> tuple[str, str]:
+    """The map's axis labels: stage X, Y for a scan; in-surface u, v for imported records."""
+    if getattr(m, "metadata", {}).get("coordinates") == "surface":
+        return "in-surface u (mm)", "in-surface v (mm)"
+    return "stage X (mm)", "stage Y (mm)"
 
 
 def is_line(m) -> bool:
@@ -123,8 +130,8 @@ def plot_surface(m, path, *, title="Stiffness map", stride: int | None = None):
     if np.isfinite(K).sum() > 4 and hi > lo:
         ax.contour(X, Y, np.where(np.isfinite(K), K, lo), levels=10, zdir="z", offset=floor, cmap="viridis")
     ax.set_zlim(floor, hi)
-    ax.set_xlabel("stage X (mm)")
-    ax.set_ylabel("stage Y (mm)")
+    ax.set_xlabel(_axes_names(m)[0])
+    ax.set_ylabel(_axes_names(m)[1])
     ax.set_zlabel("stiffness (N/mm)")
     span = [np.ptp(m.x), np.ptp(m.y), 0.5 * max(np.ptp(m.x), np.ptp(m.y))]
     ax.set_box_aspect([max(s, 1e-9) for s in span])
@@ -162,8 +169,8 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
         handles.append(plt.Line2D([], [], color="white", lw=1.2, ls="--", label="true ball (simulation)"))
     leg = ax.legend(handles=handles, loc="upper right", fontsize=8, facecolor="0.3", labelcolor="white")
     leg.get_frame().set_alpha(0.8)
-    ax.set_xlabel("stage X (mm)")
-    ax.set_ylabel("stage Y (mm)")
+    ax.set_xlabel(_axes_names(m)[0])
+    ax.set_ylabel(_axes_names(m)[1])
     ax.set_title(title)
     fig.tight_layout()
     try:
@@ -198,23 +205,23 @@ def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     return path
 
 
-def plot_height(h, path, *, title="Surface height"):
+def plot_height(h, path, *, title="Surface height", label="stage Z of the surface (mm)"):
     """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
     mm), as the surface search found it. Its slope is the sample's tilt, its curvature the
     bow; the scan followed it point by point."""
     if is_line(h):
-        return plot_profile(h, path, label="stage Z of the surface (mm)", title=title)
+        return plot_profile(h, path, label=label, title=title)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(h.y) / max(np.ptp(h.x), 1e-9) + 1.2))))
     Z = np.ma.masked_invalid(h.stiffness)
     im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=[h.x[0], h.x[-1], h.y[0], h.y[-1]],
                    interpolation="nearest")
-    fig.colorbar(im, ax=ax, label="stage Z of the surface (mm)", fraction=0.025, pad=0.02)
+    fig.colorbar(im, ax=ax, label=label, fraction=0.025, pad=0.02)
     if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
         cs = ax.contour(h.x, h.y, Z, levels=8, colors="k", linewidths=0.6)
         ax.clabel(cs, fmt="%.2f", fontsize=7)
-    ax.set_xlabel("stage X (mm)")
-    ax.set_ylabel("stage Y (mm)")
+    ax.set_xlabel(_axes_names(h)[0])
+    ax.set_ylabel(_axes_names(h)[1])
     ax.set_title(f"{title}: {float(Z.min()):.3f} to {float(Z.max()):.3f} mm" if Z.count() else title)
     fig.tight_layout()
     try:

@@ -831,7 +831,8 @@ def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_m
             for name, new in (("inclusions", detections), ("surface", surface_map)):
                 if new is None and name in e:
                     del e[name]
-    extra = sum(m.stiffness.nbytes + m.x.nbytes + m.y.nbytes for m in (stiffness_map, surface_map) if m is not None)
+    extra = sum(m.stiffness.nbytes * (2 if "std" in m.metadata else 1) + m.x.nbytes + m.y.nbytes
+                for m in (stiffness_map, surface_map) if m is not None)
     rewrite(path, edit, extra_bytes=extra + 64 * 1024)
 
 
@@ -849,8 +850,14 @@ def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
     g.attrs["y_indices"] = 0
     g.attrs["x_indices"] = 1
     _put(g, signal, m.stiffness, units=units, long_name=long_name, compression="gzip", shuffle=True)
-    _put(g, "x", m.x, units="mm", long_name="stage X (mm)")
-    _put(g, "y", m.y, units="mm", long_name="stage Y (mm)")
+    std = m.metadata.get("std")
+    if isinstance(std, np.ndarray) and std.shape == m.stiffness.shape:   # a posterior's uncertainty
+        g.attrs["auxiliary_signals"] = [f"{signal}_std"]
+        _put(g, f"{signal}_std", std, units=units, long_name=f"posterior standard deviation of the {long_name}",
+             compression="gzip", shuffle=True)
+    surface = m.metadata.get("coordinates") == "surface"
+    _put(g, "x", m.x, units="mm", long_name="in-surface u (mm)" if surface else "stage X (mm)")
+    _put(g, "y", m.y, units="mm", long_name="in-surface v (mm)" if surface else "stage Y (mm)")
     for k, v in m.metadata.items():
         if isinstance(v, (int, float, str, np.integer, np.floating)):
             g.attrs[k] = v
@@ -878,7 +885,9 @@ def _read_nxdata(f, path, group: str, signal: str):
     if k.shape != (len(y), len(x)):
         raise _damaged(path, f"/entry/{group}/{signal} has shape {k.shape}, expected (ny, nx) = ({len(y)}, {len(x)})")
     meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
-            if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices")}
+            if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices", "auxiliary_signals")}
+    if f"{signal}_std" in g:
+        meta["std"] = _get(g, f"{signal}_std", path, shape=k.shape)
     return StiffnessMap(x, y, k, meta)
 
 

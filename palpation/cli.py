@@ -107,6 +107,24 @@ def build_parser() -> argparse.ArgumentParser:
     h = hsub.add_parser("check", help="connect the configured stage and load cells and report")
     h.add_argument("config", nargs="?", help="config TOML (default: simulated rig)")
 
+    s = sub.add_parser("import", help="make a scan file from another robot's probing records")
+    isub = s.add_subparsers(dest="what", metavar="KIND", required=True)
+    i = isub.add_parser("probing", help="force-depth records: point,x_mm,y_mm,z_mm,nx,ny,nz,fx_n,fy_n,fz_n")
+    i.add_argument("data", help="long-format CSV, one row per depth step of each probed point")
+    i.add_argument("-o", "--output", help="scan file to write (default: DATA with .h5)")
+    i.add_argument("--config", help="config TOML whose [map] and [detect] to use (default: the built-in ones)")
+    i.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    i.add_argument("--force-sign", choices=["auto", "plus", "minus"], default="auto",
+                   help="normal force = f.n (plus: the tissue's push on the probe) or -f.n (minus: the probe's "
+                        "push); default: the one under which the force rises with depth")
+    i.add_argument("--min-contact-steps", type=int, default=3, metavar="N",
+                   help="steps in contact a stiffness needs (default 3); fewer: the point is flagged unfit")
+    i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
+
+    s = sub.add_parser("export", help="write a scan file's force-depth records as a probing CSV")
+    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("-o", "--output", required=True, help="CSV to write")
+
     sub.add_parser("config", help="print the default config as commented TOML")
 
     s = sub.add_parser("info", help="summary of a scan file")
@@ -126,10 +144,25 @@ def _warn(message, category, filename, lineno, file=None, line=None):
     print(f"{PROG}: warning: {message}", file=sys.stderr)
 
 
+def _join_negative_vectors(argv):
+    """``--normal -1,0,0`` as ``--normal=-1,0,0``: argparse takes a value that starts with
+    '-' (and is not one plain number) for an option."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--normal" and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     import warnings
 
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = _join_negative_vectors(sys.argv[1:] if argv is None else list(argv))
     debug = "--debug" in argv
     if not debug:
         warnings.showwarning = _warn

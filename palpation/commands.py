@@ -186,9 +186,11 @@ def _print_detections(found, path, *, candidates=False):
     simulated scan, the score naming each missed ball and each false detection."""
     import maps
     from maps import read_meta
+    attempted = True
     if not len(found):
         note = maps.load(path).metadata.get("detection", "") if read_meta(path)["has_map"] else ""
-        print(f"No detection: {note[len('none: '):]}." if note.startswith("none: ") else "No inclusions detected.")
+        attempted = not note.startswith("none: ")
+        print("No inclusions detected." if attempted else f"No detection: {note[len('none: '):]}.")
     else:
         print(f"{len(found)} inclusion(s):")
         print("   #   x (mm)   y (mm)   diameter (mm)     depth (mm)   peak (N/mm)  contrast  area (mm^2)    SNR")
@@ -203,7 +205,7 @@ def _print_detections(found, path, *, candidates=False):
             d = "-" if not math.isfinite(c.diameter_mm) else f"{c.diameter_mm:.1f} mm"
             print(f"      ({c.center_mm[0]:.2f}, {c.center_mm[1]:.2f}) mm  SNR {c.snr:5.1f}  diameter {d}: {c.reason}")
     meta = read_meta(path)
-    if meta["sim"]:
+    if meta["sim"] and attempted:   # no score for a detection that was not run
         from maps import score
         sc = score(found, meta["sim"]["inclusions"], region=_scanned_region(path))
         ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
@@ -267,14 +269,23 @@ def cmd_map(args):
     from maps import scanfile
     from .run import finish_map
 
+    from .run import is_imported
+
     cfg = _file_config(args.scan)
+    imported = is_imported(scanfile.read_meta(args.scan))
     if args.spacing_mm is not None:
         if not (_m.isfinite(args.spacing_mm) and args.spacing_mm > 0):
             raise BadInput(f"--spacing-mm must be a positive spacing in mm, got {args.spacing_mm}")
-        if args.spacing_mm > cfg["scan"]["step_mm"]:
+        if imported and args.spacing_mm > 1.0:
+            raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the 1 mm at which inclusions are "
+                           "detected; use 1 or less")
+        if not imported and args.spacing_mm > cfg["scan"]["step_mm"]:
             raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg['scan']['step_mm']:g} mm "
                            f"step: the map would fall between measured points; use {cfg['scan']['step_mm']:g} or less")
         cfg["map"]["spacing_mm"] = args.spacing_mm
+    if args.smoothing is not None and imported:
+        raise BadInput(f"{args.scan}: --smoothing is for lattice scans; an imported file's map is a Gaussian-process "
+                       "posterior whose noise is fitted to the points")
     if args.smoothing is not None:
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
@@ -282,16 +293,21 @@ def cmd_map(args):
     with _writing(args.scan, "palpation map"):
         meta = scanfile.read_meta(args.scan)
         samples = scanfile.read_samples(args.scan)   # a damaged file is reported as such first
-        _check_map_size(samples, cfg, args.scan)
+        if not imported:
+            _check_map_size(samples, cfg, args.scan)
         try:
             m, found = finish_map(args.scan, cfg, status=_status_after_writer(args.scan, meta), end=False)
         except OSError as exc:
             raise RunFailed(f"{args.scan}: could not store the map ({exc.strerror or exc}); the file is unchanged") from None
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
+    if imported:
+        how = (f"Gaussian process: noise {m.metadata['sample_noise']:.4f} N/mm, length scale "
+               f"{m.metadata['gp_length_mm']:.2f} mm")
+    else:
+        how = f"noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, smoothing {m.metadata['smoothing']:.4g}"
     print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm "
-          f"from {m.metadata['samples_used']} samples (noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, "
-          f"smoothing {m.metadata['smoothing']:.4g}) -> {args.scan}")
+          f"from {m.metadata['samples_used']} samples ({how}) -> {args.scan}")
     _print_detections(found if found is not None else [], args.scan)
     return 0
 
@@ -324,8 +340,11 @@ def cmd_detect(args):
     u = s.usable
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
+    from .run import is_imported
+    # scattered points: the detector reads the posterior map (its noise is set for that)
+    given = None if is_imported(meta) else (s.x[u], s.y[u], s.stiffness[u])
     try:
-        found = maps.detect_inclusions(m, params, samples=(s.x[u], s.y[u], s.stiffness[u]))
+        found = maps.detect_inclusions(m, params, samples=given)
     except ValueError as exc:
         raise BadInput(f"{args.scan}: {exc}") from None
     stored, why = False, "the file has no map yet"
@@ -385,7 +404,9 @@ def _draw(args, out, meta):
             why = ("the scan used [probe] surface = \"fixed\"" if cfg["probe"]["surface"] == "fixed" else
                    "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
             raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
-        plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height")
+        label = ("height above the fitted plane (mm)" if meta.get("source") == "probing import"
+                 else "stage Z of the surface (mm)")
+        plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height", label=label)
     else:
         cfg = _file_config(args.scan)
         m = maps.load(args.scan)
@@ -425,7 +446,10 @@ def cmd_info(args):
             print(f"  stiffness:  {np.nanmin(k):.3f} .. {np.nanmax(k):.3f} N/mm (median {np.nanmedian(k):.3f})")
         print(f"  region:     X {s.x.min():g}..{s.x.max():g} mm, Y {s.y.min():g}..{s.y.max():g} mm")
     z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
-    if len(z):
+    if len(z) and meta.get("source") == "probing import":
+        print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to it "
+              f"(up to {s.depths.shape[1]} force-depth points a sample)")
+    elif len(z):
         print(f"  surface:    stage Z {z.min():.3f} .. {z.max():.3f} mm where the probe met it "
               f"({s.depths.shape[1]} force-depth points a sample)")
     if meta["has_map"]:
@@ -437,6 +461,52 @@ def cmd_info(args):
     if meta["sim"]:
         incs = meta["sim"]["inclusions"]
         print(f"  simulation: phantom {meta['sim']['size_mm']} mm, {len(incs)} true inclusion(s)")
+    from .importing import read_source
+    src = read_source(args.scan)
+    if src:
+        print(f"  source:     imported from {src['name']} ({src['rows']} rows, {src['points']} points; "
+              f"sha256 {src['sha256'][:16]}...)")
+        print(f"              normal force = {src['normal_force']}, {src['sign_chosen']}; force noise "
+              f"{src['force_noise_n']:.4g} N")
+        print(f"              x, y: in the plane fitted to the surface (tilted {src['tilt_deg']:.1f} deg from the "
+              f"data's z); surface_z: the height above it")
+    return 0
+
+
+@_scan_errors
+def cmd_import(args):
+    from pathlib import Path
+
+    from . import config
+    from .importing import import_probing
+
+    if args.output is not None and not args.output.strip():
+        raise BadInput("-o/--output is empty: give the scan file's name, such as probing.h5")
+    if args.min_contact_steps < 2:
+        raise BadInput(f"--min-contact-steps must be 2 or more (a line needs two points), got {args.min_contact_steps}")
+    cfg = config.load(args.config)
+    out = Path(args.output) if args.output else Path(args.data).with_suffix(".h5")
+    res = import_probing(cfg, args.data, out, force=args.force, sign=args.force_sign,
+                         min_contact_steps=args.min_contact_steps, save_picture=not args.no_plot)
+    print(f"Imported {res.points} points from {args.data}: {res.usable} with a stiffness -> {res.path}")
+    for name, count in res.flagged.items():
+        print(f"  {count} flagged {name}")
+    print(f"  normal force {res.sign_how}; force noise {res.noise_n:.4g} N")
+    print(f"  surface: a plane tilted {res.tilt_deg:.1f} deg, the points within {res.height_range_mm:.2f} mm of it")
+    _print_detections(res.inclusions, out)
+    if res.picture:
+        print(f"Map picture: {res.picture}")
+    return 0
+
+
+@_scan_errors
+def cmd_export(args):
+    from .importing import export_probing
+
+    if not args.output.strip():
+        raise BadInput("-o/--output is empty: give the CSV's name")
+    n = export_probing(args.scan, args.output)
+    print(f"Wrote {n} rows of force-depth records to {args.output}")
     return 0
 
 

@@ -380,9 +380,21 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps
         raise BadInput(f"{out}: cannot create the scan file: {exc.strerror or exc}") from None
 
 
-def build_results(samples: scanfile.Samples, cfg):
+#: the /entry@source of a file imported from probing records (its points are scattered)
+IMPORTED = "probing import"
+
+
+def is_imported(meta: dict) -> bool:
+    return meta.get("source") == IMPORTED
+
+
+def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
     """The stiffness map, its detections and the surface height map of the samples (each
-    None when there are too few usable points for it)."""
+    None when there are too few usable points for it). ``scattered``: the points are not
+    on a lattice (imported records), the maps are Gaussian-process posteriors
+    (``maps.scattered``) in the surface's coordinates."""
+    if scattered:
+        return _scattered_results(samples, cfg)
     u = samples.usable
     m = found = height = None
     # a map never coarser than its samples (a fine scan step refines the default spacing)
@@ -391,7 +403,10 @@ def build_results(samples: scanfile.Samples, cfg):
         smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing,
                            smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
-        if min(m.stiffness.shape) > 1:      # a single row or column: a 1-D map, nothing to detect in
+        if min(m.stiffness.shape) == 1:     # a single row or column: a 1-D map, nothing to detect in
+            m.metadata["detection"] = ("none: a one-row (or one-column) scan gives a profile; detection needs a "
+                                       "field of at least 7 x 7 points")
+        else:
             try:
                 found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
                                                samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
@@ -404,11 +419,32 @@ def build_results(samples: scanfile.Samples, cfg):
     return m, found, height
 
 
+def _scattered_results(samples: scanfile.Samples, cfg):
+    from maps.scattered import build_scattered_map
+
+    u = samples.usable
+    m = found = height = None
+    spacing = cfg["map"]["spacing_mm"]
+    meta = {"coordinates": "surface"}
+    if u.sum() >= 4:
+        m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, metadata=meta)
+        try:   # on the map alone: its noise for the detector is the posterior's (see maps.scattered)
+            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+        except ValueError as exc:
+            m.metadata["detection"] = f"none: {exc}"
+    z = samples.done & np.isfinite(samples.surface_z)
+    if z.sum() >= 4:
+        height = build_scattered_map(samples.x[z], samples.y[z], samples.surface_z[z], spacing_mm=spacing,
+                                     std=False, metadata=meta)
+    return m, found, height
+
+
 def finish_map(out: Path, cfg, *, status="complete", end=True):
     """Build the map, the surface height map and the detections from the file's samples
     and store them with ``status`` in one atomic rewrite. The caller holds the file's
     WriterLock."""
-    m, found, height = build_results(scanfile.read_samples(out), cfg)
+    scattered = is_imported(scanfile.read_meta(out))
+    m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=scattered)
     scanfile.store_results(out, status=status, end=end, stiffness_map=m, surface_map=height, detections=found)
     return m, found
 
@@ -595,7 +631,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                                           progress_stream)
         if scan is not None and scan.reason:
             kept = out if scan.moved is None else scan.moved.where
-            if kept is not None and Path(kept) == target:   # not a file moved out of our lock's name
+            if kept is not None and Path(os.path.realpath(kept)) == target:   # not a file moved out of our lock's name
                 _mark_interrupted(out, scan.reason)
             if scan.bug is not None:
                 raise scan.bug

@@ -339,6 +339,9 @@ def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
     row = small_config(tmp_path, extra="[scan]\ny_mm = [9.0, 9.5]\n", name="row.toml")
     r = cli("scan", row, "-o", tmp_path / "row.h5", "--no-plot")
     assert r.returncode == 0, r.stderr
+    # a profile is not searched for inclusions: it says so, and no score pretends it was
+    assert "No detection: a one-row (or one-column) scan gives a profile" in r.stdout
+    assert "recall" not in r.stdout and "missed" not in r.stdout
     m = maps.load(tmp_path / "row.h5")
     assert m.stiffness.shape == (1, 161) and np.isfinite(m.stiffness).all()
     col = small_config(tmp_path, extra="[scan]\nx_mm = [12.0, 12.2]\n", name="col.toml")

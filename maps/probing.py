@@ -1,0 +1,361 @@
+"""Force-depth probing records from any robot: read, check, reduce to stiffness samples.
+
+A record is a long-format CSV, one row per depth step of each probed point::
+
+    point,x_mm,y_mm,z_mm,nx,ny,nz,fx_n,fy_n,fz_n
+
+the probe position (mm) and the measured force vector (N) at that step, with the point's
+outward surface normal (repeated on each of its rows; any length but zero). For each
+point:
+
+- the indentation of step j is the displacement along -n from the point's first step,
+  d_j = (p_0 - p_j) . n / |n|;
+- the normal force is F_j = s f_j . n / |n|, with s = +1 when the forces are the
+  tissue's push on the probe and -1 when they are the probe's push on the tissue
+  (``sign="auto"`` takes the one under which the force rises with depth at most points);
+- the noise sigma of F is measured from all points at once: the robust spread of each
+  step's deviation from the straight line through its two neighbours (exact zero for a
+  noiseless straight ramp, and a kink at contact is one outlier among many);
+- contact is the first step whose force exceeds the point's first-step force by
+  ``contact_sigma`` noise sigmas; the stiffness is the least-squares slope of F over d
+  on the steps from contact on (``maps.forcedepth.fit_force_depth``, the one used for
+  the robot's own surface-search scans), and the surface point is where that line meets
+  zero force.
+
+Points are mapped in the surface's own coordinates (``SurfaceFrame``): a plane fitted
+to the surface points gives in-surface u, v (u along the data's x as seen in the plane)
+and the height h above it.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .forcedepth import fit_force_depth
+
+COLUMNS = ("point", "x_mm", "y_mm", "z_mm", "nx", "ny", "nz", "fx_n", "fy_n", "fz_n")
+#: sign conventions of the force columns: name -> s in F = s f . n
+SIGNS = {"plus": 1.0, "minus": -1.0}
+SIGN_TEXT = {1.0: "f . n (the tissue's push on the probe)", -1.0: "-f . n (the probe's push on the tissue)"}
+#: points closer than this (mm) are the same point probed twice
+SAME_POINT_MM = 1e-6
+#: a depth may go back this far (mm) before it counts as a reversal (float round-off)
+DEPTH_TOL_MM = 1e-6
+
+
+class ProbingError(ValueError):
+    """A probing record that cannot be read; the message names the file, line and column."""
+
+
+@dataclass
+class ProbingRecords:
+    """The rows of a probing record, grouped by point (in order of appearance).
+
+    ids : list of str, (n,)
+    positions : list of ndarray (m_i, 3), mm, each point's probe positions
+    forces : list of ndarray (m_i, 3), N
+    normals : ndarray (n, 3), unit outward normals
+    lines : list of int, (n,), the CSV line of each point's first row
+    source : the file's path, sha256 and row count
+    """
+
+    ids: list
+    positions: list
+    forces: list
+    normals: np.ndarray
+    lines: list
+    source: dict = field(default_factory=dict)
+
+    def __len__(self):
+        return len(self.ids)
+
+
+def read_probing_csv(path) -> ProbingRecords:
+    """Read and check a probing CSV (see the module docstring).
+
+    Raises
+    ------
+    ProbingError
+        One line naming the file, line and column: a missing column, a value that is not
+        a finite number, a zero normal or one that changes within a point, a point with
+        one step, a depth that goes back, a point whose rows are not together, two
+        points at the same place.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ProbingError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise ProbingError(f"{path}: is not a UTF-8 text file: not a probing CSV") from None
+    rows = csv.reader(text.splitlines())
+    header = next(rows, None)
+    if header is None:
+        raise ProbingError(f"{path}: is empty; a probing CSV starts with the header {','.join(COLUMNS)}")
+    header = [h.strip() for h in header]
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise ProbingError(f"{path} line 1: missing column(s) {', '.join(missing)}; the header must hold "
+                           f"{','.join(COLUMNS)}")
+    col = {c: header.index(c) for c in COLUMNS}
+    ids, lines, blocks = [], [], []
+    seen: dict[str, int] = {}
+    nrows = 0
+    for lineno, row in enumerate(rows, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) < len(header):
+            raise ProbingError(f"{path} line {lineno}: {len(row)} values, the header has {len(header)}")
+        pid = row[col["point"]].strip()
+        if not pid:
+            raise ProbingError(f"{path} line {lineno}, column 'point': empty; every row names its point")
+        vals = []
+        for c in COLUMNS[1:]:
+            s = row[col[c]].strip()
+            try:
+                v = float(s)
+            except ValueError:
+                raise ProbingError(f"{path} line {lineno}, column '{c}': {s!r} is not a number") from None
+            if not math.isfinite(v):
+                raise ProbingError(f"{path} line {lineno}, column '{c}': {s} is not a finite number; drop the row "
+                                   "or the point")
+            vals.append(v)
+        nrows += 1
+        if not ids or ids[-1] != pid:
+            if pid in seen:
+                raise ProbingError(f"{path} line {lineno}, column 'point': point {pid!r} again (its rows began on "
+                                   f"line {seen[pid]}); a point's rows must be together, each point once")
+            seen[pid] = lineno
+            ids.append(pid)
+            lines.append(lineno)
+            blocks.append([])
+        blocks[-1].append((lineno, vals))
+    if not ids:
+        raise ProbingError(f"{path}: has a header but no rows")
+    positions, forces, normals = [], [], []
+    for pid, first, block in zip(ids, lines, blocks):
+        a = np.array([v for _, v in block])
+        if len(a) < 2:
+            raise ProbingError(f"{path} line {first}: point {pid!r} has one step; a stiffness needs a force-depth "
+                               "ramp of at least two steps")
+        n = a[:, 3:6]
+        norm = np.linalg.norm(n[0])
+        if not norm > 0:
+            raise ProbingError(f"{path} line {first}, columns nx,ny,nz: point {pid!r} has a zero normal; give its "
+                               "outward surface normal")
+        bad = np.nonzero(np.linalg.norm(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-300) - n[0] / norm,
+                                        axis=1) > 1e-6)[0]
+        if len(bad):
+            ln = block[bad[0]][0]
+            raise ProbingError(f"{path} line {ln}, columns nx,ny,nz: the normal of point {pid!r} differs from its "
+                               f"first row's (line {first}); a point has one normal")
+        nu = n[0] / norm
+        p = a[:, 0:3]
+        d = (p[0] - p) @ nu
+        back = np.nonzero(np.diff(d) < -DEPTH_TOL_MM)[0]
+        if len(back):
+            ln = block[back[0] + 1][0]
+            raise ProbingError(f"{path} line {ln}, columns x_mm,y_mm,z_mm: the depth of point {pid!r} goes back "
+                               f"({d[back[0]]:.4g} -> {d[back[0] + 1]:.4g} mm along -n); a point's steps go deeper, "
+                               "one after another")
+        positions.append(p)
+        forces.append(a[:, 6:9])
+        normals.append(nu)
+    first_p = np.array([p[0] for p in positions])
+    from scipy.spatial import cKDTree
+    pairs = sorted(cKDTree(first_p).query_pairs(SAME_POINT_MM))
+    if pairs:
+        i, j = pairs[0]
+        raise ProbingError(f"{path} line {lines[j]}: point {ids[j]!r} starts where point {ids[i]!r} (line {lines[i]}) "
+                           "does; a place is probed once (merge or drop one)")
+    source = {"file": str(path), "name": path.name, "sha256": hashlib.sha256(raw).hexdigest(), "rows": nrows}
+    return ProbingRecords(ids, positions, forces, np.array(normals), lines, source)
+
+
+def step_noise(depths, forces) -> float:
+    """Robust noise sigma of normal forces along force-depth ramps, N: each interior
+    step's deviation from the line through its two neighbours, divided by its standard
+    deviation under white noise (sqrt(1 + w1^2 + w2^2) sigma), then 1.4826 MAD.
+
+    depths, forces : sequences of (m_i,) arrays, mm and N.
+    """
+    dev = []
+    for d, f in zip(depths, forces):
+        d = np.asarray(d, float)
+        f = np.asarray(f, float)
+        if len(d) < 3:
+            continue
+        span = d[2:] - d[:-2]
+        ok = span > 0
+        w1 = np.where(ok, (d[2:] - d[1:-1]) / np.where(ok, span, 1), 0.5)
+        w2 = 1 - w1
+        e = f[1:-1] - (w1 * f[:-2] + w2 * f[2:])
+        dev.append((e / np.sqrt(1 + w1 ** 2 + w2 ** 2))[ok])
+    if not dev:
+        return float("nan")
+    e = np.concatenate(dev)
+    if len(e) < 3:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(e - np.median(e))))
+
+
+@dataclass(frozen=True)
+class SurfaceFrame:
+    """A plane fitted to surface points: origin (3,), in-plane axes e1, e2 and the
+    outward normal e3 (each (3,), unit, right-handed), all in the data's frame, mm.
+    In-surface coordinates of p: u = (p - origin) . e1 + origin_x, v = (p - origin) . e2
+    + origin_y (anchored at the points' centroid, so for a level plane u = x, v = y, and a
+    slight tilt shifts nothing there); its height h = (p - origin) . e3."""
+
+    origin: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    e3: np.ndarray
+
+    @classmethod
+    def fit(cls, points, normals) -> "SurfaceFrame":
+        """Least-squares plane through ``points`` (n, 3) (SVD of the centred points),
+        its normal turned to agree with the mean of ``normals`` (n, 3); e1 is the data's
+        x axis projected into the plane (its y axis when x is nearly normal to it)."""
+        P = np.asarray(points, float)
+        c = P.mean(axis=0)
+        if len(P) >= 3:
+            _, sv, vt = np.linalg.svd(P - c, full_matrices=False)
+            e3 = vt[2] if sv[1] > 1e-9 * max(sv[0], 1e-300) else np.mean(normals, axis=0)
+        else:
+            e3 = np.mean(normals, axis=0)
+        e3 = e3 / np.linalg.norm(e3)
+        if e3 @ np.mean(normals, axis=0) < 0:
+            e3 = -e3
+        ref = np.array([1.0, 0.0, 0.0]) if abs(e3[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = ref - (ref @ e3) * e3
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(e3, e1)
+        return cls(c, e1, e2, e3)
+
+    def coordinates(self, points):
+        """(u, v, h) of ``points`` (..., 3), mm."""
+        P = np.asarray(points, float) - self.origin
+        return P @ self.e1 + self.origin[0], P @ self.e2 + self.origin[1], P @ self.e3
+
+    @property
+    def tilt_deg(self) -> float:
+        """The angle between the plane's normal and the data's z axis, degrees."""
+        return float(np.degrees(np.arccos(np.clip(abs(self.e3[2]), 0, 1))))
+
+    def to_dict(self) -> dict:
+        return {k: [float(v) for v in getattr(self, k)] for k in ("origin", "e1", "e2", "e3")}
+
+
+@dataclass
+class ProbedPoints:
+    """Probing records reduced to stiffness samples (one row per point).
+
+    u, v : (n,) in-surface coordinates, mm; h : (n,) height above the fitted plane, mm
+    stiffness : (n,) N/mm (NaN where flagged); fit_rms : (n,) N; flags : (n,) uint32
+    (``maps.scanfile`` bits: NO_CONTACT, UNFIT); contact_step : (n,) int (-1: none)
+    depths, normal_forces : (n, K) mm and N, NaN-padded to the longest ramp
+    surface_points : (n, 3) mm, where each point's force-depth line meets zero force
+    (its first step where there is no line)
+    sign : s of F = s f . n; sign_how : how it was chosen; noise_n : the force noise, N
+    frame : SurfaceFrame; records : the ProbingRecords
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    h: np.ndarray
+    stiffness: np.ndarray
+    fit_rms: np.ndarray
+    flags: np.ndarray
+    contact_step: np.ndarray
+    depths: np.ndarray
+    normal_forces: np.ndarray
+    surface_points: np.ndarray
+    sign: float
+    sign_how: str
+    noise_n: float
+    frame: SurfaceFrame
+    records: ProbingRecords
+
+    @property
+    def usable(self) -> np.ndarray:
+        return np.isfinite(self.stiffness)
+
+
+def _choose_sign(depths, fdotn):
+    """+1 or -1: the sign under which the force rises with depth at most points."""
+    slopes = np.array([fit_force_depth(d, f).stiffness for d, f in zip(depths, fdotn)])
+    slopes = slopes[np.isfinite(slopes)]
+    rising = int((slopes > 0).sum())
+    falling = int((slopes < 0).sum())
+    if rising >= falling:
+        return 1.0, f"detected: f . n rises with depth at {rising} of {len(slopes)} points"
+    return -1.0, f"detected: f . n falls with depth at {falling} of {len(slopes)} points"
+
+
+def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: float = 5.0,
+                   min_contact_steps: int = 3) -> ProbedPoints:
+    """Indentation, normal force, contact and stiffness of each point, and the surface
+    frame (see the module docstring).
+
+    Parameters
+    ----------
+    sign : "auto", "plus" (F = f . n) or "minus" (F = -f . n)
+    contact_sigma : contact when the force exceeds the first step's by this many noise sigmas
+    min_contact_steps : a point with fewer steps in contact is flagged UNFIT (NO_CONTACT
+        when its force never rises), its stiffness NaN
+    """
+    from .scanfile import NO_CONTACT, UNFIT
+
+    if sign not in ("auto", *SIGNS):
+        raise ValueError(f"sign must be auto, plus or minus, got {sign!r}")
+    if not (math.isfinite(contact_sigma) and contact_sigma > 0):
+        raise ValueError(f"contact_sigma must be a positive number of sigmas, got {contact_sigma}")
+    if int(min_contact_steps) != min_contact_steps or min_contact_steps < 2:
+        raise ValueError(f"min_contact_steps must be an integer >= 2, got {min_contact_steps}")
+    n = len(rec)
+    depths = [(p[0] - p) @ nu for p, nu in zip(rec.positions, rec.normals)]
+    fdotn = [f @ nu for f, nu in zip(rec.forces, rec.normals)]
+    if sign == "auto":
+        s, how = _choose_sign(depths, fdotn)
+    else:
+        s, how = SIGNS[sign], "as given (--force-sign " + sign + ")"
+    F = [s * f for f in fdotn]
+    noise = step_noise(depths, F)
+    K = max(len(d) for d in depths)
+    D = np.full((n, K), np.nan)
+    FF = np.full((n, K), np.nan)
+    k = np.full(n, np.nan)
+    rms = np.full(n, np.nan)
+    flags = np.zeros(n, np.uint32)
+    contact = np.full(n, -1, int)
+    surf = np.array([p[0] for p in rec.positions], float)
+    level = contact_sigma * noise if math.isfinite(noise) and noise > 0 else 0.0
+    for i, (d, f) in enumerate(zip(depths, F)):
+        D[i, :len(d)] = d
+        FF[i, :len(f)] = f
+        above = np.nonzero(f - f[0] > level)[0]
+        if not len(above):
+            flags[i] |= NO_CONTACT
+            continue
+        c = int(above[0])
+        contact[i] = c
+        if len(d) - c < min_contact_steps:
+            flags[i] |= UNFIT
+            continue
+        fit = fit_force_depth(d[c:], f[c:])
+        if not (math.isfinite(fit.stiffness) and fit.stiffness > 0):
+            flags[i] |= UNFIT
+            continue
+        k[i], rms[i] = fit.stiffness, fit.rms_n
+        surf[i] = rec.positions[i][0] - fit.zero_depth_mm * rec.normals[i]
+    frame = SurfaceFrame.fit(surf, rec.normals)
+    u, v, h = frame.coordinates(surf)
+    return ProbedPoints(u, v, h, k, rms, flags, contact, D, FF, surf, s, how, noise, frame, rec)

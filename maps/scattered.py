@@ -1,0 +1,346 @@
+"""Maps from scattered points: the Gaussian-process posterior.
+
+Probing records from other robots (and adaptive scans) do not lie on a lattice, so the
+lattice spline of ``maps.stiffness`` does not apply. Here the values are modelled as a
+Gaussian process with a constant mean (profiled out by generalised least squares), a
+Matern 5/2 covariance (twice differentiable: a stiffness bump is smooth, but not as
+smooth as the squared exponential assumes) and white measurement noise:
+
+    y_i = mu + g(x_i) + e_i,   cov g = a^2 (1 + s + s^2/3) exp(-s),  s = sqrt(5) r / l,
+    e_i ~ N(0, sigma_n^2).
+
+The three hyperparameters (a, l, sigma_n) maximise the log marginal likelihood
+(Rasmussen & Williams 2006, eq. 2.30; its gradient eq. 5.9, exact here); the map is
+the posterior mean on a regular grid (eq. 2.25), its standard deviation beside it
+(eq. 2.26), masked outside the probed area: the points' convex hull grown by a margin.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .stiffness import StiffnessMap, _available_memory, _axis
+
+#: the largest number of points a map is built from (an n x n Cholesky factor)
+MAX_POINTS = 6000
+#: points used to choose the hyperparameters (a deterministic, evenly spread subset beyond it)
+FIT_POINTS = 400
+
+
+@dataclass(frozen=True)
+class GPHyper:
+    """Hyperparameters of the stiffness process.
+
+    mean : the constant mean mu, in the values' units (N/mm for stiffness).
+    amplitude : a, the process's standard deviation about the mean, same units.
+    length_mm : l, the Matern 5/2 length scale, mm.
+    noise : sigma_n, the measurement noise standard deviation, same units.
+    log_likelihood : the log marginal likelihood at these values.
+    """
+
+    mean: float
+    amplitude: float
+    length_mm: float
+    noise: float
+    log_likelihood: float
+
+
+def matern52(r, length_mm: float):
+    """The Matern 5/2 correlation (1 + s + s^2/3) exp(-s), s = sqrt(5) r / l; r, l in mm."""
+    s = np.sqrt(5.0) * np.asarray(r, float) / length_mm
+    e = np.exp(-s)
+    s *= (1.0 + s / 3.0)   # in place: these are the map's largest arrays
+    s += 1.0
+    s *= e
+    return s
+
+
+def _dist(a, b):
+    from scipy.spatial.distance import cdist
+    return cdist(a, b)
+
+
+def log_marginal_likelihood(log_theta, X, y, *, R=None):
+    """Log marginal likelihood of the values ``y`` (n,) at ``X`` (n, 2) mm and its gradient
+    with respect to ``log_theta = log([a, l, sigma_n])``, the mean profiled out.
+
+    With K = a^2 C(l) + sigma_n^2 I, r = y - mu_hat (mu_hat the GLS mean),
+    alpha = K^-1 r:  L = -r.alpha/2 - log|K|/2 - n log(2 pi)/2  (Rasmussen & Williams
+    eq. 2.30), dL/dtheta_j = tr((alpha alpha^T - K^-1) dK/dtheta_j)/2 (eq. 5.9). The
+    gradient at fixed mu is the gradient of the profiled L, since dL/dmu = 0 at mu_hat.
+
+    Returns
+    -------
+    L : float
+    grad : ndarray, shape (3,)
+    mu : float
+        The GLS mean.
+    """
+    from scipy.linalg import cho_factor, cho_solve
+
+    a, l, sn = np.exp(np.asarray(log_theta, float))
+    R = _dist(X, X) if R is None else R
+    n = len(y)
+    C = matern52(R, l)
+    K = a * a * C + sn * sn * np.eye(n)
+    try:
+        cf = cho_factor(K, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return -np.inf, np.zeros(3), float(np.mean(y))
+    one = np.ones(n)
+    Ki1 = cho_solve(cf, one, check_finite=False)
+    mu = float(Ki1 @ y / (Ki1 @ one))
+    r = y - mu
+    alpha = cho_solve(cf, r, check_finite=False)
+    logdet = 2.0 * np.sum(np.log(np.diag(cf[0])))
+    L = -0.5 * r @ alpha - 0.5 * logdet - 0.5 * n * np.log(2 * np.pi)
+    Kinv = cho_solve(cf, np.eye(n), check_finite=False)
+    W = np.outer(alpha, alpha) - Kinv
+    s = np.sqrt(5.0) * R / l
+    dK = (2 * a * a * C,                                     # d/dlog a
+          a * a * s * s * (1 + s) / 3.0 * np.exp(-s),        # d/dlog l
+          2 * sn * sn * np.eye(n))                            # d/dlog sigma_n
+    grad = np.array([0.5 * np.sum(W * d) for d in dK])
+    return float(L), grad, mu
+
+
+def _spread_subset(X, m):
+    """Indices of ``m`` points of ``X`` spread evenly over it (farthest-point order from
+    the first point): deterministic, so a resumed or repeated build picks the same."""
+    n = len(X)
+    if n <= m:
+        return np.arange(n)
+    idx = [0]
+    d = np.linalg.norm(X - X[0], axis=1)
+    for _ in range(m - 1):
+        j = int(np.argmax(d))
+        idx.append(j)
+        d = np.minimum(d, np.linalg.norm(X - X[j], axis=1))
+    return np.array(sorted(idx))
+
+
+def nearest_spacing(X) -> float:
+    """Median distance from each point to its nearest neighbour, mm."""
+    from scipy.spatial import cKDTree
+    if len(X) < 2:
+        return float("nan")
+    d, _ = cKDTree(X).query(X, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def fit_hyperparameters(X, y) -> GPHyper:
+    """Maximise the log marginal likelihood over (a, l, sigma_n), from three starts of the
+    length scale (1, 2 and 4 point spacings); l is bounded by half a spacing and the
+    field's size, sigma_n below by 1e-4 of the values' spread (a numerically safe floor)."""
+    from scipy.optimize import minimize
+
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    sub = _spread_subset(X, FIT_POINTS)
+    Xs, ys = X[sub], y[sub]
+    R = _dist(Xs, Xs)
+    h = nearest_spacing(Xs)
+    span = float(max(np.ptp(Xs[:, 0]), np.ptp(Xs[:, 1]), h))
+    sd = float(np.std(ys)) or 1.0
+    bounds = [(np.log(1e-3 * sd), np.log(10 * sd)), (np.log(0.5 * h), np.log(2 * span)),
+              (np.log(1e-4 * sd), np.log(2 * sd))]
+
+    def neg(t):
+        L, g, _ = log_marginal_likelihood(t, Xs, ys, R=R)
+        return (1e300, np.zeros(3)) if not np.isfinite(L) else (-L, -g)
+
+    best = None
+    for f in (1.0, 2.0, 4.0):
+        t0 = np.clip(np.log([0.7 * sd, f * h, 0.3 * sd]), [b[0] for b in bounds], [b[1] for b in bounds])
+        res = minimize(neg, t0, jac=True, method="L-BFGS-B", bounds=bounds)
+        if best is None or res.fun < best.fun:
+            best = res
+    L, _, mu = log_marginal_likelihood(best.x, Xs, ys, R=R)
+    a, l, sn = np.exp(best.x)
+    return GPHyper(float(mu), float(a), float(l), float(sn), float(L))
+
+
+def posterior(hyper: GPHyper, X, y, Xstar, *, std: bool = True, chunk: int = 4096):
+    """Posterior mean (and standard deviation) at ``Xstar`` (m, 2) mm given ``y`` at ``X``
+    (Rasmussen & Williams eqs. 2.25-2.26; the mean as fitted, not integrated over).
+
+    Returns
+    -------
+    mean, sd : ndarray, shape (m,)
+        In the values' units; sd is None when ``std`` is False.
+    """
+    from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    Xstar = np.asarray(Xstar, float)
+    n = len(X)
+    K = hyper.amplitude ** 2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(n)
+    cf = cho_factor(K, lower=True, check_finite=False)
+    alpha = cho_solve(cf, y - hyper.mean, check_finite=False)
+    mean = np.empty(len(Xstar))
+    sd = np.empty(len(Xstar)) if std else None
+    for i in range(0, len(Xstar), chunk):
+        Ks = hyper.amplitude ** 2 * matern52(_dist(X, Xstar[i:i + chunk]), hyper.length_mm)   # (n, c)
+        mean[i:i + chunk] = hyper.mean + Ks.T @ alpha
+        if std:
+            v = solve_triangular(cf[0], Ks, lower=True, check_finite=False)
+            sd[i:i + chunk] = np.sqrt(np.maximum(hyper.amplitude ** 2 - np.einsum("ij,ij->j", v, v), 0.0))
+    return mean, sd
+
+
+def loo_residuals(hyper: GPHyper, X, y) -> np.ndarray:
+    """Leave-one-out residuals y_i - E[y_i | y_-i] = [K^-1 r]_i / [K^-1]_ii (Rasmussen &
+    Williams eq. 5.12), r = y - mu."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    n = len(X)
+    K = hyper.amplitude ** 2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(n)
+    cf = cho_factor(K, lower=True, check_finite=False)
+    Kinv = cho_solve(cf, np.eye(n), check_finite=False)
+    return (Kinv @ (np.asarray(y, float) - hyper.mean)) / np.diag(Kinv)
+
+
+def _coarse_std(hyper, X, y, gx, gy, h):
+    """The posterior standard deviation on a grid of half the point spacing (it varies on
+    that scale, not the map's), interpolated linearly: (m, 2) points -> (m,)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    step = max(float(gx[1] - gx[0]) if len(gx) > 1 else h, 0.5 * h)
+    cx = _axis(gx[0], gx[-1] + step * 0.999, step)
+    cy = _axis(gy[0], gy[-1] + step * 0.999, step)
+    CX, CY = np.meshgrid(cx, cy)
+    sd = posterior(hyper, X, y, np.column_stack([CX.ravel(), CY.ravel()]), std=True)[1].reshape(CX.shape)
+    if len(cx) < 2 or len(cy) < 2:
+        return lambda P: np.full(len(P), float(sd.mean()))
+    f = RegularGridInterpolator((cy, cx), sd, bounds_error=False, fill_value=None)
+    return lambda P: f(np.asarray(P)[:, ::-1])
+
+
+def hull_mask(X, gx, gy, margin_mm: float) -> np.ndarray:
+    """(ny, nx) bool: the grid points within ``margin_mm`` of the convex hull of ``X``
+    (n, 2) mm (inside it, or beyond each edge by at most the margin)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    GX, GY = np.meshgrid(gx, gy)
+    P = np.column_stack([GX.ravel(), GY.ravel()])
+    try:
+        eq = ConvexHull(X).equations                 # rows (nx, ny, c): n . p + c <= 0 inside
+    except QhullError:                             # collinear points: a band along their line
+        from scipy.spatial import cKDTree
+        d, _ = cKDTree(X).query(P)
+        return (d <= max(margin_mm, 1e-9)).reshape(GX.shape)
+    inside = np.max(P @ eq[:, :2].T + eq[:, 2], axis=1) <= margin_mm
+    return inside.reshape(GX.shape)
+
+
+def effective_noise(noise: float, X, lattice_step_mm: float) -> float:
+    """The per-node noise a detector reading the posterior mean at ``lattice_step_mm``
+    should assume: a footprint of area A holds A / s^2 samples but A / h^2 nodes, so for
+    the same standard error of a footprint's mean the nodes count as noise sigma_n s / h
+    (s the samples' mean spacing, from the hull's area; never below sigma_n)."""
+    from scipy.spatial import ConvexHull, QhullError
+    try:
+        area = ConvexHull(X).volume
+    except QhullError:
+        return float(noise)
+    s = np.sqrt(area / len(X))
+    return float(noise * max(1.0, s / lattice_step_mm))
+
+
+def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: float | None = None,
+                        lattice_step_mm: float = 1.0, std: bool = True, hyper: GPHyper | None = None,
+                        metadata: dict | None = None) -> StiffnessMap:
+    """A map from values at scattered points: the Gaussian-process posterior mean.
+
+    Parameters
+    ----------
+    x, y : array_like, shape (n,)
+        Point positions, mm (any layout; non-finite values are skipped).
+    values : array_like, shape (n,)
+        The values there (stiffness, N/mm; or a height, mm).
+    spacing_mm : float
+        Map grid spacing, mm.
+    margin_mm : float, optional
+        How far beyond the points' convex hull the map reaches, mm; default half the
+        median nearest-neighbour spacing.
+    lattice_step_mm : float
+        The step at which a detector reads the map (``metadata["lattice_step_mm"]``);
+        ``metadata["noise_sigma_n_per_mm"]`` is the noise it should assume there
+        (``effective_noise``).
+    std : bool
+        Also compute the posterior standard deviation (``metadata["std"]``, (ny, nx)).
+    hyper : GPHyper, optional
+        Hyperparameters; default fitted by maximum marginal likelihood.
+
+    Returns
+    -------
+    StiffnessMap
+        NaN outside the probed area. ``metadata`` holds the hyperparameters, the sample
+        noise (``sample_noise``) and the method.
+
+    Raises
+    ------
+    ValueError
+        Bad inputs, fewer than 4 usable points, more than MAX_POINTS, or a map too
+        large for the memory.
+    """
+    x = np.asarray(x, float).ravel()
+    y = np.asarray(y, float).ravel()
+    v = np.asarray(values, float).ravel()
+    if not (x.shape == y.shape == v.shape):
+        raise ValueError(f"x, y and values must have the same length, got {x.shape}, {y.shape}, {v.shape}")
+    if not (np.isfinite(spacing_mm) and spacing_mm > 0):
+        raise ValueError(f"spacing_mm must be positive, got {spacing_mm}")
+    if margin_mm is not None and not (np.isfinite(margin_mm) and margin_mm >= 0):
+        raise ValueError(f"margin_mm must be >= 0, got {margin_mm}")
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(v)
+    if ok.sum() < 4:
+        raise ValueError(f"need at least 4 usable points for a map, got {int(ok.sum())}")
+    if ok.sum() > MAX_POINTS:
+        raise ValueError(f"{int(ok.sum())} points are more than the {MAX_POINTS} a scattered map is built from; "
+                         "thin the records")
+    X = np.column_stack([x[ok], y[ok]])
+    vals = v[ok]
+    h = nearest_spacing(X)
+    margin = 0.5 * h if margin_mm is None else float(margin_mm)
+    gx = _axis(X[:, 0].min() - margin, X[:, 0].max() + margin, spacing_mm)
+    gy = _axis(X[:, 1].min() - margin, X[:, 1].max() + margin, spacing_mm)
+    px = len(gx) * len(gy)
+    need = px * 8 * 6 + len(X) ** 2 * 8 * 4
+    if need > 0.5 * _available_memory():
+        raise ValueError(f"a {len(gx)} x {len(gy)} map at {spacing_mm:g} mm needs {need / 2**30:.1f} GiB, more than "
+                         f"half the memory available; use a coarser spacing_mm")
+    if hyper is None:
+        if np.ptp(vals) == 0:
+            hyper = GPHyper(float(vals[0]), 0.0, max(h, 1e-3), 0.0, float("nan"))
+        else:
+            hyper = fit_hyperparameters(X, vals)
+    inside = hull_mask(X, gx, gy, margin)
+    GX, GY = np.meshgrid(gx, gy)
+    M = np.full(GX.shape, np.nan)
+    S = np.full(GX.shape, np.nan) if std else None
+    P = np.column_stack([GX[inside], GY[inside]])
+    if hyper.amplitude == 0:
+        M[inside] = hyper.mean
+        if std:
+            S[inside] = 0.0
+        resid = vals - hyper.mean
+    else:
+        M[inside] = posterior(hyper, X, vals, P, std=False)[0]
+        if std:
+            S[inside] = _coarse_std(hyper, X, vals, gx, gy, h)(P)
+        resid = loo_residuals(hyper, X, vals)
+    # the samples' noise about the map, as a detector sees it: the robust spread of the
+    # leave-one-out residuals (the silicone's own texture included, as on a lattice scan)
+    sample_noise = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
+    meta = dict(metadata or {})
+    meta.update(method="Gaussian-process posterior mean (Matern 5/2, constant mean, ML hyperparameters)",
+                gp_mean=hyper.mean, gp_amplitude=hyper.amplitude, gp_length_mm=hyper.length_mm,
+                gp_noise=hyper.noise, sample_noise=sample_noise, gp_log_likelihood=hyper.log_likelihood,
+                samples_used=int(len(X)), point_spacing_mm=h, margin_mm=margin, lattice_step_mm=float(lattice_step_mm),
+                noise_sigma_n_per_mm=effective_noise(sample_noise, X, lattice_step_mm), smoothing=float("nan"))
+    if std:
+        meta["std"] = S
+    return StiffnessMap(gx, gy, M, meta)

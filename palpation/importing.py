@@ -1,0 +1,205 @@
+"""Probing records in and out: ``palpation import probing`` and ``palpation export``.
+
+Import turns another robot's force-depth records (``maps.probing``) into a scan file of
+the same layout as a scan's: /entry/samples with one row per probed point (in-surface
+u, v as x, y; the height above the fitted plane as surface_z; the force-depth points),
+plus the original 3-D probe positions, forces and normals; the stiffness map and the
+surface height map built from the scattered points (``maps.scattered``) and the
+detections; /entry/source saying where the data came from and how it was read.
+
+Export writes the same long-format CSV back: an imported file's original records, or a
+scan's own force-depth ramps (probe positions in a frame whose z is up, -stage Z; the
+normal +z; the force vector the normal force along it: the tissue's push on the probe).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from maps import probing, scanfile
+from maps.forcedepth import fit_force_depth
+
+from . import __version__
+from .errors import BadInput, RunFailed
+from .run import IMPORTED, _shell_arg, _writing, build_results, is_imported
+
+
+@dataclass
+class ImportResult:
+    path: Path
+    points: int
+    usable: int
+    flagged: dict
+    sign_how: str
+    noise_n: float
+    tilt_deg: float
+    height_range_mm: float
+    inclusions: list
+    picture: Path | None
+
+
+def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
+    try:
+        target = scanfile.resolve(out)
+        if src.exists() and target == scanfile.resolve(src):
+            raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
+        if picture is not None and scanfile.resolve(picture) == target:
+            raise BadInput(f"{out}: the map picture would be written over the scan file itself; name the scan "
+                           "file .h5 (or pass --no-plot)")
+        if picture is not None:
+            from maps.plots import check_picture_path
+            check_picture_path(picture)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if out.exists() and not force:
+        raise BadInput(f"{out}: already exists; use --force to overwrite it")
+
+
+def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", min_contact_steps: int = 3,
+                   save_picture: bool = True) -> ImportResult:
+    """Import the probing CSV ``src`` into the scan file ``out`` with ``cfg``'s [map] and
+    [detect]. BadInput (nothing written) for a bad record or output path."""
+    src, out = Path(src), Path(out)
+    picture = out.with_suffix(".png") if save_picture else None
+    _check_output(src, out, force, picture)
+    try:
+        rec = probing.read_probing_csv(src)
+        pts = probing.reduce_records(rec, sign=sign, min_contact_steps=min_contact_steps)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if pts.usable.sum() < 4:
+        raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4); "
+                       f"check the force sign (--force-sign; used {probing.SIGN_TEXT[pts.sign]}) and that the ramps "
+                       "reach into the tissue")
+    n, K = pts.depths.shape
+    source = dict(rec.source, kind=IMPORTED, points=n, normal_force=probing.SIGN_TEXT[pts.sign],
+                  sign_chosen=pts.sign_how, force_noise_n=pts.noise_n, min_contact_steps=int(min_contact_steps),
+                  frame=pts.frame.to_dict(), tilt_deg=pts.frame.tilt_deg,
+                  coordinates="u, v in the plane fitted to the surface points (u along the data's x); "
+                              "surface_z: the height above that plane, mm")
+    P = np.full((n, K, 3), np.nan)
+    F = np.full((n, K, 3), np.nan)
+    for i, (p, f) in enumerate(zip(rec.positions, rec.forces)):
+        P[i, :len(p)], F[i, :len(f)] = p, f
+    with _writing(out, "palpation import"):
+        try:
+            scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, program="palpation",
+                            version=__version__, extra={"source": IMPORTED}, depth_steps=K)
+            with scanfile.Recorder(out, sync=False) as r:
+                for i in range(n):
+                    last = np.nonzero(np.isfinite(pts.normal_forces[i]))[0][-1]
+                    r.record(i, time=np.nan, tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan),
+                             wrench=np.r_[F[i, last], np.full(3, np.nan)], normal_force=pts.normal_forces[i, last],
+                             stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
+                             depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
+
+            def edit(f):
+                s = f["entry/samples"]
+                scanfile._put(s, "point_id", np.array([i.encode() for i in rec.ids]),
+                              long_name="the point's name in the probing record")
+                scanfile._put(s, "probe_position", P, units="mm", long_name="probe position at each step, "
+                              "as recorded (NaN beyond a point's steps)")
+                scanfile._put(s, "probe_force", F, units="N", long_name="force vector at each step, as recorded")
+                scanfile._put(s, "normal", rec.normals, units="", long_name="outward surface normal (unit)")
+                scanfile._put(s, "surface_point", pts.surface_points, units="mm",
+                              long_name="where the force-depth line meets zero force (the first step without one)")
+                scanfile._put(s, "contact_step", pts.contact_step, long_name="first step in contact (-1: none)")
+                g = f["entry"].create_group("source")
+                g.attrs["NX_class"] = "NXcollection"
+                scanfile._put_str(g, "source_json", json.dumps(source))
+                f["entry/samples/x"].attrs["long_name"] = "in-surface u of the point"
+                f["entry/samples/y"].attrs["long_name"] = "in-surface v of the point"
+                f["entry/samples/surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
+            scanfile.rewrite(out, edit, extra_bytes=P.nbytes * 2 + rec.normals.nbytes * 2 + 64 * 1024)
+            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
+            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
+                                   detections=found)
+        except OSError as exc:
+            raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc})") from None
+        except ValueError as exc:   # the map: too many points, too fine a spacing
+            raise BadInput(f"{src}: {exc}") from None
+    if picture is not None and m is not None:
+        from maps.plots import plot_heatmap
+        try:
+            plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
+                          f"draw it with: palpation show {_shell_arg(out)}", stacklevel=1)
+            picture = None
+    flagged = {name: int(((pts.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
+               if bit != scanfile.MEASURED and (pts.flags & bit).any()}
+    return ImportResult(out, n, int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
+                        float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture)
+
+
+def read_source(path) -> dict | None:
+    """/entry/source of an imported file (where its data came from), or None."""
+    with scanfile.open_checked(path) as f:
+        if "entry/source" not in f:
+            return None
+        try:
+            return json.loads(scanfile._get_str(f["entry/source"], "source_json", path))
+        except (ValueError, KeyError) as exc:
+            raise scanfile._damaged(path, "/entry/source cannot be read", exc) from None
+
+
+def probing_rows(path):
+    """The rows of the long-format probing CSV of a scan file: (point, x, y, z, nx, ny,
+    nz, fx, fy, fz) tuples. An imported file gives its original records; a scan its
+    finished points' force-depth ramps (see the module docstring)."""
+    meta = scanfile.read_meta(path)
+    if is_imported(meta):
+        with scanfile.open_checked(path) as f:
+            s = f["entry/samples"]
+            try:
+                ids = [b.decode() for b in s["point_id"][...]]
+                P, F, N = s["probe_position"][...], s["probe_force"][...], s["normal"][...]
+            except Exception as exc:
+                raise scanfile._damaged(path, "the imported records cannot be read", exc) from None
+        for pid, p, fv, nv in zip(ids, P, F, N):
+            for j in np.nonzero(np.all(np.isfinite(p), axis=1))[0]:
+                yield (pid, *p[j], *nv, *fv[j])
+        return
+    s = scanfile.read_samples(path)
+    ramps = 0
+    for i in np.nonzero(s.done)[0]:
+        d, fn = s.depths[i], s.forces[i]
+        ok = np.isfinite(d) & np.isfinite(fn)
+        if ok.sum() < 2 or not math.isfinite(s.surface_z[i]):
+            continue
+        fit = fit_force_depth(d[ok], fn[ok])
+        if not math.isfinite(fit.zero_depth_mm):
+            continue
+        z_contact = s.surface_z[i] - fit.zero_depth_mm        # stage Z where the depths start
+        ramps += 1
+        for dj, fj in zip(d[ok], fn[ok]):
+            yield (str(int(s.index[i])), s.x[i], s.y[i], -(z_contact + dj), 0.0, 0.0, 1.0, 0.0, 0.0, fj)
+    if not ramps:
+        raise BadInput(f"{path}: has no force-depth ramps to export (a fixed-surface scan, or no finished point "
+                       "met the surface)")
+
+
+def export_probing(path, out) -> int:
+    """Write ``path``'s probing CSV to ``out`` (atomically); returns the rows written."""
+    out = Path(out)
+    if out.exists() and scanfile.resolve(out) == scanfile.resolve(path):
+        raise BadInput(f"{out}: is the scan file itself; give the CSV another name")
+    rows = list(probing_rows(path))
+    tmp = out.with_name(f".{out.name}.palpation-export.tmp")
+    try:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(probing.COLUMNS)
+            for r in rows:
+                w.writerow([r[0]] + [repr(float(v)) for v in r[1:]])
+        tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise BadInput(f"{out}: cannot write the CSV ({exc.strerror or exc})") from None
+    return len(rows)
