@@ -443,7 +443,7 @@ def _implausible(ball, p: DetectParams, box) -> str | None:
 
 # -- the detector --------------------------------------------------------------------
 
-def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, samples=None,
+def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, samples=None, scattered=None,
                       model: BumpModel | None = None, **overrides) -> DetectionResult:
     """Find hard inclusions in a stiffness scan (see the module docstring).
 
@@ -457,6 +457,13 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         The measured samples, each (n,) in mm, mm, N/mm (usable ones; non-finite are
         ignored). Strongly recommended: without them the map is read at its lattice
         nodes, and the map's smoothing flattens the faint bumps of deep balls.
+    scattered : (x, y, stiffness), optional
+        Samples off any lattice (imported probing records), each (n,): the candidates are
+        found on the map (read at its ``lattice_step_mm`` with its
+        ``noise_sigma_n_per_mm``, as ``maps.scattered`` sets them), and the balls are
+        fitted to these samples, with the noise ``m.metadata["sample_noise"]``: the
+        bump model describes the stiffness at a probed point, not a posterior's blur of
+        it. Not with ``samples``.
     model : BumpModel, optional
         Bump model; default the stored calibration.
 
@@ -477,6 +484,22 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
             raise TypeError(f"unknown detection parameter(s): {', '.join(sorted(unknown))}")
         p = DetectParams(**{**asdict(p), **overrides})
     model = model or BumpModel.stored()
+    pts = None
+    if scattered is not None:
+        if samples is not None:
+            raise ValueError("give samples (on a lattice) or scattered (off one), not both")
+        if len(scattered) != 3:
+            raise ValueError("scattered must be (x, y, stiffness)")
+        px, py, pk = (np.asarray(v, float).ravel() for v in scattered)
+        if not (px.shape == py.shape == pk.shape):
+            raise ValueError(f"scattered: x, y and stiffness must have the same length, got {px.shape}, {py.shape}, "
+                             f"{pk.shape}")
+        ok = np.isfinite(px) & np.isfinite(py) & np.isfinite(pk)
+        noise = float(m.metadata.get("sample_noise", float("nan")))
+        if not (np.isfinite(noise) and noise > 0):
+            raise ValueError("scattered samples need the map's sample noise (metadata['sample_noise'], as "
+                             "maps.scattered.build_scattered_map sets it)")
+        pts = (px[ok], py[ok], pk[ok], noise)
     if samples is not None:
         if len(samples) != 3:
             raise ValueError("samples must be (x, y, stiffness)")
@@ -507,13 +530,13 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, None, p, h)
     if not sigma0:   # the noise, now from the tissue's own nodes
         sigma = noise_sigma(np.where(mask, np.nan, Z)) or sigma
-    found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor)
+    found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts)
     # 2. again, with every ball found masked to its fitted edge (its faint rim included)
     discs = _disk_mask(Z.shape, xs, ys, [(f["ball"][0], f["ball"][1], f["ball"][2] / 2 + MASK_DILATE_MM)
                                          for f in found if f["reason"] is None])
     if discs.any():
         background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, discs, p, h)
-        found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor)
+        found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts)
     B = background(X, Y)
     bref = float(np.median(B[valid]))
 
@@ -568,9 +591,12 @@ def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams,
     return background, mask
 
 
-def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: DetectParams, h, box, floor):
+def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: DetectParams, h, box, floor,
+          pts=None):
     """The candidate balls: significance peaks of the matched filter, split by a watershed
-    of the excess, each cluster of touching segments fitted jointly with the bump model.
+    of the excess, each cluster of touching segments fitted jointly with the bump model
+    (to the lattice's values, or to the scattered samples ``pts`` = (x, y, k, sigma)
+    whose nearest node lies in the cluster's support).
     A list of dicts: ball (x0, y0, diameter, depth) mm, std, snr, segment (bool lattice
     mask), reason (None for an inclusion, else why not)."""
     from scipy import ndimage
@@ -612,11 +638,12 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         if not members:
             continue
         support = ndimage.binary_dilation(clusters == cl, iterations=max(1, int(round(2.0 / h)))) & valid
+        data = _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts)
         guess = []
         for i in members:
             r, c = start.get(i + 1, kept[i])
             guess.append([xs[0] + h * float(c), ys[0] + h * float(r), *templates[best[kept[i]]][:2]])
-        fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
+        fit = fit_balls(model, *data, guess)
         for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members
             # are strongest first) and without fits no ball explains (they would bend
@@ -634,7 +661,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             guess = [g for j, g in enumerate(guess) if j not in drop]
             if not members:
                 break
-            fit = fit_balls(model, X[support], Y[support], Z[support], B[support], sigma, guess)
+            fit = fit_balls(model, *data, guess)
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
     out = []
@@ -654,6 +681,21 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             reason = "bump model fit failed"
         out.append({"ball": ball, "std": std, "snr": snr, "segment": labels == i + 1, "reason": reason})
     return out
+
+
+def _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
+    """(x, y, k, background, sigma) the bump model is fitted to over ``support``."""
+    if pts is None:
+        return X[support], Y[support], Z[support], B[support], sigma
+    px, py, pk, noise = pts
+    c = np.rint((px - xs[0]) / h).astype(int)
+    r = np.rint((py - ys[0]) / h).astype(int)
+    on = (c >= 0) & (c < support.shape[1]) & (r >= 0) & (r < support.shape[0])
+    sel = np.zeros(len(px), bool)
+    sel[on] = support[r[on], c[on]]
+    if sel.sum() < 6:   # too few probes under it to fit four numbers: the lattice's values
+        return X[support], Y[support], Z[support], B[support], sigma
+    return px[sel], py[sel], pk[sel], background(px[sel], py[sel]), noise
 
 
 # -- scoring -------------------------------------------------------------------------

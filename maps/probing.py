@@ -16,8 +16,11 @@ point:
 - the noise sigma of F is measured from all points at once: the robust spread of each
   step's deviation from the straight line through its two neighbours (exact zero for a
   noiseless straight ramp, and a kink at contact is one outlier among many);
-- contact is the first step whose force exceeds the point's first-step force by
-  ``contact_sigma`` noise sigmas; the stiffness is the least-squares slope of F over d
+- contact is the first step whose force exceeds the free-space level by
+  ``contact_sigma`` noise sigmas; the free-space level is the first step's force when
+  that is within those sigmas of zero (the probe starts in the air: its reading is the
+  sensor's zero), else zero (the record starts in contact: forces as tared, and the
+  first step is in contact); the stiffness is the least-squares slope of F over d
   on the steps from contact on (``maps.forcedepth.fit_force_depth``, the one used for
   the robot's own surface-search scans), and the surface point is where that line meets
   zero force.
@@ -308,7 +311,8 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     Parameters
     ----------
     sign : "auto", "plus" (F = f . n) or "minus" (F = -f . n)
-    contact_sigma : contact when the force exceeds the first step's by this many noise sigmas
+    contact_sigma : contact when the force exceeds the free-space level by this many noise
+        sigmas (see the module docstring)
     min_contact_steps : a point with fewer steps in contact is flagged UNFIT (NO_CONTACT
         when its force never rises), its stiffness NaN
     """
@@ -341,7 +345,8 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     for i, (d, f) in enumerate(zip(depths, F)):
         D[i, :len(d)] = d
         FF[i, :len(f)] = f
-        above = np.nonzero(f - f[0] > level)[0]
+        free = f[0] if abs(f[0]) <= level else 0.0
+        above = np.nonzero(f - free > level)[0]
         if not len(above):
             flags[i] |= NO_CONTACT
             continue

@@ -341,10 +341,10 @@ def cmd_detect(args):
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     from .run import is_imported
-    # scattered points: the detector reads the posterior map (its noise is set for that)
-    given = None if is_imported(meta) else (s.x[u], s.y[u], s.stiffness[u])
+    # scattered points: candidates on the posterior map, balls fitted to the probes
+    given = {"scattered" if is_imported(meta) else "samples": (s.x[u], s.y[u], s.stiffness[u])}
     try:
-        found = maps.detect_inclusions(m, params, samples=given)
+        found = maps.detect_inclusions(m, params, **given)
     except ValueError as exc:
         raise BadInput(f"{args.scan}: {exc}") from None
     stored, why = False, "the file has no map yet"

@@ -46,6 +46,12 @@ class ImportResult:
 
 def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
     try:
+        with open(src, "rb") as fh:
+            if fh.read(8) == b"\x89HDF\r\n\x1a\n":
+                raise BadInput(f"{src}: is an HDF5 file (a scan file?), not a probing CSV")
+    except OSError:
+        pass   # read_probing_csv says what is wrong with it
+    try:
         target = scanfile.resolve(out)
         if src.exists() and target == scanfile.resolve(src):
             raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
@@ -77,53 +83,24 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
         raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4); "
                        f"check the force sign (--force-sign; used {probing.SIGN_TEXT[pts.sign]}) and that the ramps "
                        "reach into the tissue")
-    n, K = pts.depths.shape
-    source = dict(rec.source, kind=IMPORTED, points=n, normal_force=probing.SIGN_TEXT[pts.sign],
-                  sign_chosen=pts.sign_how, force_noise_n=pts.noise_n, min_contact_steps=int(min_contact_steps),
-                  frame=pts.frame.to_dict(), tilt_deg=pts.frame.tilt_deg,
-                  coordinates="u, v in the plane fitted to the surface points (u along the data's x); "
-                              "surface_z: the height above that plane, mm")
-    P = np.full((n, K, 3), np.nan)
-    F = np.full((n, K, 3), np.nan)
-    for i, (p, f) in enumerate(zip(rec.positions, rec.forces)):
-        P[i, :len(p)], F[i, :len(f)] = p, f
+    from maps.scattered import MAX_POINTS
+    if pts.usable.sum() > MAX_POINTS:
+        raise BadInput(f"{src}: {int(pts.usable.sum())} points give a stiffness, more than the {MAX_POINTS} a map of "
+                       "scattered points is built from; thin the records (every other point, or a region at a time)")
     with _writing(out, "palpation import"):
         try:
-            scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, program="palpation",
-                            version=__version__, extra={"source": IMPORTED}, depth_steps=K)
-            with scanfile.Recorder(out, sync=False) as r:
-                for i in range(n):
-                    last = np.nonzero(np.isfinite(pts.normal_forces[i]))[0][-1]
-                    r.record(i, time=np.nan, tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan),
-                             wrench=np.r_[F[i, last], np.full(3, np.nan)], normal_force=pts.normal_forces[i, last],
-                             stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
-                             depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
-
-            def edit(f):
-                s = f["entry/samples"]
-                scanfile._put(s, "point_id", np.array([i.encode() for i in rec.ids]),
-                              long_name="the point's name in the probing record")
-                scanfile._put(s, "probe_position", P, units="mm", long_name="probe position at each step, "
-                              "as recorded (NaN beyond a point's steps)")
-                scanfile._put(s, "probe_force", F, units="N", long_name="force vector at each step, as recorded")
-                scanfile._put(s, "normal", rec.normals, units="", long_name="outward surface normal (unit)")
-                scanfile._put(s, "surface_point", pts.surface_points, units="mm",
-                              long_name="where the force-depth line meets zero force (the first step without one)")
-                scanfile._put(s, "contact_step", pts.contact_step, long_name="first step in contact (-1: none)")
-                g = f["entry"].create_group("source")
-                g.attrs["NX_class"] = "NXcollection"
-                scanfile._put_str(g, "source_json", json.dumps(source))
-                f["entry/samples/x"].attrs["long_name"] = "in-surface u of the point"
-                f["entry/samples/y"].attrs["long_name"] = "in-surface v of the point"
-                f["entry/samples/surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
-            scanfile.rewrite(out, edit, extra_bytes=P.nbytes * 2 + rec.normals.nbytes * 2 + 64 * 1024)
+            _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
             m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
             scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
                                    detections=found)
-        except OSError as exc:
-            raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc})") from None
-        except ValueError as exc:   # the map: too many points, too fine a spacing
-            raise BadInput(f"{src}: {exc}") from None
+        except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
+            out.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
+                                "written") from None
+            if isinstance(exc, ValueError):   # the map: too fine a spacing for the memory
+                raise BadInput(f"{src}: {exc}; nothing was written") from None
+            raise
     if picture is not None and m is not None:
         from maps.plots import plot_heatmap
         try:
@@ -134,8 +111,55 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
             picture = None
     flagged = {name: int(((pts.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
                if bit != scanfile.MEASURED and (pts.flags & bit).any()}
-    return ImportResult(out, n, int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
+    return ImportResult(out, len(rec), int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
                         float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture)
+
+
+def _source(rec, pts, min_contact_steps) -> dict:
+    """/entry/source: where the records came from and how they were read."""
+    return dict(rec.source, kind=IMPORTED, points=len(rec), normal_force=probing.SIGN_TEXT[pts.sign],
+                sign_chosen=pts.sign_how, force_noise_n=pts.noise_n, min_contact_steps=int(min_contact_steps),
+                frame=pts.frame.to_dict(), tilt_deg=pts.frame.tilt_deg,
+                coordinates="u, v in the plane fitted to the surface points (u along the data's x); "
+                            "surface_z: the height above that plane, mm")
+
+
+def _write_import(cfg, out, rec, pts, source):
+    """The scan file of the reduced records: one row per point, the original records
+    beside them, and /entry/source."""
+    n, K = pts.depths.shape
+    P = np.full((n, K, 3), np.nan)
+    F = np.full((n, K, 3), np.nan)
+    for i, (p, f) in enumerate(zip(rec.positions, rec.forces)):
+        P[i, :len(p)], F[i, :len(f)] = p, f
+    scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, program="palpation",
+                    version=__version__, extra={"source": IMPORTED}, depth_steps=K)
+    with scanfile.Recorder(out, sync=False) as r:
+        for i in range(n):
+            last = np.nonzero(np.isfinite(pts.normal_forces[i]))[0][-1]
+            r.record(i, time=np.nan, tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan),
+                     wrench=np.r_[F[i, last], np.full(3, np.nan)], normal_force=pts.normal_forces[i, last],
+                     stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
+                     depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
+
+    def edit(f):
+        s = f["entry/samples"]
+        scanfile._put(s, "point_id", np.array([i.encode() for i in rec.ids]),
+                      long_name="the point's name in the probing record (UTF-8)")
+        scanfile._put(s, "probe_position", P, units="mm", long_name="probe position at each step, as recorded "
+                      "(NaN beyond a point's steps)")
+        scanfile._put(s, "probe_force", F, units="N", long_name="force vector at each step, as recorded")
+        scanfile._put(s, "normal", rec.normals, long_name="outward surface normal (unit)")
+        scanfile._put(s, "surface_point", pts.surface_points, units="mm",
+                      long_name="where the force-depth line meets zero force (the first step without one)")
+        scanfile._put(s, "contact_step", pts.contact_step, long_name="first step in contact (-1: none)")
+        g = f["entry"].create_group("source")
+        g.attrs["NX_class"] = "NXcollection"
+        scanfile._put_str(g, "source_json", json.dumps(source))
+        f["entry/samples/x"].attrs["long_name"] = "in-surface u of the point"
+        f["entry/samples/y"].attrs["long_name"] = "in-surface v of the point"
+        f["entry/samples/surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
+    scanfile.rewrite(out, edit, extra_bytes=P.nbytes * 2 + rec.normals.nbytes * 2 + 64 * 1024)
 
 
 def read_source(path) -> dict | None:
@@ -194,7 +218,7 @@ def export_probing(path, out) -> int:
     tmp = out.with_name(f".{out.name}.palpation-export.tmp")
     try:
         with open(tmp, "w", newline="") as fh:
-            w = csv.writer(fh)
+            w = csv.writer(fh, lineterminator="\n")
             w.writerow(probing.COLUMNS)
             for r in rows:
                 w.writerow([r[0]] + [repr(float(v)) for v in r[1:]])

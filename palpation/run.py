@@ -337,6 +337,9 @@ def _check_resumable(cfg, out: Path, plan: GridPlan):
     if not out.exists():
         raise BadInput(f"{out}: nothing to resume (no such file); run without --resume to start a scan")
     meta = scanfile.read_meta(out)
+    if is_imported(meta):
+        raise BadInput(f"{out}: was imported from probing records (palpation import probing), not scanned: there is "
+                       "no scan to resume; rebuild its map with palpation map")
     samples = scanfile.read_samples(out)
     try:
         old = config_mod.parse(meta["config"], f"{out}:/entry/config")
@@ -422,14 +425,22 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
 def _scattered_results(samples: scanfile.Samples, cfg):
     from maps.scattered import build_scattered_map
 
+    from maps.scattered import nearest_spacing
+
     u = samples.usable
     m = found = height = None
-    spacing = cfg["map"]["spacing_mm"]
+    # a posterior varies on the points' scale: no finer than a tenth of their spacing
+    # (the map's cost grows with pixels x points), on a step that divides the 1 mm at
+    # which the detector reads it
+    h = nearest_spacing(np.column_stack([samples.x[u], samples.y[u]])) if u.sum() >= 2 else 1.0
+    spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg["map"]["spacing_mm"], h / 10), 1.0)),
+                   1.0)
     meta = {"coordinates": "surface"}
     if u.sum() >= 4:
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, metadata=meta)
-        try:   # on the map alone: its noise for the detector is the posterior's (see maps.scattered)
-            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+        try:   # found on the posterior map, the balls fitted to the probes themselves
+            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
+                                           scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
     z = samples.done & np.isfinite(samples.surface_z)

@@ -1,0 +1,303 @@
+"""Probing records from other robots: the CSV, the reduction, the scattered-point map,
+and the files they make (``palpation import probing`` / ``export``)."""
+import csv
+
+import numpy as np
+import pytest
+
+import maps
+from maps import probing, scanfile
+from maps.scattered import build_scattered_map, hull_mask, log_marginal_likelihood, loo_residuals, posterior, \
+    fit_hyperparameters
+from palpation import config
+from palpation.importing import import_probing, read_source
+from stage.phantom import Inclusion, Phantom
+from stage.probing_sim import CurvedSample, probing_records, scattered_places, write_csv
+from tests.helpers import cli, one_line_error
+
+HEADER = ",".join(probing.COLUMNS)
+
+
+# -- the Gaussian process ------------------------------------------------------------------
+
+def _field(P):
+    return 0.2 + 0.8 * np.exp(-((P[:, 0] - 15) ** 2 + (P[:, 1] - 22) ** 2) / (2 * 3.0 ** 2))
+
+
+def test_log_marginal_likelihood_gradient_is_the_finite_difference(rng):
+    X = rng.uniform(0, 40, (80, 2))
+    y = _field(X) + rng.normal(0, 0.01, len(X))
+    for theta in (np.log([0.3, 5.0, 0.02]), np.log([0.05, 1.5, 0.1])):
+        L, g, _ = log_marginal_likelihood(theta, X, y)
+        eps = 1e-6
+        fd = [(log_marginal_likelihood(theta + eps * e, X, y)[0] - log_marginal_likelihood(theta - eps * e, X, y)[0])
+              / (2 * eps) for e in np.eye(3)]
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_the_posterior_recovers_a_smooth_field_and_knows_where_it_is_unsure(rng):
+    X = rng.uniform(0, 40, (150, 2))
+    y = _field(X) + rng.normal(0, 0.01, len(X))
+    hyper = fit_hyperparameters(X, y)
+    assert 0.004 < hyper.noise < 0.02                      # the noise put in: 0.01
+    inner = rng.uniform(8, 32, (200, 2))
+    mean, sd = posterior(hyper, X, y, inner)
+    assert np.median(np.abs(mean - _field(inner))) < 0.01
+    far = np.array([[80.0, 80.0]])
+    m_far, sd_far = posterior(hyper, X, y, far)
+    assert sd_far[0] > 5 * np.median(sd)                   # no data there: the prior's spread
+    assert m_far[0] == pytest.approx(hyper.mean, abs=1e-6)
+    # leave-one-out residuals by the closed form equal refitting without the point
+    r = loo_residuals(hyper, X, y)
+    for i in (0, 77):
+        keep = np.arange(len(X)) != i
+        alone = posterior(hyper, X[keep], y[keep], X[i:i + 1], std=False)[0][0]
+        assert r[i] == pytest.approx(y[i] - alone, rel=1e-6, abs=1e-9)
+
+
+def test_the_map_is_masked_to_the_probed_area_and_its_margin():
+    X = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [5.0, 5.0]])
+    g = np.arange(-3.0, 13.01, 0.5)
+    m = hull_mask(X, g, g, 1.0)
+    at = lambda x, y: m[int(np.argmin(abs(g - y))), int(np.argmin(abs(g - x)))]
+    assert at(5, 5) and at(-1, 5) and at(11, 11) and at(10.5, -0.5)
+    assert not at(-1.5, 5) and not at(5, 11.5) and not at(12, 12)
+
+
+def test_a_scattered_map_of_a_constant_is_that_constant_and_is_checked_at_the_edge():
+    x = np.array([0.0, 4.0, 0.0, 4.0, 2.0])
+    y = np.array([0.0, 0.0, 4.0, 4.0, 2.0])
+    m = build_scattered_map(x, y, np.full(5, 0.3), spacing_mm=0.5)
+    assert np.nanmax(np.abs(m.stiffness - 0.3)) == 0 and np.isfinite(m.stiffness).sum() > 50
+    with pytest.raises(ValueError, match="at least 4 usable points"):
+        build_scattered_map(x[:3], y[:3], np.ones(3))
+    with pytest.raises(ValueError, match="spacing_mm must be positive"):
+        build_scattered_map(x, y, np.ones(5), spacing_mm=0)
+
+
+# -- reading and reducing records ------------------------------------------------------------
+
+def _ramp_csv(tmp_path, rows_per_point=None, name="p.csv", k=0.3, sign=1.0, extra_rows=()):
+    """A tiny level record: 9 points 3 mm apart, each from 0.2 mm above contact to 1 mm deep."""
+    lines = [HEADER]
+    rng = np.random.default_rng(5)
+    for i, (x, y) in enumerate([(x, y) for y in (0.0, 3.0, 6.0) for x in (0.0, 3.0, 6.0)]):
+        for d in np.arange(0, 1.21, 0.1)[:rows_per_point]:
+            f = k * max(0.0, d - 0.2) + rng.normal(0, 0.001)
+            lines.append(f"p{i},{x},{y},{5.0 - d:.4f},0,0,1,0,0,{sign * f:.6f}")
+    lines += list(extra_rows)
+    p = tmp_path / name
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_a_record_is_reduced_to_its_slope_with_the_noise_and_sign_measured(tmp_path):
+    rec = probing.read_probing_csv(_ramp_csv(tmp_path))
+    pts = probing.reduce_records(rec)
+    assert pts.sign == 1.0 and "rises with depth at 9 of 9" in pts.sign_how
+    np.testing.assert_allclose(pts.stiffness, 0.3, rtol=0.02)
+    assert 0.0005 < pts.noise_n < 0.002                    # the noise put in: 0.001 N
+    # contact: where the force first stands 5 sigmas above the first step (0.2 mm down)
+    assert np.all((pts.contact_step >= 2) & (pts.contact_step <= 4))
+    # the surface point: where the line meets zero force, 0.2 mm below the first step
+    np.testing.assert_allclose(pts.surface_points[:, 2], 4.8, atol=0.03)
+    # a level record: the surface coordinates are the data's own x, y (to the micrometre
+    # the noise of the surface points tilts the fitted plane by)
+    assert pts.frame.tilt_deg < 0.05
+    np.testing.assert_allclose(pts.u, [p[0][0] for p in rec.positions], atol=1e-4)
+    np.testing.assert_allclose(pts.v, [p[0][1] for p in rec.positions], atol=1e-4)
+    flipped = probing.reduce_records(probing.read_probing_csv(_ramp_csv(tmp_path, sign=-1.0, name="m.csv")))
+    assert flipped.sign == -1.0 and "falls with depth at 9 of 9" in flipped.sign_how
+    np.testing.assert_allclose(flipped.stiffness, pts.stiffness, rtol=0.02)
+
+
+def test_points_without_enough_contact_are_flagged_not_dropped(tmp_path):
+    shallow = [f"q{j},20.0,20.0,{5.0 - d:.2f},0,0,1,0,0,{0.3 * max(0, d - 0.45):.5f}"
+               for j, d in [(0, 0.0)] for d in np.arange(0, 0.51, 0.1)]   # two steps in contact
+    air = [f"r,30.0,30.0,{5.0 - d:.2f},0,0,1,0,0,0.0" for d in np.arange(0, 0.51, 0.1)]
+    pts = probing.reduce_records(probing.read_probing_csv(_ramp_csv(tmp_path, extra_rows=shallow + air)))
+    assert len(pts.stiffness) == 11
+    assert pts.flags[9] & scanfile.UNFIT and np.isnan(pts.stiffness[9])
+    assert pts.flags[10] & scanfile.NO_CONTACT and np.isnan(pts.stiffness[10])
+    assert np.isfinite(pts.stiffness[:9]).all()
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda L: [L[0].replace("nz,", "")] + L[1:], "line 1: missing column(s) nz"),
+    (lambda L: L[:5] + [L[5].replace(",1,0,0,", ",1,0,0x,")] + L[6:], "line 6, column 'fy_n': '0x' is not a number"),
+    (lambda L: L[:5] + [L[5].replace(",0,0,1,", ",0,0,nan,")] + L[6:], "line 6, column 'nz': nan is not a finite"),
+    (lambda L: L[:14] + [L[14].replace(",0,0,1,", ",0,0,0,")] + L[15:], "line 15, columns nx,ny,nz: point 'p1' has a zero normal"),
+    (lambda L: L[:5] + [L[5].replace(",0,0,1,", ",0,1,1,")] + L[6:], "line 6, columns nx,ny,nz: the normal of point 'p0' differs"),
+    (lambda L: L[:4] + [L[5], L[4]] + L[6:], "line 6, columns x_mm,y_mm,z_mm: the depth of point 'p0' goes back"),
+    (lambda L: L + [L[3]], "point 'p0' again (its rows began on line 2)"),
+    (lambda L: L + ["solo,9.0,9.0,5.0,0,0,1,0,0,0.0"], "point 'solo' has one step"),
+    (lambda L: L + [r.replace("p1,", "z9,") for r in L[14:27]], "point 'z9' starts where point 'p1' (line 15) does"),
+    (lambda L: [L[0]], "has a header but no rows"),
+])
+def test_bad_records_are_one_line_naming_the_line_and_column(tmp_path, edit, needle):
+    src = _ramp_csv(tmp_path)
+    lines = src.read_text().splitlines()
+    assert lines[14].startswith("p1,")
+    src.write_text("\n".join(edit(lines)) + "\n")
+    out = tmp_path / "o.h5"
+    line = one_line_error(cli("import", "probing", src, "-o", out))
+    assert str(src) in line and needle in line, line
+    assert not out.exists() and not out.with_suffix(".png").exists()
+
+
+def test_import_refuses_what_it_must_not_write_over(tmp_path):
+    src = _ramp_csv(tmp_path)
+    assert "is the probing CSV itself" in one_line_error(cli("import", "probing", src, "-o", src))
+    out = tmp_path / "o.h5"
+    out.write_text("keep me")
+    assert "already exists; use --force" in one_line_error(cli("import", "probing", src, "-o", out))
+    assert out.read_text() == "keep me"
+    wrong = one_line_error(cli("import", "probing", src, "-o", tmp_path / "w.h5", "--force-sign", "minus"))
+    assert "only 0 of 9 points give a stiffness" in wrong and "--force-sign" in wrong
+
+
+# -- the simulated rig's own records ----------------------------------------------------------
+
+TILTED = """
+[scan]
+x_mm = [2.0, 32.0]
+y_mm = [2.0, 22.0]
+step_mm = 1.0
+
+[sim]
+seed = 11
+time_scale = 0.0
+
+[sim.phantom]
+size_mm = [34.0, 24.0, 15.0]
+surface_tilt_deg = [1.0, -0.6]
+surface_bow_mm = 0.2
+
+[[sim.phantom.inclusions]]
+center_mm = [11.0, 10.0]
+diameter_mm = 9.5
+depth_mm = 0.5
+
+[[sim.phantom.inclusions]]
+center_mm = [24.0, 14.0]
+diameter_mm = 6.5
+depth_mm = 0.5
+"""
+
+
+@pytest.fixture(scope="module")
+def rig_records(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rig")
+    (d / "job.toml").write_text(TILTED)
+    assert cli("scan", d / "job.toml", "-o", d / "scan.h5", "--no-plot", timeout=300).returncode == 0
+    r = cli("export", d / "scan.h5", "-o", d / "rig.csv")
+    assert r.returncode == 0, r.stderr
+    r = cli("import", "probing", d / "rig.csv", "-o", d / "imported.h5", timeout=300)
+    assert r.returncode == 0, r.stderr
+    return d, r.stdout
+
+
+def test_the_rig_records_imported_give_the_simulated_stiffness_and_the_inclusions(rig_records):
+    d, out = rig_records
+    cfg = config.load(d / "job.toml")
+    from palpation.hardware import build_phantom
+    ph = build_phantom(cfg)
+    scan_s = maps.read_samples(d / "scan.h5")
+    imp = maps.read_samples(d / "imported.h5")
+    assert len(imp.x) == scan_s.done.sum() and imp.usable.all()
+    truth = ph.stiffness(scan_s.x, scan_s.y)            # the export keeps the scan's order
+    assert np.median(np.abs(imp.stiffness / truth - 1)) <= 0.02
+    # the rig's ramps start in contact: all their points are fitted, by the same fit the
+    # scan used, so the import gives the scan's own stiffness back
+    np.testing.assert_allclose(imp.stiffness, scan_s.stiffness[scan_s.done], rtol=1e-9)
+    # the surface coordinates of a 1.2 degree tilt are the stage's, to a few micrometres
+    assert np.max(np.hypot(imp.x - scan_s.x, imp.y - scan_s.y)) < 0.02
+    sc = maps.score(maps.load(d / "imported.h5").inclusions, ph.to_dict()["inclusions"])
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
+    assert sc["mean_center_error_mm"] < 0.3
+    assert "normal force detected: f . n rises with depth" in out and "2 inclusion(s)" in out
+
+
+def test_an_imported_file_works_with_every_command_and_says_where_it_came_from(rig_records, tmp_path):
+    d, _ = rig_records
+    f = d / "imported.h5"
+    info = cli("info", f)
+    assert info.returncode == 0, info.stderr
+    assert "imported from rig.csv" in info.stdout and "sha256" in info.stdout
+    assert "above the plane fitted to it" in info.stdout
+    src = read_source(f)
+    assert src["rows"] == sum(1 for _ in open(d / "rig.csv")) - 1
+    for kind in ("surface", "heatmap", "path", "height"):
+        r = cli("show", f, "--kind", kind, "-o", tmp_path / f"{kind}.png")
+        assert r.returncode == 0, (kind, r.stderr)
+        assert (tmp_path / f"{kind}.png").read_bytes()[:4] == b"\x89PNG"
+    stored = maps.load(f)
+    assert "stiffness_std" not in stored.metadata and stored.metadata["std"].shape == stored.stiffness.shape
+    det = cli("detect", f, "--json")
+    assert det.returncode == 0, det.stderr
+    import json
+    found = json.loads(det.stdout)
+    assert len(found["inclusions"]) == 2 and found["stored"] is True
+    # the export of an imported file is its original record, value for value
+    r = cli("export", f, "-o", tmp_path / "again.csv")
+    assert r.returncode == 0, r.stderr
+    a = list(csv.reader(open(d / "rig.csv")))
+    b = list(csv.reader(open(tmp_path / "again.csv")))
+    assert a[0] == b[0] and len(a) == len(b)
+    np.testing.assert_array_equal(np.array([r[1:] for r in a[1:]], float), np.array([r[1:] for r in b[1:]], float))
+    assert [r[0] for r in a[1:]] == [r[0] for r in b[1:]]
+    # map rebuilds the same posterior; a lattice-only option is refused
+    before = stored.stiffness
+    assert cli("map", f).returncode == 0
+    np.testing.assert_allclose(maps.load(f).stiffness, before, rtol=1e-9, equal_nan=True)
+    assert "--smoothing is for lattice scans" in one_line_error(cli("map", f, "--smoothing", "1"))
+
+
+def test_a_fixed_surface_scan_has_no_ramps_to_export(tmp_path):
+    (tmp_path / "job.toml").write_text(TILTED.replace("[sim]", "[probe]\nsurface = \"fixed\"\n\n[sim]")
+                                       .replace("x_mm = [2.0, 32.0]", "x_mm = [2.0, 10.0]"))
+    assert cli("scan", tmp_path / "job.toml", "-o", tmp_path / "s.h5", "--no-plot").returncode == 0
+    line = one_line_error(cli("export", tmp_path / "s.h5", "-o", tmp_path / "s.csv"))
+    assert "no force-depth ramps to export" in line and not (tmp_path / "s.csv").exists()
+
+
+# -- a curved, tilted sample probed along its normals ------------------------------------------
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_a_curved_surface_maps_without_distorting_where_the_inclusions_are(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    ph = Phantom(size_mm=(50.0, 40.0, 15.0), seed=seed,
+                 inclusions=(Inclusion((15.0, 14.0), 12.69, 0.5), Inclusion((35.0, 26.0), 9.51, 0.5)))
+    sample = CurvedSample(ph, bow_x_mm=10.0, bow_y_mm=3.0, tilt_deg=15.0)    # 13 mm of height over 50 mm
+    places = scattered_places(sample, 4.0, rng)                            # about every 4 mm, ragged edges
+    write_csv(probing_records(sample, places, rng, sign=-1.0), tmp_path / "liver.csv")
+    res = import_probing(config.defaults(), tmp_path / "liver.csv", tmp_path / "liver.h5", save_picture=False)
+    assert "falls with depth" in res.sign_how and res.usable == len(places)
+    assert res.height_range_mm > 9
+    src = read_source(tmp_path / "liver.h5")
+    frame = probing.SurfaceFrame(*(np.array(src["frame"][k]) for k in ("origin", "e1", "e2", "e3")))
+    assert abs(frame.tilt_deg - 15.0) < 3.0
+    truth = []
+    for inc in ph.inclusions:     # where each ball lies in the surface's own coordinates
+        u, v, _ = frame.coordinates(sample.surface_point(*inc.center_mm))
+        truth.append({"center_mm": [float(u), float(v)], "diameter_mm": inc.diameter_mm})
+    sc = maps.score(res.inclusions, truth)
+    assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
+    for t, i in zip(truth, sorted(res.inclusions, key=lambda i: -i.diameter_mm)):
+        assert np.hypot(i.center_mm[0] - t["center_mm"][0], i.center_mm[1] - t["center_mm"][1]) <= 0.5
+        assert abs(i.diameter_mm - t["diameter_mm"]) <= 1.5
+    # the map lies over the probed area only
+    m = maps.load(tmp_path / "liver.h5")
+    area = np.isfinite(m.stiffness).sum() * m.spacing_mm ** 2
+    from scipy.spatial import ConvexHull
+    hull = ConvexHull(np.column_stack([maps.read_samples(tmp_path / "liver.h5").x,
+                                       maps.read_samples(tmp_path / "liver.h5").y])).volume
+    assert hull < area < 1.25 * hull
+
+
+def test_an_imported_file_is_not_a_scan_to_resume_and_a_scan_file_is_not_a_csv(rig_records, tmp_path):
+    d, _ = rig_records
+    line = one_line_error(cli("scan", "--resume", "-o", d / "imported.h5"))
+    assert "was imported from probing records" in line and "no scan to resume" in line
+    line = one_line_error(cli("import", "probing", d / "scan.h5", "-o", tmp_path / "x.h5"))
+    assert "is an HDF5 file (a scan file?), not a probing CSV" in line and not (tmp_path / "x.h5").exists()
