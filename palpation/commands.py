@@ -114,14 +114,32 @@ def _drawing(path):
     return guard()
 
 
-def _file_config(path):
-    from maps import read_meta
+def _file_config(path, *, strict: bool = True):
+    """The config the file was made with. One that does not load stops (BadInput naming
+    why) when ``strict`` — a map or detection with the defaults' step and thresholds
+    would be wrong without a word —, else is a warning and the defaults (for drawing)."""
+    import warnings
+
+    from maps import read_meta, read_samples
     from . import config
     meta = read_meta(path)
     try:
-        return config.parse(meta["config"], f"{path}:/entry/config") if meta["config"] else config.defaults()
-    except BadInput:
+        cfg = config.parse(meta["config"], f"{path}:/entry/config") if meta["config"] else None
+    except BadInput as exc:
+        cfg, why = None, exc
+    if cfg is not None:
+        return cfg
+    read_samples(path)   # a damaged file is reported as such before its config
+    if not meta["config"]:
+        if strict:
+            raise BadInput(f"{path}: has no stored config (/entry/config is empty); it was not written by palpation "
+                           "scan or import")
+        warnings.warn(f"{path}: has no stored config; drawing with the defaults", stacklevel=2)
         return config.defaults()
+    if strict:
+        raise BadInput(f"{why} (the file's stored config; for detect, give one with --config)") from None
+    warnings.warn(f"{why}; drawing with the defaults", stacklevel=2)
+    return config.defaults()
 
 
 def cmd_config(args):
@@ -400,7 +418,7 @@ def _draw(args, out, meta):
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
-            cfg = _file_config(args.scan)
+            cfg = _file_config(args.scan, strict=False)
             why = ("the scan used [probe] surface = \"fixed\"" if cfg["probe"]["surface"] == "fixed" else
                    "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
             raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
@@ -408,7 +426,7 @@ def _draw(args, out, meta):
                  else "stage Z of the surface (mm)")
         plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height", label=label)
     else:
-        cfg = _file_config(args.scan)
+        cfg = _file_config(args.scan, strict=False)
         m = maps.load(args.scan)
         if args.kind == "surface":
             plots.plot_surface(m, out, title=f"{Path(args.scan).name}: stiffness surface (Fig. 15)")

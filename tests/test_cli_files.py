@@ -91,3 +91,21 @@ def test_scan_without_its_hardware_writes_nothing(tmp_path):
     line = one_line_error(cli("scan", cfg, "-o", out), code=1)
     assert "cannot start the scan, nothing was written" in line and "/dev/no-such-port" in line
     assert not out.exists()
+
+
+def test_a_stored_config_that_does_not_load_stops_map_and_detect_and_is_a_warning_to_show(scanned, tmp_path):
+    import shutil
+
+    from maps import scanfile
+    f = tmp_path / "odd.h5"
+    shutil.copy(scanned, f)
+    scanfile.rewrite(f, lambda h: scanfile._put_str(h["entry"], "config", "[scan]\nstep_mm = \"one\"\n"))
+    before = f.read_bytes()
+    for args in (("map", f), ("detect", f)):
+        line = one_line_error(cli(*args))
+        assert "step_mm" in line and "the file's stored config" in line, line
+    assert f.read_bytes() == before                     # nothing was rebuilt with the defaults
+    # with a config given, detect runs
+    assert cli("detect", f, "--config", small_config(tmp_path)).returncode == 0
+    r = cli("show", f, "--kind", "heatmap", "-o", tmp_path / "odd.png")
+    assert r.returncode == 0 and "warning:" in r.stderr and "drawing with the defaults" in r.stderr
