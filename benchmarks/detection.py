@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import maps
+from maps.robust import robust_sigma
 
 from ._common import report
 from ._sim import EVALUATION_SEEDS, random_layout, scan
@@ -44,7 +45,7 @@ def legacy(m, threshold_mad=8.0, min_contrast=1.5, min_diameter_mm=2.5, size_fra
     from scipy import ndimage
     v = m.stiffness[np.isfinite(m.stiffness)]
     bg = float(np.median(v))
-    spread = float(1.4826 * np.median(np.abs(v - bg)))
+    spread = float(robust_sigma(v))   # about bg, the median of v
     level = max(bg + threshold_mad * spread, min_contrast * bg)
     K = np.where(np.isfinite(m.stiffness), m.stiffness, -np.inf)
     labels, n = ndimage.label(K > level, structure=np.ones((3, 3)))

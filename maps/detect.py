@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .bump import BumpModel, fit_balls
+from .robust import robust_sigma
 from .stiffness import StiffnessMap, noise_sigma
 
 CLIP_SIGMA = 3.0           # sigma clipping of the background fit (above it)
@@ -175,7 +176,7 @@ class Trend:
         for _ in range(rounds):
             c, *_ = np.linalg.lstsq(A[keep], k[keep], rcond=None)
             r = k - A @ c
-            s = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
+            s = robust_sigma(r[keep])
             # inclusions only raise the stiffness: clip the high side harder than the low
             new = (r <= clip * max(s, 1e-12)) & (r >= -LOW_CLIP_SIGMA * max(s, 1e-12))
             if np.array_equal(new, keep):
@@ -211,7 +212,7 @@ def _clipped_median(v, rounds=10) -> float:
     keep = np.isfinite(v)
     med = float(np.median(v[keep]))
     for _ in range(rounds):
-        s = 1.4826 * float(np.median(np.abs(v[keep] - med)))
+        s = float(robust_sigma(v[keep]))   # about med, the median of v[keep]
         new = np.isfinite(v) & (v <= med + CLIP_SIGMA * s) & (v >= med - LOW_CLIP_SIGMA * s)
         med = float(np.median(v[new]))
         if np.array_equal(new, keep):

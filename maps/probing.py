@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .forcedepth import fit_force_depth
+from .robust import robust_sigma
 
 COLUMNS = ("point", "x_mm", "y_mm", "z_mm", "nx", "ny", "nz", "fx_n", "fy_n", "fz_n")
 #: sign conventions of the force columns: name -> s in F = s f . n
@@ -206,7 +207,7 @@ def step_noise(depths, forces) -> float:
     e = np.concatenate(dev)
     if len(e) < 3:
         return float("nan")
-    return float(1.4826 * np.median(np.abs(e - np.median(e))))
+    return float(robust_sigma(e))
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .robust import robust_sigma
 from .stiffness import StiffnessMap, _available_memory, _axis
 
 #: the largest number of points a map is built from (an n x n Cholesky factor)
@@ -334,7 +335,7 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
         resid = loo_residuals(hyper, X, vals)
     # the samples' noise about the map, as a detector sees it: the robust spread of the
     # leave-one-out residuals (the silicone's own texture included, as on a lattice scan)
-    sample_noise = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
+    sample_noise = float(robust_sigma(resid))
     meta = dict(metadata or {})
     meta.update(method="Gaussian-process posterior mean (Matern 5/2, constant mean, ML hyperparameters)",
                 gp_mean=hyper.mean, gp_amplitude=hyper.amplitude, gp_length_mm=hyper.length_mm,

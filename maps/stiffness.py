@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .robust import robust_sigma
+
 
 @dataclass
 class StiffnessMap:
@@ -53,7 +55,7 @@ def noise_sigma(Z: np.ndarray) -> float:
     r = (c - nb)[np.isfinite(c - nb)]
     if len(r) < 8:
         return 0.0
-    return float(1.4826 * np.median(np.abs(r - np.median(r))) / np.sqrt(1.25))
+    return float(robust_sigma(r) / np.sqrt(1.25))
 
 
 #: the largest map a scan file holds (pixels); beyond it the spacing is too fine to be useful
@@ -250,7 +252,7 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> Stiff
     if len(z) < 4:
         raise ValueError(f"need at least 4 measured points along the line for a map, got {len(z)}")
     r = z[1:-1] - 0.5 * (z[:-2] + z[2:])   # white noise: var(r) = 1.5 sigma^2
-    sigma = float(1.4826 * np.median(np.abs(r - np.median(r))) / np.sqrt(1.5)) if len(r) >= 8 else 0.0
+    sigma = float(robust_sigma(r) / np.sqrt(1.5)) if len(r) >= 8 else 0.0
     s = len(z) * sigma ** 2 if smoothing is None else float(smoothing)
     spline = UnivariateSpline(tz, z, k=3, s=s)
     fine = _axis(grid[0], grid[-1], spacing_mm)

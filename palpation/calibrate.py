@@ -10,10 +10,9 @@ from pathlib import Path
 import numpy as np
 
 import estimator as est
+from stage.base import N_PER_GRAM
 
 from .errors import BadInput
-
-G_N_PER_G = 9.80665e-3
 
 #: Experiment I (Fig. 12, Table IV): configurations (theta_L, delta in degrees) and the
 #: direction of the applied force in the XY plane of BDS (from Table IV's actual-force
@@ -158,7 +157,7 @@ def simulate_experiment_one(rig_factory, *, samples: int = 10, repeats: int = RE
                 rig.external_wrench = np.zeros(6)
                 rig.moved(rig.position)
                 free = rig.read(samples).mean(axis=0)
-                f = m * G_N_PER_G * u
+                f = m * N_PER_GRAM * u
                 rig.external_wrench = np.concatenate([f, np.zeros(3)])
                 rig.moved(rig.position)
                 tau = rig.read(samples).mean(axis=0)
@@ -185,8 +184,8 @@ def error_table(trials: ForceTrials, sensed: np.ndarray) -> dict:
         rows = []
         for j in np.unique(trials.load[trials.config == c]):
             sel = (trials.config == c) & (trials.load == j)
-            actual = trials.force[sel, :2].mean(axis=0) / G_N_PER_G
-            got = sensed[sel, :2].mean(axis=0) / G_N_PER_G
+            actual = trials.force[sel, :2].mean(axis=0) / N_PER_GRAM
+            got = sensed[sel, :2].mean(axis=0) / N_PER_GRAM
             e = actual - got       # Table IV's sign: actual - sensed
             errs += list(e)
             rows.append({"actual_g": actual.tolist(), "sensed_g": got.tolist(), "error_g": e.tolist()})
@@ -206,8 +205,8 @@ def plot_forces(trials: ForceTrials, sensed: np.ndarray, path):
     fig, axes = plt.subplots(1, len(cs), figsize=(4.5 * len(cs), 4.5), squeeze=False)
     for ax, c in zip(axes[0], cs):
         sel = trials.config == c
-        a = trials.force[sel] / G_N_PER_G
-        s = sensed[sel] / G_N_PER_G
+        a = trials.force[sel] / N_PER_GRAM
+        s = sensed[sel] / N_PER_GRAM
         ax.plot(a[:, 0], a[:, 1], "ko", mfc="none", ms=8, label="actual")
         ax.plot(s[:, 0], s[:, 1], "r+", ms=8, label="sensed")
         ax.plot([0], [0], "k.", ms=3)

@@ -611,7 +611,7 @@ def _cal_loadcells(args):
     from stage.errors import HardwareError
 
     from . import config
-    from .calibrate import G_N_PER_G
+    from stage.base import N_PER_GRAM
     from .hardware import build_rig, make_loadcells
 
     if not (math.isfinite(args.mass_g) and args.mass_g > 0):
@@ -623,14 +623,14 @@ def _cal_loadcells(args):
     if not sim and not args.yes and not sys.stdin.isatty():
         raise BadInput("calibrate loadcells prompts you to hang the weight; run it on a terminal or pass --yes")
     old = np.asarray(cfg["loadcells"]["gains"], float)
-    load_n = args.mass_g * G_N_PER_G
+    load_n = args.mass_g * N_PER_GRAM
     gains = old.copy()
     try:
         print(f"Load cells: {lc.connect()}")
         _step(args, "Remove every load from the actuators")
         lc.tare()
         zero = lc.read(32).mean(axis=0)
-        print(f"  tared; residual {np.round(zero / G_N_PER_G, 2).tolist()} g")
+        print(f"  tared; residual {np.round(zero / N_PER_GRAM, 2).tolist()} g")
         for i in range(3):
             _step(args, f"Hang the {args.mass_g:g} g weight on actuator {i + 1}")
             if rig is not None:
@@ -640,10 +640,10 @@ def _cal_loadcells(args):
             if rig is not None:
                 rig.extra_load_n = np.zeros(3)
             if abs(r[i]) < 0.2 * load_n:
-                raise BadInput(f"channel {i + 1} read {r[i] / G_N_PER_G:.1f} g for a {args.mass_g:g} g weight: "
+                raise BadInput(f"channel {i + 1} read {r[i] / N_PER_GRAM:.1f} g for a {args.mass_g:g} g weight: "
                                "is the weight on the right actuator, the cell wired?")
             gains[i] = old[i] * load_n / r[i]
-            print(f"  channel {i + 1}: read {r[i] / G_N_PER_G:.2f} g -> gain {gains[i]:.5f}")
+            print(f"  channel {i + 1}: read {r[i] / N_PER_GRAM:.2f} g -> gain {gains[i]:.5f}")
     except HardwareError as exc:
 
         raise RunFailed(f"load-cell calibration failed: {exc}") from None

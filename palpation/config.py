@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from stage import phantom as _phantom
+
 from .errors import BadInput
 
 
@@ -182,11 +184,9 @@ INCLUSION_KEYS = {
     "depth_mm": Key(None, "surface to top of the ball, mm", "float", _pos),
 }
 
-PAPER_INCLUSIONS = [
-    {"center_mm": [12.0, 10.0], "diameter_mm": 6.34, "depth_mm": 0.5},
-    {"center_mm": [30.0, 10.0], "diameter_mm": 9.51, "depth_mm": 0.5},
-    {"center_mm": [50.0, 10.0], "diameter_mm": 12.69, "depth_mm": 0.5},
-]
+#: the paper's three balls (stage.phantom's, as config tables)
+PAPER_INCLUSIONS = [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm, "depth_mm": i.depth_mm}
+                    for i in _phantom.PAPER_INCLUSIONS]
 
 _TYPE_NAMES = {"float": "a number", "int": "an integer", "str": "a string", "bool": "true or false",
                "vec2": "a list of 2 numbers", "vec3": "a list of 3 numbers", "limits": "a list of 3 [low, high] pairs"}

@@ -3,7 +3,7 @@ stage's limits and drawable before anything moves (the engine is ``palpation.run
 
 A plan yields ``ProbeStep``s. ``GridPlan`` knows all its points up front; an adaptive
 plan implements ``next_step(history)`` to choose each point from the samples so far,
-within ``max_points`` rows.
+among its ``candidate_points()`` (the rows the scan file reserves).
 """
 from __future__ import annotations
 
@@ -53,9 +53,8 @@ class Levels:
 
 
 class Plan(abc.ABC):
-    """A scan plan. ``max_points`` rows are reserved in the scan file."""
-
-    max_points: int
+    """A scan plan: the points it may visit (rows reserved in the scan file) and the next
+    one to probe."""
 
     @abc.abstractmethod
     def next_step(self, history: dict[int, float]) -> ProbeStep | None:
@@ -63,7 +62,7 @@ class Plan(abc.ABC):
 
     @abc.abstractmethod
     def candidate_points(self) -> np.ndarray:
-        """(max_points, 2) positions the plan may visit (for limit checks and preallocation)."""
+        """(n, 2) positions the plan may visit (for limit checks and preallocation)."""
 
 
 class GridPlan(Plan):
@@ -92,14 +91,9 @@ class GridPlan(Plan):
             rows.append(np.column_stack([xr, np.full(nx, yv)]))
         self.points = np.round(np.vstack(rows), 9)
         self.shape = (ny, nx)
-        self.max_points = len(self.points)
 
     def __len__(self):
         return len(self.points)
-
-    def __iter__(self):
-        for i, (x, y) in enumerate(self.points):
-            yield ProbeStep(i, float(x), float(y))
 
     def next_step(self, history):
         # plan order; the cursor keeps a whole scan O(n) (points before it are done)

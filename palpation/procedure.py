@@ -34,6 +34,7 @@ import numpy as np
 import estimator as est
 from maps import scanfile
 from maps.forcedepth import bin_force_depth, fit_force_depth
+from maps.robust import robust_sigma
 
 NAN3 = np.full(3, np.nan)
 
@@ -263,7 +264,7 @@ def robust_mean(readings) -> np.ndarray:
     if len(r) < 3:
         return r.mean(axis=0)
     med = np.median(r, axis=0)
-    mad = 1.4826 * np.median(np.abs(r - med), axis=0)
+    mad = robust_sigma(r, axis=0)
     bad = np.any(np.abs(r - med) > 5.0 * np.maximum(mad, 1e-12) + 1e-12, axis=1)
     if bad.all():
         return med
@@ -278,7 +279,7 @@ def _ramp_outliers(depth, fn) -> np.ndarray:
         return np.zeros(len(fn), bool)
     k, b = np.polyfit(depth[ok], fn[ok], 1)
     res = fn - (k * depth + b)
-    mad = 1.4826 * np.median(np.abs(res[ok] - np.median(res[ok])))
+    mad = float(robust_sigma(res[ok]))
     return ok & (np.abs(res) > 5.0 * max(mad, 1e-12) + 1e-12)
 
 
@@ -299,7 +300,7 @@ def _baseline(ctx: PointContext):
         return None, 0.0, flags, model
     fn = ctx.sensor.normal_force(r, tau)
     # robust: a garbled reading would widen the contact threshold
-    sigma = float(1.4826 * np.median(np.abs(fn - np.median(fn)))) if len(fn) > 2 else 0.0
+    sigma = float(robust_sigma(fn)) if len(fn) > 2 else 0.0
     if s.baseline == "once":
         ctx.baseline_once = (tau, sigma, model)
     return tau, sigma, flags, model

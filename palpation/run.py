@@ -11,6 +11,7 @@ procedures on a simulated rig to predict a plan's duration.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
 import shlex
@@ -37,6 +38,8 @@ from .hardware import (check_sensible, contact_prior, open_devices, pricing_devi
 from .plan import GridPlan, Levels, check_limits
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
+
+log = logging.getLogger("palpation.run")
 
 
 class _Terminate(Exception):
@@ -693,8 +696,8 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
         for dev in (loadcells, stage):
             try:
                 dev.close()
-            except Exception:   # closing a port that already failed
-                pass
+            except (HardwareError, OSError) as exc:   # a port that already failed: the first error stands
+                log.info("closing %s after the run: %s", type(dev).__name__, exc)
 
 
 @contextlib.contextmanager

@@ -6,6 +6,11 @@ import time
 
 from .errors import HardwareError
 
+log = logging.getLogger("stage.serial")
+#: what a vanished port raises: pyserial's SerialException is an OSError (IOError), as
+#: are the socket errors of socket:// ports; anything else is a bug, not a disconnect
+PORT_ERRORS = (OSError,)
+
 
 def open_port(port, baudrate: int, error_cls: type[HardwareError], what: str):
     """Open a pyserial URL (device path, socket://host:port, loop://), or take an
@@ -36,7 +41,7 @@ class LineReader:
             flush = getattr(self.ser, "flush", None)
             if flush:
                 flush()
-        except Exception as exc:  # serial.SerialException, OSError
+        except PORT_ERRORS as exc:
             raise self.disconnect_cls(f"port {getattr(self.ser, 'port', '?')} vanished while writing: {exc}") from None
 
     def readline(self, deadline: float) -> str | None:
@@ -50,7 +55,7 @@ class LineReader:
                 return None
             try:
                 chunk = self.ser.read(max(1, getattr(self.ser, "in_waiting", 0) or 1))
-            except Exception as exc:
+            except PORT_ERRORS as exc:
                 raise self.disconnect_cls(f"port {getattr(self.ser, 'port', '?')} vanished while reading: {exc}") from None
             if chunk:
                 self._buf += chunk
@@ -66,7 +71,7 @@ class LineReader:
                 waiting = getattr(self.ser, "in_waiting", 0) or 0
                 if waiting:
                     self._buf += self.ser.read(waiting)
-            except Exception as exc:
+            except PORT_ERRORS as exc:
                 raise self.disconnect_cls(f"port {getattr(self.ser, 'port', '?')} vanished while reading: {exc}") from None
         i = self._buf.find(b"\n")
         if i < 0:
@@ -82,9 +87,10 @@ class LineReader:
 
 
 def close_port(ser) -> None:
-    """Close a port, ignoring a transport that is already gone."""
+    """Close a port; a transport that is already gone is logged, not raised (closing is
+    the last thing done after a fault, which is the error to report)."""
     if ser is not None:
         try:
             ser.close()
-        except Exception:
-            pass
+        except PORT_ERRORS as exc:
+            log.info("closing port %s: %s (already gone)", getattr(ser, "port", "?"), exc)

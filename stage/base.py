@@ -17,6 +17,8 @@ from .motion import MotionModel
 
 #: Soft limits of a stage whose config gives none, mm: [[x0, x1], [y0, y1], [z0, z1]].
 DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
+#: newtons per gram of weight (standard gravity): the paper states forces in grams
+N_PER_GRAM = 9.80665e-3
 
 
 @dataclass(frozen=True)

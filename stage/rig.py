@@ -19,10 +19,8 @@ import numpy as np
 
 import estimator as est
 
+from .base import N_PER_GRAM
 from .phantom import Phantom
-
-G = 9.80665e-3  # N per gram
-
 
 _M64 = (1 << 64) - 1
 _GOLDEN = 0x9E3779B97F4A7C15
@@ -100,8 +98,8 @@ class LoadCellModel:
     the paper's figure.
     """
 
-    noise_n: float = 2.0 * G
-    friction_n: float = 5.0 * G
+    noise_n: float = 2.0 * N_PER_GRAM
+    friction_n: float = 5.0 * N_PER_GRAM
     preload_n: float = 5.0
     range_n: float = 20.0
     bits: int = 12
@@ -266,14 +264,6 @@ class SimRig:
     def free_space_tau(self) -> np.ndarray:
         """Noise-free actuator forces at the probing configuration with no contact, N."""
         return est.actuation_forces(self.psi_actual, np.zeros(6), self.actual) + self.loadcells.preload_n
-
-    @staticmethod
-    def grams(newtons):
-        return np.asarray(newtons) / G
-
-    @staticmethod
-    def newtons(grams):
-        return np.asarray(grams) * G
 
 
 def paper_probe_psi():

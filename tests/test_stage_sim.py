@@ -10,7 +10,8 @@ from stage import GrblStage, Lc3LoadCells, SimLoadCells, SimStage
 from stage.errors import StageAlarm, StageDisconnected, StageTimeout
 from stage.motion import MotionModel
 from stage.phantom import Inclusion, Phantom
-from stage.rig import G, LoadCellModel, SimRig, paper_probe_psi
+from stage.base import N_PER_GRAM
+from stage.rig import LoadCellModel, SimRig, paper_probe_psi
 
 
 def clean(incs, **kw):
@@ -111,7 +112,7 @@ def test_rig_quantisation_and_effective_resolution():
     for i in range(400):
         rig.moved([i * 0.5, 3.0, 5.0])
         errs.append(rig.read(10).mean(axis=0) - truth)
-    errs = np.abs(np.array(errs)) / G
+    errs = np.abs(np.array(errs)) / N_PER_GRAM
     q = rig.read(3) / lc.quantum_n
     np.testing.assert_allclose(q, np.round(q), atol=1e-6)
     # the paper's effective +/-10 g: errors of an averaged reading stay within it
