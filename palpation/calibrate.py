@@ -22,6 +22,8 @@ EXPERIMENT_I = (
     ((75.0, 240.0), math.degrees(math.atan2(-2.80, 4.62))),
     ((45.0, 135.0), math.degrees(math.atan2(3.51, 4.10))),
 )
+#: the configuration that stands in for the paper's second one (not the paper's)
+STAND_IN = (75, 240)
 MASSES_G = tuple(5.4 + 10.0 * i for i in range(6))   # 5.4 ... 55.4 g
 REPEATS = 3
 
@@ -142,7 +144,8 @@ class ForceTrials:
 
 
 def simulate_experiment_one(rig_factory, *, samples: int = 10, repeats: int = REPEATS) -> ForceTrials:
-    """The paper's protocol on the simulated rig: each configuration of Fig. 12, a thread
+    """The paper's protocol on the simulated rig (its first and third configurations of
+    Fig. 12, and ``STAND_IN`` for the second, whose heading the source lost): a thread
     pulling at the end-disk centre parallel to the BDS XY plane with 5.4 ... 55.4 g,
     three repeats; a free-space reading before each load. ``rig_factory(psi)`` makes a
     SimRig at that configuration."""

@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--yes", action="store_true", help="do not wait for Enter between steps")
     c = csub.add_parser("forces", help="Experiment I: force sensing against known weights")
     c.add_argument("data", nargs="?", help="CSV of theta_l_deg,delta_deg,fx_n,fy_n,fz_n,tau1_n,tau2_n,tau3_n")
-    c.add_argument("--sim", action="store_true", help="run the paper's protocol on the simulated rig")
+    c.add_argument("--sim", action="store_true", help="run the paper's protocol on the simulated rig (one of its three configurations a stand-in)")
     c.add_argument("--config", help="config TOML whose [robot] (and [sim]) to use (default: the paper's)")
     c.add_argument("--seed", type=int, default=0, help="simulation seed (with --sim)")
     c.add_argument("--json", action="store_true")

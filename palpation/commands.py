@@ -541,11 +541,9 @@ def cmd_hardware(args):
         pos = stage.position()
         print(f"  position: X {pos[0]:.3f}  Y {pos[1]:.3f}  Z {pos[2]:.3f} mm")
         print(f"  soft limits: {stage.limits.as_list()} mm")
-        describe = getattr(stage, "describe_settings", None)
-        if describe is not None:
-            print("  controller settings:")
-            for line in describe():
-                print(f"    {line}")
+        print("  controller settings:")
+        for line in stage.describe_settings():
+            print(f"    {line}")
         m = stage.motion
         print(f"  motion model: max rates {list(m.max_rate_mm_min)} mm/min, accelerations {list(m.accel_mm_s2)} mm/s^2")
 
@@ -690,10 +688,13 @@ def _cal_forces(args):
     if args.json:
         print(json.dumps(out))
         return 0
+    from .calibrate import STAND_IN
     src = f"simulated rig, seed {args.seed}" if args.sim else str(args.data)
     print(f"Experiment I ({src}): S_e = diag(0,0,1,1,1,1), forces in the BDS XY plane; grams")
     for t in table["tables"]:
-        print(f"\n  theta_L = {t['theta_l_deg']:.0f} deg, delta = {t['delta_deg']:.0f} deg")
+        stand_in = ("   (a stand-in: the paper's heading for its second configuration is lost)"
+                    if args.sim and (round(t["theta_l_deg"]), round(t["delta_deg"])) == STAND_IN else "")
+        print(f"\n  theta_L = {t['theta_l_deg']:.0f} deg, delta = {t['delta_deg']:.0f} deg{stand_in}")
         print("      actual force        sensed (mean)          error")
         print("       x        y         x        y         x        y")
         for r in t["rows"]:

@@ -8,8 +8,14 @@ from .errors import HardwareError
 
 log = logging.getLogger("stage.serial")
 #: what a vanished port raises: pyserial's SerialException is an OSError (IOError), as
-#: are the socket errors of socket:// ports; anything else is a bug, not a disconnect
-PORT_ERRORS = (OSError,)
+#: are the socket errors of socket:// ports; a pseudo-terminal whose other end closed
+#: raises termios.error (EIO) from pyserial's flush. Anything else is a bug, not a
+#: disconnect.
+try:
+    import termios
+    PORT_ERRORS: tuple = (OSError, termios.error)
+except ImportError:   # no termios (Windows)
+    PORT_ERRORS = (OSError,)
 
 
 def open_port(port, baudrate: int, error_cls: type[HardwareError], what: str):

@@ -159,6 +159,14 @@ class SimStage(Stage):
         self.path_mm -= float(np.linalg.norm(end - start))
         return GuardedMoveResult(end.copy(), stopped)
 
+    def describe_settings(self) -> list[str]:
+        """The simulated controller's motion settings, as ``GrblStage`` prints a real one's
+        ($110-$112 max rates, $120-$122 accelerations: the motion model)."""
+        from .grbl import SETTING_NAMES
+        m = self.motion
+        vals = {110 + i: m.max_rate_mm_min[i] for i in range(3)} | {120 + i: m.accel_mm_s2[i] for i in range(3)}
+        return [f"${k} = {v:g} ({SETTING_NAMES[k]}; simulated)" for k, v in vals.items()]
+
     def position(self) -> np.ndarray:
         self._require()
         return self._pos.copy()

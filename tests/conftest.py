@@ -5,3 +5,14 @@ import pytest
 @pytest.fixture
 def rng():
     return np.random.default_rng(20081217)
+
+
+@pytest.fixture(autouse=True)
+def _scripts_fully_used():
+    """A scripted serial exchange the driver never made fails the test (see tests/scripted.py)."""
+    from tests.scripted import ScriptedSerial
+    ScriptedSerial.instances.clear()
+    yield
+    left = [(s, s.unused()) for s in ScriptedSerial.instances if s.unused() and not s.may_stop_early]
+    ScriptedSerial.instances.clear()
+    assert not left, f"exchanges the driver never made: {left[0][1]}"

@@ -5,30 +5,41 @@ import time
 
 
 class ScriptedSerial:
-    """``script`` is a list of (bytes the driver must write, bytes the device answers)."""
+    """``script`` is a list of (bytes the driver must write, bytes the device answers).
 
-    def __init__(self, script, greeting=b""):
+    Each exchange's bytes must be written exactly (in one write or in pieces that add up
+    to them); anything else fails at once. ``unused()`` is what the driver never wrote:
+    the tests' fixture fails a test that leaves exchanges unused, unless the script says
+    so with ``may_stop_early=True`` (a driver that gives up on purpose)."""
+
+    instances: list = []
+
+    def __init__(self, script, greeting=b"", *, may_stop_early=False):
         self.script = list(script)
         self.written = bytearray()
         self._pending = bytearray(greeting)
         self.port = "scripted"
         self.closed = False
+        self.may_stop_early = may_stop_early
+        ScriptedSerial.instances.append(self)
 
     def write(self, data):
-        self.written += data
+        data = bytes(data)
         if not self.script:
-            raise AssertionError(f"unexpected write {bytes(data)!r}: script finished")
+            raise AssertionError(f"unexpected write {data!r}: script finished")
         want, reply = self.script[0]
-        if not bytes(self.written).endswith(want) and bytes(self.written) != want:
-            if len(data) and want.startswith(bytes(data)):
-                # the driver may write one exchange in pieces
-                self.script[0] = (want[len(data):], reply)
-                return len(data)
-            raise AssertionError(f"driver wrote {bytes(data)!r}, expected {want!r}")
-        self.script.pop(0)
-        self.written.clear()
-        self._pending += reply
+        self.written += data
+        got = bytes(self.written)
+        if not want.startswith(got):
+            raise AssertionError(f"driver wrote {got!r}, expected {want!r}")
+        if got == want:
+            self.script.pop(0)
+            self.written.clear()
+            self._pending += reply
         return len(data)
+
+    def unused(self) -> list:
+        return list(self.script)
 
     def read(self, n=1):
         if not self._pending:

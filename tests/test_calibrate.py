@@ -54,10 +54,20 @@ def test_malformed_csv_exit_2_naming_file_and_row(tmp_path, body, needle):
     assert str(p) in line and needle in line
 
 
-def test_experiment_one_sim_meets_the_paper(tmp_path):
+def test_experiment_one_sim_errors_come_from_its_noise_alone(tmp_path):
+    """What this can show: the protocol and the estimator add no error of their own — with
+    the load cells' noise and friction off, the errors are the 12-bit quantisation's
+    (hundredths of a gram); with them on (set to the paper's resolution, 2 g and 5 g),
+    the errors are the paper's size. What it cannot show: the real robot's accuracy (the
+    simulated noise was chosen to match the paper; only a bench run shows that)."""
+    quiet = tmp_path / "quiet.toml"
+    quiet.write_text("[sim]\nloadcell_noise_n = 0.0\nfriction_n = 0.0\n")
+    q = json.loads(cli("calibrate", "forces", "--sim", "--json", "--config", quiet).stdout)
+    assert abs(q["mean_error_g"]) < 0.05 and q["std_error_g"] < 0.1
     r = cli("calibrate", "forces", "--sim", "--json", "--plot", tmp_path / "fig13.png")
     d = json.loads(r.stdout)
     assert abs(d["mean_error_g"]) <= 0.34 and d["std_error_g"] <= 0.83
+    assert d["std_error_g"] > 3 * q["std_error_g"]      # the noise is what makes the error
     assert len(d["tables"]) == 3 and all(len(t["rows"]) == 6 for t in d["tables"])
     a = d["tables"][0]["rows"][0]["actual_g"]
     assert np.hypot(*a) == pytest.approx(5.4, abs=1e-9)

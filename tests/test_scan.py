@@ -16,11 +16,18 @@ N_SMALL = 17 * 11
 
 
 def measured(path):
+    """Points finished by the journal (the durable record; the per-field datasets follow it
+    every 64 points, so a kill between those leaves points in the journal alone)."""
     try:
-        with h5py.File(path, "r") as f:
-            return int((f["entry/samples/flags"][...] & 1).sum())
+        with h5py.File(path, "r", locking=False) as f:
+            return int((f["entry/samples/journal"]["flags"][...] & 1).sum())
     except (OSError, KeyError):
         return 0
+
+
+def in_fields(path):
+    with h5py.File(path, "r", locking=False) as f:
+        return int((f["entry/samples/flags"][...] & 1).sum())
 
 
 def test_small_scan_complete_and_file_layout(tmp_path):
@@ -91,6 +98,10 @@ def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
     _kill_when(p, out, 25)
     first = measured(out)
     assert 25 <= first < N_SMALL
+    # killed before the fields' first flush: those points are in the journal alone, and a
+    # new process reads them back from it
+    assert in_fields(out) < first
+    assert maps.read_samples(out).done.sum() == first
     r = cli("info", out)                       # the file opens after kill -9
     assert r.returncode == 0 and "interrupted (writer gone" in r.stdout
     p = popen("scan", cfg, "-o", out, "--resume", "--no-plot")

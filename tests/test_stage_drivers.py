@@ -282,7 +282,7 @@ def test_grbl_vanished_port_is_a_disconnect(fake_grbl):
     fake, path = fake_grbl(disconnect_after_moves=1)
     with GrblStage(path, timeout_s=0.5) as st:
         st.move_to(1, 1, 0)
-        with pytest.raises((StageDisconnected, StageTimeout)):
+        with pytest.raises(StageDisconnected, match="vanished"):
             st.move_to(2, 2, 0)
 
 
@@ -394,7 +394,8 @@ def test_lc3_wrong_device_and_timeout():
     with pytest.raises(LoadCellError, match="answered 'Grbl 1.1h' to 'ID'"):
         Lc3LoadCells(ScriptedSerial([(b"ID\n", b"Grbl 1.1h\n")])).connect()
     with pytest.raises(LoadCellError, match="no reply from LC3 .* to 'ID' within 0.1 s"):
-        Lc3LoadCells(ScriptedSerial([(b"ID\n", b"")] * 8), timeout_s=0.1).connect()
+        # asked once and again ``retries`` times, no more, within the timeout
+        Lc3LoadCells(ScriptedSerial([(b"ID\n", b"")] * 4), timeout_s=0.1, retries=3).connect()
 
 
 @pytest.mark.parametrize("kind, p", [("garble", 0.2), ("drop", 0.2), ("late", 0.05)])

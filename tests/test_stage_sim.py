@@ -158,8 +158,15 @@ def test_sim_devices_share_the_real_constructors():
         r = inspect.signature(real).parameters
         shared = [k for k in s if not k.startswith("sim_")]
         assert set(r) <= set(shared), (sim, set(r) - set(shared))
-        for name in ("connect", "close"):
-            assert hasattr(sim, name) and hasattr(real, name)
+        # every public method of the real driver, with the same parameters (a script written
+        # against the simulation runs on the bench)
+        for name, fn in inspect.getmembers(real, callable):
+            if name.startswith("_"):
+                continue
+            assert callable(getattr(sim, name, None)), (sim.__name__, name)
+            want = [p for p in inspect.signature(fn).parameters]
+            got = [p for p in inspect.signature(getattr(sim, name)).parameters if not p.startswith("sim_")]
+            assert got == want, (sim.__name__, name, got, want)
 
 
 def test_hashed_noise_is_a_pure_function_and_well_distributed():
