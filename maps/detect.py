@@ -497,10 +497,17 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
                              f"{pk.shape}")
         ok = np.isfinite(px) & np.isfinite(py) & np.isfinite(pk)
         noise = float(m.metadata.get("sample_noise", float("nan")))
-        if not (np.isfinite(noise) and noise > 0):
-            raise ValueError("scattered samples need the map's sample noise (metadata['sample_noise'], as "
-                             "maps.scattered.build_scattered_map sets it)")
+        if not np.isfinite(noise):
+            raise ValueError("scattered samples need the map's sample noise (metadata['sample_noise']): build the "
+                             "map with maps.scattered.build_scattered_map")
+        if not noise > 0:
+            raise ValueError("the samples show no noise about the map to measure a significance against (every "
+                             "sample exactly on it: rounded or synthetic data?)")
         pts = (px[ok], py[ok], pk[ok], noise)
+    elif samples is None and m.metadata.get("coordinates") == "surface":
+        import warnings
+        warnings.warn("a map of scattered points: give scattered=(x, y, stiffness) of its samples, so that the balls "
+                      "are fitted to the probes (read_samples(path), its usable rows)", stacklevel=2)
     if samples is not None:
         if len(samples) != 3:
             raise ValueError("samples must be (x, y, stiffness)")

@@ -99,10 +99,14 @@ def plot_profile(m, path, *, label="stiffness (N/mm)", inclusions=None, truth=No
     return path
 
 
+#: axis labels of maps in a surface's own coordinates (imported records)
+SURFACE_AXES = ("in-surface u (mm)", "in-surface v (mm)")
+
+
 def _axes_names(m) -> tuple[str, str]:
     """The map's axis labels: stage X, Y for a scan; in-surface u, v for imported records."""
     if getattr(m, "metadata", {}).get("coordinates") == "surface":
-        return "in-surface u (mm)", "in-surface v (mm)"
+        return SURFACE_AXES
     return "stage X (mm)", "stage Y (mm)"
 
 
@@ -180,11 +184,12 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
     return path
 
 
-def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
-    """The planned path in visiting order; finished points coloured by stiffness."""
+def plot_path(x, y, done, stiffness, path, *, title="Scan path", names=None):
+    """The planned path in visiting order; finished points coloured by stiffness.
+    ``names``: the axes' labels (default stage X, Y)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.2))))
-    ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path")
+    ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path" if names is None else "record order")
     if len(x):
         ax.plot(x[0], y[0], "g^", ms=8, label="start", zorder=3)
     if done.any():
@@ -193,8 +198,9 @@ def plot_path(x, y, done, stiffness, path, *, title="Scan path"):
     if (~done).any():
         ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
     ax.set_aspect("equal")
-    ax.set_xlabel("stage X (mm)")
-    ax.set_ylabel("stage Y (mm)")
+    xl, yl = names or ("stage X (mm)", "stage Y (mm)")
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
     ax.set_title(f"{title}: {int(done.sum())} of {len(x)} points measured")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

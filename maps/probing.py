@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,7 @@ class ProbingRecords:
     normals : ndarray (n, 3), unit outward normals
     lines : list of int, (n,), the CSV line of each point's first row
     source : the file's path, sha256 and row count
+    recorded_normals : ndarray (n, 3), the normals as the file gives them
     """
 
     ids: list
@@ -74,6 +76,7 @@ class ProbingRecords:
     normals: np.ndarray
     lines: list
     source: dict = field(default_factory=dict)
+    recorded_normals: np.ndarray | None = None
 
     def __len__(self):
         return len(self.ids)
@@ -91,32 +94,49 @@ def read_probing_csv(path) -> ProbingRecords:
         points at the same place.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ProbingError(f"{path}: is a directory, not a probing CSV")
     try:
         raw = path.read_bytes()
     except OSError as exc:
         raise ProbingError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     try:
         text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise ProbingError(f"{path}: is not a UTF-8 text file: not a probing CSV") from None
-    rows = csv.reader(text.splitlines())
+    except UnicodeDecodeError as exc:
+        raise ProbingError(f"{path}: is not UTF-8 text (byte {exc.start}); re-save it as UTF-8 CSV") from None
+    # the csv module's own line splitting: a quoted field may hold a line break, and the
+    # line numbers stay those of the file
+    rows = csv.reader(io.StringIO(text, newline=""))
     header = next(rows, None)
     if header is None:
         raise ProbingError(f"{path}: is empty; a probing CSV starts with the header {','.join(COLUMNS)}")
     header = [h.strip() for h in header]
+    twice = sorted({c for c in header if c in COLUMNS and header.count(c) > 1})
+    if twice:
+        raise ProbingError(f"{path} line 1: column(s) {', '.join(twice)} appear twice; give each column once")
     missing = [c for c in COLUMNS if c not in header]
     if missing:
+        sep = next((f" (the columns look separated by {name}: use commas, and a point for decimals)"
+                    for ch, name in ((";", "';'"), ("\t", "tabs")) if len(header) == 1 and ch in header[0]), "")
         raise ProbingError(f"{path} line 1: missing column(s) {', '.join(missing)}; the header must hold "
-                           f"{','.join(COLUMNS)}")
+                           f"{','.join(COLUMNS)}{sep}")
     col = {c: header.index(c) for c in COLUMNS}
     ids, lines, blocks = [], [], []
     seen: dict[str, int] = {}
     nrows = 0
-    for lineno, row in enumerate(rows, start=2):
+    while True:
+        try:
+            row = next(rows)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            raise ProbingError(f"{path} line {rows.line_num}: {exc}") from None
+        lineno = rows.line_num
         if not row or all(not c.strip() for c in row):
             continue
-        if len(row) < len(header):
-            raise ProbingError(f"{path} line {lineno}: {len(row)} values, the header has {len(header)}")
+        if len(row) != len(header):
+            raise ProbingError(f"{path} line {lineno}: {len(row)} values, the header has {len(header)} columns; "
+                               "give one value per column (no trailing comma)")
         pid = row[col["point"]].strip()
         if not pid:
             raise ProbingError(f"{path} line {lineno}, column 'point': empty; every row names its point")
@@ -124,6 +144,8 @@ def read_probing_csv(path) -> ProbingRecords:
         for c in COLUMNS[1:]:
             s = row[col[c]].strip()
             try:
+                if "_" in s:   # float() reads "1_0" as 10
+                    raise ValueError
                 v = float(s)
             except ValueError:
                 raise ProbingError(f"{path} line {lineno}, column '{c}': {s!r} is not a number") from None
@@ -143,24 +165,30 @@ def read_probing_csv(path) -> ProbingRecords:
         blocks[-1].append((lineno, vals))
     if not ids:
         raise ProbingError(f"{path}: has a header but no rows")
-    positions, forces, normals = [], [], []
+    positions, forces, normals, recorded = [], [], [], []
+    units = []
     for pid, first, block in zip(ids, lines, blocks):
         a = np.array([v for _, v in block])
         if len(a) < 2:
             raise ProbingError(f"{path} line {first}: point {pid!r} has one step; a stiffness needs a force-depth "
                                "ramp of at least two steps")
         n = a[:, 3:6]
-        norm = np.linalg.norm(n[0])
-        if not norm > 0:
+        u = _unit(n)
+        if not np.all(np.isfinite(u[0])):
             raise ProbingError(f"{path} line {first}, columns nx,ny,nz: point {pid!r} has a zero normal; give its "
                                "outward surface normal")
-        bad = np.nonzero(np.linalg.norm(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-300) - n[0] / norm,
-                                        axis=1) > 1e-6)[0]
+        bad = np.nonzero(~(np.linalg.norm(u - u[0], axis=1) <= 1e-6))[0]
         if len(bad):
             ln = block[bad[0]][0]
             raise ProbingError(f"{path} line {ln}, columns nx,ny,nz: the normal of point {pid!r} differs from its "
                                f"first row's (line {first}); a point has one normal")
-        nu = n[0] / norm
+        units.append((a, u[0]))
+    # a probe pressing in moves along -n; along +n at most points, the normals point inward
+    outward = sum(1 for a, nu in units if (a[-1, 0:3] - a[0, 0:3]) @ nu > DEPTH_TOL_MM)
+    if outward > len(units) / 2:
+        raise ProbingError(f"{path}: at {outward} of {len(units)} points the probe moves along +n, away from the "
+                           "sample: the normals point into it; give outward normals (or negate nx,ny,nz)")
+    for pid, first, block, (a, nu) in zip(ids, lines, blocks, units):
         p = a[:, 0:3]
         d = (p[0] - p) @ nu
         back = np.nonzero(np.diff(d) < -DEPTH_TOL_MM)[0]
@@ -172,6 +200,7 @@ def read_probing_csv(path) -> ProbingRecords:
         positions.append(p)
         forces.append(a[:, 6:9])
         normals.append(nu)
+        recorded.append(a[0, 3:6])
     first_p = np.array([p[0] for p in positions])
     from scipy.spatial import cKDTree
     pairs = sorted(cKDTree(first_p).query_pairs(SAME_POINT_MM))
@@ -180,7 +209,17 @@ def read_probing_csv(path) -> ProbingRecords:
         raise ProbingError(f"{path} line {lines[j]}: point {ids[j]!r} starts where point {ids[i]!r} (line {lines[i]}) "
                            "does; a place is probed once (merge or drop one)")
     source = {"file": str(path), "name": path.name, "sha256": hashlib.sha256(raw).hexdigest(), "rows": nrows}
-    return ProbingRecords(ids, positions, forces, np.array(normals), lines, source)
+    return ProbingRecords(ids, positions, forces, np.array(normals), lines, source, np.array(recorded))
+
+
+def _unit(n):
+    """Rows of ``n`` (m, 3) scaled to unit length without over- or underflow (any length
+    but zero is a direction); NaN rows for zero vectors."""
+    n = np.asarray(n, float)
+    big = np.max(np.abs(n), axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = n / big
+        return u / np.linalg.norm(u, axis=1, keepdims=True)
 
 
 def step_noise(depths, forces) -> float:
@@ -256,6 +295,41 @@ class SurfaceFrame:
 
     def to_dict(self) -> dict:
         return {k: [float(v) for v in getattr(self, k)] for k in ("origin", "e1", "e2", "e3")}
+
+
+def check_layout(pts: "ProbedPoints", path) -> None:
+    """ProbingError when the probed places cannot make a map: fewer than 4, all on one
+    line, or so close together that the positions are surely not in mm."""
+    from .scattered import nearest_spacing
+    n = len(pts.u)
+    if n < 4:
+        raise ProbingError(f"{path}: has {n} probed point(s); a map needs at least 4")
+    X = np.column_stack([pts.u, pts.v])
+    sv = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+    h = nearest_spacing(X)
+    if h < 0.01:
+        raise ProbingError(f"{path}: the probed points are a median {h:.3g} mm apart: are the positions in mm "
+                           "(x_mm, y_mm, z_mm)?")
+    if sv[1] < 1e-3 * sv[0] or sv[1] < h:
+        raise ProbingError(f"{path}: the probed points lie on one line (across it they span "
+                           f"{2 * sv[1] / np.sqrt(n):.3g} mm); a map needs them spread over an area")
+
+
+def diagnose(pts: "ProbedPoints", min_contact_steps: int) -> str:
+    """Why few points gave a stiffness, for the user."""
+    from .scanfile import NO_CONTACT, UNFIT
+    n = len(pts.u)
+    if not np.nanmax(pts.depths) > 0:
+        return "no point's probe moves along -n (every depth is 0): check the positions and the normals"
+    none = int(((pts.flags & NO_CONTACT) != 0).sum())
+    unfit = int(((pts.flags & UNFIT) != 0).sum())
+    longest = int(np.max(np.sum(np.isfinite(pts.depths), axis=1)))
+    if unfit >= none:
+        return (f"{unfit} of {n} points have fewer than {min_contact_steps} steps in contact, or no rising line "
+                f"(--min-contact-steps; the longest ramp has {longest} steps)")
+    return (f"at {none} of {n} points the force never rises out of the noise (sigma {pts.noise_n:.3g} N) above the "
+            f"free-space level: check the force sign (--force-sign; used {SIGN_TEXT[pts.sign]}) and that the ramps reach "
+            "into the tissue")
 
 
 @dataclass

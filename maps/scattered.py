@@ -311,8 +311,9 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     px = len(gx) * len(gy)
     need = px * 8 * 6 + len(X) ** 2 * 8 * 4
     if need > 0.5 * _available_memory():
-        raise ValueError(f"a {len(gx)} x {len(gy)} map at {spacing_mm:g} mm needs {need / 2**30:.1f} GiB, more than "
-                         f"half the memory available; use a coarser spacing_mm")
+        raise ValueError(f"a {len(gx)} x {len(gy)} map at {spacing_mm:g} mm (a probed area of {np.ptp(X[:, 0]):.4g} x "
+                         f"{np.ptp(X[:, 1]):.4g} mm) needs {need / 2**30:.1f} GiB, more than half the memory available; "
+                         "map a region at a time")
     if hyper is None:
         if np.ptp(vals) == 0:
             hyper = GPHyper(float(vals[0]), 0.0, max(h, 1e-3), 0.0, float("nan"))

@@ -124,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("export", help="write a scan file's force-depth records as a probing CSV")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", required=True, help="CSV to write")
+    s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
 
     sub.add_parser("config", help="print the default config as commented TOML")
 

@@ -326,6 +326,9 @@ def cmd_map(args):
         how = f"noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, smoothing {m.metadata['smoothing']:.4g}"
     print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm "
           f"from {m.metadata['samples_used']} samples ({how}) -> {args.scan}")
+    if imported and args.spacing_mm is not None and abs(m.spacing_mm - args.spacing_mm) > 1e-9:
+        print(f"  (at {m.spacing_mm:g} mm, not the {args.spacing_mm:g} asked: a tenth of the points' "
+              f"{m.metadata['point_spacing_mm']:.2g} mm spacing is as fine as a map of them gets)")
     _print_detections(found if found is not None else [], args.scan)
     return 0
 
@@ -414,7 +417,10 @@ def _draw(args, out, meta):
 
     if args.kind == "path":
         s = maps.read_samples(args.scan)
-        plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: scan path")
+        surface = meta.get("source") == "probing import"
+        plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: "
+                        + ("probed points, in record order" if surface else "scan path"),
+                        names=plots.SURFACE_AXES if surface else None)
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
@@ -523,7 +529,7 @@ def cmd_export(args):
 
     if not args.output.strip():
         raise BadInput("-o/--output is empty: give the CSV's name")
-    n = export_probing(args.scan, args.output)
+    n = export_probing(args.scan, args.output, force=args.force)
     print(f"Wrote {n} rows of force-depth records to {args.output}")
     return 0
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ from maps.forcedepth import fit_force_depth
 
 from . import __version__
 from .errors import BadInput, RunFailed
-from .run import IMPORTED, _shell_arg, _writing, build_results, is_imported
+from .run import IMPORTED, _shell_arg, _sigterm_as_exception, _Terminate, _writing, build_results, is_imported
 
 
 @dataclass
@@ -77,17 +78,17 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     try:
         rec = probing.read_probing_csv(src)
         pts = probing.reduce_records(rec, sign=sign, min_contact_steps=min_contact_steps)
+        probing.check_layout(pts, src)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     if pts.usable.sum() < 4:
-        raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4); "
-                       f"check the force sign (--force-sign; used {probing.SIGN_TEXT[pts.sign]}) and that the ramps "
-                       "reach into the tissue")
+        raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4): "
+                       + probing.diagnose(pts, min_contact_steps))
     from maps.scattered import MAX_POINTS
     if pts.usable.sum() > MAX_POINTS:
         raise BadInput(f"{src}: {int(pts.usable.sum())} points give a stiffness, more than the {MAX_POINTS} a map of "
                        "scattered points is built from; thin the records (every other point, or a region at a time)")
-    with _writing(out, "palpation import"):
+    with _sigterm_as_exception(), _writing(out, "palpation import"):
         try:
             _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
             m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
@@ -95,6 +96,8 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
             out.unlink(missing_ok=True)
+            if isinstance(exc, _Terminate):
+                raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
             if isinstance(exc, OSError):
                 raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
                                 "written") from None
@@ -150,6 +153,7 @@ def _write_import(cfg, out, rec, pts, source):
                       "(NaN beyond a point's steps)")
         scanfile._put(s, "probe_force", F, units="N", long_name="force vector at each step, as recorded")
         scanfile._put(s, "normal", rec.normals, long_name="outward surface normal (unit)")
+        scanfile._put(s, "normal_recorded", rec.recorded_normals, long_name="outward surface normal as recorded")
         scanfile._put(s, "surface_point", pts.surface_points, units="mm",
                       long_name="where the force-depth line meets zero force (the first step without one)")
         scanfile._put(s, "contact_step", pts.contact_step, long_name="first step in contact (-1: none)")
@@ -183,7 +187,7 @@ def probing_rows(path):
             s = f["entry/samples"]
             try:
                 ids = [b.decode() for b in s["point_id"][...]]
-                P, F, N = s["probe_position"][...], s["probe_force"][...], s["normal"][...]
+                P, F, N = s["probe_position"][...], s["probe_force"][...], s["normal_recorded"][...]
             except Exception as exc:
                 raise scanfile._damaged(path, "the imported records cannot be read", exc) from None
         for pid, p, fv, nv in zip(ids, P, F, N):
@@ -209,11 +213,22 @@ def probing_rows(path):
                        "met the surface)")
 
 
-def export_probing(path, out) -> int:
-    """Write ``path``'s probing CSV to ``out`` (atomically); returns the rows written."""
+def export_probing(path, out, *, force: bool = False) -> int:
+    """Write ``path``'s probing CSV to ``out`` (atomically; an existing file only with
+    ``force``, and never an HDF5 file); returns the rows written."""
     out = Path(out)
-    if out.exists() and scanfile.resolve(out) == scanfile.resolve(path):
-        raise BadInput(f"{out}: is the scan file itself; give the CSV another name")
+    if out.is_dir():
+        raise BadInput(f"{out}: is a directory; give the path of the CSV to write")
+    if out.exists():
+        if Path(os.path.realpath(out)) == Path(os.path.realpath(path)):
+            raise BadInput(f"{out}: is the scan file itself; give the CSV another name")
+        with open(out, "rb") as fh:
+            if fh.read(8) == b"\x89HDF\r\n\x1a\n":
+                raise BadInput(f"{out}: is an HDF5 file (a scan file?); a CSV is never written over one")
+        if not force:
+            raise BadInput(f"{out}: already exists; use --force to overwrite it")
+    if not out.parent.is_dir():
+        raise BadInput(f"{out}: directory {out.parent} does not exist")
     rows = list(probing_rows(path))
     tmp = out.with_name(f".{out.name}.palpation-export.tmp")
     try:

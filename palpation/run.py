@@ -438,7 +438,7 @@ def _scattered_results(samples: scanfile.Samples, cfg):
     h = nearest_spacing(np.column_stack([samples.x[u], samples.y[u]])) if u.sum() >= 2 else 1.0
     spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg["map"]["spacing_mm"], h / 10), 1.0)),
                    1.0)
-    meta = {"coordinates": "surface"}
+    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg["map"]["spacing_mm"])}
     if u.sum() >= 4:
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the probes themselves
@@ -633,7 +633,12 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
             if meta["status"] == "complete" and samples.done.all():
                 return ScanResult(out, int(samples.done.sum()), len(plan), 0, 0.0, [], "already complete")
         elif out.exists() and not force:   # before touching any hardware
-            raise BadInput(f"{out}: already exists; use --force to overwrite it or --resume to complete it")
+            try:
+                imported = is_imported(scanfile.read_meta(out))
+            except scanfile.ScanFileError:
+                imported = False
+            raise BadInput(f"{out}: already exists (imported probing records); use --force to overwrite it" if imported
+                           else f"{out}: already exists; use --force to overwrite it or --resume to complete it")
         settings = ProbeSettings.from_config(cfg)
         _check_room(cfg, out, plan, settings.depth_steps, resume)
         t0 = time.monotonic()

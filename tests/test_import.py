@@ -301,3 +301,84 @@ def test_an_imported_file_is_not_a_scan_to_resume_and_a_scan_file_is_not_a_csv(r
     assert "was imported from probing records" in line and "no scan to resume" in line
     line = one_line_error(cli("import", "probing", d / "scan.h5", "-o", tmp_path / "x.h5"))
     assert "is an HDF5 file (a scan file?), not a probing CSV" in line and not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda L: [L[0] + ",fz_n"] + [r + ",9.9" for r in L[1:]], "column(s) fz_n appear twice"),
+    (lambda L: L[:3] + [L[3] + ",1,2"] + L[4:], "line 4: 12 values, the header has 10 columns"),
+    (lambda L: L[:3] + [L[3] + ","] + L[4:], "line 4: 11 values, the header has 10 columns"),
+    (lambda L: L[:3] + [L[3].rsplit(",", 1)[0] + ",1_0"] + L[4:], "line 4, column 'fz_n': '1_0' is not a number"),
+    (lambda L: [";".join(L[0].split(","))] + L[1:], "the columns look separated by ';'"),
+    (lambda L: [L[0]] + [r.replace(",0,0,1,", ",0,0,-1,") for r in L[1:]], "the normals point into it"),
+    (lambda L: [L[0]] + L[1:40], "has 3 probed point(s); a map needs at least 4"),
+])
+def test_more_bad_records(tmp_path, edit, needle):
+    src = _ramp_csv(tmp_path)
+    src.write_text("\n".join(edit(src.read_text().splitlines())) + "\n")
+    line = one_line_error(cli("import", "probing", src, "-o", tmp_path / "o.h5"))
+    assert needle in line, line
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_records_that_cannot_be_a_map_say_why(tmp_path):
+    src = _ramp_csv(tmp_path)
+    lines = src.read_text().splitlines()
+    # positions in metres: the points are 3 micrometres apart
+    metres = [lines[0]] + [",".join([r.split(",")[0]] + [f"{float(v) / 1000:.9g}" for v in r.split(",")[1:4]]
+                                    + r.split(",")[4:]) for r in lines[1:]]
+    (tmp_path / "m.csv").write_text("\n".join(metres) + "\n")
+    assert "are the positions in mm" in one_line_error(cli("import", "probing", tmp_path / "m.csv",
+                                                           "-o", tmp_path / "m.h5"))
+    # all on one line
+    line_rows = [lines[0]] + [r for r in lines[1:] if r.split(",")[2] == "0.0"] + \
+        [r.replace("p1,", "q1,").replace(",3.0,0.0,", ",9.0,0.0,") for r in lines[1:] if r.startswith("p1,")]
+    (tmp_path / "l.csv").write_text("\n".join(line_rows) + "\n")
+    assert "lie on one line" in one_line_error(cli("import", "probing", tmp_path / "l.csv", "-o", tmp_path / "l.h5"))
+    # ramps shorter than asked for
+    line = one_line_error(cli("import", "probing", src, "-o", tmp_path / "s.h5", "--min-contact-steps", "99"))
+    assert "fewer than 99 steps in contact" in line and "the longest ramp has 13 steps" in line
+    # any length of normal but zero is a direction
+    tiny = [lines[0]] + [r.replace(",0,0,1,", ",0,0,1e-200,") for r in lines[1:]]
+    (tmp_path / "t.csv").write_text("\n".join(tiny) + "\n")
+    r = cli("import", "probing", tmp_path / "t.csv", "-o", tmp_path / "t.h5", "--no-plot")
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+
+
+def test_export_writes_over_nothing_it_should_not_and_keeps_the_normals_as_recorded(tmp_path):
+    rng = np.random.default_rng(8)
+    ph = Phantom(size_mm=(30.0, 24.0, 15.0), seed=8, inclusions=(Inclusion((15.0, 12.0), 9.51, 0.5),))
+    sample = CurvedSample(ph, bow_x_mm=4.0, bow_y_mm=2.0, tilt_deg=10.0)
+    rows = probing_records(sample, scattered_places(sample, 3.0, rng), rng)
+    rows = [(r[0], *r[1:4], *(2.5 * np.array(r[4:7])), *r[7:]) for r in rows]   # normals of length 2.5
+    write_csv(rows, tmp_path / "a.csv")
+    assert cli("import", "probing", tmp_path / "a.csv", "-o", tmp_path / "a.h5", "--no-plot").returncode == 0
+    out = tmp_path / "b.csv"
+    out.write_text("mine")
+    assert "already exists; use --force" in one_line_error(cli("export", tmp_path / "a.h5", "-o", out))
+    assert out.read_text() == "mine"
+    assert cli("export", tmp_path / "a.h5", "-o", out, "--force").returncode == 0
+    a = np.array([r[1:] for r in list(csv.reader(open(tmp_path / "a.csv")))[1:]], float)
+    b = np.array([r[1:] for r in list(csv.reader(open(out)))[1:]], float)
+    np.testing.assert_array_equal(a, b)                  # normals too, as recorded (length 2.5)
+    assert np.allclose(np.linalg.norm(b[:, 3:6], axis=1), 2.5, atol=1e-5)
+    scan_like = tmp_path / "c.h5"
+    scan_like.write_bytes((tmp_path / "a.h5").read_bytes())
+    line = one_line_error(cli("export", tmp_path / "a.h5", "-o", scan_like, "--force"))
+    assert "is an HDF5 file" in line and scan_like.read_bytes() == (tmp_path / "a.h5").read_bytes()
+
+
+def test_sigterm_during_an_import_leaves_nothing(rig_records, tmp_path):
+    import signal
+    import time
+
+    from tests.helpers import popen
+    d, _ = rig_records
+    out = tmp_path / "t.h5"
+    p = popen("import", "probing", d / "rig.csv", "-o", out)
+    t0 = time.monotonic()
+    while not out.exists() and time.monotonic() - t0 < 60:   # the file exists: the map is being built
+        time.sleep(0.01)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 1 and "terminated (SIGTERM)" in err and "nothing was written" in err, err
+    assert sorted(x.name for x in tmp_path.iterdir()) == []
