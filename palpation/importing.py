@@ -88,7 +88,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     if pts.usable.sum() > MAX_POINTS:
         raise BadInput(f"{src}: {int(pts.usable.sum())} points give a stiffness, more than the {MAX_POINTS} a map of "
                        "scattered points is built from; thin the records (every other point, or a region at a time)")
-    with _sigterm_as_exception(), _writing(out, "palpation import"):
+    with _sigterm_as_exception() as term, _writing(out, "palpation import"):
         try:
             _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
             m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
@@ -96,7 +96,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
             out.unlink(missing_ok=True)
-            if isinstance(exc, _Terminate):
+            if isinstance(exc, _Terminate) or term.received:   # h5py may have wrapped it
                 raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
             if isinstance(exc, OSError):
                 raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "

@@ -508,18 +508,26 @@ def _diagnose(s: scanfile.Samples, cfg) -> str:
 @contextlib.contextmanager
 def _sigterm_as_exception():
     """SIGTERM raises _Terminate in the main thread while the block runs (then Ctrl+C and
-    SIGTERM take the same clean path)."""
+    SIGTERM take the same clean path). Yields a record whose ``received`` says a SIGTERM
+    came: raised inside h5py, the exception may reach us as another error."""
+    term = _Received()
     if not _main_thread():
-        yield
+        yield term
         return
 
     def on_term(signum, frame):
+        term.received = True
         raise _Terminate()
     old = signal.signal(signal.SIGTERM, on_term)
     try:
-        yield
+        yield term
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+@dataclass
+class _Received:
+    received: bool = False
 
 
 class _Scan:
@@ -627,7 +635,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                        else str(exc)) from None
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
-    with _sigterm_as_exception(), _writing(out, "palpation scan" + (" --resume" if resume else "")):
+    with _sigterm_as_exception() as term, _writing(out, "palpation scan" + (" --resume" if resume else "")):
         if resume:
             meta, samples = _check_resumable(cfg, out, plan)
             if meta["status"] == "complete" and samples.done.all():
@@ -659,7 +667,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                 raise RunFailed(f"scan stopped: {scan.reason}{_line_report(stage, loadcells)}")
             raise RunFailed(f"scan stopped: {scan.reason}. {len(scan.history)} of {len(plan)} points kept in {kept}; "
                             f"resume with: {_resume_hint(cfg, kept)}{hint}{_line_report(stage, loadcells)}")
-        m, found = _finish(out, cfg, len(plan))
+        m, found = _finish(out, cfg, len(plan), term)
         if picture is not None and m is not None:
             from maps.plots import plot_heatmap
             truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
@@ -719,12 +727,17 @@ def _writing(path, command: str):
         lock.__exit__(None, None, None)
 
 
-def _finish(out: Path, cfg, n: int):
+def _finish(out: Path, cfg, n: int, term: "_Received | None" = None):
     """The map phase of a finished scan: one rewrite with the maps, the detections and
     status "complete". Interrupted (Ctrl+C, SIGTERM) or failed, it leaves the file whole
     (no temporary file), marks why, and says how to build the map later."""
     try:
-        return finish_map(out, cfg)
+        try:
+            return finish_map(out, cfg)
+        except Exception:
+            if term is not None and term.received:   # a SIGTERM that h5py wrapped in its own error
+                raise _Terminate() from None
+            raise
     except (KeyboardInterrupt, _Terminate) as exc:
         why = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
         _mark_interrupted(out, f"{why} while building the map")
