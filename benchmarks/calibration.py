@@ -14,7 +14,7 @@ from ._common import report
 def main(quick: bool = False) -> bool:
     from palpation import config
     from palpation.calibrate import error_table, estimate_forces, simulate_experiment_one
-    from palpation.hardware import build_rig, robot_params
+    from palpation.factory import build_rig, robot_params
 
     ok = True
     print("calibration: Experiment I (3 configurations x 6 loads x 3 repeats), errors in grams")

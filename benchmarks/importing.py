@@ -2,7 +2,7 @@
 
 Ten dome-shaped phantoms (13 mm of height over 50 x 40 mm, turned 15 degrees, two balls
 of 7-13 mm at 0.5-1 mm depth placed at random), probed along their normals about every
-4 mm with ragged edges (``stage.probing_sim``), are imported; the detections are scored
+4 mm with ragged edges (``stage.sim.probing``), are imported; the detections are scored
 in the surface's own coordinates. Baseline, in the same run: the same records mapped in
 the robot's x, y (no surface frame), which shortens distances across the tilt; the
 figure is the error of the distance between the two balls, against their distance on the
@@ -22,7 +22,7 @@ SEEDS = range(2000, 2010)    # not the tests' seeds (3, 4)
 
 
 def _phantom(seed):
-    from stage.phantom import Inclusion, Phantom
+    from stage.sim.phantom import Inclusion, Phantom
     rng = np.random.default_rng(seed)
     while True:
         d = rng.uniform(7.0, 13.0, 2)
@@ -39,7 +39,7 @@ def _one(seed, tmp: Path):
     from maps import probing
     from palpation import config
     from palpation.importing import import_probing, read_source
-    from stage.probing_sim import CurvedSample, probing_records, scattered_places, write_csv
+    from stage.sim.probing import CurvedSample, probing_records, scattered_places, write_csv
 
     ph, rng = _phantom(seed)
     sample = CurvedSample(ph, bow_x_mm=10.0, bow_y_mm=3.0, tilt_deg=15.0)

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 import maps
-from stage.phantom import Inclusion, Phantom
+from stage.sim.phantom import Inclusion, Phantom
 
 from ._common import report
 

@@ -29,7 +29,7 @@ def _config(surface: str, quick: bool):
 
 
 def main(quick: bool = False) -> bool:
-    from palpation.hardware import build_rig
+    from palpation.factory import build_rig
     from palpation.run import dry_run, run_scan
     import maps
 

@@ -538,7 +538,7 @@ def cmd_export(args):
 
 def cmd_hardware(args):
     from . import config
-    from .hardware import open_devices
+    from .factory import open_devices
 
     cfg = config.load(args.config)
     stage, loadcells, rig = open_devices(cfg)
@@ -616,7 +616,7 @@ def _cal_loadcells(args):
 
     from . import config
     from stage.base import N_PER_GRAM
-    from .hardware import build_rig, make_loadcells
+    from .factory import build_rig, make_loadcells
 
     if not (math.isfinite(args.mass_g) and args.mass_g > 0):
         raise BadInput(f"--mass-g must be a positive mass in grams, got {args.mass_g}")
@@ -637,12 +637,12 @@ def _cal_loadcells(args):
         print(f"  tared; residual {np.round(zero / N_PER_GRAM, 2).tolist()} g")
         for i in range(3):
             _step(args, f"Hang the {args.mass_g:g} g weight on actuator {i + 1}")
-            if rig is not None:
-                rig.extra_load_n = np.eye(3)[i] * load_n
-                rig.moved(rig.position)
+            hang = getattr(lc, "sim_hang_weight", None)   # on the simulated rig, its operator does it
+            if hang is not None:
+                hang(i, load_n)
             r = lc.read(32).mean(axis=0) - zero
-            if rig is not None:
-                rig.extra_load_n = np.zeros(3)
+            if hang is not None:
+                hang(i, 0.0)
             if abs(r[i]) < 0.2 * load_n:
                 raise BadInput(f"channel {i + 1} read {r[i] / N_PER_GRAM:.1f} g for a {args.mass_g:g} g weight: "
                                "is the weight on the right actuator, the cell wired?")
@@ -669,7 +669,7 @@ def _step(args, text):
 def _cal_forces(args):
     from . import config
     from .calibrate import error_table, estimate_forces, plot_forces, read_force_csv, simulate_experiment_one
-    from .hardware import build_rig, robot_params
+    from .factory import build_rig, robot_params
 
     if bool(args.sim) == bool(args.data):
         raise BadInput("calibrate forces takes either DATA.csv or --sim")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from stage import phantom as _phantom
+from stage.sim import phantom as _phantom
 
 from .errors import BadInput
 
@@ -184,7 +184,7 @@ INCLUSION_KEYS = {
     "depth_mm": Key(None, "surface to top of the ball, mm", "float", _pos),
 }
 
-#: the paper's three balls (stage.phantom's, as config tables)
+#: the paper's three balls (stage.sim.phantom's, as config tables)
 PAPER_INCLUSIONS = [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm, "depth_mm": i.depth_mm}
                     for i in _phantom.PAPER_INCLUSIONS]
 

@@ -33,7 +33,7 @@ from stage.errors import HardwareError
 from . import __version__
 from . import config as config_mod
 from .errors import BadInput, RunFailed
-from .hardware import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
+from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
 from .plan import GridPlan, Levels, check_limits
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
@@ -227,14 +227,14 @@ PRICE_POINTS = 200
 
 
 def price(cfg, motion=None, *, points: int | None = None) -> Pricing:
-    """Run the plan's procedures on a simulated rig (``hardware.pricing_devices``) and add
+    """Run the plan's procedures on a simulated rig (``factory.pricing_devices``) and add
     up the time with the stage's motion model ``motion`` (default: the config's stage's).
 
     The first ``PRICE_POINTS`` points (or ``points``) are executed; the rest of a longer
     plan cost the mean probing time of those points plus their exact travel between grid
     points at travel height.
     """
-    from .hardware import make_stage
+    from .factory import make_stage
     plan, levels = make_plan(cfg)
     if motion is None:
         motion = make_stage(cfg, None).motion
@@ -808,7 +808,7 @@ def _hms(s):
 
 def dry_run(cfg):
     """Plan, check and price; return a summary dict. Nothing connects or moves."""
-    from .hardware import make_stage
+    from .factory import make_stage
     stage = make_stage(cfg, None)
     plan, levels = validate_job(cfg, stage.limits)
     try:

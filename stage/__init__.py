@@ -1,5 +1,5 @@
-"""Hardware: the Stage and LoadCells interfaces, the simulated rig, and the GRBL 1.1 and
-LC3 serial drivers.
+"""Hardware: the Stage and LoadCells interfaces, the GRBL 1.1 and LC3 serial drivers, and
+the simulated rig (``stage.sim``).
 
 The drivers log each recovery of the serial line (a report asked again, a line re-sent)
 to the ``stage`` loggers; as a library, ``stage`` leaves it to the application whether
@@ -13,9 +13,7 @@ from .errors import (GrblError, HardwareError, LimitError, LoadCellError, StageA
 from .grbl import GrblStage
 from .lc3 import Lc3LoadCells
 from .motion import MotionModel
-from .phantom import Inclusion, Phantom
-from .rig import LoadCellModel, SimRig
-from .sim import SimLoadCells, SimStage
+from .sim import Inclusion, LoadCellModel, Phantom, SimLoadCells, SimRig, SimStage
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 

@@ -7,7 +7,7 @@ import pytest
 from palpation import config
 from palpation.calibrate import (error_table, estimate_forces, fit_kinematics,
                                  simulate_experiment_one)
-from palpation.hardware import build_rig, robot_params
+from palpation.factory import build_rig, robot_params
 from tests.helpers import cli, one_line_error
 
 

@@ -13,7 +13,7 @@ import pytest
 
 import maps
 from maps.bump import BumpModel, fit_balls
-from stage.phantom import Inclusion, Phantom
+from stage.sim.phantom import Inclusion, Phantom
 from tests.helpers import cli, one_line_error, small_config
 
 NOISE = 0.015   # N/mm, about the simulated rig's

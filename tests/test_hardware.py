@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 import maps
-from stage.phantom import Phantom
-from stage.rig import SimRig, paper_probe_psi
+from stage.sim.phantom import Phantom
+from stage.sim.rig import SimRig, paper_probe_psi
 from stage.testing import FakeGrbl, FakeLc3, LineFaults
 from tests.helpers import cli, small_config
 

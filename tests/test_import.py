@@ -11,8 +11,8 @@ from maps.scattered import build_scattered_map, hull_mask, log_marginal_likeliho
     fit_hyperparameters
 from palpation import config
 from palpation.importing import import_probing, read_source
-from stage.phantom import Inclusion, Phantom
-from stage.probing_sim import CurvedSample, probing_records, scattered_places, write_csv
+from stage.sim.phantom import Inclusion, Phantom
+from stage.sim.probing import CurvedSample, probing_records, scattered_places, write_csv
 from tests.helpers import cli, one_line_error
 
 HEADER = ",".join(probing.COLUMNS)
@@ -200,7 +200,7 @@ def rig_records(tmp_path_factory):
 def test_the_rig_records_imported_give_the_simulated_stiffness_and_the_inclusions(rig_records):
     d, out = rig_records
     cfg = config.load(d / "job.toml")
-    from palpation.hardware import build_phantom
+    from palpation.factory import build_phantom
     ph = build_phantom(cfg)
     scan_s = maps.read_samples(d / "scan.h5")
     imp = maps.read_samples(d / "imported.h5")

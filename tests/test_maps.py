@@ -5,7 +5,7 @@ import pytest
 
 import maps
 from maps import scanfile
-from stage.phantom import Inclusion, Phantom
+from stage.sim.phantom import Inclusion, Phantom
 from tests.helpers import cli, one_line_error
 
 

@@ -28,7 +28,7 @@ def scan(cfg, path, **kw):
 
 
 def true_stiffness(cfg, s):
-    from palpation.hardware import build_phantom
+    from palpation.factory import build_phantom
     return build_phantom(cfg).stiffness(s.x, s.y)
 
 
@@ -121,7 +121,7 @@ def test_surface_search_on_a_tilted_bowed_sample_measures_stiffness_and_height(t
     assert s.usable.all()
     err = np.abs(s.stiffness / true_stiffness(cfg, s) - 1)
     assert np.median(err) <= 0.05
-    from palpation.hardware import build_rig
+    from palpation.factory import build_rig
     z_true = build_rig(cfg).surface_z_at(s.x, s.y)
     assert np.median(np.abs(s.surface_z - z_true)) <= 0.05
     # the stored force-depth points reproduce the stored stiffness (one fit for both)

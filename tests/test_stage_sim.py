@@ -9,9 +9,9 @@ import estimator as est
 from stage import GrblStage, Lc3LoadCells, SimLoadCells, SimStage
 from stage.errors import StageAlarm, StageDisconnected, StageTimeout
 from stage.motion import MotionModel
-from stage.phantom import Inclusion, Phantom
+from stage.sim.phantom import Inclusion, Phantom
 from stage.base import N_PER_GRAM
-from stage.rig import LoadCellModel, SimRig, paper_probe_psi
+from stage.sim.rig import LoadCellModel, SimRig, paper_probe_psi
 
 
 def clean(incs, **kw):
@@ -170,7 +170,7 @@ def test_sim_devices_share_the_real_constructors():
 
 
 def test_hashed_noise_is_a_pure_function_and_well_distributed():
-    from stage.rig import hashed_normals, hashed_uniforms
+    from stage.sim.rig import hashed_normals, hashed_uniforms
     a = hashed_uniforms([1, 2, 3], 100000)
     np.testing.assert_array_equal(a, hashed_uniforms([1, 2, 3], 100000))
     assert not np.array_equal(a[:10], hashed_uniforms([1, 2, 4], 10))

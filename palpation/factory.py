@@ -7,8 +7,8 @@ import numpy as np
 
 import estimator as est
 import stage
-from stage.phantom import Inclusion, Phantom
-from stage.rig import LoadCellModel, SimRig
+from stage.sim.phantom import Inclusion, Phantom
+from stage.sim.rig import LoadCellModel, SimRig
 
 from .config import Config
 from .errors import BadInput
@@ -113,7 +113,7 @@ def pricing_devices(cfg: Config, motion):
     """A stage and load cells that run a plan instantly on a simulated rig, keeping the
     time it would take with ``motion`` (the stage's motion model): the config's own rig
     when it is simulated, else a flat uniform sample at ``surface_z_mm``. No faults."""
-    from stage.phantom import UniformSample
+    from stage.sim.phantom import UniformSample
     rig = build_rig(cfg, sample=None if uses_sim(cfg) else UniformSample())
     s = cfg["stage"]
     st = stage.SimStage(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], motion=motion, poll_s=s["poll_s"],

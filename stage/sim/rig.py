@@ -19,7 +19,7 @@ import numpy as np
 
 import estimator as est
 
-from .base import N_PER_GRAM
+from ..base import N_PER_GRAM
 from .phantom import Phantom
 
 _M64 = (1 << 64) - 1

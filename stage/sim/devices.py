@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, LoadCells, Stage
-from .errors import LoadCellError, StageAlarm, StageDisconnected, StageTimeout
-from .motion import MotionModel
+from ..base import DEFAULT_LIMITS, GuardedMoveResult, Limits, LoadCells, Stage
+from ..errors import LoadCellError, StageAlarm, StageDisconnected, StageTimeout
+from ..motion import MotionModel
 
 
 class SimStage(Stage):
@@ -162,7 +162,7 @@ class SimStage(Stage):
     def describe_settings(self) -> list[str]:
         """The simulated controller's motion settings, as ``GrblStage`` prints a real one's
         ($110-$112 max rates, $120-$122 accelerations: the motion model)."""
-        from .grbl import SETTING_NAMES
+        from ..grbl import SETTING_NAMES
         m = self.motion
         vals = {110 + i: m.max_rate_mm_min[i] for i in range(3)} | {120 + i: m.accel_mm_s2[i] for i in range(3)}
         return [f"${k} = {v:g} ({SETTING_NAMES[k]}; simulated)" for k, v in vals.items()]
@@ -230,3 +230,12 @@ class SimLoadCells(LoadCells):
 
     def tare(self) -> None:
         self.rig.tare_offset_n = self.rig.tare_offset_n + self.rig.read(16).mean(axis=0)
+
+    # -- simulation only -------------------------------------------------------------------
+    def sim_hang_weight(self, channel: int, newtons: float) -> None:
+        """The simulated operator hangs a weight of ``newtons`` on actuator ``channel``
+        (0-2), alone (``calibrate loadcells``); newtons = 0 takes it off."""
+        load = np.zeros(3)
+        load[int(channel)] = float(newtons)
+        self.rig.extra_load_n = load
+        self.rig.moved(self.rig.position)   # a new load: a new friction draw
