@@ -382,3 +382,16 @@ def test_sigterm_during_an_import_leaves_nothing(rig_records, tmp_path):
     _, err = p.communicate(timeout=60)
     assert p.returncode == 1 and "terminated (SIGTERM)" in err and "nothing was written" in err, err
     assert sorted(x.name for x in tmp_path.iterdir()) == []
+
+
+def test_detecting_on_a_scattered_map_without_its_samples_warns(rig_records):
+    d, _ = rig_records
+    m = maps.load(d / "imported.h5")
+    with pytest.warns(UserWarning, match="give scattered="):
+        maps.detect_inclusions(m)
+    s = maps.read_samples(d / "imported.h5")
+    u = s.usable
+    found = maps.detect_inclusions(m, scattered=(s.x[u], s.y[u], s.stiffness[u]))
+    assert len(found) == 2
+    with pytest.raises(ValueError, match="not both"):
+        maps.detect_inclusions(m, samples=(s.x[u], s.y[u], s.stiffness[u]), scattered=(s.x[u], s.y[u], s.stiffness[u]))

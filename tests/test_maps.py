@@ -249,3 +249,15 @@ def test_score_leaves_out_balls_beyond_the_scanned_area():
     assert (sc["true"], sc["outside"], sc["matched"]) == (2, 1, 1) and sc["recall"] == 0.5
     assert sc["missed"][0]["center_mm"] == [20.8, 10]
     assert maps.score(found, truth)["true"] == 3
+
+
+def test_robust_sigma_is_the_normal_scaled_mad_and_ignores_non_finite(rng):
+    from maps.robust import robust_sigma
+    x = rng.normal(3.0, 0.5, 20001)
+    assert robust_sigma(x) == pytest.approx(0.5, rel=0.03)
+    assert robust_sigma(x) == pytest.approx(1.4826 * np.median(np.abs(x - np.median(x))), rel=1e-5)
+    x[::7] = np.nan
+    assert robust_sigma(x) == pytest.approx(robust_sigma(x[np.isfinite(x)]))
+    two = np.stack([x[:100], 10 * x[:100]], axis=1)
+    got = robust_sigma(two, axis=0)
+    assert got[1] == pytest.approx(10 * got[0])
