@@ -46,6 +46,8 @@ class ImportResult:
 
 
 def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
+    if src.is_dir():
+        raise BadInput(f"{src}: is a directory, not a probing CSV")
     try:
         with open(src, "rb") as fh:
             if fh.read(8) == b"\x89HDF\r\n\x1a\n":

@@ -395,3 +395,19 @@ def test_detecting_on_a_scattered_map_without_its_samples_warns(rig_records):
     assert len(found) == 2
     with pytest.raises(ValueError, match="not both"):
         maps.detect_inclusions(m, samples=(s.x[u], s.y[u], s.stiffness[u]), scattered=(s.x[u], s.y[u], s.stiffness[u]))
+
+
+def test_what_is_wrong_is_named_for_what_it_is(tmp_path):
+    assert "is a directory, not a probing CSV" in one_line_error(cli("import", "probing", tmp_path, "-o",
+                                                                     tmp_path / "o.h5"))
+    src = _ramp_csv(tmp_path)
+    lines = src.read_text().splitlines()
+    # a quoted point name holding a line break: the line numbers stay the file's
+    quoted = [lines[0], '"p\n0",' + lines[1].split(",", 1)[1]] + lines[2:5] + [lines[5].replace(",0,0,1,", ",0,0,x,")]
+    (tmp_path / "q.csv").write_text("\n".join(quoted) + "\n")
+    assert "line 7, column 'nz'" in one_line_error(cli("import", "probing", tmp_path / "q.csv", "-o", tmp_path / "q.h5"))
+    # a probe that never moves
+    still = [lines[0]] + [",".join(r.split(",")[:3] + ["5.0"] + r.split(",")[4:]) for r in lines[1:]]
+    (tmp_path / "s.csv").write_text("\n".join(still) + "\n")
+    assert "every depth is 0" in one_line_error(cli("import", "probing", tmp_path / "s.csv", "-o", tmp_path / "s.h5"))
+    assert "is a directory; give the path of the CSV" in one_line_error(cli("export", tmp_path / "q.csv", "-o", tmp_path))
