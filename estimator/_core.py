@@ -1,9 +1,8 @@
 """Component-wise model shared by the public functions.
 
-Every function here takes theta_L and delta either as numpy arrays (any broadcastable
-shape) or as Python floats, and returns tuples of components.  Python floats take the
-``math`` path, which keeps a single-reading call free of numpy's per-call overhead;
-arrays take the numpy path.  The two share one set of formulas.
+Every function here takes theta_L and delta as numpy arrays (any broadcastable shapes)
+and returns tuples of components: one broadcasting path, each matrix entry an array over
+the readings (a batch of a million readings is a few dozen array operations).
 """
 from __future__ import annotations
 
@@ -63,15 +62,8 @@ def arc_terms(e):
     1 - cos e is written 2 sin^2(e/2) so no term cancels near the straight pose, and
     for |e| < SERIES_BELOW the series are used; at e = 0 they give eq (7).
     """
-    if isinstance(e, float):
-        h = math.sin(0.5 * e)
-        omc = 2.0 * h * h
-        se = math.sin(e)
-        if abs(e) < SERIES_BELOW:
-            return _series_a(e), _series_b(e), _series_c(e), se, omc
-        ce = math.cos(e)
-        return (omc - e * se) / (e * e), (e * ce - se) / (e * e), -omc / e, se, omc
-    e = np.asarray(e, dtype=float)
+    shape = np.shape(e)
+    e = np.atleast_1d(np.asarray(e, dtype=float))   # 1-d at least: the series go in by mask
     h = np.sin(0.5 * e)
     omc = 2.0 * h * h
     se = np.sin(e)
@@ -87,12 +79,10 @@ def arc_terms(e):
         # series only where needed: evaluating them everywhere would triple the cost
         es_small = e[small]
         a[small], b[small], c[small] = _series_a(es_small), _series_b(es_small), _series_c(es_small)
-    return a, b, c, se, omc
+    return tuple(v.reshape(shape) for v in (a, b, c, se, omc))
 
 
 def _trig(x):
-    if isinstance(x, float):
-        return math.sin(x), math.cos(x)
     return np.sin(x), np.cos(x)
 
 
@@ -200,12 +190,6 @@ def sym2_pinv(a, b, c, rcond):
     """
     det = a * c - b * b
     tr = a + c
-    if isinstance(a, float):
-        if tr == 0.0:
-            return 0.0, 0.0, 0.0
-        if det > rcond * rcond * tr * tr:
-            return c / det, -b / det, a / det
-        return a / (tr * tr), b / (tr * tr), c / (tr * tr)
     full = det > rcond * rcond * tr * tr
     safe_det = np.where(full, det, 1.0)
     safe_tr2 = np.where(tr == 0.0, 1.0, tr * tr)

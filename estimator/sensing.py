@@ -48,11 +48,6 @@ class ContactPrior:
         self.sqrt_selection = (evecs * np.sqrt(np.clip(evals, 0, None))) @ evecs.T
         for arr in (self.selection, self.wrench, self.null_basis, self.sqrt_selection):
             arr.setflags(write=False)
-        self._k_rows = tuple(tuple(float(v) for v in row) for row in null) if null.shape[1] == 2 else None
-        self._w_rows = tuple(float(v) for v in self.wrench)
-        # the rows that enter the 2x2 solve (exact zeros are skipped: most priors are axis-aligned)
-        self._k_nonzero = tuple(j for j in range(6) if self._k_rows and any(self._k_rows[j]))
-        self._w_nonzero = tuple(j for j in range(6) if self._w_rows[j] != 0.0)
 
     @classmethod
     def point_contact(cls, normal, tangent, c_n: float = 0.0, c_t: float = 0.0) -> "ContactPrior":
@@ -126,8 +121,10 @@ def _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d):
     equals the closed form (20); when it is singular, (19) has no unique minimiser and
     the contact force cannot be sensed.
     """
-    K, w = prior._k_rows, prior._w_rows
-    rows, wrows = prior._k_nonzero, prior._w_nonzero
+    K, w = prior.null_basis, prior.wrench
+    # the rows that enter the 2x2 solve (most priors are axis-aligned: exact zeros skipped)
+    rows = [j for j in range(6) if K[j].any()]
+    wrows = [j for j in range(6) if w[j] != 0.0]
     m00 = sum(jx[j][0] * K[j][0] for j in rows)
     m01 = sum(jx[j][0] * K[j][1] for j in rows)
     m10 = sum(jx[j][1] * K[j][0] for j in rows)
@@ -136,11 +133,8 @@ def _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d):
     r1 = g1 - sum(jx[j][1] * w[j] for j in wrows)
     det = m00 * m11 - m01 * m10
     fro2 = m00 * m00 + m01 * m01 + m10 * m10 + m11 * m11
-    if isinstance(det, float):   # one configuration: skip numpy's per-call overhead
-        bad = abs(det) <= rcond * fro2
-    else:
-        bad = np.abs(det) <= rcond * fro2
-    if bad is True or (bad is not False and bad.any()):
+    bad = np.abs(det) <= rcond * fro2
+    if bad.any():
         idx = np.unravel_index(int(np.argmax(bad)), np.shape(bad)) if np.ndim(bad) else ()
         tl_b = np.broadcast_to(tl, np.shape(bad))[idx]
         d_b = np.broadcast_to(d, np.shape(bad))[idx]
@@ -207,39 +201,18 @@ def sense_wrench(psi, tau, params: RobotParams, prior: ContactPrior | None = Non
     if (unilateral or mu is not None) and (prior is None or prior.normal is None):
         raise ValueError("unilateral and mu need a prior with a surface normal (ContactPrior.point_contact)")
 
-    shared = psi.ndim == 1
-    if shared and method == "closed" and (tau.ndim > 1 or (tau_free is not None and tau_free.ndim > 1)) \
-            and (prior is None or prior._k_rows is not None):
-        # one configuration, many readings: W is affine in tau (eqs 16-20 are linear), so
-        # build W = b + A (tau - tau_free) from four single-reading solves, then one matmul
-        z = np.zeros(3)
-        tf0 = None if tau_free is None else z
-        b = sense_wrench(psi, z, params, prior, tf0, rcond=rcond)
-        A = np.stack([sense_wrench(psi, e, params, prior, tf0, rcond=rcond) - b for e in np.eye(3)], axis=-1)
-        dt = tau if tau_free is None else tau - tau_free
-        return dt @ A.T + b
-    if shared:   # one configuration: its terms are Python floats, broadcast over readings
-        tl, d = float(psi[0]), float(psi[1])
-    else:
-        tl, d = psi[..., 0], psi[..., 1]
-    if tau.ndim == 1:
-        tau_c = tuple(float(v) for v in tau)
-    else:
-        tau_c = tuple(tau[..., i] for i in range(3))
-    tf_c = None
-    if tau_free is not None:
-        tf_c = tuple(float(v) for v in tau_free) if tau_free.ndim == 1 else tuple(tau_free[..., i] for i in range(3))
+    tl, d = psi[..., 0], psi[..., 1]
+    tau_c = tuple(tau[..., i] for i in range(3))
+    tf_c = None if tau_free is None else tuple(tau_free[..., i] for i in range(3))
     sc = _core._trig(d)   # sin/cos delta, shared by J_q, grad E and J_x
     g0, g1 = _generalized_force(tl, d, tau_c, tf_c, params, sc)
 
-    if method == "closed" and (prior is None or prior._k_rows is not None):
+    if method == "closed" and (prior is None or prior.null_basis.shape[1] == 2):
         jx = _core.jx_components(tl, d, params.length_mm, sc)
         if prior is None:
             w = _sense_minimum_norm(jx, g0, g1, rcond)
         else:
             w = _sense_two_unknowns(jx, g0, g1, prior, rcond, tl, d)
-        if all(type(x) is float for x in w):
-            return np.array(w)
         return np.stack(np.broadcast_arrays(*w), axis=-1)
 
     g = np.stack(np.broadcast_arrays(g0, g1), axis=-1)

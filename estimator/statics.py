@@ -50,9 +50,7 @@ def actuation_forces(psi, wrench, params: RobotParams, *, rcond: float = 1e-12):
     """
     psi, tl, d = _split_psi(psi)
     w = as_last_dim(wrench, "wrench", 6)
-    if psi.ndim == 1:      # one configuration: its terms as Python floats (no numpy overhead)
-        tl, d = float(tl), float(d)
-    w = [float(v) for v in w] if w.ndim == 1 else [w[..., j] for j in range(6)]
+    w = [w[..., j] for j in range(6)]
     jx = _core.jx_components(tl, d, params.length_mm)
     jq = _core.jq_components(tl, d, params)
     _, (g_t, g_d) = _core.energy_and_gradient(tl, d, params)
@@ -66,6 +64,4 @@ def actuation_forces(psi, wrench, params: RobotParams, *, rcond: float = 1e-12):
     y0 = ia * r0 + ib * r1
     y1 = ib * r0 + ic * r1
     tau = [jq[i][0] * y0 + jq[i][1] * y1 for i in range(3)]
-    if all(type(t) is float for t in tau):
-        return np.array(tau)
     return np.stack(np.broadcast_arrays(*tau), axis=-1)
