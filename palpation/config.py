@@ -10,13 +10,30 @@ import copy
 import difflib
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
+from dataclasses import fields as _fields
 from pathlib import Path
 from typing import Any, Callable
 
+from estimator.params import RobotParams
+from maps.detect import DetectParams
+from stage.base import DEFAULT_LIMITS
 from stage.sim import phantom as _phantom
+from stage.sim.rig import LoadCellModel
 
 from .errors import BadInput
+
+
+def _defaults_of(cls) -> dict:
+    """The field defaults of a domain dataclass: the one source of each default below."""
+    return {f.name: f.default for f in _fields(cls) if f.default is not MISSING}
+
+
+# the domain objects own their defaults; the schema adds docs, units and checks
+_ROBOT = RobotParams.paper()
+_DETECT = _defaults_of(DetectParams)
+_PHANTOM = _defaults_of(_phantom.Phantom)
+_CELLS = _defaults_of(LoadCellModel)
 
 
 @dataclass(frozen=True)
@@ -69,13 +86,14 @@ def _limits(v):
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
-        "length_mm": Key(50.0, "primary backbone length L, mm (Table II)", "float", _pos),
-        "pitch_radius_mm": Key(3.0, "pitch-circle radius r of the secondary backbones, mm", "float", _pos),
-        "youngs_modulus_mpa": Key(62000.0, "NiTi Young's modulus E, MPa (62 GPa)", "float", _pos),
-        "tube_outer_mm": Key(0.889, "backbone tube outer diameter, mm", "float", _pos),
-        "tube_inner_mm": Key(0.762, "backbone tube inner diameter, mm", "float", _nonneg),
-        "kappa": Key(1.169, "eq (32) correction slope (palpation calibrate kinematics)", "float", _pos),
-        "theta_c_deg": Key(15.21, "eq (32) correction offset, degrees", "float"),
+        "length_mm": Key(_ROBOT.length_mm, "primary backbone length L, mm (Table II)", "float", _pos),
+        "pitch_radius_mm": Key(_ROBOT.pitch_radius_mm, "pitch-circle radius r of the secondary backbones, mm", "float",
+                               _pos),
+        "youngs_modulus_mpa": Key(_ROBOT.youngs_modulus_mpa, "NiTi Young's modulus E, MPa (62 GPa)", "float", _pos),
+        "tube_outer_mm": Key(_ROBOT.tube_outer_mm, "backbone tube outer diameter, mm", "float", _pos),
+        "tube_inner_mm": Key(_ROBOT.tube_inner_mm, "backbone tube inner diameter, mm", "float", _nonneg),
+        "kappa": Key(_ROBOT.kappa, "eq (32) correction slope (palpation calibrate kinematics)", "float", _pos),
+        "theta_c_deg": Key(round(math.degrees(_ROBOT.theta_c), 9), "eq (32) correction offset, degrees", "float"),
     },
     "probe": {
         "theta_l_deg": Key(60.0, "probing configuration theta_L, degrees (90 = straight)", "float",
@@ -115,7 +133,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "port": Key("", "pyserial URL: /dev/ttyUSB0, socket://host:port, loop://", "str"),
         "baudrate": Key(115200, "serial baud rate", "int", _pos),
         "feed_mm_min": Key(600.0, "feed for moves, mm/min", "float", _within(10.0, 60000.0)),
-        "limits_mm": Key([[-5.0, 100.0], [-5.0, 100.0], [-20.0, 30.0]], "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", "limits", _limits),
+        "limits_mm": Key([list(r) for r in DEFAULT_LIMITS], "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", "limits", _limits),
         "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
         "timeout_s": Key(5.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
         "tolerance_mm": Key(0.01, "arrival tolerance, mm", "float", _pos),
@@ -128,14 +146,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "baudrate": Key(115200, "serial baud rate", "int", _pos),
         "timeout_s": Key(1.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
         "gains": Key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", "vec3", _positive3),
-        "range_n": Key(20.0, "full scale of each channel, +/- N (a reading there is flagged saturated)", "float", _pos),
+        "range_n": Key(_CELLS["range_n"], "full scale of each channel, +/- N (a reading there is flagged saturated)", "float", _pos),
     },
     "sim": {
         "seed": Key(0, "seed of every simulated draw", "int", _nonneg),
         "time_scale": Key(0.0, "0 = as fast as possible, 1 = real time", "float", _within(0.0, 100.0)),
-        "loadcell_noise_n": Key(0.0196133, "white noise per reading, N (std; 2 g)", "float", _nonneg),
-        "friction_n": Key(0.0490333, "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
-        "preload_n": Key(5.0, "common-mode backbone preload, N", "float"),
+        "loadcell_noise_n": Key(round(_CELLS["noise_n"], 7), "white noise per reading, N (std; 2 g)", "float", _nonneg),
+        "friction_n": Key(round(_CELLS["friction_n"], 7), "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
+        "preload_n": Key(_CELLS["preload_n"], "common-mode backbone preload, N", "float"),
         "loadcell_gains": Key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", "vec3", _positive3),
         "stiffness_scale": Key(1.0, "real robot's E relative to the model (robot mismatch)", "float", _pos),
         "kappa_offset": Key(0.0, "real robot's kappa minus the model's", "float"),
@@ -148,15 +166,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "loadcell_fail_after_reads": Key(-1, "load cells fail on read call N+1 (-1: never)", "int"),
     },
     "sim.phantom": {
-        "size_mm": Key([62.0, 20.0, 15.0], "strip [length, width, thickness], mm; corner at stage X = Y = 0", "vec3", _positive3),
-        "youngs_modulus_mpa": Key(0.1, "silicone Young's modulus, MPa", "float", _pos),
-        "nonuniformity": Key(0.06, "smooth relative modulus variation", "float", _nonneg),
-        "spikes": Key(6, "number of small stiff spots (hand-mixed silicone)", "int", _nonneg),
-        "spike_amplitude": Key(0.35, "relative height of the spots", "float", _nonneg),
-        "probe_radius_mm": Key(0.75, "contact radius of the probe tip, mm", "float", _pos),
-        "surface_tilt_deg": Key([0.0, 0.0], "the real surface's tilt [about X, about Y], degrees (not told to the scan)", "vec2",
+        "size_mm": Key(list(_PHANTOM["size_mm"]), "strip [length, width, thickness], mm; corner at stage X = Y = 0", "vec3", _positive3),
+        "youngs_modulus_mpa": Key(_PHANTOM["youngs_modulus_mpa"], "silicone Young's modulus, MPa", "float", _pos),
+        "nonuniformity": Key(_PHANTOM["nonuniformity"], "smooth relative modulus variation", "float", _nonneg),
+        "spikes": Key(_PHANTOM["spikes"], "number of small stiff spots (hand-mixed silicone)", "int", _nonneg),
+        "spike_amplitude": Key(_PHANTOM["spike_amplitude"], "relative height of the spots", "float", _nonneg),
+        "probe_radius_mm": Key(_PHANTOM["probe_radius_mm"], "contact radius of the probe tip, mm", "float", _pos),
+        "surface_tilt_deg": Key(list(_PHANTOM["surface_tilt_deg"]), "the real surface's tilt [about X, about Y], degrees (not told to the scan)", "vec2",
                                 lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees"),
-        "surface_bow_mm": Key(0.0, "the strip's centre stands this much nearer the probe than its ends, mm", "float"),
+        "surface_bow_mm": Key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm", "float"),
         "surface_offset_mm": Key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm", "float"),
     },
     "map": {
@@ -165,13 +183,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
                          lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic"),
     },
     "detect": {
-        "threshold_sigma": Key(5.0, "an inclusion's matched-filter significance, in sigmas of the sample noise", "float", _pos),
-        "candidate_sigma": Key(3.5, "peaks from this significance on are candidates (masked from the background; detect --candidates)", "float", _pos),
-        "min_diameter_mm": Key(3.0, "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", "float", _nonneg),
-        "max_diameter_mm": Key(16.0, "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", "float", _pos),
-        "max_depth_mm": Key(4.0, "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", "float", _pos),
-        "trend_mm": Key(15.0, "the background trend gains one polynomial degree per this length of field (at most cubic), mm", "float", _pos),
-        "background_mm": Key(5.0, "scale of the masked smoothing that follows the drift the trend cannot, mm", "float", _pos),
+        "threshold_sigma": Key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", "float", _pos),
+        "candidate_sigma": Key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", "float", _pos),
+        "min_diameter_mm": Key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", "float", _nonneg),
+        "max_diameter_mm": Key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", "float", _pos),
+        "max_depth_mm": Key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", "float", _pos),
+        "trend_mm": Key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", "float", _pos),
+        "background_mm": Key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", "float", _pos),
     },
 }
 
@@ -337,8 +355,11 @@ def _check_value(source, where, key: Key, v):
 
 def _cross_checks(cfg: Config, source: str):
     r = cfg["robot"]
-    if r["tube_inner_mm"] >= r["tube_outer_mm"]:
-        raise BadInput(f"{source}: [robot] tube_inner_mm ({r['tube_inner_mm']}) must be smaller than tube_outer_mm ({r['tube_outer_mm']})")
+    try:   # the robot's own checks (tubes, r pi < L)
+        RobotParams(r["length_mm"], r["pitch_radius_mm"], r["youngs_modulus_mpa"], r["tube_outer_mm"],
+                    r["tube_inner_mm"], r["kappa"], math.radians(r["theta_c_deg"]))
+    except ValueError as exc:
+        raise BadInput(f"{source}: [robot] {exc}") from None
     p = cfg["probe"]
     n, t = p["surface_normal"], p["surface_tangent"]
     cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
