@@ -372,10 +372,10 @@ def _cross_checks(cfg: Config, source: str):
     for st, lc in (("stage", "grbl"), ("loadcells", "lc3")):
         if cfg[st]["driver"] == lc and not cfg[st]["port"]:
             raise BadInput(f"{source}: [{st}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
-    d = cfg["detect"]
-    if d["min_diameter_mm"] >= d["max_diameter_mm"]:
-        raise BadInput(f"{source}: [detect] min_diameter_mm = {d['min_diameter_mm']:g} must be below max_diameter_mm = "
-                       f"{d['max_diameter_mm']:g}, or nothing can ever be detected")
+    try:   # the detector's own checks
+        DetectParams(**cfg["detect"])
+    except ValueError as exc:
+        raise BadInput(f"{source}: [detect] {exc}") from None
     size = cfg["sim.phantom"]["size_mm"]
     for i, inc in enumerate(cfg.inclusions):
         x, y = inc["center_mm"]

@@ -403,7 +403,7 @@ def test_small_things(tmp_path):
                           ("[stage]\nfeed_mm_min = 1e-6\n", "[stage] feed_mm_min must be >= 10 and <= 60000"),
                           ("[scan]\nstep_mm = 1e-300\n", "[scan] step_mm must be >= 0.01 and <= 1000"),
                           ("[detect]\nmax_diameter_mm = 1.0\n",
-                           "[detect] min_diameter_mm = 3 must be below max_diameter_mm = 1, or nothing can ever be")):
+                           "[detect] min_diameter_mm (3) must be below max_diameter_mm (1), or nothing can ever be")):
         assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra, name="x.toml"), "--dry-run"))
 
 

@@ -248,7 +248,7 @@ def test_detect_config_and_flag_errors_are_one_line(scanned, tmp_path):
     assert "invalid float value" in one_line_error(cli("detect", scanned, "--threshold-sigma", "abc"))
     never = tmp_path / "never.toml"
     never.write_text("[detect]\nmin_diameter_mm = 20.0\n")
-    assert ("[detect] min_diameter_mm = 20 must be below max_diameter_mm = 16, or nothing can ever be detected"
+    assert ("[detect] min_diameter_mm (20) must be below max_diameter_mm (16), or nothing can ever be detected"
             in one_line_error(cli("detect", scanned, "--config", never)))
     assert ("min_diameter_mm (20) must be below max_diameter_mm (16), or nothing can ever be detected"
             in one_line_error(cli("detect", scanned, "--min-diameter-mm", "20")))
