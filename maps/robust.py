@@ -1,21 +1,26 @@
 """Robust statistics shared by the maps, the detector and the probe procedure."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+
+#: sigma / MAD for normal noise, to four digits (see robust_sigma)
+MAD_SCALE = 1.4826
 
 
 def robust_sigma(x, axis=None) -> np.ndarray | float:
     """The standard deviation of normal noise estimated from its median absolute deviation:
-    1.4826 MAD (``scipy.stats.median_abs_deviation`` with the conventional four-digit
-    1 / Phi^-1(3/4); scipy's ``scale="normal"`` is 1.482602...). Non-finite values are
-    left out; NaN when none is left.
+    1.4826 MAD, which is ``scipy.stats.median_abs_deviation(x, scale=1 / 1.4826,
+    nan_policy="omit")`` (a test holds them equal). Non-finite values are left out; NaN
+    when none is left.
 
-    The four digits are kept on purpose: the detector's thresholds were tuned with them,
-    and a faint ball at the threshold (one of 111 in the crowded benchmark) turns on the
-    1.5e-6 relative difference."""
-    from scipy.stats import median_abs_deviation
-    return median_abs_deviation(np.asarray(x, float), axis=axis, scale=1 / MAD_SCALE, nan_policy="omit")
-
-
-#: sigma / MAD for normal noise, to four digits (see robust_sigma)
-MAD_SCALE = 1.4826
+    Written as the product 1.4826 * MAD, bit for bit the form the detector's thresholds
+    were tuned with: a faint ball at the threshold (one of 111 in the crowded benchmark)
+    turns on the last bits, and on scipy's exact ``scale="normal"`` (1.482602...)."""
+    x = np.asarray(x, float)
+    x = np.where(np.isfinite(x), x, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # an all-NaN slice is NaN, as documented
+        med = np.nanmedian(x, axis=axis, keepdims=True)
+        return MAD_SCALE * np.nanmedian(np.abs(x - med), axis=axis)

@@ -261,3 +261,13 @@ def test_robust_sigma_is_the_normal_scaled_mad_and_ignores_non_finite(rng):
     two = np.stack([x[:100], 10 * x[:100]], axis=1)
     got = robust_sigma(two, axis=0)
     assert got[1] == pytest.approx(10 * got[0])
+
+
+def test_robust_sigma_is_scipys_mad_at_the_four_digit_scale(rng):
+    from scipy.stats import median_abs_deviation
+
+    from maps.robust import robust_sigma
+    x = rng.normal(0, 2, (301, 3))
+    x[5, 1] = np.nan
+    np.testing.assert_allclose(robust_sigma(x, axis=0),
+                               median_abs_deviation(x, axis=0, scale=1 / 1.4826, nan_policy="omit"), rtol=1e-12)
