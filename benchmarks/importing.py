@@ -38,7 +38,8 @@ def _one(seed, tmp: Path):
     import maps
     from maps import probing
     from palpation import config
-    from palpation.importing import import_probing, read_source
+    from maps.scanfile import read_source
+    from palpation.importing import import_probing
     from stage.sim.probing import CurvedSample, probing_records, scattered_places, write_csv
 
     ph, rng = _phantom(seed)

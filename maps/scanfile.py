@@ -1157,6 +1157,74 @@ def read_meta(path) -> dict:
     return meta
 
 
+# -- imported probing records -------------------------------------------------------------------
+
+#: /entry/samples datasets of an imported file beyond a scan's: {name: (units, description)}
+RECORD_FIELDS = {
+    "point_id": (None, "the point's name in the probing record (UTF-8)"),
+    "probe_position": ("mm", "probe position at each step, as recorded (NaN beyond a point's steps)"),
+    "probe_force": ("N", "force vector at each step, as recorded"),
+    "normal": (None, "outward surface normal (unit)"),
+    "normal_recorded": (None, "outward surface normal as recorded"),
+    "surface_point": ("mm", "where the force-depth line meets zero force (the first step without one)"),
+    "contact_step": (None, "first step in contact (-1: none)"),
+}
+
+
+def is_hdf5(path) -> bool:
+    """The file at ``path`` starts with the HDF5 signature (False when it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError:
+        return False
+
+
+def write_records(path, records: dict, source: dict) -> None:
+    """Add an imported file's original records (``RECORD_FIELDS``; point ids as str) and
+    /entry/source (where they came from, as JSON) in one rewrite; x, y and surface_z are
+    labelled as the surface's coordinates."""
+    if set(records) != set(RECORD_FIELDS):
+        raise ValueError(f"records must hold {sorted(RECORD_FIELDS)}, got {sorted(records)}")
+    data = {k: (np.array([i.encode() for i in v]) if k == "point_id" else np.asarray(v)) for k, v in records.items()}
+
+    def edit(f):
+        s = f["entry/samples"]
+        for name, (units, desc) in RECORD_FIELDS.items():
+            _put(s, name, data[name], units=units, long_name=desc)
+        g = f["entry"].create_group("source")
+        g.attrs["NX_class"] = "NXcollection"
+        _put_str(g, "source_json", json.dumps(source))
+        s["x"].attrs["long_name"] = "in-surface u of the point"
+        s["y"].attrs["long_name"] = "in-surface v of the point"
+        s["surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
+    rewrite(path, edit, extra_bytes=sum(v.nbytes for v in data.values()) + 64 * 1024)
+
+
+def read_source(path) -> dict | None:
+    """/entry/source of an imported file (where its data came from), or None."""
+    with open_checked(path) as f:
+        if "entry/source" not in f:
+            return None
+        try:
+            return json.loads(_get_str(f["entry/source"], "source_json", path))
+        except (ValueError, KeyError) as exc:
+            raise _damaged(path, "/entry/source cannot be read", exc) from None
+
+
+def read_records(path) -> dict:
+    """An imported file's original records: {name: array} of ``RECORD_FIELDS`` (point ids
+    as a list of str)."""
+    with open_checked(path) as f:
+        try:
+            s = f["entry/samples"]
+            out = {name: s[name][...] for name in RECORD_FIELDS}
+        except Exception as exc:   # a missing or damaged dataset
+            raise _damaged(path, "the imported records cannot be read", exc) from None
+    out["point_id"] = [b.decode() for b in out["point_id"]]
+    return out
+
+
 def describe_status(path, meta: dict) -> str:
     """The status as a user should read it: a file marked running whose writer is gone
     was interrupted."""

@@ -485,7 +485,7 @@ def cmd_info(args):
     if meta["sim"]:
         incs = meta["sim"]["inclusions"]
         print(f"  simulation: phantom {meta['sim']['size_mm']} mm, {len(incs)} true inclusion(s)")
-    from .importing import read_source
+    from maps.scanfile import read_source
     src = read_source(args.scan)
     if src:
         print(f"  source:     imported from {src['name']} ({src['rows']} rows, {src['points']} points; "

@@ -14,7 +14,6 @@ normal +z; the force vector the normal force along it: the tissue's push on the 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import warnings
@@ -28,7 +27,8 @@ from maps.forcedepth import fit_force_depth
 
 from . import __version__
 from .errors import BadInput, RunFailed
-from .run import IMPORTED, _shell_arg, _sigterm_as_exception, _Terminate, _writing, build_results, is_imported
+from .run import (IMPORTED, _shell_arg, _sigterm_as_exception, _Terminate, _writing, build_results, check_output,
+                  is_imported)
 
 
 @dataclass
@@ -48,24 +48,11 @@ class ImportResult:
 def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
     if src.is_dir():
         raise BadInput(f"{src}: is a directory, not a probing CSV")
-    try:
-        with open(src, "rb") as fh:
-            if fh.read(8) == b"\x89HDF\r\n\x1a\n":
-                raise BadInput(f"{src}: is an HDF5 file (a scan file?), not a probing CSV")
-    except OSError:
-        pass   # read_probing_csv says what is wrong with it
-    try:
-        target = scanfile.resolve(out)
-        if src.exists() and target == scanfile.resolve(src):
-            raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
-        if picture is not None and scanfile.resolve(picture) == target:
-            raise BadInput(f"{out}: the map picture would be written over the scan file itself; name the scan "
-                           "file .h5 (or pass --no-plot)")
-        if picture is not None:
-            from maps.plots import check_picture_path
-            check_picture_path(picture)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
+    if scanfile.is_hdf5(src):
+        raise BadInput(f"{src}: is an HDF5 file (a scan file?), not a probing CSV")
+    target = check_output(out, picture)
+    if src.exists() and target == Path(os.path.realpath(src)):
+        raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
     if out.exists() and not force:
         raise BadInput(f"{out}: already exists; use --force to overwrite it")
 
@@ -146,37 +133,9 @@ def _write_import(cfg, out, rec, pts, source):
                      wrench=np.r_[F[i, last], np.full(3, np.nan)], normal_force=pts.normal_forces[i, last],
                      stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
                      depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
-
-    def edit(f):
-        s = f["entry/samples"]
-        scanfile._put(s, "point_id", np.array([i.encode() for i in rec.ids]),
-                      long_name="the point's name in the probing record (UTF-8)")
-        scanfile._put(s, "probe_position", P, units="mm", long_name="probe position at each step, as recorded "
-                      "(NaN beyond a point's steps)")
-        scanfile._put(s, "probe_force", F, units="N", long_name="force vector at each step, as recorded")
-        scanfile._put(s, "normal", rec.normals, long_name="outward surface normal (unit)")
-        scanfile._put(s, "normal_recorded", rec.recorded_normals, long_name="outward surface normal as recorded")
-        scanfile._put(s, "surface_point", pts.surface_points, units="mm",
-                      long_name="where the force-depth line meets zero force (the first step without one)")
-        scanfile._put(s, "contact_step", pts.contact_step, long_name="first step in contact (-1: none)")
-        g = f["entry"].create_group("source")
-        g.attrs["NX_class"] = "NXcollection"
-        scanfile._put_str(g, "source_json", json.dumps(source))
-        f["entry/samples/x"].attrs["long_name"] = "in-surface u of the point"
-        f["entry/samples/y"].attrs["long_name"] = "in-surface v of the point"
-        f["entry/samples/surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
-    scanfile.rewrite(out, edit, extra_bytes=P.nbytes * 2 + rec.normals.nbytes * 2 + 64 * 1024)
-
-
-def read_source(path) -> dict | None:
-    """/entry/source of an imported file (where its data came from), or None."""
-    with scanfile.open_checked(path) as f:
-        if "entry/source" not in f:
-            return None
-        try:
-            return json.loads(scanfile._get_str(f["entry/source"], "source_json", path))
-        except (ValueError, KeyError) as exc:
-            raise scanfile._damaged(path, "/entry/source cannot be read", exc) from None
+    scanfile.write_records(out, {"point_id": rec.ids, "probe_position": P, "probe_force": F, "normal": rec.normals,
+                                 "normal_recorded": rec.recorded_normals, "surface_point": pts.surface_points,
+                                 "contact_step": pts.contact_step}, source)
 
 
 def probing_rows(path):
@@ -185,14 +144,8 @@ def probing_rows(path):
     finished points' force-depth ramps (see the module docstring)."""
     meta = scanfile.read_meta(path)
     if is_imported(meta):
-        with scanfile.open_checked(path) as f:
-            s = f["entry/samples"]
-            try:
-                ids = [b.decode() for b in s["point_id"][...]]
-                P, F, N = s["probe_position"][...], s["probe_force"][...], s["normal_recorded"][...]
-            except Exception as exc:
-                raise scanfile._damaged(path, "the imported records cannot be read", exc) from None
-        for pid, p, fv, nv in zip(ids, P, F, N):
+        r = scanfile.read_records(path)
+        for pid, p, fv, nv in zip(r["point_id"], r["probe_position"], r["probe_force"], r["normal_recorded"]):
             for j in np.nonzero(np.all(np.isfinite(p), axis=1))[0]:
                 yield (pid, *p[j], *nv, *fv[j])
         return
@@ -224,9 +177,8 @@ def export_probing(path, out, *, force: bool = False) -> int:
     if out.exists():
         if Path(os.path.realpath(out)) == Path(os.path.realpath(path)):
             raise BadInput(f"{out}: is the scan file itself; give the CSV another name")
-        with open(out, "rb") as fh:
-            if fh.read(8) == b"\x89HDF\r\n\x1a\n":
-                raise BadInput(f"{out}: is an HDF5 file (a scan file?); a CSV is never written over one")
+        if scanfile.is_hdf5(out):
+            raise BadInput(f"{out}: is an HDF5 file (a scan file?); a CSV is never written over one")
         if not force:
             raise BadInput(f"{out}: already exists; use --force to overwrite it")
     if not out.parent.is_dir():

@@ -426,9 +426,7 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
 
 
 def _scattered_results(samples: scanfile.Samples, cfg):
-    from maps.scattered import build_scattered_map
-
-    from maps.scattered import nearest_spacing
+    from maps.scattered import build_scattered_map, nearest_spacing
 
     u = samples.usable
     m = found = height = None
@@ -612,16 +610,9 @@ class _Scan:
                 return
 
 
-def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_picture=True) -> ScanResult:
-    """Run (or ``resume``) the scan job ``cfg`` into the scan file ``out``.
-
-    Raises BadInput before anything moves when the job or the file is wrong (or another
-    process is writing the file); RunFailed when the run stops early (the file marked
-    interrupted, every finished point kept, resumable), and after a complete run whose
-    points are mostly unusable.
-    """
-    out = Path(out)
-    picture = out.with_suffix(".png") if save_picture else None
+def check_output(out: Path, picture: Path | None) -> Path:
+    """The file a write to ``out`` replaces, checked with the map ``picture`` beside it
+    before any work: BadInput (one line) when either cannot be written."""
     try:
         target = scanfile.resolve(out)
         if picture is not None and scanfile.resolve(picture) == target:
@@ -633,6 +624,20 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     except ValueError as exc:   # ScanFileError too
         raise BadInput(f"{exc} (the map picture; or pass --no-plot)" if picture is not None and str(picture) in str(exc)
                        else str(exc)) from None
+    return target
+
+
+def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_picture=True) -> ScanResult:
+    """Run (or ``resume``) the scan job ``cfg`` into the scan file ``out``.
+
+    Raises BadInput before anything moves when the job or the file is wrong (or another
+    process is writing the file); RunFailed when the run stops early (the file marked
+    interrupted, every finished point kept, resumable), and after a complete run whose
+    points are mostly unusable.
+    """
+    out = Path(out)
+    picture = out.with_suffix(".png") if save_picture else None
+    target = check_output(out, picture)
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
     with _sigterm_as_exception() as term, _writing(out, "palpation scan" + (" --resume" if resume else "")):

@@ -10,7 +10,8 @@ from maps import probing, scanfile
 from maps.scattered import build_scattered_map, hull_mask, log_marginal_likelihood, loo_residuals, posterior, \
     fit_hyperparameters
 from palpation import config
-from palpation.importing import import_probing, read_source
+from maps.scanfile import read_source
+from palpation.importing import import_probing
 from stage.sim.phantom import Inclusion, Phantom
 from stage.sim.probing import CurvedSample, probing_records, scattered_places, write_csv
 from tests.helpers import cli, one_line_error
