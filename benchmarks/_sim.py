@@ -33,14 +33,9 @@ def scan(seed: int, size_mm, inclusions, out: Path, *, step_mm: float = 1.0, pha
 
     L, W = float(size_mm[0]), float(size_mm[1])
     T = float(size_mm[2]) if len(size_mm) > 2 else 20.0
-    cfg = config.defaults()
-    cfg["sim"]["seed"] = int(seed)
-    cfg["sim.phantom"]["size_mm"] = [L, W, T]
-    cfg["sim.phantom"].update(phantom or {})
-    cfg["sim.phantom.inclusions"] = [dict(i) for i in inclusions]
-    cfg["scan"]["x_mm"] = [margin_mm, L - margin_mm]
-    cfg["scan"]["y_mm"] = [margin_mm, W - margin_mm]
-    cfg["scan"]["step_mm"] = step_mm
+    cfg = config.defaults().updated(
+        sim={"seed": int(seed)}, sim_phantom={"size_mm": [L, W, T], **(phantom or {})}, inclusions=inclusions,
+        scan={"x_mm": [margin_mm, L - margin_mm], "y_mm": [margin_mm, W - margin_mm], "step_mm": step_mm})
     with open(os.devnull, "w") as null:
         res = run_scan(cfg, out, force=True, save_picture=False, progress_stream=null)
     return res, maps.read_samples(out)

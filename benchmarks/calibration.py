@@ -21,9 +21,7 @@ def main(quick: bool = False) -> bool:
     print(f"  {'robot':<34} {'estimate':<10} {'mean':>7} {'std':>7} {'max|e|':>7}")
     results = {}
     for name, scale, dtc in (("nominal", 1.0, 0.0), ("5 % stiffer, theta_c +1 deg", 1.05, 1.0)):
-        cfg = config.defaults()
-        cfg["sim"]["stiffness_scale"] = scale
-        cfg["sim"]["theta_c_offset_deg"] = dtc
+        cfg = config.defaults().updated(sim={"stiffness_scale": scale, "theta_c_offset_deg": dtc})
         trials = simulate_experiment_one(lambda psi, cfg=cfg: build_rig(cfg, psi))
         params = robot_params(cfg)
         for est_name, free in (("model", False), ("tau_free", True)):

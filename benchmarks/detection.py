@@ -173,7 +173,7 @@ def main(quick: bool = False) -> bool:
         # -- the demo and a small field ----------------------------------------------------
         from palpation import config
         demo = config.defaults()
-        for name, size, incs in (("demo (the paper's strip)", demo["sim.phantom"]["size_mm"], demo.inclusions),
+        for name, size, incs in (("demo (the paper's strip)", demo.sim_phantom.size_mm, demo.to_dict()["sim.phantom.inclusions"]),
                                  ("22 x 14 mm, two balls", (22.0, 14.0, 15.0),
                                   [{"center_mm": [6.0, 7.0], "diameter_mm": 6.34, "depth_mm": 0.5},
                                    {"center_mm": [15.0, 7.0], "diameter_mm": 9.51, "depth_mm": 0.5}])):

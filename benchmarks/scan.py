@@ -64,17 +64,13 @@ def main(quick: bool = False) -> bool:
     from palpation.run import run_scan
 
     n_target = 600 if quick else 3000
-    cfg = config.defaults()
-    cfg["scan"]["x_mm"] = [0.0, 59.0]
-    cfg["scan"]["y_mm"] = [0.0, n_target / 60 - 1.0]
-    cfg["sim.phantom"]["size_mm"] = [62.0, 52.0, 15.0]
-    fixed = config.parse(config.to_toml(cfg).replace('surface = "search"', 'surface = "fixed"'))
-    fixed["sim.phantom.inclusions"] = cfg["sim.phantom.inclusions"]
+    cfg = config.defaults().updated(scan={"x_mm": [0.0, 59.0], "y_mm": [0.0, n_target / 60 - 1.0]},
+                                    sim_phantom={"size_mm": [62.0, 52.0, 15.0]})
+    fixed = cfg.updated(probe={"surface": "fixed"})
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         # warm-up: imports and first-call costs are paid once per process, not per point
-        warm = config.defaults()
-        warm["scan"]["x_mm"], warm["scan"]["y_mm"] = [0.0, 9.0], [0.0, 4.0]
+        warm = config.defaults().updated(scan={"x_mm": [0.0, 9.0], "y_mm": [0.0, 4.0]})
         t0 = time.perf_counter()
         run_scan(warm, d / "warm.h5", save_picture=False, progress_stream=open(os.devnull, "w"))
         cold = time.perf_counter() - t0

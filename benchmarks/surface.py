@@ -19,13 +19,8 @@ from ._common import report
 
 def _config(surface: str, quick: bool):
     from palpation import config
-    cfg = config.defaults()
-    cfg["sim.phantom"]["surface_tilt_deg"] = [1.0, -0.6]
-    cfg["sim.phantom"]["surface_bow_mm"] = 0.2
-    cfg["probe"]["surface"] = surface
-    if quick:
-        cfg["scan"]["step_mm"] = 2.0
-    return cfg
+    return config.defaults().updated(sim_phantom={"surface_tilt_deg": [1.0, -0.6], "surface_bow_mm": 0.2},
+                                     probe={"surface": surface}, scan={"step_mm": 2.0} if quick else {})
 
 
 def main(quick: bool = False) -> bool:

@@ -1010,8 +1010,15 @@ class Samples:
     def usable(self) -> np.ndarray:
         """Finished rows fit for the map: measured, finite, not force-limited, saturated, without
         contact or unfit."""
-        bad = FORCE_LIMIT | SATURATED | NO_CONTACT | UNFIT
-        return self.done & ((self.flags & bad) == 0) & np.isfinite(self.stiffness)
+        return is_usable(self.flags, self.stiffness)
+
+
+def is_usable(flags, stiffness):
+    """A row (or rows) fit for the map: measured, finite, not force-limited, saturated,
+    without contact or unfit."""
+    bad = FORCE_LIMIT | SATURATED | NO_CONTACT | UNFIT
+    flags = np.asarray(flags)
+    return ((flags & MEASURED) != 0) & ((flags & bad) == 0) & np.isfinite(stiffness)
 
 
 def open_checked(path):

@@ -252,7 +252,7 @@ def effective_noise(noise: float, X, lattice_step_mm: float) -> float:
 
 def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: float | None = None,
                         lattice_step_mm: float = 1.0, std: bool = True, hyper: GPHyper | None = None,
-                        metadata: dict | None = None) -> StiffnessMap:
+                        grid: tuple | None = None, metadata: dict | None = None) -> StiffnessMap:
     """A map from values at scattered points: the Gaussian-process posterior mean.
 
     Parameters
@@ -274,6 +274,9 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
         Also compute the posterior standard deviation (``metadata["std"]``, (ny, nx)).
     hyper : GPHyper, optional
         Hyperparameters; default fitted by maximum marginal likelihood.
+    grid : (gx, gy), optional
+        The map's axes, mm, increasing at ``spacing_mm`` (an adaptive scan's map grid);
+        default the points' extent grown by the margin.
 
     Returns
     -------
@@ -306,8 +309,11 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     vals = v[ok]
     h = nearest_spacing(X)
     margin = 0.5 * h if margin_mm is None else float(margin_mm)
-    gx = _axis(X[:, 0].min() - margin, X[:, 0].max() + margin, spacing_mm)
-    gy = _axis(X[:, 1].min() - margin, X[:, 1].max() + margin, spacing_mm)
+    if grid is None:
+        gx = _axis(X[:, 0].min() - margin, X[:, 0].max() + margin, spacing_mm)
+        gy = _axis(X[:, 1].min() - margin, X[:, 1].max() + margin, spacing_mm)
+    else:
+        gx, gy = (np.asarray(g, float) for g in grid)
     px = len(gx) * len(gy)
     need = px * 8 * 6 + len(X) ** 2 * 8 * 4
     if need > 0.5 * _available_memory():

@@ -1,6 +1,7 @@
 """Handlers of the CLI subcommands. Heavy imports stay inside each handler."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -161,27 +162,42 @@ def cmd_scan(args):
     out = Path("scan.h5" if args.output is None else args.output)
     if args.dry_run:
         d = dry_run(cfg)
-        print(f"Plan: {d['points']} points ({d['grid']} grid, {cfg['scan']['order']}), "
-              f"step {cfg['scan']['step_mm']:g} mm")
+        if d["strategy"] == "adaptive":
+            print(f"Plan: adaptive on the {d['grid']} lattice ({d['lattice']} points, step {cfg.scan.step_mm:g} mm): "
+                  f"a coarse pass of {d['min_probes']} points (step {d['coarse_step_mm']:g} mm), then batches where "
+                  f"the map cannot yet tell inclusion from silicone; {d['min_probes']} to {d['max_probes']} probes"
+                  + ("" if cfg.scan.budget else " (no budget: at most the whole lattice)"))
+        else:
+            print(f"Plan: {d['points']} points ({d['grid']} grid, {cfg.scan.order}), "
+                  f"step {cfg.scan.step_mm:g} mm")
         if d["surface"] == "search":
             print(f"  surface search from travel at Z = {d['z_travel_mm']:g} mm; contact expected near Z = "
-                  f"{cfg['scan']['surface_z_mm']:g} mm, searched to Z = {d['z_search_mm']:g} mm at most")
+                  f"{cfg.scan.surface_z_mm:g} mm, searched to Z = {d['z_search_mm']:g} mm at most")
         else:
             print(f"  travel at Z = {d['z_travel_mm']:g} mm, indent to Z = {d['z_indent_mm']:g} mm")
         how = "" if d["exact"] else f" (the first {d['priced']} points priced, the rest extrapolated)"
-        print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
-              f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
-        if cfg["stage"]["driver"] == "grbl":
+        if d["strategy"] == "adaptive":
+            print(f"  coarse pass: path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
+                  f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
+            print(f"  whole scan: {_hms(d['min_duration_s'])} to {_hms(d['max_duration_s'])} (the upper bound "
+                  f"crosses the field before each of the {d['max_probes'] - d['min_probes']} further probes)")
+        else:
+            print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
+                  f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
+        if cfg.stage.driver == "grbl":
             print("  (with the default motion model: a scan uses the controller's own $110-$122 rates and "
                   "accelerations, which 'palpation hardware check' prints)")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
         if args.plot:
             from maps.plots import plot_path
             from .run import make_plan
-            pts = make_plan(cfg)[0].candidate_points()
+            plan = make_plan(cfg)[0]
+            pts = plan.candidate_points()
+            if d["strategy"] == "adaptive":   # what is planned before anything is measured: the coarse pass
+                pts = pts[plan.coarse]
             with _drawing(_picture(args.plot)):
                 plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
-                          title="Planned scan path")
+                          title="Planned coarse pass" if d["strategy"] == "adaptive" else "Planned scan path")
             print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
@@ -275,7 +291,7 @@ def _check_map_size(samples, cfg, path):
     u = samples.usable
     if u.sum() >= 4:
         try:
-            map_shape(samples.x[u], samples.y[u], min(cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"]), cfg["scan"]["step_mm"])
+            map_shape(samples.x[u], samples.y[u], min(cfg.map.spacing_mm, cfg.scan.step_mm), cfg.scan.step_mm)
         except ValueError as exc:
             raise BadInput(f"{path}: {exc}") from None
 
@@ -297,17 +313,17 @@ def cmd_map(args):
         if imported and args.spacing_mm > 1.0:
             raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the 1 mm at which inclusions are "
                            "detected; use 1 or less")
-        if not imported and args.spacing_mm > cfg["scan"]["step_mm"]:
-            raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg['scan']['step_mm']:g} mm "
-                           f"step: the map would fall between measured points; use {cfg['scan']['step_mm']:g} or less")
-        cfg["map"]["spacing_mm"] = args.spacing_mm
+        if not imported and args.spacing_mm > cfg.scan.step_mm:
+            raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg.scan.step_mm:g} mm "
+                           f"step: the map would fall between measured points; use {cfg.scan.step_mm:g} or less")
+        cfg = cfg.updated(map={"spacing_mm": args.spacing_mm})
     if args.smoothing is not None and imported:
         raise BadInput(f"{args.scan}: --smoothing is for lattice scans; an imported file's map is a Gaussian-process "
                        "posterior whose noise is fitted to the points")
     if args.smoothing is not None:
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
-        cfg["map"]["smoothing"] = args.smoothing
+        cfg = cfg.updated(map={"smoothing": args.smoothing})
     with _writing(args.scan, "palpation map"):
         meta = scanfile.read_meta(args.scan)
         samples = scanfile.read_samples(args.scan)   # a damaged file is reported as such first
@@ -343,7 +359,7 @@ def cmd_detect(args):
     from . import config
 
     cfg = config.load(args.config) if args.config else _file_config(args.scan)
-    det = dict(cfg["detect"])
+    det = dataclasses.asdict(cfg.detect)
     for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
                                 ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
         v = getattr(args, key)
@@ -425,7 +441,7 @@ def _draw(args, out, meta):
         h = maps.load_surface(args.scan)
         if h is None:
             cfg = _file_config(args.scan, strict=False)
-            why = ("the scan used [probe] surface = \"fixed\"" if cfg["probe"]["surface"] == "fixed" else
+            why = ("the scan used [probe] surface = \"fixed\"" if cfg.probe.surface == "fixed" else
                    "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
             raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
         label = ("height above the fitted plane (mm)" if meta.get("source") == "probing import"
@@ -440,7 +456,7 @@ def _draw(args, out, meta):
             found = m.inclusions
             if found is None and not plots.is_line(m):
                 try:
-                    found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]))
+                    found = maps.detect_inclusions(m, cfg.detect.params())
                 except ValueError:   # too small a field to detect in: the map alone
                     found = []
             truth = meta["sim"]["inclusions"] if meta["sim"] else None
@@ -557,8 +573,8 @@ def cmd_hardware(args):
         r = loadcells.read(1)[0]
         print(f"  reading: tau = [{', '.join(_num(v) for v in r)}] N")
 
-    ok = _check_device("Stage", cfg["stage"], stage, report_stage)
-    ok &= _check_device("Load cells", cfg["loadcells"], loadcells, report_loadcells)
+    ok = _check_device("Stage", cfg.stage, stage, report_stage)
+    ok &= _check_device("Load cells", cfg.loadcells, loadcells, report_loadcells)
     if not ok:
 
         raise RunFailed("hardware check found a problem (see above)")
@@ -570,7 +586,7 @@ def _check_device(title, section, device, report) -> bool:
     """Connect, print the identity and what ``report`` prints, or the problem; always close."""
     from stage.errors import HardwareError
 
-    print(f"{title}: driver {section['driver']}, port {section['port'] or '(simulated)'}, {section['baudrate']} baud")
+    print(f"{title}: driver {section.driver}, port {section.port or '(simulated)'}, {section.baudrate} baud")
     try:
         print(f"  connected: {device.connect()}")
         report()
@@ -621,12 +637,12 @@ def _cal_loadcells(args):
     if not (math.isfinite(args.mass_g) and args.mass_g > 0):
         raise BadInput(f"--mass-g must be a positive mass in grams, got {args.mass_g}")
     cfg = config.load(args.config)
-    sim = cfg["loadcells"]["driver"] == "sim"
+    sim = cfg.loadcells.driver == "sim"
     rig = build_rig(cfg) if sim else None
     lc = make_loadcells(cfg, rig)
     if not sim and not args.yes and not sys.stdin.isatty():
         raise BadInput("calibrate loadcells prompts you to hang the weight; run it on a terminal or pass --yes")
-    old = np.asarray(cfg["loadcells"]["gains"], float)
+    old = np.asarray(cfg.loadcells.gains, float)
     load_n = args.mass_g * N_PER_GRAM
     gains = old.copy()
     try:
@@ -676,7 +692,7 @@ def _cal_forces(args):
     cfg = config.load(args.config)
     params = robot_params(cfg)
     if args.sim:
-        cfg["sim"]["seed"] = args.seed
+        cfg = cfg.updated(sim={"seed": args.seed})
         trials = simulate_experiment_one(lambda psi: build_rig(cfg, psi))
     else:
         trials = read_force_csv(args.data)

@@ -6,12 +6,10 @@ defaults unchanged.
 """
 from __future__ import annotations
 
-import copy
 import difflib
 import math
 import tomllib
-from dataclasses import MISSING, dataclass
-from dataclasses import fields as _fields
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -19,6 +17,7 @@ from estimator.params import RobotParams
 from maps.detect import DetectParams
 from stage.base import DEFAULT_LIMITS
 from stage.sim import phantom as _phantom
+from stage.sim.phantom import Inclusion
 from stage.sim.rig import LoadCellModel
 
 from .errors import BadInput
@@ -26,7 +25,7 @@ from .errors import BadInput
 
 def _defaults_of(cls) -> dict:
     """The field defaults of a domain dataclass: the one source of each default below."""
-    return {f.name: f.default for f in _fields(cls) if f.default is not MISSING}
+    return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
 
 
 # the domain objects own their defaults; the schema adds docs, units and checks
@@ -36,13 +35,12 @@ _PHANTOM = _defaults_of(_phantom.Phantom)
 _CELLS = _defaults_of(LoadCellModel)
 
 
-@dataclass(frozen=True)
-class Key:
-    default: Any
-    doc: str
-    kind: str            # "float", "int", "str", "bool", "vec2", "vec3", "limits", "any"
-    check: Callable[[Any], str | None] | None = None
-    choices: tuple = ()
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Limits = tuple[Vec2, Vec2, Vec2]
+
+# a field's annotation names its TOML kind
+_KINDS = {"float": "float", "int": "int", "str": "str", "Vec2": "vec2", "Vec3": "vec3", "Limits": "limits"}
 
 
 def _pos(v):
@@ -84,134 +82,210 @@ def _limits(v):
     return None
 
 
-SCHEMA: dict[str, dict[str, Key]] = {
-    "robot": {
-        "length_mm": Key(_ROBOT.length_mm, "primary backbone length L, mm (Table II)", "float", _pos),
-        "pitch_radius_mm": Key(_ROBOT.pitch_radius_mm, "pitch-circle radius r of the secondary backbones, mm", "float",
-                               _pos),
-        "youngs_modulus_mpa": Key(_ROBOT.youngs_modulus_mpa, "NiTi Young's modulus E, MPa (62 GPa)", "float", _pos),
-        "tube_outer_mm": Key(_ROBOT.tube_outer_mm, "backbone tube outer diameter, mm", "float", _pos),
-        "tube_inner_mm": Key(_ROBOT.tube_inner_mm, "backbone tube inner diameter, mm", "float", _nonneg),
-        "kappa": Key(_ROBOT.kappa, "eq (32) correction slope (palpation calibrate kinematics)", "float", _pos),
-        "theta_c_deg": Key(round(math.degrees(_ROBOT.theta_c), 9), "eq (32) correction offset, degrees", "float"),
-    },
-    "probe": {
-        "theta_l_deg": Key(60.0, "probing configuration theta_L, degrees (90 = straight)", "float",
-                           lambda v: None if 0 < v < 90 else "must be in (0, 90): the straight robot cannot sense a 2-D contact force"),
-        "delta_deg": Key(0.0, "probing configuration delta, degrees", "float"),
-        "depth_mm": Key(0.5, "indentation depth below the surface, mm", "float", _pos),
-        "surface_normal": Key([-1.0, 0.0, 0.0], "tissue's outward normal in BDS (normal force = f . n > 0 when it pushes back)", "vec3", _nonzero3),
-        "surface_tangent": Key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", "vec3", _nonzero3),
-        "samples": Key(10, "load-cell readings averaged per point", "int", _upto(10_000)),
-        "settle_s": Key(0.2, "wait after indenting before reading, s", "float", _within(0.0, 600.0)),
-        "max_force_n": Key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", "float", _pos),
-        "on_force_limit": Key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on", "str",
-                              choices=("stop", "skip")),
-        "baseline": Key("each", "free-space reading for tau_free: each point, once per run, or none (model only)", "str",
-                        choices=("each", "once", "none")),
-        "surface": Key("search", "find the surface at each point (force-depth slope), or trust [scan] surface_z_mm (force / depth)", "str",
-                       choices=("search", "fixed")),
-        "contact_force_n": Key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", "float", _pos),
-        "free_force_n": Key(0.2, "a free-space baseline the robot model reads above this means the probe touches at travel height, N", "float", _pos),
-        "search_range_mm": Key(2.0, "how far past the predicted surface to search for contact, mm", "float", _pos),
-        "depth_steps": Key(5, "force-depth points from contact to depth_mm (surface search)", "int",
-                           lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)"),
-        "approach_feed_mm_min": Key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", "float",
-                                    _within(1.0, 6000.0)),
-        "approach_margin_mm": Key(0.1, "the slow approach starts this far above the predicted surface, mm", "float", _pos),
-    },
-    "scan": {
-        "x_mm": Key([0.0, 62.0], "scan region along stage X, mm", "vec2", _range),
-        "y_mm": Key([0.0, 20.0], "scan region along stage Y, mm", "vec2", _range),
-        "step_mm": Key(1.0, "grid step, mm", "float", _within(0.01, 1000.0)),
-        "order": Key("serpentine", "visiting order", "str", choices=("serpentine", "raster")),
-        "safe_z_mm": Key(2.0, "retract height above the surface for travel, mm", "float", _pos),
-        "surface_z_mm": Key(10.0, "stage Z at which the probe just touches the surface, mm", "float"),
-    },
-    "stage": {
-        "driver": Key("sim", "sim or grbl", "str", choices=("sim", "grbl")),
-        "port": Key("", "pyserial URL: /dev/ttyUSB0, socket://host:port, loop://", "str"),
-        "baudrate": Key(115200, "serial baud rate", "int", _pos),
-        "feed_mm_min": Key(600.0, "feed for moves, mm/min", "float", _within(10.0, 60000.0)),
-        "limits_mm": Key([list(r) for r in DEFAULT_LIMITS], "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", "limits", _limits),
-        "home": Key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", "str", choices=("unlock", "home")),
-        "timeout_s": Key(5.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
-        "tolerance_mm": Key(0.01, "arrival tolerance, mm", "float", _pos),
-        "poll_s": Key(0.01, "status polling and load-cell reading period while moving, s", "float",
-                      _within(0.0, 0.05, open_low=True)),
-    },
-    "loadcells": {
-        "driver": Key("sim", "sim or lc3", "str", choices=("sim", "lc3")),
-        "port": Key("", "pyserial URL of the LC3 interface", "str"),
-        "baudrate": Key(115200, "serial baud rate", "int", _pos),
-        "timeout_s": Key(1.0, "reply timeout, s", "float", _within(0.0, 3600.0, open_low=True)),
-        "gains": Key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", "vec3", _positive3),
-        "range_n": Key(_CELLS["range_n"], "full scale of each channel, +/- N (a reading there is flagged saturated)", "float", _pos),
-    },
-    "sim": {
-        "seed": Key(0, "seed of every simulated draw", "int", _nonneg),
-        "time_scale": Key(0.0, "0 = as fast as possible, 1 = real time", "float", _within(0.0, 100.0)),
-        "loadcell_noise_n": Key(round(_CELLS["noise_n"], 7), "white noise per reading, N (std; 2 g)", "float", _nonneg),
-        "friction_n": Key(round(_CELLS["friction_n"], 7), "friction per dwell, N (uniform +/-; 5 g)", "float", _nonneg),
-        "preload_n": Key(_CELLS["preload_n"], "common-mode backbone preload, N", "float"),
-        "loadcell_gains": Key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", "vec3", _positive3),
-        "stiffness_scale": Key(1.0, "real robot's E relative to the model (robot mismatch)", "float", _pos),
-        "kappa_offset": Key(0.0, "real robot's kappa minus the model's", "float"),
-        "theta_c_offset_deg": Key(0.0, "real robot's theta_c minus the model's, degrees", "float"),
-    },
-    "sim.faults": {
-        "alarm_after_moves": Key(-1, "stage ALARM:1 on move N+1 (-1: never)", "int"),
-        "disconnect_after_moves": Key(-1, "stage port vanishes on move N+1 (-1: never)", "int"),
-        "timeout_after_moves": Key(-1, "stage stops answering on move N+1 (-1: never)", "int"),
-        "loadcell_fail_after_reads": Key(-1, "load cells fail on read call N+1 (-1: never)", "int"),
-    },
-    "sim.phantom": {
-        "size_mm": Key(list(_PHANTOM["size_mm"]), "strip [length, width, thickness], mm; corner at stage X = Y = 0", "vec3", _positive3),
-        "youngs_modulus_mpa": Key(_PHANTOM["youngs_modulus_mpa"], "silicone Young's modulus, MPa", "float", _pos),
-        "nonuniformity": Key(_PHANTOM["nonuniformity"], "smooth relative modulus variation", "float", _nonneg),
-        "spikes": Key(_PHANTOM["spikes"], "number of small stiff spots (hand-mixed silicone)", "int", _nonneg),
-        "spike_amplitude": Key(_PHANTOM["spike_amplitude"], "relative height of the spots", "float", _nonneg),
-        "probe_radius_mm": Key(_PHANTOM["probe_radius_mm"], "contact radius of the probe tip, mm", "float", _pos),
-        "surface_tilt_deg": Key(list(_PHANTOM["surface_tilt_deg"]), "the real surface's tilt [about X, about Y], degrees (not told to the scan)", "vec2",
-                                lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees"),
-        "surface_bow_mm": Key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm", "float"),
-        "surface_offset_mm": Key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm", "float"),
-    },
-    "map": {
-        "spacing_mm": Key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", "float", _pos),
-        "smoothing": Key(-1.0, "spline smoothing; -1 = from the measured noise", "float",
-                         lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic"),
-    },
-    "detect": {
-        "threshold_sigma": Key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", "float", _pos),
-        "candidate_sigma": Key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", "float", _pos),
-        "min_diameter_mm": Key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", "float", _nonneg),
-        "max_diameter_mm": Key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", "float", _pos),
-        "max_depth_mm": Key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", "float", _pos),
-        "trend_mm": Key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", "float", _pos),
-        "background_mm": Key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", "float", _pos),
-    },
-}
+def _freeze(v):
+    return tuple(_freeze(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def key(default, doc: str, check: Callable[[Any], str | None] | None = None, choices: tuple = ()):
+    """A config key: its default, its documentation (the comment ``palpation config``
+    prints), and the check of a single value (a message, or None when it is fine)."""
+    return field(default=_freeze(default), metadata={"doc": doc, "check": check, "choices": choices})
+
+
+@dataclass(frozen=True)
+class RobotSection:
+    """[robot]: the continuum robot (Table II, eq 32); ``params()`` is its model."""
+
+    length_mm: float = key(_ROBOT.length_mm, "primary backbone length L, mm (Table II)", _pos)
+    pitch_radius_mm: float = key(_ROBOT.pitch_radius_mm, "pitch-circle radius r of the secondary backbones, mm", _pos)
+    youngs_modulus_mpa: float = key(_ROBOT.youngs_modulus_mpa, "NiTi Young's modulus E, MPa (62 GPa)", _pos)
+    tube_outer_mm: float = key(_ROBOT.tube_outer_mm, "backbone tube outer diameter, mm", _pos)
+    tube_inner_mm: float = key(_ROBOT.tube_inner_mm, "backbone tube inner diameter, mm", _nonneg)
+    kappa: float = key(_ROBOT.kappa, "eq (32) correction slope (palpation calibrate kinematics)", _pos)
+    theta_c_deg: float = key(round(math.degrees(_ROBOT.theta_c), 9), "eq (32) correction offset, degrees")
+
+    def params(self) -> RobotParams:
+        """The robot model; raises ValueError from RobotParams' own checks (tubes, r pi < L)."""
+        return RobotParams.from_tubes(self.length_mm, self.pitch_radius_mm, self.youngs_modulus_mpa,
+                                      self.tube_outer_mm, self.tube_inner_mm, self.kappa, math.radians(self.theta_c_deg))
+
+
+@dataclass(frozen=True)
+class ProbeSection:
+    """[probe]: the probing configuration and the per-point procedure."""
+
+    theta_l_deg: float = key(60.0, "probing configuration theta_L, degrees (90 = straight)",
+                             lambda v: None if 0 < v < 90 else "must be in (0, 90): the straight robot cannot sense a 2-D contact force")
+    delta_deg: float = key(0.0, "probing configuration delta, degrees")
+    depth_mm: float = key(0.5, "indentation depth below the surface, mm", _pos)
+    surface_normal: Vec3 = key([-1.0, 0.0, 0.0], "tissue's outward normal in BDS (normal force = f . n > 0 when it pushes back)", _nonzero3)
+    surface_tangent: Vec3 = key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", _nonzero3)
+    samples: int = key(10, "load-cell readings averaged per point", _upto(10_000))
+    settle_s: float = key(0.2, "wait after indenting before reading, s", _within(0.0, 600.0))
+    max_force_n: float = key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", _pos)
+    on_force_limit: str = key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on",
+                              choices=("stop", "skip"))
+    baseline: str = key("each", "free-space reading for tau_free: each point, once per run, or none (model only)",
+                        choices=("each", "once", "none"))
+    surface: str = key("search", "find the surface at each point (force-depth slope), or trust [scan] surface_z_mm (force / depth)",
+                       choices=("search", "fixed"))
+    contact_force_n: float = key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", _pos)
+    free_force_n: float = key(0.2, "a free-space baseline the robot model reads above this means the probe touches at travel height, N", _pos)
+    search_range_mm: float = key(2.0, "how far past the predicted surface to search for contact, mm", _pos)
+    depth_steps: int = key(5, "force-depth points from contact to depth_mm (surface search)",
+                           lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)")
+    approach_feed_mm_min: float = key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", _within(1.0, 6000.0))
+    approach_margin_mm: float = key(0.1, "the slow approach starts this far above the predicted surface, mm", _pos)
+
+
+@dataclass(frozen=True)
+class ScanSection:
+    """[scan]: the region and the lattice of probes."""
+
+    x_mm: Vec2 = key([0.0, 62.0], "scan region along stage X, mm", _range)
+    y_mm: Vec2 = key([0.0, 20.0], "scan region along stage Y, mm", _range)
+    step_mm: float = key(1.0, "grid step, mm", _within(0.01, 1000.0))
+    order: str = key("serpentine", "visiting order of a raster", choices=("serpentine", "raster"))
+    strategy: str = key("raster", "probe every lattice point, or choose them adaptively from the stiffness so far",
+                        choices=("raster", "adaptive"))
+    budget: int = key(0, "adaptive: the most probes, coarse pass included (0 = until every point is classified)", _nonneg)
+    coarse_step_mm: float = key(0.0, "adaptive: step of the staggered coarse pass, a multiple of step_mm "
+                                "(0 = 0.8 [detect] min_diameter_mm)", _nonneg)
+    confidence: float = key(0.95, "adaptive: stop when each unprobed point is above or below the detection level "
+                            "with this probability", lambda v: None if 0.5 < v < 1 else "must be in (0.5, 1)")
+    safe_z_mm: float = key(2.0, "retract height above the surface for travel, mm", _pos)
+    surface_z_mm: float = key(10.0, "stage Z at which the probe just touches the surface, mm")
+
+
+@dataclass(frozen=True)
+class StageSection:
+    """[stage]: the XYZ stage and its port."""
+
+    driver: str = key("sim", "sim or grbl", choices=("sim", "grbl"))
+    port: str = key("", "pyserial URL: /dev/ttyUSB0, socket://host:port, loop://")
+    baudrate: int = key(115200, "serial baud rate", _pos)
+    feed_mm_min: float = key(600.0, "feed for moves, mm/min", _within(10.0, 60000.0))
+    limits_mm: Limits = key(DEFAULT_LIMITS, "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", _limits)
+    home: str = key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", choices=("unlock", "home"))
+    timeout_s: float = key(5.0, "reply timeout, s", _within(0.0, 3600.0, open_low=True))
+    tolerance_mm: float = key(0.01, "arrival tolerance, mm", _pos)
+    poll_s: float = key(0.01, "status polling and load-cell reading period while moving, s", _within(0.0, 0.05, open_low=True))
+
+
+@dataclass(frozen=True)
+class LoadCellsSection:
+    """[loadcells]: the three actuator load cells and their port."""
+
+    driver: str = key("sim", "sim or lc3", choices=("sim", "lc3"))
+    port: str = key("", "pyserial URL of the LC3 interface")
+    baudrate: int = key(115200, "serial baud rate", _pos)
+    timeout_s: float = key(1.0, "reply timeout, s", _within(0.0, 3600.0, open_low=True))
+    gains: Vec3 = key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", _positive3)
+    range_n: float = key(_CELLS["range_n"], "full scale of each channel, +/- N (a reading there is flagged saturated)", _pos)
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """[sim]: the simulated rig (simulation only)."""
+
+    seed: int = key(0, "seed of every simulated draw", _nonneg)
+    time_scale: float = key(0.0, "0 = as fast as possible, 1 = real time", _within(0.0, 100.0))
+    loadcell_noise_n: float = key(round(_CELLS["noise_n"], 7), "white noise per reading, N (std; 2 g)", _nonneg)
+    friction_n: float = key(round(_CELLS["friction_n"], 7), "friction per dwell, N (uniform +/-; 5 g)", _nonneg)
+    preload_n: float = key(_CELLS["preload_n"], "common-mode backbone preload, N")
+    loadcell_gains: Vec3 = key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", _positive3)
+    stiffness_scale: float = key(1.0, "real robot's E relative to the model (robot mismatch)", _pos)
+    kappa_offset: float = key(0.0, "real robot's kappa minus the model's")
+    theta_c_offset_deg: float = key(0.0, "real robot's theta_c minus the model's, degrees")
+
+
+@dataclass(frozen=True)
+class SimFaultsSection:
+    """[sim.faults]: faults the simulated devices inject (simulation only; -1 = never)."""
+
+    alarm_after_moves: int = key(-1, "stage ALARM:1 on move N+1 (-1: never)")
+    disconnect_after_moves: int = key(-1, "stage port vanishes on move N+1 (-1: never)")
+    timeout_after_moves: int = key(-1, "stage stops answering on move N+1 (-1: never)")
+    loadcell_fail_after_reads: int = key(-1, "load cells fail on read call N+1 (-1: never)")
+
+    def stage_faults(self) -> dict[str, int]:
+        """The armed stage faults, as SimStage's ``sim_faults``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name != "loadcell_fail_after_reads" and getattr(self, f.name) >= 0}
+
+
+@dataclass(frozen=True)
+class PhantomSection:
+    """[sim.phantom]: the simulated sample (simulation only; its balls are ``Config.inclusions``)."""
+
+    size_mm: Vec3 = key(_PHANTOM["size_mm"], "strip [length, width, thickness], mm; corner at stage X = Y = 0", _positive3)
+    youngs_modulus_mpa: float = key(_PHANTOM["youngs_modulus_mpa"], "silicone Young's modulus, MPa", _pos)
+    nonuniformity: float = key(_PHANTOM["nonuniformity"], "smooth relative modulus variation", _nonneg)
+    spikes: int = key(_PHANTOM["spikes"], "number of small stiff spots (hand-mixed silicone)", _nonneg)
+    spike_amplitude: float = key(_PHANTOM["spike_amplitude"], "relative height of the spots", _nonneg)
+    probe_radius_mm: float = key(_PHANTOM["probe_radius_mm"], "contact radius of the probe tip, mm", _pos)
+    surface_tilt_deg: Vec2 = key(_PHANTOM["surface_tilt_deg"], "the real surface's tilt [about X, about Y], degrees (not told to the scan)",
+                                 lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees")
+    surface_bow_mm: float = key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm")
+    surface_offset_mm: float = key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm")
+
+
+@dataclass(frozen=True)
+class MapSection:
+    """[map]: the stiffness map built from the samples."""
+
+    spacing_mm: float = key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", _pos)
+    smoothing: float = key(-1.0, "spline smoothing; -1 = from the measured noise",
+                           lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic")
+
+
+@dataclass(frozen=True)
+class DetectSection:
+    """[detect]: the inclusion detector; ``params()`` is maps.DetectParams, whose checks these are."""
+
+    threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
+    candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
+    min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
+    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", _pos)
+    max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos)
+    trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos)
+    background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
+
+    def params(self) -> DetectParams:
+        return DetectParams(**{f.name: getattr(self, f.name) for f in fields(self)})
+
+
+#: (TOML table, Config attribute, section class), in the order ``palpation config`` prints them
+SECTIONS = (("robot", "robot", RobotSection), ("probe", "probe", ProbeSection), ("scan", "scan", ScanSection),
+            ("stage", "stage", StageSection), ("loadcells", "loadcells", LoadCellsSection), ("sim", "sim", SimSection),
+            ("sim.faults", "sim_faults", SimFaultsSection), ("sim.phantom", "sim_phantom", PhantomSection),
+            ("map", "map", MapSection), ("detect", "detect", DetectSection))
+_BY_TABLE = {table: cls for table, _, cls in SECTIONS}
+_ATTR = {table: attr for table, attr, _ in SECTIONS}
 
 #: keys of earlier versions, and where they live now
 MOVED = {("sim", "range_n"): "[loadcells] range_n (the simulated load cells use it too)"}
 
-INCLUSION_KEYS = {
-    "center_mm": Key(None, "inclusion centre [x, y] in stage mm", "vec2"),
-    "diameter_mm": Key(None, "ball diameter, mm", "float", _pos),
-    "depth_mm": Key(None, "surface to top of the ball, mm", "float", _pos),
-}
-
-#: the paper's three balls (stage.sim.phantom's, as config tables)
-PAPER_INCLUSIONS = [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm, "depth_mm": i.depth_mm}
-                    for i in _phantom.PAPER_INCLUSIONS]
+#: [[sim.phantom.inclusions]] tables: stage.sim.phantom.Inclusion's fields
+INCLUSION_DOCS = {"center_mm": ("vec2", "inclusion centre [x, y] in stage mm", None),
+                  "diameter_mm": ("float", "ball diameter, mm", _pos),
+                  "depth_mm": ("float", "surface to top of the ball, mm", _pos)}
 
 _TYPE_NAMES = {"float": "a number", "int": "an integer", "str": "a string", "bool": "true or false",
                "vec2": "a list of 2 numbers", "vec3": "a list of 3 numbers", "limits": "a list of 3 [low, high] pairs"}
 
 
+def keys_of(cls) -> dict[str, Field]:
+    """The config keys of a section class, by name."""
+    return {f.name: f for f in fields(cls)}
+
+
+def _kind(f: Field) -> str:
+    return _KINDS[f.type if isinstance(f.type, str) else f.type.__name__]
+
+
 def _coerce(kind, v):
-    """Return the value in canonical form, or raise TypeError."""
+    """Return the value in canonical (immutable) form, or raise TypeError."""
     num = (int, float)
     if kind == "float":
         if isinstance(v, bool) or not isinstance(v, num):
@@ -230,32 +304,83 @@ def _coerce(kind, v):
         return v
     if kind in ("vec2", "vec3"):
         n = 2 if kind == "vec2" else 3
-        if not isinstance(v, list) or len(v) != n:
+        if not isinstance(v, (list, tuple)) or len(v) != n:
             raise TypeError
-        return [_coerce("float", x) for x in v]
+        return tuple(_coerce("float", x) for x in v)
     if kind == "limits":
-        if not isinstance(v, list) or len(v) != 3:
+        if not isinstance(v, (list, tuple)) or len(v) != 3:
             raise TypeError
-        return [_coerce("vec2", r) for r in v]
+        return tuple(_coerce("vec2", r) for r in v)
     raise TypeError
 
 
-class Config(dict):
-    """Nested dict of sections (``cfg["probe"]["depth_mm"]``) plus ``inclusions``, and the
-    TOML ``text`` and ``source`` it came from."""
+def _plain(v):
+    """A value as TOML and JSON write it (tuples as lists)."""
+    return [_plain(x) for x in v] if isinstance(v, tuple) else v
 
-    text: str = ""
-    source: str = "<defaults>"
 
-    @property
-    def inclusions(self) -> list[dict]:
-        return self["sim.phantom.inclusions"]
+@dataclass(frozen=True)
+class Config:
+    """A validated scan-job configuration: one typed, immutable section per TOML table
+    (``cfg.probe.depth_mm``, ``cfg.sim_phantom.size_mm``), the simulated balls
+    (``cfg.inclusions``), and the TOML ``text`` and ``source`` it came from.
+
+    Build one with ``load``, ``parse`` or ``defaults``; derive a changed one with
+    ``updated``, which runs the same checks and renders its own text.
+    """
+
+    robot: RobotSection = field(default_factory=RobotSection)
+    probe: ProbeSection = field(default_factory=ProbeSection)
+    scan: ScanSection = field(default_factory=ScanSection)
+    stage: StageSection = field(default_factory=StageSection)
+    loadcells: LoadCellsSection = field(default_factory=LoadCellsSection)
+    sim: SimSection = field(default_factory=SimSection)
+    sim_faults: SimFaultsSection = field(default_factory=SimFaultsSection)
+    sim_phantom: PhantomSection = field(default_factory=PhantomSection)
+    map: MapSection = field(default_factory=MapSection)
+    detect: DetectSection = field(default_factory=DetectSection)
+    inclusions: tuple[Inclusion, ...] = _phantom.PAPER_INCLUSIONS
+    source: str = field(default="<defaults>", compare=False)
+    text: str = field(default="", compare=False, repr=False)
+
+    def section(self, table: str):
+        """The section of a TOML table name (``"sim.phantom"``)."""
+        return getattr(self, _ATTR[table])
+
+    def to_dict(self) -> dict:
+        """{table: {key: value}} with lists for vectors, plus ``"sim.phantom.inclusions"``."""
+        out = {table: {k: _plain(v) for k, v in asdict(getattr(self, attr)).items()} for table, attr, _ in SECTIONS}
+        out["sim.phantom.inclusions"] = [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm,
+                                          "depth_mm": i.depth_mm} for i in self.inclusions]
+        return out
+
+    def updated(self, **changes) -> "Config":
+        """A new config with some keys changed, checked as a file would be, e.g.
+        ``cfg.updated(scan={"step_mm": 2.0}, inclusions=[...])``; sections are named by
+        attribute, inclusions are Inclusions or {center_mm, diameter_mm, depth_mm} tables."""
+        data = self.to_dict()
+        for attr, values in changes.items():
+            if attr == "inclusions":
+                data["sim.phantom.inclusions"] = [
+                    {"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm, "depth_mm": i.depth_mm}
+                    if isinstance(i, Inclusion) else dict(i) for i in values]
+                continue
+            table = next((t for t, a, _ in SECTIONS if a == attr), None)
+            if table is None:
+                raise TypeError(f"Config has no section {attr!r}")
+            for k, v in values.items():
+                if k not in data[table]:
+                    raise BadInput(f"{self.source}: [{table}] unknown key '{k}'{_suggest(k, data[table])}")
+                data[table][k] = _plain(_freeze(v))
+        return parse(to_toml(data), f"{self.source} (updated)")
 
     def comparable(self) -> dict:
         """What must be equal for --resume to continue a scan: everything that decides
         the grid, the motion and the readings (not pacing, faults, transport, what to do
         at the force limit, or the post-processing sections)."""
-        out = copy.deepcopy(dict(self))
+        out = self.to_dict()
+        if self.scan.strategy == "adaptive":   # they choose an adaptive scan's points
+            out["scan"]["detect"] = {k: out["detect"][k] for k in ("min_diameter_mm", "candidate_sigma")}
         for sec in ("map", "detect", "sim.faults"):
             out.pop(sec, None)
         out["sim"].pop("time_scale", None)
@@ -267,24 +392,19 @@ class Config(dict):
 
 
 def defaults() -> Config:
-    cfg = Config({sec: {k: copy.deepcopy(key.default) for k, key in keys.items()} for sec, keys in SCHEMA.items()})
-    cfg["sim.phantom.inclusions"] = copy.deepcopy(PAPER_INCLUSIONS)
-    cfg.text = default_toml()
-    return cfg
+    return Config(text=default_toml())
 
 
-def _flatten(data: dict, where: str, prefix="") -> dict[str, dict]:
-    """TOML tables -> {"section.sub": {key: value}}; keeps inclusions as a list."""
+def _flatten(data: dict, prefix="") -> dict[str, dict]:
+    """TOML tables -> {"section.sub": {key: value}}."""
     out: dict[str, dict] = {}
     for k, v in data.items():
         name = f"{prefix}{k}"
         if isinstance(v, dict):
-            sub = _flatten(v, where, name + ".")
-            out.update(sub)
+            out.update(_flatten(v, name + "."))
             out.setdefault(name, {})
         else:
-            sec = prefix[:-1]
-            out.setdefault(sec, {})[k] = v
+            out.setdefault(prefix[:-1], {})[k] = v
     return out
 
 
@@ -300,91 +420,99 @@ def parse(text: str, source: str = "<string>") -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"{source}: not valid TOML: {exc}") from None
-    cfg = defaults()
-    cfg.text = text
-    cfg.source = source
     incl = None
     sim = data.get("sim")
     if isinstance(sim, dict) and isinstance(sim.get("phantom"), dict) and "inclusions" in sim["phantom"]:
         incl = sim["phantom"].pop("inclusions")
-    for sec, values in _flatten(data, source).items():
+    given: dict[str, dict] = {table: {} for table in _BY_TABLE}
+    for sec, values in _flatten(data).items():
         if sec == "":
             for k in values:
                 raise BadInput(f"{source}: key '{k}' is outside any section; put it under [robot], [probe], [scan], ...")
-        if sec not in SCHEMA:
-            if not values and any(s.startswith(sec + ".") for s in SCHEMA):
+        if sec not in _BY_TABLE:
+            if not values and any(s.startswith(sec + ".") for s in _BY_TABLE):
                 continue
-            raise BadInput(f"{source}: unknown section [{sec}]{_suggest(sec, SCHEMA)}")
+            raise BadInput(f"{source}: unknown section [{sec}]{_suggest(sec, _BY_TABLE)}")
+        known = keys_of(_BY_TABLE[sec])
         for k, v in values.items():
-            if k not in SCHEMA[sec]:
+            if k not in known:
                 if (sec, k) in MOVED:
                     raise BadInput(f"{source}: [{sec}] {k} has moved: set it as {MOVED[sec, k]}")
-                raise BadInput(f"{source}: [{sec}] unknown key '{k}'{_suggest(k, SCHEMA[sec])}")
-            cfg[sec][k] = _check_value(source, f"[{sec}] {k}", SCHEMA[sec][k], v)
+                raise BadInput(f"{source}: [{sec}] unknown key '{k}'{_suggest(k, known)}")
+            f = known[k]
+            given[sec][k] = _check_value(source, f"[{sec}] {k}", _kind(f), v, f.metadata["check"], f.metadata["choices"])
+    sections = {_ATTR[table]: _BY_TABLE[table](**values) for table, values in given.items()}
     if incl is not None:
-        if not isinstance(incl, list) or not all(isinstance(t, dict) for t in incl):
-            raise BadInput(f"{source}: sim.phantom.inclusions must be [[sim.phantom.inclusions]] tables")
-        out = []
-        for i, t in enumerate(incl):
-            where = f"[[sim.phantom.inclusions]] #{i + 1}"
-            for k in t:
-                if k not in INCLUSION_KEYS:
-                    raise BadInput(f"{source}: {where} unknown key '{k}'{_suggest(k, INCLUSION_KEYS)}")
-            for k in INCLUSION_KEYS:
-                if k not in t:
-                    raise BadInput(f"{source}: {where} is missing '{k}'")
-            out.append({k: _check_value(source, f"{where} {k}", INCLUSION_KEYS[k], t[k]) for k in INCLUSION_KEYS})
-        cfg["sim.phantom.inclusions"] = out
+        sections["inclusions"] = _parse_inclusions(source, incl)
+    cfg = Config(**sections, source=source, text=text)
     _cross_checks(cfg, source)
     return cfg
 
 
-def _check_value(source, where, key: Key, v):
+def _parse_inclusions(source, incl) -> tuple[Inclusion, ...]:
+    if not isinstance(incl, list) or not all(isinstance(t, dict) for t in incl):
+        raise BadInput(f"{source}: sim.phantom.inclusions must be [[sim.phantom.inclusions]] tables")
+    out = []
+    for i, t in enumerate(incl):
+        where = f"[[sim.phantom.inclusions]] #{i + 1}"
+        for k in t:
+            if k not in INCLUSION_DOCS:
+                raise BadInput(f"{source}: {where} unknown key '{k}'{_suggest(k, INCLUSION_DOCS)}")
+        for k in INCLUSION_DOCS:
+            if k not in t:
+                raise BadInput(f"{source}: {where} is missing '{k}'")
+        out.append(Inclusion(**{k: _check_value(source, f"{where} {k}", kind, t[k], check)
+                                for k, (kind, _, check) in INCLUSION_DOCS.items()}))
+    return tuple(out)
+
+
+def _check_value(source, where, kind, v, check=None, choices=()):
     try:
-        v = _coerce(key.kind, v)
+        v = _coerce(kind, v)
     except TypeError:
-        raise BadInput(f"{source}: {where} must be {_TYPE_NAMES[key.kind]}, got {v!r}") from None
-    if key.choices and v not in key.choices:
-        raise BadInput(f"{source}: {where} must be one of {', '.join(map(repr, key.choices))}, got {v!r}")
-    if key.check:
-        msg = key.check(v)
+        raise BadInput(f"{source}: {where} must be {_TYPE_NAMES[kind]}, got {v!r}") from None
+    if choices and v not in choices:
+        raise BadInput(f"{source}: {where} must be one of {', '.join(map(repr, choices))}, got {v!r}")
+    if check:
+        msg = check(v)
         if msg:
-            raise BadInput(f"{source}: {where} {msg} (got {v!r})")
+            raise BadInput(f"{source}: {where} {msg} (got {_plain(v)!r})")
     return v
 
 
 def _cross_checks(cfg: Config, source: str):
-    r = cfg["robot"]
-    try:   # the robot's own checks (tubes, r pi < L)
-        RobotParams(r["length_mm"], r["pitch_radius_mm"], r["youngs_modulus_mpa"], r["tube_outer_mm"],
-                    r["tube_inner_mm"], r["kappa"], math.radians(r["theta_c_deg"]))
+    """The checks that span keys; the domain objects make their own (RobotParams, DetectParams)."""
+    try:
+        cfg.robot.params()
     except ValueError as exc:
         raise BadInput(f"{source}: [robot] {exc}") from None
-    p = cfg["probe"]
-    n, t = p["surface_normal"], p["surface_tangent"]
+    p = cfg.probe
+    n, t = p.surface_normal, p.surface_tangent
     cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
     if math.hypot(*cross) <= 1e-6 * math.hypot(*n) * math.hypot(*t):
-        raise BadInput(f"{source}: [probe] surface_tangent {t} is parallel to surface_normal {n}; give a tangent in the surface plane")
-    for key in ("contact_force_n", "free_force_n"):
-        if p[key] >= p["max_force_n"]:
-            raise BadInput(f"{source}: [probe] {key} = {p[key]:g} N must be below max_force_n = {p['max_force_n']:g} N "
+        raise BadInput(f"{source}: [probe] surface_tangent {list(t)} is parallel to surface_normal {list(n)}; "
+                       "give a tangent in the surface plane")
+    for name in ("contact_force_n", "free_force_n"):
+        if getattr(p, name) >= p.max_force_n:
+            raise BadInput(f"{source}: [probe] {name} = {getattr(p, name):g} N must be below max_force_n = {p.max_force_n:g} N "
                            "(the force limit would stop the probe before it could tell)")
-    for st, lc in (("stage", "grbl"), ("loadcells", "lc3")):
-        if cfg[st]["driver"] == lc and not cfg[st]["port"]:
-            raise BadInput(f"{source}: [{st}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
-    try:   # the detector's own checks
-        DetectParams(**cfg["detect"])
+    for table, lc in (("stage", "grbl"), ("loadcells", "lc3")):
+        sec = cfg.section(table)
+        if sec.driver == lc and not sec.port:
+            raise BadInput(f"{source}: [{table}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
+    try:
+        cfg.detect.params()
     except ValueError as exc:
         raise BadInput(f"{source}: [detect] {exc}") from None
-    size = cfg["sim.phantom"]["size_mm"]
+    size = cfg.sim_phantom.size_mm
     for i, inc in enumerate(cfg.inclusions):
-        x, y = inc["center_mm"]
+        x, y = inc.center_mm
         where = f"[[sim.phantom.inclusions]] #{i + 1}"
         if not (0 <= x <= size[0] and 0 <= y <= size[1]):
-            raise BadInput(f"{source}: {where} center_mm {inc['center_mm']} is outside the {size[0]:g} x {size[1]:g} mm phantom "
+            raise BadInput(f"{source}: {where} center_mm {list(inc.center_mm)} is outside the {size[0]:g} x {size[1]:g} mm phantom "
                            "([sim.phantom] size_mm; the strip's corner is at X = Y = 0)")
-        if inc["depth_mm"] + inc["diameter_mm"] > size[2]:
-            raise BadInput(f"{source}: {where} depth_mm + diameter_mm = {inc['depth_mm'] + inc['diameter_mm']:g} mm exceeds "
+        if inc.depth_mm + inc.diameter_mm > size[2]:
+            raise BadInput(f"{source}: {where} depth_mm + diameter_mm = {inc.depth_mm + inc.diameter_mm:g} mm exceeds "
                            f"the phantom thickness {size[2]:g} mm ([sim.phantom] size_mm)")
 
 
@@ -419,29 +547,27 @@ def _toml_value(v) -> str:
 
 
 def to_toml(cfg: dict, comments: bool = True) -> str:
-    """Render a config dict as TOML (with each key's documentation as a comment)."""
+    """Render ``Config.to_dict()`` as TOML (with each key's documentation as a comment)."""
     lines = ["# palpation scan configuration. Every key is optional; these are the defaults",
              "# (the paper's setup). Units: mm, N, s, MPa; angles in degrees where a key ends _deg.", ""] if comments else []
-    for sec, keys in SCHEMA.items():
-        lines.append(f"[{sec}]")
-        for k, key in keys.items():
-            val = _toml_value(cfg[sec][k])
+    for table, _, cls in SECTIONS:
+        lines.append(f"[{table}]")
+        for k, f in keys_of(cls).items():
+            val = _toml_value(_plain(cfg[table][k]))
             if comments:
-                choices = f" ({' | '.join(key.choices)})" if key.choices else ""
-                lines.append(f"{k + ' = ' + val:<44} # {key.doc}{choices}")
+                choices = f" ({' | '.join(f.metadata['choices'])})" if f.metadata["choices"] else ""
+                lines.append(f"{k + ' = ' + val:<44} # {f.metadata['doc']}{choices}")
             else:
                 lines.append(f"{k} = {val}")
         lines.append("")
-        if sec == "sim.phantom":
+        if table == "sim.phantom":
             for inc in cfg["sim.phantom.inclusions"]:
                 lines.append("[[sim.phantom.inclusions]]" + ("   # a rigid ball: centre [x, y] mm, diameter mm, depth mm (surface to top)" if comments else ""))
-                for k in INCLUSION_KEYS:
-                    lines.append(f"{k} = {_toml_value(inc[k])}")
+                for k in INCLUSION_DOCS:
+                    lines.append(f"{k} = {_toml_value(_plain(inc[k]))}")
                 lines.append("")
     return "\n".join(lines)
 
 
 def default_toml() -> str:
-    base = {sec: {k: key.default for k, key in keys.items()} for sec, keys in SCHEMA.items()}
-    base["sim.phantom.inclusions"] = PAPER_INCLUSIONS
-    return to_toml(base)
+    return to_toml(Config().to_dict())

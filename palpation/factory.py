@@ -7,7 +7,7 @@ import numpy as np
 
 import estimator as est
 import stage
-from stage.sim.phantom import Inclusion, Phantom
+from stage.sim.phantom import Phantom
 from stage.sim.rig import LoadCellModel, SimRig
 
 from .config import Config
@@ -15,23 +15,18 @@ from .errors import BadInput
 
 
 def robot_params(cfg: Config) -> est.RobotParams:
-    r = cfg["robot"]
     try:
-        return est.RobotParams.from_tubes(r["length_mm"], r["pitch_radius_mm"], r["youngs_modulus_mpa"],
-                                          r["tube_outer_mm"], r["tube_inner_mm"], r["kappa"],
-                                          math.radians(r["theta_c_deg"]))
+        return cfg.robot.params()
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [robot] {exc}") from None
 
 
 def probe_psi(cfg: Config) -> np.ndarray:
-    p = cfg["probe"]
-    return np.radians([p["theta_l_deg"], p["delta_deg"]])
+    return np.radians([cfg.probe.theta_l_deg, cfg.probe.delta_deg])
 
 
 def contact_prior(cfg: Config) -> est.ContactPrior:
-    p = cfg["probe"]
-    return est.ContactPrior.point_contact(p["surface_normal"], p["surface_tangent"])
+    return est.ContactPrior.point_contact(cfg.probe.surface_normal, cfg.probe.surface_tangent)
 
 
 def check_sensible(cfg: Config) -> None:
@@ -44,14 +39,13 @@ def check_sensible(cfg: Config) -> None:
 
 
 def build_phantom(cfg: Config) -> Phantom:
-    ph = cfg["sim.phantom"]
-    incs = tuple(Inclusion(tuple(i["center_mm"]), i["diameter_mm"], i["depth_mm"]) for i in cfg.inclusions)
+    ph = cfg.sim_phantom
     try:
-        return Phantom(size_mm=tuple(ph["size_mm"]), youngs_modulus_mpa=ph["youngs_modulus_mpa"],
-                       nonuniformity=ph["nonuniformity"], spikes=ph["spikes"],
-                       spike_amplitude=ph["spike_amplitude"], inclusions=incs, seed=cfg["sim"]["seed"],
-                       probe_radius_mm=ph["probe_radius_mm"], surface_tilt_deg=tuple(ph["surface_tilt_deg"]),
-                       surface_bow_mm=ph["surface_bow_mm"])
+        return Phantom(size_mm=tuple(ph.size_mm), youngs_modulus_mpa=ph.youngs_modulus_mpa,
+                       nonuniformity=ph.nonuniformity, spikes=ph.spikes,
+                       spike_amplitude=ph.spike_amplitude, inclusions=cfg.inclusions, seed=cfg.sim.seed,
+                       probe_radius_mm=ph.probe_radius_mm, surface_tilt_deg=tuple(ph.surface_tilt_deg),
+                       surface_bow_mm=ph.surface_bow_mm)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim.phantom] {exc}") from None
 
@@ -59,54 +53,49 @@ def build_phantom(cfg: Config) -> Phantom:
 def build_rig(cfg: Config, psi=None, sample=None) -> SimRig:
     """The simulated rig of a config (at its probing configuration, or ``psi``; on its
     phantom, or on ``sample``)."""
-    s = cfg["sim"]
+    s = cfg.sim
     nominal = robot_params(cfg)
-    actual = nominal.replace(youngs_modulus_mpa=nominal.youngs_modulus_mpa * s["stiffness_scale"],
-                             kappa=nominal.kappa + s["kappa_offset"],
-                             theta_c=nominal.theta_c + math.radians(s["theta_c_offset_deg"]))
-    lc = LoadCellModel(noise_n=s["loadcell_noise_n"], friction_n=s["friction_n"], preload_n=s["preload_n"],
-                       range_n=cfg["loadcells"]["range_n"], gains=tuple(s["loadcell_gains"]))
-    z0 = cfg["scan"]["surface_z_mm"] - cfg["scan"]["safe_z_mm"]
+    actual = nominal.replace(youngs_modulus_mpa=nominal.youngs_modulus_mpa * s.stiffness_scale,
+                             kappa=nominal.kappa + s.kappa_offset,
+                             theta_c=nominal.theta_c + math.radians(s.theta_c_offset_deg))
+    lc = LoadCellModel(noise_n=s.loadcell_noise_n, friction_n=s.friction_n, preload_n=s.preload_n,
+                       range_n=cfg.loadcells.range_n, gains=tuple(s.loadcell_gains))
+    z0 = cfg.scan.surface_z_mm - cfg.scan.safe_z_mm
     try:
         rig = SimRig(build_phantom(cfg) if sample is None else sample, probe_psi(cfg) if psi is None else psi,
-                     cfg["probe"]["surface_normal"], cfg["probe"]["surface_tangent"],
-                     cfg["scan"]["surface_z_mm"] + (cfg["sim.phantom"]["surface_offset_mm"] if sample is None else 0.0),
+                     cfg.probe.surface_normal, cfg.probe.surface_tangent,
+                     cfg.scan.surface_z_mm + (cfg.sim_phantom.surface_offset_mm if sample is None else 0.0),
                      nominal=nominal,
-                     actual=actual, loadcells=lc, seed=s["seed"])
+                     actual=actual, loadcells=lc, seed=s.seed)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim] robot mismatch: {exc}") from None
-    rig.moved([cfg["scan"]["x_mm"][0], cfg["scan"]["y_mm"][0], z0])
+    rig.moved([cfg.scan.x_mm[0], cfg.scan.y_mm[0], z0])
     return rig
 
 
-def _faults(cfg):
-    f = cfg["sim.faults"]
-    return {k: v for k, v in f.items() if v >= 0 and k != "loadcell_fail_after_reads"}
-
-
 def make_stage(cfg: Config, rig: SimRig | None):
-    s = cfg["stage"]
-    common = dict(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], home=s["home"],
-                  timeout_s=s["timeout_s"], tolerance_mm=s["tolerance_mm"], poll_s=s["poll_s"])
-    if s["driver"] == "grbl":
-        return stage.GrblStage(s["port"], s["baudrate"], **common)
-    return stage.SimStage(s["port"] or "sim", s["baudrate"], **common, sim_rig=rig,
-                          sim_time_scale=cfg["sim"]["time_scale"], sim_faults=_faults(cfg))
+    s = cfg.stage
+    common = dict(limits_mm=s.limits_mm, feed_mm_min=s.feed_mm_min, home=s.home,
+                  timeout_s=s.timeout_s, tolerance_mm=s.tolerance_mm, poll_s=s.poll_s)
+    if s.driver == "grbl":
+        return stage.GrblStage(s.port, s.baudrate, **common)
+    return stage.SimStage(s.port or "sim", s.baudrate, **common, sim_rig=rig,
+                          sim_time_scale=cfg.sim.time_scale, sim_faults=cfg.sim_faults.stage_faults())
 
 
 def make_loadcells(cfg: Config, rig: SimRig | None):
-    lc = cfg["loadcells"]
-    if lc["driver"] == "lc3":
-        return stage.Lc3LoadCells(lc["port"], lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"],
-                                  range_n=lc["range_n"])
-    n = cfg["sim.faults"]["loadcell_fail_after_reads"]
-    return stage.SimLoadCells(lc["port"] or "sim", lc["baudrate"], timeout_s=lc["timeout_s"], gains=lc["gains"],
-                              range_n=lc["range_n"], sim_rig=rig, sim_time_scale=cfg["sim"]["time_scale"],
+    lc = cfg.loadcells
+    if lc.driver == "lc3":
+        return stage.Lc3LoadCells(lc.port, lc.baudrate, timeout_s=lc.timeout_s, gains=lc.gains,
+                                  range_n=lc.range_n)
+    n = cfg.sim_faults.loadcell_fail_after_reads
+    return stage.SimLoadCells(lc.port or "sim", lc.baudrate, timeout_s=lc.timeout_s, gains=lc.gains,
+                              range_n=lc.range_n, sim_rig=rig, sim_time_scale=cfg.sim.time_scale,
                               sim_fail_after_reads=None if n < 0 else n)
 
 
 def uses_sim(cfg: Config) -> bool:
-    return cfg["stage"]["driver"] == "sim" or cfg["loadcells"]["driver"] == "sim"
+    return cfg.stage.driver == "sim" or cfg.loadcells.driver == "sim"
 
 
 def pricing_devices(cfg: Config, motion):
@@ -115,10 +104,10 @@ def pricing_devices(cfg: Config, motion):
     when it is simulated, else a flat uniform sample at ``surface_z_mm``. No faults."""
     from stage.sim.phantom import UniformSample
     rig = build_rig(cfg, sample=None if uses_sim(cfg) else UniformSample())
-    s = cfg["stage"]
-    st = stage.SimStage(limits_mm=s["limits_mm"], feed_mm_min=s["feed_mm_min"], motion=motion, poll_s=s["poll_s"],
+    s = cfg.stage
+    st = stage.SimStage(limits_mm=s.limits_mm, feed_mm_min=s.feed_mm_min, motion=motion, poll_s=s.poll_s,
                         sim_rig=rig)
-    lc = stage.SimLoadCells(gains=cfg["loadcells"]["gains"], range_n=cfg["loadcells"]["range_n"], sim_rig=rig)
+    lc = stage.SimLoadCells(gains=cfg.loadcells.gains, range_n=cfg.loadcells.range_n, sim_rig=rig)
     return st, lc
 
 

@@ -64,6 +64,11 @@ class Plan(abc.ABC):
     def candidate_points(self) -> np.ndarray:
         """(n, 2) positions the plan may visit (for limit checks and preallocation)."""
 
+    @property
+    def max_probes(self) -> int:
+        """The most points the plan probes."""
+        return len(self.candidate_points())
+
 
 class GridPlan(Plan):
     """A regular grid over x_mm x y_mm at step_mm, serpentine (boustrophedon along X) or raster.

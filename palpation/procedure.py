@@ -95,14 +95,14 @@ class ProbeSettings:
 
     @classmethod
     def from_config(cls, cfg) -> "ProbeSettings":
-        p, s = cfg["probe"], cfg["scan"]
-        return cls(surface=p["surface"], surface_z_mm=s["surface_z_mm"], safe_z_mm=s["safe_z_mm"],
-                   depth_mm=p["depth_mm"], depth_steps=p["depth_steps"] if p["surface"] == "search" else 1,
-                   samples=p["samples"], settle_s=p["settle_s"], max_force_n=p["max_force_n"],
-                   contact_force_n=p["contact_force_n"], search_range_mm=p["search_range_mm"],
-                   approach_margin_mm=p["approach_margin_mm"], feed_mm_min=cfg["stage"]["feed_mm_min"],
-                   approach_feed_mm_min=p["approach_feed_mm_min"], baseline=p["baseline"],
-                   free_force_n=p["free_force_n"], z_limits_mm=tuple(cfg["stage"]["limits_mm"][2]))
+        p, s = cfg.probe, cfg.scan
+        return cls(surface=p.surface, surface_z_mm=s.surface_z_mm, safe_z_mm=s.safe_z_mm,
+                   depth_mm=p.depth_mm, depth_steps=p.depth_steps if p.surface == "search" else 1,
+                   samples=p.samples, settle_s=p.settle_s, max_force_n=p.max_force_n,
+                   contact_force_n=p.contact_force_n, search_range_mm=p.search_range_mm,
+                   approach_margin_mm=p.approach_margin_mm, feed_mm_min=cfg.stage.feed_mm_min,
+                   approach_feed_mm_min=p.approach_feed_mm_min, baseline=p.baseline,
+                   free_force_n=p.free_force_n, z_limits_mm=tuple(cfg.stage.limits_mm[2]))
 
 
 # -- steps ------------------------------------------------------------------------------

@@ -35,7 +35,8 @@ from . import config as config_mod
 from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
-from .plan import GridPlan, Levels, check_limits
+from .adaptive import AdaptivePlan
+from .plan import GridPlan, Levels, Plan, check_limits
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
 
@@ -60,11 +61,18 @@ class ScanResult:
     recoveries: dict | None = None   # per device: what its serial line needed (re-asks, re-sends, ...)
 
 
-def make_plan(cfg) -> tuple[GridPlan, Levels]:
-    s, p = cfg["scan"], cfg["probe"]
-    plan = GridPlan(s["x_mm"], s["y_mm"], s["step_mm"], s["order"])
-    return plan, Levels(s["surface_z_mm"], s["safe_z_mm"], p["depth_mm"],
-                        p["search_range_mm"] if p["surface"] == "search" else 0.0)
+def make_plan(cfg) -> tuple[Plan, Levels]:
+    """The scan's plan (a raster ``GridPlan`` or an ``AdaptivePlan`` over its lattice) and Z levels."""
+    s, p = cfg.scan, cfg.probe
+    if s.strategy == "adaptive":
+        from .adaptive import auto_coarse_step
+        plan = AdaptivePlan(s.x_mm, s.y_mm, s.step_mm, budget=s.budget, confidence=s.confidence,
+                            coarse_step_mm=s.coarse_step_mm or auto_coarse_step(cfg.detect.min_diameter_mm, s.step_mm),
+                            level_sigma=cfg.detect.candidate_sigma)
+    else:
+        plan = GridPlan(s.x_mm, s.y_mm, s.step_mm, s.order)
+    return plan, Levels(s.surface_z_mm, s.safe_z_mm, p.depth_mm,
+                        p.search_range_mm if p.surface == "search" else 0.0)
 
 
 def validate_job(cfg, stage_limits):
@@ -72,11 +80,11 @@ def validate_job(cfg, stage_limits):
     included, so that nothing fails after the scan); BadInput otherwise."""
     try:
         plan, levels = make_plan(cfg)
-        s = cfg["scan"]
-        maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]), min(cfg["map"]["spacing_mm"], s["step_mm"]), s["step_mm"])
+        s = cfg.scan
+        maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm), min(cfg.map.spacing_mm, s.step_mm), s.step_mm)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
-    st, lc = cfg["stage"]["driver"], cfg["loadcells"]["driver"]
+    st, lc = cfg.stage.driver, cfg.loadcells.driver
     if (st == "sim") != (lc == "sim"):
         raise BadInput(f"{cfg.source}: [stage] driver = '{st}' with [loadcells] driver = '{lc}': simulated load "
                        "cells can only read the simulated stage; set both to sim, or both to real devices")
@@ -84,14 +92,14 @@ def validate_job(cfg, stage_limits):
         check_limits(plan, levels, stage_limits)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
-    p = cfg["probe"]
-    if p["surface"] == "search":
+    p = cfg.probe
+    if p.surface == "search":
         # the ramp reads the load cells once a poll period: the depth must hold its steps
-        readings = p["depth_mm"] / (p["approach_feed_mm_min"] / 60.0 * cfg["stage"]["poll_s"])
-        if readings < p["depth_steps"]:
-            raise BadInput(f"{cfg.source}: [probe] depth_steps = {p['depth_steps']} but the ramp takes about "
-                           f"{int(readings)} readings over depth_mm = {p['depth_mm']:g} mm at approach_feed_mm_min = "
-                           f"{p['approach_feed_mm_min']:g} ([stage] poll_s = {cfg['stage']['poll_s']:g} s): use at most "
+        readings = p.depth_mm / (p.approach_feed_mm_min / 60.0 * cfg.stage.poll_s)
+        if readings < p.depth_steps:
+            raise BadInput(f"{cfg.source}: [probe] depth_steps = {p.depth_steps} but the ramp takes about "
+                           f"{int(readings)} readings over depth_mm = {p.depth_mm:g} mm at approach_feed_mm_min = "
+                           f"{p.approach_feed_mm_min:g} ([stage] poll_s = {cfg.stage.poll_s:g} s): use at most "
                            f"{max(2, int(readings))} depth steps, a slower approach or a deeper indentation")
     check_sensible(cfg)
     return plan, levels
@@ -226,16 +234,20 @@ class Pricing:
 PRICE_POINTS = 200
 
 
-def price(cfg, motion=None, *, points: int | None = None) -> Pricing:
+def price(cfg, motion=None, *, points: int | None = None, path=None) -> Pricing:
     """Run the plan's procedures on a simulated rig (``factory.pricing_devices``) and add
     up the time with the stage's motion model ``motion`` (default: the config's stage's).
 
-    The first ``PRICE_POINTS`` points (or ``points``) are executed; the rest of a longer
-    plan cost the mean probing time of those points plus their exact travel between grid
-    points at travel height.
+    ``path`` (k, 2) mm: the points in visiting order (default: a raster's points; an
+    adaptive plan's coarse pass). The first ``PRICE_POINTS`` points (or ``points``) are
+    executed; the rest of a longer path cost the mean probing time of those points plus
+    their exact travel between points at travel height.
     """
     from .factory import make_stage
     plan, levels = make_plan(cfg)
+    if path is None:
+        path = plan.grid.points[plan.coarse] if isinstance(plan, AdaptivePlan) else plan.points
+    path = np.asarray(path, float).reshape(-1, 2)
     if motion is None:
         motion = make_stage(cfg, None).motion
     stage, loadcells = pricing_devices(cfg, motion)
@@ -244,11 +256,11 @@ def price(cfg, motion=None, *, points: int | None = None) -> Pricing:
     ex = Executor(stage, loadcells, ctx.sensor, clock=lambda: stage.elapsed_s + loadcells.elapsed_s)
     stage.connect()
     loadcells.connect()
-    n = len(plan)
+    n = len(path)
     m = min(n, PRICE_POINTS if points is None else int(points))
     procedure = PROCEDURES[settings.surface]
     ex.run(_steps(Move(z=levels.travel, feed=settings.feed_mm_min, kind="start")))
-    for x, y in plan.points[:m]:
+    for x, y in path[:m]:
         res = ex.run(procedure(float(x), float(y), ctx))
         ctx.predictor.add(float(x), float(y), res.surface_z)
     moving = sum(v for k, v in ex.spent.items() if k not in ("read", "dwell"))
@@ -256,10 +268,10 @@ def price(cfg, motion=None, *, points: int | None = None) -> Pricing:
     length = stage.path_mm
     if m < n:
         travel = ex.spent.get("travel", 0.0)
-        xy_prefix = float(np.sum(np.linalg.norm(np.diff(plan.points[:m], axis=0), axis=1)))
+        xy_prefix = float(np.sum(np.linalg.norm(np.diff(path[:m], axis=0), axis=1)))
         probe_s, probe_motion_s = (total - travel) / m, (moving - travel) / m
         probe_path = (length - xy_prefix) / m
-        rest = plan.points[m - 1:]
+        rest = path[m - 1:]
         z = np.full((len(rest) - 1, 1), levels.travel)
         starts, ends = np.hstack([rest[:-1], z]), np.hstack([rest[1:], z])
         t_rest = float(np.sum(motion.move_times(starts, ends, settings.feed_mm_min)))
@@ -277,7 +289,7 @@ def _steps(*steps):
 
 def _context(cfg, settings: ProbeSettings, loadcells) -> PointContext:
     sensor = ForceSensor(probe_psi(cfg), robot_params(cfg), contact_prior(cfg))
-    return PointContext(settings, sensor, SurfacePredictor(cfg["scan"]["step_mm"], settings), loadcells.saturated)
+    return PointContext(settings, sensor, SurfacePredictor(cfg.scan.step_mm, settings), loadcells.saturated)
 
 
 # -- the scan -------------------------------------------------------------------------
@@ -363,9 +375,9 @@ def _check_room(cfg, out: Path, plan: GridPlan, depth_steps: int, resume: bool):
     file-size limit) cannot hold: the map phase writes a copy of the file with both
     maps (counted uncompressed: an upper bound) beside the file itself."""
     rows = scanfile.estimated_size(len(plan), depth_steps, len(cfg.text.encode()))
-    s = cfg["scan"]
-    ny, nx = maps.stiffness.map_shape(np.array(s["x_mm"]), np.array(s["y_mm"]),
-                                      min(cfg["map"]["spacing_mm"], s["step_mm"]), s["step_mm"])
+    s = cfg.scan
+    ny, nx = maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm),
+                                      min(cfg.map.spacing_mm, s.step_mm), s.step_mm)
     copy = rows + 2 * 8 * (nx * ny + nx + ny) + 2 * 64 * 1024 + 256 * 1024   # as store_results asks
     new = (0 if resume else rows) + copy
     try:
@@ -378,10 +390,10 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps
     if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
         scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text)
         return
-    sim = rig.phantom.to_dict() if rig is not None and cfg["stage"]["driver"] == "sim" else None
+    sim = rig.phantom.to_dict() if rig is not None and cfg.stage.driver == "sim" else None
     try:
         scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
-                        sim=sim, extra={"surface_normal": cfg["probe"]["surface_normal"]}, depth_steps=depth_steps)
+                        sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps)
     except OSError as exc:
         raise BadInput(f"{out}: cannot create the scan file: {exc.strerror or exc}") from None
 
@@ -401,27 +413,29 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
     (``maps.scattered``) in the surface's coordinates."""
     if scattered:
         return _scattered_results(samples, cfg)
+    if cfg.scan.strategy == "adaptive":
+        return _adaptive_results(samples, cfg)
     u = samples.usable
     m = found = height = None
     # a map never coarser than its samples (a fine scan step refines the default spacing)
-    spacing = min(cfg["map"]["spacing_mm"], cfg["scan"]["step_mm"])
+    spacing = min(cfg.map.spacing_mm, cfg.scan.step_mm)
     if u.sum() >= 4:
-        smoothing = None if cfg["map"]["smoothing"] < 0 else cfg["map"]["smoothing"]
+        smoothing = None if cfg.map.smoothing < 0 else cfg.map.smoothing
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing,
-                           smoothing=smoothing, step_mm=cfg["scan"]["step_mm"])
+                           smoothing=smoothing, step_mm=cfg.scan.step_mm)
         if min(m.stiffness.shape) == 1:     # a single row or column: a 1-D map, nothing to detect in
             m.metadata["detection"] = ("none: a one-row (or one-column) scan gives a profile; detection needs a "
                                        "field of at least 7 x 7 points")
         else:
             try:
-                found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
+                found = maps.detect_inclusions(m, cfg.detect.params(),
                                                samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
             except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
                 m.metadata["detection"] = f"none: {exc}"
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
             height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
-                                    spacing_mm=spacing, step_mm=cfg["scan"]["step_mm"])
+                                    spacing_mm=spacing, step_mm=cfg.scan.step_mm)
     return m, found, height
 
 
@@ -434,13 +448,13 @@ def _scattered_results(samples: scanfile.Samples, cfg):
     # (the map's cost grows with pixels x points), on a step that divides the 1 mm at
     # which the detector reads it
     h = nearest_spacing(np.column_stack([samples.x[u], samples.y[u]])) if u.sum() >= 2 else 1.0
-    spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg["map"]["spacing_mm"], h / 10), 1.0)),
+    spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg.map.spacing_mm, h / 10), 1.0)),
                    1.0)
-    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg["map"]["spacing_mm"])}
+    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg.map.spacing_mm)}
     if u.sum() >= 4:
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the probes themselves
-            found = maps.detect_inclusions(m, maps.DetectParams(**cfg["detect"]),
+            found = maps.detect_inclusions(m, cfg.detect.params(),
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
@@ -448,6 +462,34 @@ def _scattered_results(samples: scanfile.Samples, cfg):
     if z.sum() >= 4:
         height = build_scattered_map(samples.x[z], samples.y[z], samples.surface_z[z], spacing_mm=spacing,
                                      std=False, metadata=meta)
+    return m, found, height
+
+
+def _adaptive_results(samples: scanfile.Samples, cfg):
+    """An adaptive scan's maps: Gaussian-process posteriors on the raster's map grid (the
+    stiffness's standard deviation beside it), detections found on the posterior map and
+    fitted to the probes."""
+    from maps.scattered import build_scattered_map
+    from maps.stiffness import _axis
+
+    s = cfg.scan
+    spacing = min(cfg.map.spacing_mm, s.step_mm)
+    grid = (_axis(s.x_mm[0], s.x_mm[1], spacing), _axis(s.y_mm[0], s.y_mm[1], spacing))
+    meta = {"strategy": "adaptive", "probes": int(samples.done.sum()), "lattice_points": int(len(samples.x))}
+    u = samples.usable
+    m = found = height = None
+    if u.sum() >= 4:
+        m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, grid=grid,
+                                margin_mm=s.step_mm, metadata=meta)
+        try:
+            found = maps.detect_inclusions(m, cfg.detect.params(),
+                                           scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
+        except ValueError as exc:
+            m.metadata["detection"] = f"none: {exc}"
+    z = u & np.isfinite(samples.surface_z)
+    if z.sum() >= 4:
+        height = build_scattered_map(samples.x[z], samples.y[z], samples.surface_z[z], spacing_mm=spacing, grid=grid,
+                                     margin_mm=s.step_mm, std=False, metadata=meta)
     return m, found, height
 
 
@@ -476,7 +518,7 @@ def _main_thread():
 def _diagnose(s: scanfile.Samples, cfg) -> str:
     """The likeliest reason why the finished points are unusable."""
     done = s.done
-    p = cfg["probe"]
+    p = cfg.probe
     counts = {bit: int(((s.flags & bit) != 0)[done].sum())
               for bit in (scanfile.NO_CONTACT, scanfile.UNFIT, scanfile.SATURATED, scanfile.FORCE_LIMIT)}
     bit = max(counts, key=counts.get)
@@ -484,23 +526,23 @@ def _diagnose(s: scanfile.Samples, cfg) -> str:
     if bit == scanfile.NO_CONTACT:
         sel = done & ((s.flags & scanfile.NO_CONTACT) != 0)
         felt = float(np.nanmedian(s.normal_force[sel])) if np.isfinite(s.normal_force[sel]).any() else 0.0
-        if p["surface"] == "search" and felt > 0.5 * p["contact_force_n"]:
+        if p.surface == "search" and felt > 0.5 * p.contact_force_n:
             return (f"the probe met no surface at {n} of them by the contact threshold, though the force rose to "
-                    f"{felt:.3f} N (median): [probe] contact_force_n = {p['contact_force_n']:g} N is too high for "
+                    f"{felt:.3f} N (median): [probe] contact_force_n = {p.contact_force_n:g} N is too high for "
                     f"this sample")
-        where = (f"[probe] search_range_mm = {p['search_range_mm']:g} mm past it"
-                 if p["surface"] == "search" else "[probe] surface = \"search\" finds it at each point")
-        return (f"the probe met no surface at {n} of them: check [scan] surface_z_mm = {cfg['scan']['surface_z_mm']:g} "
+        where = (f"[probe] search_range_mm = {p.search_range_mm:g} mm past it"
+                 if p.surface == "search" else "[probe] surface = \"search\" finds it at each point")
+        return (f"the probe met no surface at {n} of them: check [scan] surface_z_mm = {cfg.scan.surface_z_mm:g} "
                 f"(the stage Z where the probe touches the sample), {where}, and that [scan] x_mm/y_mm lie on the sample")
     if bit == scanfile.UNFIT:
         return (f"the force-depth points gave no line at {n} of them (too few readings, a gap, or no rise over "
-                f"depth_mm): check [probe] depth_mm = {p['depth_mm']:g} mm, depth_steps = {p['depth_steps']}, "
-                f"approach_feed_mm_min = {p['approach_feed_mm_min']:g}, and the serial lines")
+                f"depth_mm): check [probe] depth_mm = {p.depth_mm:g} mm, depth_steps = {p.depth_steps}, "
+                f"approach_feed_mm_min = {p.approach_feed_mm_min:g}, and the serial lines")
     if bit == scanfile.SATURATED:
         return (f"a load cell was at full scale at {n} of them: check [loadcells] range_n = "
-                f"{cfg['loadcells']['range_n']:g} N and the backbone preload")
-    return (f"the force limit stopped {n} of them: [probe] max_force_n = {p['max_force_n']:g} N, "
-            f"depth_mm = {p['depth_mm']:g} mm")
+                f"{cfg.loadcells.range_n:g} N and the backbone preload")
+    return (f"the force limit stopped {n} of them: [probe] max_force_n = {p.max_force_n:g} N, "
+            f"depth_mm = {p.depth_mm:g} mm")
 
 
 @contextlib.contextmanager
@@ -521,6 +563,14 @@ def _sigterm_as_exception():
         yield term
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def recorded_history(samples: scanfile.Samples) -> dict[int, float]:
+    """{index: stiffness} of the finished points (NaN where unusable): what a plan's
+    ``next_step`` reads. The values as recorded, so an adaptive plan replays on them to
+    the same next point."""
+    use = samples.usable
+    return {int(i): float(samples.stiffness[i]) if use[i] else math.nan for i in np.nonzero(samples.done)[0]}
 
 
 @dataclass
@@ -549,8 +599,8 @@ class _Scan:
         done = rec.done()
         if done.any():
             prior = scanfile.read_samples(self.out)
+            self.history.update(recorded_history(prior))
             for i in np.nonzero(done)[0]:
-                self.history[int(i)] = None
                 self.ctx.predictor.add(float(prior.x[i]), float(prior.y[i]), float(prior.surface_z[i]))
 
     def run(self, progress_stream, predicted):
@@ -558,11 +608,14 @@ class _Scan:
         bar = None
         try:
             self._load(rec)
-            bar = Progress(len(self.plan), len(self.history), progress_stream, predicted)
+            total = self.plan.max_probes
+            bar = Progress(total, len(self.history), progress_stream, predicted)
             if predicted:
-                left = len(self.plan) - len(self.history)
-                sim = " (of simulated stage time)" if self.cfg["stage"]["driver"] == "sim" else ""
-                bar.say(f"Scanning {left} of {len(self.plan)} points into {self.out}; predicted "
+                left = total - len(self.history)
+                sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
+                what = (f"up to {left} more probes (adaptive) of the {len(self.plan)}-point lattice"
+                        if isinstance(self.plan, AdaptivePlan) else f"{left} of {len(self.plan)} points")
+                bar.say(f"Scanning {what} into {self.out}; predicted {'at most ' if isinstance(self.plan, AdaptivePlan) else ''}"
                         f"{_hms(left * predicted)}{sim}")
             self._probe_all(rec, bar)
         except (KeyboardInterrupt, _Terminate) as exc:
@@ -594,17 +647,18 @@ class _Scan:
         self.ex.do(Move(z=self.levels.travel, feed=s.feed_mm_min, kind="travel"))
         while (step := self.plan.next_step(self.history)) is not None:
             res = self.ex.run(self.procedure(step.x, step.y, self.ctx))
+            value = float(res.stiffness) if scanfile.is_usable(res.flags | scanfile.MEASURED, res.stiffness) else math.nan
             try:
                 rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
             except scanfile.ScanFileMoved:   # recorded, in the file wherever it went
-                self.history[step.index] = res
+                self.history[step.index] = value
                 raise
-            self.history[step.index] = res
+            self.history[step.index] = value
             self.ctx.predictor.add(step.x, step.y, res.surface_z)
             self.measured_now += 1
             bar.update(len(self.history), res.stiffness)
             if res.fatal or (res.flags & (scanfile.FORCE_LIMIT | scanfile.SATURATED) and res.note
-                             and cfg["probe"]["on_force_limit"] == "stop"):
+                             and cfg.probe.on_force_limit == "stop"):
                 self.reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
                 self.limited = not res.fatal
                 return
@@ -643,7 +697,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     with _sigterm_as_exception() as term, _writing(out, "palpation scan" + (" --resume" if resume else "")):
         if resume:
             meta, samples = _check_resumable(cfg, out, plan)
-            if meta["status"] == "complete" and samples.done.all():
+            if meta["status"] == "complete" and (samples.done.all() or isinstance(plan, AdaptivePlan)):
                 return ScanResult(out, int(samples.done.sum()), len(plan), 0, 0.0, [], "already complete")
         elif out.exists() and not force:   # before touching any hardware
             try:
@@ -656,7 +710,8 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         _check_room(cfg, out, plan, settings.depth_steps, resume)
         t0 = time.monotonic()
         scan = predicted = None
-        if resume and samples.done.all():   # only the map phase was left: no device is touched
+        # only the map phase was left (an adaptive plan replays to its end): no device is touched
+        if resume and plan.next_step(recorded_history(samples)) is None:
             _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
         else:
             scan, predicted = _run_points(cfg, out, plan, levels, (stage, loadcells, rig), settings, resume,
@@ -820,8 +875,20 @@ def dry_run(cfg):
         pr = price(cfg, stage.motion)
     except HardwareError as exc:   # a target the checks before could not foresee
         raise BadInput(f"{cfg.source}: the plan cannot run: {exc}") from None
-    return {"points": pr.points, "grid": f"{plan.shape[1]} x {plan.shape[0]}", "path_length_mm": pr.path_length_mm,
-            "predicted_duration_s": pr.duration_s, "motion_s": pr.motion_s, "limits": stage.limits.as_list(),
-            "z_travel_mm": levels.travel, "z_indent_mm": levels.indent, "exact": pr.exact,
-            "priced": min(pr.points, PRICE_POINTS),
-            "surface": cfg["probe"]["surface"], "z_search_mm": levels.deepest}
+    out = {"points": pr.points, "grid": f"{plan.shape[1]} x {plan.shape[0]}", "path_length_mm": pr.path_length_mm,
+           "predicted_duration_s": pr.duration_s, "motion_s": pr.motion_s, "limits": stage.limits.as_list(),
+           "z_travel_mm": levels.travel, "z_indent_mm": levels.indent, "exact": pr.exact,
+           "priced": min(pr.points, PRICE_POINTS),
+           "surface": cfg.probe.surface, "z_search_mm": levels.deepest, "strategy": cfg.scan.strategy}
+    if isinstance(plan, AdaptivePlan):
+        # bounds: the coarse pass alone (all classified after it), or every probe the
+        # budget allows, each after a stage crossing of the whole field
+        extra = plan.max_probes - len(plan.coarse)
+        (x0, x1), (y0, y1) = cfg.scan.x_mm, cfg.scan.y_mm
+        z = levels.travel
+        cross = float(stage.motion.move_times(np.array([[x0, y0, z]]), np.array([[x1, y1, z]]),
+                                              cfg.stage.feed_mm_min)[0])
+        out.update(lattice=len(plan), coarse_step_mm=plan.coarse_step_mm, min_probes=len(plan.coarse),
+                   max_probes=plan.max_probes, min_duration_s=pr.duration_s,
+                   max_duration_s=pr.duration_s + extra * (pr.per_point_s + cross))
+    return out

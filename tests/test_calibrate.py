@@ -37,7 +37,7 @@ def test_calibrate_kinematics_cli(tmp_path, rng):
     # the printed lines load as a config
     snippet = r.stdout.split("Paste into your config:\n", 1)[1]
     cfg = config.parse(snippet)
-    assert cfg["robot"]["kappa"] == pytest.approx(d["kappa"], abs=1e-4)
+    assert cfg.robot.kappa == pytest.approx(d["kappa"], abs=1e-4)
 
 
 @pytest.mark.parametrize("body, needle", [
@@ -75,9 +75,7 @@ def test_experiment_one_sim_errors_come_from_its_noise_alone(tmp_path):
 
 
 def test_tau_free_rescues_a_mismatched_robot():
-    cfg = config.defaults()
-    cfg["sim"]["stiffness_scale"] = 1.05
-    cfg["sim"]["theta_c_offset_deg"] = 1.0
+    cfg = config.defaults().updated(sim={"stiffness_scale": 1.05, "theta_c_offset_deg": 1.0})
     trials = simulate_experiment_one(lambda psi: build_rig(cfg, psi))
     params = robot_params(cfg)
     model = error_table(trials, estimate_forces(trials, params, use_free=False))
@@ -112,7 +110,7 @@ def test_loadcell_gains_recovered(tmp_path):
     r = cli("calibrate", "loadcells", p, "--yes", "--mass-g", "200")
     assert r.returncode == 0, r.stderr
     snippet = r.stdout.split("Paste into your config:\n", 1)[1]
-    gains = config.parse(snippet)["loadcells"]["gains"]
+    gains = config.parse(snippet).loadcells.gains
     np.testing.assert_allclose(gains, [1 / 1.1, 1 / 0.9, 1.0], rtol=3e-3)
 
 

@@ -127,7 +127,7 @@ def test_surface_search_on_a_tilted_bowed_sample_measures_stiffness_and_height(t
     # the stored force-depth points reproduce the stored stiffness (one fit for both)
     i = len(s.x) // 2
     assert fit_force_depth(s.depths[i], s.forces[i]).stiffness == pytest.approx(s.stiffness[i], rel=1e-12)
-    assert s.depths.shape == (len(s.x), cfg["probe"]["depth_steps"])
+    assert s.depths.shape == (len(s.x), cfg.probe.depth_steps)
     # the height map is stored beside the stiffness map
     import h5py
     with h5py.File(res.path, "r") as f:

@@ -219,7 +219,7 @@ def test_dry_run_plans_and_prices_without_a_file(tmp_path):
 def test_default_config_round_trip():
     text = cli("config").stdout
     assert config.parse(text).comparable() == config.defaults().comparable()
-    assert dict(config.parse(text)) == dict(config.defaults())
+    assert config.parse(text) == config.defaults()
     assert "# " in text and "[[sim.phantom.inclusions]]" in text
 
 

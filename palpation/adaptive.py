@@ -1,0 +1,258 @@
+"""Adaptive palpation: which lattice points to probe, chosen from the stiffness so far.
+
+The plan is data, like the raster's: ``AdaptivePlan.next_step(history)`` is a pure
+function of the measurements recorded so far, so a scan resumed after a crash replays
+to the same next point and ends with the same probes as one never interrupted.
+
+The strategy
+------------
+1. **Coarse pass.** A staggered pattern over the raster's lattice: rows ``c`` apart,
+   points ``c`` apart along each row, every other row shifted by ``c/2``. Its covering
+   radius (the farthest any field point lies from a probe) is ``5c/8``; with the default
+   ``c`` of 0.8 times ``[detect] min_diameter_mm`` it is half that diameter, so every
+   ball of the minimum size has a probe over it: no hole where one could hide.
+2. **Level-set batches.** The stiffness is modelled as a Gaussian process
+   (``maps.scattered``: Matern 5/2, hyperparameters by maximum marginal likelihood)
+   fitted to every usable probe. The detection level is the silicone's level plus
+   ``[detect] candidate_sigma`` of its spread, both from the coarse pass alone (median and
+   robust sigma): the significance from which the detector calls a peak a candidate.
+   A lattice point is *classified* when the posterior puts it on one side of the level
+   with the configured confidence, to within the silicone's spread ``eps``::
+
+       z sigma(x) <= |mu(x) - h| + eps,   z = Phi^-1(confidence)
+
+   Each batch takes the unprobed points of largest straddle score
+   ``z sigma(x) - |mu(x) - h|`` (Bryan et al., NIPS 2005), one at a time, conditioning
+   the posterior variance on each choice (it does not depend on the value to come), so
+   a batch spreads along the level instead of piling on one spot.
+3. **Short travel.** Each batch is ordered from the previous probe by nearest neighbour
+   and 2-opt: the cost of a scan is stage time, not probe count.
+4. **Stop** when every unprobed lattice point is classified, or at the budget.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from maps.robust import robust_sigma
+
+from .plan import GridPlan, Plan, ProbeStep
+
+#: probes chosen per Gaussian-process fit
+BATCH = 8
+
+
+def auto_coarse_step(min_diameter_mm: float, step_mm: float) -> float:
+    """The coarse pass's step: the largest even multiple of ``step_mm`` (at least two
+    steps) no larger than 0.8 ``min_diameter_mm``, which makes the staggered pattern's
+    covering radius 5c/8 at most half the smallest inclusion of interest, mm."""
+    k = int(math.floor(0.8 * min_diameter_mm / step_mm + 1e-9))
+    return step_mm * max(2, k - k % 2)
+
+
+def coarse_pattern(shape: tuple[int, int], c: int) -> list[tuple[int, int]]:
+    """The staggered coarse pass on an (ny, nx) lattice, as (row, column) in serpentine
+    order: rows every ``c`` lattice steps (the last row kept on the far edge), columns
+    every ``c`` on even rows (both ends kept) and midway between them on odd rows."""
+    ny, nx = shape
+
+    def spread(n):   # about every c from 0 to n - 1, both ends included
+        m = max(1, int(math.ceil((n - 1) / c))) + 1 if n > 1 else 1
+        return sorted(set(np.round(np.linspace(0, n - 1, m)).astype(int).tolist()))
+
+    rows, base = spread(ny), spread(nx)
+    mid = sorted(set(((np.array(base[:-1]) + np.array(base[1:])) // 2).tolist())) if len(base) > 1 else base
+    out = []
+    for r, j in enumerate(rows):
+        cols = base if r % 2 == 0 else mid
+        out += [(j, i) for i in (cols if r % 2 == 0 else cols[::-1])]
+    return out
+
+
+class AdaptivePlan(Plan):
+    """Adaptive palpation over the lattice of a raster ``GridPlan``.
+
+    Parameters
+    ----------
+    x_mm, y_mm : (low, high)
+        The scan region, mm (the raster's).
+    step_mm : float
+        The lattice step, mm; every probe lies on it.
+    coarse_step_mm : float
+        Step of the coarse pass, mm (a multiple of ``step_mm``; see ``auto_coarse_step``).
+    budget : int
+        The most probes, coarse pass included; 0 = the stopping rule alone.
+    confidence : float
+        Probability, in (0.5, 1), with which each unprobed point must be classified.
+    level_sigma : float
+        The detection level in robust sigmas of the coarse pass above its median.
+    batch : int
+        Probes chosen per Gaussian-process fit.
+    """
+
+    strategy = "adaptive"
+
+    def __init__(self, x_mm, y_mm, step_mm: float, *, coarse_step_mm: float, budget: int = 0,
+                 confidence: float = 0.95, level_sigma: float = 3.5, batch: int = BATCH):
+        from scipy.stats import norm
+
+        self.grid = GridPlan(x_mm, y_mm, step_mm, "raster")
+        ny, nx = self.grid.shape
+        c = int(round(coarse_step_mm / step_mm))
+        if c < 1 or abs(c * step_mm - coarse_step_mm) > 1e-6 * step_mm:
+            raise ValueError(f"[scan] coarse_step_mm = {coarse_step_mm:g} must be a whole multiple of step_mm = {step_mm:g}")
+        if not 0.5 < confidence < 1:
+            raise ValueError(f"[scan] confidence must be in (0.5, 1), got {confidence:g}")
+        self.step_mm, self.coarse_step_mm = float(step_mm), float(coarse_step_mm)
+        self.budget, self.confidence, self.level_sigma, self.batch = int(budget), float(confidence), float(level_sigma), int(batch)
+        self.z = float(norm.ppf(confidence))
+        self.coarse = [j * nx + i for j, i in coarse_pattern((ny, nx), c)]
+        if self.budget and self.budget < len(self.coarse):
+            raise ValueError(f"[scan] budget = {self.budget} is below the {len(self.coarse)} probes of the coarse pass "
+                             f"(coarse_step_mm = {coarse_step_mm:g}): raise the budget or the coarse step")
+        self.shape = self.grid.shape
+        self._batches: list[list[int]] = [self.coarse]
+        self._level: tuple[float, float] | None = None   # (h, eps) from the coarse pass
+        self._finished = False
+        self.fits = 0          # Gaussian-process fits so far (replays on resume included)
+
+    def __len__(self):
+        return len(self.grid)
+
+    def candidate_points(self):
+        return self.grid.points
+
+    @property
+    def max_probes(self) -> int:
+        """The most probes this plan can take: the budget, else the whole lattice."""
+        return self.budget or len(self.grid)
+
+    @property
+    def batches(self) -> list[list[int]]:
+        """The batches chosen so far (the coarse pass first), lattice indices in probing order."""
+        return [list(b) for b in self._batches]
+
+    def level(self) -> tuple[float, float] | None:
+        """(h, eps): the detection level and the classification tolerance, N/mm (None
+        before the coarse pass is done)."""
+        return self._level
+
+    # -- the plan --------------------------------------------------------------------
+
+    def next_step(self, history):
+        """The next point given {index: stiffness (NaN when unusable)} of the points done."""
+        while True:
+            for b in self._batches:
+                for i in b:
+                    if i not in history:
+                        x, y = self.grid.points[i]
+                        return ProbeStep(int(i), float(x), float(y))
+            if self._finished:
+                return None
+            new = self._choose(history)
+            if not new:
+                self._finished = True
+                return None
+            self._batches.append(new)
+
+    def _choose(self, history) -> list[int]:
+        """The next batch from the values of every batch so far (all in ``history``)."""
+        from maps.scattered import fit_hyperparameters
+
+        known = [i for b in self._batches for i in b]
+        vals = np.array([history[i] for i in known], float)
+        P = self.grid.points
+        if self._level is None:
+            cv = vals[: len(self.coarse)]
+            cv = cv[np.isfinite(cv)]
+            if len(cv) < 4:
+                return []   # the coarse pass measured (almost) nothing: no model to plan on
+            b = float(np.median(cv))
+            eps = float(robust_sigma(cv - b)) or 1e-3 * abs(b) or 1e-12
+            self._level = (b + self.level_sigma * eps, eps)
+        h, eps = self._level
+        room = (self.budget - len(known)) if self.budget else len(P)
+        done = np.zeros(len(P), bool)
+        done[known] = True
+        cand = np.nonzero(~done)[0]
+        ok = np.isfinite(vals)
+        if room <= 0 or not len(cand) or ok.sum() < 4:
+            return []
+        X, y = P[np.array(known)[ok]], vals[ok]
+        hyper = fit_hyperparameters(X, y)
+        self.fits += 1
+        mu, var, cross = _posterior_parts(hyper, X, y, P[cand])
+        score = self.z * np.sqrt(var) - np.abs(mu - h)
+        if not (score > eps).any():
+            return []   # every unprobed point is classified
+        chosen: list[int] = []
+        U: list[np.ndarray] = []
+        for _ in range(min(self.batch, room, len(cand))):
+            score = self.z * np.sqrt(np.maximum(var, 0.0)) - np.abs(mu - h)
+            score[chosen] = -np.inf
+            j = int(np.argmax(score))
+            if score[j] <= eps:
+                break
+            chosen.append(j)
+            # condition the variance on a probe at j (no value needed): rank-one downdate
+            c = cross(j)
+            for u in U:
+                c = c - u * u[j]
+            u = c / math.sqrt(max(var[j], 0.0) + hyper.noise ** 2)
+            U.append(u)
+            var = var - u * u
+        start = P[self._batches[-1][-1]]
+        return [int(cand[j]) for j in _short_path(P[cand[chosen]], start, chosen)]
+
+
+def _posterior_parts(hyper, X, y, C):
+    """Posterior mean and variance of the latent stiffness at ``C`` (m, 2) given ``y`` at
+    ``X`` (Rasmussen & Williams eqs. 2.25-2.26), and a function giving the posterior
+    covariance between all of ``C`` and its point j."""
+    from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+    from maps.scattered import _dist, matern52
+
+    a2 = hyper.amplitude ** 2
+    K = a2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(len(X))
+    cf = cho_factor(K, lower=True, check_finite=False)
+    Ks = a2 * matern52(_dist(X, C), hyper.length_mm)                  # (n, m)
+    mu = hyper.mean + Ks.T @ cho_solve(cf, y - hyper.mean, check_finite=False)
+    V = solve_triangular(cf[0], Ks, lower=True, check_finite=False)   # (n, m)
+    var = np.maximum(a2 - np.einsum("ij,ij->j", V, V), 0.0)
+
+    def cross(j):
+        return a2 * matern52(_dist(C, C[j:j + 1])[:, 0], hyper.length_mm) - V.T @ V[:, j]
+    return mu, var, cross
+
+
+def _short_path(Q, start, labels) -> list[int]:
+    """The order of ``labels`` (one per row of ``Q``, (k, 2) mm) for a short open path from
+    ``start``: nearest neighbour, then 2-opt until no reversal shortens it. Deterministic
+    (ties go to the lower position)."""
+    k = len(Q)
+    if k == 0:
+        return []
+    pts = np.vstack([np.asarray(start, float)[None, :], Q])
+    D = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    order, left = [0], set(range(1, k + 1))
+    while left:
+        last = order[-1]
+        nxt = min(left, key=lambda q: (D[last, q], q))
+        order.append(nxt)
+        left.remove(nxt)
+    improved = True
+    while improved:
+        improved = False
+        for i in range(1, k):
+            for j in range(i + 1, k + 1):
+                a, b = order[i - 1], order[i]
+                c = order[j]
+                d = order[j + 1] if j + 1 <= k else None
+                old = D[a, b] + (D[c, d] if d is not None else 0.0)
+                new = D[a, c] + (D[b, d] if d is not None else 0.0)
+                if new < old - 1e-12:
+                    order[i:j + 1] = order[i:j + 1][::-1]
+                    improved = True
+    return [labels[q - 1] for q in order[1:]]
