@@ -184,18 +184,28 @@ def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map a
     return path
 
 
-def plot_path(x, y, done, stiffness, path, *, title="Scan path", names=None):
+def plot_path(x, y, done, stiffness, path, *, title="Scan path", names=None, order=None):
     """The planned path in visiting order; finished points coloured by stiffness.
-    ``names``: the axes' labels (default stage X, Y)."""
+    ``names``: the axes' labels (default stage X, Y). ``order``: the indices of the
+    probes in the order they were taken (an adaptive scan: the rest of the lattice is
+    drawn as points not probed)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.2))))
-    ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path" if names is None else "record order")
-    if len(x):
-        ax.plot(x[0], y[0], "g^", ms=8, label="start", zorder=3)
+    if order is None:
+        ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path" if names is None else "record order")
+        first = 0 if len(x) else None
+    else:
+        order = np.asarray(order, int)
+        ax.plot(x[order], y[order], "-", color="0.6", lw=0.8, zorder=1, label="probing order")
+        first = int(order[0]) if len(order) else None
+    if first is not None:
+        ax.plot(x[first], y[first], "g^", ms=8, label="start", zorder=3)
     if done.any():
         sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
         fig.colorbar(sc, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
-    if (~done).any():
+    if (~done).any() and order is not None:
+        ax.scatter(x[~done], y[~done], s=1.5, color="0.8", zorder=0, label="not probed")
+    elif (~done).any():
         ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
     ax.set_aspect("equal")
     xl, yl = names or ("stage X (mm)", "stage Y (mm)")

@@ -130,10 +130,14 @@ def nearest_spacing(X) -> float:
     return float(np.median(d[:, 1]))
 
 
-def fit_hyperparameters(X, y) -> GPHyper:
+def fit_hyperparameters(X, y, *, noise_max: float | None = None, length_min_mm: float | None = None) -> GPHyper:
     """Maximise the log marginal likelihood over (a, l, sigma_n), from three starts of the
     length scale (1, 2 and 4 point spacings); l is bounded by half a spacing and the
-    field's size, sigma_n below by 1e-4 of the values' spread (a numerically safe floor)."""
+    field's size, sigma_n below by 1e-4 of the values' spread (a numerically safe floor)
+    and above by twice the spread, or by ``noise_max`` (the values' units) when given: a
+    noise known from elsewhere, which a lone outstanding value must not be explained by.
+    ``length_min_mm`` raises the length scale's lower bound (the scale of the smallest
+    feature of interest), mm."""
     from scipy.optimize import minimize
 
     X = np.asarray(X, float)
@@ -144,8 +148,10 @@ def fit_hyperparameters(X, y) -> GPHyper:
     h = nearest_spacing(Xs)
     span = float(max(np.ptp(Xs[:, 0]), np.ptp(Xs[:, 1]), h))
     sd = float(np.std(ys)) or 1.0
-    bounds = [(np.log(1e-3 * sd), np.log(10 * sd)), (np.log(0.5 * h), np.log(2 * span)),
-              (np.log(1e-4 * sd), np.log(2 * sd))]
+    top = 2 * sd if noise_max is None else min(2 * sd, max(float(noise_max), 2e-4 * sd))
+    low = 0.5 * h if length_min_mm is None else min(max(0.5 * h, float(length_min_mm)), 2 * span)
+    bounds = [(np.log(1e-3 * sd), np.log(10 * sd)), (np.log(low), np.log(2 * span)),
+              (np.log(1e-4 * sd), np.log(top))]
 
     def neg(t):
         L, g, _ = log_marginal_likelihood(t, Xs, ys, R=R)

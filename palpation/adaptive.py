@@ -17,7 +17,9 @@ The strategy
    ``[detect] candidate_sigma`` of its spread, both from the coarse pass alone (median and
    robust sigma): the significance from which the detector calls a peak a candidate.
    A lattice point is *classified* when the posterior puts it on one side of the level
-   with the configured confidence, to within the silicone's spread ``eps``::
+   with the configured confidence, to within ``eps`` (the eps-accurate level sets of
+   Gotovos et al., IJCAI 2013), eps being the silicone's own spread: the level is not
+   known better than that::
 
        z sigma(x) <= |mu(x) - h| + eps,   z = Phi^-1(confidence)
 
@@ -113,7 +115,7 @@ class AdaptivePlan(Plan):
                              f"(coarse_step_mm = {coarse_step_mm:g}): raise the budget or the coarse step")
         self.shape = self.grid.shape
         self._batches: list[list[int]] = [self.coarse]
-        self._level: tuple[float, float] | None = None   # (h, eps) from the coarse pass
+        self._level: tuple[float, float, float] | None = None   # (h, eps, spread) from the coarse pass
         self._finished = False
         self.fits = 0          # Gaussian-process fits so far (replays on resume included)
 
@@ -122,6 +124,18 @@ class AdaptivePlan(Plan):
 
     def candidate_points(self):
         return self.grid.points
+
+    @property
+    def covering_radius_mm(self) -> float:
+        """The coarse pass's covering radius 5c/8, mm: with the default step, half the
+        smallest inclusion of interest."""
+        return 5.0 * self.coarse_step_mm / 8.0
+
+    @property
+    def surface_radius_steps(self) -> int:
+        """The surface is predicted from the probes within 1.25 coarse steps: a coarse
+        probe's neighbours are a coarse step away (a raster's are one lattice step)."""
+        return int(math.ceil(1.25 * self.coarse_step_mm / self.step_mm))
 
     @property
     def max_probes(self) -> int:
@@ -136,7 +150,29 @@ class AdaptivePlan(Plan):
     def level(self) -> tuple[float, float] | None:
         """(h, eps): the detection level and the classification tolerance, N/mm (None
         before the coarse pass is done)."""
-        return self._level
+        return None if self._level is None else self._level[:2]
+
+    # -- the model -------------------------------------------------------------------
+
+    @staticmethod
+    def silicone(coarse_values) -> tuple[float, float] | None:
+        """(b, spread): the silicone's stiffness and its robust spread (1.4826 MAD), N/mm,
+        from the coarse pass's values (NaN where unusable); None with fewer than 4."""
+        cv = np.asarray(coarse_values, float)
+        cv = cv[np.isfinite(cv)]
+        if len(cv) < 4:
+            return None
+        b = float(np.median(cv))
+        return b, float(robust_sigma(cv - b)) or 1e-3 * abs(b) or 1e-12
+
+    def hyperparameters(self, X, y, spread: float):
+        """The stiffness process's hyperparameters (``maps.scattered``), by maximum marginal
+        likelihood with two bounds a stationary fit needs when inclusions are rare: the
+        noise at most the silicone's ``spread`` (else a lone stiff probe is explained as
+        noise), the length scale at least the coarse pass's covering radius (the smallest
+        inclusion's scale: a bump seen by one probe spreads its uncertainty around it)."""
+        from maps.scattered import fit_hyperparameters
+        return fit_hyperparameters(X, y, noise_max=spread, length_min_mm=self.covering_radius_mm)
 
     # -- the plan --------------------------------------------------------------------
 
@@ -158,20 +194,16 @@ class AdaptivePlan(Plan):
 
     def _choose(self, history) -> list[int]:
         """The next batch from the values of every batch so far (all in ``history``)."""
-        from maps.scattered import fit_hyperparameters
-
         known = [i for b in self._batches for i in b]
         vals = np.array([history[i] for i in known], float)
         P = self.grid.points
         if self._level is None:
-            cv = vals[: len(self.coarse)]
-            cv = cv[np.isfinite(cv)]
-            if len(cv) < 4:
+            silicone = self.silicone(vals[: len(self.coarse)])
+            if silicone is None:
                 return []   # the coarse pass measured (almost) nothing: no model to plan on
-            b = float(np.median(cv))
-            eps = float(robust_sigma(cv - b)) or 1e-3 * abs(b) or 1e-12
-            self._level = (b + self.level_sigma * eps, eps)
-        h, eps = self._level
+            b, spread = silicone
+            self._level = (b + self.level_sigma * spread, spread, spread)
+        h, eps, spread = self._level
         room = (self.budget - len(known)) if self.budget else len(P)
         done = np.zeros(len(P), bool)
         done[known] = True
@@ -180,7 +212,7 @@ class AdaptivePlan(Plan):
         if room <= 0 or not len(cand) or ok.sum() < 4:
             return []
         X, y = P[np.array(known)[ok]], vals[ok]
-        hyper = fit_hyperparameters(X, y)
+        hyper = self.hyperparameters(X, y, spread)
         self.fits += 1
         mu, var, cross = _posterior_parts(hyper, X, y, P[cand])
         score = self.z * np.sqrt(var) - np.abs(mu - h)

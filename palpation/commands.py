@@ -379,7 +379,8 @@ def cmd_detect(args):
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     from .run import is_imported
     # scattered points: candidates on the posterior map, balls fitted to the probes
-    given = {"scattered" if is_imported(meta) else "samples": (s.x[u], s.y[u], s.stiffness[u])}
+    scattered = is_imported(meta) or cfg.scan.strategy == "adaptive"
+    given = {"scattered" if scattered else "samples": (s.x[u], s.y[u], s.stiffness[u])}
     try:
         found = maps.detect_inclusions(m, params, **given)
     except ValueError as exc:
@@ -434,9 +435,13 @@ def _draw(args, out, meta):
     if args.kind == "path":
         s = maps.read_samples(args.scan)
         surface = meta.get("source") == "probing import"
+        adaptive = not surface and _file_config(args.scan, strict=False).scan.strategy == "adaptive"
+        done = np.nonzero(s.done)[0]
+        order = done[np.argsort(s.time[done], kind="stable")] if adaptive else None
         plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: "
-                        + ("probed points, in record order" if surface else "scan path"),
-                        names=plots.SURFACE_AXES if surface else None)
+                        + ("probed points, in record order" if surface else
+                           "adaptive scan, in probing order" if adaptive else "scan path"),
+                        names=plots.SURFACE_AXES if surface else None, order=order)
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
@@ -477,6 +482,11 @@ def cmd_info(args):
     print(f"  started:    {meta['start_time']}   ended: {meta['end_time'] or '-'}")
     done = s.done
     print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
+    from .run import is_imported
+    if not is_imported(meta) and _file_config(args.scan, strict=False).scan.strategy == "adaptive":
+        print(f"  strategy:   adaptive: the {int((~done).sum())} lattice points not measured "
+              + ("were not needed (every one classified, or the budget reached)" if meta["status"] == "complete"
+                 else "are unprobed so far"))
     for bit, name in scanfile.FLAG_NAMES.items():
         if bit != scanfile.MEASURED and (s.flags & bit).any():
             print(f"              {int(((s.flags & bit) != 0).sum())} flagged {name}")

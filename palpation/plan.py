@@ -69,6 +69,9 @@ class Plan(abc.ABC):
         """The most points the plan probes."""
         return len(self.candidate_points())
 
+    #: the surface prediction's neighbourhood, lattice steps each way (``SurfacePredictor``)
+    surface_radius_steps = 2
+
 
 class GridPlan(Plan):
     """A regular grid over x_mm x y_mm at step_mm, serpentine (boustrophedon along X) or raster.

@@ -252,7 +252,7 @@ def price(cfg, motion=None, *, points: int | None = None, path=None) -> Pricing:
         motion = make_stage(cfg, None).motion
     stage, loadcells = pricing_devices(cfg, motion)
     settings = ProbeSettings.from_config(cfg)
-    ctx = _context(cfg, settings, loadcells)
+    ctx = _context(cfg, settings, loadcells, plan)
     ex = Executor(stage, loadcells, ctx.sensor, clock=lambda: stage.elapsed_s + loadcells.elapsed_s)
     stage.connect()
     loadcells.connect()
@@ -287,9 +287,10 @@ def _steps(*steps):
         yield step
 
 
-def _context(cfg, settings: ProbeSettings, loadcells) -> PointContext:
+def _context(cfg, settings: ProbeSettings, loadcells, plan: Plan) -> PointContext:
     sensor = ForceSensor(probe_psi(cfg), robot_params(cfg), contact_prior(cfg))
-    return PointContext(settings, sensor, SurfacePredictor(cfg.scan.step_mm, settings), loadcells.saturated)
+    return PointContext(settings, sensor, SurfacePredictor(cfg.scan.step_mm, settings, plan.surface_radius_steps),
+                        loadcells.saturated)
 
 
 # -- the scan -------------------------------------------------------------------------
@@ -478,9 +479,13 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
     meta = {"strategy": "adaptive", "probes": int(samples.done.sum()), "lattice_points": int(len(samples.x))}
     u = samples.usable
     m = found = height = None
-    if u.sum() >= 4:
+    plan = make_plan(cfg)[0]
+    silicone = plan.silicone(np.where(u, samples.stiffness, np.nan)[plan.coarse])
+    if u.sum() >= 4 and silicone is not None:   # the plan's own model of the stiffness
+        X = np.column_stack([samples.x[u], samples.y[u]])
+        hyper = plan.hyperparameters(X, samples.stiffness[u], silicone[1])
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, grid=grid,
-                                margin_mm=s.step_mm, metadata=meta)
+                                margin_mm=s.step_mm, hyper=hyper, metadata=meta)
         try:
             found = maps.detect_inclusions(m, cfg.detect.params(),
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
@@ -584,7 +589,7 @@ class _Scan:
 
     def __init__(self, cfg, out: Path, plan: GridPlan, levels: Levels, stage, loadcells, settings: ProbeSettings):
         self.cfg, self.out, self.plan, self.levels, self.settings = cfg, out, plan, levels, settings
-        self.ctx = _context(cfg, settings, loadcells)
+        self.ctx = _context(cfg, settings, loadcells, plan)
         self.ex = Executor(stage, loadcells, self.ctx.sensor)
         self.procedure = PROCEDURES[settings.surface]
         self.history: dict[int, object] = {}
