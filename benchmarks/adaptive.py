@@ -75,7 +75,7 @@ def _one(seed, tmp: Path):
         ce = [m["center_error_mm"] for m in sc["matches"]]
         out[strategy] = dict(recall=sc["recall"], precision=sc["precision"] if sc["precision"] is not None else 0.0,
                              centre=float(np.mean(ce)) if ce else float("nan"), probes=len(done), time_s=t,
-                             missed=sc.get("missed"), false=sc.get("false"))
+                             note=None if res.inclusions else maps.load(path).metadata.get("detection"))
     return size, incs, out
 
 
@@ -91,7 +91,8 @@ def main(quick: bool = False, seeds=None) -> bool:
                   f"({', '.join('%g@%g' % (i['diameter_mm'], i['depth_mm']) for i in incs)} mm); "
                   f"adaptive {a['probes']} probes (raster {b['probes']}, {a['probes'] / b['probes']:.1%}), "
                   f"recall {a['recall']:.2f} precision {a['precision']:.2f} centre {a['centre']:.3f} mm; "
-                  f"time {a['time_s'] / b['time_s']:.1%}")
+                  f"time {a['time_s'] / b['time_s']:.1%}; raster: recall {b['recall']:.2f} precision "
+                  f"{b['precision']:.2f} centre {b['centre']:.3f} mm" + (f" ({b['note']})" if b["note"] else ""))
     agg = {k: {m: [r[k][m] for r in rows] for m in ("recall", "precision", "centre", "probes", "time_s")}
            for k in ("raster", "adaptive")}
     ad, ra = agg["adaptive"], agg["raster"]

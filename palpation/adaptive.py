@@ -29,6 +29,10 @@ The strategy
    a batch spreads along the level instead of piling on one spot.
 3. **Short travel.** Each batch is ordered from the previous probe by nearest neighbour
    and 2-opt: the cost of a scan is stage time, not probe count.
+   Only points within two covering radii of a probe that is not surely silicone (above
+   ``h - eps``) are candidates: anywhere else the coarse pass has settled that no
+   inclusion of the minimum size or larger lies (it would have raised a probe), however
+   uncertain a stationary model is between the probes.
 4. **Stop** when every unprobed lattice point is classified, or at the budget.
 """
 from __future__ import annotations
@@ -214,6 +218,17 @@ class AdaptivePlan(Plan):
         X, y = P[np.array(known)[ok]], vals[ok]
         hyper = self.hyperparameters(X, y, spread)
         self.fits += 1
+        # the coarse pass's guarantee settles the rest: a point farther than two covering
+        # radii from every probe that is not surely silicone (above h - eps) lies on no
+        # inclusion of the minimum size or larger (that one would have raised a probe)
+        from scipy.spatial import cKDTree
+        raised = X[y > h - eps]
+        if not len(raised):
+            return []
+        near = np.isfinite(cKDTree(raised).query(P[cand], distance_upper_bound=2 * self.covering_radius_mm)[0])
+        cand = cand[near]
+        if not len(cand):
+            return []
         mu, var, cross = _posterior_parts(hyper, X, y, P[cand])
         score = self.z * np.sqrt(var) - np.abs(mu - h)
         if not (score > eps).any():

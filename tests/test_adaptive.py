@@ -84,7 +84,7 @@ def test_plan_probes_the_inclusion_and_stops_with_every_point_classified():
     # the inclusion's edge is probed more densely than the rest of the field
     r = np.hypot(P[:, 0] - 20.0, P[:, 1] - 12.0)
     edge = np.abs(r - 4.0) < 2.0
-    assert np.isin(np.nonzero(edge)[0], idx).mean() > 1.3 * np.isin(np.nonzero(~edge)[0], idx).mean()
+    assert np.isin(np.nonzero(edge)[0], idx).mean() > 2 * np.isin(np.nonzero(~edge)[0], idx).mean()
     # the stopping rule: on the final values, nothing is left to classify
     assert plan._choose(history) == []
     # and a fresh plan on the same field takes the same probes in the same order
