@@ -317,8 +317,9 @@ def cmd_map(args):
             raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg.scan.step_mm:g} mm "
                            f"step: the map would fall between measured points; use {cfg.scan.step_mm:g} or less")
         cfg = cfg.updated(map={"spacing_mm": args.spacing_mm})
-    if args.smoothing is not None and imported:
-        raise BadInput(f"{args.scan}: --smoothing is for lattice scans; an imported file's map is a Gaussian-process "
+    if args.smoothing is not None and (imported or cfg.scan.strategy == "adaptive"):
+        what = "an imported file's" if imported else "an adaptive scan's"
+        raise BadInput(f"{args.scan}: --smoothing is for raster scans; {what} map is a Gaussian-process "
                        "posterior whose noise is fitted to the points")
     if args.smoothing is not None:
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
