@@ -559,6 +559,9 @@ def to_toml(cfg: dict, comments: bool = True) -> str:
                 lines.append(f"{k + ' = ' + val:<44} # {f.metadata['doc']}{choices}")
             else:
                 lines.append(f"{k} = {val}")
+        if table == "sim.phantom" and not cfg["sim.phantom.inclusions"]:
+            # no tables would read back as the default balls: say "none" explicitly
+            lines.append(f"{'inclusions = []':<44} # no rigid balls" if comments else "inclusions = []")
         lines.append("")
         if table == "sim.phantom":
             for inc in cfg["sim.phantom.inclusions"]:

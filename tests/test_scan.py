@@ -268,3 +268,16 @@ def test_row_times_count_from_the_file_start_across_resume(tmp_path):
     s = maps.read_samples(out)
     t = s.time[np.argsort(s.index)]
     assert np.all(np.diff(t) >= 0) and t[-1] - t[0] >= 1.0     # the pause between runs shows
+
+
+def test_a_config_without_inclusions_round_trips_without_them():
+    # no [[sim.phantom.inclusions]] tables mean the paper's balls; none is written explicitly
+    none = config.defaults().updated(inclusions=[])
+    assert none.inclusions == ()
+    assert "inclusions = []" in none.text
+    assert config.parse(none.text) == none
+    assert config.parse(config.to_toml(none.to_dict(), comments=False)) == none
+    assert len(config.parse("[scan]\nstep_mm = 1.0\n").inclusions) == 3
+    two = config.defaults().updated(scan={"step_mm": 2.0}, inclusions=[
+        {"center_mm": [5.0, 5.0], "diameter_mm": 4.0, "depth_mm": 1.0}, config.defaults().inclusions[0]])
+    assert config.parse(two.text) == two and two.scan.step_mm == 2.0 and len(two.inclusions) == 2
