@@ -113,6 +113,9 @@ def main(quick: bool = False, seeds=None) -> bool:
     ok &= report("adaptive: predicted time (mean)", f"{np.mean(ad['time_s']) / 60:.1f} min",
                  f"{np.mean(ra['time_s']) / 60:.1f} min", float(np.mean(ad["time_s"]) / np.mean(ra["time_s"])), "-", True)
     ok &= report("adaptive: time / raster's (worst)", f"{tfrac:.1%}", "100%", tfrac, "<= 15 %", tfrac <= 0.15)
+    per = float(np.mean(np.array(ad["time_s"]) / np.array(ad["probes"])))
+    per0 = float(np.mean(np.array(ra["time_s"]) / np.array(ra["probes"])))
+    ok &= report("adaptive: time per probe (mean)", f"{per:.2f} s", f"{per0:.2f} s", per / per0, "(reported)", True)
     return ok
 
 

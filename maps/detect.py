@@ -635,9 +635,24 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         markers[r, c] = i + 1
     seg_mask = ((Cs > 2 * f * sigma_c) & valid) | mask & valid | (ndimage.binary_dilation(markers > 0) & valid)
     labels = watershed(-Cs, markers, mask=seg_mask)
-    # each segment's excess-weighted centroid (as regionprops measures it) starts its fit
+    # each segment's excess-weighted centroid (as regionprops measures it) starts its fit;
+    # when that lies beyond the template's radius of the peak (on a wide field a segment
+    # reaches far over the silicone's own structure, whose excess pulls the centroid off
+    # the ball, beyond the fit's reach), the centroid within that radius does
+    R, Cc = np.mgrid[0:Z.shape[0], 0:Z.shape[1]]
+    near = np.zeros(Z.shape, int)
+    rad = {}
+    for i, (r, c) in enumerate(kept):
+        rad[i + 1] = 0.5 * templates[best[r, c]][0] / h
+        near[(labels == i + 1) & ((R - r) ** 2 + (Cc - c) ** 2 <= rad[i + 1] ** 2)] = i + 1
     with np.errstate(invalid="ignore", divide="ignore"):
-        start = {rp.label: rp.centroid_weighted for rp in regionprops(labels, intensity_image=np.clip(Cs, 0, None))}
+        excess = np.clip(Cs, 0, None)
+        start = {rp.label: rp.centroid_weighted for rp in regionprops(labels, intensity_image=excess)}
+        local = {rp.label: rp.centroid_weighted for rp in regionprops(near, intensity_image=excess)}
+    for lab, (r, c) in list(start.items()):
+        pr, pc = kept[lab - 1]
+        if np.hypot(r - pr, c - pc) > rad[lab] and lab in local:
+            start[lab] = local[lab]
     start = {k: v for k, v in start.items() if np.all(np.isfinite(v))}   # a segment with no excess: its marker
     clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
     fitted = {}

@@ -1,8 +1,13 @@
 """Scan-job configuration: TOML with a default for every key (the paper's setup).
 
-Unknown keys, wrong types and impossible values are ``BadInput`` errors naming the file
-and the key. ``default_toml()`` is the commented default config; it loads back to the
-defaults unchanged.
+Each TOML table is a frozen dataclass (``ProbeSection``, ``ScanSection``, ...) whose
+fields hold each key's type, default, documentation and single-value check; a
+``Config`` holds one of each, read as ``cfg.probe.depth_mm``. The defaults come from
+the domain objects (``RobotParams.paper``, ``DetectParams``, ``Phantom``,
+``LoadCellModel``, ``DEFAULT_LIMITS``), and ``RobotParams`` and ``DetectParams`` make
+their own checks. Unknown keys, wrong types and impossible values are ``BadInput``
+errors naming the file and the key. ``default_toml()`` is the commented default config
+(``palpation config``); it loads back to the defaults unchanged.
 """
 from __future__ import annotations
 
@@ -546,25 +551,25 @@ def _toml_value(v) -> str:
     raise TypeError(type(v))
 
 
-def to_toml(cfg: dict, comments: bool = True) -> str:
+def to_toml(data: dict, comments: bool = True) -> str:
     """Render ``Config.to_dict()`` as TOML (with each key's documentation as a comment)."""
     lines = ["# palpation scan configuration. Every key is optional; these are the defaults",
              "# (the paper's setup). Units: mm, N, s, MPa; angles in degrees where a key ends _deg.", ""] if comments else []
     for table, _, cls in SECTIONS:
         lines.append(f"[{table}]")
         for k, f in keys_of(cls).items():
-            val = _toml_value(_plain(cfg[table][k]))
+            val = _toml_value(_plain(data[table][k]))
             if comments:
                 choices = f" ({' | '.join(f.metadata['choices'])})" if f.metadata["choices"] else ""
                 lines.append(f"{k + ' = ' + val:<44} # {f.metadata['doc']}{choices}")
             else:
                 lines.append(f"{k} = {val}")
-        if table == "sim.phantom" and not cfg["sim.phantom.inclusions"]:
+        if table == "sim.phantom" and not data["sim.phantom.inclusions"]:
             # no tables would read back as the default balls: say "none" explicitly
             lines.append(f"{'inclusions = []':<44} # no rigid balls" if comments else "inclusions = []")
         lines.append("")
         if table == "sim.phantom":
-            for inc in cfg["sim.phantom.inclusions"]:
+            for inc in data["sim.phantom.inclusions"]:
                 lines.append("[[sim.phantom.inclusions]]" + ("   # a rigid ball: centre [x, y] mm, diameter mm, depth mm (surface to top)" if comments else ""))
                 for k in INCLUSION_DOCS:
                     lines.append(f"{k} = {_toml_value(_plain(inc[k]))}")

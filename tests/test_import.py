@@ -251,7 +251,7 @@ def test_an_imported_file_works_with_every_command_and_says_where_it_came_from(r
     before = stored.stiffness
     assert cli("map", f).returncode == 0
     np.testing.assert_allclose(maps.load(f).stiffness, before, rtol=1e-9, equal_nan=True)
-    assert "--smoothing is for lattice scans" in one_line_error(cli("map", f, "--smoothing", "1"))
+    assert "--smoothing is for raster scans; an imported file" in one_line_error(cli("map", f, "--smoothing", "1"))
 
 
 def test_a_fixed_surface_scan_has_no_ramps_to_export(tmp_path):
