@@ -47,6 +47,9 @@ from .plan import GridPlan, Plan, ProbeStep
 
 #: probes chosen per Gaussian-process fit
 BATCH = 8
+#: the largest lattice an adaptive plan chooses from (each batch weighs every unprobed
+#: point against every probe)
+MAX_LATTICE = 100_000
 
 
 def auto_coarse_step(min_diameter_mm: float, step_mm: float) -> float:
@@ -97,14 +100,15 @@ class AdaptivePlan(Plan):
         Probes chosen per Gaussian-process fit.
     """
 
-    strategy = "adaptive"
-
     def __init__(self, x_mm, y_mm, step_mm: float, *, coarse_step_mm: float, budget: int = 0,
                  confidence: float = 0.95, level_sigma: float = 3.5, batch: int = BATCH):
         from scipy.stats import norm
 
         self.grid = GridPlan(x_mm, y_mm, step_mm, "raster")
         ny, nx = self.grid.shape
+        if len(self.grid) > MAX_LATTICE:
+            raise ValueError(f"[scan] strategy = \"adaptive\" on a {nx} x {ny} lattice ({len(self.grid):,} points) is over "
+                             f"the {MAX_LATTICE:,} an adaptive plan chooses from: use a larger step_mm or a smaller region")
         c = int(round(coarse_step_mm / step_mm))
         if c < 1 or abs(c * step_mm - coarse_step_mm) > 1e-6 * step_mm:
             raise ValueError(f"[scan] coarse_step_mm = {coarse_step_mm:g} must be a whole multiple of step_mm = {step_mm:g}")

@@ -128,6 +128,7 @@ def test_flat_silicone_needs_the_coarse_pass_alone():
     ('[scan]\nstrategy = "adaptive"\ncoarse_step_mm = 2.5', "[scan] coarse_step_mm = 2.5 must be a whole multiple"),
     ('[scan]\nstrategy = "adaptive"\nconfidence = 1.0', "[scan] confidence must be in (0.5, 1)"),
     ('[scan]\nstrategy = "spiral"', "[scan] strategy must be one of 'raster', 'adaptive'"),
+    ('[scan]\nstrategy = "adaptive"\nstep_mm = 0.04', "(100,651 points) is over the 100,000 an adaptive plan chooses from"),
 ])
 def test_bad_adaptive_keys_are_one_line_errors(tmp_path, extra, needle):
     line = one_line_error(cli("scan", small_config(tmp_path, extra="\n" + extra), "--dry-run"))
