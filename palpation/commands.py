@@ -179,8 +179,11 @@ def cmd_scan(args):
         if d["strategy"] == "adaptive":
             print(f"  coarse pass: path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
                   f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
-            print(f"  whole scan: {_hms(d['min_duration_s'])} to {_hms(d['max_duration_s'])} (the upper bound "
-                  f"crosses the field before each of the {d['max_probes'] - d['min_probes']} further probes)")
+            if d["max_probes"] > d["min_probes"]:
+                print(f"  whole scan: {_hms(d['min_duration_s'])} to {_hms(d['max_duration_s'])} (the upper bound "
+                      f"crosses the field before each of the {d['max_probes'] - d['min_probes']} further probes)")
+            else:
+                print("  whole scan: the coarse pass alone (the budget allows no more)")
         else:
             print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
                   f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")

@@ -384,10 +384,11 @@ class Config:
         the grid, the motion and the readings (not pacing, faults, transport, what to do
         at the force limit, or the post-processing sections)."""
         out = self.to_dict()
-        if self.scan.strategy == "adaptive":   # they choose an adaptive scan's points
-            out["scan"]["detect"] = {k: out["detect"][k] for k in ("min_diameter_mm", "candidate_sigma")}
-        for sec in ("map", "detect", "sim.faults"):
+        for sec in ("map", "sim.faults"):
             out.pop(sec, None)
+        # [detect] is post-processing, but for two keys that choose an adaptive scan's points
+        out["detect"] = ({k: out["detect"][k] for k in ("min_diameter_mm", "candidate_sigma")}
+                         if self.scan.strategy == "adaptive" else {})
         out["sim"].pop("time_scale", None)
         out["probe"].pop("on_force_limit", None)   # resuming past a stiff point with "skip" is the way on
         for sec in ("stage", "loadcells"):

@@ -129,6 +129,9 @@ def test_flat_silicone_needs_the_coarse_pass_alone():
     ('[scan]\nstrategy = "adaptive"\nconfidence = 1.0', "[scan] confidence must be in (0.5, 1)"),
     ('[scan]\nstrategy = "spiral"', "[scan] strategy must be one of 'raster', 'adaptive'"),
     ('[scan]\nstrategy = "adaptive"\nstep_mm = 0.04', "(100,651 points) is over the 100,000 an adaptive plan chooses from"),
+    ('[scan]\nstrategy = "adaptive"\ncoarse_step_mm = 20.0', "[scan] coarse_step_mm = 20 leaves up to 12.5 mm between a "
+     "point and its nearest probe, more than [detect] min_diameter_mm = 3: a ball that size could be missed; use at most 4 mm"),
+    ('[scan]\nstrategy = "adaptive"\nx_mm = [4.0, 7.0]\ny_mm = [4.0, 7.0]', "is too small a field for an adaptive scan"),
 ])
 def test_bad_adaptive_keys_are_one_line_errors(tmp_path, extra, needle):
     line = one_line_error(cli("scan", small_config(tmp_path, extra="\n" + extra), "--dry-run"))
