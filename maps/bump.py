@@ -163,8 +163,10 @@ def fit_balls(model: BumpModel, x, y, k, background, sigma, guess, *, others=Non
         return (k - bg * p[-1] * (1 + e)) / sigma
 
     try:
-        sol = least_squares(resid, p0, bounds=(lo, hi), x_scale=np.concatenate([np.tile([0.3, 0.3, 0.5, 0.1], m), [0.01]]),
-                            diff_step=1e-4, max_nfev=200 * len(p0))
+        scale = np.concatenate([np.tile([0.3, 0.3, 0.5, 0.1], m), [0.01]])
+        sol = least_squares(resid, p0, bounds=(lo, hi), x_scale=scale, diff_step=1e-4, max_nfev=200 * len(p0))
+        if sol.status == 0:   # out of evaluations, not diverged: go on from where it stopped
+            sol = least_squares(resid, sol.x, bounds=(lo, hi), x_scale=scale, diff_step=1e-4, max_nfev=800 * len(p0))
         ok = bool(sol.success)
         p = sol.x
         J = sol.jac

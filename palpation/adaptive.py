@@ -63,7 +63,8 @@ def auto_coarse_step(min_diameter_mm: float, step_mm: float) -> float:
 def coarse_pattern(shape: tuple[int, int], c: int) -> list[tuple[int, int]]:
     """The staggered coarse pass on an (ny, nx) lattice, as (row, column) in serpentine
     order: rows every ``c`` lattice steps (the last row kept on the far edge), columns
-    every ``c`` on even rows (both ends kept) and midway between them on odd rows."""
+    every ``c`` on even rows (both ends kept) and midway between them on odd rows (the
+    last row's ends kept as well)."""
     ny, nx = shape
 
     def spread(n):   # about every c from 0 to n - 1, both ends included
@@ -74,7 +75,9 @@ def coarse_pattern(shape: tuple[int, int], c: int) -> list[tuple[int, int]]:
     mid = sorted(set(((np.array(base[:-1]) + np.array(base[1:])) // 2).tolist())) if len(base) > 1 else base
     out = []
     for r, j in enumerate(rows):
-        cols = base if r % 2 == 0 else mid
+        cols = base if r % 2 == 0 else list(mid)
+        if j == rows[-1] and r % 2:   # a shifted last row: its two corners too (the map reaches them)
+            cols = sorted({0, *cols, nx - 1})
         out += [(j, i) for i in (cols if r % 2 == 0 else cols[::-1])]
     return out
 

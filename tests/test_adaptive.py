@@ -178,6 +178,7 @@ def test_kill_9_then_resume_equals_the_uninterrupted_adaptive_scan(tmp_path):
         assert np.nanmin(g["stiffness_std"][()]) >= 0
     m = maps.load(out)
     assert m.stiffness.shape == (101, 161)             # the raster's map grid, at 0.1 mm
+    assert not np.isnan(m.stiffness).any()             # the coarse pass reaches all four corners
     info = cli("info", out).stdout
     assert f"{len(ref.x) - n} lattice points not measured were not needed" in info
     found = json.loads(cli("detect", out, "--json").stdout)
