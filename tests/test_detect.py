@@ -274,3 +274,24 @@ def test_a_ball_on_a_wide_field_is_fitted_where_its_peak_is(tmp_path):
     sc = maps.score(res.inclusions, truth(ball))
     assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
     assert sc["matches"][0]["center_error_mm"] < 0.3
+
+
+def test_a_fit_out_of_evaluations_goes_on_from_where_it_stopped(monkeypatch):
+    """A fit that stops at its evaluation limit (least_squares status 0) is continued
+    from its last iterate, not reported as failed."""
+    import scipy.optimize
+    model = BumpModel.stored()
+    X, Y = np.meshgrid(np.arange(30.0), np.arange(30.0))
+    x, y = X.ravel(), Y.ravel()
+    bg = np.full(x.shape, 0.21)
+    k = bg * (1 + model.excess(x, y, [[15.3, 14.6, 8.0, 1.0]])) + np.random.default_rng(8).normal(0, NOISE, x.shape)
+    real, starts = scipy.optimize.least_squares, []
+
+    def few(fun, x0, **kw):   # the first solve is starved of evaluations, as a hard joint fit is
+        starts.append(np.array(x0))
+        return real(fun, x0, **{**kw, "max_nfev": 3 if len(starts) == 1 else kw["max_nfev"]})
+    monkeypatch.setattr(scipy.optimize, "least_squares", few)
+    fit = fit_balls(model, x, y, k, bg, NOISE, [[14.0, 16.0, 6.0, 1.5]])
+    assert len(starts) == 2 and not np.allclose(starts[1], starts[0])   # continued, from elsewhere
+    assert fit.ok
+    assert abs(fit.params[0, 0] - 15.3) < 0.3 and abs(fit.params[0, 2] - 8.0) <= 3 * fit.std[0, 2]
