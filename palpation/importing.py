@@ -80,7 +80,9 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     with _sigterm_as_exception() as term, _writing(out, "palpation import"):
         try:
             _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
+            term.check()   # a SIGTERM whose exception a callback swallowed stops here
             m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
+            term.check()
             scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data

@@ -593,13 +593,21 @@ def recorded_history(samples: scanfile.Samples) -> dict[int, float]:
 class _Received:
     received: bool = False
 
+    def check(self):
+        """Raise _Terminate when a SIGTERM came: the handler's exception is lost when the
+        signal lands in a weakref callback or a __del__ (Python prints and drops it)."""
+        if self.received:
+            raise _Terminate()
+
 
 class _Scan:
     """One run of a scan job over an open file: probes every pending point and records
     it; any failure becomes ``self.reason`` after the stage was made safe."""
 
-    def __init__(self, cfg, out: Path, plan: GridPlan, levels: Levels, stage, loadcells, settings: ProbeSettings):
+    def __init__(self, cfg, out: Path, plan: GridPlan, levels: Levels, stage, loadcells, settings: ProbeSettings,
+                 term: "_Received | None" = None):
         self.cfg, self.out, self.plan, self.levels, self.settings = cfg, out, plan, levels, settings
+        self.term = term or _Received()
         self.ctx = _context(cfg, settings, loadcells, plan)
         self.ex = Executor(stage, loadcells, self.ctx.sensor)
         self.procedure = PROCEDURES[settings.surface]
@@ -662,6 +670,7 @@ class _Scan:
         t_offset = _seconds_since(scanfile.read_meta(self.out)["start_time"])
         self.ex.do(Move(z=self.levels.travel, feed=s.feed_mm_min, kind="travel"))
         while (step := self.plan.next_step(self.history)) is not None:
+            self.term.check()
             res = self.ex.run(self.procedure(step.x, step.y, self.ctx))
             value = float(res.stiffness) if scanfile.is_usable(res.flags | scanfile.MEASURED, res.stiffness) else math.nan
             try:
@@ -731,7 +740,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
             _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
         else:
             scan, predicted = _run_points(cfg, out, plan, levels, (stage, loadcells, rig), settings, resume,
-                                          progress_stream)
+                                          progress_stream, term)
         if scan is not None and scan.reason:
             kept = out if scan.moved is None else scan.moved.where
             if kept is not None and Path(os.path.realpath(kept)) == target:   # not a file moved out of our lock's name
@@ -764,7 +773,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                       None if predicted is None else predicted * len(plan), recoveries)
 
 
-def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stream):
+def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stream, term=None):
     """Connect, prepare the file and probe every pending point; the devices are closed
     however it ends. Returns the _Scan (its ``reason`` says why it stopped early) and
     the predicted seconds per point (None without a progress display)."""
@@ -778,7 +787,7 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
         # the prediction is for the progress display: priced only when there is one
         predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
         _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
-        scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings)
+        scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
         scan.run(progress_stream, predicted)
         return scan, predicted
     finally:
@@ -809,6 +818,8 @@ def _finish(out: Path, cfg, n: int, term: "_Received | None" = None):
     (no temporary file), marks why, and says how to build the map later."""
     try:
         try:
+            if term is not None:
+                term.check()
             return finish_map(out, cfg)
         except Exception:
             if term is not None and term.received:   # a SIGTERM that h5py wrapped in its own error
