@@ -168,6 +168,13 @@ def fit_hyperparameters(X, y, *, noise_max: float | None = None, length_min_mm: 
     return GPHyper(float(mu), float(a), float(l), float(sn), float(L))
 
 
+def _factor(hyper: GPHyper, X):
+    """The lower Cholesky factor (scipy ``cho_factor``) of K = a^2 C(l) + sigma_n^2 I at ``X``."""
+    from scipy.linalg import cho_factor
+    K = hyper.amplitude ** 2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(len(X))
+    return cho_factor(K, lower=True, check_finite=False)
+
+
 def posterior(hyper: GPHyper, X, y, Xstar, *, std: bool = True, chunk: int = 4096):
     """Posterior mean (and standard deviation) at ``Xstar`` (m, 2) mm given ``y`` at ``X``
     (Rasmussen & Williams eqs. 2.25-2.26; the mean as fitted, not integrated over).
@@ -177,14 +184,12 @@ def posterior(hyper: GPHyper, X, y, Xstar, *, std: bool = True, chunk: int = 409
     mean, sd : ndarray, shape (m,)
         In the values' units; sd is None when ``std`` is False.
     """
-    from scipy.linalg import cho_factor, cho_solve, solve_triangular
+    from scipy.linalg import cho_solve, solve_triangular
 
     X = np.asarray(X, float)
     y = np.asarray(y, float)
     Xstar = np.asarray(Xstar, float)
-    n = len(X)
-    K = hyper.amplitude ** 2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(n)
-    cf = cho_factor(K, lower=True, check_finite=False)
+    cf = _factor(hyper, X)
     alpha = cho_solve(cf, y - hyper.mean, check_finite=False)
     mean = np.empty(len(Xstar))
     sd = np.empty(len(Xstar)) if std else None
@@ -197,14 +202,31 @@ def posterior(hyper: GPHyper, X, y, Xstar, *, std: bool = True, chunk: int = 409
     return mean, sd
 
 
+def posterior_covariance(hyper: GPHyper, X, y, C):
+    """Posterior mean and variance of the latent values at ``C`` (m, 2) mm given ``y`` at
+    ``X`` (Rasmussen & Williams eqs. 2.25-2.26), and a function of j giving the posterior
+    covariance between every point of ``C`` and its point j (eq. 2.24), for batch design."""
+    from scipy.linalg import cho_solve, solve_triangular
+
+    a2 = hyper.amplitude ** 2
+    cf = _factor(hyper, X)
+    Ks = a2 * matern52(_dist(X, C), hyper.length_mm)                  # (n, m)
+    mu = hyper.mean + Ks.T @ cho_solve(cf, y - hyper.mean, check_finite=False)
+    V = solve_triangular(cf[0], Ks, lower=True, check_finite=False)   # (n, m)
+    var = np.maximum(a2 - np.einsum("ij,ij->j", V, V), 0.0)
+
+    def cross(j):
+        return a2 * matern52(_dist(C, C[j:j + 1])[:, 0], hyper.length_mm) - V.T @ V[:, j]
+    return mu, var, cross
+
+
 def loo_residuals(hyper: GPHyper, X, y) -> np.ndarray:
     """Leave-one-out residuals y_i - E[y_i | y_-i] = [K^-1 r]_i / [K^-1]_ii (Rasmussen &
     Williams eq. 5.12), r = y - mu."""
-    from scipy.linalg import cho_factor, cho_solve
+    from scipy.linalg import cho_solve
 
     n = len(X)
-    K = hyper.amplitude ** 2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(n)
-    cf = cho_factor(K, lower=True, check_finite=False)
+    cf = _factor(hyper, X)
     Kinv = cho_solve(cf, np.eye(n), check_finite=False)
     return (Kinv @ (np.asarray(y, float) - hyper.mean)) / np.diag(Kinv)
 

@@ -42,6 +42,7 @@ import math
 import numpy as np
 
 from maps.robust import robust_sigma
+from maps.scattered import posterior_covariance
 
 from .plan import GridPlan, Plan, ProbeStep
 
@@ -236,7 +237,7 @@ class AdaptivePlan(Plan):
         cand = cand[near]
         if not len(cand):
             return []
-        mu, var, cross = _posterior_parts(hyper, X, y, P[cand])
+        mu, var, cross = posterior_covariance(hyper, X, y, P[cand])
         score = self.z * np.sqrt(var) - np.abs(mu - h)
         if not (score > eps).any():
             return []   # every unprobed point is classified
@@ -258,27 +259,6 @@ class AdaptivePlan(Plan):
             var = var - u * u
         start = P[self._batches[-1][-1]]
         return [int(cand[j]) for j in _short_path(P[cand[chosen]], start, chosen)]
-
-
-def _posterior_parts(hyper, X, y, C):
-    """Posterior mean and variance of the latent stiffness at ``C`` (m, 2) given ``y`` at
-    ``X`` (Rasmussen & Williams eqs. 2.25-2.26), and a function giving the posterior
-    covariance between all of ``C`` and its point j."""
-    from scipy.linalg import cho_factor, cho_solve, solve_triangular
-
-    from maps.scattered import _dist, matern52
-
-    a2 = hyper.amplitude ** 2
-    K = a2 * matern52(_dist(X, X), hyper.length_mm) + hyper.noise ** 2 * np.eye(len(X))
-    cf = cho_factor(K, lower=True, check_finite=False)
-    Ks = a2 * matern52(_dist(X, C), hyper.length_mm)                  # (n, m)
-    mu = hyper.mean + Ks.T @ cho_solve(cf, y - hyper.mean, check_finite=False)
-    V = solve_triangular(cf[0], Ks, lower=True, check_finite=False)   # (n, m)
-    var = np.maximum(a2 - np.einsum("ij,ij->j", V, V), 0.0)
-
-    def cross(j):
-        return a2 * matern52(_dist(C, C[j:j + 1])[:, 0], hyper.length_mm) - V.T @ V[:, j]
-    return mu, var, cross
 
 
 def _short_path(Q, start, labels) -> list[int]:

@@ -35,7 +35,7 @@ from . import config as config_mod
 from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
-from .adaptive import AdaptivePlan
+from .adaptive import AdaptivePlan, auto_coarse_step
 from .plan import GridPlan, Levels, Plan, check_limits
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
@@ -65,7 +65,6 @@ def make_plan(cfg) -> tuple[Plan, Levels]:
     """The scan's plan (a raster ``GridPlan`` or an ``AdaptivePlan`` over its lattice) and Z levels."""
     s, p = cfg.scan, cfg.probe
     if s.strategy == "adaptive":
-        from .adaptive import auto_coarse_step
         d = cfg.detect.min_diameter_mm
         plan = AdaptivePlan(s.x_mm, s.y_mm, s.step_mm, budget=s.budget, confidence=s.confidence,
                             coarse_step_mm=s.coarse_step_mm or auto_coarse_step(d, s.step_mm),
@@ -611,7 +610,7 @@ class _Scan:
         self.ctx = _context(cfg, settings, loadcells, plan)
         self.ex = Executor(stage, loadcells, self.ctx.sensor)
         self.procedure = PROCEDURES[settings.surface]
-        self.history: dict[int, object] = {}
+        self.history: dict[int, float] = {}   # index: stiffness (NaN unusable), what the plan reads
         self.measured_now = 0
         self.reason = None
         self.bug = None
