@@ -306,42 +306,63 @@ def _context(cfg, settings: ProbeSettings, loadcells, plan: Plan) -> PointContex
 # -- the scan -------------------------------------------------------------------------
 
 class Progress:
-    """A one-line progress bar on a terminal; silent otherwise. The ETA is the predicted
-    time per point until ten points of this run give a measured rate."""
+    """Progress of a scan on ``stream`` (default stderr). On a terminal, a one-line bar
+    redrawn in place; otherwise (a log file, a pipe, a batch job) one plain line at each
+    tenth of the points and at least every ``line_every_s`` seconds, so a log shows the
+    scan is alive. The ETA is the predicted time per point until ten points of this run
+    give a measured rate. ``clock``: seconds, monotonic (a test's own clock)."""
 
-    def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None):
+    def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None, *,
+                 line_every_s: float = 30.0, clock=time.monotonic):
         self.stream = stream or sys.stderr
-        self.enabled = _is_terminal(self.stream)
+        self.bar = _is_terminal(self.stream)
         self.total, self.done0, self.done = total, done, done
         self.predicted = predicted_s_per_point
-        self.t0 = time.monotonic()
-        self._last = 0.0
+        self.clock = clock
+        self.t0 = clock()
+        self._last = -math.inf if self.bar else self.t0
+        self.line_every_s = line_every_s
+        self._tenth = self._tenths(done)
+
+    def _tenths(self, done: int) -> int:
+        return (10 * done) // max(self.total, 1)
 
     def say(self, text: str):
-        if self.enabled:
-            self.stream.write(text + "\n")
-            self.stream.flush()
+        self.stream.write(text + "\n")
+        self.stream.flush()
 
-    def update(self, done: int, stiffness: float):
-        self.done = done
-        now = time.monotonic()
-        if not self.enabled or (now - self._last < 0.1 and done < self.total):
-            return
-        self._last = now
+    def _figures(self, done: int, now: float) -> tuple[float, str]:
         n = done - self.done0
         rate = n / max(now - self.t0, 1e-9)
         per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
         eta = (self.total - done) * per if per else float("inf")
-        w = 30
-        fill = int(w * done / max(self.total, 1))
-        eta_s = "--:--" if not math.isfinite(eta) else f"{int(eta // 60):d}:{int(eta % 60):02d}"
+        return rate, "--:--" if not math.isfinite(eta) else _hms(eta)
+
+    def update(self, done: int, stiffness: float):
+        self.done = done
+        now = self.clock()
         k = "  -  " if not math.isfinite(stiffness) else f"{stiffness:.3f}"
-        self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {done}/{self.total} {rate:6.1f} pt/s "
-                          f"ETA {eta_s}  k = {k} N/mm ")
-        self.stream.flush()
+        if self.bar:
+            if now - self._last < 0.1 and done < self.total:
+                return
+            self._last = now
+            rate, eta = self._figures(done, now)
+            w = 30
+            fill = int(w * done / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {done}/{self.total} {rate:6.1f} pt/s "
+                              f"ETA {eta}  k = {k} N/mm ")
+            self.stream.flush()
+            return
+        tenth = self._tenths(done)
+        if tenth == self._tenth and now - self._last < self.line_every_s:
+            return
+        self._tenth, self._last = tenth, now
+        rate, eta = self._figures(done, now)
+        self.say(f"progress: {done}/{self.total} points ({100 * done / max(self.total, 1):.0f} %), "
+                 f"{rate:.2f} pt/s, ETA {eta}, last k = {k.strip()} N/mm")
 
     def close(self):
-        if self.enabled:
+        if self.bar:
             self.stream.write("\n")
             self.stream.flush()
 
@@ -775,7 +796,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
 def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stream, term=None):
     """Connect, prepare the file and probe every pending point; the devices are closed
     however it ends. Returns the _Scan (its ``reason`` says why it stopped early) and
-    the predicted seconds per point (None without a progress display)."""
+    the predicted seconds per point (None when it cannot be priced)."""
     stage, loadcells, rig = devices
     try:
         try:
@@ -783,8 +804,7 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
             loadcells.connect()
         except HardwareError as exc:
             raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
-        # the prediction is for the progress display: priced only when there is one
-        predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
+        predicted = _prediction(cfg, stage.motion)
         _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
         scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
         scan.run(progress_stream, predicted)

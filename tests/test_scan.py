@@ -302,3 +302,43 @@ def test_a_sigterm_whose_exception_was_swallowed_still_stops_the_scan(tmp_path, 
         run.run_scan(config.load(small_config(tmp_path)), out, save_picture=False)
     assert maps.read_meta(out)["status"].startswith("interrupted: terminated (SIGTERM)")
     assert maps.read_samples(out).done.sum() == 4
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_progress_off_a_terminal_is_a_line_per_tenth_and_every_30_s():
+    import io
+
+    from palpation.run import Progress
+    out, clock = io.StringIO(), _Clock()
+    bar = Progress(200, 0, out, 2.0, clock=clock)
+    for done in range(1, 201):
+        clock.t += 0.5   # 2 points a second: 10 % (20 points) every 10 s, before 30 s pass
+        bar.update(done, 0.5)
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 10 and "\r" not in out.getvalue()
+    assert lines[0] == "progress: 20/200 points (10 %), 2.00 pt/s, ETA 0:01:30, last k = 0.500 N/mm"
+    assert lines[-1].startswith("progress: 200/200 points (100 %)") and "ETA 0:00:00" in lines[-1]
+    out, clock = io.StringIO(), _Clock()
+    slow = Progress(1000, 100, out, None, clock=clock)   # resumed at 100; a point every 20 s
+    for done in range(101, 111):
+        clock.t += 20.0
+        slow.update(done, float("nan"))
+    lines = out.getvalue().splitlines()
+    # a line at 40 s, 80 s, ... (30 s after the last): 10 points in 200 s make 5 lines
+    assert [ln.split()[1] for ln in lines] == ["102/1000", "104/1000", "106/1000", "108/1000", "110/1000"]
+    assert "last k = - N/mm" in lines[0] and "ETA --:--" in lines[0] and "ETA 4:56:40" in lines[-1]   # 890 left at 20 s
+
+
+def test_a_scan_into_a_log_prints_progress_lines(tmp_path):
+    r = cli("scan", small_config(tmp_path), "-o", tmp_path / "s.h5")
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("progress: ")]
+    assert len(lines) == 10 and lines[-1].startswith(f"progress: {N_SMALL}/{N_SMALL} points (100 %)"), r.stderr
+    assert "Scanning " in r.stderr and "predicted" in r.stderr
