@@ -1,6 +1,11 @@
-"""Plots of a scan: the paper's Fig. 15 surface, a heatmap with detections, the scan path.
-Headless (Agg); axes labelled with units; every figure has a colour bar where colour
-carries a value."""
+"""Plots of a scan: the paper's Fig. 15 surface, a heatmap with detections, the scan path,
+the surface height, the contours over a photo of the sample.
+
+Every public function builds a :class:`matplotlib.figure.Figure` (never pyplot: the
+global backend is left alone, so these work in a notebook, a script or a server) and
+returns it; given ``path`` it also saves it there. Axes are labelled with units, every
+colour that carries a value has a colour bar the height of its axes, and legends sit
+outside the data."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -60,47 +65,92 @@ def save_figure(fig, path, **kw):
             os.unlink(tmp)
 
 
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-    return plt
+def _figure(width_in: float, height_in: float):
+    """A Figure of its own (no pyplot, no global state), laid out by constrained layout."""
+    from matplotlib.figure import Figure
+    return Figure(figsize=(width_in, height_in), layout="constrained")
 
 
-def plot_profile(m, path, *, label="stiffness (N/mm)", inclusions=None, truth=None, title="Stiffness profile"):
-    """A one-row (or one-column) map as a line over its axis; detections and true balls
-    (simulation) as spans. A 1-D map has no surface or heatmap to draw."""
-    plt = _plt()
-    along_x = len(m.y) == 1
-    t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.plot(t, v, "-", color="C0", lw=1.5)
-    for inc in inclusions or []:
-        c = inc.center_mm[0 if along_x else 1]
-        ax.axvspan(c - inc.diameter_mm / 2, c + inc.diameter_mm / 2, color="red", alpha=0.15)
-    for k, tr in enumerate(truth or []):
-        c = tr["center_mm"][0 if along_x else 1]
-        ax.axvspan(c - tr["diameter_mm"] / 2, c + tr["diameter_mm"] / 2, fill=False, ec="0.4", ls="--",
-                   label="true ball (simulation)" if k == 0 else None)
-    if inclusions:
-        ax.axvspan(np.nan, np.nan, color="red", alpha=0.15, label="detected")
-    if inclusions or truth:
-        ax.legend(loc="upper right", fontsize=8)
-    where = f"Y = {m.y[0]:g} mm" if along_x else f"X = {m.x[0]:g} mm"
-    ax.set_xlabel(_axes_names(m)[0 if along_x else 1])
-    ax.set_ylabel(label)
-    ax.set_title(f"{title} (one line, at {where})")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
-    return path
+def _finish(fig, path, **kw):
+    """Save ``fig`` to ``path`` when one is given; the figure either way."""
+    if path is not None:
+        save_figure(fig, path, **kw)
+    return fig
 
 
-#: axis labels of maps in a surface's own coordinates (imported records)
-SURFACE_AXES = ("in-surface u (mm)", "in-surface v (mm)")
+def _plan_size(x_span: float, y_span: float, *, width: float = 10.0, extra: float = 1.6) -> tuple[float, float]:
+    """Figure size for a plan view drawn to scale: ``width`` inches, the height from the
+    aspect ratio, plus ``extra`` inches for the title, labels and legend."""
+    ratio = y_span / max(x_span, 1e-9)
+    return width, float(np.clip(0.8 * width * ratio + extra, 3.2, 11.0))
+
+
+def _colorbar(fig, mappable, ax, label: str):
+    """A colour bar exactly the height of ``ax`` (an inset beside it: an equal-aspect
+    axes is shorter than its slot, and a slot-height bar would overhang it)."""
+    cax = ax.inset_axes([1.02, 0.0, 0.025, 1.0])
+    cb = fig.colorbar(mappable, cax=cax, label=label)
+    cb.formatter.set_useOffset(False)   # the values as they are, never "+1e1"
+    cb.update_ticks()
+    return cb
+
+
+def _legend_below(fig, handles, **kw):
+    """The legend outside the data, under the axes, on one row."""
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 5), fontsize=8,
+                   frameon=False, **kw)
+
+
+def _half(v) -> float:
+    """Half a grid step of axis ``v`` (mm), so a pixel is centred on its node."""
+    return 0.5 * float(v[1] - v[0]) if len(v) > 1 else 0.5
+
+
+def _extent(m) -> list[float]:
+    hx, hy = _half(m.x), _half(m.y)
+    return [float(m.x[0]) - hx, float(m.x[-1]) + hx, float(m.y[0]) - hy, float(m.y[-1]) + hy]
+
+
+def silicone_level(K) -> tuple[float, float]:
+    """The plain tissue's level and spread in a map ``K`` (N/mm): the sigma-clipped median
+    (what stands out, the inclusions, clipped off) and the robust sigma of what is left.
+    The spread is the tissue's own variation on the map, noise and nonuniformity both."""
+    from .detect import _clipped_median
+    from .robust import robust_sigma
+    v = np.asarray(K, float)[np.isfinite(K)]
+    if len(v) < 4:
+        return (float(np.median(v)) if len(v) else 0.0), 0.0
+    med = _clipped_median(v)
+    below = v[v <= med]   # the lower half holds no inclusion: its spread is the tissue's alone
+    spread = float(robust_sigma(np.concatenate([below, 2 * med - below])))
+    return med, spread
+
+
+def contour_levels(K, *, sigmas: float = 3.0, most: int = 8) -> np.ndarray:
+    """Contour levels of a stiffness map ``K`` (N/mm) that stand out of the tissue: from
+    the tissue's level plus ``sigmas`` of its spread (:func:`silicone_level`) up to the
+    map's maximum, at most ``most`` of them, spaced no closer than the spread. Plain
+    silicone gets no contour (no squiggles of noise); empty when nothing stands out."""
+    K = np.asarray(K, float)
+    if not np.isfinite(K).any():
+        return np.array([])
+    med, spread = silicone_level(K)
+    lo, hi = med + sigmas * max(spread, 1e-12), float(np.nanmax(K))
+    if hi <= lo:
+        return np.array([])
+    n = int(min(most, max(1, np.floor((hi - lo) / max(spread, 1e-12)))))
+    return np.linspace(lo, hi, n + 1)[:-1] if n > 1 else np.array([lo])
+
+
+def _decimals(levels) -> int:
+    """The fewest decimals (up to 6) that print every one of ``levels`` exactly: round
+    contour levels (0.02 apart) get two, not a fixed three."""
+    levels = np.asarray(levels, float)
+    for d in range(7):
+        if np.allclose(np.round(levels, d), levels, rtol=0, atol=1e-9 * max(1.0, np.abs(levels).max())):
+            return d
+    return 6
 
 
 def _axes_names(m) -> tuple[str, str]:
@@ -110,138 +160,386 @@ def _axes_names(m) -> tuple[str, str]:
     return "stage X (mm)", "stage Y (mm)"
 
 
+#: axis labels of maps in a surface's own coordinates (imported records)
+SURFACE_AXES = ("in-surface u (mm)", "in-surface v (mm)")
+
+
 def is_line(m) -> bool:
     """Whether ``m`` is a one-row or one-column map (drawn as a profile)."""
     return min(m.stiffness.shape) == 1
 
 
-def plot_surface(m, path, *, title="Stiffness map", stride: int | None = None):
-    """Fig. 15: the stiffness surface with its contour projected beneath it."""
-    if is_line(m):
-        return plot_profile(m, path, title=title)
-    plt = _plt()
+def _inside(truth, region):
+    """The true balls (simulation) whose centre lies in ``region`` (x0, x1, y0, y1), mm."""
+    if region is None or not truth:
+        return list(truth or [])
+    x0, x1, y0, y1 = region
+    return [t for t in truth if x0 <= t["center_mm"][0] <= x1 and y0 <= t["center_mm"][1] <= y1]
+
+
+def plot_profile(m, path=None, *, label="stiffness (N/mm)", inclusions=None, truth=None, title="Stiffness profile"):
+    """A one-row (or one-column) map ``m`` as a line over its axis (mm); detections and
+    true balls (simulation) as spans. A 1-D map has no surface or heatmap to draw.
+    Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    along_x = len(m.y) == 1
+    t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
+    fig = _figure(10, 4.2)
+    ax = fig.add_subplot()
+    ax.plot(t, v, "-", color="C0", lw=1.5)
+    for inc in inclusions or []:
+        c = inc.center_mm[0 if along_x else 1]
+        ax.axvspan(c - inc.diameter_mm / 2, c + inc.diameter_mm / 2, color="red", alpha=0.15)
+    for tr in truth or []:
+        c = tr["center_mm"][0 if along_x else 1]
+        ax.axvspan(c - tr["diameter_mm"] / 2, c + tr["diameter_mm"] / 2, fill=False, ec="0.4", ls="--")
+    handles = [Line2D([], [], color="C0", lw=1.5, label=label)]
+    if inclusions:
+        handles.append(Patch(color="red", alpha=0.15, label="detected"))
+    if truth:
+        handles.append(Patch(fill=False, ec="0.4", ls="--", label="true ball (simulation)"))
+    _legend_below(fig, handles)
+    where = f"Y = {m.y[0]:g} mm" if along_x else f"X = {m.x[0]:g} mm"
+    ax.set_xlabel(_axes_names(m)[0 if along_x else 1])
+    ax.set_ylabel(label)
+    ax.set_title(f"{title} (one line, at {where})")
+    ax.grid(alpha=0.3)
+    return _finish(fig, path)
+
+
+def _ticks(ax, axis: str, span: float, longest: float):
+    """At most as many ticks as fit the axis's share of the longest side (no overlap)."""
+    from matplotlib.ticker import MaxNLocator
+    n = int(np.clip(round(7 * span / max(longest, 1e-9)), 2, 7))
+    getattr(ax, f"{axis}axis").set_major_locator(MaxNLocator(nbins=n, steps=[1, 2, 2.5, 5, 10]))
+
+
+def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250):
+    """The paper's Fig. 15: the stiffness surface of map ``m`` (N/mm over stage mm), x and
+    y to scale, with the contours that stand out of the tissue (:func:`contour_levels`)
+    projected beneath it. ``max_facets``: the most facets drawn along a side (a finer map
+    is strided). Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.ticker import MaxNLocator
+    if min(m.stiffness.shape) < 3:   # one or two lines: no surface to speak of
+        return plot_profile(m if is_line(m) else _first_line(m), path, title=title)
     K = m.stiffness
     X, Y = np.meshgrid(m.x, m.y)
-    stride = stride or max(1, int(np.ceil(max(K.shape) / 300)))
-    fig = plt.figure(figsize=(9, 6))
+    sx, sy = float(np.ptp(m.x)), float(np.ptp(m.y))
+    longest = max(sx, sy, 1e-9)
+    fig = _figure(9.0, float(np.clip(3.2 + 4.0 * sy / longest, 4.0, 8.0)))
     ax = fig.add_subplot(projection="3d")
-    Km = np.ma.masked_invalid(K)
-    lo = float(np.nanmin(K)) if np.isfinite(K).any() else 0.0
-    hi = float(np.nanmax(K)) if np.isfinite(K).any() else 1.0
-    surf = ax.plot_surface(X[::stride, ::stride], Y[::stride, ::stride], Km[::stride, ::stride],
-                           cmap="viridis", vmin=lo, vmax=hi, linewidth=0, antialiased=True, rcount=200, ccount=200)
-    floor = lo - 0.35 * (hi - lo)
-    if np.isfinite(K).sum() > 4 and hi > lo:
-        ax.contour(X, Y, np.where(np.isfinite(K), K, lo), levels=10, zdir="z", offset=floor, cmap="viridis")
+    fin = np.isfinite(K)
+    lo = float(np.nanmin(K)) if fin.any() else 0.0
+    hi = float(np.nanmax(K)) if fin.any() else 1.0
+    hi = hi if hi > lo else lo + 1.0
+    stride = max(1, int(np.ceil(max(K.shape) / max_facets)))
+    # no edges and no antialiasing: the facets' seams are what draws a moire mesh
+    surf = ax.plot_surface(X, Y, np.ma.masked_invalid(K), rstride=stride, cstride=stride, cmap="viridis",
+                           vmin=lo, vmax=hi, linewidth=0, edgecolor="none", antialiased=False, shade=False)
+    floor = lo - 0.6 * (hi - lo)   # room for the contours beneath, seen past the surface
+    levels = contour_levels(K)
+    if fin.sum() > 4 and len(levels):
+        ax.contour(X, Y, np.where(fin, K, lo), levels=levels, zdir="z", offset=floor, cmap="viridis",
+                   vmin=lo, vmax=hi, linewidths=0.9)
     ax.set_zlim(floor, hi)
-    ax.set_xlabel(_axes_names(m)[0])
-    ax.set_ylabel(_axes_names(m)[1])
-    ax.set_zlabel("stiffness (N/mm)")
-    span = [np.ptp(m.x), np.ptp(m.y), 0.5 * max(np.ptp(m.x), np.ptp(m.y))]
-    ax.set_box_aspect([max(s, 1e-9) for s in span])
-    ax.set_title(title)
-    fig.colorbar(surf, ax=ax, shrink=0.6, label="stiffness (N/mm)")
-    fig.tight_layout()
-    try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
-    return path
+    xl, yl = _axes_names(m)
+    ax.set_xlabel(xl, labelpad=8)
+    ax.set_ylabel(yl, labelpad=8)
+    ax.set_zlabel("stiffness (N/mm)", labelpad=6)
+    _ticks(ax, "x", sx, longest)
+    _ticks(ax, "y", sy, longest)
+    zt = MaxNLocator(4).tick_values(max(lo, 0.0), hi)
+    ax.set_zticks(zt[(zt >= lo - 1e-12) & (zt <= hi + 1e-12)])   # no stiffness ticks on the contour floor
+    ax.set_box_aspect((max(sx, 1e-9), max(sy, 1e-9), 0.35 * longest), zoom=1.25)
+    ax.view_init(elev=25, azim=-60)
+    ax.set_title(title + ("" if len(levels) else "\n(no contour: nothing stands 3 sigma above the tissue)"))
+    # below, not beside: a bar at the side covers the z axis's label
+    cb = fig.colorbar(surf, ax=ax, location="bottom", shrink=0.5, aspect=40, pad=0.02, label="stiffness (N/mm)")
+    cb.formatter.set_useOffset(False)
+    return _finish(fig, path)
 
 
-def plot_heatmap(m, path, *, inclusions=None, truth=None, title="Stiffness map and detections"):
-    """Heatmap with every detection outlined and labelled, and the true balls (simulation) dashed."""
-    if is_line(m):
-        return plot_profile(m, path, inclusions=inclusions, truth=truth, title=title)
-    plt = _plt()
+def _first_line(m):
+    """The first row of a two-row map, as a one-row map (drawn as a profile)."""
+    from .stiffness import StiffnessMap
+    return StiffnessMap(m.x, m.y[:1], m.stiffness[:1], dict(getattr(m, "metadata", {})))
+
+
+def _label_inclusions(ax, inclusions, *, color="red"):
+    """Outline and number each detection; its label above the ball, or below it when
+    above would leave the axes."""
     from matplotlib.patches import Circle
-    inclusions = m.inclusions if inclusions is None else inclusions
-    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(m.y) / max(np.ptp(m.x), 1e-9) + 1.2))))
-    im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", aspect="equal",
-                   extent=[m.x[0], m.x[-1], m.y[0], m.y[-1]], interpolation="nearest")
-    fig.colorbar(im, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
+    top = ax.get_ylim()[1]
     for k, inc in enumerate(inclusions or []):
-        c = Circle(inc.center_mm, inc.diameter_mm / 2, fill=False, ec="red", lw=1.8)
-        ax.add_patch(c)
-        ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm\n{inc.peak_n_per_mm:.2f} N/mm",
-                    (inc.center_mm[0], inc.center_mm[1] + inc.diameter_mm / 2), color="red", fontsize=8,
-                    ha="center", va="bottom", bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
-    for t in truth or []:
+        cx, cy = inc.center_mm
+        r = inc.diameter_mm / 2
+        ax.add_patch(Circle((cx, cy), r, fill=False, ec=color, lw=1.8))
+        above = cy + r + 0.12 * (top - ax.get_ylim()[0]) < top
+        ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm, {inc.peak_n_per_mm:.2f} N/mm",
+                    (cx, cy + r if above else cy - r), xytext=(0, 3 if above else -3), textcoords="offset points",
+                    color=color, fontsize=8, ha="center", va="bottom" if above else "top", annotation_clip=True,
+                    bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
+
+
+def _region_box(ax, region, **kw):
+    from matplotlib.patches import Rectangle
+    x0, x1, y0, y1 = region
+    return ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, **kw))
+
+
+def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections"):
+    """Map ``m`` (N/mm over stage mm) as an image, pixels centred on the grid nodes, with
+    every detection outlined and numbered and the true balls (simulation) dashed.
+
+    ``region``: (x0, x1, y0, y1) mm, the planned scan region; the axes span it (a partial
+    scan keeps the whole plan's extent, its unscanned part blank) and only the true balls
+    inside it are drawn. ``inclusions``: default ``m.inclusions``. Returns the Figure
+    (saved to ``path`` when given)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    inclusions = m.inclusions if inclusions is None else inclusions
+    if is_line(m):
+        return plot_profile(m, path, inclusions=inclusions, truth=_inside(truth, region), title=title)
+    ext = _extent(m)
+    if region is not None:
+        hx, hy = _half(m.x), _half(m.y)
+        view = [min(ext[0], region[0] - hx), max(ext[1], region[1] + hx),
+                min(ext[2], region[2] - hy), max(ext[3], region[3] + hy)]
+    else:
+        view = ext
+    fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
+    ax = fig.add_subplot()
+    im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", aspect="equal",
+                   extent=ext, interpolation="nearest")
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
+    ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
+    _colorbar(fig, im, ax, "stiffness (N/mm)")
+    handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")]
+    if region is not None and view != ext:
+        _region_box(ax, region, ec="0.3", lw=1.0, ls=":")
+        handles.append(Patch(fill=False, ec="0.3", ls=":", label="planned region (not all scanned)"))
+    _label_inclusions(ax, inclusions)
+    shown = _inside(truth, region)
+    for t in shown:
+        from matplotlib.patches import Circle
         ax.add_patch(Circle(t["center_mm"], t["diameter_mm"] / 2, fill=False, ec="white", lw=1.2, ls="--"))
-    handles = [plt.Line2D([], [], color="red", lw=1.8, label="detected")]
-    if truth:
-        handles.append(plt.Line2D([], [], color="white", lw=1.2, ls="--", label="true ball (simulation)"))
-    leg = ax.legend(handles=handles, loc="upper right", fontsize=8, facecolor="0.3", labelcolor="white")
-    leg.get_frame().set_alpha(0.8)
+    if shown:
+        handles.append(Line2D([], [], color="0.5", lw=1.2, ls="--", label="true ball (simulation)"))
+    _legend_below(fig, handles)
     ax.set_xlabel(_axes_names(m)[0])
     ax.set_ylabel(_axes_names(m)[1])
     ax.set_title(title)
-    fig.tight_layout()
-    try:
-        save_figure(fig, path, bbox_inches="tight")
-    finally:
-        plt.close(fig)
-    return path
+    return _finish(fig, path)
 
 
-def plot_path(x, y, done, stiffness, path, *, title="Scan path", names=None, order=None):
-    """The planned path in visiting order; finished points coloured by stiffness.
-    ``names``: the axes' labels (default stage X, Y). ``order``: the indices of the
-    probes in the order they were taken (an adaptive scan: the rest of the lattice is
-    drawn as points not probed)."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(y) / max(np.ptp(x), 1e-9) + 1.2))))
-    if order is None:
-        ax.plot(x, y, "-", color="0.75", lw=0.8, zorder=1, label="planned path" if names is None else "record order")
-        first = 0 if len(x) else None
-    else:
-        order = np.asarray(order, int)
-        ax.plot(x[order], y[order], "-", color="0.6", lw=0.8, zorder=1, label="probing order")
-        first = int(order[0]) if len(order) else None
-    if first is not None:
-        ax.plot(x[first], y[first], "g^", ms=8, label="start", zorder=3)
-    if done.any():
-        sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2, label="measured")
-        fig.colorbar(sc, ax=ax, label="stiffness (N/mm)", fraction=0.025, pad=0.02)
-    if (~done).any() and order is not None:
-        ax.scatter(x[~done], y[~done], s=1.5, color="0.8", zorder=0, label="not probed")
-    elif (~done).any():
-        ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", zorder=2, label="pending")
+def _arrows(ax, x, y, *, count: int = 40, color="0.25"):
+    """Arrowheads pointing the way the polyline (x, y) is travelled: one at the middle of
+    each straight run (a serpentine's rows), at most ``count`` evenly chosen runs."""
+    if len(x) < 2:
+        return
+    d = np.column_stack([np.diff(x), np.diff(y)])
+    seg = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.where(seg > 0, seg, 1.0)[:, None]
+    # a new run where the direction turns (or the path stands still)
+    turn = np.concatenate([[True], np.einsum("ij,ij->i", u[1:], u[:-1]) < 0.999]) | (seg <= 0)
+    starts = np.nonzero(turn)[0]
+    ends = np.concatenate([starts[1:], [len(seg)]])
+    length = np.array([seg[a:b].sum() for a, b in zip(starts, ends)])
+    # the long runs only: a serpentine's rows, not its 1 mm steps between them
+    runs = [(a, b) for a, b, L in zip(starts, ends, length) if L > 0 and L >= 0.25 * length.max()]
+    if len(runs) > count:
+        runs = [runs[i] for i in np.unique(np.linspace(0, len(runs) - 1, count).round().astype(int))]
+    for a, b in runs:
+        s = np.concatenate([[0.0], np.cumsum(seg[a:b])])
+        i = a + int(np.clip(np.searchsorted(s, s[-1] / 2) - 1, 0, b - a - 1))
+        t = (s[-1] / 2 - s[i - a]) / seg[i] if seg[i] > 0 else 0.0
+        px, py = x[i] + t * d[i, 0], y[i] + t * d[i, 1]
+        ax.annotate("", xy=(px + 1e-3 * u[i, 0], py + 1e-3 * u[i, 1]), xytext=(px, py),
+                    arrowprops=dict(arrowstyle="-|>", color=color, lw=0, mutation_scale=12), zorder=4)
+
+
+def _overview(ax, limits, outline, region, view):
+    """The whole of the stage's soft limits, with the sample, the planned region and the
+    main panel's view in it: where on the stage the scan lies."""
+    from matplotlib.patches import Rectangle
+    _region_box(ax, limits, ec="red", lw=1.2, ls="--")
+    if outline is not None:
+        ax.add_patch(Rectangle((outline[0], outline[2]), outline[1] - outline[0], outline[3] - outline[2],
+                               fc="#f3e6d0", ec="#a0784a", lw=1.0))
+    if region is not None:
+        _region_box(ax, region, ec="0.3", lw=1.0, ls=":")
+    _region_box(ax, view, ec="C0", lw=1.0)
+    m = 0.04 * max(limits[1] - limits[0], limits[3] - limits[2])
+    ax.set_xlim(min(limits[0], view[0]) - m, max(limits[1], view[1]) + m)
+    ax.set_ylim(min(limits[2], view[2]) - m, max(limits[3], view[3]) + m)
     ax.set_aspect("equal")
+    ax.set_title("on the stage", fontsize=9)
+    ax.set_xlabel("stage X (mm)", fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None, order=None, outline=None,
+              limits=None, region=None):
+    """The path of a scan: the planned points ``x``, ``y`` (n,) mm in visiting order, the
+    finished ones (``done``, (n,) bool) coloured by ``stiffness`` (n,) N/mm, arrowheads
+    in the direction travelled and the start and end marked.
+
+    ``names``: the axes' labels (default stage X, Y). ``order``: the indices of the probes
+    in the order they were taken (an adaptive scan: the rest of the lattice is drawn as
+    points not probed). ``outline``: (x0, x1, y0, y1) mm of the sample (the simulated
+    strip); ``limits``: the stage's soft limits (x0, x1, y0, y1) mm; ``region``: the
+    planned region. Each is drawn when given, so a plan shows where the probe will go
+    before anything moves. Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    x, y, done = np.asarray(x, float), np.asarray(y, float), np.asarray(done, bool)
+    stiffness = np.asarray(stiffness, float)
+    near = [b for b in (outline, region) if b is not None]
+    xs = np.concatenate([x] + [np.asarray(b[:2], float) for b in near]) if len(x) or near else np.zeros(1)
+    ys = np.concatenate([y] + [np.asarray(b[2:], float) for b in near]) if len(y) or near else np.zeros(1)
+    pad = 0.03 * max(np.ptp(xs), np.ptp(ys), 1.0)
+    view = (xs.min() - pad, xs.max() + pad, ys.min() - pad, ys.max() + pad)
+    # soft limits far larger than the scan get a small overview of their own beside it
+    overview = limits is not None and ((limits[1] - limits[0]) * (limits[3] - limits[2])
+                                       > 4 * (view[1] - view[0]) * (view[3] - view[2]))
+    if limits is not None and not overview:
+        view = (min(view[0], limits[0] - pad), max(view[1], limits[1] + pad),
+                min(view[2], limits[2] - pad), max(view[3], limits[3] + pad))
+    w, h = _plan_size(view[1] - view[0], view[3] - view[2], extra=2.0)
+    fig = _figure(w + (2.5 if overview else 0), h)
+    if overview:
+        ax, ov = fig.subplots(1, 2, width_ratios=[4, 1])
+        _overview(ov, limits, outline, region, view)
+    else:
+        ax = fig.add_subplot()
+    handles = []
+    if limits is not None:
+        _region_box(ax, limits, ec="red", lw=1.2, ls="--", zorder=0)
+        handles.append(Patch(fill=False, ec="red", ls="--", label="stage soft limits" + (" (overview, right)" if overview else "")))
+    if outline is not None:
+        from matplotlib.patches import Rectangle
+        ax.add_patch(Rectangle((outline[0], outline[2]), outline[1] - outline[0], outline[3] - outline[2],
+                               fc="#f3e6d0", ec="#a0784a", lw=1.2, zorder=0))
+        handles.append(Patch(fc="#f3e6d0", ec="#a0784a", label="sample (simulated strip)"))
+    if region is not None:
+        _region_box(ax, region, ec="0.3", lw=1.0, ls=":", zorder=1)
+        handles.append(Patch(fill=False, ec="0.3", ls=":", label="planned region"))
+    seq = np.arange(len(x)) if order is None else np.asarray(order, int)
+    label = ("planned path" if names is None else "record order") if order is None else "probing order"
+    if len(seq):
+        ax.plot(x[seq], y[seq], "-", color="0.45", lw=1.0, zorder=1)
+        _arrows(ax, x[seq], y[seq])
+        handles.append(Line2D([], [], color="0.45", lw=1.0, marker=">", ms=5, label=label))
+    if (~done).any() and order is not None:
+        ax.scatter(x[~done], y[~done], s=1.5, color="0.7", zorder=0)
+        handles.append(Line2D([], [], ls="", marker=".", color="0.7", label="not probed"))
+    elif (~done).any():
+        ax.scatter(x[~done], y[~done], s=8, facecolors="none", edgecolors="0.5", lw=0.6, zorder=2)
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="0.5", ms=4, label="pending"))
+    if done.any():
+        sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2)
+        _colorbar(fig, sc, ax, "stiffness (N/mm)")
+        handles.append(Line2D([], [], ls="", marker="o", color="C2", ms=4, label="measured"))
+    if len(seq):
+        ax.plot(x[seq[0]], y[seq[0]], "^", color="limegreen", mec="k", ms=10, zorder=5)
+        ax.plot(x[seq[-1]], y[seq[-1]], "s", color="orangered", mec="k", ms=8, zorder=5)
+        handles += [Line2D([], [], ls="", marker="^", color="limegreen", mec="k", ms=8, label="start"),
+                    Line2D([], [], ls="", marker="s", color="orangered", mec="k", ms=7, label="end")]
+    ax.set_aspect("equal")
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
     xl, yl = names or ("stage X (mm)", "stage Y (mm)")
     ax.set_xlabel(xl)
     ax.set_ylabel(yl)
-    ax.set_title(f"{title}: {int(done.sum())} of {len(x)} points measured")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
-    return path
+    ax.set_title(f"{title}: {int(done.sum())} of {len(x)} points measured" if done.any() else
+                 f"{title}: {len(x)} points")
+    _legend_below(fig, handles)
+    return _finish(fig, path)
 
 
-def plot_height(h, path, *, title="Surface height", label="stage Z of the surface (mm)"):
+def plot_height(h, path=None, *, title="Surface height", label="stage Z of the surface (mm)"):
     """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
-    mm), as the surface search found it. Its slope is the sample's tilt, its curvature the
-    bow; the scan followed it point by point."""
+    mm), as the surface search found it, with labelled contours at round heights. Its
+    slope is the sample's tilt, its curvature the bow; the scan followed it point by
+    point. Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.ticker import MaxNLocator
     if is_line(h):
         return plot_profile(h, path, label=label, title=title)
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, min(10, max(3.0, 9 * np.ptp(h.y) / max(np.ptp(h.x), 1e-9) + 1.2))))
+    ext = _extent(h)
+    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
+    ax = fig.add_subplot()
     Z = np.ma.masked_invalid(h.stiffness)
-    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=[h.x[0], h.x[-1], h.y[0], h.y[-1]],
-                   interpolation="nearest")
-    fig.colorbar(im, ax=ax, label=label, fraction=0.025, pad=0.02)
+    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=ext, interpolation="nearest")
+    _colorbar(fig, im, ax, label)
     if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
-        cs = ax.contour(h.x, h.y, Z, levels=8, colors="k", linewidths=0.6)
-        ax.clabel(cs, fmt="%.2f", fontsize=7)
+        levels = MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]).tick_values(float(Z.min()), float(Z.max()))
+        levels = levels[(levels > float(Z.min())) & (levels < float(Z.max()))]
+        if len(levels):
+            cs = ax.contour(h.x, h.y, Z, levels=levels, colors="k", linewidths=0.6)
+            ax.clabel(cs, fmt=f"%.{_decimals(levels)}f", fontsize=7)
     ax.set_xlabel(_axes_names(h)[0])
     ax.set_ylabel(_axes_names(h)[1])
     ax.set_title(f"{title}: {float(Z.min()):.3f} to {float(Z.max()):.3f} mm" if Z.count() else title)
-    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def read_photo(path) -> np.ndarray:
+    """A photo of the sample as an image array (PNG natively, JPEG through Pillow).
+    ValueError (one line, naming the file) when it cannot be read."""
+    import matplotlib.image as mpimg
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such photo; give --photo the path of a PNG or JPEG of the sample")
     try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
-    return path
+        img = mpimg.imread(p)
+    except Exception as exc:   # Pillow's many errors for a file that is not an image
+        raise ValueError(f"{p}: cannot read it as an image ({type(exc).__name__}: {exc}); "
+                         "give a PNG or JPEG") from None
+    if img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
+        raise ValueError(f"{p}: is not a picture (array of shape {img.shape})")
+    return img
+
+
+def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stiffness contours on the sample"):
+    """The stiffness contours of map ``m`` that stand out of the tissue
+    (:func:`contour_levels`) drawn over a photo of the sample, as the paper's Fig. 15
+    shows them on top of the silicone strip.
+
+    ``photo``: an image array (h, w[, 3 or 4]), or a path (:func:`read_photo`);
+    ``extent_mm``: (x0, x1, y0, y1), the stage X, Y (mm) of the photo's left, right,
+    bottom and top edges (the photo's top row is drawn at y1). ``inclusions``: outlined
+    and numbered (default ``m.inclusions``). Returns the Figure (saved to ``path`` when
+    given)."""
+    from matplotlib.lines import Line2D
+    img = read_photo(photo) if isinstance(photo, (str, Path)) else np.asarray(photo)
+    x0, x1, y0, y1 = (float(v) for v in extent_mm)
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"photo extent must be x0,x1,y0,y1 with x1 > x0 and y1 > y0 (mm), got {list(extent_mm)}")
+    inclusions = m.inclusions if inclusions is None else inclusions
+    ext = _extent(m)
+    view = [min(x0, ext[0]), max(x1, ext[1]), min(y0, ext[2]), max(y1, ext[3])]
+    fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
+    ax = fig.add_subplot()
+    ax.imshow(img, extent=(x0, x1, y0, y1), origin="upper", interpolation="bilinear", zorder=0)
+    handles = [Line2D([], [], color="0.3", lw=0.8, ls=":", label="scanned region")]
+    _region_box(ax, ext, ec="0.3", lw=0.8, ls=":", zorder=1)
+    levels = contour_levels(m.stiffness) if not is_line(m) else np.array([])
+    if len(levels):
+        K = m.stiffness
+        cs = ax.contour(m.x, m.y, np.where(np.isfinite(K), K, np.nanmin(K)), levels=levels, cmap="plasma",
+                        linewidths=1.4, zorder=2)
+        _colorbar(fig, cs, ax, "stiffness contour (N/mm)")
+        handles.append(Line2D([], [], color="C1", lw=1.4, label="stiffness contours (from 3 sigma above the tissue)"))
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
+    ax.set_aspect("equal")
+    _label_inclusions(ax, inclusions, color="blue")
+    if inclusions:
+        handles.append(Line2D([], [], color="blue", lw=1.8, label="detected"))
+    _legend_below(fig, handles)
+    ax.set_xlabel(_axes_names(m)[0])
+    ax.set_ylabel(_axes_names(m)[1])
+    ax.set_title(title if len(levels) else title + " (nothing stands 3 sigma above the tissue)")
+    return _finish(fig, path)

@@ -17,14 +17,22 @@ class _Parser(argparse.ArgumentParser):
         raise BadInput(f"{message} (see '{self.prog} --help')")
 
 
-def _floats3(text):
-    try:
-        vals = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected three numbers like 1,0,0, got {text!r}") from None
-    if len(vals) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers like 1,0,0, got {text!r}")
-    return vals
+def _floats(n: int, example: str):
+    """An argparse type: ``n`` finite numbers separated by commas (or spaces)."""
+    import math
+
+    def parse(text):
+        try:
+            vals = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError:
+            vals = []
+        if len(vals) != n or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"expected {n} numbers like {example}, got {text!r}")
+        return vals
+    return parse
+
+
+_floats3 = _floats(3, "1,0,0")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,9 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", help="PNG to write (default: SCAN_<kind>.png)")
-    s.add_argument("--kind", choices=["surface", "heatmap", "path", "height"], default="surface",
+    s.add_argument("--kind", choices=["surface", "heatmap", "path", "height", "overlay"], default="surface",
                    help="surface: Fig. 15; heatmap: map and detections; path: the scan path; "
-                        "height: the measured surface height (surface search)")
+                        "height: the measured surface height (surface search); overlay: the stiffness contours "
+                        "on a photo of the sample (--photo, --photo-extent-mm)")
+    s.add_argument("--photo", metavar="IMAGE", help="with --kind overlay: a photo of the sample (PNG or JPEG)")
+    s.add_argument("--photo-extent-mm", type=_floats(4, "0,62,0,20"), metavar="X0,X1,Y0,Y1",
+                   help="with --kind overlay: the stage X, Y (mm) of the photo's left, right, bottom, top edges")
 
     s = sub.add_parser("analyze", help="sensibility analysis of a configuration (Table III, Fig. 6)")
     s.add_argument("--theta-l", type=float, required=True, metavar="DEG", help="theta_L, degrees (90 = straight)")
@@ -145,13 +157,17 @@ def _warn(message, category, filename, lineno, file=None, line=None):
     print(f"{PROG}: warning: {message}", file=sys.stderr)
 
 
+#: options whose value is a comma-separated vector that may start with a minus sign
+_VECTOR_OPTIONS = ("--normal", "--photo-extent-mm")
+
+
 def _join_negative_vectors(argv):
-    """``--normal -1,0,0`` as ``--normal=-1,0,0``: argparse takes a value that starts with
+    """``--normal -1,0,0`` as ``--normal=-1,0,0`` (and the other vector options): argparse takes a value that starts with
     '-' (and is not one plain number) for an option."""
     out, i = [], 0
     while i < len(argv):
         a = argv[i]
-        if a == "--normal" and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
+        if a in _VECTOR_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
             out.append(f"{a}={argv[i + 1]}")
             i += 2
             continue

@@ -11,10 +11,7 @@ import numpy as np
 from .errors import BadInput, RunFailed
 
 
-def _num(v, fmt="{:.4f}") -> str:
-    """``fmt`` of v, but never "-0.0000": a value that rounds to zero prints as zero."""
-    text = fmt.format(v)
-    return fmt.format(0.0) if float(text) == 0.0 else text
+from .figures import fmt_number as _num
 
 
 def _fmt_matrix(m, fmt="{:9.4f}"):
@@ -200,7 +197,8 @@ def cmd_scan(args):
                 pts = pts[plan.coarse]
             with _drawing(_picture(args.plot)):
                 plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
-                          title="Planned coarse pass" if d["strategy"] == "adaptive" else "Planned scan path")
+                          title="Planned coarse pass" if d["strategy"] == "adaptive" else "Planned scan path",
+                          **_plan_boxes(cfg))
             print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
@@ -420,8 +418,23 @@ def cmd_show(args):
     from pathlib import Path
 
     import maps
+    from maps import plots
 
     out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + f"_{args.kind}.png")
+    if args.kind == "overlay":
+        if args.photo is None or args.photo_extent_mm is None:
+            raise BadInput("--kind overlay needs --photo IMAGE and --photo-extent-mm X0,X1,Y0,Y1 (the stage X, Y "
+                           "in mm of the photo's left, right, bottom and top edges)")
+        x0, x1, y0, y1 = args.photo_extent_mm
+        if not (x1 > x0 and y1 > y0):
+            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0, got "
+                           f"{','.join(f'{v:g}' for v in args.photo_extent_mm)}")
+        try:
+            args.photo_image = plots.read_photo(args.photo)
+        except ValueError as exc:
+            raise BadInput(f"--photo: {exc}") from None
+    elif args.photo is not None or args.photo_extent_mm is not None:
+        raise BadInput(f"--photo and --photo-extent-mm are for --kind overlay, not --kind {args.kind}")
     _picture(out)
     meta = maps.read_meta(args.scan)
     with _drawing(out):
@@ -436,40 +449,59 @@ def _draw(args, out, meta):
     import maps
     from maps import plots
 
+    name = Path(args.scan).name
+    imported = meta.get("source") == "probing import"
+    cfg = _file_config(args.scan, strict=False)
+    region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
     if args.kind == "path":
         s = maps.read_samples(args.scan)
-        surface = meta.get("source") == "probing import"
-        adaptive = not surface and _file_config(args.scan, strict=False).scan.strategy == "adaptive"
+        adaptive = not imported and cfg.scan.strategy == "adaptive"
         done = np.nonzero(s.done)[0]
         order = done[np.argsort(s.time[done], kind="stable")] if adaptive else None
-        plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{Path(args.scan).name}: "
-                        + ("probed points, in record order" if surface else
+        plots.plot_path(s.x, s.y, s.done, s.stiffness, out, title=f"{name}: "
+                        + ("probed points, in record order" if imported else
                            "adaptive scan, in probing order" if adaptive else "scan path"),
-                        names=plots.SURFACE_AXES if surface else None, order=order)
+                        names=plots.SURFACE_AXES if imported else None, order=order,
+                        **({} if imported else _plan_boxes(cfg, meta)))
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
-            cfg = _file_config(args.scan, strict=False)
             why = ("the scan used [probe] surface = \"fixed\"" if cfg.probe.surface == "fixed" else
                    "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
             raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
-        label = ("height above the fitted plane (mm)" if meta.get("source") == "probing import"
-                 else "stage Z of the surface (mm)")
-        plots.plot_height(h, out, title=f"{Path(args.scan).name}: surface height", label=label)
+        label = "height above the fitted plane (mm)" if imported else "stage Z of the surface (mm)"
+        plots.plot_height(h, out, title=f"{name}: surface height", label=label)
     else:
-        cfg = _file_config(args.scan, strict=False)
         m = maps.load(args.scan)
         if args.kind == "surface":
-            plots.plot_surface(m, out, title=f"{Path(args.scan).name}: stiffness surface (Fig. 15)")
-        else:
-            found = m.inclusions
-            if found is None and not plots.is_line(m):
-                try:
-                    found = maps.detect_inclusions(m, cfg.detect.params())
-                except ValueError:   # too small a field to detect in: the map alone
-                    found = []
-            truth = meta["sim"]["inclusions"] if meta["sim"] else None
-            plots.plot_heatmap(m, out, inclusions=found, truth=truth, title=f"{Path(args.scan).name}: stiffness and detections")
+            plots.plot_surface(m, out, title=f"{name}: stiffness surface")
+            return
+        found = m.inclusions
+        if found is None and not plots.is_line(m):
+            try:
+                found = maps.detect_inclusions(m, cfg.detect.params())
+            except ValueError:   # too small a field to detect in: the map alone
+                found = []
+        if args.kind == "overlay":
+            plots.plot_overlay(m, args.photo_image, args.photo_extent_mm, out, inclusions=found,
+                               title=f"{name}: stiffness contours on the sample")
+            return
+        truth = meta["sim"]["inclusions"] if meta["sim"] else None
+        plots.plot_heatmap(m, out, inclusions=found, truth=truth, region=region,
+                           title=f"{name}: stiffness and detections")
+
+
+def _plan_boxes(cfg, meta=None) -> dict:
+    """What a plan picture shows around the path: the planned region, the stage's soft
+    limits and (simulated rig) the sample's outline, each (x0, x1, y0, y1) mm."""
+    lim = cfg.stage.limits_mm
+    boxes = {"region": (*cfg.scan.x_mm, *cfg.scan.y_mm), "limits": (*lim[0], *lim[1])}
+    size = meta["sim"].get("size_mm") if meta and meta.get("sim") else None
+    if size is None and cfg.stage.driver == "sim":
+        size = cfg.sim_phantom.size_mm
+    if size is not None:   # the simulated strip: its corner at stage X = Y = 0
+        boxes["outline"] = (0.0, float(size[0]), 0.0, float(size[1]))
+    return boxes
 
 
 @_scan_errors
