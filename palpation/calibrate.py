@@ -111,22 +111,35 @@ def fit_kinematics(desired_deg, actual_deg) -> KinematicFit:
                         res, len(d))
 
 
-def plot_kinematics(desired, actual, fit: KinematicFit, path):
-    """Fig. 10: actual theta_L against desired, with the eq (32) line."""
-    from .figures import _agg
-    plt = _agg()
-    fig, ax = plt.subplots(figsize=(6, 5))
+def plot_kinematics(desired, actual, fit: KinematicFit, path=None):
+    """Fig. 10: actual theta_L against desired (deg), with the eq (32) line, and beneath
+    it the residuals of the fit (deg), so errors of a tenth of a degree show. Returns the
+    Figure (saved to ``path`` when given)."""
+    from matplotlib.figure import Figure
+    desired, actual = np.asarray(desired, float), np.asarray(actual, float)
+    fig = Figure(figsize=(6.5, 6.5), layout="constrained")
+    ax, rx = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1])
     ax.plot(desired, actual, "o", label="measured")
     d = np.linspace(min(desired), max(desired), 50)
-    ax.plot(d, (d + fit.theta_c_deg) / fit.kappa, "-", label=f"eq (32): kappa = {fit.kappa:.3f}, theta_c = {fit.theta_c_deg:.2f} deg")
+    ax.plot(d, (d + fit.theta_c_deg) / fit.kappa, "-",
+            label=rf"eq (32): $\kappa$ = {fit.kappa:.3f}, $\theta_c$ = {fit.theta_c_deg:.2f}$^\circ$")
     ax.plot(d, d, ":", color="0.5", label="actual = desired")
-    ax.set_xlabel("desired theta_L (deg)")
-    ax.set_ylabel("actual theta_L (deg)")
+    ax.set_ylabel(r"actual $\theta_L$ (deg)")
     ax.set_title("Kinematic correction (Fig. 10)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    # the fit's own residuals, desired - (kappa actual - theta_c): what the CLI prints
+    res = desired - (fit.kappa * actual - fit.theta_c_deg)
+    rx.axhline(0, color="0.5", lw=0.8)
+    rx.plot(desired, res, "o", ms=4)
+    rx.set_xlabel(r"desired $\theta_L$ (deg)")
+    rx.set_ylabel("residual (deg)")
+    rx.set_title(f"residuals: rms {float(np.sqrt(np.mean(res ** 2))):.3f} deg", fontsize=9)
+    rx.grid(alpha=0.3)
+    if path is not None:
+        from maps.plots import save_figure
+        save_figure(fig, path)
+    return fig
 
 
 # -- Experiment I ----------------------------------------------------------------------
@@ -200,30 +213,52 @@ def error_table(trials: ForceTrials, sensed: np.ndarray) -> dict:
             "max_abs_error_g": float(np.abs(errs).max()), "tables": tables}
 
 
-def plot_forces(trials: ForceTrials, sensed: np.ndarray, path):
-    """Fig. 13: actual and sensed forces in the XY plane of BDS, per configuration."""
-    from .figures import _agg
-    plt = _agg()
+def plot_forces(trials: ForceTrials, sensed: np.ndarray, path=None):
+    """Fig. 13: actual and sensed forces in the XY plane of BDS (g), one column per
+    configuration, and beneath each the error of every trial, sensed minus actual, in
+    f_x and f_y (g), so errors of a fraction of a gram show. ``sensed``: (n, 3) N.
+    Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
     cs = np.unique(trials.config)
-    fig, axes = plt.subplots(1, len(cs), figsize=(4.5 * len(cs), 4.5), squeeze=False)
-    for ax, c in zip(axes[0], cs):
+    fig = Figure(figsize=(4.5 * len(cs), 7.0), layout="constrained")
+    axes = fig.subplots(2, len(cs), squeeze=False, height_ratios=[3, 1.3])
+    err_max = float(np.nanmax(np.abs(sensed[:, :2] - trials.force[:, :2]))) / N_PER_GRAM if len(sensed) else 1.0
+    for ax, rx, c in zip(axes[0], axes[1], cs):
         sel = trials.config == c
         a = trials.force[sel] / N_PER_GRAM
         s = sensed[sel] / N_PER_GRAM
-        ax.plot(a[:, 0], a[:, 1], "ko", mfc="none", ms=8, label="actual")
-        ax.plot(s[:, 0], s[:, 1], "r+", ms=8, label="sensed")
+        ax.plot(a[:, 0], a[:, 1], "ko", mfc="none", ms=8)
+        ax.plot(s[:, 0], s[:, 1], "r+", ms=8)
         ax.plot([0], [0], "k.", ms=3)
         tl, d = np.degrees(trials.psi[sel][0])
-        ax.set_title(f"theta_L = {tl:.0f} deg, delta = {d:.0f} deg")
-        ax.set_xlabel("f_x (g)")
-        ax.set_ylabel("f_y (g)")
+        ax.set_title(rf"$\theta_L$ = {tl:.0f}$^\circ$, $\delta$ = {d:.0f}$^\circ$")
+        ax.set_xlabel("$f_x$ (g)")
+        ax.set_ylabel("$f_y$ (g)")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        e = s[:, :2] - a[:, :2]
+        k = np.arange(1, len(e) + 1)
+        rx.axhline(0, color="0.5", lw=0.8)
+        rx.plot(k, e[:, 0], "o", ms=3, color="C0")
+        rx.plot(k, e[:, 1], "s", ms=3, color="C1")
+        rx.set_ylim(-1.15 * max(err_max, 1e-3), 1.15 * max(err_max, 1e-3))   # one scale for every column
+        rx.set_xlabel("trial")
+        rx.xaxis.get_major_locator().set_params(integer=True)
+        rx.set_ylabel("sensed - actual (g)")
+        rms = float(np.sqrt(np.nanmean(np.sum(e ** 2, axis=1)))) if len(e) else float("nan")
+        rx.set_title(f"error: rms {rms:.2f} g", fontsize=9)
+        rx.grid(alpha=0.3)
     fig.suptitle("Experiment I: sensed vs applied forces (Fig. 13)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    fig.legend(handles=[Line2D([], [], ls="", marker="o", mfc="none", mec="k", ms=7, label="actual"),
+                        Line2D([], [], ls="", marker="+", color="r", ms=7, label="sensed"),
+                        Line2D([], [], ls="", marker="o", color="C0", ms=4, label="error in $f_x$"),
+                        Line2D([], [], ls="", marker="s", color="C1", ms=4, label="error in $f_y$")],
+               loc="outside lower center", ncols=4, fontsize=8, frameon=False)
+    if path is not None:
+        from maps.plots import save_figure
+        save_figure(fig, path)
+    return fig
 
 
 def read_force_csv(path) -> ForceTrials:

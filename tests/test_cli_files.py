@@ -66,7 +66,7 @@ def test_map_of_an_interrupted_scan_is_built_from_samples(tmp_path):
         assert "map" not in f["entry"]
 
 
-def test_progress_bar_on_a_terminal_only():
+def test_progress_bar_on_a_terminal_lines_elsewhere():
     class Tty(io.StringIO):
         def isatty(self):
             return True
@@ -76,11 +76,14 @@ def test_progress_bar_on_a_terminal_only():
     p.close()
     out = s.getvalue()
     assert "50/100" in out and "pt/s" in out and "ETA" in out and "k = 0.250 N/mm" in out
-    quiet = io.StringIO()
-    q = Progress(100, 0, quiet)
+    assert "\r" in out   # redrawn in place
+    log = io.StringIO()
+    q = Progress(100, 0, log)
     q.update(50, 0.25)
+    q.update(51, 0.25)   # the same tenth, within 30 s: no line
     q.close()
-    assert quiet.getvalue() == ""
+    assert log.getvalue().startswith("progress: 50/100 points (50 %)") and log.getvalue().count("\n") == 1
+    assert "\r" not in log.getvalue()
 
 
 def test_scan_without_its_hardware_writes_nothing(tmp_path):
@@ -109,3 +112,25 @@ def test_a_stored_config_that_does_not_load_stops_map_and_detect_and_is_a_warnin
     assert cli("detect", f, "--config", small_config(tmp_path)).returncode == 0
     r = cli("show", f, "--kind", "heatmap", "-o", tmp_path / "odd.png")
     assert r.returncode == 0 and "warning:" in r.stderr and "drawing with the defaults" in r.stderr
+
+
+def test_show_overlay_on_a_photo_and_its_errors(tmp_path, scanned):
+    import matplotlib.image as mpimg
+    photo = tmp_path / "strip.png"
+    mpimg.imsave(photo, np.full((30, 60, 3), 0.8))
+    out = tmp_path / "o.png"
+    r = cli("show", scanned, "--kind", "overlay", "--photo", photo, "--photo-extent-mm", "-2,30,-1,20", "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    for args, needle in (
+            (["--kind", "overlay"], "--kind overlay needs --photo IMAGE and --photo-extent-mm X0,X1,Y0,Y1"),
+            (["--kind", "overlay", "--photo", tmp_path / "none.jpg", "--photo-extent-mm", "0,30,0,20"],
+             "--photo: " + str(tmp_path / "none.jpg") + ": no such photo"),
+            (["--kind", "overlay", "--photo", photo, "--photo-extent-mm", "30,0,0,20"],
+             "--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0, got 30,0,0,20"),
+            (["--kind", "overlay", "--photo", photo, "--photo-extent-mm", "0,30,0"],
+             "expected 4 numbers like 0,62,0,20, got '0,30,0'"),
+            (["--kind", "heatmap", "--photo", photo], "--photo and --photo-extent-mm are for --kind overlay")):
+        line = one_line_error(cli("show", scanned, *args, "-o", tmp_path / "bad.png"))
+        assert needle in line, line
+    assert not (tmp_path / "bad.png").exists()
