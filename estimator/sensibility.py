@@ -71,6 +71,11 @@ class Sensibility:
     normal_fraction: float | None = None
     normal_gain_mm: float | None = None
 
+    def __repr__(self) -> str:
+        d1, d2 = (float(v) for v in self.singular_values)
+        extra = "" if self.normal_fraction is None else f", normal fraction {self.normal_fraction:.3f}"
+        return f"Sensibility(rank {self.rank}, d = {d1:.4g}, {d2:.4g} mm/rad{extra})"
+
     def to_dict(self) -> dict:
         def sc(s: Screw):
             return {"direction": s.direction.tolist(),

@@ -543,3 +543,69 @@ def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stif
     ax.set_ylabel(_axes_names(m)[1])
     ax.set_title(title if len(levels) else title + " (nothing stands 3 sigma above the tissue)")
     return _finish(fig, path)
+
+
+def plot_progress(x, y, done, stiffness, *, order=None, region=None, m=None, inclusions=None, step_mm=1.0,
+                  title="Scan", status="", fig=None):
+    """The live view of a scan: the stiffness so far on the planned ``region`` (x0, x1,
+    y0, y1) mm (each finished point a square of the grid ``step_mm``, coloured by
+    ``stiffness`` N/mm; or the map ``m`` once it exists), the path taken so far (``order``:
+    indices of the finished points in the order taken) and the point last probed,
+    detections outlined, and ``status`` (points done, rate, ETA) under the title.
+
+    ``x``, ``y`` (n,) mm, ``done`` (n,) bool: the planned points. ``fig``: a Figure to
+    draw into (cleared first; a window that refreshes); default a new one. Returns the
+    Figure."""
+    from matplotlib.lines import Line2D
+    x, y, done = np.asarray(x, float), np.asarray(y, float), np.asarray(done, bool)
+    stiffness = np.asarray(stiffness, float)
+    if region is None:
+        region = (x.min(), x.max(), y.min(), y.max()) if len(x) else (0, 1, 0, 1)
+    pad = max(step_mm, 0.02 * max(region[1] - region[0], region[3] - region[2]))
+    view = (region[0] - pad, region[1] + pad, region[2] - pad, region[3] + pad)
+    size = _plan_size(view[1] - view[0], view[3] - view[2], extra=2.2)
+    if fig is None:
+        fig = _figure(*size)
+    else:
+        fig.clear()
+    ax = fig.add_subplot()
+    ax.set_aspect("equal")
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
+    _region_box(ax, region, ec="0.3", lw=1.0, ls=":", zorder=0)
+    handles = [Line2D([], [], color="0.3", lw=1.0, ls=":", label="planned region")]
+    finite = done & np.isfinite(stiffness)
+    lo, hi = ((float(np.nanmin(stiffness[finite])), float(np.nanmax(stiffness[finite]))) if finite.any()
+              else (0.0, 1.0))
+    if m is not None and not is_line(m):
+        im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", extent=_extent(m),
+                       interpolation="nearest", zorder=1)
+        _colorbar(fig, im, ax, "stiffness (N/mm)")
+        handles.append(Line2D([], [], ls="", marker="s", color="C2", label="map"))
+    elif finite.any():
+        # squares the size of a grid cell: the map so far, point by point
+        ppm = 0.85 * size[0] * 72 / (view[1] - view[0])
+        sc = ax.scatter(x[finite], y[finite], c=stiffness[finite], marker="s", s=(0.95 * step_mm * ppm) ** 2,
+                        cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1e-9, lw=0, zorder=1)
+        _colorbar(fig, sc, ax, "stiffness (N/mm)")
+        handles.append(Line2D([], [], ls="", marker="s", color="C2", label="measured"))
+    if (~done).any():
+        ax.scatter(x[~done], y[~done], s=1.5, color="0.6", zorder=0)
+        handles.append(Line2D([], [], ls="", marker=".", color="0.6", label="not yet probed"))
+    bad = done & ~np.isfinite(stiffness)
+    if bad.any():
+        ax.scatter(x[bad], y[bad], marker="x", s=14, color="red", lw=0.8, zorder=2)
+        handles.append(Line2D([], [], ls="", marker="x", color="red", label="no stiffness (flagged)"))
+    seq = np.nonzero(done)[0] if order is None else np.asarray(order, int)
+    if len(seq):
+        ax.plot(x[seq], y[seq], "-", color="white", lw=0.5, alpha=0.6, zorder=2)
+        ax.plot(x[seq[-1]], y[seq[-1]], "o", ms=11, mfc="none", mec="red", mew=2, zorder=5)
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="red", mew=2, ms=8, label="last probed"))
+    if inclusions:
+        _label_inclusions(ax, inclusions)
+        handles.append(Line2D([], [], color="red", lw=1.8, label="detected"))
+    _legend_below(fig, handles)
+    ax.set_xlabel("stage X (mm)")
+    ax.set_ylabel("stage Y (mm)")
+    ax.set_title(f"{title}\n{status}" if status else title, fontsize=10)
+    return fig

@@ -32,6 +32,16 @@ class StiffnessMap:
     inclusions: list | None = None
     background_n_per_mm: float | None = None
 
+    def __repr__(self) -> str:
+        """One line: the grid, its extent and the value range (the arrays are attributes)."""
+        K = np.asarray(self.stiffness, float)
+        fin = np.isfinite(K)
+        rng = f"{np.nanmin(K):.3g} to {np.nanmax(K):.3g} N/mm" if fin.any() else "no values"
+        holes = f", {int((~fin).sum())} unmeasured" if (~fin).any() and fin.any() else ""
+        inc = "" if self.inclusions is None else f", {len(self.inclusions)} inclusion(s)"
+        return (f"StiffnessMap({len(self.x)} x {len(self.y)} nodes, x {self.x[0]:g}..{self.x[-1]:g} mm, "
+                f"y {self.y[0]:g}..{self.y[-1]:g} mm, spacing {self.spacing_mm:g} mm, {rng}{holes}{inc})")
+
     @property
     def spacing_mm(self) -> float:
         for axis in (self.x, self.y):   # a one-column map has its spacing along y

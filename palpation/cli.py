@@ -87,6 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--photo-extent-mm", type=_floats(4, "0,62,0,20"), metavar="X0,X1,Y0,Y1",
                    help="with --kind overlay: the stage X, Y (mm) of the photo's left, right, bottom, top edges")
 
+    s = sub.add_parser("watch", help="live view of a scan: a window, or a PNG rewritten as points land")
+    s.add_argument("scan", help="scan file (HDF5), running or finished")
+    s.add_argument("-o", "--output", metavar="OUT.png",
+                   help="picture rewritten at each refresh (default without a display: SCAN_watch.png)")
+    s.add_argument("--interval", type=float, default=5.0, metavar="S", help="seconds between refreshes (default 5)")
+    s.add_argument("--no-window", action="store_true", help="never open a window, even with a display")
+
     s = sub.add_parser("analyze", help="sensibility analysis of a configuration (Table III, Fig. 6)")
     s.add_argument("--theta-l", type=float, required=True, metavar="DEG", help="theta_L, degrees (90 = straight)")
     s.add_argument("--delta", type=float, required=True, metavar="DEG", help="delta, degrees")

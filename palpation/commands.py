@@ -491,6 +491,35 @@ def _draw(args, out, meta):
                            title=f"{name}: stiffness and detections")
 
 
+@_scan_errors
+def cmd_watch(args):
+    from pathlib import Path
+
+    from . import watch
+
+    if not (math.isfinite(args.interval) and args.interval > 0):
+        raise BadInput(f"--interval must be a positive number of seconds, got {args.interval:g}")
+    window = not args.no_window and watch.has_display()
+    out = Path(args.output) if args.output else None
+    if out is None and not window:
+        out = Path(args.scan).with_name(Path(args.scan).stem + "_watch.png")
+    if out is not None:
+        _picture(out)
+    first = watch.snapshot(args.scan)   # a file that is not a scan file: one line, before any window opens
+    if first.running and out is not None and not window:
+        print(f"Watching {args.scan} (no display: the view is {out}, rewritten every {args.interval:g} s; "
+              "Ctrl+C stops watching, not the scan)")
+    try:
+        with _drawing(out or "the window"):
+            snap = watch.watch(args.scan, out=out, interval_s=args.interval, window=window)
+    except KeyboardInterrupt:
+        print("Stopped watching; the scan goes on.")
+        return 0
+    if not snap.running:
+        print(f"{args.scan}: not running ({snap.status}); drawn once" + (f" -> {out}" if out else ""))
+    return 0
+
+
 def _plan_boxes(cfg, meta=None) -> dict:
     """What a plan picture shows around the path: the planned region, the stage's soft
     limits and (simulated rig) the sample's outline, each (x0, x1, y0, y1) mm."""

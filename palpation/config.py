@@ -348,6 +348,13 @@ class Config:
     source: str = field(default="<defaults>", compare=False)
     text: str = field(default="", compare=False, repr=False)
 
+    def __repr__(self) -> str:
+        """One line: where it came from and what it scans (every key: ``to_dict()``)."""
+        sc = self.scan
+        return (f"Config({self.source}: {sc.strategy} scan x {sc.x_mm[0]:g}..{sc.x_mm[1]:g} mm, "
+                f"y {sc.y_mm[0]:g}..{sc.y_mm[1]:g} mm, step {sc.step_mm:g} mm; stage {self.stage.driver}, "
+                f"load cells {self.loadcells.driver}; {len(self.inclusions)} simulated ball(s))")
+
     def section(self, table: str):
         """The section of a TOML table name (``"sim.phantom"``)."""
         return getattr(self, _ATTR[table])
