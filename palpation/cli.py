@@ -145,6 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True, help="CSV to write")
     s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
 
+    s = sub.add_parser("report", help="one-page PDF for a lab notebook: config, plan, map, detections, figures")
+    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("-o", "--output", metavar="REPORT.pdf", help="PDF to write (default: SCAN_report.pdf)")
+
     sub.add_parser("config", help="print the default config as commented TOML")
 
     s = sub.add_parser("info", help="summary of a scan file")

@@ -492,6 +492,22 @@ def _draw(args, out, meta):
 
 
 @_scan_errors
+def cmd_report(args):
+    from pathlib import Path
+
+    from .report import write_report
+
+    out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + "_report.pdf")
+    if out.suffix.lower() != ".pdf":
+        raise BadInput(f"{out}: a report is a PDF; give -o a name ending in .pdf")
+    _picture(out)
+    with _drawing(out):
+        write_report(args.scan, out)
+    print(f"Wrote {out}")
+    return 0
+
+
+@_scan_errors
 def cmd_watch(args):
     from pathlib import Path
 

@@ -1,0 +1,169 @@
+"""``palpation report``: one page for a lab notebook. The run (file, status, times,
+program), the configuration that matters (robot, probing, plan, devices, map and
+detection settings), the plan, the stiffness map with its detections, the surface
+(Fig. 15), the detections table and, for a simulated run, the score against the truth.
+
+The page is one :class:`matplotlib.figure.Figure` (A4 portrait); text and table are
+vector, the three pictures are the tool's own figures rendered in (at ``dpi``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+#: A4 portrait, inches
+PAGE_IN = (8.27, 11.69)
+
+
+def _raster(fig, dpi: int) -> np.ndarray:
+    """``fig`` drawn to an RGBA array (one of the report's pictures)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    fig.set_dpi(dpi)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())
+
+
+def _picture(ax, fig, dpi, caption):
+    ax.imshow(_raster(fig, dpi), interpolation="antialiased")
+    ax.set_axis_off()
+    ax.set_title(caption, fontsize=8, loc="left", pad=2)
+
+
+def _fmt(v, fmt):
+    return "-" if v is None or not np.isfinite(v) else fmt.format(v)
+
+
+def detection_rows(found) -> list[list[str]]:
+    """The detections table: #, x, y (mm), diameter, depth (mm, with standard errors),
+    peak (N/mm), contrast, SNR, one row per inclusion in the order detected."""
+    rows = []
+    for k, i in enumerate(found or []):
+        rows.append([f"{k + 1}", f"{i.center_mm[0]:.2f}", f"{i.center_mm[1]:.2f}",
+                     _fmt(i.diameter_mm, "{:.2f}") + ("" if not np.isfinite(i.diameter_std_mm)
+                                                       else f" ± {i.diameter_std_mm:.2f}"),
+                     _fmt(i.depth_mm, "{:.2f}") + ("" if not np.isfinite(i.depth_std_mm)
+                                                   else f" ± {i.depth_std_mm:.2f}"),
+                     f"{i.peak_n_per_mm:.3f}", f"{i.contrast:.2f}", _fmt(i.snr, "{:.1f}")])
+    return rows
+
+
+DETECTION_COLUMNS = ["#", "x (mm)", "y (mm)", "diameter (mm)", "depth (mm)", "peak (N/mm)", "contrast", "SNR"]
+
+
+def summary_lines(path, meta, cfg, samples) -> list[str]:
+    """The run and its configuration, one fact per line."""
+    from maps import scanfile
+    done = samples.done
+    lines = [f"File: {Path(path).name}    status: {scanfile.describe_status(path, meta)}",
+             f"Program: {meta['program_name']} {meta['version']}    started {meta['start_time']}    "
+             f"ended {meta['end_time'] or '-'}",
+             f"Points: {int(done.sum())} of {len(done)} measured, {int(samples.usable.sum())} usable"]
+    if cfg is None:
+        lines.append("Imported probing records (no scan configuration)")
+        return lines
+    r, p, sc = cfg.robot, cfg.probe, cfg.scan
+    lines += [
+        f"Robot: L = {r.length_mm:g} mm, pitch radius {r.pitch_radius_mm:g} mm, E = {r.youngs_modulus_mpa:g} MPa, "
+        f"tube {r.tube_outer_mm:g}/{r.tube_inner_mm:g} mm, kappa {r.kappa:g}, theta_c {r.theta_c_deg:g} deg",
+        f"Probe: theta_L = {p.theta_l_deg:g} deg, delta = {p.delta_deg:g} deg, depth {p.depth_mm:g} mm, "
+        f"surface {p.surface}, {p.depth_steps} depth steps, force limit {p.max_force_n:g} N",
+        f"Plan: {sc.strategy}, X {sc.x_mm[0]:g} to {sc.x_mm[1]:g} mm, Y {sc.y_mm[0]:g} to {sc.y_mm[1]:g} mm, "
+        f"step {sc.step_mm:g} mm, {sc.order}",
+        f"Devices: stage {cfg.stage.driver}" + (f" on {cfg.stage.port}" if cfg.stage.driver != "sim" else "")
+        + f", load cells {cfg.loadcells.driver}" + (f" on {cfg.loadcells.port}" if cfg.loadcells.driver != "sim" else ""),
+        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection: threshold {cfg.detect.threshold_sigma:g} sigma, "
+        f"min diameter {cfg.detect.min_diameter_mm:g} mm",
+    ]
+    return lines
+
+
+def build_report(path, *, dpi: int = 200):
+    """The one-page report of scan file ``path`` as a Figure (A4 portrait)."""
+    from matplotlib.figure import Figure
+
+    import maps
+    from maps import plots
+
+    from .commands import _file_config, _plan_boxes
+    from .run import is_imported
+
+    meta = maps.read_meta(path)
+    samples = maps.read_samples(path)
+    imported = is_imported(meta)
+    cfg = None if imported else _file_config(path, strict=False)
+    name = Path(path).name
+    m = found = None
+    try:
+        m = maps.load(path)
+    except maps.ScanFileError:   # too few points for a map: the page says so
+        pass
+    if m is not None:
+        found = m.inclusions
+        if found is None and not plots.is_line(m):
+            try:
+                found = maps.detect_inclusions(m, (cfg.detect.params() if cfg else None))
+            except ValueError:
+                found = []
+    truth = meta["sim"]["inclusions"] if meta["sim"] else None
+    region = None if cfg is None else (*cfg.scan.x_mm, *cfg.scan.y_mm)
+
+    page = Figure(figsize=PAGE_IN, layout="constrained")
+    page.suptitle(f"Stiffness map report: {name}", fontsize=13, fontweight="bold")
+    g = page.add_gridspec(6, 1, height_ratios=[0.8, 1.1, 1.1, 1.6, 0.8, 0.15])
+    head = page.add_subplot(g[0])
+    head.set_axis_off()
+    head.text(0, 1, "\n".join(summary_lines(path, meta, cfg, samples)), va="top", ha="left", fontsize=7.5,
+              family="monospace", transform=head.transAxes, wrap=True)
+
+    plan_ax = page.add_subplot(g[1])
+    boxes = {} if cfg is None else _plan_boxes(cfg, meta)
+    _picture(plan_ax, plots.plot_path(samples.x, samples.y, samples.done, samples.stiffness, title="Plan",
+                                      names=plots.SURFACE_AXES if imported else None, **boxes),
+             dpi, "Plan: the points in visiting order, start and end, sample and soft limits")
+    map_ax = page.add_subplot(g[2])
+    surf_ax = page.add_subplot(g[3])
+    if m is not None:
+        _picture(map_ax, plots.plot_heatmap(m, inclusions=found or [], truth=truth, region=region,
+                                            title="Stiffness and detections"),
+                 dpi, "Map: stiffness (N/mm), detections numbered as in the table")
+        _picture(surf_ax, plots.plot_surface(m, title="Stiffness surface"), dpi,
+                 "Surface (Fig. 15): contours from 3 sigma above the tissue")
+    else:
+        for ax in (map_ax, surf_ax):
+            ax.set_axis_off()
+            ax.text(0.5, 0.5, "no map: too few usable points", ha="center", va="center", transform=ax.transAxes)
+
+    tab = page.add_subplot(g[4])
+    tab.set_axis_off()
+    rows = detection_rows(found)
+    if rows:
+        t = tab.table(cellText=rows, colLabels=DETECTION_COLUMNS, loc="upper center", cellLoc="center")
+        t.auto_set_font_size(False)
+        t.set_fontsize(7.5)
+        t.scale(1.0, 1.2)
+        tab.set_title(f"{len(rows)} inclusion(s) detected", fontsize=9, loc="left")
+    else:
+        tab.text(0.0, 0.9, "No inclusions detected." if m is not None else "No detection (no map).", fontsize=9,
+                 transform=tab.transAxes, va="top")
+    foot = page.add_subplot(g[5])
+    foot.set_axis_off()
+    note = ""
+    if truth is not None and found is not None:
+        sc = maps.score(found, truth, region=region)
+        fmt = lambda v, f: "n/a" if v is None else f.format(v)  # noqa: E731
+        note = (f"Against the simulation truth: recall {fmt(sc['recall'], '{:.2f}')}, precision "
+                f"{fmt(sc['precision'], '{:.2f}')}, mean centre error {fmt(sc['mean_center_error_mm'], '{:.2f} mm')}, "
+                f"mean diameter error {fmt(sc['mean_diameter_error_mm'], '{:+.2f} mm')}")
+    foot.text(0, 1, note, fontsize=8, va="top", transform=foot.transAxes)
+    return page
+
+
+def write_report(path, out, *, dpi: int = 200) -> Path:
+    """Write the report of scan file ``path`` to the PDF ``out`` (atomically); its
+    metadata name the scan file."""
+    from maps.plots import save_figure
+    page = build_report(path, dpi=dpi)
+    save_figure(page, out, metadata={"Title": f"Stiffness map report: {Path(path).name}",
+                                     "Subject": str(Path(path).resolve()), "Creator": "palpation report"})
+    return Path(out)
