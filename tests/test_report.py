@@ -33,7 +33,8 @@ def test_report_is_one_pdf_page_naming_the_scan(tmp_path, scanned):
 def test_report_page_holds_the_config_the_detections_and_the_score(scanned):
     from palpation.report import DETECTION_COLUMNS, build_report
     page = build_report(scanned, dpi=60)
-    texts = [t.get_text() for t in page.findobj(lambda a: hasattr(a, "get_text"))]
+    from matplotlib.text import Text
+    texts = [t.get_text() for t in page.findobj(Text)]
     head = next(t for t in texts if t.startswith("File: s.h5"))
     assert "status: complete" in head and "Points: 187 of 187 measured" in head
     assert "Plan: raster, X 4 to 20 mm, Y 4 to 14 mm, step 1 mm" in head and "Devices: stage sim" in head
