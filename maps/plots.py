@@ -598,7 +598,7 @@ def plot_progress(x, y, done, stiffness, *, order=None, region=None, m=None, inc
         handles.append(Line2D([], [], ls="", marker="x", color="red", label="no stiffness (flagged)"))
     seq = np.nonzero(done)[0] if order is None else np.asarray(order, int)
     if len(seq):
-        ax.plot(x[seq], y[seq], "-", color="white", lw=0.5, alpha=0.6, zorder=2)
+        ax.plot(x[seq], y[seq], "-", color="white", lw=0.5, alpha=0.35, zorder=2)
         ax.plot(x[seq[-1]], y[seq[-1]], "o", ms=11, mfc="none", mec="red", mew=2, zorder=5)
         handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="red", mew=2, ms=8, label="last probed"))
     if inclusions:
