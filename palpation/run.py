@@ -777,7 +777,8 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
             from maps.plots import plot_heatmap
             truth = rig.phantom.to_dict()["inclusions"] if rig is not None and uses_sim(cfg) else None
             try:
-                plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{out.name}: stiffness and detections")
+                plot_heatmap(m, picture, inclusions=found, truth=truth, region=(*cfg.scan.x_mm, *cfg.scan.y_mm),
+                             title=f"{out.name}: stiffness and detections")
             except (OSError, ValueError) as exc:   # the scan is done and stored: a picture is no reason to fail
                 warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
                               f"draw it with: palpation show {_shell_arg(out)}", stacklevel=1)

@@ -71,3 +71,30 @@ def test_watch_errors_are_one_line(tmp_path):
     (tmp_path / "t.h5").write_text("not hdf5")
     assert "not an HDF5 file" in one_line_error(cli("watch", tmp_path / "t.h5"))
     assert not (tmp_path / "v.png").exists() and not (tmp_path / "t_watch.png").exists()
+
+
+def test_the_window_path_draws_into_one_figure(tmp_path):
+    """With a display, watch draws into one pyplot figure; here pyplot's Agg stands in for
+    the GUI (in a subprocess: pyplot is global state)."""
+    import subprocess
+    import sys
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    code = f"""
+import io, warnings, matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from palpation import watch
+stream = io.StringIO()
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")   # Agg 'cannot be shown'
+    snap = watch.watch({str(out)!r}, out=None, window=True, stream=stream)
+assert not snap.running and snap.n_done == 187
+(num,) = plt.get_fignums()
+ax = plt.figure(num).axes[0]
+assert ax.get_xlabel() == "stage X (mm)" and "187/187 points" in ax.get_title()
+print(stream.getvalue().strip())
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "187/187 points (100 %), complete"
