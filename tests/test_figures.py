@@ -195,7 +195,7 @@ def test_plan_shows_direction_start_end_sample_and_limits(tmp_path):
     for a in arrows:   # each points the way its row is travelled
         (x0, y0), (x1, y1) = a.xyann, a.xy
         row = int(round(y0))
-        assert np.sign(x1 - x0) == (1 if row % 2 == 0 else -1)
+        assert y1 == pytest.approx(y0) and np.sign(x1 - x0) == (1 if row % 2 == 0 else -1)
     lines = {ln.get_marker(): ln for ln in main.lines if ln.get_marker() in ("^", "s")}
     assert tuple(lines["^"].get_xydata()[0]) == (0, 0) and tuple(lines["s"].get_xydata()[0]) == (0, 5)
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
