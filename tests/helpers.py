@@ -70,9 +70,14 @@ def popen(*args, cwd=None):
                             stderr=subprocess.PIPE, text=True, cwd=cwd)
 
 
+#: what a scan writes to stderr off a terminal besides errors: its plan line and progress lines
+PROGRESS = ("Scanning ", "progress: ")
+
+
 def one_line_error(r, code=2):
+    """The one error line of a failed command (a scan's progress lines in a log aside)."""
     assert r.returncode == code, (r.returncode, r.stdout, r.stderr)
-    lines = r.stderr.strip().splitlines()
+    lines = [ln for ln in r.stderr.strip().splitlines() if not ln.startswith(PROGRESS)]
     assert len(lines) == 1 and lines[0].startswith("palpation: error: "), r.stderr
     assert "Traceback" not in r.stderr
     return lines[0]
