@@ -1,9 +1,20 @@
 """The scan file: one NeXus-compatible HDF5 file per scan, and every read and write of it.
 
-Layout (``/entry@format_version`` = 2): ``/entry`` (NXentry: status, start_time,
-end_time, program_name, config), ``/entry/samples`` (one row per planned point, and the
-``journal``), ``/entry/map`` and ``/entry/surface`` (NXdata), ``/entry/inclusions``,
-``/entry/sim``. Nothing else in the project touches HDF5.
+Layout (``/entry@format_version`` = 3): ``/entry`` (NXentry: status, start_time,
+end_time, program_name, config), ``/entry/instrument`` (NXinstrument: the robot, the
+probing configuration, the stage and the load cells), ``/entry/sample`` (NXsample),
+``/entry/samples`` (one row per planned point, and the ``journal``), ``/entry/map`` and
+``/entry/surface`` (NXdata), ``/entry/inclusions``, ``/entry/sim``. Nothing else in the
+project touches HDF5.
+
+Every dataset with a physical unit has ``@units``, one unit a parser (pint, UDUNITS)
+reads: "N", "N*mm", "N/mm", "mm", "s", "MPa", "degree", "mm/min". Counts, indices, flags
+and unit vectors carry none.
+
+Format 2 (before the instrument and sample groups) stored the sensed wrench as one
+(n, 6) dataset ``wrench`` with units "N; N*mm"; format 3 stores ``force`` (n, 3) N and
+``moment`` (n, 3) N*mm. Format 2 files are still read (their wrench split into the
+two), resumed (their rows written in their own layout), mapped and exported.
 
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
@@ -65,15 +76,23 @@ FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LI
               SATURATED: "saturated", NO_CONTACT: "no_contact", UNFIT: "unfit"}
 
 #: the layout version written to /entry@format_version
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+#: the layout versions read (2: the wrench as one (n, 6) dataset)
+READABLE_VERSIONS = (2, 3)
 #: HDF5 1.10 file format: checksummed superblock, object headers and B-trees
 _LIBVER = ("v110", "latest")
 
 
-def sample_fields(depth_steps: int = 1) -> dict:
-    """The /entry/samples datasets of a file whose points have ``depth_steps`` force-depth
-    points each: {name: (trailing shape, dtype, units, description)}."""
+def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION) -> dict:
+    """The /entry/samples datasets of a file (layout ``version``) whose points have
+    ``depth_steps`` force-depth points each: {name: (trailing shape, dtype, units,
+    description)}."""
     k = int(depth_steps)
+    if version == 2:
+        wrench = {"wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS at full indentation")}
+    else:
+        wrench = {"force": ((3,), "<f8", "N", "sensed force f in BDS at full indentation"),
+                  "moment": ((3,), "<f8", "N*mm", "sensed moment m in BDS at full indentation")}
     return {
         "index": ((), "<i8", None, "grid index in plan order"),
         "x": ((), "<f8", "mm", "stage X of the point"),
@@ -81,7 +100,7 @@ def sample_fields(depth_steps: int = 1) -> dict:
         "time": ((), "<f8", "s", "seconds since start_time when the point finished"),
         "tau_free": ((3,), "<f8", "N", "free-space actuator forces (mean)"),
         "tau_contact": ((3,), "<f8", "N", "actuator forces at full indentation (mean)"),
-        "wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS at full indentation"),
+        **wrench,
         "normal_force": ((), "<f8", "N", "f . n at full indentation, positive when the tissue pushes back"),
         "stiffness": ((), "<f8", "N/mm", "slope of normal force over indentation (fixed surface: force / depth)"),
         "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact, "
@@ -94,17 +113,50 @@ def sample_fields(depth_steps: int = 1) -> dict:
 
 
 #: the fields a finished point writes (index, x and y are fixed at creation)
-WRITTEN = ("time", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags", "surface_z",
+WRITTEN = ("time", "tau_free", "tau_contact", "force", "moment", "normal_force", "stiffness", "flags", "surface_z",
            "depths", "forces", "fit_rms")
 _FIXED = ("index", "x", "y")
 
 
-def journal_dtype(depth_steps: int = 1) -> np.dtype:
+def written_fields(version: int = FORMAT_VERSION) -> tuple:
+    """The fields a finished point writes in a file of layout ``version``, in journal order."""
+    if version == 2:   # the wrench where force and moment are now
+        return ("time", "tau_free", "tau_contact", "wrench") + WRITTEN[WRITTEN.index("moment") + 1:]
+    return WRITTEN
+
+
+def journal_dtype(depth_steps: int = 1, version: int = FORMAT_VERSION) -> np.dtype:
     """One journal row: the point's position, every written field, and a CRC-32 of the
     bytes before it (packed, little-endian: the row is the unit of a durable write)."""
-    f = sample_fields(depth_steps)
-    cols = [("x", "<f8"), ("y", "<f8")] + [(n, f[n][1], f[n][0]) for n in WRITTEN] + [("crc32", "<u4")]
+    f = sample_fields(depth_steps, version)
+    cols = [("x", "<f8"), ("y", "<f8")] + [(n, f[n][1], f[n][0]) for n in written_fields(version)] + [("crc32", "<u4")]
     return np.dtype(cols)
+
+
+def _to_version(vals: dict, version: int) -> dict:
+    """A point's values (force and moment) in the field names of layout ``version``."""
+    if version != 2:
+        return vals
+    out = {k: v for k, v in vals.items() if k not in ("force", "moment")}
+    out["wrench"] = np.concatenate([np.asarray(vals["force"], float).reshape(3),
+                                    np.asarray(vals["moment"], float).reshape(3)])
+    return out
+
+
+def _layout_version(dtype: np.dtype) -> int:
+    """The layout version whose journal rows have ``dtype``'s fields."""
+    return 2 if "wrench" in dtype.names else FORMAT_VERSION
+
+
+def _from_version(data: dict, version: int) -> dict:
+    """Per-field arrays of a layout ``version`` file in the current names (a format 2
+    wrench split into force and moment)."""
+    if version != 2 or "wrench" not in data:
+        return data
+    out = dict(data)
+    w = out.pop("wrench")
+    out["force"], out["moment"] = w[..., :3].copy(), w[..., 3:].copy()
+    return out
 
 
 class ScanFileError(ValueError):
@@ -600,11 +652,17 @@ def _crc(rows: np.ndarray) -> np.ndarray:
     return np.array([zlib.crc32(r) for r in raw], dtype="<u4")
 
 
+def _journal_fields(dtype: np.dtype) -> tuple:
+    """The written fields a journal row of ``dtype`` holds (its layout version's)."""
+    return tuple(n for n in dtype.names if n not in ("x", "y", "crc32"))
+
+
 def journal_row(x, y, vals: dict, dtype: np.dtype) -> np.ndarray:
-    """The journal row of one finished point (CRC filled in): a structured array of one."""
+    """The journal row of one finished point (CRC filled in): a structured array of one;
+    ``vals`` in the field names of the journal's layout."""
     row = np.zeros(1, dtype)
     row["x"], row["y"] = x, y
-    for name in WRITTEN:
+    for name in _journal_fields(dtype):
         row[name] = vals[name]
     row["crc32"] = _crc(row)
     return row
@@ -625,11 +683,12 @@ def _reconcile(path, data: dict, journal: np.ndarray) -> list[int]:
     Fields written but not in the journal's valid rows (a torn row: the journal says
     measured, the CRC disagrees) are not trusted: the point becomes pending again."""
     valid = journal_valid(journal)
+    written = _journal_fields(journal.dtype)
     torn = ((journal["flags"] & MEASURED) != 0) & ~valid
     measured_fields = (data["flags"] & MEASURED) != 0    # before the journal's values go in
     fixed = []
     for i in np.nonzero(valid)[0]:
-        for name in WRITTEN:
+        for name in written:
             a, b = data[name][i], journal[name][i]
             if not np.array_equal(a, b, equal_nan=True):
                 data[name][i] = b
@@ -638,7 +697,7 @@ def _reconcile(path, data: dict, journal: np.ndarray) -> list[int]:
     lost = np.nonzero(torn | (measured_fields & ~valid))[0]
     for i in lost:
         data["flags"][i] = 0
-        for name in WRITTEN:
+        for name in written:
             if name != "flags":
                 data[name][i] = np.nan
     repaired = [i for i in fixed if (journal["flags"][i] & MEASURED)]
@@ -673,6 +732,8 @@ class Recorder:
         self.depth_steps = int(samples["depths"].shape[1])
         self.xy = np.column_stack([samples["x"], samples["y"]])
         self.dtype = journal.dtype
+        self.version = _layout_version(journal.dtype)
+        self.written = _journal_fields(journal.dtype)   # in the file's own layout (a format 2 wrench)
         self._fd = os.open(self.path, os.O_RDWR)
         # repair: points in the journal whose fields were not yet written (a crash), or
         # disagree with it (damage); untrusted points were reset to pending
@@ -680,21 +741,32 @@ class Recorder:
         repaired = _reconcile(self.path, samples, journal)
         self.flags = samples["flags"]
         reset = np.nonzero((before & MEASURED) & ~(self.flags & MEASURED))[0]
-        self._pending: list[tuple[int, dict]] = [(i, {n: samples[n][i] for n in WRITTEN})
+        self._pending: list[tuple[int, dict]] = [(i, {n: samples[n][i] for n in self.written})
                                                  for i in sorted(set(repaired) | set(int(i) for i in reset))]
         self._flush_fields()
 
     def done(self) -> np.ndarray:
         return (self.flags & MEASURED) != 0
 
-    def record(self, i: int, *, time, tau_free, tau_contact, wrench, normal_force, stiffness, flags,
-               surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan) -> None:
-        """Write point ``i``; it counts as finished once its journal row is on disk."""
+    def record(self, i: int, *, time, tau_free, tau_contact, normal_force, stiffness, flags, force=None,
+               moment=None, wrench=None, surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan) -> None:
+        """Write point ``i``; it counts as finished once its journal row is on disk.
+
+        The sensed wrench is ``force`` (3,) N and ``moment`` (3,) N*mm, or ``wrench`` (6,)
+        [f; m] in their place; what is not given is NaN."""
         k = self.depth_steps
-        vals = dict(time=time, tau_free=tau_free, tau_contact=tau_contact, wrench=wrench,
+        if wrench is not None:
+            if force is not None or moment is not None:
+                raise TypeError("record: give force and moment, or wrench, not both")
+            w = np.asarray(wrench, float).reshape(6)
+            force, moment = w[:3], w[3:]
+        nan3 = np.full(3, np.nan)
+        vals = dict(time=time, tau_free=tau_free, tau_contact=tau_contact,
+                    force=nan3 if force is None else force, moment=nan3 if moment is None else moment,
                     normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED,
                     surface_z=surface_z, depths=np.full(k, np.nan) if depths is None else depths,
                     forces=np.full(k, np.nan) if forces is None else forces, fit_rms=fit_rms)
+        vals = _to_version(vals, self.version)
         off, row, _ = self._layout["journal"]
         os.pwrite(self._fd, journal_row(self.xy[i, 0], self.xy[i, 1], vals, self.dtype).tobytes(), off + i * row)
         if self.sync:
@@ -755,7 +827,7 @@ class Recorder:
 
     def _flush_fields(self):
         for i, vals in self._pending:
-            for name in WRITTEN:   # the journal row is the durable record; these follow it
+            for name in self.written:   # the journal row is the durable record; these follow it
                 off, row, dt = self._layout[name]
                 os.pwrite(self._fd, np.asarray(vals[name], dtype=dt).tobytes(), off + i * row)
         if self._pending and self.sync:
@@ -984,8 +1056,9 @@ def load_surface(path):
 @dataclass
 class Samples:
     """The recorded rows of a scan file (all planned rows; ``done`` marks finished ones).
-    Shapes: (n,) each, but tau_free, tau_contact (n, 3), wrench (n, 6), depths and
-    forces (n, K)."""
+    Shapes: (n,) each, but tau_free, tau_contact, force, moment (n, 3), depths and
+    forces (n, K). Units as ``sample_fields``: force N, moment N*mm. A format 2 file's
+    wrench comes split into force and moment; ``wrench`` is the two side by side."""
 
     index: np.ndarray
     x: np.ndarray
@@ -993,7 +1066,8 @@ class Samples:
     time: np.ndarray
     tau_free: np.ndarray
     tau_contact: np.ndarray
-    wrench: np.ndarray
+    force: np.ndarray
+    moment: np.ndarray
     normal_force: np.ndarray
     stiffness: np.ndarray
     flags: np.ndarray
@@ -1005,6 +1079,11 @@ class Samples:
     @property
     def done(self) -> np.ndarray:
         return (self.flags & MEASURED) != 0
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """The sensed wrench [f; m] (n, 6): force (N) then moment (N*mm)."""
+        return np.concatenate([self.force, self.moment], axis=-1)
 
     @property
     def usable(self) -> np.ndarray:
@@ -1064,15 +1143,30 @@ class _Reading:
         return False
 
 
+def _file_version(f, path) -> int:
+    """/entry@format_version of an open file, refused (ScanFileError) when this version
+    cannot read it."""
+    fmt = int(f["entry"].attrs.get("format_version", 1))
+    if fmt not in READABLE_VERSIONS:
+        newer = fmt > FORMAT_VERSION
+        raise ScanFileError(f"{path}: is scan file format {fmt}; this version reads formats "
+                            f"{', '.join(map(str, READABLE_VERSIONS))} ("
+                            + ("update palpation" if newer else "rescan, or use the palpation version that wrote it")
+                            + ")")
+    return fmt
+
+
 def _read_rows(path, layout=False):
     """(per-field arrays, journal) of /entry/samples, every dataset's type and shape
-    checked (and the fixed ones' checksums); with ``layout``, also each written dataset's
-    (file offset, row bytes, dtype) for in-place writes."""
+    checked (and the fixed ones' checksums), in the names of the file's layout version
+    (format 2: ``wrench``); with ``layout``, also each written dataset's (file offset, row
+    bytes, dtype) for in-place writes."""
     with open_checked(path) as f:
         try:
             if "entry/samples" not in f:
                 raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
             s = f["entry/samples"]
+            version = _file_version(f, path)
             if "depths" not in s:
                 raise ScanFileError(f"{path}: /entry/samples/depths is missing: not a scan file of this version "
                                     f"(format {FORMAT_VERSION})")
@@ -1082,7 +1176,8 @@ def _read_rows(path, layout=False):
                 raise _damaged(path, f"/entry/samples/depths has shape {k_shape}, expected (n, K)")
             data, offsets = {}, {}
             n = None
-            for name, (shape, dtype, _, _) in sample_fields(k).items():
+            written = written_fields(version)
+            for name, (shape, dtype, _, _) in sample_fields(k, version).items():
                 if name not in s:
                     raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
                 ds = s[name]
@@ -1097,7 +1192,7 @@ def _read_rows(path, layout=False):
                     data[name] = _get(s, name, path, kind="if", shape=(n,))
                 else:
                     data[name] = ds[...]
-                if layout and name in WRITTEN:
+                if layout and name in written:
                     off = ds.id.get_offset()
                     if off is None:
                         raise ScanFileError(f"{path}: /entry/samples/{name} has no contiguous storage; this file was "
@@ -1106,9 +1201,9 @@ def _read_rows(path, layout=False):
             if "journal" not in s:
                 raise ScanFileError(f"{path}: /entry/samples/journal is missing")
             j = s["journal"]
-            if j.shape != (n,) or j.dtype != journal_dtype(k):
+            if j.shape != (n,) or j.dtype != journal_dtype(k, version):
                 raise _damaged(path, f"/entry/samples/journal has shape {j.shape} and type {j.dtype}, expected "
-                                     f"({n},) rows of {journal_dtype(k)}")
+                                     f"({n},) rows of {journal_dtype(k, version)}")
             journal = j[...]
             if layout:
                 off = j.id.get_offset()
@@ -1128,7 +1223,7 @@ def read_samples(path) -> Samples:
     disagree with it are replaced by its (with a ScanFileWarning)."""
     data, journal = _read_rows(path)
     _reconcile(path, data, journal)
-    return Samples(**data)
+    return Samples(**_from_version(data, _layout_version(journal.dtype)))
 
 
 def read_meta(path) -> dict:
@@ -1141,10 +1236,7 @@ def read_meta(path) -> dict:
             e = f["entry"]
             if "samples" not in e:
                 raise ScanFileError(f"{path}: has no /entry/samples group: not a palpation scan file")
-            fmt = int(e.attrs.get("format_version", 1))
-            if fmt != FORMAT_VERSION:
-                raise ScanFileError(f"{path}: is scan file format {fmt}; this version reads format {FORMAT_VERSION} "
-                                    "(rescan, or use the palpation version that wrote it)")
+            fmt = _file_version(f, path)
             meta = {k: (_get_str(e, k, path) if k in e else "")
                     for k in ("status", "start_time", "end_time", "program_name", "config")}
             meta["version"] = str(e["program_name"].attrs.get("version", "")) if "program_name" in e else ""

@@ -132,7 +132,7 @@ def _write_import(cfg, out, rec, pts, source):
         for i in range(n):
             last = np.nonzero(np.isfinite(pts.normal_forces[i]))[0][-1]
             r.record(i, time=np.nan, tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan),
-                     wrench=np.r_[F[i, last], np.full(3, np.nan)], normal_force=pts.normal_forces[i, last],
+                     force=F[i, last], moment=np.full(3, np.nan), normal_force=pts.normal_forces[i, last],
                      stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
                      depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
     scanfile.write_records(out, {"point_id": rec.ids, "probe_position": P, "probe_force": F, "normal": rec.normals,

@@ -188,8 +188,12 @@ class PointResult:
     fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
 
     def fields(self) -> dict:
-        return {k: getattr(self, k) for k in ("tau_free", "tau_contact", "wrench", "normal_force", "stiffness",
-                                              "flags", "surface_z", "depths", "forces", "fit_rms")}
+        """The values ``scanfile.Recorder.record`` takes (the wrench as force, N, and moment, N*mm)."""
+        out = {k: getattr(self, k) for k in ("tau_free", "tau_contact", "normal_force", "stiffness",
+                                             "flags", "surface_z", "depths", "forces", "fit_rms")}
+        w = np.asarray(self.wrench, float).reshape(6)
+        out["force"], out["moment"] = w[:3], w[3:]
+        return out
 
 
 # -- surface prediction ----------------------------------------------------------------------

@@ -49,7 +49,9 @@ def test_small_scan_complete_and_file_layout(tmp_path):
         s = f["entry/samples"]
         for name in ("x", "y", "time", "tau_free", "tau_contact", "normal_force", "stiffness"):
             assert "units" in s[name].attrs, name
-        assert s["tau_contact"].shape == (N_SMALL, 3) and s["wrench"].shape == (N_SMALL, 6)
+        assert s["tau_contact"].shape == (N_SMALL, 3) and s["force"].shape == (N_SMALL, 3)
+        assert s["moment"].shape == (N_SMALL, 3) and "wrench" not in s
+        assert s["force"].attrs["units"] == "N" and s["moment"].attrs["units"] == "N*mm"
         np.testing.assert_array_equal(s["index"][...], np.arange(N_SMALL))
         assert f["entry/sim/center_mm"][...].tolist() == [[12.0, 9.0]]
         assert config.parse(f["entry/config"][()].decode()).comparable() == config.load(cfg).comparable()
@@ -113,7 +115,7 @@ def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
     ref = _uninterrupted(tmp_path, small_config(tmp_path, name="ref.toml"))
     assert got.done.all()
     np.testing.assert_array_equal(got.index, np.arange(N_SMALL))
-    for name in ("x", "y", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"):
+    for name in ("x", "y", "tau_free", "tau_contact", "force", "moment", "wrench", "normal_force", "stiffness", "flags"):
         np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
 
 
