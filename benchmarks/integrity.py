@@ -48,8 +48,8 @@ def main(quick: bool = False) -> bool:
         # per-point costs: the CRC of one journal row; the lock, once per run
         dtype = scanfile.journal_dtype(5)
         vals = {n: 0.5 for n in scanfile.WRITTEN}
-        vals.update(tau_free=np.ones(3), tau_contact=np.ones(3), wrench=np.ones(6), depths=np.ones(5), forces=np.ones(5),
-                    flags=1)
+        vals.update(tau_free=np.ones(3), tau_contact=np.ones(3), force=np.ones(3), moment=np.ones(3), depths=np.ones(5),
+                    forces=np.ones(5), flags=1)
         t_crc = best_time(lambda: scanfile.journal_row(1.0, 2.0, vals, dtype), repeat=5, number=2000)
         t_lock = best_time(lambda: scanfile.WriterLock(out, "bench").__enter__().__exit__(None, None, None), repeat=5,
                            number=50)
@@ -79,7 +79,7 @@ def _recording(d: Path, n: int = 2000) -> tuple[float, float]:
     path = d / "rec.h5"
     xy = np.column_stack([np.arange(n, dtype=float), np.zeros(n)])
     scanfile.create(path, xy, config_text="", program="bench", version="0", depth_steps=5)
-    vals = dict(time=1.0, tau_free=np.ones(3), tau_contact=np.ones(3), wrench=np.ones(6), normal_force=0.1,
+    vals = dict(time=1.0, tau_free=np.ones(3), tau_contact=np.ones(3), force=np.ones(3), moment=np.ones(3), normal_force=0.1,
                 stiffness=0.2, flags=0, surface_z=10.0, depths=np.ones(5), forces=np.ones(5), fit_rms=0.001)
     rec = scanfile.Recorder(path)
     t0 = time.perf_counter()

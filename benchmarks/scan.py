@@ -25,7 +25,7 @@ def h5py_append_loop(path: Path, n: int) -> float:
     """The baseline: the same rows appended to resizable h5py datasets, flushed and
     fsync'd per point (what a naive durable recorder does). Seconds per point."""
     import h5py
-    fields = {"time": (), "tau_free": (3,), "tau_contact": (3,), "wrench": (6,), "normal_force": (),
+    fields = {"time": (), "tau_free": (3,), "tau_contact": (3,), "force": (3,), "moment": (3,), "normal_force": (),
               "stiffness": (), "flags": ()}
     row = {k: np.ones(s) for k, s in fields.items()}
     with h5py.File(path, "w") as f:
