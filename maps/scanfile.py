@@ -577,9 +577,11 @@ def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0) -> int:
 
 
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
-           extra: dict | None = None, depth_steps: int = 1) -> None:
+           extra: dict | None = None, depth_steps: int = 1, instrument: dict | None = None,
+           sample: dict | None = None) -> None:
     """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
-    ``depth_steps`` force-depth points per sample."""
+    ``depth_steps`` force-depth points per sample; ``instrument`` and ``sample`` are
+    descriptions (see ``write_description``) of /entry/instrument and /entry/sample."""
     h5py = _h5()
     xy = np.asarray(xy, float)
     n = len(xy)
@@ -603,11 +605,16 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             _put_str(e, "config", config_text)
             for k, v in (extra or {}).items():
                 e.attrs[k] = v
+            for name, spec in (("instrument", instrument), ("sample", sample)):
+                if spec is not None:
+                    write_description(e, name, spec)
             s = e.create_group("samples")
             s.attrs["NX_class"] = "NXdata"
             s.attrs["signal"] = "stiffness"
-            # NeXus "2D scatter": a 1-D signal whose points have coordinates x and y
-            # (both index dimension 0; @axes is omitted, as NXdata prescribes)
+            # a 2-D scatter: a 1-D signal whose points have coordinates x and y, both of
+            # its length (x_indices = y_indices = 0); @axes names both, which is how
+            # readers (silx) tell a scatter from a curve
+            s.attrs["axes"] = ["x", "y"]
             s.attrs["x_indices"] = [0]
             s.attrs["y_indices"] = [0]
             for name, (shape, dtype, units, desc) in fields.items():
@@ -627,6 +634,53 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             if sim is not None:
                 _write_sim(e, sim)
     _atomic_replace(path, build, estimated_size(n, depth_steps, len(config_text.encode())))
+
+
+def write_description(parent, name: str, spec: dict):
+    """``parent/name`` from a description: {"NX_class": class, key: value}, where a dict
+    value is a subgroup, a str a string dataset, and (value, units[, long_name]) a
+    dataset (units None: a count, flag or unit vector, no @units). Every dataset carries
+    its checksum."""
+    if name in parent:
+        del parent[name]
+    g = parent.create_group(name, track_order=True)
+    g.attrs["NX_class"] = spec.get("NX_class", "NXcollection")
+    for key, v in spec.items():
+        if key == "NX_class":
+            continue
+        if isinstance(v, dict):
+            write_description(g, key, v)
+        elif isinstance(v, str):
+            _put_str(g, key, v)
+        else:
+            value, units, *rest = v
+            _put(g, key, np.asarray(value), units=units, long_name=rest[0] if rest else None)
+    return g
+
+
+def read_description(path, name: str) -> dict | None:
+    """/entry/<name> (instrument, sample) as nested dicts of plain values (str, float,
+    int, lists), checksums checked; None when the file has none (format 2)."""
+    def read(g):
+        out = {}
+        for key, obj in g.items():
+            if hasattr(obj, "keys"):
+                out[key] = read(obj)
+            elif obj.dtype.kind in "SO":
+                out[key] = _get_str(g, key, path)
+            else:
+                v = _get(g, key, path, kind="fiub")
+                out[key] = v.tolist() if v.ndim else v.item()
+        return out
+    with open_checked(path) as f:
+        if f"entry/{name}" not in f:
+            return None
+        try:
+            return read(f[f"entry/{name}"])
+        except ScanFileError:
+            raise
+        except Exception as exc:
+            raise _damaged(path, f"/entry/{name} cannot be read", exc) from None
 
 
 def _write_sim(entry, sim: dict):

@@ -126,8 +126,11 @@ def _write_import(cfg, out, rec, pts, source):
     F = np.full((n, K, 3), np.nan)
     for i, (p, f) in enumerate(zip(rec.positions, rec.forces)):
         P[i, :len(p)], F[i, :len(f)] = p, f
+    from . import describe
     scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, program="palpation",
-                    version=__version__, extra={"source": IMPORTED}, depth_steps=K)
+                    version=__version__, extra={"source": IMPORTED}, depth_steps=K,
+                    instrument=describe.imported_instrument(source),
+                    sample=describe.imported_sample(source.get("name", "probing.csv"), pts.u, pts.v))
     with scanfile.Recorder(out, sync=False) as r:
         for i in range(n):
             last = np.nonzero(np.isfinite(pts.normal_forces[i]))[0][-1]

@@ -397,14 +397,19 @@ def _check_room(cfg, out: Path, plan: GridPlan, depth_steps: int, resume: bool):
         raise BadInput(f"{out}: not started, the scan file and its map phase: {exc.strerror}") from None
 
 
-def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps: int):
+def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps: int, devices=(None, None)):
+    """Create the scan file (or mark a resumed one running). ``devices``: the connected
+    stage and load cells, whose firmware versions /entry/instrument records. A resumed
+    file keeps the instrument of the run that created it."""
     if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
         scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text)
         return
+    from . import describe
     sim = rig.phantom.to_dict() if rig is not None and cfg.stage.driver == "sim" else None
     try:
         scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
-                        sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps)
+                        sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps,
+                        instrument=describe.instrument(cfg, *devices), sample=describe.sample(cfg, sim))
     except OSError as exc:
         raise BadInput(f"{out}: cannot create the scan file: {exc.strerror or exc}") from None
 
@@ -785,7 +790,7 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
             raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
         # the prediction is for the progress display: priced only when there is one
         predicted = _prediction(cfg, stage.motion) if _is_terminal(progress_stream) else None
-        _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps)
+        _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps, (stage, loadcells))
         scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
         scan.run(progress_stream, predicted)
         return scan, predicted

@@ -105,3 +105,93 @@ def test_recorder_takes_force_and_moment_or_a_wrench(tmp_path):
         assert f["entry/samples/force"].attrs["units"] == "N"
         assert f["entry/samples/moment"].attrs["units"] == "N*mm"
         assert "wrench" not in f["entry/samples"]
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    """A format 3 scan file of the small simulated job (99 points)."""
+    d = tmp_path_factory.mktemp("fresh")
+    out = d / "fresh.h5"
+    r = cli("scan", DATA / "format2.toml", "-o", out, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_instrument_and_sample_describe_the_run(fresh):
+    from palpation import config
+    cfg = config.load(DATA / "format2.toml")
+    inst = scanfile.read_description(fresh, "instrument")
+    robot = cfg.robot.params()
+    assert inst["robot"]["length"] == robot.length_mm == 50.0
+    assert inst["robot"]["youngs_modulus"] == robot.youngs_modulus_mpa
+    assert inst["robot"]["theta_c"] == pytest.approx(cfg.robot.theta_c_deg)
+    assert inst["probe"]["theta_l"] == cfg.probe.theta_l_deg and inst["probe"]["depth"] == cfg.probe.depth_mm
+    assert inst["probe"]["surface_normal"] == list(cfg.probe.surface_normal)
+    assert inst["probe"]["surface"] == "search"
+    assert inst["stage"]["driver"] == "sim" and inst["stage"]["firmware_version"] == "1.1h (simulated)"
+    assert inst["stage"]["baudrate"] == 115200
+    assert inst["stage"]["x"]["soft_limit_max"] == cfg.stage.limits_mm[0][1]
+    assert inst["load_cells"]["driver"] == "sim" and inst["load_cells"]["firmware_version"] == "sim-1.0"
+    smp = scanfile.read_description(fresh, "sample")
+    assert smp["type"] == "simulated" and smp["size"] == [18.0, 16.0, 15.0]
+    assert smp["inclusions"]["center"] == [[9.0, 8.0]] and smp["inclusions"]["diameter"] == [6.0]
+    assert smp["scan_x_range"] == [4.0, 14.0]
+    with h5py.File(fresh, "r") as f:
+        assert f["entry/instrument"].attrs["NX_class"] == "NXinstrument"
+        assert f["entry/sample"].attrs["NX_class"] == "NXsample"
+        assert f["entry/instrument/stage/z"].attrs["NX_class"] == "NXpositioner"
+        assert f["entry/instrument/robot/length"].attrs["units"] == "mm"
+        assert f["entry/instrument/probe/theta_l"].attrs["units"] == "degree"
+        assert "sim" in f["entry"]   # kept for the readers that use it
+    assert scanfile.read_description(DATA / "format2_complete.h5", "instrument") is None
+
+
+def _all_units(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj.attrs["units"]) if "units" in obj.attrs else None)
+    return {k: (v.decode() if isinstance(v, bytes) else str(v)) for k, v in out.items()}
+
+
+def test_every_unit_parses_with_pint(fresh):
+    import re
+
+    import pint
+    ureg = pint.UnitRegistry()
+    units = _all_units(fresh)
+    assert len(units) > 40 and units["entry/samples/moment"] == "N*mm"
+    # pint alone reads "N; N*mm" as N^2 mm: one unit, plain symbols and operators, is asked too
+    one_unit = re.compile(r"[A-Za-z]+(\^-?\d+)?([*/][A-Za-z]+(\^-?\d+)?)*")
+    for name, u in units.items():
+        assert one_unit.fullmatch(u), (name, u)
+        ureg.parse_units(u)
+    dims = {"entry/samples/force": "[force]", "entry/samples/stiffness": "[force] / [length]",
+            "entry/samples/time": "[time]", "entry/instrument/robot/youngs_modulus": "[pressure]",
+            "entry/map/stiffness": "[force] / [length]", "entry/instrument/probe/approach_feed": "[velocity]"}
+    for name, dim in dims.items():
+        assert ureg.parse_units(units[name]).dimensionality == ureg.get_dimensionality(dim), name
+    assert (ureg.parse_units(units["entry/samples/moment"]).dimensionality
+            == ureg.get_dimensionality("[force] * [length]"))
+    bad = [u for u in _all_units(DATA / "format2_complete.h5").values() if not one_unit.fullmatch(u)]
+    assert bad == ["N; N*mm"]   # what format 3 fixed
+
+
+def test_silx_reads_samples_as_a_scatter_and_the_map_as_an_image(fresh):
+    import warnings
+
+    from silx.io.nxdata import NXdata
+    with h5py.File(fresh, "r") as f, warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)   # silx 3 deprecates the is_* properties
+        d = NXdata(f["entry/samples"])
+        assert d.is_valid, d.issues
+        assert d.is_scatter and d.is_x_y_value_scatter
+        assert [a.name for a in d.axes] == ["/entry/samples/x", "/entry/samples/y"]
+        assert d.signal.name == "/entry/samples/stiffness"
+        m = NXdata(f["entry/map"])
+        assert m.is_valid, m.issues
+        assert m.is_image and not m.is_scatter
+        assert [a.name for a in m.axes] == ["/entry/map/y", "/entry/map/x"]
+        assert m.signal.shape == (len(f["entry/map/y"]), len(f["entry/map/x"]))
+        # before format 3, silx saw no axes for the samples (and so no scatter)
+        with h5py.File(DATA / "format2_complete.h5", "r") as old:
+            assert NXdata(old["entry/samples"]).axes == [None]

@@ -94,6 +94,14 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     err = np.abs(s.surface_z - 10.0)
     assert np.median(err) < 0.03 and err.max() < 0.1
     assert maps.read_meta(out)["sim"] is None
+    # the instrument: drivers, ports and the firmware versions the devices reported on connecting
+    inst = maps.scanfile.read_description(out, "instrument")
+    assert inst["stage"]["driver"] == "grbl" and inst["stage"]["firmware_version"] == "1.1h"
+    from palpation import config
+    assert inst["stage"]["port"] == config.load(cfg).stage.port != ""
+    assert inst["load_cells"]["driver"] == "lc3" and inst["load_cells"]["firmware_version"] == lc3.firmware == "2.1"
+    smp = maps.scanfile.read_description(out, "sample")
+    assert smp["type"] == "real" and smp["scan_x_range"] == [10.0, 14.0] and smp["scan_y_range"] == [8.0, 11.0]
     # each point: a descent and a ramp as jogs in short segments (never more than two
     # queued ahead of what the monitor has seen); every ramp ends with a jog cancel at depth
     ramp = [float(ln.split("Z")[1].split("F")[0]) for ln in grbl.lines if ln.startswith("$J=") and ln.endswith("F150")]

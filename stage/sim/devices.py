@@ -60,10 +60,12 @@ class SimStage(Stage):
         self._pos = np.zeros(3) if sim_rig is None else np.asarray(sim_rig.position, float).copy()
         self._connected = False
         self.stopped = False
+        self.version = None    # as GrblStage: the firmware version, known once connected
 
     def connect(self) -> str:
         self._connected = True
         self.stopped = False
+        self.version = "1.1h (simulated)"
         return "Grbl 1.1h ['$' for help] (simulated)"
 
     def close(self) -> None:
@@ -204,10 +206,13 @@ class SimLoadCells(LoadCells):
         self.calls = 0
         self.elapsed_s = 0.0   # simulated time spent reading with the stage at rest
         self._connected = False
+        self.firmware = None   # as Lc3LoadCells: the ID reply's firmware, known once connected
 
     def connect(self) -> str:
         self._connected = True
-        return self.identify()
+        line = self.identify()
+        self.firmware = line[4:]
+        return line
 
     def close(self) -> None:
         self._connected = False
