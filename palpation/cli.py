@@ -121,9 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps in contact a stiffness needs (default 3); fewer: the point is flagged unfit")
     i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
 
-    s = sub.add_parser("export", help="write a scan file's force-depth records as a probing CSV")
+    s = sub.add_parser("export", help="write a scan file as CSV: its force-depth records (-o) or one row per point (--csv)")
     s.add_argument("scan", help="scan file (HDF5)")
-    s.add_argument("-o", "--output", required=True, help="CSV to write")
+    s.add_argument("-o", "--output", metavar="OUT.csv", help="the long force-depth probing CSV to write "
+                                                            "(the format 'import probing' reads)")
+    s.add_argument("--csv", metavar="OUT.csv", help="one row per probed point to write (plan order; units in the "
+                                                   "column names)")
     s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
 
     sub.add_parser("config", help="print the default config as commented TOML")

@@ -555,12 +555,20 @@ def cmd_import(args):
 
 @_scan_errors
 def cmd_export(args):
-    from .importing import export_probing
+    from .importing import export_probing, export_samples
 
-    if not args.output.strip():
-        raise BadInput("-o/--output is empty: give the CSV's name")
-    n = export_probing(args.scan, args.output, force=args.force)
-    print(f"Wrote {n} rows of force-depth records to {args.output}")
+    if (args.output is None) == (args.csv is None):
+        raise BadInput("export takes one of -o OUT.csv (the force-depth records) or --csv OUT.csv (one row per "
+                       "point)" + (", not both" if args.output is not None else ""))
+    flag, out = ("-o/--output", args.output) if args.output is not None else ("--csv", args.csv)
+    if not out.strip():
+        raise BadInput(f"{flag} is empty: give the CSV's name")
+    if args.csv is not None:
+        n = export_samples(args.scan, out, force=args.force)
+        print(f"Wrote {n} rows, one per probed point, to {out}")
+        return 0
+    n = export_probing(args.scan, out, force=args.force)
+    print(f"Wrote {n} rows of force-depth records to {out}")
     return 0
 
 

@@ -173,10 +173,9 @@ def probing_rows(path):
                        "met the surface)")
 
 
-def export_probing(path, out, *, force: bool = False) -> int:
-    """Write ``path``'s probing CSV to ``out`` (atomically; an existing file only with
-    ``force``, and never an HDF5 file); returns the rows written."""
-    out = Path(out)
+def _check_csv_output(path, out: Path, force: bool):
+    """Refuse (BadInput) a CSV path that is a directory, the scan file, an HDF5 file, an
+    existing file without ``force``, or in a directory that does not exist."""
     if out.is_dir():
         raise BadInput(f"{out}: is a directory; give the path of the CSV to write")
     if out.exists():
@@ -188,16 +187,79 @@ def export_probing(path, out, *, force: bool = False) -> int:
             raise BadInput(f"{out}: already exists; use --force to overwrite it")
     if not out.parent.is_dir():
         raise BadInput(f"{out}: directory {out.parent} does not exist")
-    rows = list(probing_rows(path))
+
+
+def _write_csv(out: Path, header, rows) -> None:
+    """``header`` and ``rows`` as a CSV at ``out``, atomically: a temporary file beside it,
+    fsync'd and renamed into place (a reader sees the old file or the whole new one)."""
     tmp = out.with_name(f".{out.name}.palpation-export.tmp")
     try:
         with open(tmp, "w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
-            w.writerow(probing.COLUMNS)
-            for r in rows:
-                w.writerow([r[0]] + [repr(float(v)) for v in r[1:]])
+            w.writerow(header)
+            w.writerows(rows)
+            fh.flush()
+            os.fsync(fh.fileno())
         tmp.replace(out)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise BadInput(f"{out}: cannot write the CSV ({exc.strerror or exc})") from None
+
+
+def export_probing(path, out, *, force: bool = False) -> int:
+    """Write ``path``'s probing CSV to ``out`` (atomically; an existing file only with
+    ``force``, and never an HDF5 file); returns the rows written."""
+    out = Path(out)
+    _check_csv_output(path, out, force)
+    rows = [[r[0]] + [repr(float(v)) for v in r[1:]] for r in probing_rows(path)]
+    _write_csv(out, probing.COLUMNS, rows)
+    return len(rows)
+
+
+#: the columns of ``palpation export --csv``: (name with its unit, Samples field, component)
+SAMPLE_COLUMNS = (
+    ("index", "index", None), ("x_mm", "x", None), ("y_mm", "y", None), ("time_s", "time", None),
+    ("stiffness_n_per_mm", "stiffness", None), ("normal_force_n", "normal_force", None),
+    ("surface_z_mm", "surface_z", None), ("fit_rms_n", "fit_rms", None), ("flags", "flags", None),
+    ("flag_names", None, None),
+    ("fx_n", "force", 0), ("fy_n", "force", 1), ("fz_n", "force", 2),
+    ("mx_nmm", "moment", 0), ("my_nmm", "moment", 1), ("mz_nmm", "moment", 2),
+    ("tau_free_1_n", "tau_free", 0), ("tau_free_2_n", "tau_free", 1), ("tau_free_3_n", "tau_free", 2),
+    ("tau_contact_1_n", "tau_contact", 0), ("tau_contact_2_n", "tau_contact", 1), ("tau_contact_3_n", "tau_contact", 2),
+)
+
+
+def flag_names(flags: int) -> str:
+    """The names of a row's flag bits, joined by "|" (e.g. "measured|no_contact")."""
+    return "|".join(name for bit, name in scanfile.FLAG_NAMES.items() if int(flags) & bit)
+
+
+def sample_rows(path):
+    """One row per finished point of ``path``, in plan order, as ``SAMPLE_COLUMNS``:
+    stage X, Y (an imported file: in-surface u, v), mm; seconds since the start; the
+    stiffness, N/mm; forces, N; moments, N*mm; the flags as a number and as names. Reads
+    only (a running scan's finished points so far)."""
+    s = scanfile.read_samples(path)
+    for i in np.nonzero(s.done)[0]:   # rows are allocated in plan order
+        row = []
+        for name, field, k in SAMPLE_COLUMNS:
+            if field is None:
+                row.append(flag_names(s.flags[i]))
+            elif field in ("index", "flags"):
+                row.append(str(int(getattr(s, field)[i])))
+            else:
+                v = getattr(s, field)[i]
+                row.append(repr(float(v if k is None else v[k])))
+        yield row
+
+
+def export_samples(path, out, *, force: bool = False) -> int:
+    """Write one CSV row per finished point of the scan file ``path`` to ``out``
+    (``sample_rows``; the first line names the columns, each with its unit);
+    atomically, an existing file only with ``force``, never an HDF5 file. Returns the
+    rows written."""
+    out = Path(out)
+    _check_csv_output(path, out, force)
+    rows = list(sample_rows(path))
+    _write_csv(out, [c[0] for c in SAMPLE_COLUMNS], rows)
     return len(rows)

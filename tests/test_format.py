@@ -195,3 +195,93 @@ def test_silx_reads_samples_as_a_scatter_and_the_map_as_an_image(fresh):
         # before format 3, silx saw no axes for the samples (and so no scatter)
         with h5py.File(DATA / "format2_complete.h5", "r") as old:
             assert NXdata(old["entry/samples"]).axes == [None]
+
+
+# -- export --csv: one row per point ------------------------------------------------------
+
+def _check_csv_matches(csv_path, h5_path, n_expected):
+    """The CSV, read back with csv and with numpy, holds the file's finished points."""
+    import csv
+    rows = list(csv.DictReader(open(csv_path)))
+    s = maps.read_samples(h5_path)
+    done = np.nonzero(s.done)[0]
+    assert len(rows) == len(done) == n_expected
+    assert [int(r["index"]) for r in rows] == s.index[done].tolist() == sorted(s.index[done].tolist())
+    a = np.genfromtxt(csv_path, delimiter=",", names=True, dtype=None, encoding=None)
+    assert a.dtype.names[:10] == ("index", "x_mm", "y_mm", "time_s", "stiffness_n_per_mm", "normal_force_n",
+                                  "surface_z_mm", "fit_rms_n", "flags", "flag_names")
+    for col, field in (("x_mm", "x"), ("y_mm", "y"), ("time_s", "time"), ("stiffness_n_per_mm", "stiffness"),
+                       ("normal_force_n", "normal_force"), ("surface_z_mm", "surface_z"), ("fit_rms_n", "fit_rms")):
+        np.testing.assert_array_equal(a[col], getattr(s, field)[done], err_msg=col)
+    np.testing.assert_array_equal(a["flags"], s.flags[done])
+    for k, c in enumerate("xyz"):
+        np.testing.assert_array_equal(a[f"f{c}_n"], s.force[done, k])
+        np.testing.assert_array_equal(a[f"m{c}_nmm"], s.moment[done, k])
+        np.testing.assert_array_equal(a[f"tau_free_{k + 1}_n"], s.tau_free[done, k])
+        np.testing.assert_array_equal(a[f"tau_contact_{k + 1}_n"], s.tau_contact[done, k])
+    for r, fl in zip(rows, s.flags[done]):
+        names = r["flag_names"].split("|")
+        assert names[0] == "measured" and all(
+            (name in names) == bool(fl & bit) for bit, name in scanfile.FLAG_NAMES.items())
+    return a
+
+
+def test_export_csv_of_a_scan(fresh, tmp_path):
+    out = tmp_path / "points.csv"
+    r = cli("export", fresh, "--csv", out)
+    assert r.returncode == 0, r.stderr
+    assert "Wrote 99 rows, one per probed point" in r.stdout
+    a = _check_csv_matches(out, fresh, 99)
+    assert np.isfinite(a["fx_n"]).all() and (a["fx_n"] != 0).all()
+    # not over an existing file without --force; with it, the file is replaced whole
+    out.write_text("keep me\n")
+    line = one_line_error(cli("export", fresh, "--csv", out))
+    assert str(out) in line and "--force" in line and out.read_text() == "keep me\n"
+    assert cli("export", fresh, "--csv", out, "--force").returncode == 0
+    _check_csv_matches(out, fresh, 99)
+    assert not list(tmp_path.glob(".*.tmp"))
+    # never over the scan file or another HDF5 file
+    assert "HDF5" in one_line_error(cli("export", fresh, "--csv", DATA / "format2_complete.h5", "--force"))
+
+
+def test_export_takes_exactly_one_output(fresh, tmp_path):
+    assert "one of -o OUT.csv" in one_line_error(cli("export", fresh))
+    line = one_line_error(cli("export", fresh, "-o", tmp_path / "a.csv", "--csv", tmp_path / "b.csv"))
+    assert "not both" in line and not (tmp_path / "a.csv").exists() and not (tmp_path / "b.csv").exists()
+    assert "--csv is empty" in one_line_error(cli("export", fresh, "--csv", ""))
+    r = cli("export", fresh, "-o", tmp_path / "ramps.csv")     # the force-depth records, as before
+    assert r.returncode == 0, r.stderr
+    assert "Wrote 495 rows of force-depth records" in r.stdout
+
+
+def test_export_csv_of_a_format2_file_and_of_a_running_scan(v2, tmp_path):
+    out = tmp_path / "old.csv"
+    assert cli("export", v2 / "format2_complete.h5", "--csv", out).returncode == 0
+    a = _check_csv_matches(out, v2 / "format2_complete.h5", 99)
+    w = _raw_wrench(v2 / "format2_complete.h5")
+    np.testing.assert_array_equal(np.column_stack([a[c] for c in ("fx_n", "fy_n", "fz_n", "mx_nmm", "my_nmm",
+                                                                   "mz_nmm")]), w)
+    # a file a scan is writing: read only, its finished points so far
+    path = v2 / "format2_interrupted.h5"
+    before = path.read_bytes()
+    with scanfile.WriterLock(path, "palpation scan"):
+        r = cli("export", path, "--csv", tmp_path / "running.csv")
+    assert r.returncode == 0, r.stderr
+    _check_csv_matches(tmp_path / "running.csv", path, 37)
+    assert path.read_bytes() == before
+
+
+def test_an_imported_file_exports_and_describes_its_source(tmp_path):
+    from tests.test_import import _ramp_csv
+    src = _ramp_csv(tmp_path)
+    h5 = tmp_path / "imp.h5"
+    r = cli("import", "probing", src, "-o", h5, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert cli("export", h5, "--csv", tmp_path / "imp.csv").returncode == 0
+    a = _check_csv_matches(tmp_path / "imp.csv", h5, 9)
+    assert np.isnan(a["mx_nmm"]).all() and np.isnan(a["tau_free_1_n"]).all()   # not recorded by the other robot
+    np.testing.assert_allclose(a["stiffness_n_per_mm"], 0.3, rtol=0.05)
+    inst = scanfile.read_description(h5, "instrument")
+    assert "p.csv" in inst["description"] and "robot" not in inst
+    smp = scanfile.read_description(h5, "sample")
+    assert smp["type"] == "imported" and smp["u_range"][1] - smp["u_range"][0] == pytest.approx(6.0, abs=0.1)
