@@ -148,15 +148,28 @@ def _warn(message, category, filename, lineno, file=None, line=None):
     print(f"{PROG}: warning: {message}", file=sys.stderr)
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _join_negative_vectors(argv):
-    """``--normal -1,0,0`` as ``--normal=-1,0,0``: argparse takes a value that starts with
-    '-' (and is not one plain number) for an option."""
+    """``--normal -1,0,0`` and ``--normal -1 0 0`` as ``--normal=-1,0,0``: argparse takes a
+    value that starts with '-' (and is not one plain number) for an option, and one
+    value only."""
     out, i = [], 0
     while i < len(argv):
         a = argv[i]
         if a == "--normal" and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
             out.append(f"{a}={argv[i + 1]}")
             i += 2
+            continue
+        if a == "--normal" and i + 3 < len(argv) and all(_is_number(v) for v in argv[i + 1:i + 4]):
+            out.append(f"{a}={','.join(argv[i + 1:i + 4])}")
+            i += 4
             continue
         out.append(a)
         i += 1

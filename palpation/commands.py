@@ -158,6 +158,10 @@ def cmd_scan(args):
 
     if args.output is not None and not args.output.strip():
         raise BadInput("-o/--output is empty: give the scan file's name, such as scan.h5")
+    if args.plot and not args.dry_run:   # before anything connects or moves
+        raise BadInput(f"--plot {args.plot} draws the planned path of a dry run: use 'palpation scan --dry-run --plot "
+                       f"{args.plot}'; a scan saves its map picture beside the scan file, and 'palpation show SCAN.h5 "
+                       "--kind path' draws the path it took")
     cfg = config.load(args.config)
     out = Path("scan.h5" if args.output is None else args.output)
     if args.dry_run:
@@ -611,6 +615,12 @@ def _check_device(title, section, device, report) -> bool:
     print(f"{title}: driver {section.driver}, port {section.port or '(simulated)'}, {section.baudrate} baud")
     try:
         print(f"  connected: {device.connect()}")
+        how = getattr(device, "left_alarm", None)
+        if how:   # $X leaves the alarm but not its cause, nor a homed position
+            print(f"  alarm: the controller was in alarm when it connected; {how} ([stage] home = "
+                  f"\"{section.home}\")" + ("; its position is not homed, and whatever raised the alarm "
+                                             "(a limit switch, an abort) is worth a look before a scan"
+                                             if section.home == "unlock" else ""))
         report()
         return True
     except HardwareError as exc:

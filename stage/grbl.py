@@ -88,6 +88,7 @@ class GrblStage(Stage):
         self.settings: dict[int, float] = {}
         self.stats: Counter = Counter()
         self.version = None
+        self.left_alarm = None      # how connect() left an alarm ("unlocked with $X", "homed with $H"), or None
         self.state = None
         self._pos = None
         self._wco = np.zeros(3)
@@ -126,8 +127,10 @@ class GrblStage(Stage):
         if self.state == "Alarm":
             if self.home_mode == "home":
                 self._command("$H", timeout=120.0, retries=0)
+                self.left_alarm = "homed with $H"
             else:
                 self._command("$X")
+                self.left_alarm = "unlocked with $X"
         self.settings = self._read_settings()
         self.motion = MotionModel.from_grbl_settings(self.settings, self.motion)
         self._command("G21 G90")

@@ -127,7 +127,8 @@ class Lc3LoadCells(LoadCells):
         def parse(line):
             line = line.strip()
             if not line.startswith("LC3 ") or len(line) < 5:
-                raise LoadCellError(f"device on {self.port!r} answered {line!r} to 'ID', not 'LC3 <firmware>': "
+                raise LoadCellError(f"device on {self.port!r} answered {line!r} to 'ID', not an LC3 identity "
+                                    "(such as 'LC3 2.1'): "
                                     "wrong port or baud rate?")
             return line
         line = self._ask("ID", parse)

@@ -69,3 +69,11 @@ def test_a_negative_normal_can_follow_its_option_with_a_space():
     assert spaced.stdout == joined.stdout
     other = cli("analyze", "--theta-l", "30", "--delta", "45", "--normal", "-0.6,0.8,0", "--json")
     assert other.returncode == 0 and other.stdout != spaced.stdout
+    three = cli("analyze", "--theta-l", "30", "--delta", "45", "--normal", "-1", "0", "0", "--json")
+    assert three.returncode == 0, three.stderr
+    assert three.stdout == spaced.stdout
+    assert json.loads(spaced.stdout)["normal_fraction"] is not None
+    # two numbers are not a vector: one line naming what was given
+    from tests.helpers import one_line_error
+    line = one_line_error(cli("analyze", "--theta-l", "30", "--delta", "45", "--normal", "-1", "0"))
+    assert "--normal" in line and "three numbers" in line

@@ -54,10 +54,34 @@ def test_hardware_check_reports_banner_position_reading(rigged):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "connected: Grbl 1.1h" in r.stdout and "connected: LC3 2.1" in r.stdout
     assert "position: X 0.000  Y 0.000  Z 0.000 mm" in r.stdout and "reading: tau = [" in r.stdout
-    assert "$X" in grbl.lines       # it left the alarm state as configured
+    assert "$X" in grbl.lines       # it left the alarm state as configured, and says so
+    assert ('alarm: the controller was in alarm when it connected; unlocked with $X ([stage] home = "unlock"); '
+            'its position is not homed') in r.stdout
+    _no_placeholders(r.stdout)
     # the controller's settings, and the motion model they give
     assert "$110 = 1500 (X max rate mm/min)" in r.stdout and "$122 = 100 (Z accel mm/s^2)" in r.stdout
     assert "motion model: max rates [1500.0, 1500.0, 600.0] mm/min, accelerations [200.0, 200.0, 100.0]" in r.stdout
+
+
+def _no_placeholders(text):
+    """No message shows a template's field ({port}) or a grammar's slot (<firmware>)."""
+    import re
+    assert not re.search(r"\{[A-Za-z_]+\}|<[A-Za-z_ ]+>", text), text
+
+
+def test_hardware_check_of_a_controller_not_in_alarm_and_of_the_simulated_rig(tmp_path):
+    with FakeGrbl(start_in_alarm=False) as grbl:
+        port = grbl.serve_pty()
+        cfg = tmp_path / "ok.toml"
+        cfg.write_text(f'[stage]\ndriver = "grbl"\nport = "{port}"\n')
+        r = cli("hardware", "check", cfg)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "$X" not in grbl.lines and "alarm" not in r.stdout
+    _no_placeholders(r.stdout)
+    r = cli("hardware", "check")
+    assert r.returncode == 0 and "connected: Grbl 1.1h ['$' for help] (simulated)" in r.stdout
+    assert "connected: LC3 sim-1.0" in r.stdout and "alarm" not in r.stdout
+    _no_placeholders(r.stdout)
 
 
 def test_hardware_check_says_what_is_wrong(tmp_path):
@@ -77,6 +101,8 @@ def test_hardware_check_wrong_device_on_port(tmp_path):
         cfg.write_text(f'[loadcells]\ndriver = "lc3"\nport = "{port}"\ntimeout_s = 0.3\n')
         r = cli("hardware", "check", cfg)
     assert r.returncode == 1 and "PROBLEM:" in r.stdout and "LC3" in r.stdout
+    assert "not an LC3 identity (such as 'LC3 2.1')" in r.stdout
+    _no_placeholders(r.stdout)
 
 
 def test_scan_through_real_drivers(rigged, tmp_path):

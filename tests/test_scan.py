@@ -248,6 +248,12 @@ def test_dry_run_draws_the_plan(tmp_path):
     assert r.returncode == 0 and png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_plot_without_dry_run_is_refused_before_anything_runs(tmp_path):
+    line = one_line_error(cli("scan", small_config(tmp_path), "--plot", "plan.png", cwd=tmp_path))
+    assert "--plot plan.png" in line and "--dry-run --plot plan.png" in line and "show SCAN.h5 --kind path" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.toml"]   # no scan file, lock or picture
+
+
 def test_map_refuses_a_file_being_scanned(tmp_path):
     cfg = small_config(tmp_path, time_scale=0.02)
     out = tmp_path / "busy.h5"

@@ -61,6 +61,7 @@ class SimStage(Stage):
         self._connected = False
         self.stopped = False
         self.version = None    # as GrblStage: the firmware version, known once connected
+        self.left_alarm = None  # as GrblStage; the simulated controller never starts in alarm
 
     def connect(self) -> str:
         self._connected = True
