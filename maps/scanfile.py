@@ -925,6 +925,15 @@ def rewrite(path, edit, *, extra_bytes: int = 0) -> None:
     _atomic_replace(target, build, os.path.getsize(target) + int(extra_bytes) + 256 * 1024)
 
 
+def copy(src, dst) -> None:
+    """Copy the scan file ``src`` to ``dst`` atomically (``dst`` appears whole or not at
+    all); ``src`` is only read. A copy of a file being written holds its points so far
+    (a row torn by the copy fails its CRC and counts as pending)."""
+    src = Path(src)
+    open_checked(src).__exit__(None, None, None)   # a scan file, before anything is written
+    _atomic_replace(dst, lambda tmp: shutil.copyfile(src, tmp), os.path.getsize(src))
+
+
 def set_status(path, status: str, *, end: bool = False, pid: int | None = None, config_text: str | None = None):
     """Record a status (and the end time, the writer, the config as run)."""
     def edit(f):

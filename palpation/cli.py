@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("--spacing-mm", type=float, help="map grid spacing, mm (default from the file's config)")
     s.add_argument("--smoothing", type=float, help="spline smoothing (default: from the measured noise)")
+    s.add_argument("-o", "--output", metavar="NEW.h5", help="write a copy of the scan file with the new map (and its "
+                                                            "picture, NEW.png) instead; the scan file is not changed")
+    s.add_argument("--force", action="store_true", help="with -o: overwrite an existing NEW.h5")
 
     s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning) and store them")
     s.add_argument("scan", help="scan file (HDF5)")

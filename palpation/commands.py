@@ -332,15 +332,31 @@ def cmd_map(args):
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg = cfg.updated(map={"smoothing": args.smoothing})
-    with _writing(args.scan, "palpation map"):
+    target, picture = _map_output(args)
+    new = args.output is not None
+    with _writing(target, "palpation map -o" if new else "palpation map"):
         meta = scanfile.read_meta(args.scan)
         samples = scanfile.read_samples(args.scan)   # a damaged file is reported as such first
         if not imported:
             _check_map_size(samples, cfg, args.scan)
+        status = _status_after_writer(args.scan, meta)
+        if new:   # only the copy is written: the scan file (even one being scanned) is only read
+            if samples.usable.sum() < 4:   # before an existing NEW.h5 is replaced
+                raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map, nothing written")
+            if meta["status"] == "running" and scanfile.writer(args.scan) is not None:
+                status = "interrupted: copied by palpation map -o from a scan file still being written"
+            try:
+                scanfile.copy(args.scan, target)
+            except OSError as exc:
+                raise RunFailed(f"{target}: could not write the copy ({exc.strerror or exc}); nothing was "
+                                "written") from None
         try:
-            m, found = finish_map(args.scan, cfg, status=_status_after_writer(args.scan, meta), end=False)
+            m, found = finish_map(target, cfg, status=status, end=False)
         except OSError as exc:
-            raise RunFailed(f"{args.scan}: could not store the map ({exc.strerror or exc}); the file is unchanged") from None
+            if new:
+                target.unlink(missing_ok=True)
+            raise RunFailed(f"{target}: could not store the map ({exc.strerror or exc}); "
+                            + ("the copy was removed" if new else "the file is unchanged")) from None
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
     if imported:
@@ -349,12 +365,54 @@ def cmd_map(args):
     else:
         how = f"noise {m.metadata['noise_sigma_n_per_mm']:.4f} N/mm, smoothing {m.metadata['smoothing']:.4g}"
     print(f"Map rebuilt: {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm "
-          f"from {m.metadata['samples_used']} samples ({how}) -> {args.scan}")
+          f"from {m.metadata['samples_used']} samples ({how}) -> {target}")
     if imported and args.spacing_mm is not None and abs(m.spacing_mm - args.spacing_mm) > 1e-9:
         print(f"  (at {m.spacing_mm:g} mm, not the {args.spacing_mm:g} asked: a tenth of the points' "
               f"{m.metadata['point_spacing_mm']:.2g} mm spacing is as fine as a map of them gets)")
-    _print_detections(found if found is not None else [], args.scan)
+    _print_detections(found if found is not None else [], target)
+    if picture is not None:
+        _map_picture(m, found, target, picture, meta)
     return 0
+
+
+def _map_output(args):
+    """(the file map writes, the picture it refreshes): the scan file itself and no
+    picture, or -o's new file, checked before any work, and the picture beside it."""
+    from pathlib import Path
+
+    from .run import check_output
+    if args.output is None:
+        if args.force:
+            raise BadInput("--force is for -o NEW.h5 (map rewrites the scan file itself otherwise)")
+        return args.scan, None
+    if not args.output.strip():
+        raise BadInput("-o/--output is empty: give the new scan file's name, such as remapped.h5")
+    out = Path(args.output)
+    picture = out.with_suffix(".png")
+    target = check_output(out, picture)
+    from maps import scanfile
+    if target == scanfile.resolve(args.scan):
+        raise BadInput(f"{out}: is the scan file itself; leave out -o to rebuild its map in place")
+    if out.exists() and not args.force:
+        raise BadInput(f"{out}: already exists; use --force to overwrite it")
+    return out, picture
+
+
+def _map_picture(m, found, path, picture, meta):
+    """The heat map with its detections, as a scan saves it; a failure is a warning (the
+    map is stored)."""
+    import warnings
+    from pathlib import Path
+
+    from maps.plots import plot_heatmap
+    truth = meta["sim"]["inclusions"] if meta["sim"] else None
+    try:
+        plot_heatmap(m, picture, inclusions=found, truth=truth, title=f"{Path(path).name}: stiffness and detections")
+    except (OSError, ValueError) as exc:
+        warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
+                      f"draw it with: palpation show {path} --kind heatmap", stacklevel=1)
+        return
+    print(f"Map picture: {picture}")
 
 
 @_scan_errors

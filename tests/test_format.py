@@ -285,3 +285,34 @@ def test_an_imported_file_exports_and_describes_its_source(tmp_path):
     assert "p.csv" in inst["description"] and "robot" not in inst
     smp = scanfile.read_description(h5, "sample")
     assert smp["type"] == "imported" and smp["u_range"][1] - smp["u_range"][0] == pytest.approx(6.0, abs=0.1)
+
+
+# -- map -o NEW.h5 ------------------------------------------------------------------------------
+
+def test_map_to_a_new_file_leaves_the_scan_file_alone(v2):
+    src = v2 / "format2_complete.h5"
+    before = src.read_bytes()
+    new = v2 / "remapped.h5"
+    r = cli("map", src, "-o", new, "--spacing-mm", "0.5")
+    assert r.returncode == 0, r.stderr
+    assert "-> " + str(new) in r.stdout and f"Map picture: {v2 / 'remapped.png'}" in r.stdout
+    assert src.read_bytes() == before
+    assert maps.load(src).stiffness.shape == (81, 101)            # the original's 0.1 mm map
+    m = maps.load(new)
+    assert m.spacing_mm == 0.5 and m.stiffness.shape == (17, 21) and len(m.inclusions) == 1
+    np.testing.assert_array_equal(maps.read_samples(new).force, maps.read_samples(src).force)
+    assert scanfile.read_meta(new)["status"] == "complete"
+    png = v2 / "remapped.png"
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    # an existing NEW.h5 only with --force; then the picture is drawn anew too
+    old_png = png.read_bytes()
+    line = one_line_error(cli("map", src, "-o", new))
+    assert str(new) in line and "--force" in line
+    assert maps.load(new).spacing_mm == 0.5
+    r = cli("map", src, "-o", new, "--force")
+    assert r.returncode == 0, r.stderr
+    assert maps.load(new).spacing_mm == pytest.approx(0.1) and png.read_bytes() != old_png
+    assert src.read_bytes() == before
+    assert "is the scan file itself" in one_line_error(cli("map", src, "-o", src))
+    assert "--force is for -o" in one_line_error(cli("map", src, "--force"))
+    assert src.read_bytes() == before
