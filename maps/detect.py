@@ -236,10 +236,30 @@ def _smooth_residual(R, free, sigma_c, scale_px):
     return np.where(w > 1e-3, num / np.maximum(w, 1e-3), 0.0) * np.clip(w / 0.05, 0, 1)
 
 
+def reading_order(incs: list) -> list:
+    """Inclusions numbered as a picture of the map is read (maps are drawn with larger Y
+    at the top): rows from the top down, each left to right. A row is the topmost ball
+    not yet placed and every other one whose centre lies within half the larger of the
+    two diameters (mm) below it, so balls at a slightly different Y still share a row.
+    Deterministic: ties in Y go by X, in X by Y."""
+    left = sorted(incs, key=lambda i: (-i.center_mm[1], i.center_mm[0]))
+    out = []
+    while left:
+        top = left[0]
+
+        def tol(i):
+            d = max(top.diameter_mm, i.diameter_mm)
+            return d / 2 if math.isfinite(d) else 0.0
+        row = [i for i in left if top.center_mm[1] - i.center_mm[1] <= tol(i)]
+        out += sorted(row, key=lambda i: (i.center_mm[0], -i.center_mm[1]))
+        left = [i for i in left if all(i is not r for r in row)]
+    return out
+
+
 @dataclass
 class DetectionResult:
     """What ``detect_inclusions`` found. Iterating, ``len`` and indexing go over the
-    inclusions (largest peak first), so it reads like the list it used to be.
+    inclusions (in reading order, ``reading_order``), so it reads like the list it used to be.
 
     inclusions : list of Inclusion.
     candidates : list of Candidate (peaks not reported as inclusions, strongest first).
@@ -562,7 +582,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         b0 = float(background(x0, y0))
         inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
                                     float(np.pi * d * d / 4), snr, float(std[2]), float(z), float(std[3])))
-    inclusions.sort(key=lambda i: -i.peak_n_per_mm)
+    inclusions = reading_order(inclusions)
     candidates.sort(key=lambda c: -c.snr)
     return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
 

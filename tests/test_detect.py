@@ -60,13 +60,37 @@ def test_finds_known_blobs_with_sizes_and_depths_that_cover_the_truth(three):
 def test_the_result_reads_like_the_list_of_detections(three):
     _, _, res = three
     assert len(res) == 3 and list(res) == res.inclusions and res[0] is res.inclusions[0]
-    peaks = [i.peak_n_per_mm for i in res]
-    assert peaks == sorted(peaks, reverse=True)
+    # numbered as the picture reads: the top ball (20, 22), then the row of (10, 10) and
+    # (27, 9) (1 mm apart in Y, well within a ball) left to right; not by peak (2.2, 1.5, 0.8)
+    want = [(20, 22), (10, 10), (27, 9)]
+    for det, (x, y) in zip(res, want):
+        assert np.hypot(det.center_mm[0] - x, det.center_mm[1] - y) < 1.0, (det.center_mm, (x, y))
     d = res.to_dict(candidates=True)
     assert set(d["inclusions"][0]) >= {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2", "snr",
                                        "diameter_std_mm", "depth_mm", "depth_std_mm"}
     assert d["parameters"]["threshold_sigma"] == res.params.threshold_sigma
     json.dumps(d)
+
+
+def test_reading_order_is_rows_top_down_then_left_to_right_whatever_the_input_order():
+    from maps.detect import Inclusion, reading_order   # detections, not the phantom's balls
+    balls = [Inclusion((30.0, 10.0), 6.0, 1.0, 1.0, 1.0), Inclusion((10.0, 10.5), 4.0, 1.0, 1.0, 1.0),
+             Inclusion((50.0, 9.8), 8.0, 1.0, 1.0, 1.0), Inclusion((20.0, 4.0), 6.0, 1.0, 1.0, 1.0),
+             Inclusion((5.0, 4.2), 3.0, 1.0, 1.0, 1.0), Inclusion((40.0, 17.0), 4.0, 1.0, 1.0, 1.0),
+             Inclusion((60.0, 7.5), 2.0, 1.0, 1.0, 1.0)]
+    want = [(40.0, 17.0),                              # the top row
+            (10.0, 10.5), (30.0, 10.0), (50.0, 9.8),   # within half a diameter of (10, 10.5)
+            (60.0, 7.5),                               # 3 mm below (10, 10.5), 3.5 mm above (20, 4): a row of its own
+            (5.0, 4.2), (20.0, 4.0)]
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        got = reading_order([balls[i] for i in rng.permutation(len(balls))])
+        assert [i.center_mm for i in got] == want
+    assert reading_order([]) == []
+    # a ball of unknown diameter shares no row it is not exactly on
+    odd = [Inclusion((9.0, 5.0), float("nan"), 1.0, 1.0, 1.0), Inclusion((1.0, 5.0), float("nan"), 1.0, 1.0, 1.0),
+           Inclusion((0.0, 4.9), float("nan"), 1.0, 1.0, 1.0)]
+    assert [i.center_mm for i in reading_order(odd)] == [(1.0, 5.0), (9.0, 5.0), (0.0, 4.9)]
 
 
 def test_detection_leaves_the_map_alone(three):
