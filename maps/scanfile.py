@@ -8,8 +8,8 @@ probing configuration, the stage and the load cells), ``/entry/sample`` (NXsampl
 project touches HDF5.
 
 Every dataset with a physical unit has ``@units``, one unit a parser (pint, UDUNITS)
-reads: "N", "N*mm", "N/mm", "mm", "s", "MPa", "degree", "mm/min". Counts, indices, flags
-and unit vectors carry none.
+reads: "N", "N*mm", "N/mm", "mm", "mm^2", "N*mm^2", "s", "MPa", "degree", "mm/min", "Bd".
+Counts, indices, flags, modes and unit vectors carry none.
 
 Format 2 (before the instrument and sample groups) stored the sensed wrench as one
 (n, 6) dataset ``wrench`` with units "N; N*mm"; format 3 stores ``force`` (n, 3) N and

@@ -53,6 +53,11 @@ def test_format2_info_map_detect(v2):
     assert r.returncode == 0, r.stderr
     assert '"stored": true' in r.stdout
     assert _raw_wrench(path).shape == (99, 6)   # a rewrite keeps the file's own layout
+    for kind in ("heatmap", "path", "height"):
+        png = v2 / f"{kind}.png"
+        r = cli("show", path, "--kind", kind, "-o", png)
+        assert r.returncode == 0, (kind, r.stderr)
+        assert png.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_format2_resume_writes_its_own_layout(v2):

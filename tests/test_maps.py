@@ -171,7 +171,7 @@ def test_samples_group_is_a_nexus_2d_scatter(tmp_path):
         s = f["entry/samples"]
         assert s.attrs["NX_class"] == "NXdata" and s.attrs["signal"] == "stiffness"
         assert list(s.attrs["x_indices"]) == [0] and list(s.attrs["y_indices"]) == [0]
-        assert "axes" not in s.attrs
+        assert list(s.attrs["axes"]) == ["x", "y"]   # named, so readers (silx) see a scatter, not a curve
         assert s["x"].shape == s["y"].shape == s["stiffness"].shape == (9,)
 
 
