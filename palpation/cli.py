@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("--spacing-mm", type=float, help="map grid spacing, mm (default from the file's config)")
     s.add_argument("--smoothing", type=float, help="spline smoothing (default: from the measured noise)")
+    s.add_argument("-o", "--output", metavar="NEW.h5", help="write a copy of the scan file with the new map (and its "
+                                                            "picture, NEW.png) instead; the scan file is not changed")
+    s.add_argument("--force", action="store_true", help="with -o: overwrite an existing NEW.h5")
 
     s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning) and store them")
     s.add_argument("scan", help="scan file (HDF5)")
@@ -140,9 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps in contact a stiffness needs (default 3); fewer: the point is flagged unfit")
     i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
 
-    s = sub.add_parser("export", help="write a scan file's force-depth records as a probing CSV")
+    s = sub.add_parser("export", help="write a scan file as CSV: its force-depth records (-o) or one row per point (--csv)")
     s.add_argument("scan", help="scan file (HDF5)")
-    s.add_argument("-o", "--output", required=True, help="CSV to write")
+    s.add_argument("-o", "--output", metavar="OUT.csv", help="the long force-depth probing CSV to write "
+                                                            "(the format 'import probing' reads)")
+    s.add_argument("--csv", metavar="OUT.csv", help="one row per probed point to write (plan order; units in the "
+                                                   "column names)")
     s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
 
     s = sub.add_parser("report", help="one-page PDF for a lab notebook: config, plan, map, detections, figures")
@@ -172,15 +178,28 @@ def _warn(message, category, filename, lineno, file=None, line=None):
 _VECTOR_OPTIONS = ("--normal", "--photo-extent-mm")
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _join_negative_vectors(argv):
-    """``--normal -1,0,0`` as ``--normal=-1,0,0`` (and the other vector options): argparse takes a value that starts with
-    '-' (and is not one plain number) for an option."""
+    """``--normal -1,0,0`` and ``--normal -1 0 0`` as ``--normal=-1,0,0`` (and
+    ``--photo-extent-mm -4,66,-4,24`` likewise): argparse takes a value that starts with
+    '-' (and is not one plain number) for an option, and one value only."""
     out, i = [], 0
     while i < len(argv):
         a = argv[i]
         if a in _VECTOR_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
             out.append(f"{a}={argv[i + 1]}")
             i += 2
+            continue
+        if a == "--normal" and i + 3 < len(argv) and all(_is_number(v) for v in argv[i + 1:i + 4]):
+            out.append(f"{a}={','.join(argv[i + 1:i + 4])}")
+            i += 4
             continue
         out.append(a)
         i += 1

@@ -49,7 +49,9 @@ def test_small_scan_complete_and_file_layout(tmp_path):
         s = f["entry/samples"]
         for name in ("x", "y", "time", "tau_free", "tau_contact", "normal_force", "stiffness"):
             assert "units" in s[name].attrs, name
-        assert s["tau_contact"].shape == (N_SMALL, 3) and s["wrench"].shape == (N_SMALL, 6)
+        assert s["tau_contact"].shape == (N_SMALL, 3) and s["force"].shape == (N_SMALL, 3)
+        assert s["moment"].shape == (N_SMALL, 3) and "wrench" not in s
+        assert s["force"].attrs["units"] == "N" and s["moment"].attrs["units"] == "N*mm"
         np.testing.assert_array_equal(s["index"][...], np.arange(N_SMALL))
         assert f["entry/sim/center_mm"][...].tolist() == [[12.0, 9.0]]
         assert config.parse(f["entry/config"][()].decode()).comparable() == config.load(cfg).comparable()
@@ -113,7 +115,7 @@ def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
     ref = _uninterrupted(tmp_path, small_config(tmp_path, name="ref.toml"))
     assert got.done.all()
     np.testing.assert_array_equal(got.index, np.arange(N_SMALL))
-    for name in ("x", "y", "tau_free", "tau_contact", "wrench", "normal_force", "stiffness", "flags"):
+    for name in ("x", "y", "tau_free", "tau_contact", "force", "moment", "wrench", "normal_force", "stiffness", "flags"):
         np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
 
 
@@ -244,6 +246,12 @@ def test_dry_run_draws_the_plan(tmp_path):
     png = tmp_path / "plan.png"
     r = cli("scan", small_config(tmp_path), "--dry-run", "--plot", png, cwd=tmp_path)
     assert r.returncode == 0 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_plot_without_dry_run_is_refused_before_anything_runs(tmp_path):
+    line = one_line_error(cli("scan", small_config(tmp_path), "--plot", "plan.png", cwd=tmp_path))
+    assert "--plot plan.png" in line and "--dry-run --plot plan.png" in line and "show SCAN.h5 --kind path" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.toml"]   # no scan file, lock or picture
 
 
 def test_map_refuses_a_file_being_scanned(tmp_path):
