@@ -77,6 +77,12 @@ class Inclusion:
     depth_mm: float = float("nan")
     depth_std_mm: float = float("nan")
 
+    def __repr__(self) -> str:
+        d = "" if not math.isfinite(self.depth_mm) else f", depth {self.depth_mm:.2f} mm"
+        return (f"Inclusion(centre ({self.center_mm[0]:.2f}, {self.center_mm[1]:.2f}) mm, "
+                f"diameter {self.diameter_mm:.2f} mm{d}, peak {self.peak_n_per_mm:.3f} N/mm, "
+                f"contrast {self.contrast:.2f}, SNR {self.snr:.1f})")
+
     def to_dict(self) -> dict:
         d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
         d["center_mm"] = [float(v) for v in self.center_mm]
@@ -275,6 +281,11 @@ class DetectionResult:
     noise_n_per_mm: float
     params: DetectParams
     background: Background | None = field(default=None, repr=False)
+
+    def __repr__(self) -> str:
+        incs = "".join(f"\n  #{k + 1} {inc!r}" for k, inc in enumerate(self.inclusions))
+        return (f"DetectionResult({len(self.inclusions)} inclusion(s), {len(self.candidates)} candidate(s), "
+                f"background {self.background_n_per_mm:.3f} N/mm, noise {self.noise_n_per_mm:.4f} N/mm){incs}")
 
     def __iter__(self):
         return iter(self.inclusions)
@@ -491,7 +502,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     Returns
     -------
     DetectionResult
-        Inclusions largest peak first, sub-threshold candidates, the background and
+        Inclusions in reading order (reading_order: rows top to bottom, each left to right), sub-threshold candidates, the background and
         noise, and the parameters used.
     """
     if not isinstance(m, StiffnessMap):

@@ -1139,6 +1139,13 @@ class Samples:
     forces: np.ndarray
     fit_rms: np.ndarray
 
+    def __repr__(self) -> str:
+        """One line: how many rows, how many finished and usable, the stiffness range."""
+        k = self.stiffness[self.usable]
+        rng = f", stiffness {k.min():.3g} to {k.max():.3g} N/mm" if len(k) else ""
+        return (f"Samples({len(self.x)} planned points, {int(self.done.sum())} finished, "
+                f"{int(self.usable.sum())} usable{rng}, {self.depths.shape[1]} depth step(s))")
+
     @property
     def done(self) -> np.ndarray:
         return (self.flags & MEASURED) != 0

@@ -321,3 +321,22 @@ print("ok")
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.strip() == "ok", r.stderr
+
+
+def test_reprs_are_compact_and_say_what_matters(rng, tmp_path):
+    import estimator as est
+    from palpation import config
+    m = _bump_map(rng)
+    m.inclusions = _incs((12, 10, 6.0))
+    text = repr(m)
+    assert text.startswith("StiffnessMap(63 x 21 nodes, x 0..62 mm, y 0..20 mm, spacing 1 mm, ")
+    assert text.endswith("1 inclusion(s))") and "\n" not in text and len(text) < 160
+    assert repr(config.defaults()).startswith("Config(<defaults>: raster scan x 0..62 mm, y 0..20 mm, step 1 mm;")
+    assert repr(est.sensibility(np.radians([90.0, 0.0]), 50.0)).startswith("Sensibility(rank 1, d = ")
+    inc = maps.Inclusion((12.345, 9.876), 6.01, 1.234, 5.6, 28.4, snr=40.2)
+    assert repr(inc) == ("Inclusion(centre (12.35, 9.88) mm, diameter 6.01 mm, peak 1.234 N/mm, contrast 5.60, "
+                         "SNR 40.2)")
+    res = maps.DetectionResult(_incs((15, 10, 6.0), (45, 10, 6.0)), [], 0.2, 0.01, maps.DetectParams())
+    lines = repr(res).splitlines()
+    assert lines[0].startswith("DetectionResult(2 inclusion(s), ") and len(lines) == 3
+    assert lines[1].startswith("  #1 Inclusion(centre (15.") and lines[2].startswith("  #2 Inclusion(centre (45.")
