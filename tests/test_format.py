@@ -246,7 +246,10 @@ def test_export_csv_of_a_scan(fresh, tmp_path):
     _check_csv_matches(out, fresh, 99)
     assert not list(tmp_path.glob(".*.tmp"))
     # never over the scan file or another HDF5 file
-    assert "HDF5" in one_line_error(cli("export", fresh, "--csv", DATA / "format2_complete.h5", "--force"))
+    other = tmp_path / "other.h5"   # a copy: a test never writes into the repository, even when it fails
+    shutil.copy(DATA / "format2_complete.h5", other)
+    assert "HDF5" in one_line_error(cli("export", fresh, "--csv", other, "--force"))
+    assert (DATA / "format2_complete.h5").read_bytes() == other.read_bytes()
 
 
 def test_export_takes_exactly_one_output(fresh, tmp_path):
