@@ -27,7 +27,8 @@ def _floats(n: int, example: str):
         except ValueError:
             vals = []
         if len(vals) != n or not all(math.isfinite(v) for v in vals):
-            raise argparse.ArgumentTypeError(f"expected {n} numbers like {example}, got {text!r}")
+            count = {2: "two", 3: "three", 4: "four"}.get(n, str(n))
+            raise argparse.ArgumentTypeError(f"expected {count} numbers like {example}, got {text!r}")
         return vals
     return parse
 

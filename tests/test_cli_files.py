@@ -129,7 +129,7 @@ def test_show_overlay_on_a_photo_and_its_errors(tmp_path, scanned):
             (["--kind", "overlay", "--photo", photo, "--photo-extent-mm", "30,0,0,20"],
              "--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0, got 30,0,0,20"),
             (["--kind", "overlay", "--photo", photo, "--photo-extent-mm", "0,30,0"],
-             "expected 4 numbers like 0,62,0,20, got '0,30,0'"),
+             "expected four numbers like 0,62,0,20, got '0,30,0'"),
             (["--kind", "heatmap", "--photo", photo], "--photo and --photo-extent-mm are for --kind overlay")):
         line = one_line_error(cli("show", scanned, *args, "-o", tmp_path / "bad.png"))
         assert needle in line, line
