@@ -37,6 +37,8 @@ from maps.forcedepth import bin_force_depth, fit_force_depth
 from maps.robust import robust_sigma
 
 NAN3 = np.full(3, np.nan)
+#: why a ramp is unfit when the force after its contact does not rise (the contact was no surface)
+NO_RISE = "the force did not rise with depth above the noise"
 
 
 class ForceSensor:
@@ -186,6 +188,8 @@ class PointResult:
     fit_rms: float = np.nan
     note: str = ""            # why a point is flagged, for the run's message
     fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
+    #: stage Z of a contact the indentation after it did not confirm (no rise), or None
+    unconfirmed_z: float | None = None
 
     def fields(self) -> dict:
         """The values ``scanfile.Recorder.record`` takes (the wrench as force, N, and moment, N*mm)."""
@@ -401,7 +405,25 @@ def probe_fixed(x: float, y: float, ctx: PointContext):
 
 
 def probe_search(x: float, y: float, ctx: PointContext):
-    """The surface-search procedure (see the module docstring); returns a PointResult."""
+    """The surface-search procedure (see the module docstring); returns a PointResult.
+
+    A contact after which the force does not rise with depth was no surface: a spike of
+    the readings (vibration, a late line) or a baseline taken while the robot still
+    moved. The point is searched once more, with a new baseline, from just above where
+    that contact was; a second unconfirmed contact is flagged ``unfit``."""
+    res = yield from _search_once(x, y, ctx)
+    if res.unconfirmed_z is None:
+        return res
+    z_false = res.unconfirmed_z
+    res = yield from _search_once(x, y, ctx, after_z=z_false)
+    note = f"searched twice: the first contact, at Z {z_false:.3f} mm, had no rise after it"
+    res.note = f"{res.note}; {note}" if res.note else note
+    return res
+
+
+def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = None):
+    """One surface search and indentation; ``after_z``: the stage Z of an unconfirmed
+    contact, the search resumes from just above it (a second attempt)."""
     s = ctx.settings
     z_lo, z_hi = s.z_limits_mm
     z_pred, margin = ctx.predictor.predict(x, y)
@@ -416,6 +438,8 @@ def probe_search(x: float, y: float, ctx: PointContext):
         return res
     threshold = max(s.contact_force_n, 5.0 * sigma)
     start = min(z_hi, max(travel, z_pred - margin))
+    if after_z is not None:   # not again through the spike's place: from just above it
+        start = min(z_hi, max(start, after_z - s.approach_margin_mm))
     # fast to just above the predicted surface, watching for a surface that is higher
     down = yield Move(z=start, feed=s.feed_mm_min, kind="descend",
                       watch=Watch(tau_free, s.max_force_n, contact_n=threshold))
@@ -460,6 +484,8 @@ def probe_search(x: float, y: float, ctx: PointContext):
     if why:
         res.flags |= scanfile.UNFIT
         res.note = why
+        if after_z is None and why == NO_RISE and not res.flags & (scanfile.SATURATED | scanfile.FORCE_LIMIT):
+            res.unconfirmed_z = z_c
     if res.normal_force > s.max_force_n:
         res.flags |= scanfile.FORCE_LIMIT
         res.note = f"normal force {res.normal_force:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
@@ -478,7 +504,7 @@ def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings) -> str:
         return (f"the ramp's readings have a gap of {gap:.3f} mm (the load cells or the stage went silent): "
                 "the slope over it is not trusted")
     if not (fit.stiffness * s.depth_mm > threshold):
-        return "the force did not rise with depth above the noise"
+        return NO_RISE
     return ""
 
 

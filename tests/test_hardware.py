@@ -167,3 +167,70 @@ samples = 2
     # the faults were there, and the driver saw (and recovered from) them
     assert faults.counts["garbled"] > 40 and faults.counts["dropped"] > 20
     assert "stage: the serial line needed" in r.stdout and "status reasked" in r.stdout
+
+
+def _spiky_bench(tmp_path, state, window=(8.6, 8.8)):
+    """The bench of ``bench`` (real drivers, fakes on ptys), whose load cells read a 0.1 N
+    normal push while the first point's approach passes stage Z in ``window`` (mm), once:
+    a spike 1.3 mm above the surface (Z 10), as a late or garbled line can give."""
+    rig = SimRig(Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
+    grbl = FakeGrbl(start_in_alarm=True, speed_scale=2.0)
+
+    def reading():
+        if not np.array_equal(rig.position, grbl.pos):
+            rig.moved(grbl.pos.copy())
+        tau = rig.read(1)[0]
+        x, y, z = grbl.pos
+        if state["armed"] and (x, y) == (10.0, 8.0) and window[0] <= z <= window[1]:
+            state["spiked"] += 1
+            return tau + 0.1 * rig._affine()[1]
+        if state["spiked"] and z > window[1]:
+            state["armed"] = False
+        return tau
+    lc3 = FakeLc3(source=reading)
+    cfg = small_config(tmp_path, name="hw.toml", extra=f"""
+[stage]
+driver = "grbl"
+port = "{grbl.serve_pty()}"
+feed_mm_min = 1200.0
+poll_s = 0.002
+
+[loadcells]
+driver = "lc3"
+port = "{lc3.serve_pty()}"
+
+[probe]
+samples = 3
+settle_s = 0.0
+
+[scan]
+x_mm = [10.0, 12.0]
+y_mm = [8.0, 8.5]
+""")
+    return cfg, grbl, lc3
+
+
+@pytest.mark.parametrize("second_search", [True, False])
+def test_a_spike_taken_for_contact_is_searched_again(tmp_path, monkeypatch, second_search):
+    import os
+
+    from palpation import config, procedure, run
+    if not second_search:   # what the scan did before: one search, the point lost
+        monkeypatch.setitem(procedure.PROCEDURES, "search", procedure._search_once)
+    state = {"spiked": 0, "armed": True}
+    cfg, grbl, lc3 = _spiky_bench(tmp_path, state)
+    try:
+        with open(os.devnull, "w") as quiet:
+            run.run_scan(config.load(cfg), tmp_path / "s.h5", save_picture=False, progress_stream=quiet)
+    finally:
+        grbl.close()
+        lc3.close()
+    assert state["spiked"] >= 2   # two readings in a row above the threshold: a contact
+    s = maps.read_samples(tmp_path / "s.h5")
+    assert s.done.all() and len(s.x) == 3
+    if second_search:
+        assert s.usable.all()
+        assert s.surface_z[0] == pytest.approx(10.0, abs=0.1)   # the real surface, not the spike's 8.6
+    else:
+        assert not s.usable[0] and s.flags[0] & maps.scanfile.UNFIT and s.surface_z[0] < 9.5
+        assert s.usable[1:].all()

@@ -348,3 +348,4 @@ def test_a_baseline_that_is_not_a_number_is_not_read_as_contact():
     res = _touching(PointResult(), float("nan"), _settings())
     assert res is not None and res.fatal
     assert "no usable free-space reading" in res.note and "touches" not in res.note
+
