@@ -203,7 +203,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     m = int(measured.sum())
     s = m * sigma ** 2 if smoothing is None else float(smoothing)
     kx, ky = min(3, nx - 1), min(3, ny - 1)
-    spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s)
+    spline, s = _smoothing_spline(ys, xs, Z, ky, kx, s)
     xf, yf = _axis(x0, xs[-1], spacing_mm), _axis(y0, ys[-1], spacing_mm)
     jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
     inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
@@ -232,6 +232,22 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=int(ok.sum()),
                 method=method)
     return StiffnessMap(xf, yf, M, meta)
+
+
+def _smoothing_spline(ys, xs, Z, ky, kx, s):
+    """RectBivariateSpline(ys, xs, Z, s) with its knots in order, and the s it used.
+
+    FITPACK's regrid can return knots out of order (seen on a scan stopped in its eighth
+    row: 37 knots along X as 2, 20, 24, 28, 3, 32, ...). The spline is then a different
+    function on each side of every break, and the map steps by several noise sigmas
+    there. A slightly larger s moves the knot placement off the fault; the interpolating
+    spline (s = 0, knots at the nodes) is the last resort."""
+    from scipy.interpolate import RectBivariateSpline
+    for factor in (1.0, 1.001, 1.01, 1.1, 1.5):
+        spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s * factor)
+        if all(np.all(np.diff(t) >= 0) for t in spline.get_knots()):
+            return spline, s * factor
+    return RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=0), 0.0
 
 
 def _within_nodes(M, nodes, jn, inn, sigma) -> bool:

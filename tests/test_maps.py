@@ -271,3 +271,25 @@ def test_robust_sigma_is_scipys_mad_at_the_four_digit_scale(rng):
     x[5, 1] = np.nan
     np.testing.assert_allclose(robust_sigma(x, axis=0),
                                median_abs_deviation(x, axis=0, scale=1 / 1.4826, nan_policy="omit"), rtol=1e-12)
+
+
+def test_a_partial_scan_map_has_no_seams_where_fitpack_misorders_knots():
+    """The first eight rows of the demo strip: FITPACK's regrid returns the X knots out
+    of order at this s, and the map stepped by 5 noise sigmas at each break."""
+    from scipy.interpolate import RectBivariateSpline
+
+    from palpation import config
+    from palpation.factory import build_phantom
+    ph = build_phantom(config.defaults())
+    X, Y = np.meshgrid(np.arange(0, 63.0), np.arange(0, 8.0))
+    K = ph.stiffness(X, Y)
+    Z = K + 0.006 * np.random.default_rng(0).standard_normal(K.shape)
+    raw = RectBivariateSpline(np.arange(0, 8.0), np.arange(0, 63.0), Z, s=Z.size * 0.006 ** 2)
+    assert not np.all(np.diff(raw.get_knots()[1]) >= 0)   # the fault this guards against is there
+    m = maps.build_map(X.ravel(), Y.ravel(), Z.ravel())
+    xf, yf = np.meshgrid(m.x, m.y)
+    truth = ph.stiffness(xf, yf)
+    # no step between neighbouring 0.1 mm pixels larger than the truth's own, and the map
+    # within 5 noise sigmas of the truth everywhere
+    assert np.nanmax(np.abs(np.diff(m.stiffness, axis=1))) <= np.nanmax(np.abs(np.diff(truth, axis=1)))
+    assert np.nanmax(np.abs(m.stiffness - truth)) < 5 * 0.006
