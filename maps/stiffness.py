@@ -149,7 +149,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
         Bad inputs, fewer than 4 usable samples, or a map too large to build
         (``map_shape``), each message naming the figure and what to change.
     """
-    from scipy.interpolate import RBFInterpolator, RectBivariateSpline
+    from scipy.interpolate import RectBivariateSpline
 
     x = np.asarray(x, float).ravel()
     y = np.asarray(y, float).ravel()
@@ -195,10 +195,8 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
         src = np.column_stack([xv, yv]) if not on_lattice else np.column_stack(
             [xs[np.nonzero(measured)[1]], ys[np.nonzero(measured)[0]]])
         vals = kv if not on_lattice else Z[measured]
-        rbf = RBFInterpolator(src, vals, neighbors=min(16, len(vals)), kernel="thin_plate_spline",
-                              smoothing=0.0 if on_lattice else 1e-3)
         jj, ii = np.nonzero(todo)
-        Z[jj, ii] = rbf(np.column_stack([xs[ii], ys[jj]]))
+        Z[jj, ii] = _gap_fill(src, vals, np.column_stack([xs[ii], ys[jj]]), 0.0 if on_lattice else 1e-3)
     sigma = noise_sigma(np.where(measured, Z, np.nan))
     m = int(measured.sum())
     s = m * sigma ** 2 if smoothing is None else float(smoothing)
@@ -232,6 +230,20 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=int(ok.sum()),
                 method=method)
     return StiffnessMap(xf, yf, M, meta)
+
+
+def _gap_fill(src, vals, at, smoothing: float) -> np.ndarray:
+    """Values at ``at`` (m, 2) mm from the samples ``src`` (n, 2), ``vals`` (n,): a local
+    thin-plate RBF over the 16 nearest samples. Where those all lie on one line (a scan
+    stopped early in its second row: the rest of that row's nearest samples are all in
+    the first), the thin plate's linear term is not determined; there the RBF is linear
+    with a constant term, which any set of distinct points determines."""
+    from scipy.interpolate import RBFInterpolator
+    k = min(16, len(vals))
+    try:
+        return RBFInterpolator(src, vals, neighbors=k, kernel="thin_plate_spline", smoothing=smoothing)(at)
+    except np.linalg.LinAlgError:
+        return RBFInterpolator(src, vals, neighbors=k, kernel="linear", degree=0, smoothing=smoothing)(at)
 
 
 def _smoothing_spline(ys, xs, Z, ky, kx, s):

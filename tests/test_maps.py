@@ -293,3 +293,16 @@ def test_a_partial_scan_map_has_no_seams_where_fitpack_misorders_knots():
     # within 5 noise sigmas of the truth everywhere
     assert np.nanmax(np.abs(np.diff(m.stiffness, axis=1))) <= np.nanmax(np.abs(np.diff(truth, axis=1)))
     assert np.nanmax(np.abs(m.stiffness - truth)) < 5 * 0.006
+
+
+def test_a_scan_stopped_early_in_its_second_row_still_maps():
+    """One full row and 38 points of the next (serpentine: from the far end): the gaps
+    of the second row have only first-row samples among their 16 nearest, all on one line."""
+    x0 = np.arange(0, 63.0)
+    x = np.concatenate([x0, x0[::-1][:38]])
+    y = np.concatenate([np.zeros(63), np.ones(38)])
+    k = 0.2 + 0.01 * np.sin(x / 7) + 0.002 * np.random.default_rng(1).standard_normal(len(x))
+    m = maps.build_map(x, y, k)
+    inside = np.isfinite(m.stiffness)
+    assert inside[0].all() and inside[-1].sum() > 0.5 * len(m.x)   # measured rows mapped, NaN beyond
+    assert np.nanmax(m.stiffness) < 0.22 and np.nanmin(m.stiffness) > 0.18
