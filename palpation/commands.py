@@ -355,6 +355,10 @@ def cmd_map(args):
                 target.unlink(missing_ok=True)
             raise RunFailed(f"{target}: could not store the map ({exc.strerror or exc}); "
                             + ("the copy was removed" if new else "the file is unchanged")) from None
+        except BaseException:   # a map that cannot be built (or Ctrl+C): no half-made copy stays behind
+            if new:
+                target.unlink(missing_ok=True)
+            raise
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
     if imported:

@@ -7,6 +7,7 @@ The page is one :class:`matplotlib.figure.Figure` (A4 portrait); text and table 
 vector, the three pictures are the tool's own figures rendered in (at ``dpi``)."""
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -94,17 +95,21 @@ def build_report(path, *, dpi: int = 200):
     cfg = None if imported else _file_config(path, strict=False)
     name = Path(path).name
     m = found = None
+    no_map = ""
     try:
         m = maps.load(path)
-    except maps.ScanFileError:   # too few points for a map: the page says so
-        pass
+    except maps.ScanFileError as exc:   # no map can be made: the page says why
+        no_map = str(exc).split(": ", 1)[-1]
+    why_not = "no map" if m is None else ""
     if m is not None:
         found = m.inclusions
-        if found is None and not plots.is_line(m):
+        if found is None and plots.is_line(m):
+            why_not = "a one-line map (the detector needs a 2-D field)"
+        elif found is None:
             try:
                 found = maps.detect_inclusions(m, (cfg.detect.params() if cfg else None))
-            except ValueError:
-                found = []
+            except ValueError as exc:   # a field too small to detect in: not run, so not scored
+                why_not = str(exc)
     truth = meta["sim"]["inclusions"] if meta["sim"] else None
     region = None if cfg is None else (*cfg.scan.x_mm, *cfg.scan.y_mm)
 
@@ -113,8 +118,9 @@ def build_report(path, *, dpi: int = 200):
     g = page.add_gridspec(6, 1, height_ratios=[0.8, 1.1, 1.1, 1.6, 0.8, 0.15])
     head = page.add_subplot(g[0])
     head.set_axis_off()
-    head.text(0, 1, "\n".join(summary_lines(path, meta, cfg, samples)), va="top", ha="left", fontsize=7.5,
-              family="monospace", transform=head.transAxes, wrap=True)
+    lines = [w for line in summary_lines(path, meta, cfg, samples) for w in textwrap.wrap(line, 110)]
+    head.text(0, 1, "\n".join(lines), va="top", ha="left", fontsize=7.5, family="monospace",
+              transform=head.transAxes)
 
     plan_ax = page.add_subplot(g[1])
     boxes = {} if cfg is None else _plan_boxes(cfg, meta)
@@ -132,7 +138,8 @@ def build_report(path, *, dpi: int = 200):
     else:
         for ax in (map_ax, surf_ax):
             ax.set_axis_off()
-            ax.text(0.5, 0.5, "no map: too few usable points", ha="center", va="center", transform=ax.transAxes)
+            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(f"no map: {no_map}", 80)), ha="center", va="center",
+                    transform=ax.transAxes, fontsize=8)
 
     tab = page.add_subplot(g[4])
     tab.set_axis_off()
@@ -144,13 +151,15 @@ def build_report(path, *, dpi: int = 200):
         t.scale(1.0, 1.2)
         tab.set_title(f"{len(rows)} inclusion(s) detected", fontsize=9, loc="left")
     else:
-        tab.text(0.0, 0.9, "No inclusions detected." if m is not None else "No detection (no map).", fontsize=9,
-                 transform=tab.transAxes, va="top")
+        tab.text(0.0, 0.9, "No inclusions detected." if found is not None else
+                 "\n".join(textwrap.wrap(f"No detection: {why_not}.", 110)), fontsize=9, transform=tab.transAxes,
+                 va="top")
     foot = page.add_subplot(g[5])
     foot.set_axis_off()
     note = ""
     if truth is not None and found is not None:
-        sc = maps.score(found, truth, region=region)
+        from .commands import _scanned_region
+        sc = maps.score(found, truth, region=_scanned_region(path))   # as detect scores it: the scanned area
         fmt = lambda v, f: "n/a" if v is None else f.format(v)  # noqa: E731
         note = (f"Against the simulation truth: recall {fmt(sc['recall'], '{:.2f}')}, precision "
                 f"{fmt(sc['precision'], '{:.2f}')}, mean centre error {fmt(sc['mean_center_error_mm'], '{:.2f} mm')}, "

@@ -134,3 +134,18 @@ def test_show_overlay_on_a_photo_and_its_errors(tmp_path, scanned):
         line = one_line_error(cli("show", scanned, *args, "-o", tmp_path / "bad.png"))
         assert needle in line, line
     assert not (tmp_path / "bad.png").exists()
+
+
+def test_map_to_a_new_file_that_fails_leaves_no_copy(tmp_path, scanned, monkeypatch, capsys):
+    from palpation import cli as palpation_cli
+    from palpation import run
+
+    def broken(*a, **k):
+        raise ValueError("the spline through the samples is unstable")
+    monkeypatch.setattr(run, "finish_map", broken)
+    before = scanned.read_bytes()
+    new = tmp_path / "new.h5"
+    code = palpation_cli.main(["map", str(scanned), "-o", str(new)])
+    assert code != 0 and not new.exists() and not list(tmp_path.glob(".*"))
+    assert scanned.read_bytes() == before
+    assert capsys.readouterr().err.count("\n") == 1
