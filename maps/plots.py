@@ -65,6 +65,10 @@ def save_figure(fig, path, **kw):
             os.unlink(tmp)
 
 
+#: the middle of the viridis scale: a legend's marker for "coloured by stiffness"
+_MID = "#21918c"
+
+
 def _figure(width_in: float, height_in: float):
     """A Figure of its own (no pyplot, no global state), laid out by constrained layout."""
     from matplotlib.figure import Figure
@@ -87,8 +91,17 @@ def _plan_size(x_span: float, y_span: float, *, width: float = 10.0, extra: floa
 
 def _colorbar(fig, mappable, ax, label: str):
     """A colour bar exactly the height of ``ax`` (an inset beside it: an equal-aspect
-    axes is shorter than its slot, and a slot-height bar would overhang it)."""
-    cax = ax.inset_axes([1.02, 0.0, 0.025, 1.0])
+    axes is shorter than its slot, and a slot-height bar would overhang it); below a
+    strip too flat for one beside it. Call it after the axes' limits are set."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ratio = abs(y1 - y0) / max(abs(x1 - x0), 1e-12)   # drawn at equal aspect: the axes' height / width
+    if ratio < 0.12:   # a strip a few mm high: a bar its height would be unreadable; one below it
+        cb = fig.colorbar(mappable, ax=ax, location="bottom", shrink=0.6, aspect=40, label=label)
+        cb.formatter.set_useOffset(False)
+        cb.update_ticks()
+        return cb
+    # as wide as 2.5 % of a wide map, and no sliver beside a tall one
+    cax = ax.inset_axes([1.02, 0.0, float(np.clip(0.025 * ratio, 0.025, 0.3)), 1.0])
     cb = fig.colorbar(mappable, cax=cax, label=label)
     cb.formatter.set_useOffset(False)   # the values as they are, never "+1e1"
     cb.update_ticks()
@@ -316,7 +329,8 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     ax.set_ylim(view[2], view[3])
     ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
     _colorbar(fig, im, ax, "stiffness (N/mm)")
-    handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")]
+    handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")] \
+        if inclusions else []
     if region is not None and view != ext:
         _region_box(ax, region, ec="0.3", lw=1.0, ls=":")
         handles.append(Patch(fill=False, ec="0.3", ls=":", label="planned region (not all scanned)"))
@@ -414,6 +428,8 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
         _overview(ov, limits, outline, region, view)
     else:
         ax = fig.add_subplot()
+    ax.set_xlim(view[0], view[1])   # first: the colour bar's shape follows the axes'
+    ax.set_ylim(view[2], view[3])
     handles = []
     if limits is not None:
         _region_box(ax, limits, ec="red", lw=1.2, ls="--", zorder=0)
@@ -441,12 +457,19 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
     if done.any():
         sc = ax.scatter(x[done], y[done], c=stiffness[done], s=12, cmap="viridis", zorder=2)
         _colorbar(fig, sc, ax, "stiffness (N/mm)")
-        handles.append(Line2D([], [], ls="", marker="o", color="C2", ms=4, label="measured"))
+        handles.append(Line2D([], [], ls="", marker="o", color=_MID, ms=4, label="measured (colour: stiffness)"))
     if len(seq):
+        partial = order is None and done.any() and not done.all()
         ax.plot(x[seq[0]], y[seq[0]], "^", color="limegreen", mec="k", ms=10, zorder=5)
         ax.plot(x[seq[-1]], y[seq[-1]], "s", color="orangered", mec="k", ms=8, zorder=5)
         handles += [Line2D([], [], ls="", marker="^", color="limegreen", mec="k", ms=8, label="start"),
-                    Line2D([], [], ls="", marker="s", color="orangered", mec="k", ms=7, label="end")]
+                    Line2D([], [], ls="", marker="s", color="orangered", mec="k", ms=7,
+                           label="planned end" if partial else "end")]
+        if partial:   # a scan that stopped: where it stopped
+            last = int(np.nonzero(done)[0][-1])
+            ax.plot(x[last], y[last], "o", ms=11, mfc="none", mec="red", mew=2, zorder=5)
+            handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="red", mew=2, ms=8,
+                                  label="last measured"))
     ax.set_aspect("equal")
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
@@ -485,15 +508,35 @@ def plot_height(h, path=None, *, title="Surface height", label="stage Z of the s
     return _finish(fig, path)
 
 
+#: a photo is drawn from at most this many pixels along its longer side (a 50 Mpx camera
+#: picture would otherwise take gigabytes to draw behind a map of a few thousand points)
+PHOTO_MAX_SIDE = 3000
+#: and refused beyond this many pixels in all (a decompression bomb, not a photo)
+PHOTO_MAX_PIXELS = 400_000_000
+
+
 def read_photo(path) -> np.ndarray:
-    """A photo of the sample as an image array (PNG natively, JPEG through Pillow).
-    ValueError (one line, naming the file) when it cannot be read."""
-    import matplotlib.image as mpimg
+    """A photo of the sample as an image array (PNG, JPEG and what else Pillow reads),
+    reduced to at most PHOTO_MAX_SIDE pixels along its longer side; greyscale stays one
+    channel. ValueError (one line, naming the file) when it cannot be read."""
+    from PIL import Image
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a directory; give --photo the path of a PNG or JPEG of the sample")
     if not p.is_file():
         raise ValueError(f"{p}: no such photo; give --photo the path of a PNG or JPEG of the sample")
     try:
-        img = mpimg.imread(p)
+        with Image.open(p) as im:
+            w, h = im.size
+            if w * h > PHOTO_MAX_PIXELS:
+                raise ValueError(f"{p}: {w} x {h} pixels is more than a photo of a sample needs "
+                                 f"(at most {PHOTO_MAX_PIXELS // 1_000_000} Mpx); reduce it")
+            im.draft(None, (PHOTO_MAX_SIDE, PHOTO_MAX_SIDE))   # JPEG: decode at a reduced scale
+            im = im.convert("L" if im.mode in ("1", "L", "I", "I;16", "F") else "RGBA" if "A" in im.mode else "RGB")
+            im.thumbnail((PHOTO_MAX_SIDE, PHOTO_MAX_SIDE))
+            img = np.asarray(im)
+    except ValueError:
+        raise
     except Exception as exc:   # Pillow's many errors for a file that is not an image
         raise ValueError(f"{p}: cannot read it as an image ({type(exc).__name__}: {exc}); "
                          "give a PNG or JPEG") from None
@@ -522,7 +565,10 @@ def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stif
     view = [min(x0, ext[0]), max(x1, ext[1]), min(y0, ext[2]), max(y1, ext[3])]
     fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
     ax = fig.add_subplot()
-    ax.imshow(img, extent=(x0, x1, y0, y1), origin="upper", interpolation="bilinear", zorder=0)
+    grey = dict(cmap="gray", vmin=0, vmax=255 if img.dtype == np.uint8 else 1.0) if img.ndim == 2 else {}
+    ax.imshow(img, extent=(x0, x1, y0, y1), origin="upper", interpolation="bilinear", zorder=0, **grey)
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
     handles = [Line2D([], [], color="0.3", lw=0.8, ls=":", label="scanned region")]
     _region_box(ax, ext, ec="0.3", lw=0.8, ls=":", zorder=1)
     levels = contour_levels(m.stiffness) if not is_line(m) else np.array([])
@@ -541,7 +587,8 @@ def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stif
     _legend_below(fig, handles)
     ax.set_xlabel(_axes_names(m)[0])
     ax.set_ylabel(_axes_names(m)[1])
-    ax.set_title(title if len(levels) else title + " (nothing stands 3 sigma above the tissue)")
+    ax.set_title(title if len(levels) else title + (" (a one-line map has no contours: see --kind heatmap)"
+                                                    if is_line(m) else " (nothing stands 3 sigma above the tissue)"))
     return _finish(fig, path)
 
 
@@ -581,14 +628,14 @@ def plot_progress(x, y, done, stiffness, *, order=None, region=None, m=None, inc
         im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", extent=_extent(m),
                        interpolation="nearest", zorder=1)
         _colorbar(fig, im, ax, "stiffness (N/mm)")
-        handles.append(Line2D([], [], ls="", marker="s", color="C2", label="map"))
+        handles.append(Line2D([], [], ls="", marker="s", color=_MID, label="map (colour: stiffness)"))
     elif finite.any():
         # squares the size of a grid cell: the map so far, point by point
         ppm = 0.85 * size[0] * 72 / (view[1] - view[0])
         sc = ax.scatter(x[finite], y[finite], c=stiffness[finite], marker="s", s=(0.95 * step_mm * ppm) ** 2,
                         cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1e-9, lw=0, zorder=1)
         _colorbar(fig, sc, ax, "stiffness (N/mm)")
-        handles.append(Line2D([], [], ls="", marker="s", color="C2", label="measured"))
+        handles.append(Line2D([], [], ls="", marker="s", color=_MID, label="measured (colour: stiffness)"))
     if (~done).any():
         ax.scatter(x[~done], y[~done], s=1.5, color="0.6", zorder=0)
         handles.append(Line2D([], [], ls="", marker=".", color="0.6", label="not yet probed"))

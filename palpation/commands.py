@@ -549,6 +549,12 @@ def _draw(args, out, meta):
             except ValueError:   # too small a field to detect in: the map alone
                 found = []
         if args.kind == "overlay":
+            x0, x1, y0, y1 = args.photo_extent_mm
+            e = plots._extent(m)
+            if x1 <= e[0] or x0 >= e[1] or y1 <= e[2] or y0 >= e[3]:
+                raise BadInput(f"--photo-extent-mm {x0:g},{x1:g},{y0:g},{y1:g}: the photo does not overlap the map "
+                               f"(X {e[0]:g} to {e[1]:g}, Y {e[2]:g} to {e[3]:g} mm); give the stage X, Y of the "
+                               "photo's edges")
             plots.plot_overlay(m, args.photo_image, args.photo_extent_mm, out, inclusions=found,
                                title=f"{name}: stiffness contours on the sample")
             return
@@ -579,8 +585,8 @@ def cmd_watch(args):
 
     from . import watch
 
-    if not (math.isfinite(args.interval) and args.interval > 0):
-        raise BadInput(f"--interval must be a positive number of seconds, got {args.interval:g}")
+    if not (math.isfinite(args.interval) and 0.1 <= args.interval <= 3600):
+        raise BadInput(f"--interval must be 0.1 to 3600 seconds, got {args.interval:g}")
     window = not args.no_window and watch.has_display()
     out = Path(args.output) if args.output else None
     if out is None and not window:
@@ -598,7 +604,7 @@ def cmd_watch(args):
         print("Stopped watching; the scan goes on.")
         return 0
     if not snap.running:
-        print(f"{args.scan}: not running ({snap.status}); drawn once" + (f" -> {out}" if out else ""))
+        print(f"{args.scan}: not running: {snap.status}; drawn once" + (f" -> {out}" if out else ""))
     return 0
 
 

@@ -149,3 +149,12 @@ def test_map_to_a_new_file_that_fails_leaves_no_copy(tmp_path, scanned, monkeypa
     assert code != 0 and not new.exists() and not list(tmp_path.glob(".*"))
     assert scanned.read_bytes() == before
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_show_overlay_refuses_a_photo_beside_the_map(tmp_path, scanned):
+    import matplotlib.image as mpimg
+    photo = tmp_path / "strip.png"
+    mpimg.imsave(photo, np.full((30, 60, 3), 0.8))
+    line = one_line_error(cli("show", scanned, "--kind", "overlay", "--photo", photo,
+                              "--photo-extent-mm", "100,200,100,200", "-o", tmp_path / "o.png"))
+    assert "the photo does not overlap the map" in line and not (tmp_path / "o.png").exists()

@@ -340,3 +340,40 @@ def test_reprs_are_compact_and_say_what_matters(rng, tmp_path):
     lines = repr(res).splitlines()
     assert lines[0].startswith("DetectionResult(2 inclusion(s), ") and len(lines) == 3
     assert lines[1].startswith("  #1 Inclusion(centre (15.") and lines[2].startswith("  #2 Inclusion(centre (45.")
+
+
+def test_a_grey_photo_is_grey_and_a_huge_one_is_reduced(rng, tmp_path):
+    from PIL import Image
+    grey = tmp_path / "grey.png"
+    Image.fromarray((200 + 20 * rng.random((60, 180))).astype(np.uint8), mode="L").save(grey)
+    fig = plots.plot_overlay(_bump_map(rng), grey, (0, 62, 0, 20))
+    im = fig.axes[0].images[0]
+    assert im.get_cmap().name == "gray" and im.get_clim() == (0, 255)
+    big = tmp_path / "big.png"
+    Image.new("RGB", (9000, 3000), (230, 220, 200)).save(big)
+    img = plots.read_photo(big)
+    assert img.shape == (1000, 3000, 3)   # the longer side at PHOTO_MAX_SIDE, the aspect kept
+
+
+def test_a_flat_strip_gets_its_colour_bar_below_and_a_tall_one_a_wide_bar(rng):
+    flat = plots.plot_heatmap(_bump_map(rng, ny=3, balls=((30, 1, 2.0),)), inclusions=[])
+    ax = flat.axes[0]
+    assert not ax.child_axes and any(a.get_xlabel() == "stiffness (N/mm)" for a in flat.axes[1:])
+    r = _render(flat)
+    bar = [a for a in flat.axes[1:] if a.get_xlabel() == "stiffness (N/mm)"][0]
+    assert bar.get_window_extent(r).y1 < ax.get_window_extent(r).y0   # under the strip
+    tall = plots.plot_heatmap(_bump_map(rng, nx=3, ny=40, balls=((1, 20, 2.0),)), inclusions=[])
+    ax = tall.axes[0]
+    r = _render(tall)
+    assert ax.child_axes[0].get_window_extent(r).width >= 10   # pixels: a bar, not a sliver
+    assert not tall.legends   # nothing detected, nothing in the legend about detections
+
+
+def test_the_path_of_a_stopped_scan_marks_where_it_stopped():
+    x, y = _plan_points()
+    done = np.arange(len(x)) < 30
+    fig = plots.plot_path(x, y, done, np.where(done, 0.2, np.nan))
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "planned end" in labels and "last measured" in labels
+    (ring,) = [ln for ln in fig.axes[0].lines if ln.get_marker() == "o"]
+    assert tuple(ring.get_xydata()[0]) == (x[29], y[29])

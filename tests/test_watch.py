@@ -43,7 +43,7 @@ def test_watch_draws_a_finished_scan_once(tmp_path):
     assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
     r = cli("watch", out, "--interval", "60", timeout=60)   # would wait a minute if it did not stop
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines()[-1] == f"{out}: not running (complete); drawn once -> {tmp_path / 's_watch.png'}"
+    assert r.stdout.splitlines()[-1] == f"{out}: not running: complete; drawn once -> {tmp_path / 's_watch.png'}"
     assert (tmp_path / "s_watch.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -65,7 +65,7 @@ def test_the_live_view_shows_the_points_so_far_and_the_last_one(tmp_path):
 
 
 def test_watch_errors_are_one_line(tmp_path):
-    assert "--interval must be a positive number of seconds, got 0" in one_line_error(
+    assert "--interval must be 0.1 to 3600 seconds, got 0" in one_line_error(
         cli("watch", tmp_path / "x.h5", "--interval", "0"))
     assert "no such file" in one_line_error(cli("watch", tmp_path / "x.h5", "-o", tmp_path / "v.png"))
     (tmp_path / "t.h5").write_text("not hdf5")
