@@ -9,16 +9,18 @@ from stage.testing import FakeGrbl, FakeLc3, LineFaults
 from tests.helpers import cli, small_config
 
 
-def bench(tmp_path, *, phantom=None, faults=None, speed_scale=50.0, extra=""):
+def bench(tmp_path, *, phantom=None, faults=None, speed_scale=50.0, extra="", spike=None):
     """A FakeGrbl and a FakeLc3 on ptys whose readings follow the fake stage over a
-    simulated sample, and a config that drives them."""
+    simulated sample, and a config that drives them. ``spike(tau, rig, pos)``: what the
+    load cells report instead of the reading ``tau`` (N) at stage position ``pos``."""
     rig = SimRig(phantom or Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
     grbl = FakeGrbl(start_in_alarm=True, speed_scale=speed_scale, faults=faults)
 
     def reading():
         if not np.array_equal(rig.position, grbl.pos):
             rig.moved(grbl.pos.copy())
-        return rig.read(1)[0]
+        tau = rig.read(1)[0]
+        return tau if spike is None else spike(tau, rig, grbl.pos)
     lc3 = FakeLc3(source=reading)
     gport, lport = grbl.serve_pty(), lc3.serve_pty()
     cfg = small_config(tmp_path, name="hw.toml", extra=f"""
@@ -170,43 +172,19 @@ samples = 2
 
 
 def _spiky_bench(tmp_path, state, window=(8.6, 8.8)):
-    """The bench of ``bench`` (real drivers, fakes on ptys), whose load cells read a 0.1 N
-    normal push while the first point's approach passes stage Z in ``window`` (mm), once:
-    a spike 1.3 mm above the surface (Z 10), as a late or garbled line can give."""
-    rig = SimRig(Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
-    grbl = FakeGrbl(start_in_alarm=True, speed_scale=2.0)
-
-    def reading():
-        if not np.array_equal(rig.position, grbl.pos):
-            rig.moved(grbl.pos.copy())
-        tau = rig.read(1)[0]
-        x, y, z = grbl.pos
+    """The bench, whose load cells read a 0.1 N normal push while the first point's
+    approach passes stage Z in ``window`` (mm), once: a spike 1.3 mm above the surface
+    (Z 10), as a late or garbled line can give."""
+    def spike(tau, rig, pos):
+        x, y, z = pos
         if state["armed"] and (x, y) == (10.0, 8.0) and window[0] <= z <= window[1]:
             state["spiked"] += 1
             return tau + 0.1 * rig._affine()[1]
         if state["spiked"] and z > window[1]:
             state["armed"] = False
         return tau
-    lc3 = FakeLc3(source=reading)
-    cfg = small_config(tmp_path, name="hw.toml", extra=f"""
-[stage]
-driver = "grbl"
-port = "{grbl.serve_pty()}"
-feed_mm_min = 1200.0
-poll_s = 0.002
-
-[loadcells]
-driver = "lc3"
-port = "{lc3.serve_pty()}"
-
-[probe]
-samples = 3
-settle_s = 0.0
-
-[scan]
-x_mm = [10.0, 12.0]
-y_mm = [8.0, 8.5]
-""")
+    cfg, grbl, lc3, _ = bench(tmp_path, speed_scale=2.0, spike=spike,
+                              extra="[scan]\nx_mm = [10.0, 12.0]\ny_mm = [8.0, 8.5]\n")
     return cfg, grbl, lc3
 
 
