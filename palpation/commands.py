@@ -599,7 +599,7 @@ def cmd_watch(args):
               "Ctrl+C stops watching, not the scan)")
     try:
         with _drawing(out or "the window"):
-            snap = watch.watch(args.scan, out=out, interval_s=args.interval, window=window)
+            snap = watch.watch(args.scan, out=out, interval_s=args.interval, window=window, first=first)
     except KeyboardInterrupt:
         print("Stopped watching; the scan goes on.")
         return 0

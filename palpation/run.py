@@ -887,10 +887,17 @@ def _is_terminal(stream) -> bool:
     return hasattr(stream, "isatty") and stream.isatty()
 
 
+#: points the progress display's prediction executes (the dry run prices PRICE_POINTS):
+#: the ETA it gives stands only until ten points of the run give a measured rate
+PROGRESS_PRICE_POINTS = 20
+
+
 def _prediction(cfg, motion) -> float | None:
-    """Predicted seconds per point with the connected stage's motion model."""
+    """Predicted seconds per point with the connected stage's motion model, from the
+    plan's first PROGRESS_PRICE_POINTS points (a tenth of a second, not the dry run's
+    seconds: it is paid at the start of every scan)."""
     try:
-        return price(cfg, motion).per_point_s
+        return price(cfg, motion, points=PROGRESS_PRICE_POINTS).per_point_s
     except Exception:   # a prediction is a nicety; it never stops a scan
         return None
 

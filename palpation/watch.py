@@ -154,12 +154,13 @@ def has_display() -> bool:
 
 
 def watch(path, *, out: Path | None, interval_s: float = 5.0, window: bool = False, stream=None,
-          sleep=time.sleep, max_frames: int | None = None) -> Snapshot:
+          sleep=time.sleep, max_frames: int | None = None, first: Snapshot | None = None) -> Snapshot:
     """Refresh the view of ``path`` every ``interval_s`` seconds while a live process
     writes it, then draw it once more and return the last Snapshot. ``out``: the PNG
     rewritten at each refresh (atomically); ``window``: also show it in a window (pyplot,
     interactive). A progress line goes to ``stream`` (stdout) at each refresh.
-    ``max_frames``: stop after this many refreshes (tests)."""
+    ``max_frames``: stop after this many refreshes (tests). ``first``: a snapshot just
+    taken, drawn as the first frame (not read again)."""
     from maps.plots import save_figure
 
     stream = stream or sys.stdout
@@ -171,7 +172,7 @@ def watch(path, *, out: Path | None, interval_s: float = 5.0, window: bool = Fal
     frames = 0
     last_line = None
     while True:
-        snap = snapshot(path)
+        snap = first if first is not None and frames == 0 else snapshot(path)
         f = draw(snap, fig)
         if out is not None:
             save_figure(f, out)

@@ -16,3 +16,15 @@ def _scripts_fully_used():
     left = [(s, s.unused()) for s in ScriptedSerial.instances if s.unused() and not s.may_stop_early]
     ScriptedSerial.instances.clear()
     assert not left, f"exchanges the driver never made: {left[0][1]}"
+
+
+@pytest.fixture(scope="module")
+def scanned(tmp_path_factory):
+    """The small test job scanned on the simulated rig: one file per test module (a
+    module's tests may store detections in it; another module's never see them)."""
+    from tests.helpers import cli, small_config
+    d = tmp_path_factory.mktemp("scan")
+    out = d / "s.h5"
+    r = cli("scan", small_config(d), "-o", out, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    return out

@@ -12,15 +12,6 @@ from palpation.run import Progress
 from tests.helpers import cli, one_line_error, small_config
 
 
-@pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
-    d = tmp_path_factory.mktemp("scan")
-    out = d / "s.h5"
-    r = cli("scan", small_config(d), "-o", out, "--no-plot")
-    assert r.returncode == 0, r.stderr
-    return out
-
-
 def test_detect_json_has_the_design_fields_and_a_score(scanned):
     d = json.loads(cli("detect", scanned, "--json").stdout)
     assert {"background_n_per_mm", "inclusions", "score"} <= set(d)

@@ -15,7 +15,7 @@ import pytest
 import maps
 from maps.bump import BumpModel, fit_balls
 from stage.sim.phantom import Inclusion, Phantom
-from tests.helpers import cli, one_line_error, small_config
+from tests.helpers import cli, one_line_error
 
 NOISE = 0.015   # N/mm, about the simulated rig's
 
@@ -218,15 +218,6 @@ def test_background_noise_unmoved_by_a_third_of_the_field_over_balls():
 
 
 # -- palpation detect on a scan file ---------------------------------------------------
-
-@pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
-    d = tmp_path_factory.mktemp("det")
-    out = d / "s.h5"
-    r = cli("scan", small_config(d), "-o", out, "--no-plot")
-    assert r.returncode == 0, r.stderr
-    return out
-
 
 def test_detect_json_keys_and_stored_parameters(scanned, tmp_path):
     f = tmp_path / "a.h5"

@@ -1,19 +1,8 @@
 """palpation report: one PDF page for a lab notebook, read back."""
 import re
 
-import pytest
-
 import maps
 from tests.helpers import cli, one_line_error, small_config
-
-
-@pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
-    d = tmp_path_factory.mktemp("rep")
-    out = d / "s.h5"
-    r = cli("scan", small_config(d), "-o", out, "--no-plot")
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 def _pages(pdf: bytes) -> int:
