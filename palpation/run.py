@@ -810,8 +810,8 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
             loadcells.connect()
         except HardwareError as exc:
             raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
-        predicted = _prediction(cfg, stage.motion)
         _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps, (stage, loadcells))
+        predicted = _prediction(cfg, stage.motion)   # after the file: a scan refused is refused at once
         scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
         scan.run(progress_stream, predicted)
         return scan, predicted
