@@ -252,11 +252,17 @@ def _smoothing_spline(ys, xs, Z, ky, kx, s):
     FITPACK's regrid can return knots out of order (seen on a scan stopped in its eighth
     row: 37 knots along X as 2, 20, 24, 28, 3, 32, ...). The spline is then a different
     function on each side of every break, and the map steps by several noise sigmas
-    there. A slightly larger s moves the knot placement off the fault; the interpolating
-    spline (s = 0, knots at the nodes) is the last resort."""
+    there. A slightly larger s moves the knot placement off the fault (an s at which
+    FITPACK runs out of iterations is passed over); the interpolating spline (s = 0,
+    knots at the nodes) is the last resort."""
     from scipy.interpolate import RectBivariateSpline
     for factor in (1.0, 1.001, 1.01, 1.1, 1.5):
-        spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s * factor)
+        try:
+            spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s * factor)
+        except ValueError:   # FITPACK out of iterations at this s (ier = 3): the next s
+            if factor == 1.0:
+                raise
+            continue
         if all(np.all(np.diff(t) >= 0) for t in spline.get_knots()):
             return spline, s * factor
     return RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=0), 0.0

@@ -306,3 +306,28 @@ def test_a_scan_stopped_early_in_its_second_row_still_maps():
     inside = np.isfinite(m.stiffness)
     assert inside[0].all() and inside[-1].sum() > 0.5 * len(m.x)   # measured rows mapped, NaN beyond
     assert np.nanmax(m.stiffness) < 0.22 and np.nanmin(m.stiffness) > 0.18
+
+
+def test_a_refit_s_at_which_fitpack_runs_out_of_iterations_is_passed_over(monkeypatch):
+    """The refits of a misordered spline may meet FITPACK's ier = 3 (a ValueError from
+    RectBivariateSpline); the map goes on to the next s (a scan's detect failed so)."""
+    import scipy.interpolate as si
+
+    from palpation import config
+    from palpation.factory import build_phantom
+    ph = build_phantom(config.defaults())
+    X, Y = np.meshgrid(np.arange(0, 63.0), np.arange(0, 8.0))
+    Z = ph.stiffness(X, Y) + 0.006 * np.random.default_rng(0).standard_normal(X.shape)
+    real, calls = si.RectBivariateSpline, []
+
+    def fitpack(*a, s=0.0, **k):
+        calls.append(s)
+        if len(calls) in (2, 3):   # the first two refits: out of iterations
+            raise ValueError("The maximal number of iterations maxit (set to 20 by the program) allowed for "
+                             "finding a smoothing spline with fp=s has been reached")
+        return real(*a, s=s, **k)
+    monkeypatch.setattr(si, "RectBivariateSpline", fitpack)
+    m = maps.build_map(X.ravel(), Y.ravel(), Z.ravel())
+    assert len(calls) >= 4 and calls[3] > calls[0] > 0   # went on past the failed ones
+    xf, yf = np.meshgrid(m.x, m.y)
+    assert np.nanmax(np.abs(m.stiffness - ph.stiffness(xf, yf))) < 5 * 0.006
