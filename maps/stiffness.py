@@ -260,8 +260,6 @@ def _smoothing_spline(ys, xs, Z, ky, kx, s):
         try:
             spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s * factor)
         except ValueError:   # FITPACK out of iterations at this s (ier = 3): the next s
-            if factor == 1.0:
-                raise
             continue
         if all(np.all(np.diff(t) >= 0) for t in spline.get_knots()):
             return spline, s * factor
