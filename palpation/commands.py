@@ -214,6 +214,8 @@ def cmd_scan(args):
     print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
     for device, stats in (res.recoveries or {}).items():
         print(f"  {device}: the serial line needed " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(stats.items())))
+    for device, counts in (res.traffic or {}).items():
+        print(f"  {device}: serial traffic " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     _print_detections(res.inclusions, out)
     if res.picture:
         print(f"Map picture: {res.picture}")

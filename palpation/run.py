@@ -59,6 +59,7 @@ class ScanResult:
     picture: Path | None = None
     predicted_s: float | None = None
     recoveries: dict | None = None   # per device: what its serial line needed (re-asks, re-sends, ...)
+    traffic: dict | None = None      # per device: what went over its serial line (lines, replies, reports)
 
 
 def make_plan(cfg) -> tuple[Plan, Levels]:
@@ -117,6 +118,28 @@ def validate_job(cfg, stage_limits):
 
 # -- executing steps ----------------------------------------------------------------------
 
+def _rise_ahead(recent: list, pos: np.ndarray, fn: float, window: float, reach: float) -> float:
+    """How much more the normal force will rise before the stage comes to rest ``reach`` mm
+    further on, N: the least-squares slope of force over path length through the readings
+    of the last ``window`` mm (appended to ``recent``, which is trimmed), times ``reach``;
+    never negative. A window as long as the reach keeps the extrapolation's noise at
+    about one reading's, whatever the speed."""
+    recent.append((pos, fn))
+    while len(recent) > 3 and float(np.linalg.norm(pos - recent[0][0])) > window:
+        recent.pop(0)
+    if len(recent) < 3 or reach <= 0.0:
+        return 0.0
+    s = np.array([float(np.linalg.norm(p - recent[0][0])) for p, _ in recent])
+    if s[-1] < 0.5 * window:    # too short a stretch (the move just began): noise, not a slope
+        return 0.0
+    f = np.array([v for _, v in recent])
+    span = s - s.mean()
+    den = float(span @ span)
+    if den <= 1e-12:
+        return 0.0
+    return max(0.0, float(span @ (f - f.mean())) / den) * reach
+
+
 class Executor:
     """Executes a procedure's steps on a stage and load cells.
 
@@ -168,6 +191,12 @@ class Executor:
         out = MoveResult(position=None)
         ref, above, deep_at = [], 0, None
         over = {"saturated": 0, "limit": 0}
+        # the stage comes to rest this far past where the monitor says stop (the controller's
+        # prepared motion and its deceleration): the depth and the force limit are judged
+        # at the rest position, so the probe stops at depth_mm, and under max_force_n
+        reach = float(self.stage.reach_mm(step.x, step.y, step.z, step.feed))
+        window = max(reach, 0.02)
+        recent: list[tuple[np.ndarray, float]] = []     # (position, normal force) over the last ``window`` mm
 
         def monitor(pos):
             nonlocal above, deep_at
@@ -177,17 +206,18 @@ class Executor:
             if w.record:
                 zs.append(pos[2])
                 taus.append(tau)
+            rise = _rise_ahead(recent, np.asarray(pos, float), fn, window, reach)
             # the limits hold on two readings in a row: a reading garbled on the line (the
             # LC3 protocol has no checksum) does not stop a scan, an overload stops it one
             # reading later
             over["saturated"] = over["saturated"] + 1 if lc.saturated(tau) else 0
-            over["limit"] = over["limit"] + 1 if fn > w.limit_n else 0
+            over["limit"] = over["limit"] + 1 if fn + rise > w.limit_n else 0
             if over["saturated"] >= 2:
                 out.stopped = "saturated"
             elif over["limit"] >= 2:
                 out.stopped = "limit"
             elif deep_at is not None:
-                if pos[2] >= deep_at:
+                if pos[2] >= deep_at - reach:
                     out.stopped = "depth"
             elif w.contact_n is not None:
                 if len(ref) < w.reference:
@@ -793,10 +823,12 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
         _refuse_unusable(out, cfg)
     recoveries = {name: dict(dev.stats) for name, dev in (("stage", stage), ("load cells", loadcells))
                   if getattr(dev, "stats", None)}
+    traffic = {name: dict(dev.traffic) for name, dev in (("stage", stage), ("load cells", loadcells))
+               if getattr(dev, "traffic", None)}
     done, now = (len(scan.history), scan.measured_now) if scan is not None else (len(plan), 0)
     return ScanResult(out, done, len(plan), now, time.monotonic() - t0,
                       found if found is not None else [], "complete", picture,
-                      None if predicted is None else predicted * len(plan), recoveries)
+                      None if predicted is None else predicted * len(plan), recoveries, traffic)
 
 
 def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stream, term=None):

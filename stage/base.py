@@ -108,6 +108,21 @@ class Stage(Device):
         as it returns True (GRBL: a jog and its real-time cancel). Returns where the stage
         came to rest and whether the monitor stopped it."""
 
+    def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
+        """How far past the position a guarded move's monitor was given (toward the target
+        ``x, y, z`` at ``feed``) the stage comes to rest once the monitor returns True, mm.
+        Here: the deceleration from the move's cruise speed, v^2 / 2a; a controller that
+        runs prepared motion first (GRBL) adds it. The scan engine stops that much early."""
+        start = self.position()
+        target = start.copy()
+        for i, v in enumerate((x, y, z)):
+            if v is not None:
+                target[i] = float(v)
+        if not np.any(target != start):
+            return 0.0
+        v, a = self.motion.cruise(start, target, feed or getattr(self, "feed_mm_min", 600.0))
+        return v * v / (2.0 * a)
+
     @abc.abstractmethod
     def position(self) -> np.ndarray:
         """Current position [x, y, z], mm."""

@@ -16,13 +16,35 @@ wrong in a digit cannot fool an arrival check that needs two agreeing reports. A
 reply that is lost or garbled is re-sent (every line this driver sends is idempotent:
 absolute moves, modes, unlock, settings), within bounded retries and the timeout.
 ``stats`` counts every recovery.
+
+The controller is the firmware, not an ideal machine, and the driver models it as GRBL
+1.1 defines it:
+
+- A jog cancel (0x85) is a feed hold of the jog: the steps already prepared (the
+  segment buffer, up to ``prepared_s`` of motion) still run, then the axes decelerate,
+  then the planner is flushed and the state becomes Idle. The driver sends nothing after
+  a cancel until two reports agree the stage is Idle and still: a ``$J=`` sent during
+  the cancel would be held until it completes and then run.
+- How far a guarded move goes after its monitor says stop (``reach_mm``) is the travel
+  during the host's reading, the prepared segments and the deceleration; the scan
+  engine stops that much early, so the stage comes to rest where it was meant to.
+- Status reports carry ``WCO:`` and ``Ov:`` only every few reports (10-30): the last
+  value seen holds until the next. Every field is parsed (``GrblStatus``).
+- Deadlines follow progress, not a stopwatch: a stage that keeps getting closer to its
+  target is never a fault, however slowly it moves (a feed override, or a firmware
+  build whose clock is the host's). A stage that makes no progress for ``timeout_s``,
+  that stands idle short of its target, or that moves away from it, is a fault; the
+  message gives the time the motion model expected, scaled by the feed override.
 """
 from __future__ import annotations
 
 import logging
+import math
 import re
+import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,9 +60,15 @@ BANNER = re.compile(r"^Grbl (1\.1\w*) \['\$' for help\]$")
 _NUM = r"-?\d+\.\d{3,4}"
 _VEC = _NUM + "," + _NUM + "," + _NUM
 STATES = ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep")
-STATUS = re.compile(r"^<(?P<state>" + "|".join(STATES) + r")(?::\d)?\|(?P<kind>MPos|WPos):(?P<pos>" + _VEC
+STATUS = re.compile(r"^<(?P<state>" + "|".join(STATES) + r")(?::(?P<sub>\d))?\|(?P<kind>MPos|WPos):(?P<pos>" + _VEC
                     + r")(?P<rest>(?:\|[A-Za-z]+:[-0-9.,A-Za-z]*)*)>$")
-WCO = re.compile(r"\|WCO:(" + _VEC + r")(?:\||$)")
+# the fields a GRBL 1.1 report may carry after the position (interface.md, "Status Reports"):
+# each must be well formed, or the report is garbled
+_INT = r"\d+"
+FIELDS = {"WCO": re.compile(_VEC), "Bf": re.compile(_INT + "," + _INT), "Ln": re.compile(_INT),
+          "F": re.compile(r"\d+(?:\.\d+)?"), "FS": re.compile(r"\d+(?:\.\d+)?,\d+(?:\.\d+)?"),
+          "Pn": re.compile(r"[XYZPDHRS]+"), "Ov": re.compile(_INT + "," + _INT + "," + _INT),
+          "A": re.compile(r"[SCFM]+")}
 SETTING = re.compile(r"^\$(\d+)=(-?\d+(?:\.\d+)?)$")
 JOG_CANCEL = b"\x85"
 
@@ -50,6 +78,118 @@ SETTING_NAMES = {100: "X steps/mm", 101: "Y steps/mm", 102: "Z steps/mm",
                  120: "X accel mm/s^2", 121: "Y accel mm/s^2", 122: "Z accel mm/s^2",
                  130: "X max travel mm", 131: "Y max travel mm", 132: "Z max travel mm",
                  20: "soft limits", 21: "hard limits", 22: "homing cycle"}
+
+
+def _exclusive(method):
+    """A public operation: it holds the stage's operation lock while it runs, so that a
+    stop() from another thread knows not to read the port under it."""
+    import functools
+
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        with self._op:
+            return method(self, *args, **kwargs)
+    return run
+
+
+@dataclass
+class GrblStatus:
+    """One status report, every field parsed (GRBL 1.1 interface.md, "Status Reports").
+
+    state, substate : "Idle", "Run", "Hold" (substate 0 complete, 1 in progress), "Jog", ...
+    position : [x, y, z] mm, work coordinates (MPos - WCO).
+    feed_mm_min, spindle : the ``FS:`` (or ``F:``) field's values, None when absent.
+    wco : the work coordinate offset, the last one reported (it comes every 10-30 reports).
+    override : (feed, rapid, spindle) %, the last one reported (``Ov:``, as intermittent).
+    pins : the ``Pn:`` letters (a PC build of the firmware reports every pin: "PXYZRHS").
+    buffer : (planner blocks free, serial RX bytes free) from ``Bf:``, when enabled ($10).
+    line : the ``Ln:`` line number, when enabled.
+    accessories : the ``A:`` letters.
+    """
+
+    state: str
+    substate: int | None
+    position: np.ndarray
+    feed_mm_min: float | None = None
+    spindle: float | None = None
+    wco: np.ndarray | None = None
+    override: tuple[int, int, int] = (100, 100, 100)
+    pins: str = ""
+    buffer: tuple[int, int] | None = None
+    line: int | None = None
+    accessories: str = ""
+
+
+def parse_status(text: str, wco=None, override=(100, 100, 100)) -> GrblStatus | None:
+    """A ``<...>`` report as GrblStatus, or None when it is not one well-formed report.
+    ``wco`` and ``override`` are the values in force (the fields are intermittent); a report
+    in MPos is given in work coordinates, WPos = MPos - WCO."""
+    m = STATUS.match(text)
+    if not m:
+        return None
+    fields = {}
+    for part in (m.group("rest") or "").split("|")[1:]:
+        name, _, value = part.partition(":")
+        pattern = FIELDS.get(name)
+        if pattern is None or not pattern.fullmatch(value) or name in fields:
+            return None     # a field GRBL does not send, malformed or twice: the line is garbled
+        fields[name] = value
+    wco = np.zeros(3) if wco is None else np.asarray(wco, float)
+    if "WCO" in fields:
+        wco = np.array([float(v) for v in fields["WCO"].split(",")])
+    if "Ov" in fields:
+        override = tuple(int(v) for v in fields["Ov"].split(","))
+        if not all(10 <= v <= 200 for v in override):
+            return None
+    pos = np.array([float(v) for v in m.group("pos").split(",")])
+    if m.group("kind") == "MPos":
+        pos = pos - wco
+    feed = spindle = None
+    if "FS" in fields:
+        feed, spindle = (float(v) for v in fields["FS"].split(","))
+    elif "F" in fields:
+        feed = float(fields["F"])
+    sub = m.group("sub")
+    return GrblStatus(m.group("state"), None if sub is None else int(sub), pos, feed, spindle, wco, override,
+                      fields.get("Pn", ""), tuple(int(v) for v in fields["Bf"].split(",")) if "Bf" in fields else None,
+                      int(fields["Ln"]) if "Ln" in fields else None, fields.get("A", ""))
+
+
+class _Progress:
+    """Judges a motion by its progress toward ``target``, never by a stopwatch.
+
+    ``update(pos, now)`` raises StageTimeout when the distance to the target has not
+    shrunk for ``window_s`` (the stage stopped short, or never started), and StageError
+    when it has grown by more than ``away_mm`` over the closest the stage came (moving
+    away). ``what`` and ``expected_s`` word the error.
+    """
+
+    def __init__(self, target, window_s: float, away_mm: float, what: str, expected_s: float, now: float):
+        self.target = np.asarray(target, float)
+        self.window_s, self.away_mm, self.what, self.expected_s = window_s, away_mm, what, expected_s
+        self.t0 = self.t_best = now
+        self.best = math.inf
+        self._prev = None
+
+    def update(self, pos, state: str, override: int, now: float):
+        # judged on two reports in a row: one garbled into a valid-looking position (a
+        # digit changed, a sign lost) is neither progress nor a move away
+        d_now = float(np.linalg.norm(np.asarray(pos, float) - self.target))
+        prev, self._prev = self._prev, d_now
+        if prev is None:
+            return
+        d, d_away = max(prev, d_now), min(prev, d_now)
+        if d < self.best - 5e-4:     # half the reports' resolution (3 decimals)
+            self.best, self.t_best = d, now
+        elif d_away > self.best + self.away_mm:
+            raise StageError(f"stage moving away from the target {self.what}: state {state}, at "
+                             f"{np.round(pos, 3).tolist()}, {d:.3f} mm from the target after {self.best:.3f} mm")
+        if now - self.t_best > self.window_s:
+            d = d_now
+            raise StageTimeout(f"stage made no progress {self.what} for {now - self.t_best:.1f} s: state {state}, at "
+                               f"{np.round(pos, 3).tolist()}, {d:.3f} mm short of the target "
+                               f"({now - self.t0:.1f} s since it started; the motion model expected "
+                               f"{self.expected_s * 100.0 / max(override, 1):.1f} s at feed override {override} %)")
 
 
 class GrblStage(Stage):
@@ -71,11 +211,21 @@ class GrblStage(Stage):
         monitor calls, s (100 Hz: a report every 10 ms keeps half the 115200-baud line free).
     retries : re-sends of a line whose reply is lost or garbled.
     status_wait_s : how long one ``?`` may take before it is asked again, s.
+    prepared_s : motion the controller has already prepared when a jog cancel arrives,
+        s (GRBL 1.1: its segment buffer, six segments of 1/100 s; about 60 ms seen on the
+        firmware), part of ``reach_mm``.
+    lookahead_s : how much travel a guarded move keeps queued ahead of the position last
+        reported, s at the move's speed, over the stopping distance v^2 / 2a (the planner
+        plans to a stop at the end of what is queued); what the stage would travel blind
+        if the host stopped hearing it.
+
+    ``timeout_s`` is also the longest a motion may go without getting closer to its
+    target before it is a fault.
     """
 
     def __init__(self, port, baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0, home="unlock",
                  timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.01, retries=3,
-                 status_wait_s=0.03):
+                 status_wait_s=0.03, prepared_s=0.06, lookahead_s=0.05):
         if home not in ("unlock", "home"):
             raise ValueError(f"home must be 'unlock' or 'home', got {home!r}")
         self.port, self.baudrate = port, int(baudrate)
@@ -84,14 +234,18 @@ class GrblStage(Stage):
         self.home_mode = home
         self.timeout_s, self.tolerance_mm, self.poll_s = float(timeout_s), float(tolerance_mm), float(poll_s)
         self.retries, self.status_wait_s = int(retries), float(status_wait_s)
+        self.prepared_s, self.lookahead_s = float(prepared_s), float(lookahead_s)
         self.motion = motion or MotionModel()
         self.settings: dict[int, float] = {}
-        self.stats: Counter = Counter()
+        self.stats: Counter = Counter()      # recoveries: re-asks, re-sends, garbled lines
+        self.traffic: Counter = Counter()    # every exchange: lines sent, replies, reports, real-time bytes
         self.version = None
         self.left_alarm = None      # how connect() left an alarm ("unlocked with $X", "homed with $H"), or None
         self.state = None
+        self.status: GrblStatus | None = None    # the last well-formed report
         self._pos = None
         self._wco = np.zeros(3)
+        self._override = (100, 100, 100)
         self._io = None
         self._ser = None
         self._awaiting = None       # the line whose reply is outstanding
@@ -99,6 +253,8 @@ class GrblStage(Stage):
         self._stops = 0             # stop() count: an operation in flight when it changes fails
         self._reset_sent = False    # stop() reset the controller: its banner is still to come
         self._reinit = False        # ... and it must be brought back before the next command
+        self._hold_sent = False     # stop() held the motion; the reset is still to be sent
+        self._op = threading.RLock()   # held by the operation in flight (stop() reads only when free)
 
     # -- connection ---------------------------------------------------------------
     def connect(self) -> str:
@@ -186,6 +342,7 @@ class GrblStage(Stage):
         self._collect = {}
         try:
             self._io.write(b"$$\n")
+            self.traffic["lines sent"] += 1
             deadline = time.monotonic() + timeout
             while True:
                 raw = self._io.readline(deadline)
@@ -215,14 +372,17 @@ class GrblStage(Stage):
         if not s:
             return "blank"
         if s == "ok":
+            self.traffic["ok replies"] += 1
             return "ok"
         if s.startswith("error:") and s[6:].isdigit():
+            self.traffic["error replies"] += 1
             return "error"
         if s.startswith("ALARM:") and s[6:].isdigit():
             self.state = "Alarm"
             raise StageAlarm(int(s[6:]))
         if s.startswith("<") or s.endswith(">") or "Pos:" in s:
             if self._parse_status(s):
+                self.traffic["status reports"] += 1
                 return "status"
             self.stats["garbled_status"] += 1
             log.warning("garbled status report skipped: %r", raw)
@@ -247,20 +407,17 @@ class GrblStage(Stage):
         return "garbled"
 
     def _parse_status(self, s: str) -> bool:
-        m = STATUS.match(s)
-        if not m:
+        st = parse_status(s, self._wco, self._override)
+        if st is None:
             return False
-        pos = np.array([float(v) for v in m.group("pos").split(",")])
-        w = WCO.search(m.group("rest") or "")
-        if w:
-            self._wco = np.array([float(v) for v in w.group(1).split(",")])
-        # positions are kept in work coordinates, the frame G-code targets are in
-        # (G90): WPos = MPos - WCO; GRBL sends WCO every few reports, and it is 0 until set
-        if m.group("kind") == "MPos":
-            pos = pos - self._wco
-        self.state = m.group("state")
-        self._pos = pos
+        self._wco, self._override = st.wco, st.override
+        self.status, self.state, self._pos = st, st.state, st.position
         return True
+
+    @property
+    def feed_override(self) -> int:
+        """The feed override in force, % (``Ov:``; 100 until the controller reports one)."""
+        return int(self._override[0])
 
     def _command(self, line: str, timeout: float | None = None, retries: int | None = None) -> None:
         """Send one line and wait for its ``ok``; ``error:N`` raises GrblError. A reply that
@@ -272,6 +429,7 @@ class GrblStage(Stage):
         gen = self._stops
         for attempt in range(retries + 1):
             self._io.write(line.encode("ascii") + b"\n")
+            self.traffic["lines sent"] += 1
             self._awaiting = line
             outcome = self._await_reply(time.monotonic() + per_try)
             self._awaiting = None
@@ -308,6 +466,7 @@ class GrblStage(Stage):
             if now >= deadline:
                 return None
             self._io.write(b"?")
+            self.traffic["status queries"] += 1
             ask_deadline = min(deadline, now + self.status_wait_s)
             while True:
                 raw = self._io.readline(ask_deadline)
@@ -343,6 +502,7 @@ class GrblStage(Stage):
         """Start of a public operation: connected, and re-initialised after a stop().
         Returns the stop count, which the operation's waits check."""
         self._require()
+        self._reset_after_hold()     # a stop() from another thread left its reset to us
         if self._reset_sent:
             self._reset_sent = False
             if self._wait_banner() is None:
@@ -359,6 +519,7 @@ class GrblStage(Stage):
             raise StageError(f"the stage was stopped (feed hold and reset) during {cmd!r}")
 
     # -- motion -----------------------------------------------------------------------
+    @_exclusive
     def home(self) -> None:
         self._begin()
         self._command("$H", timeout=120.0, retries=0)
@@ -378,9 +539,12 @@ class GrblStage(Stage):
     def _at(self, target) -> bool:
         return bool(np.all(np.abs(self._pos - target) <= self.tolerance_mm))
 
-    def _deadline(self, start, target, feed) -> float:
-        return time.monotonic() + 2.0 * self.motion.move_time(start, target, feed) + self.timeout_s
+    def _progress(self, target, what: str, expected_s: float) -> _Progress:
+        # moving away: more than a report's jitter and the arrival tolerance past the closest
+        return _Progress(target, self.timeout_s, max(0.05, 5 * self.tolerance_mm), what, expected_s,
+                         time.monotonic())
 
+    @_exclusive
     def move_to(self, x=None, y=None, z=None, feed=None) -> np.ndarray:
         feed = float(feed or self.feed_mm_min)
         start, target, words = self._target(x, y, z)
@@ -395,7 +559,7 @@ class GrblStage(Stage):
         gen = self._stops
         for attempt in range(2):
             self._command(cmd)
-            if self._wait_arrival(target, self._deadline(start, target, feed), cmd, gen):
+            if self._wait_arrival(target, cmd, gen, self.motion.move_time(start, target, feed)):
                 return
             if attempt == 0:
                 self.stats["move_resent"] += 1
@@ -404,17 +568,19 @@ class GrblStage(Stage):
         raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
                          f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
 
-    def _wait_arrival(self, target, deadline, cmd, gen) -> bool:
+    def _wait_arrival(self, target, cmd, gen, expected_s: float) -> bool:
         """Poll until two reports in a row say Idle at ``target`` (True); False when the
-        stage stays idle away from it (the move was never executed)."""
+        stage stays idle away from it (the move was never executed). A stage still getting
+        closer is waited for however long it takes (``_Progress``)."""
         agree, seen = 0, None
         idle_since = None
+        progress = self._progress(target, f"after {cmd!r}", expected_s)
         while True:
             t_loop = time.monotonic()
-            got = self._status(min(self.timeout_s, max(0.0, deadline - time.monotonic()) + self.status_wait_s))
-            self._check_stops(gen, cmd)
-            if got is None:
+            if self._status(self.timeout_s) is None:
+                self._check_stops(gen, cmd)
                 raise StageTimeout(f"no status report from GRBL while waiting for {cmd!r}")
+            self._check_stops(gen, cmd)
             if self.state == "Alarm":
                 raise StageAlarm(0, f"controller in alarm after {cmd!r}")
             idle = self.state == "Idle"
@@ -425,26 +591,46 @@ class GrblStage(Stage):
                     return True
                 continue   # confirm at once
             agree = 0
-            # a move is planned within ms of its 'ok': idle away from the target for a
-            # quarter second means it was lost (or refused in a garbled reply)
             now = time.monotonic()
+            # a move is planned within ms of its 'ok' and the state leaves Idle at once:
+            # idle away from the target for several polls means it was lost (or refused in a
+            # garbled reply). Held ('Hold') is not idle: someone paused the machine.
             idle_since = (idle_since or now) if idle else None
-            if idle_since is not None and now - idle_since > 0.25:
+            if idle_since is not None and now - idle_since > max(0.25, 25 * self.poll_s):
                 return False
-            if time.monotonic() > deadline:
-                raise StageTimeout(f"stage did not arrive after {cmd!r} in time: state {self.state}, at "
-                                   f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+            if not idle:
+                progress.update(self._pos, self.state, self.feed_override, now)
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
+    def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
+        """How far past the position a guarded move's monitor was given the stage comes to
+        rest once the monitor returns True, mm: the travel while the monitor reads (one
+        poll period), the segments the controller has prepared (``prepared_s``, which a
+        jog cancel still runs), and the deceleration v^2 / 2a. Jogs run at their own feed
+        whatever the feed override (GRBL 1.1 exempts them)."""
+        feed = float(feed or self.feed_mm_min)
+        start = self._pos if self._pos is not None else np.zeros(3)
+        target = start.copy()
+        for i, v in enumerate((x, y, z)):
+            if v is not None:
+                target[i] = float(v)
+        if not np.any(target != start):
+            return 0.0
+        v, a = self.motion.cruise(start, target, feed)
+        return v * (self.poll_s + self.prepared_s) + v * v / (2.0 * a)
+
+    @_exclusive
     def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:
         """Jogs toward the target in short segments, calling ``monitor(position)`` on every
-        status report; when it returns True the jogs are cancelled (0x85: decelerate,
-        flush, Idle).
+        status report; when it returns True the jogs are cancelled (0x85) and the driver
+        waits until the stage is still (the prepared segments run, then it decelerates).
 
-        No more than two segments are ever queued ahead of the report the monitor last
-        saw, each of the larger of two polling periods' travel and the stopping distance
-        v^2 / 2a: a host that stops hearing the load cells (a reply lost and asked again)
-        finds the stage stopped within two segments, not jogging on blind.
+        The segments are ``poll_s``-independent: each about 20 ms of travel (GRBL's
+        jogging.md advises 10-60 ms per jog), sent so that no more than ``lookahead_s``
+        of travel plus the stopping distance is ever queued ahead of the position last
+        reported: a host that stops hearing the load cells finds the stage stopped within
+        that distance, and the planner, which plans to a stop at the end of its queue,
+        still runs at the programmed feed.
         """
         feed = float(feed or self.feed_mm_min)
         start, target, words = self._target(x, y, z)
@@ -455,26 +641,33 @@ class GrblStage(Stage):
         d = float(np.linalg.norm(target - start))
         u = (target - start) / d
         v, a = self.motion.cruise(start, target, feed)
-        seg = max(2.0 * v * self.poll_s, v * v / (2.0 * a), 0.005)
-        ends = [start + u * min(d, k * seg) for k in range(1, int(np.ceil(d / seg - 1e-9)) + 1)]
-        cmds = ["$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{e[i]:.3f}" for i in axes) + f" F{feed:.0f}" for e in ends]
-        sent = 0
-        deadline = self._deadline(start, target, feed)
+        seg = max(0.02 * v, 0.005)
+        ahead = max(v * self.lookahead_s + v * v / (2.0 * a), 2.0 * seg)
+
+        def jog(s_end):
+            e = start + u * s_end
+            return "$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{e[i]:.3f}" for i in axes) + f" F{feed:.0f}"
+
+        what = f"jogging to {np.round(target, 3).tolist()}"
+        progress = self._progress(target, what, self.motion.move_time(start, target, feed))
+        queued = 0.0           # path length up to the end of the last jog sent, mm
+        last_cmd = None
         agree, seen, last, call_s, idle_since = 0, None, None, 0.0, None
         while True:
             t_loop = time.monotonic()
-            if sent < len(cmds) and (sent < 2 or float((self._pos - start) @ u) >= (sent - 1) * seg - 1e-9):
-                # keep two segments queued ahead of where the stage is
-                self._command(cmds[sent])
-                sent += 1
-                if sent < 2 and sent < len(cmds):
-                    continue
-            got = self._status(self.timeout_s)
-            self._check_stops(gen, cmds[sent - 1])
-            if got is None:
-                raise StageTimeout(f"no status report from GRBL while jogging to {np.round(target, 3).tolist()}")
+            done = float((self._pos - start) @ u)
+            while queued < d - 1e-9 and queued - done < ahead:
+                queued = min(d, queued + seg)
+                if d - queued < 0.5 * seg:     # no sliver of a last segment
+                    queued = d
+                last_cmd = jog(queued)
+                self._command(last_cmd)
+            if self._status(self.timeout_s) is None:
+                self._check_stops(gen, last_cmd)
+                raise StageTimeout(f"no status report from GRBL while {what}")
+            self._check_stops(gen, last_cmd)
             if self.state == "Alarm":
-                raise StageAlarm(0, f"controller in alarm while jogging to {np.round(target, 3).tolist()}")
+                raise StageAlarm(0, f"controller in alarm while {what}")
             t_rep = self._t_report
             vel = (self._pos - last[1]) / (t_rep - last[0]) if last is not None and t_rep > last[0] else 0.0
             last = (t_rep, self._pos.copy())
@@ -483,13 +676,13 @@ class GrblStage(Stage):
             # predicted for the middle of that reading (at 2.5 mm/s a 10 ms lag is 0.025 mm)
             stop = monitor(self._pos + vel * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos.copy())
             call_s = time.monotonic() - t0
-            deadline += call_s     # the stage waits at its queue's end while the monitor reads
             if stop:
                 self._io.write(JOG_CANCEL)
-                self._wait_still(cmds[sent - 1], gen)
+                self.traffic["jog cancels"] += 1
+                self._wait_still(last_cmd, gen)
                 return GuardedMoveResult(self._pos.copy(), True)
             idle = self.state == "Idle"
-            if idle and sent == len(cmds) and self._at(target):
+            if idle and queued >= d and self._at(target):
                 agree = agree + 1 if agree and np.array_equal(self._pos, seen) else 1
                 seen = self._pos.copy()
                 if agree >= 2:
@@ -497,37 +690,50 @@ class GrblStage(Stage):
                 continue
             agree = 0
             now = time.monotonic()
-            idle_since = (idle_since or now) if idle and sent == len(cmds) else None
-            if idle_since is not None and now - idle_since > 0.25:   # the last jog was lost: once more
+            # idle short of the end of the queue: a jog was lost (its line garbled into
+            # another accepted one): the last one again, absolute, takes the stage there
+            short = queued - float((self._pos - start) @ u) > self.tolerance_mm
+            idle_since = (idle_since or now) if idle and short else None
+            if idle_since is not None and now - idle_since > max(0.25, 25 * self.poll_s):
                 self.stats["move_resent"] += 1
-                self._command(cmds[-1])
+                log.warning("stage idle at %s while %s: sending %r again", np.round(self._pos, 3).tolist(), what,
+                            last_cmd)
+                self._command(last_cmd)
                 idle_since = None
-            if now > deadline:
-                raise StageTimeout(f"stage did not arrive jogging to {np.round(target, 3).tolist()} in time: state "
-                                   f"{self.state}, at {np.round(self._pos, 3).tolist()}")
+            if not idle:
+                progress.update(self._pos, self.state, self.feed_override, now)
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def _wait_still(self, cmd, gen):
-        """After a jog cancel: two reports in a row Idle at the same place."""
-        deadline = time.monotonic() + self.timeout_s
-        last = None
-        while time.monotonic() < deadline:
+        """After a jog cancel: two reports in a row Idle at the same place. The cancel runs
+        the prepared segments and decelerates first; a stage whose position stops
+        changing while it is not Idle, for ``timeout_s``, is a fault."""
+        last, t_moved, pos_moved = None, time.monotonic(), None
+        while True:
             got = self._status(self.timeout_s)
             self._check_stops(gen, cmd)
             if got is None:
-                break
+                raise StageTimeout(f"no status report from GRBL after cancelling {cmd!r}")
+            if self.state == "Alarm":
+                raise StageAlarm(0, f"controller in alarm after cancelling {cmd!r}")
+            now = time.monotonic()
+            if pos_moved is None or not np.array_equal(self._pos, pos_moved):
+                pos_moved, t_moved = self._pos.copy(), now
             if self.state == "Idle":
                 if last is not None and np.array_equal(self._pos, last):
                     return
                 last = self._pos.copy()
                 continue
             last = None
+            if now - t_moved > self.timeout_s:
+                raise StageTimeout(f"stage did not come to rest after cancelling {cmd!r}: state {self.state} at "
+                                   f"{np.round(self._pos, 3).tolist()} for {now - t_moved:.1f} s")
             time.sleep(self.poll_s)
-        raise StageTimeout(f"stage did not come to rest after cancelling {cmd!r}")
 
     def dwell(self, seconds: float) -> None:
         time.sleep(max(0.0, float(seconds)))
 
+    @_exclusive
     def position(self) -> np.ndarray:
         """Where the stage is: two status reports in a row that agree (a report garbled into
         a valid-looking one, "18.000" read as "1.000", must not become a move's start)."""
@@ -543,18 +749,45 @@ class GrblStage(Stage):
         raise StageTimeout(f"no two agreeing status reports from GRBL within {self.timeout_s:g} s")
 
     def stop(self) -> None:
-        """Jog cancel (0x85), feed hold (``!``), and once the hold has had time to
-        decelerate the axes, soft reset (0x18): a reset after the hold keeps the position.
+        """Jog cancel (0x85) and feed hold (``!``) at once; then, once the hold is complete
+        (``Hold:0``, or Idle: the axes have decelerated, whatever the feed override or the
+        controller's clock), a soft reset (0x18), which then keeps the position and
+        flushes what was queued. Called while another thread is inside an operation on
+        this stage (which then fails), it only sends the cancel and the hold, never
+        reading the port under that thread: the reset waits for the next operation.
         Never raises; the next command re-initialises the controller."""
         if self._io is None:
             return
         self._stops += 1
         try:
             self._io.write(JOG_CANCEL + b"!")
-            # the longest deceleration from full speed on any axis
-            hold = max(r / 60.0 / a for r, a in zip(self.motion.max_rate_mm_min, self.motion.accel_mm_s2))
-            time.sleep(min(hold, 2.0) + 0.05)
-            self._io.write(b"\x18")
-            self._reset_sent = True
+            self.traffic["feed holds"] += 1
+            self._hold_sent = True
+            if self._op.acquire(blocking=False):
+                try:
+                    self._reset_after_hold()
+                finally:
+                    self._op.release()
         except StageError as exc:
             log.warning("stop could not reach the controller: %s", exc)
+
+    def _reset_after_hold(self):
+        if self._hold_sent:
+            self._hold_sent = False
+            self._await_hold()
+            self._io.write(b"\x18")
+            self._reset_sent = True
+
+    def _await_hold(self):
+        """After a feed hold: wait until a report says it is complete (Hold:0 or Idle), or
+        the position has not changed for ``timeout_s``."""
+        still_since, last = time.monotonic(), None
+        while time.monotonic() - still_since < self.timeout_s:
+            if self._status(min(self.timeout_s, 1.0)) is None:
+                continue
+            if self.state in ("Idle", "Alarm", "Door", "Sleep") or (self.state == "Hold" and self.status.substate == 0):
+                return
+            if last is None or not np.array_equal(self._pos, last):
+                last, still_since = self._pos.copy(), time.monotonic()
+            time.sleep(self.poll_s)
+        log.warning("the feed hold did not complete within %g s of the last motion; resetting", self.timeout_s)

@@ -53,7 +53,8 @@ class Lc3LoadCells(LoadCells):
         self.range_n = float(range_n)
         self.retries = int(retries)
         self.firmware = None
-        self.stats: Counter = Counter()
+        self.stats: Counter = Counter()      # recoveries
+        self.traffic: Counter = Counter()    # every exchange: commands sent, replies
         self._ser = self._io = None
         self._dirty = False      # an anomaly happened: resynchronise before the next command
 
@@ -80,8 +81,11 @@ class Lc3LoadCells(LoadCells):
             if self._dirty and not self._resync(deadline, per_try):
                 break
             self._io.write(cmd.encode("ascii") + b"\n")
+            self.traffic["commands sent"] += 1
             until = min(deadline, time.monotonic() + per_try)
             line = self._io.readline(until)
+            if line is not None:
+                self.traffic["replies"] += 1
             while line is not None and cmd != "ID" and line.startswith("LC3 "):
                 # the answer to a resynchronisation's extra ID (one sent while the first
                 # was still on its way): stale, and before our reply on the line

@@ -241,6 +241,17 @@ class FakeGrbl(_FakeDevice):
     speed_scale : multiplies the feed, so tests need not wait for real motion.
     travel_mm : machine travel; a target outside raises ALARM:2.
     settings : the ``$$`` listing, {number: value} (default ``GRBL_SETTINGS``).
+    What the firmware does that an ideal machine would not (each checked against the
+    firmware's PC build in tests/test_firmware.py):
+    prepared_s : a jog cancel (0x85) or a feed hold (``!``) lets the motion run on this
+        long (firmware seconds; the fake's are divided by ``speed_scale``) before it
+        stops: GRBL's prepared step segments. Meanwhile a cancelled jog reports ``Jog``
+        and a hold ``Hold:1``; a ``$J=`` line received during a cancel is held, and its
+        ``ok`` sent, only once the cancel completes (and then it runs).
+    wco_every, ov_every : ``WCO:`` and ``Ov:`` come only in every Nth report.
+    pins : the ``Pn:`` field's letters ("" leaves it out; the PC build: "PXYZRHS").
+    The feed override real-time commands (0x90 100 %, 0x91/0x92 +/-10 %, 0x93/0x94
+    +/-1 %, 10-200 %) scale G0/G1 motion and never jogs, as in GRBL 1.1.
     Fault injection: ``alarm_after_moves``, ``silent_after_moves``,
     ``disconnect_after_moves`` (on move N+1), ``garble_status`` (the next N status
     reports are preceded by a garbled line and one corrupt report), ``faults``
@@ -250,8 +261,14 @@ class FakeGrbl(_FakeDevice):
     def __init__(self, *, start_in_alarm=False, banner_on_wake=True, speed_scale=20.0,
                  travel_mm=((-10, 200), (-10, 200), (-50, 50)), alarm_after_moves=None,
                  silent_after_moves=None, disconnect_after_moves=None, garble_status=0,
-                 settings=None, faults: LineFaults | None = None):
+                 settings=None, faults: LineFaults | None = None, prepared_s=0.06, wco_every=10, ov_every=10,
+                 pins=""):
         super().__init__(faults)
+        self.prepared_s, self.wco_every, self.ov_every, self.pins = float(prepared_s), wco_every, ov_every, pins
+        self.feed_override = 100
+        self.reports = 0
+        self._stopping_until = None    # a cancel or hold runs the prepared motion until then
+        self._stopping = None          # "cancel" or "hold"
         self.settings = dict(GRBL_SETTINGS if settings is None else settings)
         self.jogging = False
         self.pos = np.zeros(3)
@@ -282,9 +299,8 @@ class FakeGrbl(_FakeDevice):
             if c == b"?":
                 self._report()
             elif c == b"!":
-                if self.state in ("Run", "Idle") and self._motion:
-                    self._hold = True
-                    self.state = "Hold:0"
+                if self.state in ("Run", "Jog") and self._motion and self._stopping is None:
+                    self._begin_stop("cancel" if self.state == "Jog" else "hold")
             elif c == b"~":
                 if self._hold:
                     self._hold = False
@@ -292,11 +308,11 @@ class FakeGrbl(_FakeDevice):
             elif c == b"\x18":
                 self._reset()
             elif c == b"\x85":
-                if self.jogging:     # jog cancel: stop, flush the jogs, Idle
-                    self._motion.clear()
-                    self._queue = [q for q in self._queue if not q.strip().upper().startswith("$J=")]
-                    self.jogging = False
-                    self.state = "Idle"
+                if self.jogging and self._stopping is None:   # jog cancel: the prepared motion, then Idle
+                    self._begin_stop("cancel")
+            elif 0x90 <= b <= 0x94:
+                step = {0x91: 10, 0x92: -10, 0x93: 1, 0x94: -1}.get(b)
+                self.feed_override = 100 if step is None else min(200, max(10, self.feed_override + step))
             elif c in (b"\n", b"\r"):
                 if not self._woke and self.banner_on_wake:
                     self._woke = True
@@ -314,8 +330,26 @@ class FakeGrbl(_FakeDevice):
         if self.state == "Alarm":
             self._out("[MSG:'$H'|'$X' to unlock]\r\n", "message")
 
+    def _begin_stop(self, kind):
+        self._stopping = kind
+        self._stopping_until = time.monotonic() + self.prepared_s / self.speed_scale
+        if kind == "hold":
+            self.state = "Hold:1"
+
+    def _finish_stop(self):
+        if self._stopping == "cancel":   # flush the jogs; Idle; a jog held meanwhile now runs
+            self._motion.clear()
+            self.jogging = False
+            self.state = "Idle"
+        else:
+            self._hold = True
+            self.state = "Hold:0"
+        self._stopping = self._stopping_until = None
+        self._execute()
+
     def _reset(self):
-        moving = bool(self._motion) and not self._hold or self.state in ("Run", "Jog")
+        moving = (bool(self._motion) and not self._hold) or self.state in ("Run", "Jog", "Hold:1")
+        self._stopping = self._stopping_until = None
         self.jogging = False
         self._motion.clear()
         self._queue.clear()
@@ -335,7 +369,14 @@ class FakeGrbl(_FakeDevice):
             self._out(b"<Idle|MPos:\xff\xfe1.0\r\n", "status")
             self._out("<Idle|MPos:999.000,abc,0.000|FS:0,0>\r\n", "status")
         p = self.pos
-        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{self.feed_rate:.0f},0>\r\n", "status")
+        self.reports += 1
+        extra = f"|Pn:{self.pins}" if self.pins else ""
+        if self.wco_every and self.reports % self.wco_every == 1:
+            extra += "|WCO:0.000,0.000,0.000"
+        elif self.ov_every and self.reports % self.ov_every == 2:
+            extra += f"|Ov:{self.feed_override},100,100"
+        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{self.feed_rate:.0f},0{extra}>\r\n",
+                  "status")
 
     def _execute(self):
         while self._queue:
@@ -343,6 +384,8 @@ class FakeGrbl(_FakeDevice):
             if re.match(r"G4(?![0-9])", line):
                 if self._motion:
                     return       # dwell: its 'ok' after the planner empties
+            if line.startswith("$J=") and self._stopping == "cancel":
+                return           # a jog during a cancel: held, its 'ok' once the cancel completes
             self._queue.pop(0)
             self.lines.append(line)
             self._out(self._line_reply(line) + "\r\n")
@@ -465,9 +508,13 @@ class FakeGrbl(_FakeDevice):
     def tick(self):
         now = time.monotonic()
         dt, self._last = now - self._last, now
+        if self._stopping_until is not None and now >= self._stopping_until:
+            self._finish_stop()
         if self._hold or not self._motion or self.state == "Alarm":
             return
         target, rate = self._motion[0]
+        if not self.jogging:      # the feed override scales G-code motion, never jogs
+            rate = rate * self.feed_override / 100.0
         step = rate / 60.0 * self.speed_scale * dt
         d = target - self.pos
         dist = float(np.linalg.norm(d))
@@ -475,8 +522,11 @@ class FakeGrbl(_FakeDevice):
             self.pos = target.copy()
             self._motion.pop(0)
             if not self._motion:
-                self.state = "Idle"
-                self.jogging = False
+                if self._stopping is not None:    # the prepared motion ended with the queue
+                    self._finish_stop()
+                else:
+                    self.state = "Idle"
+                    self.jogging = False
                 self._execute()
         else:
             self.pos = self.pos + d / dist * step

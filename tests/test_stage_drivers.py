@@ -110,36 +110,47 @@ def test_grbl_lost_ok_is_sent_again():
     assert not ser.script and st.stats["resent"] == 1
 
 
-def test_grbl_guarded_move_jogs_two_segments_ahead_and_is_cancelled_by_0x85():
-    # at 120 mm/min (2 mm/s) and a 0.1 s poll, segments of 2 polls' travel: 0.4 mm
+def test_grbl_guarded_move_keeps_its_lookahead_queued_and_waits_out_the_cancel():
+    # at 600 mm/min (10 mm/s) along X (200 mm/s^2): jogs of 20 ms of travel (0.2 mm), and
+    # queued ahead of the last report no more than 50 ms of travel plus the stopping
+    # distance, 0.5 + 0.25 = 0.75 mm
     script = connect_script() + [
         (b"?", IDLE0), (b"?", IDLE0),
-        (b"$J=G90 G21 Z0.400 F120\n", b"ok\r\n"), (b"$J=G90 G21 Z0.800 F120\n", b"ok\r\n"),
-        (b"?", b"<Jog|MPos:0.000,0.000,0.400|FS:120,0>\r\n"),
-        (b"$J=G90 G21 Z1.200 F120\n", b"ok\r\n"),         # the stage is into the second: one more
-        (b"?", b"<Jog|MPos:0.000,0.000,0.800|FS:120,0>\r\n"),
-        (b"$J=G90 G21 Z1.600 F120\n", b"ok\r\n"),
-        (b"?", b"<Jog|MPos:0.000,0.000,1.200|FS:120,0>\r\n"),
+        (b"$J=G90 G21 X0.200 F600\n", b"ok\r\n"), (b"$J=G90 G21 X0.400 F600\n", b"ok\r\n"),
+        (b"$J=G90 G21 X0.600 F600\n", b"ok\r\n"), (b"$J=G90 G21 X0.800 F600\n", b"ok\r\n"),
+        (b"?", b"<Jog|MPos:0.300,0.000,0.000|FS:600,0>\r\n"),
+        (b"$J=G90 G21 X1.000 F600\n", b"ok\r\n"), (b"$J=G90 G21 X1.200 F600\n", b"ok\r\n"),   # 0.9 mm: enough
+        (b"?", b"<Jog|MPos:0.700,0.000,0.000|FS:600,0|WCO:0.000,0.000,0.000>\r\n"),
         (b"\x85", b""),                                        # the monitor said stop
-        (b"?", b"<Jog|MPos:0.000,0.000,1.230|FS:60,0>\r\n"),
-        (b"?", b"<Idle|MPos:0.000,0.000,1.240|FS:0,0>\r\n"),
-        (b"?", b"<Idle|MPos:0.000,0.000,1.240|FS:0,0>\r\n"),
+        # the firmware runs its prepared segments on, still 'Jog', then decelerates
+        (b"?", b"<Jog|MPos:0.950,0.000,0.000|FS:600,0|Ov:100,100,100>\r\n"),
+        (b"?", b"<Jog|MPos:1.080,0.000,0.000|FS:300,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.100,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.100,0.000,0.000|FS:0,0>\r\n"),
     ]
     ser = ScriptedSerial(script)
-    st = GrblStage(ser, timeout_s=1.0, poll_s=0.1)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.01)
     st.connect()
     seen = []
-    res = st.guarded_move(z=3.0, feed=120, monitor=lambda p: seen.append(p[2]) or p[2] > 1.0)
-    assert res.stopped and res.position[2] == pytest.approx(1.24)
+    res = st.guarded_move(x=3.0, feed=600, monitor=lambda p: seen.append(p[0]) or p[0] > 0.6)
+    assert res.stopped and res.position[0] == pytest.approx(1.1)
     # the monitor sees each report's position, carried forward by the jog's velocity to the
     # moment of its reading (the first report has no velocity yet)
-    assert len(seen) == 3 and seen[0] == 0.4 and 0.8 <= seen[1] < 1.2 and 1.2 <= seen[2] < 1.6
-    assert not ser.script
+    assert len(seen) == 2 and seen[0] == 0.3 and seen[1] >= 0.7
+    assert not ser.script and st.traffic["jog cancels"] == 1 and st.traffic["lines sent"] == 6 + 3   # and $$ twice, G21 G90
+
+
+def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
+    st = GrblStage(ScriptedSerial([]), poll_s=0.01, prepared_s=0.06)
+    st._pos = np.zeros(3)
+    v, a = 150 / 60, 100.0            # the ramp's feed (mm/s), the Z acceleration
+    assert st.reach_mm(z=5.0, feed=150) == pytest.approx(v * (0.01 + 0.06) + v * v / (2 * a))
+    assert st.reach_mm(z=0.0, feed=150) == 0.0
 
 
 def test_grbl_guarded_move_never_jogs_far_ahead_of_a_stalled_monitor(fake_grbl):
     """A monitor that stalls (a load-cell reply lost and asked again) leaves the stage
-    stopped within two segments of where it last looked."""
+    stopped within the lookahead of where it last looked."""
     fake, path = fake_grbl(speed_scale=1.0)
     with GrblStage(path, timeout_s=2.0, poll_s=0.01) as st:
         seen = []
@@ -151,19 +162,19 @@ def test_grbl_guarded_move_never_jogs_far_ahead_of_a_stalled_monitor(fake_grbl):
                 seen.append(float(fake.pos[2]))
             return len(seen) > 4
         st.guarded_move(z=20.0, feed=300, monitor=slow)
-    seg = max(2 * 5.0 * 0.01, 5.0 ** 2 / (2 * 100.0))      # 0.125 mm
-    assert seen[3] - seen[2] <= 2 * seg + 0.05
+    ahead = 5.0 * 0.05 + 5.0 ** 2 / (2 * 100.0)      # 0.375 mm
+    assert seen[3] - seen[2] <= ahead + 0.1
 
 
 def test_grbl_guarded_move_reaches_its_target_when_nothing_stops_it():
     script = connect_script() + [
-        (b"?", IDLE0), (b"?", IDLE0), (b"$J=G90 G21 X2.000 F600\n", b"ok\r\n"),
-        (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"), (b"?", b"<Idle|MPos:2.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", IDLE0), (b"?", IDLE0), (b"$J=G90 G21 X0.200 F600\n", b"ok\r\n"),
+        (b"?", b"<Idle|MPos:0.200,0.000,0.000|FS:0,0>\r\n"), (b"?", b"<Idle|MPos:0.200,0.000,0.000|FS:0,0>\r\n"),
     ]
-    st = GrblStage(ScriptedSerial(script), timeout_s=1.0, poll_s=0.2)   # one 4 mm segment covers it
+    st = GrblStage(ScriptedSerial(script), timeout_s=1.0, poll_s=0.2)   # one 0.2 mm segment covers it
     st.connect()
-    res = st.guarded_move(x=2.0, monitor=lambda p: False)
-    assert not res.stopped and res.position[0] == 2.0
+    res = st.guarded_move(x=0.2, monitor=lambda p: False)
+    assert not res.stopped and res.position[0] == 0.2
 
 
 def test_grbl_error_carries_meaning():
@@ -200,7 +211,10 @@ def test_grbl_refuses_target_outside_limits_before_sending():
 
 def test_grbl_stop_cancels_holds_resets_and_the_next_command_reinitialises():
     script = connect_script() + [
-        (b"\x85!", b""), (b"\x18", BANNER),                    # stop(): jog cancel + hold, then reset
+        (b"\x85!", b""),                                       # stop(): jog cancel + hold,
+        (b"?", b"<Hold:1|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),  # waits until the hold is complete
+        (b"?", b"<Hold:0|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"\x18", BANNER),                                     # then resets
     ] + connect_script()[1:] + [                               # the next command brings GRBL back first
         (b"?", IDLE0), (b"?", IDLE0)]
     ser = ScriptedSerial(script)
@@ -316,16 +330,18 @@ def test_grbl_stop_mid_move_holds_and_resets(fake_grbl):
     t.join(5)
     # the move in flight fails (it is never re-sent after a stop)
     assert len(raised) == 1 and isinstance(raised[0], StageError) and "stopped" in str(raised[0])
-    t0 = time.monotonic()
-    while b"\x18" not in fake.rx and time.monotonic() - t0 < 2:   # the fake reads the pty in its own thread
-        time.sleep(0.01)
-    assert b"!" in fake.rx and fake.rx.index(b"!") < fake.rx.index(b"\x18")
-    # held to a stop first, so the reset keeps position (no ALARM:3) and clears the queue
-    assert fake.state == "Idle" and not fake._motion
+    # stop() came from another thread while the move's own was reading: it only held the
+    # motion, and left the reset to the next command
+    assert b"!" in fake.rx and b"\x18" not in fake.rx
     x_stop = fake.pos[0]
     assert 0 < x_stop < 40
-    # the next command re-initialises the controller and moves
-    np.testing.assert_allclose(st.move_to(z=1.0), [x_stop, 0, 1.0], atol=1e-3)
+    # the next command waits for the hold to complete, resets (which then keeps the
+    # position: no ALARM:3, the queue cleared), re-initialises the controller and moves
+    end = st.move_to(z=1.0)
+    # the hold ran the prepared motion on (0.06 s at 5 mm/s, here at half speed), no further
+    assert x_stop <= end[0] <= x_stop + 0.6 + 0.1 and end[0] == pytest.approx(fake.pos[0], abs=1e-3)
+    np.testing.assert_allclose(end[1:], [0, 1.0], atol=1e-3)
+    assert fake.rx.index(b"!") < fake.rx.index(b"\x18") and b"ALARM" not in fake.tx
     assert fake.lines.count("G21G90") == 2
     st.close()
 
