@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration", "integrity", "importing", "adaptive"]
+ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration", "integrity", "importing", "adaptive", "firmware"]
 
 
 def main(argv=None) -> int:

@@ -216,6 +216,8 @@ class Executor:
                 out.stopped = "saturated"
             elif over["limit"] >= 2:
                 out.stopped = "limit"
+            elif out.stopped is not None:
+                pass        # coming to rest after a stop: recorded, and judged only against the limits
             elif deep_at is not None:
                 if pos[2] >= deep_at - reach:
                     out.stopped = "depth"

@@ -105,8 +105,10 @@ class Stage(Device):
     @abc.abstractmethod
     def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor: Monitor) -> GuardedMoveResult:
         """Move toward the target calling ``monitor(position)`` while moving; stop as soon
-        as it returns True (GRBL: a jog and its real-time cancel). Returns where the stage
-        came to rest and whether the monitor stopped it."""
+        as it returns True (GRBL: a jog and its real-time cancel). The stage comes to rest
+        up to ``reach_mm`` further on; a driver may go on calling the monitor until it does
+        (its answer then no longer matters). Returns where the stage came to rest and
+        whether the monitor stopped it."""
 
     def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
         """How far past the position a guarded move's monitor was given (toward the target

@@ -679,7 +679,7 @@ class GrblStage(Stage):
             if stop:
                 self._io.write(JOG_CANCEL)
                 self.traffic["jog cancels"] += 1
-                self._wait_still(last_cmd, gen)
+                self._wait_still(last_cmd, gen, monitor)
                 return GuardedMoveResult(self._pos.copy(), True)
             idle = self.state == "Idle"
             if idle and queued >= d and self._at(target):
@@ -704,10 +704,12 @@ class GrblStage(Stage):
                 progress.update(self._pos, self.state, self.feed_override, now)
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
-    def _wait_still(self, cmd, gen):
+    def _wait_still(self, cmd, gen, monitor=None):
         """After a jog cancel: two reports in a row Idle at the same place. The cancel runs
         the prepared segments and decelerates first; a stage whose position stops
-        changing while it is not Idle, for ``timeout_s``, is a fault."""
+        changing while it is not Idle, for ``timeout_s``, is a fault. ``monitor`` is
+        given every report of the stage still moving (a ramp's readings go on to where it
+        rests); what it answers no longer matters."""
         last, t_moved, pos_moved = None, time.monotonic(), None
         while True:
             got = self._status(self.timeout_s)
@@ -719,6 +721,8 @@ class GrblStage(Stage):
             now = time.monotonic()
             if pos_moved is None or not np.array_equal(self._pos, pos_moved):
                 pos_moved, t_moved = self._pos.copy(), now
+                if monitor is not None and self.state != "Idle":
+                    monitor(self._pos.copy())
             if self.state == "Idle":
                 if last is not None and np.array_equal(self._pos, last):
                     return

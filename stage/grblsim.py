@@ -101,11 +101,14 @@ class GrblSim:
         moves). On one core the two threads interleave only where the scheduler switches
         them, and the race needs a switch inside a few instructions.
 
+    record : keep every position of the step log (``trajectory()``).
+
     ``port`` is the path for the driver. ``true_position()`` is where the axes are, mm in
     machine coordinates, from the step log; ``log_lines`` counts its lines.
     """
 
-    def __init__(self, exe, *, settings=None, report_s: float = 0.002, workdir=None, cpu: int | None = -1):
+    def __init__(self, exe, *, settings=None, report_s: float = 0.002, workdir=None, cpu: int | None = -1,
+                 record: bool = False):
         self.exe = Path(exe)
         self.settings = dict(BENCH_SETTINGS if settings is None else settings)
         self.report_s = float(report_s)
@@ -119,6 +122,8 @@ class GrblSim:
         self._steps = np.zeros(3)
         self._sim_time = 0.0
         self.log_lines = 0
+        self.record = bool(record)
+        self._path: list[tuple[int, int, int]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._tail = None
@@ -221,11 +226,19 @@ class GrblSim:
                         self._sim_time = t
                         self._steps = np.array([sx, sy, sz], float)
                         self.log_lines += 1
+                        if self.record:
+                            self._path.append((sx, sy, sz))
 
     def true_position(self) -> np.ndarray:
         """Where the axes are, mm (machine coordinates): the step counts over $100-$102."""
         with self._lock:
             steps = self._steps.copy()
+        return steps / np.array([self.settings.get(100 + i, 250.0) for i in range(3)])
+
+    def trajectory(self) -> np.ndarray:
+        """Every position the step log gave (with ``record``), (n, 3) mm, machine coordinates."""
+        with self._lock:
+            steps = np.array(self._path, float).reshape(-1, 3)
         return steps / np.array([self.settings.get(100 + i, 250.0) for i in range(3)])
 
     @property
@@ -246,4 +259,30 @@ class GrblSim:
         if percent % 10 or not 10 <= percent <= 200:
             raise ValueError(f"feed override must be 10-200 % in steps of 10, got {percent}")
         step = FEED_OV_PLUS_10 if percent > 100 else FEED_OV_MINUS_10
-        self.realtime(FEED_OV_RESET + step * (abs(percent - 100) // 10))
+        # one at a time: the firmware keeps a flag per command, not a count, so the same
+        # command twice before its main loop has seen the first counts once
+        for b in [FEED_OV_RESET] + [step] * (abs(percent - 100) // 10):
+            self.realtime(b)
+            time.sleep(0.05)
+
+
+def sample_under(sim: GrblSim, rig=None):
+    """An LC3 fake whose readings are the simulated robot's touching a simulated sample
+    where the firmware's axes truly are (``sim.true_position()``, machine coordinates):
+    the firmware's motion paired with a sample. ``rig`` default: the paper's strip with
+    its surface at stage Z = 10 mm. Returns (FakeLc3, SimRig); serve the fake with
+    ``serve_pty()`` and close it after."""
+    from .sim.phantom import Phantom
+    from .sim.rig import SimRig, paper_probe_psi
+    from .testing import FakeLc3
+
+    rig = rig or SimRig(Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
+    lock = threading.Lock()
+
+    def reading():
+        with lock:
+            p = sim.true_position()
+            if not np.array_equal(rig.position, p):
+                rig.moved(p)
+            return rig.read(1)[0]
+    return FakeLc3(source=reading), rig

@@ -375,7 +375,9 @@ class FakeGrbl(_FakeDevice):
             extra += "|WCO:0.000,0.000,0.000"
         elif self.ov_every and self.reports % self.ov_every == 2:
             extra += f"|Ov:{self.feed_override},100,100"
-        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{self.feed_rate:.0f},0{extra}>\r\n",
+        moving = bool(self._motion) and not self._hold and self.state != "Alarm"
+        rate = 0.0 if not moving else self._motion[0][1] * (1.0 if self.jogging else self.feed_override / 100.0)
+        self._out(f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{rate:.0f},0{extra}>\r\n",
                   "status")
 
     def _execute(self):

@@ -135,8 +135,9 @@ def test_grbl_guarded_move_keeps_its_lookahead_queued_and_waits_out_the_cancel()
     res = st.guarded_move(x=3.0, feed=600, monitor=lambda p: seen.append(p[0]) or p[0] > 0.6)
     assert res.stopped and res.position[0] == pytest.approx(1.1)
     # the monitor sees each report's position, carried forward by the jog's velocity to the
-    # moment of its reading (the first report has no velocity yet)
-    assert len(seen) == 2 and seen[0] == 0.3 and seen[1] >= 0.7
+    # moment of its reading (the first report has no velocity yet); and then the reports of
+    # the stage coming to rest, as they are
+    assert len(seen) == 4 and seen[0] == 0.3 and seen[1] >= 0.7 and seen[2:] == [0.95, 1.08]
     assert not ser.script and st.traffic["jog cancels"] == 1 and st.traffic["lines sent"] == 6 + 3   # and $$ twice, G21 G90
 
 
