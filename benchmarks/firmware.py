@@ -45,7 +45,7 @@ def _hms(s: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label: str = "") -> dict:
+def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label: str = "", cpu: int | None = -1) -> dict:
     """One scan on the firmware: returns its figures."""
     from palpation import config
     from palpation.run import price
@@ -53,7 +53,7 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
 
     import maps
 
-    sim = GrblSim(exe, record=True)
+    sim = GrblSim(exe, record=True, cpu=cpu)
     port = sim.start()
     lc3, rig = sample_under(sim)
     lport = lc3.serve_pty()
@@ -73,10 +73,11 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
                 sim.feed_override(override)
             setter = threading.Thread(target=set_override, daemon=True)
             setter.start()
-        t0, c0 = time.monotonic(), sim.sim_time
+        t0, c0, started = time.monotonic(), sim.sim_time, time.strftime("%H:%M:%S")
         r = subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg_path), "-o", str(out), "--no-plot"],
                            capture_output=True, text=True)
         wall = time.monotonic() - t0
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         clock = (sim.sim_time - c0) / wall if wall > 0 else float("nan")
         traffic = dict(re.findall(r"^  (stage|load cells): serial traffic (.*)$", r.stdout, re.M))
         s = maps.read_samples(out) if out.exists() else None
@@ -87,7 +88,7 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
                 "points": int(round(x1 - x0 + 1)) * int(round(y1 - y0 + 1)),
                 "wall_s": wall, "predicted_s": predicted, "clock": clock, "max_force_n": f_max,
                 "limit_n": cfg.probe.max_force_n, "traffic": traffic, "error": r.stderr.strip().splitlines()[-1:],
-                "override": override}
+                "override": override, "started": started, "load": load}
     finally:
         lc3.close()
         sim.close()
@@ -114,6 +115,7 @@ def main(quick: bool = False, argv=None) -> bool:
     ap.add_argument("--runs", type=int, default=1 if quick else 3, help="runs per condition (default 3)")
     ap.add_argument("--override", type=int, nargs="*", default=[100], help="feed overrides, %% (default 100)")
     ap.add_argument("--beside-tests", action="store_true", help="run the test suite alongside")
+    ap.add_argument("--cpu", type=int, default=-1, help="the core the firmware runs on (default the last)")
     args = ap.parse_args([] if argv is None else argv)
     print("firmware: a 345-point scan on the GRBL 1.1 firmware's PC build")
     try:
@@ -135,11 +137,12 @@ def main(quick: bool = False, argv=None) -> bool:
         with tempfile.TemporaryDirectory(prefix="bench-firmware-") as tmp:
             for ov in args.override:
                 for k in range(args.runs):
-                    f = one_run(exe, Path(tmp), override=ov, label=f"-{ov}-{k}")
+                    f = one_run(exe, Path(tmp), override=ov, label=f"-{ov}-{k}", cpu=args.cpu)
                     cond = f"{'beside the tests' if args.beside_tests else 'idle'}, override {ov} %"
                     print(f"  run {k + 1} ({cond}): {f['done']}/{f['points']} points ({f['usable']} usable), "
+                          f"started {f['started']}, "
                           f"exit {f['rc']}, {_hms(f['wall_s'])} against {_hms(f['predicted_s'])} predicted; "
-                          f"firmware clock {f['clock']:.2f} of real time")
+                          f"firmware clock {f['clock']:.2f} of real time; load average {f['load']:.1f} at the end")
                     if f["rc"]:
                         print(f"    error: {' '.join(f['error'])}")
                     for dev, t in f["traffic"].items():
