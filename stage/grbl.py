@@ -249,6 +249,7 @@ class GrblStage(Stage):
         self._io = None
         self._ser = None
         self._awaiting = None       # the line whose reply is outstanding
+        self._unanswered = 0        # lines given up on whose reply may still come
         self._t_report = 0.0        # when the last status report was made (time.monotonic)
         self._stops = 0             # stop() count: an operation in flight when it changes fails
         self._reset_sent = False    # stop() reset the controller: its banner is still to come
@@ -421,12 +422,19 @@ class GrblStage(Stage):
 
     def _command(self, line: str, timeout: float | None = None, retries: int | None = None) -> None:
         """Send one line and wait for its ``ok``; ``error:N`` raises GrblError. A reply that
-        is lost or garbled gets the line re-sent, ``retries`` times within ``timeout``."""
+        is lost or garbled gets the line re-sent, ``retries`` times within ``timeout``.
+
+        Replies are accounted per line: GRBL answers every line, in order. A line given up
+        on (no reply in its time) may still be answered late, and that answer must not be
+        taken for the next line's: before the next line goes, the late answers are waited
+        for a little (``status_wait_s``, the time a reply already under way needs) and
+        taken as strays; one that never comes was lost."""
         self._require()
         total = self.timeout_s if timeout is None else float(timeout)
         retries = self.retries if retries is None else retries
         per_try = total / (retries + 1)
         gen = self._stops
+        self._take_late_replies()
         for attempt in range(retries + 1):
             self._io.write(line.encode("ascii") + b"\n")
             self.traffic["lines sent"] += 1
@@ -436,10 +444,25 @@ class GrblStage(Stage):
             self._check_stops(gen, line)   # never re-send a line across a stop
             if outcome == "ok":
                 return
+            if outcome is None:
+                self._unanswered += 1
             if attempt < retries:
                 self.stats["resent"] += 1
                 log.warning("%s reply to %r; sending it again", "no" if outcome is None else "a garbled", line)
         raise StageTimeout(f"no reply from GRBL to {line!r} within {total:g} s ({retries + 1} attempts)")
+
+    def _take_late_replies(self):
+        """Take the late answers of lines given up on as strays (see ``_command``)."""
+        deadline = time.monotonic() + self.status_wait_s
+        while self._unanswered > 0:
+            raw = self._io.readline(deadline)
+            if raw is None:
+                break
+            if self._line(raw) in ("ok", "error"):
+                self._unanswered -= 1
+                self.stats["late_reply_taken"] += 1
+                log.info("late reply %r taken for a line given up on", raw)
+        self._unanswered = 0
 
     def _await_reply(self, deadline: float):
         """"ok", "garbled" (a reply that might have been either), or None at the deadline."""
@@ -484,6 +507,9 @@ class GrblStage(Stage):
                     self.stats["status_reasked"] += 1
                     break
                 if kind in ("ok", "error", "garbled"):
+                    if kind != "garbled" and self._unanswered > 0:   # the late answer of a line given up on
+                        self._unanswered -= 1
+                        self.stats["late_reply_taken"] += 1
                     log.debug("stray reply while polling status: %r", raw)
 
     def _catch_up(self):

@@ -110,6 +110,21 @@ def test_grbl_lost_ok_is_sent_again():
     assert not ser.script and st.stats["resent"] == 1
 
 
+def test_grbl_a_late_reply_is_not_taken_for_the_next_lines():
+    # the first 'G21' gets no reply in its time and is sent again; the late reply and the
+    # second's both come: the next line must wait for its own 'ok', not take the spare one
+    script = connect_script() + [
+        (b"G21\n", b""), (b"G21\n", b"ok\r\nok\r\n"),   # the late one, and the second's
+        (b"G90\n", b"error:20\r\n"),                      # G90's own answer is an error
+    ]
+    st = GrblStage(ScriptedSerial(script), timeout_s=0.4, retries=1, status_wait_s=0.05)
+    st.connect()
+    st._command("G21")
+    with pytest.raises(GrblError, match="error:20"):
+        st._command("G90")
+    assert st.stats["late_reply_taken"] == 1
+
+
 def test_grbl_guarded_move_keeps_its_lookahead_queued_and_waits_out_the_cancel():
     # at 600 mm/min (10 mm/s) along X (200 mm/s^2): jogs of 20 ms of travel (0.2 mm), and
     # queued ahead of the last report no more than 50 ms of travel plus the stopping
