@@ -130,13 +130,13 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     assert inst["load_cells"]["driver"] == "lc3" and inst["load_cells"]["firmware_version"] == lc3.firmware == "2.1"
     smp = maps.scanfile.read_description(out, "sample")
     assert smp["type"] == "real" and smp["scan_x_range"] == [10.0, 14.0] and smp["scan_y_range"] == [8.0, 11.0]
-    # each point: a descent and a ramp as jogs in short segments (never more than two
-    # queued ahead of what the monitor has seen); every ramp ends with a jog cancel at depth
+    # each point: a descent and a ramp as jogs in short segments (20 ms of travel each, no
+    # more than the lookahead queued ahead of what the monitor has seen); every ramp ends
+    # with a jog cancel before depth
     ramp = [float(ln.split("Z")[1].split("F")[0]) for ln in grbl.lines if ln.startswith("$J=") and ln.endswith("F150")]
     steps = np.abs(np.diff(ramp))
-    v, a = 150 / 60, 100.0                          # the ramp's feed (mm/s), the Z acceleration
-    assert len(ramp) > 5 * 20 and np.median(steps[steps < 1]) == pytest.approx(max(2 * v * 0.002, v * v / (2 * a)),
-                                                                               abs=0.0011)
+    v = 150 / 60                                    # the ramp's feed, mm/s
+    assert len(ramp) > 5 * 20 and np.median(steps[steps < 1]) == pytest.approx(0.02 * v, abs=0.0011)
     assert grbl.rx.count(b"\x85") >= 20
 
 
