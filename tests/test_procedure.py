@@ -188,9 +188,11 @@ def test_force_limit_in_the_fixed_descent_stops_before_pressing_on(tmp_path):
         scan(cfg, tmp_path / "limit.h5")
     s = maps.read_samples(tmp_path / "limit.h5")
     assert s.flags[0] & scanfile.FORCE_LIMIT
-    # stopped within two readings (0.1 mm each at the descent's feed) and the deceleration
+    # stopped once the force extrapolated over the stage's reach (its deceleration) passed
+    # the limit, two readings in a row (0.1 mm each at the descent's feed): at rest it is
+    # within a reading's rise of the limit, not the two readings and the deceleration past it
     k = true_stiffness(cfg, s)[0]
-    assert 0.5 < s.normal_force[0] < 0.5 + k * 2 * 0.1 + 0.05
+    assert 0.5 - k * 2 * 0.1 < s.normal_force[0] < 0.5 + k * 0.1 + 0.02
 
 
 @pytest.mark.parametrize("policy", ["stop", "skip"])

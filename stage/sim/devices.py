@@ -43,7 +43,12 @@ class SimStage(Stage):
 
     def __init__(self, port="sim", baudrate=115200, *, limits_mm=DEFAULT_LIMITS, feed_mm_min=600.0,
                  home="unlock", timeout_s=5.0, tolerance_mm=0.01, motion: MotionModel | None = None, poll_s=0.01,
-                 retries=3, status_wait_s=0.03, sim_rig=None, sim_time_scale=0.0, sim_faults=None):
+                 retries=3, status_wait_s=0.03, prepared_s=0.0, lookahead_s=0.05, sim_rig=None, sim_time_scale=0.0,
+                 sim_faults=None):
+        # prepared_s: motion run on after a stop before the deceleration, s (GRBL's segment
+        # buffer; 0 here: the simulated controller prepares none); lookahead_s is the real
+        # driver's jog queue, which the simulation has no need of
+        self.prepared_s, self.lookahead_s = float(prepared_s), float(lookahead_s)
         self.port, self.baudrate = port, baudrate
         self.limits = limits_mm if isinstance(limits_mm, Limits) else Limits.from_list(limits_mm)
         self.feed_mm_min = float(feed_mm_min)
@@ -149,7 +154,7 @@ class SimStage(Stage):
                         rig.moved(path[i], None if ahead is None else ahead[i])
                     if monitor(path[i].copy()):
                         stopped = True
-                        s_end = min(d, s[i] + v * v / (2 * a))
+                        s_end = min(d, s[i] + v * self.prepared_s + v * v / (2 * a))
                         end = start + (target - start) * (s_end / d)
                         break
             finally:
@@ -161,6 +166,19 @@ class SimStage(Stage):
         self._arrive(end)
         self.path_mm -= float(np.linalg.norm(end - start))
         return GuardedMoveResult(end.copy(), stopped)
+
+    def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
+        """How far past a stop the stage runs: ``prepared_s`` of travel, then the
+        deceleration v^2 / 2a (``Stage.reach_mm``)."""
+        d = super().reach_mm(x, y, z, feed)
+        if d == 0.0 or self.prepared_s == 0.0:
+            return d
+        start, target = self.position(), self.position()
+        for i, v in enumerate((x, y, z)):
+            if v is not None:
+                target[i] = float(v)
+        v, _ = self.motion.cruise(start, target, feed or self.feed_mm_min)
+        return d + v * self.prepared_s
 
     def describe_settings(self) -> list[str]:
         """The simulated controller's motion settings, as ``GrblStage`` prints a real one's
