@@ -278,11 +278,25 @@ def sample_under(sim: GrblSim, rig=None):
 
     rig = rig or SimRig(Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
     lock = threading.Lock()
+    # the actuation lines' friction is Coulomb's while the stage slides one way: one draw
+    # per continuous move (keyed by where it began, as the simulated stage's guarded moves
+    # have it), a draw per dwell at rest
+    track = {"last": None, "step": None, "t": 0.0, "from": None}
 
     def reading():
         with lock:
-            p = sim.true_position()
-            if not np.array_equal(rig.position, p):
-                rig.moved(p)
+            p, now = sim.true_position(), time.monotonic()
+            last, step = track["last"], track["step"]
+            track["last"], track["t"], t_last = p, now, track["t"]
+            if last is None or np.array_equal(p, last):       # at rest: the dwell's readings
+                track["step"] = None
+                if not np.array_equal(rig.position, p):
+                    rig.moved(p)
+                return rig.read(1)[0]
+            d = p - last
+            if step is None or now - t_last > 0.1 or float(d @ step) <= 0.0:   # a new move begins
+                track["from"] = last
+            track["step"] = d
+            rig.moved(p, rig.path_readings(p[None], moving_from=track["from"])[0])
             return rig.read(1)[0]
     return FakeLc3(source=reading), rig
