@@ -187,6 +187,10 @@ class Trend:
             new = (r <= clip * max(s, 1e-12)) & (r >= -LOW_CLIP_SIGMA * max(s, 1e-12))
             if np.array_equal(new, keep):
                 break
+            if not np.isfinite(s) or new.sum() < A.shape[1]:
+                # a sigma of 0 (most values equal: a flat stretch of a partial map) or none
+                # would clip away all but a few: the fit would be of nothing (a zero trend)
+                break
             keep = new
         t.coef = c.reshape(degrees[0] + 1, degrees[1] + 1)
         return t
@@ -623,8 +627,11 @@ def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams,
             deg = (max(0, deg[0] - 1), max(0, deg[1] - 1))   # too little tissue left for this trend
         if free.sum() < 3:
             break
-        trend = Trend.fit(X[free], Y[free], Z[free], deg, box, start=np.ones(int(free.sum()), bool))
-        bref = float(np.median(trend(X[free], Y[free])))
+        fitted = Trend.fit(X[free], Y[free], Z[free], deg, box, start=np.ones(int(free.sum()), bool))
+        bref = float(np.median(fitted(X[free], Y[free])))
+        if not (math.isfinite(bref) and bref > 0.0):   # no tissue level to be relative to: keep the last
+            break
+        trend = fitted
         corr = _smooth_residual(Z / trend(X, Y) - 1, free, sigma / bref, p.background_mm / h)
         background = Background(trend, xs, ys, corr)
     return background, mask

@@ -310,3 +310,16 @@ def test_a_fit_out_of_evaluations_goes_on_from_where_it_stopped(monkeypatch):
     assert len(starts) == 2 and not np.allclose(starts[1], starts[0])   # continued, from elsewhere
     assert fit.ok
     assert abs(fit.params[0, 0] - 15.3) < 0.3 and abs(fit.params[0, 2] - 8.0) <= 3 * fit.std[0, 2]
+
+
+def test_a_trend_of_mostly_equal_values_is_not_clipped_to_nothing():
+    """Five equal stiffnesses and one ball (a flat stretch of a partial map): their robust
+    sigma is 0, which would clip every point off the fit and leave a zero trend (a
+    detect on a running scan divided by it)."""
+    from maps.detect import Trend
+    x = np.arange(6.0)
+    y = np.zeros(6)
+    k = np.array([0.2, 0.2, 0.2, 0.2, 0.2, 1.0])
+    t = Trend.fit(x, y, k, (0, 0), (0.0, 5.0, -1.0, 1.0))
+    level = float(t(np.array([2.0]), np.array([0.0]))[0])
+    assert 0.2 <= level <= k.mean() + 1e-9
