@@ -33,8 +33,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ._common import report
 
 REGION = ((1.0, 23.0), (3.0, 17.0))

@@ -194,7 +194,7 @@ def test_the_driver_on_the_peer_moves_stops_where_it_said_and_recovers_from_a_st
         reach = st.reach_mm(z=4.0, feed=150)
         # it came to rest within its reach of where the monitor said stop
         assert res.stopped and stop_at <= res.position[2] <= stop_at + reach + 0.02
-        assert st.status.pins == ("PXYZRHS" if isinstance(obj, GrblSim) else "PXYZRHS")
+        assert st.status.pins == "PXYZRHS"     # the PC build's, and the fake's as it was asked to
         st.stop()
         np.testing.assert_allclose(st.move_to(z=0.5), [2.0, 0.0, 0.5], atol=1e-3)
         assert st.state == "Idle"
