@@ -136,7 +136,7 @@ def main(quick: bool = False, argv=None) -> bool:
             for ov in args.override:
                 for k in range(args.runs):
                     f = one_run(exe, Path(tmp), override=ov, label=f"-{ov}-{k}", cpu=args.cpu)
-                    cond = f"{'beside the tests' if args.beside_tests else 'idle'}, override {ov} %"
+                    cond = f"{'beside the test suite' if args.beside_tests else 'no load added'}, override {ov} %"
                     print(f"  run {k + 1} ({cond}): {f['done']}/{f['points']} points ({f['usable']} usable), "
                           f"started {f['started']}, "
                           f"exit {f['rc']}, {_hms(f['wall_s'])} against {_hms(f['predicted_s'])} predicted; "
