@@ -115,7 +115,12 @@ class Stage(Device):
         ``x, y, z`` at ``feed``) the stage comes to rest once the monitor returns True, mm.
         Here: the deceleration from the move's cruise speed, v^2 / 2a; a controller that
         runs prepared motion first (GRBL) adds it. The scan engine stops that much early."""
-        start = self.position()
+        return self._reach_from(self.position(), x, y, z, feed)
+
+    def _reach_from(self, start, x, y, z, feed, run_on_s: float = 0.0) -> float:
+        """v * run_on_s + v^2 / 2a of the move from ``start`` toward ``x, y, z`` (None keeps
+        an axis) at ``feed``, mm; 0 when it goes nowhere."""
+        start = np.asarray(start, float)
         target = start.copy()
         for i, v in enumerate((x, y, z)):
             if v is not None:
@@ -123,7 +128,7 @@ class Stage(Device):
         if not np.any(target != start):
             return 0.0
         v, a = self.motion.cruise(start, target, feed or getattr(self, "feed_mm_min", 600.0))
-        return v * v / (2.0 * a)
+        return v * run_on_s + v * v / (2.0 * a)
 
     @abc.abstractmethod
     def position(self) -> np.ndarray:

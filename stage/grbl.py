@@ -38,6 +38,7 @@ The controller is the firmware, not an ideal machine, and the driver models it a
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
@@ -83,8 +84,6 @@ SETTING_NAMES = {100: "X steps/mm", 101: "Y steps/mm", 102: "Z steps/mm",
 def _exclusive(method):
     """A public operation: it holds the stage's operation lock while it runs, so that a
     stop() from another thread knows not to read the port under it."""
-    import functools
-
     @functools.wraps(method)
     def run(self, *args, **kwargs):
         with self._op:
@@ -634,16 +633,8 @@ class GrblStage(Stage):
         poll period), the segments the controller has prepared (``prepared_s``, which a
         jog cancel still runs), and the deceleration v^2 / 2a. Jogs run at their own feed
         whatever the feed override (GRBL 1.1 exempts them)."""
-        feed = float(feed or self.feed_mm_min)
-        start = self._pos if self._pos is not None else np.zeros(3)
-        target = start.copy()
-        for i, v in enumerate((x, y, z)):
-            if v is not None:
-                target[i] = float(v)
-        if not np.any(target != start):
-            return 0.0
-        v, a = self.motion.cruise(start, target, feed)
-        return v * (self.poll_s + self.prepared_s) + v * v / (2.0 * a)
+        start = self._pos if self._pos is not None else np.zeros(3)   # no query: the last report
+        return self._reach_from(start, x, y, z, feed, self.poll_s + self.prepared_s)
 
     @_exclusive
     def guarded_move(self, x=None, y=None, z=None, feed=None, *, monitor) -> GuardedMoveResult:

@@ -170,15 +170,7 @@ class SimStage(Stage):
     def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
         """How far past a stop the stage runs: ``prepared_s`` of travel, then the
         deceleration v^2 / 2a (``Stage.reach_mm``)."""
-        d = super().reach_mm(x, y, z, feed)
-        if d == 0.0 or self.prepared_s == 0.0:
-            return d
-        start, target = self.position(), self.position()
-        for i, v in enumerate((x, y, z)):
-            if v is not None:
-                target[i] = float(v)
-        v, _ = self.motion.cruise(start, target, feed or self.feed_mm_min)
-        return d + v * self.prepared_s
+        return self._reach_from(self.position(), x, y, z, feed, self.prepared_s)
 
     def describe_settings(self) -> list[str]:
         """The simulated controller's motion settings, as ``GrblStage`` prints a real one's
