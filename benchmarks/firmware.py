@@ -18,6 +18,12 @@ path against ``[probe] max_force_n``, and the serial traffic. ``--override 50 15
 sets the feed override with GRBL's real-time commands once the scan moves, as a
 person at the machine would; ``--beside-tests`` runs the test suite alongside.
 
+The harness (the firmware program and the LC3 fake that stand for the bench's
+controller and load cells) runs at a higher priority than the host's processes, the
+scan and the test suite, where the system allows (``--harness-nice``, default -5): the
+devices are hardware of their own and answer whatever the host is doing, while a fake
+starved of the CPU by the suite would fail the scan for the harness's sake.
+
 Targets: every point finished in one run, and the force limit never exceeded on the
 true path.
 """
@@ -36,6 +42,23 @@ from pathlib import Path
 from ._common import report
 
 REGION = ((1.0, 23.0), (3.0, 17.0))
+
+
+def _host_priority():
+    """In a child process: the host's normal priority (nice 0), whatever the harness's."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _raise_harness_priority(nice: int) -> str:
+    """This process (and the firmware it starts) at ``nice``: what it got, as a phrase."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except (OSError, AttributeError) as exc:
+        return f"harness at the host's priority (nice {nice} not permitted: {exc})"
+    return f"harness at nice {os.getpriority(os.PRIO_PROCESS, 0)}, the scan and the suite at 0"
 
 
 def _hms(s: float) -> str:
@@ -73,7 +96,7 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
             setter.start()
         t0, c0, started = time.monotonic(), sim.sim_time, time.strftime("%H:%M:%S")
         r = subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg_path), "-o", str(out), "--no-plot"],
-                           capture_output=True, text=True)
+                           capture_output=True, text=True, preexec_fn=_host_priority)
         wall = time.monotonic() - t0
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         clock = (sim.sim_time - c0) / wall if wall > 0 else float("nan")
@@ -97,7 +120,8 @@ def _suite_beside(stop: threading.Event):
     root = Path(__file__).resolve().parent.parent
     while not stop.is_set():
         p = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "tests"],
-                             cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             preexec_fn=_host_priority)
         while p.poll() is None:
             if stop.wait(1.0):
                 p.kill()
@@ -114,6 +138,8 @@ def main(quick: bool = False, argv=None) -> bool:
     ap.add_argument("--override", type=int, nargs="*", default=[100], help="feed overrides, %% (default 100)")
     ap.add_argument("--beside-tests", action="store_true", help="run the test suite alongside")
     ap.add_argument("--cpu", type=int, default=-1, help="the core the firmware runs on (default the last)")
+    ap.add_argument("--harness-nice", type=int, default=-5,
+                    help="the firmware's and the LC3 fake's nice value (default -5; the scan and suite run at 0)")
     args = ap.parse_args([] if argv is None else argv)
     print("firmware: a 345-point scan on the GRBL 1.1 firmware's PC build")
     try:
@@ -125,6 +151,8 @@ def main(quick: bool = False, argv=None) -> bool:
         print(f"  skipped: no firmware build given (--grbl-sim PATH or ${ENV}); build grbl-sim from gnea/grbl and "
               "grbl/grbl-sim (see stage/grblsim.py)")
         return True
+    host_nice = os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else 0
+    print(f"  {_raise_harness_priority(args.harness_nice)}")
     ok = True
     stop = threading.Event()
     loader = None
@@ -156,6 +184,10 @@ def main(quick: bool = False, argv=None) -> bool:
         stop.set()
         if loader is not None:
             loader.join(timeout=10)
+        try:   # back to the host's priority: the benchmarks after this one run as the user's
+            os.setpriority(os.PRIO_PROCESS, 0, host_nice)
+        except (OSError, AttributeError):
+            pass
     return ok
 
 
