@@ -208,6 +208,15 @@ def _join_negative_vectors(argv):
 
 
 def main(argv=None) -> int:
+    """``palpation ARGV...``: the exit code (0 done, 1 failed, 2 bad input). Callable from
+    Python as from the shell: the warnings' display it sets is undone on return."""
+    import warnings
+
+    with warnings.catch_warnings():   # restores warnings.showwarning and the filters on return
+        return _main(argv)
+
+
+def _main(argv) -> int:
     import warnings
 
     argv = _join_negative_vectors(sys.argv[1:] if argv is None else list(argv))

@@ -1,7 +1,12 @@
+import contextlib
+import io
+import logging
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 SMALL = """
@@ -59,10 +64,62 @@ def small_config(tmp_path: Path, time_scale=0.0, extra="", name="job.toml") -> P
     return p
 
 
-def cli(*args, cwd=None, timeout=120, **kw):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "palpation", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout, env=env, **kw)
+#: the warning filters of a fresh interpreter (``python -m palpation``), which pytest's
+#: own replace: a command run in-process shows what it would show from a shell
+_FRESH_FILTERS = (("default", DeprecationWarning, "__main__"), ("ignore", DeprecationWarning, None),
+                  ("ignore", PendingDeprecationWarning, None), ("ignore", ImportWarning, None),
+                  ("ignore", ResourceWarning, None))
+
+
+class _Timeout(BaseException):
+    """Raised in the command when its time is up (a BaseException: no handler of the
+    command's own takes it for an error of the command)."""
+
+
+def cli(*args, cwd=None, timeout=120, input=""):
+    """``palpation ARGS...`` run in this process through ``cli.main`` (no interpreter to
+    start: a command's own time only), as ``subprocess.run`` would report it: returncode,
+    stdout, stderr. ``cwd``: the working folder during the command; ``timeout``: seconds
+    (SIGALRM) after which the test fails; ``input``: its stdin (never a terminal).
+    Signals, kill -9 and locks held by another process need a process: ``popen``."""
+    from palpation.cli import main
+
+    argv = [str(a) for a in args]
+    out, err = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    handlers = list(logging.getLogger().handlers)
+
+    def expire(signum, frame):
+        raise _Timeout
+
+    old_alarm = signal.signal(signal.SIGALRM, expire)
+    old_stdin = sys.stdin
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.stdin = io.StringIO(input)
+        with warnings.catch_warnings(), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            warnings.resetwarnings()
+            for action, category, module in reversed(_FRESH_FILTERS):
+                warnings.filterwarnings(action, category=category, module=module or "")
+            signal.setitimer(signal.ITIMER_REAL, timeout)
+            try:
+                code = main(argv)
+            except SystemExit as exc:   # argparse's usage errors and --help
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+    except _Timeout:
+        raise subprocess.TimeoutExpired(["palpation", *argv], timeout, out.getvalue(), err.getvalue()) from None
+    finally:
+        signal.signal(signal.SIGALRM, old_alarm)
+        sys.stdin = old_stdin
+        os.chdir(here)
+        root = logging.getLogger()
+        for h in root.handlers[:]:   # --debug's basicConfig: its handler writes to this call's stderr
+            if h not in handlers:
+                root.removeHandler(h)
+    return subprocess.CompletedProcess(["palpation", *argv], code, out.getvalue(), err.getvalue())
 
 
 def popen(*args, cwd=None):

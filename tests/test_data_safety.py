@@ -1,6 +1,7 @@
 """Data safety: one writer per file (raced for real), nothing destroyed at the path, every
 failure a clean stop (SIGTERM in the map, a full disk), corruption detected, work bounded
 before anything is allocated, and the small things (BOM, quoting, -0, absurd values)."""
+import contextlib
 import os
 import resource
 import signal
@@ -26,6 +27,17 @@ def measured(path):
             return int((f["entry/samples/journal"]["flags"][...] & 1).sum())
     except (OSError, KeyError):
         return 0
+
+
+@contextlib.contextmanager
+def frozen(proc):
+    """The scan process stopped (SIGSTOP) for the block, then let go on: what is in its
+    file stays as it is while the block looks, however loaded the machine."""
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
 
 
 def wait_for(cond, timeout=60):
@@ -57,19 +69,19 @@ def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path)
     out = tmp_path / "busy.h5"
     p = popen("scan", cfg, "-o", out, "--no-plot")
     try:
-        wait_for(lambda: measured(out) >= 5)
-        for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out),
-                     ("detect", out)):
-            r = cli(*args)
-            if args[0] == "detect":   # a reader: it prints, and does not store while a scan writes
-                assert r.returncode == 2 and "too small to tell" in r.stderr   # 5 points: no field yet
-                wait_for(lambda: measured(out) >= 17 * 7 + 1)
-                r = cli(*args)
-                assert r.returncode == 0 and "not stored" in r.stdout
-                continue
-            line = one_line_error(r)
-            assert f"is being written by pid {p.pid}" in line, args
-        assert "running (pid" in cli("info", out).stdout
+        wait_for(lambda: measured(out) >= 9)   # detect's least number of samples
+        with frozen(p):
+            assert measured(out) < 17 * 2   # under two rows: no field to detect in yet
+            for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out)):
+                line = one_line_error(cli(*args))
+                assert f"is being written by pid {p.pid}" in line, args
+            r = cli("detect", out)   # a reader: it says what it cannot tell, and stores nothing
+            assert r.returncode == 2 and "too small to tell" in r.stderr
+            assert "running (pid" in cli("info", out).stdout
+        wait_for(lambda: measured(out) >= 17 * 7 + 1)
+        with frozen(p):
+            r = cli("detect", out)
+            assert r.returncode == 0 and "not stored" in r.stdout
     finally:
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=60)
@@ -135,10 +147,11 @@ def test_a_hard_link_to_a_file_being_scanned_is_refused(tmp_path):
     try:
         wait_for(lambda: measured(out) >= 5)
         os.link(out, link)
-        for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
-            line = one_line_error(cli(*args))
-            assert "is being written by another process under another name" in line, args
-        assert "running (another process, under another name" in cli("info", link).stdout
+        with frozen(p):
+            for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
+                line = one_line_error(cli(*args))
+                assert "is being written by another process under another name" in line, args
+            assert "running (another process, under another name" in cli("info", link).stdout
         assert os.stat(link).st_ino == os.stat(out).st_ino
     finally:
         p.send_signal(signal.SIGINT)
@@ -151,26 +164,77 @@ def test_looking_at_a_file_never_takes_its_lock(tmp_path):
     cfg = small_config(tmp_path)
     out = tmp_path / "a.h5"
     assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    # The looker looks until it has seen the writer there and not there 100 times each: the looks
+    # overlap the writer's taking and releasing of the lock by construction, not by timing.
+    # A look that took the lock, however briefly, would refuse one of the writer's takes.
     poll = subprocess.Popen([sys.executable, "-c", f"""
-import time
 from maps import scanfile
-t = time.monotonic()
-while time.monotonic() - t < 8:
-    assert scanfile.writer({str(out)!r}) is None
-"""])
+print("ready", flush=True)
+seen = {{True: 0, False: 0}}
+for _ in range(2_000_000):
+    seen[scanfile.writer({str(out)!r}) is not None] += 1
+    if min(seen.values()) >= 100:
+        break
+print(seen[True], seen[False], flush=True)
+"""], stdout=subprocess.PIPE, text=True)
     try:
-        for _ in range(40):
-            with scanfile.WriterLock(out, "test"):
-                pass
+        assert poll.stdout.readline() == "ready\n"
+        takes = 0
+        while poll.poll() is None:
+            with scanfile.WriterLock(out, "test"):   # FileBusy here is the failure
+                takes += 1
+                time.sleep(0.001)
+        seen_writer, seen_none = map(int, poll.stdout.readline().split())
     finally:
+        poll.kill()
         poll.wait(timeout=60)
-    assert poll.returncode == 0
+    assert poll.returncode == 0 and seen_writer >= 100 and seen_none >= 100 and takes >= 1
     with scanfile.WriterLock(out, "test"):
         code = ("import os; from maps import scanfile; "
                 f"fd = os.open({str(out)!r} + '.lock', os.O_RDONLY); print(scanfile.writer({str(out)!r}))")
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         assert f"pid {os.getpid()}" in r.stdout and "(test, since" in r.stdout, r.stderr
 
+
+
+def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch):
+    """What `writer` does to the locks, call by call: it asks (F_GETLK, F_OFD_GETLK), on
+    descriptors opened read-only, and takes nothing, whether a writer is there or not."""
+    import fcntl
+    cfg = small_config(tmp_path)
+    out = tmp_path / "a.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    asks = {fcntl.F_GETLK, getattr(fcntl, "F_OFD_GETLK", fcntl.F_GETLK)}
+    calls = []
+    real_fcntl, real_open = fcntl.fcntl, os.open
+
+    def watched_fcntl(fd, cmd, *a):
+        calls.append(("fcntl", cmd))
+        return real_fcntl(fd, cmd, *a)
+
+    def watched_open(path, flags, *a, **kw):
+        calls.append(("open", str(path), flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT)))
+        return real_open(path, flags, *a, **kw)
+
+    for held in (False, True):
+        lock = scanfile.WriterLock(out, "test")
+        if held:
+            lock.__enter__()
+        try:
+            calls.clear()
+            monkeypatch.setattr(fcntl, "fcntl", watched_fcntl)
+            monkeypatch.setattr(fcntl, "lockf", lambda *a: calls.append(("lockf",) + a))
+            monkeypatch.setattr(fcntl, "flock", lambda *a: calls.append(("flock",) + a))
+            monkeypatch.setattr(os, "open", watched_open)
+            scanfile.writer(out)
+            monkeypatch.undo()
+        finally:
+            monkeypatch.undo()
+            if held:
+                lock.__exit__(None, None, None)
+        assert calls and all(c[0] in ("fcntl", "open") for c in calls), calls
+        assert all(c[1] in asks for c in calls if c[0] == "fcntl"), calls
+        assert all(c[2] == 0 for c in calls if c[0] == "open"), calls   # read-only, never created
 
 def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path):
     cfg = small_config(tmp_path)
