@@ -10,6 +10,7 @@ procedures on a simulated rig to predict a plan's duration.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import math
@@ -118,26 +119,45 @@ def validate_job(cfg, stage_limits):
 
 # -- executing steps ----------------------------------------------------------------------
 
-def _rise_ahead(recent: list, pos: np.ndarray, fn: float, window: float, reach: float) -> float:
+class RiseAhead:
     """How much more the normal force will rise before the stage comes to rest ``reach`` mm
-    further on, N: the least-squares slope of force over path length through the readings
-    of the last ``window`` mm (appended to ``recent``, which is trimmed), times ``reach``;
-    never negative. A window as long as the reach keeps the extrapolation's noise at
-    about one reading's, whatever the speed."""
-    recent.append((pos, fn))
-    while len(recent) > 3 and float(np.linalg.norm(pos - recent[0][0])) > window:
-        recent.pop(0)
-    if len(recent) < 3 or reach <= 0.0:
-        return 0.0
-    s = np.array([float(np.linalg.norm(p - recent[0][0])) for p, _ in recent])
-    if s[-1] < 0.5 * window:    # too short a stretch (the move just began): noise, not a slope
-        return 0.0
-    f = np.array([v for _, v in recent])
-    span = s - s.mean()
-    den = float(span @ span)
-    if den <= 1e-12:
-        return 0.0
-    return max(0.0, float(span @ (f - f.mean())) / den) * reach
+    further on, N: the least-squares slope of force over travel through the readings of
+    the last ``window`` mm, times ``reach``; never negative. A window as long as the
+    reach keeps the extrapolation's noise at about one reading's, whatever the speed.
+
+    Travel is measured along the line from the first position fed toward ``target`` (a
+    guarded move is straight): one scalar per reading, so a reading costs two short
+    array passes over the window, not a distance per reading held.
+    """
+
+    def __init__(self, target, window: float, reach: float):
+        self.target = np.array([np.nan if v is None else float(v) for v in target])   # None: that axis stays
+        self.window, self.reach = float(window), float(reach)
+        self._origin = self._unit = None
+        self._held: collections.deque = collections.deque()   # (travel mm, force N) over the window
+
+    def __call__(self, pos, fn: float) -> float:
+        pos = np.asarray(pos, float)
+        if self._origin is None:
+            d = np.where(np.isnan(self.target), pos, self.target) - pos
+            n = float(np.sqrt(d @ d))
+            self._origin, self._unit = pos, (d / n if n > 0 else np.zeros(3))
+        s = float((pos - self._origin) @ self._unit)
+        self._held.append((s, fn))
+        while len(self._held) > 3 and s - self._held[0][0] > self.window:
+            self._held.popleft()
+        if len(self._held) < 3 or self.reach <= 0.0:
+            return 0.0
+        s0 = self._held[0][0]
+        if s - s0 < 0.5 * self.window:   # too short a stretch (the move just began): noise, not a slope
+            return 0.0
+        ss = np.fromiter((h[0] - s0 for h in self._held), float, len(self._held))
+        ff = np.fromiter((h[1] for h in self._held), float, len(self._held))
+        span = ss - ss.mean()
+        den = float(span @ span)
+        if den <= 1e-12:
+            return 0.0
+        return max(0.0, float(span @ (ff - ff.mean())) / den) * self.reach
 
 
 class Executor:
@@ -196,7 +216,7 @@ class Executor:
         # at the rest position, so the probe stops at depth_mm, and under max_force_n
         reach = float(self.stage.reach_mm(step.x, step.y, step.z, step.feed))
         window = max(reach, 0.02)
-        recent: list[tuple[np.ndarray, float]] = []     # (position, normal force) over the last ``window`` mm
+        rise_ahead = RiseAhead((step.x, step.y, step.z), window, reach)
 
         def monitor(pos):
             nonlocal above, deep_at
@@ -206,7 +226,7 @@ class Executor:
             if w.record:
                 zs.append(pos[2])
                 taus.append(tau)
-            rise = _rise_ahead(recent, np.asarray(pos, float), fn, window, reach)
+            rise = rise_ahead(pos, fn)
             # the limits hold on two readings in a row: a reading garbled on the line (the
             # LC3 protocol has no checksum) does not stop a scan, an overload stops it one
             # reading later

@@ -351,3 +351,21 @@ def test_a_baseline_that_is_not_a_number_is_not_read_as_contact():
     assert res is not None and res.fatal
     assert "no usable free-space reading" in res.note and "touches" not in res.note
 
+
+
+def test_the_rise_ahead_is_the_force_slope_over_travel_times_the_reach(rng):
+    from palpation.run import RiseAhead
+    k, reach, window = 0.8, 0.21, 0.21          # N/mm; mm
+    rise = RiseAhead((None, None, -2.0), window, reach)   # x and y stay where the move starts
+    start = np.array([3.0, 4.0, 0.0])
+    got = []
+    for s in np.arange(0.0, 1.0, 0.01):        # 10 um per reading, a ramp that bends at 0.5 mm
+        f = k * s if s < 0.5 else k * 0.5 + 3 * k * (s - 0.5)
+        got.append(rise(start + [0.0, 0.0, -s], f + rng.normal(0, 1e-4)))
+    got = np.array(got)
+    assert np.all(got[:10] == 0.0)              # under half a window of travel: no slope yet
+    np.testing.assert_allclose(got[30:45], k * reach, rtol=0.02)
+    # the window forgets: a reach of travel after the bend, the slope is the new one alone
+    np.testing.assert_allclose(got[75:], 3 * k * reach, rtol=0.02)
+    falling = RiseAhead((0.0, 0.0, -1.0), window, reach)
+    assert max(falling([0.0, 0.0, -s], 1.0 - s) for s in np.arange(0.0, 0.5, 0.01)) == 0.0   # never negative
