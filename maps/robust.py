@@ -19,6 +19,11 @@ def robust_sigma(x, axis=None) -> np.ndarray | float:
     were tuned with: a faint ball at the threshold (one of 111 in the crowded benchmark)
     turns on the last bits, and on scipy's exact ``scale="normal"`` (1.482602...)."""
     x = np.asarray(x, float)
+    if axis is None:   # the finite values' median: numpy's nanmedian takes masked arrays for small ones (slow)
+        x = x[np.isfinite(x)]
+        if x.size == 0:
+            return float("nan")
+        return MAD_SCALE * float(np.median(np.abs(x - np.median(x))))
     x = np.where(np.isfinite(x), x, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)   # an all-NaN slice is NaN, as documented

@@ -126,8 +126,8 @@ class RiseAhead:
     reach keeps the extrapolation's noise at about one reading's, whatever the speed.
 
     Travel is measured along the line from the first position fed toward ``target`` (a
-    guarded move is straight): one scalar per reading, so a reading costs two short
-    array passes over the window, not a distance per reading held.
+    guarded move is straight): one scalar per reading, so a reading costs a few sums
+    over the window, not a distance per reading held.
     """
 
     def __init__(self, target, window: float, reach: float):
@@ -143,6 +143,7 @@ class RiseAhead:
             n = float(np.sqrt(d @ d))
             self._origin, self._unit = pos, (d / n if n > 0 else np.zeros(3))
         s = float((pos - self._origin) @ self._unit)
+        fn = float(fn)
         self._held.append((s, fn))
         while len(self._held) > 3 and s - self._held[0][0] > self.window:
             self._held.popleft()
@@ -151,13 +152,14 @@ class RiseAhead:
         s0 = self._held[0][0]
         if s - s0 < 0.5 * self.window:   # too short a stretch (the move just began): noise, not a slope
             return 0.0
-        ss = np.fromiter((h[0] - s0 for h in self._held), float, len(self._held))
-        ff = np.fromiter((h[1] for h in self._held), float, len(self._held))
-        span = ss - ss.mean()
-        den = float(span @ span)
+        # a few tens of readings: plain floats beat numpy's per-call cost here
+        n = len(self._held)
+        s_mean = sum(h[0] for h in self._held) / n
+        f_mean = sum(h[1] for h in self._held) / n
+        den = sum((h[0] - s_mean) ** 2 for h in self._held)
         if den <= 1e-12:
             return 0.0
-        return max(0.0, float(span @ (ff - ff.mean())) / den) * self.reach
+        return max(0.0, sum((h[0] - s_mean) * (h[1] - f_mean) for h in self._held) / den) * self.reach
 
 
 class Executor:

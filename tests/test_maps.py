@@ -258,6 +258,10 @@ def test_robust_sigma_is_the_normal_scaled_mad_and_ignores_non_finite(rng):
     assert robust_sigma(x) == pytest.approx(1.4826 * np.median(np.abs(x - np.median(x))), rel=1e-5)
     x[::7] = np.nan
     assert robust_sigma(x) == pytest.approx(robust_sigma(x[np.isfinite(x)]))
+    # the whole-array path (finite values, np.median) is bit for bit the per-axis one (nanmedian)
+    for n in (1, 2, 7, 40, 41, 1500):
+        y = np.where(rng.random(n) < 0.1, np.nan, rng.normal(0.2, 0.05, n))
+        assert robust_sigma(y) == robust_sigma(y[None, :], axis=1)[0] or np.isnan(robust_sigma(y))
     two = np.stack([x[:100], 10 * x[:100]], axis=1)
     got = robust_sigma(two, axis=0)
     assert got[1] == pytest.approx(10 * got[0])
