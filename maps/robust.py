@@ -24,7 +24,10 @@ def robust_sigma(x, axis=None) -> np.ndarray | float:
         if x.size == 0:
             return float("nan")
         return MAD_SCALE * float(np.median(np.abs(x - np.median(x))))
-    x = np.where(np.isfinite(x), x, np.nan)
+    finite = np.isfinite(x)
+    if finite.all():   # nothing to leave out: np.median, which is nanmedian's value
+        return MAD_SCALE * np.median(np.abs(x - np.median(x, axis=axis, keepdims=True)), axis=axis)
+    x = np.where(finite, x, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)   # an all-NaN slice is NaN, as documented
         med = np.nanmedian(x, axis=axis, keepdims=True)
