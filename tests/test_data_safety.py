@@ -413,8 +413,18 @@ def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
     assert maps.load(tmp_path / "col.h5").stiffness.shape == (101, 1)
 
 
+def _peak_mib(fn):
+    """fn() and the most memory Python and numpy held meanwhile (tracemalloc), MiB."""
+    import tracemalloc
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+
+
 def test_sizes_are_checked_before_anything_is_allocated(tmp_path):
-    t0 = time.monotonic()
     line = one_line_error(cli("scan", small_config(tmp_path, extra="[scan]\nstep_mm = 0.01\n"), "--dry-run"))
     assert "1601 x 1001" in line and "over the limit of 1,000,000" in line
     line = one_line_error(cli("scan", small_config(tmp_path, extra="[map]\nspacing_mm = 0.0001\n", name="m.toml"),
@@ -422,18 +432,22 @@ def test_sizes_are_checked_before_anything_is_allocated(tmp_path):
     assert "[map] spacing_mm" in line and "pixels" in line and not (tmp_path / "m.h5").exists()
     out = tmp_path / "s.h5"
     assert cli("scan", small_config(tmp_path, name="s.toml"), "-o", out, "--no-plot").returncode == 0
-    assert "over the limit" in one_line_error(cli("map", out, "--spacing-mm", "1e-5"))
-    assert time.monotonic() - t0 < 60                  # no attempt to allocate gigabytes
+    r = {}
+    peak = _peak_mib(lambda: r.update(map=cli("map", out, "--spacing-mm", "1e-5")))
+    assert "over the limit" in one_line_error(r["map"])
+    assert peak < 64            # refused before anything the size of the map (80 GB of pixels) is allocated
 
 
 def test_a_dry_run_of_the_largest_grid_is_quick(tmp_path):
     cfg = small_config(tmp_path, extra="[scan]\nx_mm = [0.0, 99.9]\ny_mm = [0.0, 99.9]\nstep_mm = 0.1\n"
                                        "[stage]\nlimits_mm = [[-5.0, 120.0], [-5.0, 120.0], [-20.0, 30.0]]\n"
                                        "[map]\nspacing_mm = 0.1\n")
-    t0 = time.monotonic()
-    r = cli("scan", cfg, "--dry-run")
-    assert r.returncode == 0 and "Plan: 1000000 points" in r.stdout
-    assert time.monotonic() - t0 < 15    # (a second of work; the rest is starting Python)
+    r = {}
+    peak = _peak_mib(lambda: r.update(dry=cli("scan", cfg, "--dry-run")))
+    assert r["dry"].returncode == 0 and "Plan: 1000000 points" in r["dry"].stdout
+    # the plan's arrays (a few floats a point), not a procedure object per point; the time
+    # it takes is benchmarks/scan's
+    assert peak < 400, peak
 
 
 def test_resuming_a_complete_file_moves_nothing_and_changed_detect_is_recorded(tmp_path):

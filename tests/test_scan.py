@@ -267,15 +267,21 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
         p.wait()
 
 
-def test_row_times_count_from_the_file_start_across_resume(tmp_path):
+def test_row_times_count_from_the_file_start_across_resume(tmp_path, monkeypatch):
+    from palpation import run
     faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="a.toml")
     out = tmp_path / "t.h5"
     assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1
-    time.sleep(1.2)
+    first = maps.read_samples(out).done
+    # the resume an hour later: the clock it reads the file's age with, injected
+    since = run._seconds_since
+    monkeypatch.setattr(run, "_seconds_since", lambda iso: since(iso) + 3600.0)
     assert cli("scan", small_config(tmp_path, name="b.toml"), "-o", out, "--resume", "--no-plot").returncode == 0
     s = maps.read_samples(out)
+    assert 0 < first.sum() < len(first) and s.done.all()
+    assert np.all(s.time[first] < 600) and np.all(s.time[~first] >= 3600)     # the hour between runs shows
     t = s.time[np.argsort(s.index)]
-    assert np.all(np.diff(t) >= 0) and t[-1] - t[0] >= 1.0     # the pause between runs shows
+    assert np.all(np.diff(t) >= 0)
 
 
 def test_a_config_without_inclusions_round_trips_without_them():
