@@ -485,6 +485,7 @@ def test_small_things(tmp_path):
         assert needle in one_line_error(cli("scan", small_config(tmp_path, extra=extra, name="x.toml"), "--dry-run"))
 
 
+@pytest.mark.heavy
 def test_byte_flips_in_the_metadata_never_crash_or_raise_internal_errors(tmp_path):
     """40 single-byte flips (seeded) in the HDF5 metadata of a small scan file with a map
     and detections: every read by info, detect and show either succeeds or is one line

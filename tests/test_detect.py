@@ -274,6 +274,7 @@ def test_detect_config_and_flag_errors_are_one_line(scanned, tmp_path):
     assert d["inclusions"] == [] and d["parameters"]["min_diameter_mm"] == 15.0
 
 
+@pytest.mark.heavy
 def test_a_ball_on_a_wide_field_is_fitted_where_its_peak_is(tmp_path):
     # a 74 x 30 mm field scanned on the simulated rig: the ball's watershed segment spreads
     # over the silicone's own structure, whose excess pulled a whole-segment centroid (the

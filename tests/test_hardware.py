@@ -113,7 +113,9 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     r = cli("scan", cfg, "-o", out, "--no-plot", timeout=300)
     assert r.returncode == 0, r.stderr
     s = maps.read_samples(out)
-    assert s.done.all() and s.usable.all() and len(s.x) == 20
+    why = {(float(x), float(y)): [n for b, n in maps.scanfile.FLAG_NAMES.items() if f & b]
+           for x, y, f, ok in zip(s.x, s.y, s.flags, s.usable) if not ok}
+    assert s.done.all() and not why and len(s.x) == 20, why
     # the map over the small ball: stiffer at its centre (12, 10) than at the corner
     k = dict(zip(zip(s.x, s.y), s.stiffness))
     assert k[(12.0, 10.0)] > 3 * k[(10.0, 8.0)]
@@ -140,6 +142,7 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     assert grbl.rx.count(b"\x85") >= 20
 
 
+@pytest.mark.heavy
 def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path):
     """The real-protocol drivers against fakes whose status reports are 2 % garbled and
     1 % lost: the scan completes in one run with every point, near the true stiffness."""
