@@ -6,7 +6,6 @@ Phantoms here use seeds 0-99 and hand-placed balls; the detector was tuned and i
 model calibrated on seeds 1000-1099 (benchmarks.calibrate_bump)."""
 import copy
 import json
-import os
 
 import h5py
 import numpy as np
@@ -274,20 +273,20 @@ def test_detect_config_and_flag_errors_are_one_line(scanned, tmp_path):
     assert d["inclusions"] == [] and d["parameters"]["min_diameter_mm"] == 15.0
 
 
-@pytest.mark.heavy
-def test_a_ball_on_a_wide_field_is_fitted_where_its_peak_is(tmp_path):
-    # a 74 x 30 mm field scanned on the simulated rig: the ball's watershed segment spreads
-    # over the silicone's own structure, whose excess pulled a whole-segment centroid (the
-    # fit's start) 5 mm off the ball, beyond the fit's reach, and the ball was missed; the
-    # fit starts within the template's radius of the peak now
+def test_a_ball_on_a_wide_field_is_fitted_where_its_peak_is():
+    # a 74 x 30 mm field scanned on the simulated rig (its samples stored, see
+    # tests/data/README.md): the ball's watershed segment spreads over the silicone's own
+    # structure, whose excess pulled a whole-segment centroid (the fit's start) off the
+    # ball (5 mm on the scan that found it, 0.64 mm on these samples), and the ball was
+    # missed or misplaced; the fit starts within the template's radius of the peak now
+    from pathlib import Path
+
     from palpation import config
-    from palpation.run import run_scan
-    ball = [Inclusion((43.01, 14.75), 6.7, 1.23)]
-    cfg = config.defaults().updated(sim={"seed": 3102}, sim_phantom={"size_mm": [74.0, 30.0, 15.0]}, inclusions=ball,
-                                    scan={"x_mm": [0.0, 74.0], "y_mm": [0.0, 30.0]}, detect={"min_diameter_mm": 4.5})
-    with open(os.devnull, "w") as null:
-        res = run_scan(cfg, tmp_path / "wide.h5", save_picture=False, progress_stream=null)
-    sc = maps.score(res.inclusions, truth(ball))
+    d = np.load(Path(__file__).parent / "data" / "wide_field_seed3102.npz")
+    params = config.defaults().updated(detect={"min_diameter_mm": 4.5}).detect.params()
+    m = maps.build_map(d["x"], d["y"], d["stiffness"], spacing_mm=0.1, step_mm=1.0)
+    found = maps.detect_inclusions(m, params, samples=(d["x"], d["y"], d["stiffness"]))
+    sc = maps.score(found, truth([Inclusion((43.01, 14.75), 6.7, 1.23)]))
     assert sc["recall"] == 1.0 and sc["precision"] == 1.0, sc
     assert sc["matches"][0]["center_error_mm"] < 0.3
 
