@@ -66,7 +66,8 @@ def _hms(s: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label: str = "", cpu: int | None = -1) -> dict:
+def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label: str = "", cpu: int | None = -1,
+            log_dir: Path | None = None) -> dict:
     """One scan on the firmware: returns its figures."""
     from palpation import config
     from palpation.run import price
@@ -95,8 +96,13 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
             setter = threading.Thread(target=set_override, daemon=True)
             setter.start()
         t0, c0, started = time.monotonic(), sim.sim_time, time.strftime("%H:%M:%S")
-        r = subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg_path), "-o", str(out), "--no-plot"],
-                           capture_output=True, text=True, preexec_fn=_host_priority)
+        argv = [sys.executable, "-m", "palpation", "scan", str(cfg_path), "-o", str(out), "--no-plot"]
+        if log_dir is not None:   # every device exchange, timestamped, in a file of its own
+            argv.append("--debug")
+        r = subprocess.run(argv, capture_output=True, text=True, preexec_fn=_host_priority)
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            (log_dir / f"firmware{label}.log").write_text(r.stderr)
         wall = time.monotonic() - t0
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         clock = (sim.sim_time - c0) / wall if wall > 0 else float("nan")
@@ -138,6 +144,7 @@ def main(quick: bool = False, argv=None) -> bool:
     ap.add_argument("--override", type=int, nargs="*", default=[100], help="feed overrides, %% (default 100)")
     ap.add_argument("--beside-tests", action="store_true", help="run the test suite alongside")
     ap.add_argument("--cpu", type=int, default=-1, help="the core the firmware runs on (default the last)")
+    ap.add_argument("--log", type=Path, help="run the scans with --debug and keep each one's log in this folder")
     ap.add_argument("--harness-nice", type=int, default=-5,
                     help="the firmware's and the LC3 fake's nice value (default -5; the scan and suite run at 0)")
     args = ap.parse_args([] if argv is None else argv)
@@ -163,7 +170,7 @@ def main(quick: bool = False, argv=None) -> bool:
         with tempfile.TemporaryDirectory(prefix="bench-firmware-") as tmp:
             for ov in args.override:
                 for k in range(args.runs):
-                    f = one_run(exe, Path(tmp), override=ov, label=f"-{ov}-{k}", cpu=args.cpu)
+                    f = one_run(exe, Path(tmp), override=ov, label=f"-{ov}-{k}", cpu=args.cpu, log_dir=args.log)
                     cond = f"{'beside the test suite' if args.beside_tests else 'no load added'}, override {ov} %"
                     print(f"  run {k + 1} ({cond}): {f['done']}/{f['points']} points ({f['usable']} usable), "
                           f"started {f['started']}, "
