@@ -13,6 +13,15 @@ The three hyperparameters (a, l, sigma_n) maximise the log marginal likelihood
 (Rasmussen & Williams 2006, eq. 2.30; its gradient eq. 5.9, exact here); the map is
 the posterior mean on a regular grid (eq. 2.25), its standard deviation beside it
 (eq. 2.26), masked outside the probed area: the points' convex hull grown by a margin.
+
+Up to ``EXACT_POINTS`` points the posterior is exact (an n x n Cholesky factor, O(n^3)).
+Beyond, it is local: the map is cut into square tiles about two point spacings wide, and
+each tile's pixels are predicted from the ``neighbours`` points nearest the tile's centre
+alone (kriging in a moving neighbourhood). Dense points screen the far ones off, so
+the nearest few tens carry almost all the weight (Stein's screening effect); a tile's
+solve costs O(k^3) whatever n is, and the map costs O(n k^3) time and O(k^2) memory per
+tile in a batch. Leave-one-out residuals are local the same way (each point from its
+nearest others). ``benchmarks/scattered`` measures both against the exact posterior.
 """
 from __future__ import annotations
 
@@ -23,8 +32,16 @@ import numpy as np
 from .robust import robust_sigma
 from .stiffness import StiffnessMap, _available_memory, _axis
 
-#: the largest number of points a map is built from (an n x n Cholesky factor)
-MAX_POINTS = 6000
+#: the most points whose posterior is exact (an n x n Cholesky factor); beyond, local
+EXACT_POINTS = 2000
+#: points each tile of a local posterior is predicted from
+NEIGHBOURS = 256
+#: points each leave-one-out residual of a local posterior is predicted from
+LOO_NEIGHBOURS = 32
+#: tiles solved at once by the local posterior, at most
+_TILE_BATCH = 512
+#: numbers a batch of tiles' largest matrix holds, at most (16 MB)
+_BATCH_ELEMENTS = 2_000_000
 #: points used to choose the hyperparameters (a deterministic, evenly spread subset beyond it)
 FIT_POINTS = 400
 
@@ -60,6 +77,12 @@ def matern52(r, length_mm: float):
 def _dist(a, b):
     from scipy.spatial.distance import cdist
     return cdist(a, b)
+
+
+def _batched_dist(A, B):
+    """Distances between the points of A (..., p, 2) and B (..., q, 2): (..., p, q), mm
+    (one hypot, not a norm's reduction over a (..., p, q, 2) array)."""
+    return np.hypot(A[..., :, None, 0] - B[..., None, :, 0], A[..., :, None, 1] - B[..., None, :, 1])
 
 
 def log_marginal_likelihood(log_theta, X, y, *, R=None):
@@ -231,6 +254,123 @@ def loo_residuals(hyper: GPHyper, X, y) -> np.ndarray:
     return (Kinv @ (np.asarray(y, float) - hyper.mean)) / np.diag(Kinv)
 
 
+def tile_side(X, neighbours: int = NEIGHBOURS) -> float:
+    """The side of a local posterior's tiles, mm: a square holding about 1/8 of the
+    ``neighbours`` points at the points' mean density (their convex hull's area over n),
+    so that the nearest points to a tile's centre surround its every pixel."""
+    from scipy.spatial import ConvexHull, QhullError
+    try:
+        area = ConvexHull(X).volume
+    except QhullError:
+        area = 0.0
+    if not area > 0:   # points on a line: their length times the spacing along it
+        area = float(np.ptp(X, axis=0).max()) * max(nearest_spacing(X), 1e-3)
+    return float(np.sqrt(neighbours / 8.0 * area / len(X)))
+
+
+def local_posterior(hyper: GPHyper, X, y, Xstar, *, neighbours: int = NEIGHBOURS, tile_mm: float | None = None,
+                    std: bool = True):
+    """The posterior mean (and standard deviation) at ``Xstar`` (m, 2) mm given ``y`` at
+    ``X`` (n, 2) mm, each tile of ``tile_mm`` (default ``tile_side``) predicted from the
+    ``neighbours`` points nearest its centre: eqs. 2.25-2.26 of Rasmussen & Williams on
+    that subset. Equal to ``posterior`` when ``neighbours`` >= n.
+
+    Returns
+    -------
+    mean, sd : ndarray, shape (m,)
+        In the values' units; sd is None when ``std`` is False.
+    """
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    Xstar = np.asarray(Xstar, float).reshape(-1, 2)
+    k = int(min(neighbours, len(X)))
+    if k < 1:
+        raise ValueError(f"neighbours must be at least 1, got {neighbours}")
+    t = tile_side(X, k) if tile_mm is None else float(tile_mm)
+    if not (np.isfinite(t) and t > 0):
+        t = 1.0
+    if len(Xstar) == 0:
+        return np.empty(0), (np.empty(0) if std else None)
+    with _one_blas_thread():
+        return _tiles(hyper, X, y, Xstar, k, t, std)
+
+
+def _one_blas_thread():
+    """BLAS on one thread: thousands of small factorisations lose tens of times their
+    time to the threads' start and sync (more on a loaded machine)."""
+    from threadpoolctl import threadpool_limits
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _tiles(hyper, X, y, Xstar, k, t, std):
+    from scipy.spatial import cKDTree
+
+    a2, sn2, l = hyper.amplitude ** 2, hyper.noise ** 2, hyper.length_mm
+    mean = np.empty(len(Xstar))
+    sd = np.empty(len(Xstar)) if std else None
+    # tiles: the prediction points grouped by the square they fall in
+    cell = np.floor((Xstar - Xstar.min(axis=0)) / t).astype(np.int64)
+    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
+    bounds = np.r_[starts, len(order)]
+    centres = np.array([Xstar[order[bounds[j]:bounds[j + 1]]].mean(axis=0) for j in range(len(starts))])
+    _, nbr = cKDTree(X).query(centres, k=k)
+    nbr = np.asarray(nbr).reshape(len(starts), k)
+    eye = np.eye(k)
+    # tiles per batch: their (k, pixels) matrices within about 16 MB
+    batch = int(max(1, min(_TILE_BATCH, _BATCH_ELEMENTS // (k * (int(np.diff(bounds).max()) + k + 1)))))
+    for b0 in range(0, len(starts), batch):
+        tiles = range(b0, min(b0 + batch, len(starts)))
+        idx = nbr[b0:b0 + len(tiles)]                                    # (T, k)
+        P = X[idx]                                                       # (T, k, 2)
+        K = a2 * matern52(_batched_dist(P, P), l) + sn2 * eye
+        width = max(bounds[j + 1] - bounds[j] for j in tiles)
+        Q = np.zeros((len(tiles), width, 2))    # a tile's pixels, padded to the batch's widest
+        for r, j in enumerate(tiles):
+            pts = order[bounds[j]:bounds[j + 1]]
+            Q[r, :len(pts)] = Xstar[pts]
+        Ks = a2 * matern52(_batched_dist(P, Q), l)                       # (T, k, w)
+        res = (y[idx] - hyper.mean)[:, :, None]
+        sol = np.linalg.solve(K, np.concatenate([res, Ks], axis=2) if std else res)   # alpha (, K^-1 Ks)
+        m_t = hyper.mean + np.einsum("tkw,tk->tw", Ks, sol[:, :, 0])
+        if std:
+            v_t = np.sqrt(np.maximum(a2 - np.einsum("tkw,tkw->tw", Ks, sol[:, :, 1:]), 0.0))
+        for r, j in enumerate(tiles):
+            pts = order[bounds[j]:bounds[j + 1]]
+            mean[pts] = m_t[r, :len(pts)]
+            if std:
+                sd[pts] = v_t[r, :len(pts)]
+    return mean, sd
+
+
+def local_loo_residuals(hyper: GPHyper, X, y, *, neighbours: int = LOO_NEIGHBOURS) -> np.ndarray:
+    """Leave-one-out residuals y_i - E[y_i | its ``neighbours`` nearest others] (the local
+    form of Rasmussen & Williams eq. 5.12), r = y - mu."""
+    from scipy.spatial import cKDTree
+
+    X = np.asarray(X, float)
+    r = np.asarray(y, float) - hyper.mean
+    k = int(min(neighbours, len(X) - 1))
+    _, nbr = cKDTree(X).query(X, k=k + 1)
+    nbr = np.asarray(nbr).reshape(len(X), k + 1)[:, 1:]     # itself first (distance 0), left out
+    a2, sn2, l = hyper.amplitude ** 2, hyper.noise ** 2, hyper.length_mm
+    out = np.empty(len(X))
+    eye = np.eye(k)
+    with _one_blas_thread():
+        _loo_batches(X, r, nbr, a2, sn2, l, eye, out)
+    return out
+
+
+def _loo_batches(X, r, nbr, a2, sn2, l, eye, out):
+    for i in range(0, len(X), 4 * _TILE_BATCH):
+        idx = nbr[i:i + 4 * _TILE_BATCH]
+        P = X[idx]
+        K = a2 * matern52(_batched_dist(P, P), l) + sn2 * eye
+        ks = a2 * matern52(_batched_dist(X[i:i + len(idx), None, :], P)[:, 0, :], l)   # (c, k)
+        out[i:i + len(idx)] = r[i:i + len(idx)] - np.einsum("ck,ck->c", ks, np.linalg.solve(K, r[idx][:, :, None])[:, :, 0])
+
+
 def _coarse_std(hyper, X, y, gx, gy, h):
     """The posterior standard deviation on a grid of half the point spacing (it varies on
     that scale, not the map's), interpolated linearly: (m, 2) points -> (m,)."""
@@ -315,8 +455,7 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     Raises
     ------
     ValueError
-        Bad inputs, fewer than 4 usable points, more than MAX_POINTS, or a map too
-        large for the memory.
+        Bad inputs, fewer than 4 usable points, or a map too large for the memory.
     """
     x = np.asarray(x, float).ravel()
     y = np.asarray(y, float).ravel()
@@ -330,9 +469,6 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(v)
     if ok.sum() < 4:
         raise ValueError(f"need at least 4 usable points for a map, got {int(ok.sum())}")
-    if ok.sum() > MAX_POINTS:
-        raise ValueError(f"{int(ok.sum())} points are more than the {MAX_POINTS} a scattered map is built from; "
-                         "thin the records")
     X = np.column_stack([x[ok], y[ok]])
     vals = v[ok]
     h = nearest_spacing(X)
@@ -343,7 +479,8 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     else:
         gx, gy = (np.asarray(g, float) for g in grid)
     px = len(gx) * len(gy)
-    need = px * 8 * 6 + len(X) ** 2 * 8 * 4
+    exact = len(X) <= EXACT_POINTS
+    need = px * 8 * 6 + (len(X) ** 2 * 8 * 4 if exact else len(X) * 8 * (LOO_NEIGHBOURS + 8) + 3 * 8 * _BATCH_ELEMENTS)
     if need > 0.5 * _available_memory():
         raise ValueError(f"a {len(gx)} x {len(gy)} map at {spacing_mm:g} mm (a probed area of {np.ptp(X[:, 0]):.4g} x "
                          f"{np.ptp(X[:, 1]):.4g} mm) needs {need / 2**30:.1f} GiB, more than half the memory available; "
@@ -363,16 +500,23 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
         if std:
             S[inside] = 0.0
         resid = vals - hyper.mean
-    else:
+    elif exact:
         M[inside] = posterior(hyper, X, vals, P, std=False)[0]
         if std:
             S[inside] = _coarse_std(hyper, X, vals, gx, gy, h)(P)
         resid = loo_residuals(hyper, X, vals)
+    else:
+        M[inside], sd = local_posterior(hyper, X, vals, P, std=std)
+        if std:
+            S[inside] = sd
+        resid = local_loo_residuals(hyper, X, vals)
     # the samples' noise about the map, as a detector sees it: the robust spread of the
     # leave-one-out residuals (the silicone's own texture included, as on a lattice scan)
     sample_noise = float(robust_sigma(resid))
     meta = dict(metadata or {})
-    meta.update(method="Gaussian-process posterior mean (Matern 5/2, constant mean, ML hyperparameters)",
+    how = "exact" if exact else f"local: each {2 * h:.3g} mm tile from its {min(NEIGHBOURS, len(X))} nearest points"
+    meta.update(method=f"Gaussian-process posterior mean (Matern 5/2, constant mean, ML hyperparameters; {how})",
+                gp_posterior="exact" if exact else "local", gp_neighbours=len(X) if exact else min(NEIGHBOURS, len(X)),
                 gp_mean=hyper.mean, gp_amplitude=hyper.amplitude, gp_length_mm=hyper.length_mm,
                 gp_noise=hyper.noise, sample_noise=sample_noise, gp_log_likelihood=hyper.log_likelihood,
                 samples_used=int(len(X)), point_spacing_mm=h, margin_mm=margin, lattice_step_mm=float(lattice_step_mm),

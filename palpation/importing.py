@@ -73,10 +73,6 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     if pts.usable.sum() < 4:
         raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4): "
                        + probing.diagnose(pts, min_contact_steps))
-    from maps.scattered import MAX_POINTS
-    if pts.usable.sum() > MAX_POINTS:
-        raise BadInput(f"{src}: {int(pts.usable.sum())} points give a stiffness, more than the {MAX_POINTS} a map of "
-                       "scattered points is built from; thin the records (every other point, or a region at a time)")
     with _sigterm_as_exception() as term, _writing(out, "palpation import"):
         try:
             _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))

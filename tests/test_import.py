@@ -412,3 +412,47 @@ def test_what_is_wrong_is_named_for_what_it_is(tmp_path):
     (tmp_path / "s.csv").write_text("\n".join(still) + "\n")
     assert "every depth is 0" in one_line_error(cli("import", "probing", tmp_path / "s.csv", "-o", tmp_path / "s.h5"))
     assert "is a directory; give the path of the CSV" in one_line_error(cli("export", tmp_path / "q.csv", "-o", tmp_path))
+
+
+def _field_points(rng, n):
+    X = rng.uniform([0.0, 0.0], [20.0, 16.0], (n, 2))
+    y = 0.2 + 0.3 * np.exp(-((X[:, 0] - 10) ** 2 + (X[:, 1] - 8) ** 2) / 8.0) + rng.normal(0, 0.01, n)
+    return X, y
+
+
+def test_the_local_posterior_is_the_exact_one_with_every_point_and_close_with_its_neighbours(rng):
+    from maps.scattered import GPHyper, local_loo_residuals, local_posterior
+    X, y = _field_points(rng, 700)
+    hyper = GPHyper(0.2, 0.1, 3.5, 0.01, float("nan"))
+    G = np.column_stack([a.ravel() for a in np.meshgrid(np.arange(0.5, 19.5, 0.25), np.arange(0.5, 15.5, 0.25))])
+    m0, s0 = posterior(hyper, X, y, G)
+    m1, s1 = local_posterior(hyper, X, y, G, neighbours=len(X))      # every point: eqs. 2.25-2.26 themselves
+    np.testing.assert_allclose(m1, m0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s1, s0, rtol=1e-6)
+    np.testing.assert_allclose(local_loo_residuals(hyper, X, y, neighbours=len(X) - 1), loo_residuals(hyper, X, y),
+                               rtol=0, atol=1e-9)
+    m2, s2 = local_posterior(hyper, X, y, G)                         # the default neighbourhood: a third of them
+    assert np.max(np.abs(m2 - m0)) < 0.2 * hyper.noise and np.max(np.abs(s2 / s0 - 1)) < 0.03
+    few, _ = local_posterior(hyper, X, y, G, neighbours=32)
+    assert np.max(np.abs(few - m0)) > np.max(np.abs(m2 - m0))        # fewer neighbours, further off
+
+
+def test_a_map_of_more_points_than_the_exact_posterior_takes_is_local_and_bounded(rng):
+    import tracemalloc
+
+    from maps.scattered import EXACT_POINTS
+    X, y = _field_points(rng, EXACT_POINTS + 2000)
+    tracemalloc.start()
+    try:
+        m = build_scattered_map(X[:, 0], X[:, 1], y, spacing_mm=0.2)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert m.metadata["gp_posterior"] == "local" and "nearest points" in m.metadata["method"]
+    assert peak < len(X) ** 2 * 8       # less than one n x n matrix (128 MB; the exact posterior makes four)
+    std = m.metadata["std"]
+    inside = np.isfinite(m.stiffness)
+    assert inside.mean() > 0.8 and np.all(np.isfinite(std[inside])) and np.all(std[inside] > 0)
+    # the ball is where it was put, as high as it was made
+    j = np.unravel_index(np.nanargmax(m.stiffness), m.stiffness.shape)
+    assert abs(m.x[j[1]] - 10) < 0.5 and abs(m.y[j[0]] - 8) < 0.5 and abs(np.nanmax(m.stiffness) - 0.5) < 0.02
