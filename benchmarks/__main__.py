@@ -9,7 +9,8 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ["estimator", "scan", "surface", "maps", "detection", "calibration", "integrity", "importing", "adaptive", "firmware"]
+ALL = ["estimator", "scan", "surface", "maps", "scattered", "detection", "calibration", "integrity", "importing", "adaptive",
+       "firmware"]
 
 
 def main(argv=None) -> int:

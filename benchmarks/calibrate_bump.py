@@ -22,7 +22,7 @@ import numpy as np
 
 import maps
 from maps import bump
-from maps.detect import DetectParams, Trend, _lattice_from_samples, detect_inclusions
+from maps.detect import DetectParams, Trend, lattice_from_samples, detect_inclusions
 from maps.stiffness import noise_sigma
 
 from ._sim import CALIBRATION_SEEDS, random_layout, scan, usable
@@ -38,7 +38,7 @@ def layout(seed):
 
 def true_background(x, y, k, balls, trend_mm):
     """Trend fitted outside the true balls (+1.5 mm) and the noise there."""
-    xs, ys, Z, _ = _lattice_from_samples(x, y, k, 1.0)
+    xs, ys, Z, _ = lattice_from_samples(x, y, k, 1.0)
     X, Y = np.meshgrid(xs, ys)
     out = np.zeros(Z.shape, bool)
     for x0, y0, d, _ in balls:

@@ -39,6 +39,8 @@ import threading
 import time
 from pathlib import Path
 
+from palpation.jobs import hms
+
 from ._common import report
 
 REGION = ((1.0, 23.0), (3.0, 17.0))
@@ -59,11 +61,6 @@ def _raise_harness_priority(nice: int) -> str:
     except (OSError, AttributeError) as exc:
         return f"harness at the host's priority (nice {nice} not permitted: {exc})"
     return f"harness at nice {os.getpriority(os.PRIO_PROCESS, 0)}, the scan and the suite at 0"
-
-
-def _hms(s: float) -> str:
-    s = int(round(s))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label: str = "", cpu: int | None = -1,
@@ -174,7 +171,7 @@ def main(quick: bool = False, argv=None) -> bool:
                     cond = f"{'beside the test suite' if args.beside_tests else 'no load added'}, override {ov} %"
                     print(f"  run {k + 1} ({cond}): {f['done']}/{f['points']} points ({f['usable']} usable), "
                           f"started {f['started']}, "
-                          f"exit {f['rc']}, {_hms(f['wall_s'])} against {_hms(f['predicted_s'])} predicted; "
+                          f"exit {f['rc']}, {hms(f['wall_s'])} against {hms(f['predicted_s'])} predicted; "
                           f"firmware clock {f['clock']:.2f} of real time; load average {f['load']:.1f} at the end")
                     if f["rc"]:
                         print(f"    error: {' '.join(f['error'])}")
@@ -182,7 +179,7 @@ def main(quick: bool = False, argv=None) -> bool:
                         print(f"    {dev}: {t}")
                     ok &= report(f"run {k + 1} points finished", f"{f['done']}/{f['points']}", f"{f['points']} planned",
                                  f["done"] / f["points"], "all, in one run", f["rc"] == 0 and f["done"] == f["points"])
-                    ok &= report(f"run {k + 1} duration", _hms(f["wall_s"]), _hms(f["predicted_s"]) + " dry run",
+                    ok &= report(f"run {k + 1} duration", hms(f["wall_s"]), hms(f["predicted_s"]) + " dry run",
                                  f["wall_s"] / f["predicted_s"], "(figure)", True)
                     ok &= report(f"run {k + 1} largest true contact force", f"{f['max_force_n']:.2f} N",
                                  f"limit {f['limit_n']:g} N", f["max_force_n"] / f["limit_n"], "<= limit",

@@ -14,7 +14,8 @@ from ._checks import as_last_dim, positive
 from .params import BETA, THETA_0, RobotParams
 
 
-def _split_psi(psi):
+def split_psi(psi):
+    """``psi`` (..., 2) checked, and its two columns: (psi, theta_L, delta), rad."""
     psi = as_last_dim(psi, "psi", 2)
     return psi, psi[..., 0], psi[..., 1]
 
@@ -47,7 +48,7 @@ def jacobian_x_psi(psi, length_mm):
     theta_L - theta_0 and with 1 - sin(theta_L) = 2 sin^2((theta_L - theta_0)/2), so
     they stay accurate to rounding, not merely finite, as theta_L -> pi/2.
     """
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     return _stack(_core.jx_components(tl, d, positive(length_mm, "length_mm")))
 
 
@@ -58,13 +59,13 @@ def jacobian_q_psi(psi, params: RobotParams):
     -r (kappa theta_L - theta_c - theta_0) sin(delta_i). The printed eq (34) lacks the
     factor r in column 0; this is the derivative of eq (33) itself.
     """
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     return _stack(_core.jq_components(tl, d, params))
 
 
 def joint_values(psi, params: RobotParams):
     """Joint values q_i = L_i - L, eq (33) (eq (1) when kappa = 1, theta_c = 0), mm, shape (..., 3)."""
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     q = _core.joint_components(tl, d, params)
     return np.stack(np.broadcast_arrays(*q), axis=-1)
 
@@ -108,7 +109,7 @@ def configuration(q, params: RobotParams, *, atol_mm: float = 1e-9):
 
 def tip_position(psi, length_mm):
     """End-disk centre in BDS, eqs (39)-(40), mm, shape (..., 3)."""
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     L = positive(length_mm, "length_mm")
     e = tl - THETA_0
     _, _, c, se, _ = _core.arc_terms(e)

@@ -5,7 +5,7 @@ import numpy as np
 
 from . import _core
 from ._checks import as_last_dim
-from .kinematics import _split_psi
+from .kinematics import split_psi
 from .params import RobotParams
 
 
@@ -14,7 +14,7 @@ def elastic_energy(psi, params: RobotParams):
 
     E = (theta_L - theta_0)^2 (E_p I_p / (2L) + sum_i E_s I_s / (2 L_i)).
     """
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     energy, _ = _core.energy_and_gradient(tl, d, params, gradient=False)
     return np.asarray(energy)
 
@@ -25,7 +25,7 @@ def energy_gradient(psi, params: RobotParams):
     The delta component is differentiated from the energy; the printed eq (35) carries
     one factor (theta_L - theta_0) too many (see ``estimator._core.energy_and_gradient``).
     """
-    _, tl, d = _split_psi(psi)
+    _, tl, d = split_psi(psi)
     _, grad = _core.energy_and_gradient(tl, d, params)
     return np.stack(np.broadcast_arrays(*grad), axis=-1)
 
@@ -48,7 +48,7 @@ def actuation_forces(psi, wrench, params: RobotParams, *, rcond: float = 1e-12):
     ndarray, shape (..., 3)
         tau in N, with no homogeneous (common-mode) component: sum(tau) = 0.
     """
-    psi, tl, d = _split_psi(psi)
+    psi, tl, d = split_psi(psi)
     w = as_last_dim(wrench, "wrench", 6)
     w = [w[..., j] for j in range(6)]
     jx = _core.jx_components(tl, d, params.length_mm)

@@ -215,7 +215,7 @@ class Background:
         return self.trend(x, y) * (1 + c)
 
 
-def _clipped_median(v, rounds=10) -> float:
+def clipped_median(v, rounds=10) -> float:
     """The tissue's level: median of ``v`` after iterative clipping, CLIP_SIGMA above and
     LOW_CLIP_SIGMA below (robust sigma), so that a field a third covered by inclusions
     does not lift it (sigma-clipped statistics, as photutils estimates a background)."""
@@ -310,7 +310,10 @@ class DetectionResult:
 
 # -- the lattice ---------------------------------------------------------------------
 
-def _lattice_from_samples(x, y, k, step):
+def lattice_from_samples(x, y, k, step):
+    """Samples (n,) on a lattice of ``step`` mm (default their own) as a field: its x
+    (nx,) and y (ny,) mm, the mean stiffness per node (ny, nx) N/mm (NaN where none)
+    and the step, mm."""
     x = np.asarray(x, float).ravel()
     y = np.asarray(y, float).ravel()
     k = np.asarray(k, float).ravel()
@@ -321,8 +324,8 @@ def _lattice_from_samples(x, y, k, step):
         raise ValueError(f"samples: need at least 9 usable samples, got {int(ok.sum())}")
     x, y, k = x[ok], y[ok], k[ok]
     if step is None:
-        from .stiffness import _lattice_step
-        step = min(_lattice_step(x), _lattice_step(y))
+        from .stiffness import lattice_step
+        step = min(lattice_step(x), lattice_step(y))
     x0, y0 = x.min(), y.min()
     ix = np.rint((x - x0) / step).astype(int)
     iy = np.rint((y - y0) / step).astype(int)
@@ -546,7 +549,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     if samples is not None:
         if len(samples) != 3:
             raise ValueError("samples must be (x, y, stiffness)")
-        xs, ys, Z, h = _lattice_from_samples(*samples, m.metadata.get("lattice_step_mm"))
+        xs, ys, Z, h = lattice_from_samples(*samples, m.metadata.get("lattice_step_mm"))
         sigma0 = None
     else:
         xs, ys, Z, h = _lattice_from_map(m)
@@ -611,7 +614,7 @@ def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams,
     from scipy import ndimage
     from skimage.filters import apply_hysteresis_threshold
 
-    trend = Trend(np.array([[_clipped_median(Z[valid])]]), box)
+    trend = Trend(np.array([[clipped_median(Z[valid])]]), box)
     background = Background(trend, xs, ys, np.zeros(Z.shape))
     mask = np.zeros(Z.shape, bool) if extra is None else extra.copy()
     r = max(1, int(round(MASK_DILATE_MM / h)))
@@ -829,5 +832,6 @@ def score(found, truth: list[dict], *, match_mm: float | None = None, region=Non
 
 # -- the scan file -------------------------------------------------------------------
 
-_FIELDS = {"diameter_mm": "mm", "peak_n_per_mm": "N/mm", "contrast": None, "area_mm2": "mm^2", "snr": None,
-           "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm"}
+#: the fields stored per detected inclusion, and their units (None: a pure number)
+DETECTION_FIELDS = {"diameter_mm": "mm", "peak_n_per_mm": "N/mm", "contrast": None, "area_mm2": "mm^2", "snr": None,
+                    "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm"}

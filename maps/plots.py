@@ -52,13 +52,13 @@ def save_figure(fig, path, **kw):
     import os
     import tempfile
 
-    from .scanfile import _umask
+    from .scanfile import current_umask
     target = check_picture_path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120, **kw)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
@@ -129,12 +129,12 @@ def silicone_level(K) -> tuple[float, float]:
     """The plain tissue's level and spread in a map ``K`` (N/mm): the sigma-clipped median
     (what stands out, the inclusions, clipped off) and the robust sigma of what is left.
     The spread is the tissue's own variation on the map, noise and nonuniformity both."""
-    from .detect import _clipped_median
+    from .detect import clipped_median
     from .robust import robust_sigma
     v = np.asarray(K, float)[np.isfinite(K)]
     if len(v) < 4:
         return (float(np.median(v)) if len(v) else 0.0), 0.0
-    med = _clipped_median(v)
+    med = clipped_median(v)
     below = v[v <= med]   # the lower half holds no inclusion: its spread is the tissue's alone
     spread = float(robust_sigma(np.concatenate([below, 2 * med - below])))
     return med, spread

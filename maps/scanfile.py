@@ -286,7 +286,8 @@ def resolve(path) -> Path:
     return target
 
 
-def _umask() -> int:
+def current_umask() -> int:
+    """This process's umask, read without changing it (/proc; else set and restored)."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
@@ -363,7 +364,7 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
             except PermissionError:
                 pass
         else:
-            os.chmod(tmp, 0o666 & ~_umask())
+            os.chmod(tmp, 0o666 & ~current_umask())
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         held = _HELD.get(target)
@@ -438,7 +439,7 @@ class WriterLock:
             raise FileBusy(f"{self.target}: is already being written by this process")
         for _ in range(10):
             try:
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~current_umask())
             except OSError as exc:
                 raise ScanFileError(f"{self.target}: cannot write beside it ({self.lock_path}: "
                                     f"{exc.strerror}); write the scan file somewhere writable") from None
@@ -871,7 +872,7 @@ class Recorder:
                     break
                 os.write(fd, chunk)
                 off += len(chunk)
-            os.fchmod(fd, 0o666 & ~_umask())
+            os.fchmod(fd, 0o666 & ~current_umask())
             os.fsync(fd)
             os.link(tmp, dest)   # never over a file that appeared there meanwhile
             _fsync_dir(dest)
@@ -1027,8 +1028,8 @@ def _read_nxdata(f, path, group: str, signal: str):
 
 
 def _inclusion_fields():
-    from .detect import _FIELDS
-    return _FIELDS
+    from .detect import DETECTION_FIELDS
+    return DETECTION_FIELDS
 
 
 def write_inclusions(f, found, bg: float | None = None):

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .robust import robust_sigma
-from .stiffness import StiffnessMap, _available_memory, _axis
+from .stiffness import StiffnessMap, available_memory, grid_axis
 
 #: the most points whose posterior is exact (an n x n Cholesky factor); beyond, local
 EXACT_POINTS = 2000
@@ -377,8 +377,8 @@ def _coarse_std(hyper, X, y, gx, gy, h):
     from scipy.interpolate import RegularGridInterpolator
 
     step = max(float(gx[1] - gx[0]) if len(gx) > 1 else h, 0.5 * h)
-    cx = _axis(gx[0], gx[-1] + step * 0.999, step)
-    cy = _axis(gy[0], gy[-1] + step * 0.999, step)
+    cx = grid_axis(gx[0], gx[-1] + step * 0.999, step)
+    cy = grid_axis(gy[0], gy[-1] + step * 0.999, step)
     CX, CY = np.meshgrid(cx, cy)
     sd = posterior(hyper, X, y, np.column_stack([CX.ravel(), CY.ravel()]), std=True)[1].reshape(CX.shape)
     if len(cx) < 2 or len(cy) < 2:
@@ -474,14 +474,14 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     h = nearest_spacing(X)
     margin = 0.5 * h if margin_mm is None else float(margin_mm)
     if grid is None:
-        gx = _axis(X[:, 0].min() - margin, X[:, 0].max() + margin, spacing_mm)
-        gy = _axis(X[:, 1].min() - margin, X[:, 1].max() + margin, spacing_mm)
+        gx = grid_axis(X[:, 0].min() - margin, X[:, 0].max() + margin, spacing_mm)
+        gy = grid_axis(X[:, 1].min() - margin, X[:, 1].max() + margin, spacing_mm)
     else:
         gx, gy = (np.asarray(g, float) for g in grid)
     px = len(gx) * len(gy)
     exact = len(X) <= EXACT_POINTS
     need = px * 8 * 6 + (len(X) ** 2 * 8 * 4 if exact else len(X) * 8 * (LOO_NEIGHBOURS + 8) + 3 * 8 * _BATCH_ELEMENTS)
-    if need > 0.5 * _available_memory():
+    if need > 0.5 * available_memory():
         raise ValueError(f"a {len(gx)} x {len(gy)} map at {spacing_mm:g} mm (a probed area of {np.ptp(X[:, 0]):.4g} x "
                          f"{np.ptp(X[:, 1]):.4g} mm) needs {need / 2**30:.1f} GiB, more than half the memory available; "
                          "map a region at a time")

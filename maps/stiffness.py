@@ -50,7 +50,8 @@ class StiffnessMap:
         return float("nan")
 
 
-def _lattice_step(v):
+def lattice_step(v):
+    """The smallest spacing between distinct values of ``v`` (to 1 um), mm: a lattice's step."""
     u = np.unique(np.round(v, 6))
     d = np.diff(u)
     d = d[d > 1e-6]
@@ -74,7 +75,7 @@ MAX_MAP_PIXELS = 10 ** 8
 MAX_LATTICE_NODES = 10 ** 7
 
 
-def _available_memory() -> float:
+def available_memory() -> float:
     """Bytes of memory available to a new allocation (inf where the system does not say)."""
     try:
         with open("/proc/meminfo") as fh:
@@ -86,7 +87,8 @@ def _available_memory() -> float:
     return float("inf")
 
 
-def _axis(lo: float, hi: float, spacing: float) -> np.ndarray:
+def grid_axis(lo: float, hi: float, spacing: float) -> np.ndarray:
+    """Points from ``lo`` by ``spacing`` up to ``hi`` (within 1e-9 of a step), mm."""
     return lo + spacing * np.arange(int(np.floor((hi - lo) / spacing + 1e-9)) + 1)
 
 
@@ -107,7 +109,7 @@ def map_shape(x, y, spacing_mm: float, step_mm: float | None = None) -> tuple[in
                          f"pixels, over the limit of {MAX_MAP_PIXELS:,}: use a larger [map] spacing_mm "
                          f"(or palpation map --spacing-mm), e.g. {float(f'{fits:.2g}'):g}")
     need = 4 * 8 * pixels        # the map, its mask and the spline's evaluation
-    avail = _available_memory()
+    avail = available_memory()
     if need > 0.5 * avail:
         raise ValueError(f"a map of {nx} x {ny} pixels needs about {need / 2**30:.1f} GiB, more than half the "
                          f"{avail / 2**30:.1f} GiB this machine has free: use a larger [map] spacing_mm")
@@ -164,7 +166,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     if ok.sum() < 4:
         raise ValueError(f"need at least 4 usable samples for a map, got {int(ok.sum())}")
     xv, yv, kv = x[ok], y[ok], k[ok]
-    h = float(step_mm) if step_mm else min(_lattice_step(xv), _lattice_step(yv))
+    h = float(step_mm) if step_mm else min(lattice_step(xv), lattice_step(yv))
     if spacing_mm > h * (1 + 1e-9):
         raise ValueError(f"spacing_mm = {spacing_mm:g} is coarser than the samples' {h:g} mm step: the map would "
                          f"fall between measured points; use {h:g} mm or less")
@@ -202,7 +204,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     s = m * sigma ** 2 if smoothing is None else float(smoothing)
     kx, ky = min(3, nx - 1), min(3, ny - 1)
     spline, s = _smoothing_spline(ys, xs, Z, ky, kx, s)
-    xf, yf = _axis(x0, xs[-1], spacing_mm), _axis(y0, ys[-1], spacing_mm)
+    xf, yf = grid_axis(x0, xs[-1], spacing_mm), grid_axis(y0, ys[-1], spacing_mm)
     jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
     inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
     M = spline(yf, xf)
@@ -297,7 +299,7 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> Stiff
     sigma = float(robust_sigma(r) / np.sqrt(1.5)) if len(r) >= 8 else 0.0
     s = len(z) * sigma ** 2 if smoothing is None else float(smoothing)
     spline = UnivariateSpline(tz, z, k=3, s=s)
-    fine = _axis(grid[0], grid[-1], spacing_mm)
+    fine = grid_axis(grid[0], grid[-1], spacing_mm)
     values = spline(fine)
     near = np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)
     nodes = spline(grid)[None, :]

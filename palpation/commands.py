@@ -9,13 +9,13 @@ import sys
 import numpy as np
 
 from .errors import BadInput, RunFailed
-
-
-from .figures import fmt_number as _num
+from .figures import fmt_number
+from .jobs import writing
+from .stored import file_config, plan_boxes, scanned_region
 
 
 def _fmt_matrix(m, fmt="{:9.4f}"):
-    return "\n".join("    [" + " ".join(_num(v, fmt) for v in row) + " ]" for row in np.atleast_2d(m))
+    return "\n".join("    [" + " ".join(fmt_number(v, fmt) for v in row) + " ]" for row in np.atleast_2d(m))
 
 
 def cmd_analyze(args):
@@ -52,9 +52,9 @@ def cmd_analyze(args):
         print("    col  kind        direction                   point (mm)                  pitch (mm)")
         for k, sc in enumerate(s.screws):
             kind = "sensible" if k < s.rank else "insensible"
-            pt = "       (none)" if np.isnan(sc.point).any() else " ".join(_num(v, "{:8.3f}") for v in sc.point)
-            pitch = "inf" if math.isinf(sc.pitch) else _num(sc.pitch)
-            print(f"    {k + 1:>3}  {kind:<10} " + " ".join(_num(v, "{:7.4f}") for v in sc.direction)
+            pt = "       (none)" if np.isnan(sc.point).any() else " ".join(fmt_number(v, "{:8.3f}") for v in sc.point)
+            pitch = "inf" if math.isinf(sc.pitch) else fmt_number(sc.pitch)
+            print(f"    {k + 1:>3}  {kind:<10} " + " ".join(fmt_number(v, "{:7.4f}") for v in sc.direction)
                   + f"   {pt:<27} {pitch}")
         if s.normal_fraction is not None:
             verdict = "insensible" if s.normal_fraction < 1e-6 else "sensible"
@@ -112,34 +112,6 @@ def _drawing(path):
     return guard()
 
 
-def _file_config(path, *, strict: bool = True):
-    """The config the file was made with. One that does not load stops (BadInput naming
-    why) when ``strict`` — a map or detection with the defaults' step and thresholds
-    would be wrong without a word —, else is a warning and the defaults (for drawing)."""
-    import warnings
-
-    from maps import read_meta, read_samples
-    from . import config
-    meta = read_meta(path)
-    try:
-        cfg = config.parse(meta["config"], f"{path}:/entry/config") if meta["config"] else None
-    except BadInput as exc:
-        cfg, why = None, exc
-    if cfg is not None:
-        return cfg
-    read_samples(path)   # a damaged file is reported as such before its config
-    if not meta["config"]:
-        if strict:
-            raise BadInput(f"{path}: has no stored config (/entry/config is empty); it was not written by palpation "
-                           "scan or import")
-        warnings.warn(f"{path}: has no stored config; drawing with the defaults", stacklevel=2)
-        return config.defaults()
-    if strict:
-        raise BadInput(f"{why} (the file's stored config; for detect, give one with --config)") from None
-    warnings.warn(f"{why}; drawing with the defaults", stacklevel=2)
-    return config.defaults()
-
-
 def cmd_config(args):
     from .config import default_toml
     sys.stdout.write(default_toml())
@@ -151,7 +123,8 @@ def cmd_scan(args):
     from pathlib import Path
 
     from . import config
-    from .run import _hms, dry_run, run_scan
+    from .jobs import hms
+    from .run import dry_run, run_scan
 
     if args.output is not None and not args.output.strip():
         raise BadInput("-o/--output is empty: give the scan file's name, such as scan.h5")
@@ -179,15 +152,15 @@ def cmd_scan(args):
         how = "" if d["exact"] else f" (the first {d['priced']} points priced, the rest extrapolated)"
         if d["strategy"] == "adaptive":
             print(f"  coarse pass: path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
-                  f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
+                  f"{hms(d['predicted_duration_s'])} (motion {hms(d['motion_s'])}){how}")
             if d["max_probes"] > d["min_probes"]:
-                print(f"  whole scan: {_hms(d['min_duration_s'])} to {_hms(d['max_duration_s'])} (the upper bound "
+                print(f"  whole scan: {hms(d['min_duration_s'])} to {hms(d['max_duration_s'])} (the upper bound "
                       f"crosses the field before each of the {d['max_probes'] - d['min_probes']} further probes)")
             else:
                 print("  whole scan: the coarse pass alone (the budget allows no more)")
         else:
             print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration "
-                  f"{_hms(d['predicted_duration_s'])} (motion {_hms(d['motion_s'])}){how}")
+                  f"{hms(d['predicted_duration_s'])} (motion {hms(d['motion_s'])}){how}")
         if cfg.stage.driver == "grbl":
             print("  (with the default motion model: a scan uses the controller's own $110-$122 rates and "
                   "accelerations, which 'palpation hardware check' prints)")
@@ -202,7 +175,7 @@ def cmd_scan(args):
             with _drawing(_picture(args.plot)):
                 plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
                           title="Planned coarse pass" if d["strategy"] == "adaptive" else "Planned scan path",
-                          **_plan_boxes(cfg))
+                          **plan_boxes(cfg))
             print(f"  plan picture: {args.plot}")
         print("  dry run: nothing moved")
         return 0
@@ -248,7 +221,7 @@ def _print_detections(found, path, *, candidates=False):
     meta = read_meta(path)
     if meta["sim"] and attempted:   # no score for a detection that was not run
         from maps import score
-        sc = score(found, meta["sim"]["inclusions"], region=_scanned_region(path))
+        sc = score(found, meta["sim"]["inclusions"], region=scanned_region(path))
         ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
         de = "n/a" if sc["mean_diameter_error_mm"] is None else f"{sc['mean_diameter_error_mm']:+.2f} mm"
         rc = "n/a" if sc["recall"] is None else f"{sc['recall']:.2f}"
@@ -264,25 +237,10 @@ def _print_detections(found, path, *, candidates=False):
                   f"({f_['center_mm'][0]:.2f}, {f_['center_mm'][1]:.2f}) mm")
 
 
-def _scanned_region(path):
-    """(x0, x1, y0, y1) mm of the measured points, or None."""
-    from maps import read_samples
-    s = read_samples(path)
-    if not s.done.any():
-        return None
-    x, y = s.x[s.done], s.y[s.done]
-    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
-
-
 def _pm(v, s):
     if not math.isfinite(v):
         return "-"
     return f"{v:.2f} +/- {s:.2f}" if math.isfinite(s) else f"{v:.2f}"
-
-
-def _writing(path, command):
-    from .run import _writing as writing
-    return writing(path, command)
 
 
 def _status_after_writer(path, meta) -> str:
@@ -312,7 +270,7 @@ def cmd_map(args):
 
     from .run import is_imported
 
-    cfg = _file_config(args.scan)
+    cfg = file_config(args.scan)
     imported = is_imported(scanfile.read_meta(args.scan))
     if args.spacing_mm is not None:
         if not (_m.isfinite(args.spacing_mm) and args.spacing_mm > 0):
@@ -334,7 +292,7 @@ def cmd_map(args):
         cfg = cfg.updated(map={"smoothing": args.smoothing})
     target, picture = _map_output(args)
     new = args.output is not None
-    with _writing(target, "palpation map -o" if new else "palpation map"):
+    with writing(target, "palpation map -o" if new else "palpation map"):
         meta = scanfile.read_meta(args.scan)
         samples = scanfile.read_samples(args.scan)   # a damaged file is reported as such first
         if not imported:
@@ -428,7 +386,7 @@ def cmd_detect(args):
 
     from . import config
 
-    cfg = config.load(args.config) if args.config else _file_config(args.scan)
+    cfg = config.load(args.config) if args.config else file_config(args.scan)
     det = dataclasses.asdict(cfg.detect)
     for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
                                 ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
@@ -458,7 +416,7 @@ def cmd_detect(args):
     stored, why = False, "the file has no map yet"
     if meta["has_map"]:
         try:   # best effort: the detections are printed whatever happens
-            with _writing(args.scan, "palpation detect"):
+            with writing(args.scan, "palpation detect"):
                 scanfile.rewrite(args.scan, lambda f: scanfile.write_inclusions(f, found))
             stored = True
         except BadInput:
@@ -469,7 +427,7 @@ def cmd_detect(args):
         out = found.to_dict(candidates=args.candidates)
         out["stored"] = bool(stored)
         if meta["sim"]:
-            out["score"] = maps.score(found, meta["sim"]["inclusions"], region=_scanned_region(args.scan))
+            out["score"] = maps.score(found, meta["sim"]["inclusions"], region=scanned_region(args.scan))
         print(json.dumps(out))
     else:
         print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "
@@ -519,7 +477,7 @@ def _draw(args, out, meta):
 
     name = Path(args.scan).name
     imported = meta.get("source") == "probing import"
-    cfg = _file_config(args.scan, strict=False)
+    cfg = file_config(args.scan, strict=False)
     region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
     if args.kind == "path":
         s = maps.read_samples(args.scan)
@@ -530,7 +488,7 @@ def _draw(args, out, meta):
                         + ("probed points, in record order" if imported else
                            "adaptive scan, in probing order" if adaptive else "scan path"),
                         names=plots.SURFACE_AXES if imported else None, order=order,
-                        **({} if imported else _plan_boxes(cfg, meta)))
+                        **({} if imported else plan_boxes(cfg, meta)))
     elif args.kind == "height":
         h = maps.load_surface(args.scan)
         if h is None:
@@ -610,19 +568,6 @@ def cmd_watch(args):
     return 0
 
 
-def _plan_boxes(cfg, meta=None) -> dict:
-    """What a plan picture shows around the path: the planned region, the stage's soft
-    limits and (simulated rig) the sample's outline, each (x0, x1, y0, y1) mm."""
-    lim = cfg.stage.limits_mm
-    boxes = {"region": (*cfg.scan.x_mm, *cfg.scan.y_mm), "limits": (*lim[0], *lim[1])}
-    size = meta["sim"].get("size_mm") if meta and meta.get("sim") else None
-    if size is None and cfg.stage.driver == "sim":
-        size = cfg.sim_phantom.size_mm
-    if size is not None:   # the simulated strip: its corner at stage X = Y = 0
-        boxes["outline"] = (0.0, float(size[0]), 0.0, float(size[1]))
-    return boxes
-
-
 @_scan_errors
 def cmd_info(args):
     import maps
@@ -638,7 +583,7 @@ def cmd_info(args):
     done = s.done
     print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
     from .run import is_imported
-    if not is_imported(meta) and _file_config(args.scan, strict=False).scan.strategy == "adaptive":
+    if not is_imported(meta) and file_config(args.scan, strict=False).scan.strategy == "adaptive":
         print(f"  strategy:   adaptive: the {int((~done).sum())} lattice points not measured "
               + ("were not needed (every one classified, or the budget reached)" if meta["status"] == "complete"
                  else "are unprobed so far"))
@@ -744,7 +689,7 @@ def cmd_hardware(args):
 
     def report_loadcells():
         r = loadcells.read(1)[0]
-        print(f"  reading: tau = [{', '.join(_num(v) for v in r)}] N")
+        print(f"  reading: tau = [{', '.join(fmt_number(v) for v in r)}] N")
 
     ok = _check_device("Stage", cfg.stage, stage, report_stage)
     ok &= _check_device("Load cells", cfg.loadcells, loadcells, report_loadcells)

@@ -27,7 +27,8 @@ from maps.forcedepth import fit_force_depth
 
 from . import __version__
 from .errors import BadInput, RunFailed
-from .run import (IMPORTED, _shell_arg, _sigterm_as_exception, _Terminate, _writing, build_results, check_output,
+from .jobs import Terminate, shell_arg, sigterm_as_exception, writing
+from .run import (IMPORTED, build_results, check_output,
                   is_imported)
 
 
@@ -73,7 +74,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     if pts.usable.sum() < 4:
         raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4): "
                        + probing.diagnose(pts, min_contact_steps))
-    with _sigterm_as_exception() as term, _writing(out, "palpation import"):
+    with sigterm_as_exception() as term, writing(out, "palpation import"):
         try:
             _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
             term.check()   # a SIGTERM whose exception a callback swallowed stops here
@@ -83,7 +84,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
             out.unlink(missing_ok=True)
-            if isinstance(exc, _Terminate) or term.received:   # h5py may have wrapped it
+            if isinstance(exc, Terminate) or term.received:   # h5py may have wrapped it
                 raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
             if isinstance(exc, OSError):
                 raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
@@ -97,7 +98,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
             plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
         except (OSError, ValueError) as exc:
             warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
-                          f"draw it with: palpation show {_shell_arg(out)}", stacklevel=1)
+                          f"draw it with: palpation show {shell_arg(out)}", stacklevel=1)
             picture = None
     flagged = {name: int(((pts.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
                if bit != scanfile.MEASURED and (pts.flags & bit).any()}

@@ -86,13 +86,13 @@ def build_report(path, *, dpi: int = 200):
     import maps
     from maps import plots
 
-    from .commands import _file_config, _plan_boxes
+    from .stored import file_config, plan_boxes
     from .run import is_imported
 
     meta = maps.read_meta(path)
     samples = maps.read_samples(path)
     imported = is_imported(meta)
-    cfg = None if imported else _file_config(path, strict=False)
+    cfg = None if imported else file_config(path, strict=False)
     name = Path(path).name
     m = found = None
     no_map = ""
@@ -123,7 +123,7 @@ def build_report(path, *, dpi: int = 200):
               transform=head.transAxes)
 
     plan_ax = page.add_subplot(g[1])
-    boxes = {} if cfg is None else _plan_boxes(cfg, meta)
+    boxes = {} if cfg is None else plan_boxes(cfg, meta)
     _picture(plan_ax, plots.plot_path(samples.x, samples.y, samples.done, samples.stiffness, title="Plan",
                                       names=plots.SURFACE_AXES if imported else None, **boxes),
              dpi, "Plan: the points in visiting order, start and end, sample and soft limits")
@@ -158,8 +158,8 @@ def build_report(path, *, dpi: int = 200):
     foot.set_axis_off()
     note = ""
     if truth is not None and found is not None:
-        from .commands import _scanned_region
-        sc = maps.score(found, truth, region=_scanned_region(path))   # as detect scores it: the scanned area
+        from .stored import scanned_region
+        sc = maps.score(found, truth, region=scanned_region(path))   # as detect scores it: the scanned area
         fmt = lambda v, f: "n/a" if v is None else f.format(v)  # noqa: E731
         note = (f"Against the simulation truth: recall {fmt(sc['recall'], '{:.2f}')}, precision "
                 f"{fmt(sc['precision'], '{:.2f}')}, mean centre error {fmt(sc['mean_center_error_mm'], '{:.2f} mm')}, "

@@ -11,14 +11,10 @@ procedures on a simulated rig to predict a plan's duration.
 from __future__ import annotations
 
 import collections
-import contextlib
 import logging
 import math
 import os
-import shlex
-import signal
 import sys
-import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -37,15 +33,12 @@ from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
 from .adaptive import AdaptivePlan, auto_coarse_step
+from .jobs import Received, Terminate, hms, shell_arg, sigterm_as_exception, writing
 from .plan import GridPlan, Levels, Plan, check_limits
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
 
 log = logging.getLogger("palpation.run")
-
-
-class _Terminate(Exception):
-    """SIGTERM, handled like Ctrl+C."""
 
 
 @dataclass
@@ -390,7 +383,7 @@ class Progress:
         rate = n / max(now - self.t0, 1e-9)
         per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
         eta = (self.total - done) * per if per else float("inf")
-        return rate, "--:--" if not math.isfinite(eta) else _hms(eta)
+        return rate, "--:--" if not math.isfinite(eta) else hms(eta)
 
     def update(self, done: int, stiffness: float):
         self.done = done
@@ -561,11 +554,11 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
     stiffness's standard deviation beside it), detections found on the posterior map and
     fitted to the probes."""
     from maps.scattered import build_scattered_map
-    from maps.stiffness import _axis
+    from maps.stiffness import grid_axis
 
     s = cfg.scan
     spacing = min(cfg.map.spacing_mm, s.step_mm)
-    grid = (_axis(s.x_mm[0], s.x_mm[1], spacing), _axis(s.y_mm[0], s.y_mm[1], spacing))
+    grid = (grid_axis(s.x_mm[0], s.x_mm[1], spacing), grid_axis(s.y_mm[0], s.y_mm[1], spacing))
     meta = {"strategy": "adaptive", "probes": int(samples.done.sum()), "lattice_points": int(len(samples.x))}
     u = samples.usable
     m = found = height = None
@@ -606,10 +599,6 @@ def _seconds_since(iso: str) -> float:
         return 0.0
 
 
-def _main_thread():
-    return threading.current_thread() is threading.main_thread()
-
-
 def _diagnose(s: scanfile.Samples, cfg) -> str:
     """The likeliest reason why the finished points are unusable."""
     done = s.done
@@ -640,26 +629,6 @@ def _diagnose(s: scanfile.Samples, cfg) -> str:
             f"depth_mm = {p.depth_mm:g} mm")
 
 
-@contextlib.contextmanager
-def _sigterm_as_exception():
-    """SIGTERM raises _Terminate in the main thread while the block runs (then Ctrl+C and
-    SIGTERM take the same clean path). Yields a record whose ``received`` says a SIGTERM
-    came: raised inside h5py, the exception may reach us as another error."""
-    term = _Received()
-    if not _main_thread():
-        yield term
-        return
-
-    def on_term(signum, frame):
-        term.received = True
-        raise _Terminate()
-    old = signal.signal(signal.SIGTERM, on_term)
-    try:
-        yield term
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def recorded_history(samples: scanfile.Samples) -> dict[int, float]:
     """{index: stiffness} of the finished points (NaN where unusable): what a plan's
     ``next_step`` reads. The values as recorded, so an adaptive plan replays on them to
@@ -668,25 +637,14 @@ def recorded_history(samples: scanfile.Samples) -> dict[int, float]:
     return {int(i): float(samples.stiffness[i]) if use[i] else math.nan for i in np.nonzero(samples.done)[0]}
 
 
-@dataclass
-class _Received:
-    received: bool = False
-
-    def check(self):
-        """Raise _Terminate when a SIGTERM came: the handler's exception is lost when the
-        signal lands in a weakref callback or a __del__ (Python prints and drops it)."""
-        if self.received:
-            raise _Terminate()
-
-
 class _Scan:
     """One run of a scan job over an open file: probes every pending point and records
     it; any failure becomes ``self.reason`` after the stage was made safe."""
 
     def __init__(self, cfg, out: Path, plan: GridPlan, levels: Levels, stage, loadcells, settings: ProbeSettings,
-                 term: "_Received | None" = None):
+                 term: "Received | None" = None):
         self.cfg, self.out, self.plan, self.levels, self.settings = cfg, out, plan, levels, settings
-        self.term = term or _Received()
+        self.term = term or Received()
         self.ctx = _context(cfg, settings, loadcells, plan)
         self.ex = Executor(stage, loadcells, self.ctx.sensor)
         self.procedure = PROCEDURES[settings.surface]
@@ -719,9 +677,9 @@ class _Scan:
                 what = (f"up to {left} more probes (adaptive) of the {len(self.plan)}-point lattice"
                         if isinstance(self.plan, AdaptivePlan) else f"{left} of {len(self.plan)} points")
                 bar.say(f"Scanning {what} into {self.out}; predicted {'at most ' if isinstance(self.plan, AdaptivePlan) else ''}"
-                        f"{_hms(left * predicted)}{sim}")
+                        f"{hms(left * predicted)}{sim}")
             self._probe_all(rec, bar)
-        except (KeyboardInterrupt, _Terminate) as exc:
+        except (KeyboardInterrupt, Terminate) as exc:
             self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
             self.reason += self.ex.retract()
         except HardwareError as exc:
@@ -798,7 +756,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     target = check_output(out, picture)
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
-    with _sigterm_as_exception() as term, _writing(out, "palpation scan" + (" --resume" if resume else "")):
+    with sigterm_as_exception() as term, writing(out, "palpation scan" + (" --resume" if resume else "")):
         if resume:
             meta, samples = _check_resumable(cfg, out, plan)
             if meta["status"] == "complete" and (samples.done.all() or isinstance(plan, AdaptivePlan)):
@@ -840,7 +798,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                              title=f"{out.name}: stiffness and detections")
             except (OSError, ValueError) as exc:   # the scan is done and stored: a picture is no reason to fail
                 warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
-                              f"draw it with: palpation show {_shell_arg(out)}", stacklevel=1)
+                              f"draw it with: palpation show {shell_arg(out)}", stacklevel=1)
                 picture = None
         else:
             picture = None
@@ -879,21 +837,7 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
                 log.info("closing %s after the run: %s", type(dev).__name__, exc)
 
 
-@contextlib.contextmanager
-def _writing(path, command: str):
-    """Hold the file's WriterLock for the block; a busy file is BadInput naming its writer."""
-    try:
-        lock = scanfile.WriterLock(path, command)
-        lock.__enter__()
-    except scanfile.ScanFileError as exc:
-        raise BadInput(str(exc)) from None
-    try:
-        yield lock
-    finally:
-        lock.__exit__(None, None, None)
-
-
-def _finish(out: Path, cfg, n: int, term: "_Received | None" = None):
+def _finish(out: Path, cfg, n: int, term: "Received | None" = None):
     """The map phase of a finished scan: one rewrite with the maps, the detections and
     status "complete". Interrupted (Ctrl+C, SIGTERM) or failed, it leaves the file whole
     (no temporary file), marks why, and says how to build the map later."""
@@ -904,17 +848,17 @@ def _finish(out: Path, cfg, n: int, term: "_Received | None" = None):
             return finish_map(out, cfg)
         except Exception:
             if term is not None and term.received:   # a SIGTERM that h5py wrapped in its own error
-                raise _Terminate() from None
+                raise Terminate() from None
             raise
-    except (KeyboardInterrupt, _Terminate) as exc:
+    except (KeyboardInterrupt, Terminate) as exc:
         why = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
         _mark_interrupted(out, f"{why} while building the map")
         raise RunFailed(f"{why} while building the map; all {n} points are kept in {out}; build the map with: "
-                        f"palpation map {_shell_arg(out)}") from None
+                        f"palpation map {shell_arg(out)}") from None
     except OSError as exc:
         _mark_interrupted(out, f"could not store the map ({exc.strerror or exc})")
         raise RunFailed(f"could not store the map in {out} ({exc.strerror or exc}); all {n} points are kept; "
-                        f"build the map later with: palpation map {_shell_arg(out)}") from None
+                        f"build the map later with: palpation map {shell_arg(out)}") from None
     except Exception as exc:   # a bug in the map or the detector: the points are safe, say so
         _mark_interrupted(out, f"internal error while building the map: {type(exc).__name__}: {exc}")
         raise
@@ -927,15 +871,9 @@ def _line_report(*devices) -> str:
     return f" [serial lines: {'; '.join(parts)}]" if parts else ""
 
 
-def _shell_arg(path) -> str:
-    """``path`` as one shell word that no command reads as an option."""
-    p = str(path)
-    return shlex.quote("./" + p if p.startswith("-") else p)
-
-
 def _resume_hint(cfg, out: Path) -> str:
-    config = [] if cfg.source == "<defaults>" else [_shell_arg(cfg.source)]
-    return " ".join(["palpation", "scan", *config, "-o", _shell_arg(out), "--resume"])
+    config = [] if cfg.source == "<defaults>" else [shell_arg(cfg.source)]
+    return " ".join(["palpation", "scan", *config, "-o", shell_arg(out), "--resume"])
 
 
 def _is_terminal(stream) -> bool:
@@ -974,11 +912,6 @@ def _refuse_unusable(out: Path, cfg):
     if n_use == 0 or n_use < 0.5 * n_done:
         what = "no point is usable" if n_use == 0 else f"only {n_use} of {n_done} points are usable"
         raise RunFailed(f"scan finished but {what} ({out}): {_diagnose(s, cfg)}")
-
-
-def _hms(s):
-    s = int(round(s))
-    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def dry_run(cfg):

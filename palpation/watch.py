@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .jobs import hms
+
 
 @dataclass
 class Snapshot:
@@ -60,16 +62,11 @@ class Snapshot:
         parts = [what]
         if self.running:
             parts.append(f"{self.rate_pt_s:.2f} pt/s" if math.isfinite(self.rate_pt_s) else "rate --")
-            parts.append(f"ETA {_hms(self.eta_s)}" if math.isfinite(self.eta_s) else "ETA --")
+            parts.append(f"ETA {hms(self.eta_s)}" if math.isfinite(self.eta_s) else "ETA --")
             if math.isfinite(self.idle_s) and self.idle_s > 60:
-                parts.append(f"no point for {_hms(self.idle_s)}")
+                parts.append(f"no point for {hms(self.idle_s)}")
         parts.append(self.status)
         return ", ".join(parts)
-
-
-def _hms(s: float) -> str:
-    s = int(round(s))
-    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def _epoch(iso: str) -> float:
@@ -85,7 +82,7 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
     import maps
     from maps import scanfile
 
-    from .commands import _file_config
+    from .stored import file_config
     from .run import is_imported
 
     import warnings
@@ -98,7 +95,7 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
         warnings.simplefilter("ignore", scanfile.ScanFileWarning)
         s = maps.read_samples(path)
     imported = is_imported(meta)
-    cfg = None if imported else _file_config(path, strict=False)
+    cfg = None if imported else file_config(path, strict=False)
     done = s.done
     idx = np.nonzero(done)[0]
     order = idx[np.argsort(s.time[idx], kind="stable")]

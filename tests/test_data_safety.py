@@ -490,7 +490,7 @@ def test_byte_flips_in_the_metadata_never_crash_or_raise_internal_errors(tmp_pat
     """40 single-byte flips (seeded) in the HDF5 metadata of a small scan file with a map
     and detections: every read by info, detect and show either succeeds or is one line
     naming the file, exit 2; no crash, no internal error, no traceback."""
-    from tests.flipsweep import metadata_offsets, sweep, verdict
+    from palpation.testing import metadata_offsets, sweep, verdict
     cfg = small_config(tmp_path, extra="[scan]\nx_mm = [8.0, 16.0]\ny_mm = [5.0, 12.0]\n")
     out = tmp_path / "f.h5"
     assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0

@@ -300,17 +300,17 @@ def test_a_config_without_inclusions_round_trips_without_them():
 def test_a_sigterm_whose_exception_was_swallowed_still_stops_the_scan(tmp_path, monkeypatch):
     # a SIGTERM landing in a weakref callback or a __del__: Python prints the handler's
     # exception and drops it; the flag the handler set stops the scan at the next point
-    from palpation import run
+    from palpation import jobs, run
     from palpation.errors import RunFailed
 
-    class Swallowed(run._Received):   # the handler ran (flag set) before point 5; its exception was lost
+    class Swallowed(jobs.Received):   # the handler ran (flag set) before point 5; its exception was lost
         calls = 0
 
         def check(self):
             self.calls += 1
             self.received = self.received or self.calls >= 5
             super().check()
-    monkeypatch.setattr(run, "_Received", Swallowed)
+    monkeypatch.setattr(jobs, "Received", Swallowed)
     out = tmp_path / "s.h5"
     with pytest.raises(RunFailed, match=r"terminated \(SIGTERM\).*4 of 187 points kept"):
         run.run_scan(config.load(small_config(tmp_path)), out, save_picture=False)

@@ -1,5 +1,7 @@
-"""Single-byte flips in a scan file's HDF5 metadata, each read by the CLI in a worker
-process that is restarted if a flip crashes it (for the integrity test and benchmark)."""
+"""Tools that test the product's own files: single-byte flips in a scan file's HDF5
+metadata, each read by the CLI (``info``, ``detect --json``, ``show``) in a worker
+process that is restarted if a flip crashes it; the verdict on each (for the integrity
+test and benchmark, and for anyone checking a build of HDF5)."""
 from __future__ import annotations
 
 import json

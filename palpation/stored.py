@@ -1,0 +1,57 @@
+"""What a scan file says about the run that made it, for the commands that read it: the
+config it was made with, the region its measured points cover, and the boxes a picture
+of its plan draws around the path."""
+from __future__ import annotations
+
+from .errors import BadInput
+
+
+def file_config(path, *, strict: bool = True):
+    """The config the file was made with. One that does not load stops (BadInput naming
+    why) when ``strict`` — a map or detection with the defaults' step and thresholds
+    would be wrong without a word —, else is a warning and the defaults (for drawing)."""
+    import warnings
+
+    from maps import read_meta, read_samples
+    from . import config
+    meta = read_meta(path)
+    try:
+        cfg = config.parse(meta["config"], f"{path}:/entry/config") if meta["config"] else None
+    except BadInput as exc:
+        cfg, why = None, exc
+    if cfg is not None:
+        return cfg
+    read_samples(path)   # a damaged file is reported as such before its config
+    if not meta["config"]:
+        if strict:
+            raise BadInput(f"{path}: has no stored config (/entry/config is empty); it was not written by palpation "
+                           "scan or import")
+        warnings.warn(f"{path}: has no stored config; drawing with the defaults", stacklevel=2)
+        return config.defaults()
+    if strict:
+        raise BadInput(f"{why} (the file's stored config; for detect, give one with --config)") from None
+    warnings.warn(f"{why}; drawing with the defaults", stacklevel=2)
+    return config.defaults()
+
+
+def scanned_region(path):
+    """(x0, x1, y0, y1) mm of the measured points, or None."""
+    from maps import read_samples
+    s = read_samples(path)
+    if not s.done.any():
+        return None
+    x, y = s.x[s.done], s.y[s.done]
+    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+
+
+def plan_boxes(cfg, meta=None) -> dict:
+    """What a plan picture shows around the path: the planned region, the stage's soft
+    limits and (simulated rig) the sample's outline, each (x0, x1, y0, y1) mm."""
+    lim = cfg.stage.limits_mm
+    boxes = {"region": (*cfg.scan.x_mm, *cfg.scan.y_mm), "limits": (*lim[0], *lim[1])}
+    size = meta["sim"].get("size_mm") if meta and meta.get("sim") else None
+    if size is None and cfg.stage.driver == "sim":
+        size = cfg.sim_phantom.size_mm
+    if size is not None:   # the simulated strip: its corner at stage X = Y = 0
+        boxes["outline"] = (0.0, float(size[0]), 0.0, float(size[1]))
+    return boxes
