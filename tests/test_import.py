@@ -429,8 +429,9 @@ def test_the_local_posterior_is_the_exact_one_with_every_point_and_close_with_it
     m1, s1 = local_posterior(hyper, X, y, G, neighbours=len(X))      # every point: eqs. 2.25-2.26 themselves
     np.testing.assert_allclose(m1, m0, rtol=0, atol=1e-9)
     np.testing.assert_allclose(s1, s0, rtol=1e-6)
-    np.testing.assert_allclose(local_loo_residuals(hyper, X, y, neighbours=len(X) - 1), loo_residuals(hyper, X, y),
-                               rtol=0, atol=1e-9)
+    few_X, few_y = X[:120], y[:120]      # (n solves of n - 1 points each: a small set)
+    np.testing.assert_allclose(local_loo_residuals(hyper, few_X, few_y, neighbours=len(few_X) - 1),
+                               loo_residuals(hyper, few_X, few_y), rtol=0, atol=1e-9)
     m2, s2 = local_posterior(hyper, X, y, G)                         # the default neighbourhood: a third of them
     assert np.max(np.abs(m2 - m0)) < 0.2 * hyper.noise and np.max(np.abs(s2 / s0 - 1)) < 0.03
     few, _ = local_posterior(hyper, X, y, G, neighbours=32)
