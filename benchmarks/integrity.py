@@ -26,32 +26,18 @@ import numpy as np
 
 from ._common import best_time, report
 
-JOB = """[scan]
-x_mm = [8.0, 16.0]
-y_mm = [5.0, 12.0]
-
-[sim]
-seed = 7
-
-[sim.phantom]
-size_mm = [24.0, 18.0, 15.0]
-
-[[sim.phantom.inclusions]]
-center_mm = [12.0, 9.0]
-diameter_mm = 8.0
-depth_mm = 0.5
-"""
 
 
 def main(quick: bool = False) -> bool:
     from maps import scanfile
-    from palpation.testing import metadata_offsets, sweep, verdict
+    from palpation.testing import SMALL_JOB, metadata_offsets, sweep, verdict
 
     n_flips = 60 if quick else 300
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        cfg = d / "job.toml"   # 8 x 8 points over one ball of a small strip
-        cfg.write_text(JOB)
+        cfg = d / "job.toml"   # the small test job, 9 x 8 points over its ball
+        cfg.write_text(SMALL_JOB.format(time_scale=0.0).replace("x_mm = [4.0, 20.0]", "x_mm = [8.0, 16.0]")
+                       .replace("y_mm = [4.0, 14.0]", "y_mm = [5.0, 12.0]"))
         out = d / "f.h5"
         subprocess.run([sys.executable, "-m", "palpation", "scan", str(cfg), "-o", str(out), "--no-plot"],
                        check=True, capture_output=True)

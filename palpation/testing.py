@@ -14,6 +14,27 @@ from pathlib import Path
 
 import numpy as np
 
+#: the small test job: 17 x 11 points over one 8 mm ball of a small strip; ``time_scale``
+#: to be filled in (``SMALL_JOB.format(time_scale=0.0)``)
+SMALL_JOB = """
+[scan]
+x_mm = [4.0, 20.0]
+y_mm = [4.0, 14.0]
+
+[sim]
+seed = 7
+time_scale = {time_scale}
+
+[sim.phantom]
+size_mm = [24.0, 18.0, 15.0]
+
+[[sim.phantom.inclusions]]
+center_mm = [12.0, 9.0]
+diameter_mm = 8.0
+depth_mm = 0.5
+"""
+
+
 WORKER = r"""
 import contextlib, io, json, shutil, sys
 from palpation.cli import main

@@ -9,23 +9,7 @@ import textwrap
 import warnings
 from pathlib import Path
 
-SMALL = """
-[scan]
-x_mm = [4.0, 20.0]
-y_mm = [4.0, 14.0]
-
-[sim]
-seed = 7
-time_scale = {time_scale}
-
-[sim.phantom]
-size_mm = [24.0, 18.0, 15.0]
-
-[[sim.phantom.inclusions]]
-center_mm = [12.0, 9.0]
-diameter_mm = 8.0
-depth_mm = 0.5
-"""
+from palpation.testing import SMALL_JOB as SMALL
 
 
 def _sections(text):
