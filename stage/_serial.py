@@ -51,14 +51,17 @@ class LineReader:
             raise self.disconnect_cls(f"port {getattr(self.ser, 'port', '?')} vanished while writing: {exc}") from None
 
     def readline(self, deadline: float) -> str | None:
-        """One line without its terminator, or None when ``deadline`` (time.monotonic) passes."""
+        """One line without its terminator, or None when ``deadline`` (time.monotonic)
+        passes with no whole line in the port."""
         while True:
             i = self._buf.find(b"\n")
             if i >= 0:
                 raw, self._buf = self._buf[:i], self._buf[i + 1:]
                 return raw.rstrip(b"\r").decode("ascii", errors="replace")
             if time.monotonic() >= deadline:
-                return None
+                # what has arrived by now still counts: a process woken late (a loaded
+                # host) finds the reply waiting in the port, and it was not lost
+                return self.ready_line()
             try:
                 chunk = self.ser.read(max(1, getattr(self.ser, "in_waiting", 0) or 1))
             except PORT_ERRORS as exc:

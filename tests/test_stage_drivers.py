@@ -501,3 +501,39 @@ def test_grbl_positions_are_work_coordinates():
     st = GrblStage(ScriptedSerial(script), timeout_s=0.3)
     st.connect()
     np.testing.assert_allclose(st.move_to(x=1.0), [1.0, 0.0, 0.0])
+
+
+class _LateWaker:
+    """time.monotonic of a process on a loaded host: every look at the clock finds 0.3 s
+    gone (the process was not scheduled in between)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def monotonic(self):
+        self.t += 0.3
+        return self.t
+
+
+def test_a_reply_waiting_in_the_port_counts_however_late_the_driver_wakes(monkeypatch):
+    """The LC3 answers at once; the driver, woken late, looks at the clock past its
+    per-try deadline before it reads. The reply in the port is taken: no try is lost, no
+    resynchronisation, the reading is the device's."""
+    import types
+
+    import stage._serial
+    import stage.lc3
+    ser = ScriptedSerial([(b"ID\n", b"LC3 2.1\r\n"), (b"READ\n", b"0.12500 -0.25000 0.50000\r\n"),
+                          (b"READ\n", b"0.12600 -0.25000 0.50000\r\n")])
+    lc = Lc3LoadCells(ser, timeout_s=1.0)
+    lc._ser, lc._io = ser, stage._serial.LineReader(ser, LoadCellError, LoadCellError, stage.lc3.log)
+    assert lc.identify() == "LC3 2.1"
+    clock = types.SimpleNamespace(monotonic=_LateWaker().monotonic)
+    monkeypatch.setattr(stage._serial, "time", clock)
+    monkeypatch.setattr(stage.lc3, "time", clock)
+    got = lc.read(2)
+    np.testing.assert_allclose(got, [[0.125, -0.25, 0.5], [0.126, -0.25, 0.5]])
+    assert lc.stats.get("lost", 0) == 0 and lc.stats.get("resync", 0) == 0
+    # nothing in the port at the deadline is still no reply
+    quiet = stage._serial.LineReader(ScriptedSerial([]), LoadCellError, LoadCellError, stage.lc3.log)
+    assert quiet.readline(clock.monotonic() - 1.0) is None
