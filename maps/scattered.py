@@ -254,15 +254,20 @@ def loo_residuals(hyper: GPHyper, X, y) -> np.ndarray:
     return (Kinv @ (np.asarray(y, float) - hyper.mean)) / np.diag(Kinv)
 
 
+def hull_area(X) -> float:
+    """The area of the convex hull of ``X`` (n, 2) mm, mm^2; 0 for points on a line."""
+    from scipy.spatial import ConvexHull, QhullError
+    try:
+        return float(ConvexHull(X).volume)
+    except QhullError:
+        return 0.0
+
+
 def tile_side(X, neighbours: int = NEIGHBOURS) -> float:
     """The side of a local posterior's tiles, mm: a square holding about 1/8 of the
     ``neighbours`` points at the points' mean density (their convex hull's area over n),
     so that the nearest points to a tile's centre surround its every pixel."""
-    from scipy.spatial import ConvexHull, QhullError
-    try:
-        area = ConvexHull(X).volume
-    except QhullError:
-        area = 0.0
+    area = hull_area(X)
     if not area > 0:   # points on a line: their length times the spacing along it
         area = float(np.ptp(X, axis=0).max()) * max(nearest_spacing(X), 1e-3)
     return float(np.sqrt(neighbours / 8.0 * area / len(X)))
@@ -357,18 +362,16 @@ def local_loo_residuals(hyper: GPHyper, X, y, *, neighbours: int = LOO_NEIGHBOUR
     a2, sn2, l = hyper.amplitude ** 2, hyper.noise ** 2, hyper.length_mm
     out = np.empty(len(X))
     eye = np.eye(k)
+    batch = max(1, _BATCH_ELEMENTS // (k * k))   # points whose k x k matrices fit the batch
     with _one_blas_thread():
-        _loo_batches(X, r, nbr, a2, sn2, l, eye, out)
+        for i in range(0, len(X), batch):
+            idx = nbr[i:i + batch]
+            P = X[idx]
+            K = a2 * matern52(_batched_dist(P, P), l) + sn2 * eye
+            ks = a2 * matern52(_batched_dist(X[i:i + len(idx), None, :], P)[:, 0, :], l)   # (c, k)
+            alpha = np.linalg.solve(K, r[idx][:, :, None])[:, :, 0]
+            out[i:i + len(idx)] = r[i:i + len(idx)] - np.einsum("ck,ck->c", ks, alpha)
     return out
-
-
-def _loo_batches(X, r, nbr, a2, sn2, l, eye, out):
-    for i in range(0, len(X), 4 * _TILE_BATCH):
-        idx = nbr[i:i + 4 * _TILE_BATCH]
-        P = X[idx]
-        K = a2 * matern52(_batched_dist(P, P), l) + sn2 * eye
-        ks = a2 * matern52(_batched_dist(X[i:i + len(idx), None, :], P)[:, 0, :], l)   # (c, k)
-        out[i:i + len(idx)] = r[i:i + len(idx)] - np.einsum("ck,ck->c", ks, np.linalg.solve(K, r[idx][:, :, None])[:, :, 0])
 
 
 def _coarse_std(hyper, X, y, gx, gy, h):
@@ -409,10 +412,8 @@ def effective_noise(noise: float, X, lattice_step_mm: float) -> float:
     should assume: a footprint of area A holds A / s^2 samples but A / h^2 nodes, so for
     the same standard error of a footprint's mean the nodes count as noise sigma_n s / h
     (s the samples' mean spacing, from the hull's area; never below sigma_n)."""
-    from scipy.spatial import ConvexHull, QhullError
-    try:
-        area = ConvexHull(X).volume
-    except QhullError:
+    area = hull_area(X)
+    if not area > 0:
         return float(noise)
     s = np.sqrt(area / len(X))
     return float(noise * max(1.0, s / lattice_step_mm))

@@ -33,7 +33,7 @@ def sigterm_as_exception():
     SIGTERM take the same clean path). Yields a record whose ``received`` says a SIGTERM
     came: raised inside h5py, the exception may reach us as another error."""
     term = Received()
-    if not main_thread():
+    if threading.current_thread() is not threading.main_thread():   # signals reach the main thread only
         yield term
         return
 
@@ -45,11 +45,6 @@ def sigterm_as_exception():
         yield term
     finally:
         signal.signal(signal.SIGTERM, old)
-
-
-def main_thread() -> bool:
-    """Whether this is the main thread (the only one Python delivers signals to)."""
-    return threading.current_thread() is threading.main_thread()
 
 
 @contextlib.contextmanager
