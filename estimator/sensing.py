@@ -260,3 +260,44 @@ def normal_force(psi, tau, params: RobotParams, prior: ContactPrior, tau_free=No
     w = sense_wrench(psi, tau, params, prior, tau_free, **kwargs)
     n = prior.normal
     return w[..., 0] * n[0] + w[..., 1] * n[1] + w[..., 2] * n[2]
+
+
+def contact_plane_conditioning(psi, normal, tangent, length_mm):
+    """How well eq (21)'s contact plane is observed: sigma_min(J_v^T [n_n n_t]) / sigma_max(J_v).
+
+    A point contact with friction has two unknowns, the force along the normal n_n and
+    along the tangent n_t (eq 21); the three actuator forces observe a force f only
+    through J_x^T [f; 0] = J_v^T f (eq 16, J_v the translational rows of eq 6's J_x), two
+    numbers. The two unknowns are told apart when the 2x2 matrix J_v^T [n_n n_t] is
+    regular; its smallest singular value, against the largest the pose has for any
+    force (sigma_max of J_v), is 1 for a plane sensed as well as the pose senses
+    anything and 0 when the plane holds a force reciprocal to both sensible twists
+    (``sense_wrench`` then raises ``InsensibleError``). Its inverse is the worst
+    amplification of reading noise into the plane's two forces, against the pose's best.
+
+    Parameters
+    ----------
+    psi : array_like, shape (..., 2)
+        [theta_L, delta], rad.
+    normal, tangent : array_like, shape (3,)
+        n_n and n_t in BDS (the tangent is made perpendicular to the normal).
+    length_mm : float
+        Backbone length L, mm.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        In [0, 1], dimensionless.
+    """
+    from .kinematics import jacobian_x_psi
+    n = as_unit_vector(normal, "normal")
+    t = as_unit_vector(tangent, "tangent")
+    t = t - (t @ n) * n
+    if np.linalg.norm(t) < 1e-6:
+        raise ValueError("tangent is parallel to normal; give a tangent in the surface plane")
+    t = t / np.linalg.norm(t)
+    jv = jacobian_x_psi(as_last_dim(psi, "psi", 2), length_mm)[..., :3, :]      # (..., 3, 2)
+    m = np.swapaxes(jv, -1, -2) @ np.stack([n, t], axis=-1)                  # (..., 2, 2)
+    s_plane = np.linalg.svd(m, compute_uv=False)[..., 1]
+    s_best = np.linalg.svd(jv, compute_uv=False)[..., 0]
+    return np.where(s_best > 0, s_plane / np.where(s_best > 0, s_best, 1.0), 0.0)

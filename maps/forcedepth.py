@@ -84,3 +84,127 @@ def bin_force_depth(depth_mm, force_n, depth_range_mm: float, steps: int) -> tup
         depths = np.bincount(b, weights=d, minlength=steps) / count
         forces = np.bincount(b, weights=f, minlength=steps) / count
     return depths, forces
+
+
+#: why a ramp is unfit when the force after its contact does not rise above the noise
+NO_RISE = "the force did not rise with depth above the noise"
+
+
+@dataclass(frozen=True)
+class ContactLineFit:
+    """A force-position ramp fitted with its contact point free: F = b + k max(z - z_c, 0).
+
+    stiffness, stiffness_std : k and its standard deviation, N/mm.
+    contact_mm, contact_std : z_c, where the force starts to rise, in the positions'
+        coordinate (a stage Z: the surface), and its standard deviation, mm; NaN when
+        the ramp was in contact throughout (z_c is then not bracketed).
+    offset_n : b, the force out of contact, N.
+    rms_n : rms residual, N.
+    points, in_contact : readings fitted, and those beyond z_c.
+    flag : "" for a usable fit, else why not (the stiffness is then NaN, never dropped
+        silently: the caller records the reason).
+    """
+
+    stiffness: float
+    stiffness_std: float
+    contact_mm: float
+    contact_std: float
+    offset_n: float
+    rms_n: float
+    points: int
+    in_contact: int
+    flag: str
+
+
+def _hinge_sse(z, f, zc):
+    """Least-squares (b, k) and SSE of F = b + k max(z - zc, 0) for each candidate zc (G,)."""
+    h = np.maximum(z[None, :] - zc[:, None], 0.0)            # (G, n)
+    n = z.size
+    sh, shh = h.sum(1), (h * h).sum(1)
+    sf, shf = f.sum(), (h * f[None, :]).sum(1)
+    det = n * shh - sh * sh
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = (n * shf - sh * sf) / det
+        b = (sf - k * sh) / n
+    r = f[None, :] - b[:, None] - k[:, None] * h
+    sse = np.where(det > 0, (r * r).sum(1), np.inf)
+    return b, k, sse
+
+
+def fit_contact_line(position_mm, force_n, *, noise_n: float | None = None, min_in_contact: int = 5,
+                     rms_factor: float = 3.0) -> ContactLineFit:
+    """Fit one force-position ramp with the contact point free (a hinge at z_c).
+
+    The stiffness of a linear contact is the slope beyond contact; where contact began is
+    a parameter of the fit, not a threshold on the force (a threshold declares contact
+    late by the noise over the slope, and the slope then depends on it). The profile of
+    the least-squares error over z_c is searched on a grid over the ramp and refined
+    twice; the standard deviations are Gauss-Newton's at the optimum, with the residual
+    variance SSE / (n - 3).
+
+    Parameters
+    ----------
+    position_mm : array_like, shape (m,)
+        Where each reading was taken along the indentation axis, mm (larger = deeper).
+    force_n : array_like, shape (m,)
+        Normal force of each reading, N.
+    noise_n : float, optional
+        The readings' noise (std), N: a fit whose rms exceeds ``rms_factor`` times it is
+        flagged (the model does not explain the ramp).
+    min_in_contact : int
+        Fewer readings beyond z_c than this: no contact to fit.
+
+    Returns
+    -------
+    ContactLineFit
+    """
+    z = np.asarray(position_mm, float).ravel()
+    f = np.asarray(force_n, float).ravel()
+    if z.shape != f.shape:
+        raise ValueError(f"position_mm and force_n must have the same length, got {z.shape} and {f.shape}")
+    ok = np.isfinite(z) & np.isfinite(f)
+    z, f = z[ok], f[ok]
+    n = z.size
+    nan = float("nan")
+
+    def unfit(why, rms=nan, inside=0):
+        return ContactLineFit(nan, nan, nan, nan, nan, rms, n, inside, why)
+
+    if n < max(min_in_contact, 4) or np.ptp(z) <= 0:
+        return unfit("too few distinct positions to fit")
+    zs = np.sort(z)
+    lo, hi = zs[0], zs[-min_in_contact]          # z_c beyond hi leaves too few in contact
+    if hi <= lo:
+        return unfit("too few distinct positions to fit")
+    grid = np.linspace(lo, hi, 48)
+    for _ in range(2):   # refine around the best candidate
+        b, k, sse = _hinge_sse(z, f, grid)
+        i = int(np.argmin(sse))
+        step = grid[1] - grid[0]
+        grid = np.linspace(max(lo, grid[i] - step), min(hi, grid[i] + step), 24)
+    b, k, sse = _hinge_sse(z, f, grid)
+    i = int(np.argmin(sse))
+    zc, b, k, sse = float(grid[i]), float(b[i]), float(k[i]), float(sse[i])
+    rms = float(np.sqrt(sse / n))
+    inside = int(np.sum(z > zc))
+    if not np.isfinite(k):
+        return unfit("too few distinct positions to fit", rms, inside)
+    s2 = sse / max(n - 3, 1)
+    bracketed = zc > lo + 1e-12 * max(1.0, abs(lo))
+    h = np.maximum(z - zc, 0.0)
+    if bracketed:
+        J = np.column_stack([np.ones(n), h, -k * (z > zc)])
+    else:   # in contact throughout: a line, whose intercept cannot be split into b and z_c
+        J = np.column_stack([np.ones(n), z - zs[0]])
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return unfit("the fit is singular", rms, inside)
+    k_std = float(np.sqrt(max(cov[1, 1], 0.0)))
+    c, c_std = (zc, float(np.sqrt(max(cov[2, 2], 0.0)))) if bracketed else (nan, nan)
+    if noise_n is not None and rms > rms_factor * noise_n:
+        return ContactLineFit(nan, nan, c, c_std, b, rms, n, inside,
+                              f"rms {rms:.3g} N beyond {rms_factor:g} x the noise {noise_n:.3g} N")
+    if not k > 2.0 * k_std:
+        return ContactLineFit(nan, nan, c, c_std, b, rms, n, inside, NO_RISE)
+    return ContactLineFit(k, k_std, c, c_std, b, rms, n, inside, "")

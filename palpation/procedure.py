@@ -33,12 +33,10 @@ import numpy as np
 
 import estimator as est
 from maps import scanfile
-from maps.forcedepth import bin_force_depth, fit_force_depth
+from maps.forcedepth import NO_RISE, bin_force_depth, fit_force_depth
 from maps.robust import robust_sigma
 
 NAN3 = np.full(3, np.nan)
-#: why a ramp is unfit when the force after its contact does not rise (the contact was no surface)
-NO_RISE = "the force did not rise with depth above the noise"
 
 
 class ForceSensor:

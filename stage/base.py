@@ -21,6 +21,28 @@ DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
 N_PER_GRAM = 9.80665e-3
 
 
+def stage_axes_in_bds(normal, stage_x) -> np.ndarray:
+    """The stage's axes in the robot's base-disk frame (BDS): rows X, Y, Z (3, 3).
+
+    Stage +Z carries the sample toward the probe, along the tissue's outward normal n;
+    stage +X is ``stage_x`` made perpendicular to n; +Y = n x X completes a right-handed
+    frame. A stage velocity v (mm/s) is ``v @ stage_axes_in_bds(...)`` in BDS.
+    """
+    n = np.asarray(normal, float)
+    if not (n.shape == (3,) and np.all(np.isfinite(n)) and np.linalg.norm(n) > 0):
+        raise ValueError(f"normal must be a finite non-zero 3-vector, got {np.asarray(normal).tolist()}")
+    n = n / np.linalg.norm(n)
+    x = np.asarray(stage_x, float)
+    if x.shape != (3,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"stage_x must be a finite 3-vector, got {np.asarray(stage_x).tolist()}")
+    x = x - (x @ n) * n
+    if not np.linalg.norm(x) > 1e-6:
+        raise ValueError(f"stage_x {np.asarray(stage_x).tolist()} is parallel to the normal {n.tolist()}: "
+                         "stage +Z is along the normal, give stage +X in the surface plane")
+    x = x / np.linalg.norm(x)
+    return np.stack([x, np.cross(n, x), n])
+
+
 @dataclass(frozen=True)
 class Limits:
     """Soft limits, mm: ((x_min, x_max), (y_min, y_max), (z_min, z_max))."""

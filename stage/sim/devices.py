@@ -167,6 +167,22 @@ class SimStage(Stage):
         self.path_mm -= float(np.linalg.norm(end - start))
         return GuardedMoveResult(end.copy(), stopped)
 
+    def sim_slide(self, positions, duration_s: float) -> None:
+        """Simulation only: the stage has followed ``positions`` (m, 3) mm, a streamed
+        path, over ``duration_s``; it stands at the last (the sliding engine's motion,
+        which the real drivers stream as G1 blocks)."""
+        self._require()
+        p = np.asarray(positions, float).reshape(-1, 3)
+        if len(p) == 0:
+            return
+        for q in (p[0], p[-1]):
+            self.limits.check(*q)
+        self.path_mm += float(np.linalg.norm(np.diff(np.vstack([self._pos, p]), axis=0), axis=1).sum())
+        self._sleep(float(duration_s))
+        self._pos = p[-1].copy()
+        if self.rig is not None:
+            self.rig.moved(self._pos)
+
     def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
         """How far past a stop the stage runs: ``prepared_s`` of travel, then the
         deceleration v^2 / 2a (``Stage.reach_mm``)."""
@@ -243,6 +259,17 @@ class SimLoadCells(LoadCells):
             if self.time_scale > 0:
                 time.sleep(dt * self.time_scale)
         return self.rig.read(int(n)) * self.gains
+
+    def sim_stream(self, positions, velocities, key: int, first: int = 0) -> np.ndarray:
+        """Simulation only: the readings (m, 3) N streamed while the stage slides through
+        ``positions`` (m, 3) mm at ``velocities`` (m, 3) mm/s, one per sample period
+        (``SimRig.stream_readings``; the stream's time is the stage's)."""
+        if not self._connected:
+            raise LoadCellError("simulated load cells are not connected")
+        if self.fail_after is not None and self.calls >= self.fail_after:
+            raise LoadCellError(f"simulated load-cell timeout on read {self.calls + 1}: no reply to 'READ'")
+        self.calls += 1
+        return self.rig.stream_readings(positions, velocities, key, first) * self.gains
 
     def tare(self) -> None:
         self.rig.tare_offset_n = self.rig.tare_offset_n + self.rig.read(16).mean(axis=0)

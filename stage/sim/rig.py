@@ -19,7 +19,7 @@ import numpy as np
 
 import estimator as est
 
-from ..base import N_PER_GRAM
+from ..base import N_PER_GRAM, stage_axes_in_bds
 from .phantom import Phantom
 
 _M64 = (1 << 64) - 1
@@ -143,10 +143,13 @@ class SimRig:
     external_wrench: np.ndarray | None = None
     trial: int = 0      # distinguishes repeated trials at one position (Experiment I)
     in_motion: bool = False   # a guarded move is under way (readings overlap the motion)
+    tip_friction_mu: float = 0.0   # Coulomb friction of the tip on the sample (sliding)
+    stage_x: np.ndarray | None = None   # BDS direction of stage +X (None: the tangent)
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
         self.normal = np.asarray(self.normal, float) / np.linalg.norm(self.normal)
+        self.stage_axes = stage_axes_in_bds(self.normal, self.tangent if self.stage_x is None else self.stage_x)
         self.actual = self.actual or self.nominal
         q = est.joint_values(self.psi, self.nominal)
         # the configuration the (possibly different) real robot takes for those q
@@ -239,6 +242,50 @@ class SimRig:
         fric = self.loadcells.friction_n * (2.0 * u - 1.0)
         noise = _box_muller(hashed_uniforms_rows(self._keys(p, 2, 0), 4), 3)
         return self._raw(tau, fric, noise)
+
+    def _force_map(self):
+        """(tau at no contact, d tau / d f (3, 3)): eq (15) is affine in the contact force."""
+        if getattr(self, "_t_force", None) is None:
+            t0 = est.actuation_forces(self.psi_actual, np.zeros(6), self.actual)
+            cols = [est.actuation_forces(self.psi_actual, np.concatenate([e, np.zeros(3)]), self.actual) - t0
+                    for e in np.eye(3)]
+            self._t_force = (t0, np.stack(cols, axis=-1))
+        return self._t_force
+
+    def contact_forces_sliding(self, positions, velocities) -> np.ndarray:
+        """The tissue's force on the tip in BDS (m, 3), N, at stage positions (m, 3) mm
+        moving at stage velocities (m, 3) mm/s: the normal push N n_n (``contact_force``)
+        plus Coulomb friction mu N along the sample's tangential motion, which drags the
+        tip with it (the tip slips opposite to the sample, eq 21's n_t is the sample's
+        direction of motion). At rest, no friction."""
+        p = np.asarray(positions, float).reshape(-1, 3)
+        v = np.asarray(velocities, float).reshape(-1, 3)
+        fn = self.contact_force(p)
+        vt = v[:, :2] @ self.stage_axes[:2]      # the tangential motion, in BDS
+        speed = np.linalg.norm(vt, axis=1)
+        moving = speed > 1e-9
+        slip = np.zeros_like(vt)
+        slip[moving] = vt[moving] / speed[moving, None]
+        return fn[:, None] * self.normal + (self.tip_friction_mu * fn)[:, None] * slip
+
+    def stream_readings(self, positions, velocities, key: int, first: int = 0) -> np.ndarray:
+        """Raw readings (m, 3), N, of a stream taken while the stage slides: one reading
+        at each position (m, 3) mm, moving at ``velocities`` (m, 3) mm/s, from the robot's
+        statics (eq 15) under the whole contact force (``contact_forces_sliding``). The
+        actuation lines' friction is one draw for the stream (``key``: which stream, e.g.
+        the line); reading i's noise is keyed by (key, first + i), so the stream read in
+        pieces is the stream read whole."""
+        t0, a = self._force_map()
+        f = self.contact_forces_sliding(positions, velocities)
+        tau = t0 + f @ a.T
+        m = len(f)
+        fric = self.loadcells.friction_n * (2.0 * hashed_uniforms(
+            [int(self.seed) & 0xFFFFFFFF, 7, int(key), int(self.trial)], 3) - 1.0)
+        keys = np.column_stack([np.full(m, int(self.seed) & 0xFFFFFFFF, np.uint64), np.full(m, 8, np.uint64),
+                                np.full(m, int(key) & _M64, np.uint64),
+                                np.arange(first, first + m, dtype=np.uint64)])
+        noise = _box_muller(hashed_uniforms_rows(keys, 4), 3)
+        return self._raw(tau, fric[None, :], noise)
 
     def read(self, n: int) -> np.ndarray:
         """n raw readings (n, 3), N, as the load cells would report them."""

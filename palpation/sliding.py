@@ -1,0 +1,551 @@
+"""Continuous palpation: the sample slides under the probe along raster lines while the
+indentation oscillates, and stiffness and surface height come from the stream.
+
+The method
+----------
+The stage carries the sample at constant speed along lines ``line_spacing_mm`` apart
+(serpentine). Z follows the surface predicted so far, plus a raised-cosine indentation
+whose every half period (a *ramp*) runs from ``depth_mm - modulation_mm`` below the
+predicted surface (just above it, by default) to ``depth_mm`` below it, or back. Each
+ramp is one force-depth record: its readings, sensed into normal forces, are fitted with
+the contact point free (``maps.forcedepth.fit_contact_line``), which gives the stiffness
+(N/mm) and the surface's stage Z where it was taken, each with its standard deviation.
+The surface estimates update the prediction the next ramps follow.
+
+Friction. A sliding tip feels Coulomb friction along the sample's motion as well as the
+normal push. Eq (21)'s point contact with friction admits exactly that: the force lies in
+the plane of the normal n_n and a tangent n_t, and the stage's own motion gives n_t (the
+slip direction, in BDS through ``[probe] stage_x``). Three actuator forces observe the
+plane only when its two directions enter the two sensible combinations independently
+(``estimator.contact_plane_conditioning``); the lines run along the stage axis whose
+slip the pose observes best, and a plan whose both axes are unobservable is refused.
+
+Plans are data (``SlidingPlan``: lines, ramps, price), apart from the engine that runs
+them on devices (``slide``), so a plan is checked against the soft limits and priced
+before anything moves. The engine here runs on the simulated rig (its streamed path and
+readings, ``SimStage.sim_slide`` and ``SimLoadCells.sim_stream``); the stream it keeps
+(readings, positions, the slip direction of each) can be sensed again with another prior
+(``estimate_stream``), which is how the fixed-tangent baseline is measured.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import estimator as est
+from maps.forcedepth import fit_contact_line
+from stage.base import stage_axes_in_bds
+from stage.motion import MotionModel
+
+from .procedure import ForceSensor
+
+#: below this conditioning of eq (21)'s plane (``estimator.contact_plane_conditioning``) a
+#: slip direction counts as unobservable: the friction would leak into the sensed normal
+#: force amplified 20-fold or more over the readings' noise
+MIN_CONDITIONING = 0.05
+
+
+@dataclass(frozen=True)
+class SlidingSettings:
+    """How a sliding scan moves and reads; mm, mm/s, Hz, N.
+
+    line_spacing_mm : distance between lines (a ball of 5 mm is crossed by three).
+    speed_mm_s : sliding speed along a line.
+    modulation_mm : depth span of each ramp (peak to peak).
+    modulation_hz : indentation cycles per second (two ramps each).
+    depth_mm : deepest indentation below the predicted surface; the shallowest is
+        depth_mm - modulation_mm (negative: above the surface, so every ramp brackets
+        its contact point and the fit finds the surface).
+    rate_hz : load-cell readings per second while sliding.
+    lift_mm : height above the predicted surface for the moves between lines.
+    baseline_readings : free-space readings averaged before each line (tau_free).
+    max_force_n, contact_force_n : the force limit, and the force that means contact
+        in the first line's surface search (``[probe]``'s).
+    search_range_mm, approach_feed_mm_min, feed_mm_min : the first line's surface search
+        and the travel moves (``[probe]``, ``[stage]``).
+    """
+
+    line_spacing_mm: float = 1.5
+    speed_mm_s: float = 6.0
+    modulation_mm: float = 0.6
+    modulation_hz: float = 2.5
+    depth_mm: float = 0.5
+    rate_hz: float = 200.0
+    lift_mm: float = 1.0
+    baseline_readings: int = 20
+    max_force_n: float = 2.0
+    contact_force_n: float = 0.02
+    search_range_mm: float = 2.0
+    approach_feed_mm_min: float = 150.0
+    feed_mm_min: float = 600.0
+
+    def __post_init__(self):
+        for name in ("line_spacing_mm", "speed_mm_s", "modulation_mm", "modulation_hz", "depth_mm", "rate_hz",
+                     "lift_mm", "max_force_n", "contact_force_n", "search_range_mm", "approach_feed_mm_min",
+                     "feed_mm_min"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.modulation_mm <= 0 or self.depth_mm <= self.modulation_mm / 2:
+            raise ValueError(f"depth_mm = {self.depth_mm:g} must exceed half of modulation_mm = "
+                             f"{self.modulation_mm:g}: most of every ramp must be in contact")
+        if self.rate_hz < 8 * 2 * self.modulation_hz:
+            raise ValueError(f"rate_hz = {self.rate_hz:g} gives fewer than 8 readings per ramp at modulation_hz = "
+                             f"{self.modulation_hz:g}; raise rate_hz or lower modulation_hz")
+        if int(self.baseline_readings) < 1:
+            raise ValueError(f"baseline_readings must be >= 1, got {self.baseline_readings}")
+
+    @property
+    def readings_per_ramp(self) -> int:
+        return int(round(self.rate_hz / (2 * self.modulation_hz)))
+
+    def peak_z_acceleration(self) -> float:
+        """The raised cosine's largest Z acceleration, mm/s^2: (span / 2) (2 pi f)^2."""
+        return self.modulation_mm / 2 * (2 * math.pi * self.modulation_hz) ** 2
+
+
+@dataclass(frozen=True)
+class SlideLine:
+    """One line of a sliding scan: along stage axis ``axis`` (0 = X, 1 = Y) from
+    ``start_mm`` to ``end_mm`` (in travel order) at ``across_mm`` on the other axis."""
+
+    index: int
+    axis: int
+    across_mm: float
+    start_mm: float
+    end_mm: float
+
+    @property
+    def direction(self) -> float:
+        return 1.0 if self.end_mm >= self.start_mm else -1.0
+
+    def point(self, along, z):
+        """Stage positions (m, 3) at ``along`` (m,) on the line, Z ``z`` (m,)."""
+        along = np.asarray(along, float)
+        p = np.empty(along.shape + (3,))
+        p[..., self.axis] = along
+        p[..., 1 - self.axis] = self.across_mm
+        p[..., 2] = z
+        return p
+
+
+def slip_conditioning(psi, normal, stage_x, length_mm) -> tuple[float, float]:
+    """Eq (21)'s plane conditioning for sliding along stage X and along stage Y (the slip
+    directions of each in BDS through ``stage_axes_in_bds``)."""
+    axes = stage_axes_in_bds(normal, stage_x)
+    return tuple(float(est.contact_plane_conditioning(psi, axes[2], axes[i], length_mm)) for i in (0, 1))
+
+
+@dataclass(frozen=True)
+class SlidingPlan:
+    """The lines of a sliding scan over the region, and their timing.
+
+    Parameters
+    ----------
+    x_mm, y_mm : (lo, hi) of the region, stage mm.
+    settings : SlidingSettings.
+    axis : 0 (lines along X) or 1 (along Y); ``SlidingPlan.for_pose`` chooses it from
+        the pose's sensibility.
+    """
+
+    x_mm: tuple[float, float]
+    y_mm: tuple[float, float]
+    settings: SlidingSettings = field(default_factory=SlidingSettings)
+    axis: int = 0
+
+    def __post_init__(self):
+        for name in ("x_mm", "y_mm"):
+            lo, hi = (float(v) for v in getattr(self, name))
+            if not hi > lo:
+                raise ValueError(f"{name} must be [lo, hi] with lo < hi, got {list(getattr(self, name))}")
+        if self.axis not in (0, 1):
+            raise ValueError(f"axis must be 0 (X) or 1 (Y), got {self.axis!r}")
+
+    @classmethod
+    def for_pose(cls, x_mm, y_mm, settings, psi, normal, stage_x, length_mm) -> "SlidingPlan":
+        """The plan whose lines run along the stage axis with the better-observed slip."""
+        cx, cy = slip_conditioning(psi, normal, stage_x, length_mm)
+        if max(cx, cy) < MIN_CONDITIONING:
+            raise ValueError(
+                f"neither stage axis can slide at this pose: eq (21)'s plane is unobservable for slip along X "
+                f"(conditioning {cx:.3f}) and along Y ({cy:.3f}); set [probe] stage_x to the stage's real mounting, "
+                "or change theta_l_deg / delta_deg")
+        return cls(tuple(x_mm), tuple(y_mm), settings, 0 if cx >= cy else 1)
+
+    @property
+    def lines(self) -> tuple[SlideLine, ...]:
+        along = (self.x_mm, self.y_mm)[self.axis]
+        across = (self.x_mm, self.y_mm)[1 - self.axis]
+        span = across[1] - across[0]
+        n = int(math.ceil(span / self.settings.line_spacing_mm - 1e-9)) + 1
+        cs = np.linspace(across[0], across[1], n)
+        return tuple(SlideLine(i, self.axis, float(c), *((along[0], along[1]) if i % 2 == 0 else (along[1], along[0])))
+                     for i, c in enumerate(cs))
+
+    def ramps_per_line(self) -> int:
+        """Whole ramps a line holds at the sliding speed."""
+        s = self.settings
+        along = (self.x_mm, self.y_mm)[self.axis]
+        return int(math.floor((along[1] - along[0]) / s.speed_mm_s * 2 * s.modulation_hz + 1e-9))
+
+    def price(self, motion: MotionModel | None = None, *, surface_z_mm: float = 0.0, start=None) -> float:
+        """Predicted duration of the scan on a flat surface at ``surface_z_mm``, s: the steps
+        of ``slide``. Per line the travel ``lift_mm`` above the surface to its start, the
+        baseline, the descent to the shallowest depth at the approach feed, the ramps with
+        the speed-up before them (v / a), and the lift at its end; the first line's
+        surface search as an approach over ``lift_mm`` and the return. ``start``: where
+        the stage stands before the scan (None: the first line's travel is not priced).
+        """
+        m = motion or MotionModel()
+        s = self.settings
+        half = 1.0 / (2 * s.modulation_hz)
+        clear, shallow = surface_z_mm - s.lift_mm, surface_z_mm + s.depth_mm - s.modulation_mm
+        ends_deep = self.ramps_per_line() % 2 == 1
+        total, here = 0.0, None if start is None else np.asarray(start, float)
+        for i, ln in enumerate(self.lines):
+            at = ln.point([ln.start_mm], [clear])[0]
+            if here is not None:
+                if here[2] > clear:
+                    up = np.array([here[0], here[1], clear])
+                    total += m.move_time(here, up, s.feed_mm_min)
+                    here = up
+                total += m.move_time(here, at, s.feed_mm_min)
+            total += s.baseline_readings / s.rate_hz
+            if i == 0:
+                touch = at + [0, 0, s.lift_mm]
+                total += m.move_time(at, touch, s.approach_feed_mm_min) + m.move_time(touch, at, s.feed_mm_min)
+            total += m.move_time(at, at + [0, 0, shallow - clear], s.approach_feed_mm_min)
+            total += self.ramps_per_line() * half + s.speed_mm_s / m.accel_mm_s2[self.axis]
+            end = ln.point([ln.start_mm + ln.direction * s.speed_mm_s * self.ramps_per_line() * half],
+                           [surface_z_mm + (s.depth_mm if ends_deep else s.depth_mm - s.modulation_mm)])[0]
+            here = end + [0, 0, clear - end[2]]
+            total += m.move_time(end, here, s.feed_mm_min)
+        return total
+
+    def check(self, limits, surface_z_mm: float) -> None:
+        """Raise ``LimitError`` if a line's ends, lifted or at full depth, leave the soft
+        limits (the path is straight between them)."""
+        s = self.settings
+        for ln in self.lines:
+            for a in (ln.start_mm, ln.end_mm):
+                for dz in (-s.lift_mm, s.depth_mm):
+                    limits.check(*ln.point([a], [surface_z_mm + dz])[0])
+
+
+@dataclass
+class Stream:
+    """What a sliding scan read, one row per reading (m rows).
+
+    t_s : time of each reading on the rig's clock, s.
+    position : stage position of each reading (m, 3), mm.
+    velocity : stage velocity (m, 3), mm/s.
+    tau : raw readings (m, 3), N.
+    tau_free : the line's free-space baseline (m, 3), N.
+    followed_z : the surface's stage Z the path followed at each reading (the prediction
+        then), mm: a ramp's depth is measured from it, so that a surface that slopes under
+        the sliding tip does not tilt the force-depth line (over one ramp a 1.5 degree
+        slope moves 0.03 mm, 5 % of the ramp's span, with the ramp's sign).
+    line, ramp : which line and which ramp of it (ramps counted over the scan).
+    noise_n : the line's normal-force noise (std of its baseline's sensed forces), N.
+    """
+
+    t_s: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    tau: np.ndarray
+    tau_free: np.ndarray
+    followed_z: np.ndarray
+    line: np.ndarray
+    ramp: np.ndarray
+    noise_n: np.ndarray
+
+    @classmethod
+    def concatenate(cls, parts) -> "Stream":
+        parts = list(parts)
+        if not parts:
+            z3 = np.zeros((0, 3))
+            return cls(np.zeros(0), z3, z3, z3, z3, np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros(0))
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                     ("t_s", "position", "velocity", "tau", "tau_free", "followed_z", "line", "ramp", "noise_n")))
+
+    def __len__(self):
+        return len(self.t_s)
+
+
+@dataclass
+class Estimates:
+    """One row per ramp (n rows): where it was taken and what its fit says.
+
+    x, y : mean stage X, Y of the ramp's readings in contact, mm.
+    position : (n, 3): x, y and the surface's stage Z there, mm.
+    stiffness, stiffness_std : N/mm (NaN where flagged).
+    surface_z, surface_std : stage Z of the contact point, mm (NaN where not bracketed).
+    time : the ramp's middle on the rig's clock, s.
+    line : the line of each.
+    flags : "" for a usable estimate, else why not.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    position: np.ndarray
+    stiffness: np.ndarray
+    stiffness_std: np.ndarray
+    surface_z: np.ndarray
+    surface_std: np.ndarray
+    time: np.ndarray
+    line: np.ndarray
+    flags: list
+
+    @property
+    def usable(self) -> np.ndarray:
+        return np.array([f == "" for f in self.flags], bool) & np.isfinite(self.stiffness)
+
+    def __len__(self):
+        return len(self.x)
+
+
+@dataclass
+class SlidingResult:
+    plan: SlidingPlan
+    estimates: Estimates
+    stream: Stream
+    duration_s: float
+    stops: list = field(default_factory=list)     # why lines were cut short
+    conditioning: float = float("nan")             # eq (21)'s plane along the slip (MIN_CONDITIONING)
+
+
+class SlipSensor:
+    """Normal forces of readings sensed with eq (21)'s plane through each reading's slip
+    direction (``slip=True``), or through one fixed tangent (the baseline that ignores
+    the slip). One ``ForceSensor`` per slip axis: a line and its reverse share a plane."""
+
+    def __init__(self, psi, params: est.RobotParams, normal, tangent, stage_x, *, slip: bool = True):
+        self.axes = stage_axes_in_bds(normal, stage_x)
+        self.normal = self.axes[2]
+        self.slip = slip
+        self.length_mm = params.length_mm
+        self.psi = np.asarray(psi, float)
+        self._fixed = ForceSensor(psi, params, est.ContactPrior.point_contact(self.normal, tangent))
+        self._per_axis = {}
+        for i in (0, 1):
+            if est.contact_plane_conditioning(psi, self.normal, self.axes[i], params.length_mm) >= MIN_CONDITIONING:
+                self._per_axis[i] = ForceSensor(psi, params, est.ContactPrior.point_contact(self.normal, self.axes[i]))
+
+    def at_rest(self, tau, tau_free):
+        """f . n_n (m,), N, of readings taken with the stage at rest or moving along the
+        normal (no slip: the configured tangent's plane, as a discrete scan senses)."""
+        return self._fixed.normal_force(tau, tau_free)
+
+    def normal_force(self, tau, tau_free, axis: int):
+        """f . n_n (m,), N, for readings taken while sliding along stage ``axis``."""
+        if not self.slip:
+            return self._fixed.normal_force(tau, tau_free)
+        if axis not in self._per_axis:
+            raise est.InsensibleError(f"slip along stage {'XY'[axis]} is not observable at this pose")
+        return self._per_axis[axis].normal_force(tau, tau_free)
+
+
+def estimate_ramp(position, followed_z, force, noise_n: float, min_in_contact: int = 5):
+    """One ramp's estimate: (x, y, stiffness, stiffness_std, surface_z, surface_std,
+    flag) from its stage positions (m, 3) mm, the surface Z the path followed (m,) mm
+    and the normal forces (m,) N. The fit is of force against the depth below the
+    followed surface; the contact depth it finds, added to the followed surface there,
+    is the surface's stage Z."""
+    depth = position[:, 2] - followed_z
+    fit = fit_contact_line(depth, force, noise_n=noise_n, min_in_contact=min_in_contact)
+    if np.isfinite(fit.contact_mm):
+        inside = depth > fit.contact_mm
+        at = int(np.argmin(np.abs(depth - fit.contact_mm)))
+        surface = float(followed_z[at] + fit.contact_mm)
+    else:
+        inside = np.ones(len(position), bool)
+        surface = float("nan")
+    if not inside.any():
+        inside = np.ones(len(position), bool)
+    x, y = position[inside, 0].mean(), position[inside, 1].mean()
+    return x, y, fit.stiffness, fit.stiffness_std, surface, fit.contact_std, fit.flag
+
+
+def estimate_stream(stream: Stream, sensor: SlipSensor, axis: int) -> Estimates:
+    """The estimates of every ramp of ``stream``, sensed by ``sensor``."""
+    rows = []
+    if len(stream):
+        force = sensor.normal_force(stream.tau, stream.tau_free, axis)
+        ramps, first = np.unique(stream.ramp, return_index=True)
+        bounds = list(first[np.argsort(first)]) + [len(stream)]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            sl = slice(a, b)
+            r = estimate_ramp(stream.position[sl], stream.followed_z[sl], force[sl], float(stream.noise_n[a]))
+            rows.append(r + (float(stream.t_s[sl].mean()), int(stream.line[a])))
+    return _estimates(rows)
+
+
+def _estimates(rows) -> Estimates:
+    if not rows:
+        e = np.zeros(0)
+        return Estimates(e, e, np.zeros((0, 3)), e, e, e, e, e, np.zeros(0, int), [])
+    x, y, k, ks, z, zs, flag, t, line = zip(*rows)
+    x, y, z = np.array(x), np.array(y), np.array(z)
+    return Estimates(x, y, np.column_stack([x, y, z]), np.array(k), np.array(ks), z, np.array(zs), np.array(t),
+                     np.array(line, int), list(flag))
+
+
+#: surface estimates a prediction averages
+RECENT = 8
+
+
+class SurfaceFollower:
+    """The surface's stage Z predicted along a line from the estimates so far.
+
+    Along the current line: the previous line's profile shifted by how far this line's
+    last estimates lie from it; on the first line, a straight line through its last
+    estimates; before any estimate, the previous line's profile (extrapolated across
+    from the two lines before it), or the first line's surface search.
+    """
+
+    def __init__(self, z0: float):
+        self.z0 = float(z0)
+        self.lines: list[tuple[np.ndarray, np.ndarray]] = []   # finished lines: (along, z), sorted
+        self.cur_a: list[float] = []
+        self.cur_z: list[float] = []
+
+    def add(self, along: float, z: float) -> None:
+        self.cur_a.append(float(along))
+        self.cur_z.append(float(z))
+
+    def end_line(self) -> None:
+        a, z = np.array(self.cur_a), np.array(self.cur_z)
+        o = np.argsort(a)
+        self.lines.append((a[o], z[o]) if len(a) else self.lines[-1] if self.lines else (np.array([0.0]),
+                                                                                     np.array([self.z0])))
+        self.cur_a, self.cur_z = [], []
+
+    def _profile(self, k: int, along):
+        a, z = self.lines[k]
+        return np.interp(along, a, z)
+
+    def predict(self, along: float) -> float:
+        if self.lines:
+            base = self._profile(-1, along)
+            if len(self.lines) >= 2 and not self.cur_a:      # across the lines: the tilt so far
+                base = base + (base - self._profile(-2, along))
+            if self.cur_a:
+                prev = self._profile(-1, np.array(self.cur_a[-RECENT:]))
+                base = self._profile(-1, along) + float(np.median(np.array(self.cur_z[-RECENT:]) - prev))
+            return float(base)
+        if len(self.cur_a) >= 2:
+            a, z = np.array(self.cur_a[-RECENT:]), np.array(self.cur_z[-RECENT:])
+            if np.ptp(a) > 0:
+                slope, icpt = np.polyfit(a, z, 1)
+                return float(icpt + slope * along)
+        if self.cur_a:
+            return self.cur_z[-1]
+        return self.z0
+
+
+def _search_surface(stage, loadcells, sensor: SlipSensor, tau_free, s: SlidingSettings) -> float:
+    """The first line's surface: a guarded approach from where the stage stands (``lift_mm``
+    above the expected surface) until the normal force passes ``contact_force_n``, over
+    ``lift_mm + search_range_mm`` at most; the stage Z where it did."""
+    top = float(stage.position()[2])
+    hit = {}
+
+    def monitor(pos):
+        if float(sensor.at_rest(loadcells.read(1), tau_free)[0]) > s.contact_force_n:
+            hit["z"] = float(pos[2])
+            return True
+        return False
+
+    stage.guarded_move(z=top + s.lift_mm + s.search_range_mm, feed=s.approach_feed_mm_min, monitor=monitor)
+    if "z" not in hit:
+        raise RuntimeError(f"no surface found within {s.search_range_mm:g} mm past Z = {top + s.lift_mm:g} mm at "
+                           "the first line's start: check [scan] surface_z_mm")
+    return hit["z"]
+
+
+def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_mm: float) -> SlidingResult:
+    """Run ``plan`` on the simulated devices and return its estimates and stream.
+
+    Per line (``SlidingPlan.price`` prices the same steps): travel at ``lift_mm`` above
+    the predicted surface to its start, read the free-space baseline, (first line: find
+    the surface), descend to the ramps' shallowest depth and slide, one ramp at a time:
+    the ramp's path (Z on the surface predicted so far), its readings, their normal
+    forces (checked against the force limit: past it the line stops and the ramp is
+    flagged), the ramp's fit, and the prediction updated from it; then lift.
+    """
+    s = plan.settings
+    v = s.speed_mm_s
+    half = 1.0 / (2 * s.modulation_hz)
+    span, deep = s.modulation_mm, s.depth_mm
+    shallow = deep - span
+    m = s.readings_per_ramp
+    accel = stage.motion.accel_mm_s2[plan.axis]
+    clock0 = _clock(stage, loadcells)
+    parts, rows, stops = [], [], []
+    follow = None
+    ramp_no = 0
+    for ln in plan.lines:
+        a0 = ln.start_mm
+        z_pred = follow.predict(a0) if follow is not None else surface_z_mm
+        clear = ln.point([a0], [z_pred - s.lift_mm])[0]
+        if stage.position()[2] > clear[2]:
+            stage.move_to(z=clear[2], feed=s.feed_mm_min)
+        stage.move_to(*clear, feed=s.feed_mm_min)
+        base = loadcells.read(int(s.baseline_readings))
+        tau_free = base.mean(axis=0)
+        noise = max(float(np.std(sensor.at_rest(base, tau_free), ddof=1)) if len(base) > 1 else 0.0, 1e-6)
+        if follow is None:
+            follow = SurfaceFollower(_search_surface(stage, loadcells, sensor, tau_free, s))
+            z_pred = follow.z0
+            stage.move_to(z=z_pred - s.lift_mm, feed=s.feed_mm_min)
+        stage.move_to(z=z_pred + shallow, feed=s.approach_feed_mm_min)
+        i0 = 0
+        for j in range(plan.ramps_per_line()):
+            t = (np.arange(m) + 0.5) * (half / m) + j * half          # time since the line began
+            along = a0 + ln.direction * v * t
+            # Z follows the prediction as it stands at the ramp's start, across the whole
+            # ramp: its updates land between ramps, so their jitter never enters a ramp's
+            # depth axis (within a ramp the path's Z changes by the predicted slope alone)
+            surf_start = follow.predict(a0 + ln.direction * v * j * half)
+            surf_end = follow.predict(a0 + ln.direction * v * (j + 1) * half)
+            surf = surf_start + (surf_end - surf_start) * (t - j * half) / half
+            phase = 2 * math.pi * s.modulation_hz * t
+            z = surf + shallow + span * (1 - np.cos(phase)) / 2
+            pos = ln.point(along, z)
+            vel = np.zeros_like(pos)
+            vel[:, ln.axis] = ln.direction * v
+            vel[:, 2] = (surf_end - surf_start) / half + span * math.pi * s.modulation_hz * np.sin(phase)
+            tau = loadcells.sim_stream(pos, vel, key=ln.index, first=i0)
+            force = sensor.normal_force(tau, tau_free, ln.axis)
+            over = np.nonzero(force > s.max_force_n)[0]
+            cut = int(over[0]) + 1 if len(over) else m
+            now = _clock(stage, loadcells) - clock0
+            t_read = now + (t[:cut] - j * half)
+            parts.append(Stream(t_read, pos[:cut], vel[:cut], tau[:cut], np.broadcast_to(tau_free, (cut, 3)).copy(),
+                                surf[:cut], np.full(cut, ln.index), np.full(cut, ramp_no), np.full(cut, noise)))
+            # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
+            stage.sim_slide(pos[:cut], cut * half / m + (v / accel if j == 0 else 0.0))
+            r = estimate_ramp(pos[:cut], surf[:cut], force[:cut], noise)
+            if len(over):
+                r = r[:6] + (f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)",)
+            rows.append(r + (float(t_read.mean()), ln.index))
+            ramp_no += 1
+            i0 += m
+            if len(over):
+                stops.append(f"line {ln.index}: the force limit {s.max_force_n:g} N was reached at "
+                             f"{np.round(pos[over[0]], 3).tolist()}; the rest of the line was skipped")
+                break
+            if r[6] == "" and np.isfinite(r[4]):
+                follow.add((r[0], r[1])[ln.axis], r[4])
+        follow.end_line()
+        here = stage.position()
+        stage.move_to(z=follow.predict((here[0], here[1])[ln.axis]) - s.lift_mm, feed=s.feed_mm_min)
+    return SlidingResult(plan, _estimates(rows), Stream.concatenate(parts), _clock(stage, loadcells) - clock0,
+                         stops, slip_conditioning(sensor.psi, sensor.normal, sensor.axes[0], sensor.length_mm)[plan.axis])
+
+
+def _clock(stage, loadcells) -> float:
+    """The rig's clock: the simulated stage's and load cells' time, s."""
+    return float(getattr(stage, "elapsed_s", 0.0)) + float(getattr(loadcells, "elapsed_s", 0.0))
