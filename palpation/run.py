@@ -524,28 +524,39 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
 
 
 def _scattered_results(samples: scanfile.Samples, cfg):
+    u = samples.usable
+    z = samples.done & np.isfinite(samples.surface_z)
+    return scattered_results((samples.x[u], samples.y[u], samples.stiffness[u]),
+                             (samples.x[z], samples.y[z], samples.surface_z[z]), cfg)
+
+
+def scattered_results(stiffness, surface, cfg, metadata=None):
+    """The maps of scattered points (an import's records, a sliding scan's estimates):
+    the stiffness posterior and its detections from ``stiffness`` = (x, y, k) and the
+    surface height's posterior from ``surface`` = (x, y, z), each None with fewer than 4
+    points; mm and N/mm.
+
+    The posterior varies on the points' scale: its grid is no finer than a tenth of their
+    spacing (the map's cost grows with pixels x points), on a step that divides the 1 mm
+    at which the detector reads it.
+    """
     from maps.scattered import build_scattered_map, nearest_spacing
 
-    u = samples.usable
+    x, y, k = (np.asarray(a, float) for a in stiffness)
     m = found = height = None
-    # a posterior varies on the points' scale: no finer than a tenth of their spacing
-    # (the map's cost grows with pixels x points), on a step that divides the 1 mm at
-    # which the detector reads it
-    h = nearest_spacing(np.column_stack([samples.x[u], samples.y[u]])) if u.sum() >= 2 else 1.0
+    h = nearest_spacing(np.column_stack([x, y])) if len(x) >= 2 else 1.0
     spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg.map.spacing_mm, h / 10), 1.0)),
                    1.0)
-    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg.map.spacing_mm)}
-    if u.sum() >= 4:
-        m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, metadata=meta)
-        try:   # found on the posterior map, the balls fitted to the probes themselves
-            found = maps.detect_inclusions(m, cfg.detect.params(),
-                                           scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
+    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg.map.spacing_mm), **(metadata or {})}
+    if len(x) >= 4:
+        m = build_scattered_map(x, y, k, spacing_mm=spacing, metadata=meta)
+        try:   # found on the posterior map, the balls fitted to the points themselves
+            found = maps.detect_inclusions(m, cfg.detect.params(), scattered=(x, y, k))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
-    z = samples.done & np.isfinite(samples.surface_z)
-    if z.sum() >= 4:
-        height = build_scattered_map(samples.x[z], samples.y[z], samples.surface_z[z], spacing_mm=spacing,
-                                     std=False, metadata=meta)
+    zx, zy, zz = (np.asarray(a, float) for a in surface)
+    if len(zx) >= 4:
+        height = build_scattered_map(zx, zy, zz, spacing_mm=spacing, std=False, metadata=meta)
     return m, found, height
 
 

@@ -1,0 +1,192 @@
+"""Sliding palpation against the raster, side by side on the same phantoms.
+
+    python -m benchmarks.sliding [--quick] [--tune]
+
+Ten random phantoms (1-4 balls of 5-13 mm at 0.5-1.5 mm depth, fields 50-80 x 25-40 mm,
+each scanned whole) are mapped twice on the simulated rig: as the raster (one probe per
+1 mm lattice point, ``palpation scan`` with every default) and sliding
+(``palpation.sliding`` with its defaults, the tip's friction mu = 0.3 on the sample).
+Both maps go through the same detector, with the defaults but [detect] min_diameter_mm =
+4.5 (the smallest inclusion of interest here is 5 mm), as in the adaptive benchmark.
+
+Scored against the simulation's truth: recall, precision, centre and diameter errors,
+the stiffness error (the map against the phantom's stiffness at the map's nodes more
+than 1 mm inside the strip, median |relative error|; and for sliding, each estimate
+against the phantom at its place), and the duration on the rig's clock (the raster's:
+its dry-run price, the motion model's time of its probes; the sliding scan's: the
+simulated clock of its run, which its own price matches).
+
+The fixed-tangent baseline: the same stream sensed with eq (21)'s plane through the
+configured tangent ([probe] surface_tangent) instead of the slip direction. With the
+default mounting (stage +X along the tangent, BDS y) the slip lies in that plane and
+the two coincide; the benchmark mounts the stage 30 degrees off (stage +X =
+cos 30 y_b + sin 30 z_b), where the friction's z_b part enters the sensed normal force
+unless the slip is known.
+
+Goals: sliding recall = precision = 1, centre error <= 0.5 mm, |diameter error| <= 1 mm,
+stiffness median error <= 5 %, in <= 10 % of the raster's time.
+
+Seeds: the defaults were chosen on ``TUNING_SEEDS`` (``--tune`` runs them); the benchmark
+scores ``SEEDS``, never used for tuning.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import report
+
+TUNING_SEEDS = range(7000, 7005)
+SEEDS = range(7100, 7110)
+#: stage +X in BDS for the benchmark's mounting (see the module's docstring)
+STAGE_X = (0.0, math.cos(math.radians(30.0)), math.sin(math.radians(30.0)))
+MU = 0.3
+
+
+def phantom(seed: int):
+    """(size_mm, inclusions) of the seed's random phantom."""
+    from ._sim import random_layout
+    rng = np.random.default_rng([seed, 0x511DE])
+    L, W = float(rng.integers(50, 81)), float(rng.integers(25, 41))
+    n = int(rng.integers(1, 5))
+    return (L, W, 15.0), random_layout(rng, (L, W), n, (5.0, 13.0), (0.5, 1.5), gap_mm=4.0)
+
+
+def _config(seed, size, incs):
+    from palpation import config
+    L, W, T = size
+    return config.defaults().updated(
+        sim={"seed": int(seed)}, sim_phantom={"size_mm": [L, W, T]}, inclusions=incs,
+        scan={"x_mm": [0.0, L], "y_mm": [0.0, W]}, detect={"min_diameter_mm": 4.5})
+
+
+def map_error(m, ph, size) -> float:
+    """Median |map / truth - 1| over the map's nodes more than 1 mm inside the strip."""
+    X, Y = np.meshgrid(m.x, m.y)
+    L, W = size[0], size[1]
+    inside = (X > 1) & (X < L - 1) & (Y > 1) & (Y < W - 1) & np.isfinite(m.stiffness)
+    truth = ph.stiffness(X[inside], Y[inside])
+    return float(np.median(np.abs(m.stiffness[inside] / truth - 1)))
+
+
+def _scored(found, incs):
+    import maps
+    sc = maps.score(found or [], [dict(i) for i in incs])
+    ce = [m["center_error_mm"] for m in sc["matches"]]
+    de = [m["diameter_error_mm"] for m in sc["matches"]]
+    return dict(recall=sc["recall"], precision=sc["precision"] if sc["precision"] is not None else 0.0,
+                centre=float(np.max(ce)) if ce else float("nan"),
+                diameter=float(de[int(np.argmax(np.abs(de)))]) if de else float("nan"))
+
+
+def _raster(seed, size, incs, tmp: Path):
+    import maps
+    from palpation import factory
+    from palpation.run import price, run_scan
+    cfg = _config(seed, size, incs)
+    path = tmp / f"{seed}-raster.h5"
+    with open(os.devnull, "w") as null:
+        res = run_scan(cfg, path, force=True, save_picture=False, progress_stream=null)
+    m = maps.load(path)
+    ph = factory.build_rig(cfg).phantom
+    return dict(_scored(res.inclusions, incs), stiffness=map_error(m, ph, size), time_s=price(cfg).duration_s)
+
+
+def _sliding(seed, size, incs):
+    from palpation import factory
+    from palpation.run import scattered_results
+    from palpation.sliding import SlidingPlan, SlidingSettings, SlipSensor, estimate_stream, slide
+    cfg = _config(seed, size, incs)
+    stage, lc, rig = factory.open_devices(cfg)
+    rig.tip_friction_mu = MU
+    from stage.base import stage_axes_in_bds
+    rig.stage_axes = stage_axes_in_bds(rig.normal, STAGE_X)
+    p, params, psi = cfg.probe, cfg.robot.params(), factory.probe_psi(cfg)
+    settings = SlidingSettings(max_force_n=p.max_force_n, contact_force_n=p.contact_force_n,
+                               search_range_mm=p.search_range_mm, approach_feed_mm_min=p.approach_feed_mm_min,
+                               feed_mm_min=cfg.stage.feed_mm_min)
+    plan = SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings, psi, p.surface_normal, STAGE_X,
+                                params.length_mm)
+    sensor = SlipSensor(psi, params, p.surface_normal, p.surface_tangent, STAGE_X)
+    t0 = time.perf_counter()
+    with stage, lc:
+        res = slide(plan, stage, lc, sensor, surface_z_mm=cfg.scan.surface_z_mm)
+    out = {}
+    fixed = SlipSensor(psi, params, p.surface_normal, p.surface_tangent, STAGE_X, slip=False)
+    for name, est in (("sliding", res.estimates), ("fixed", estimate_stream(res.stream, fixed, plan.axis))):
+        u = est.usable
+        m, found, _ = scattered_results((est.x[u], est.y[u], est.stiffness[u]), ([], [], []), cfg)
+        truth = rig.phantom.stiffness(est.x[u], est.y[u])
+        out[name] = dict(_scored(found, incs), stiffness=map_error(m, rig.phantom, size),
+                         estimate_error=float(np.median(np.abs(est.stiffness[u] / truth - 1))),
+                         flagged=float(1 - u.mean()), estimates=len(est), time_s=res.duration_s,
+                         price_s=plan.price(stage.motion, surface_z_mm=cfg.scan.surface_z_mm, start=(0, 0, 0)))
+    out["sliding"]["cpu_s"] = time.perf_counter() - t0
+    out["sliding"]["stops"] = len(res.stops)
+    return out
+
+
+def main(quick: bool = False, seeds=None) -> bool:
+    seeds = list(seeds if seeds is not None else (SEEDS[:2] if quick else SEEDS))
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in seeds:
+            size, incs = phantom(seed)
+            r = {"raster": _raster(seed, size, incs, Path(d)), **_sliding(seed, size, incs)}
+            rows.append(r)
+            ra, sl, fx = r["raster"], r["sliding"], r["fixed"]
+            print(f"  seed {seed}: {size[0]:g} x {size[1]:g} mm, {len(incs)} ball(s) "
+                  f"({', '.join('%g@%g' % (i['diameter_mm'], i['depth_mm']) for i in incs)} mm)")
+            for name, x in (("raster", ra), ("sliding", sl), ("fixed n_t", fx)):
+                extra = (f", {x['estimates']} estimates ({x['flagged']:.1%} flagged), each {x['estimate_error']:.1%} "
+                         f"off (median)" if "estimates" in x else "")
+                print(f"    {name:<9} recall {x['recall']:.2f} precision {x['precision']:.2f} centre {x['centre']:.2f} mm "
+                      f"diameter {x['diameter']:+.2f} mm, map {x['stiffness']:.1%} off (median), "
+                      f"{x['time_s'] / 60:.1f} min{extra}")
+    agg = {k: {m: np.array([r[k][m] for r in rows]) for m in rows[0][k] if m != "stops"}
+           for k in ("raster", "sliding", "fixed")}
+    ra, sl, fx = agg["raster"], agg["sliding"], agg["fixed"]
+    print(f"sliding: {len(rows)} phantoms (seeds {seeds[0]}-{seeds[-1]}), worst phantom of each figure; "
+          "baseline: the raster of the same phantom, and (fixed n_t) the same stream sensed with the configured tangent")
+    ok = True
+    for name, a, b, want, good in (
+            ("recall (worst)", sl["recall"].min(), ra["recall"].min(), "1", sl["recall"].min() == 1.0),
+            ("precision (worst)", sl["precision"].min(), ra["precision"].min(), "1", sl["precision"].min() == 1.0)):
+        ok &= report(f"sliding: {name}", f"{a:.2f}", f"{b:.2f}", a / max(b, 1e-9), want, good)
+    ok &= report("sliding: fixed n_t recall, precision", f"{fx['recall'].min():.2f}, {fx['precision'].min():.2f}",
+                 "-", 1.0, "(reported)", True)
+    ce, ce0 = float(np.nanmax(sl["centre"])), float(np.nanmax(ra["centre"]))
+    ok &= report("sliding: centre error (worst)", f"{ce:.2f} mm", f"{ce0:.2f} mm", ce / max(ce0, 1e-9), "<= 0.5 mm",
+                 ce <= 0.5)
+    de, de0 = float(np.nanmax(np.abs(sl["diameter"]))), float(np.nanmax(np.abs(ra["diameter"])))
+    ok &= report("sliding: |diameter error| (worst)", f"{de:.2f} mm", f"{de0:.2f} mm", de / max(de0, 1e-9),
+                 "<= 1 mm", de <= 1.0)
+    st, st0, stf = float(sl["stiffness"].max()), float(ra["stiffness"].max()), float(fx["stiffness"].max())
+    ok &= report("sliding: map stiffness error (worst)", f"{st:.1%}", f"{st0:.1%}", st / max(st0, 1e-9), "<= 5 %",
+                 st <= 0.05)
+    ok &= report("sliding: fixed n_t map error (worst)", f"{stf:.1%}", f"{st:.1%} slip", stf / max(st, 1e-9),
+                 "(reported)", True)
+    ee, eef = float(sl["estimate_error"].max()), float(fx["estimate_error"].max())
+    ok &= report("sliding: estimate error (worst median)", f"{ee:.1%}", f"{eef:.1%} fixed", ee / max(eef, 1e-9),
+                 "<= 5 %", ee <= 0.05)
+    tf = float(np.max(sl["time_s"] / ra["time_s"]))
+    ok &= report("sliding: time / raster's (worst)", f"{tf:.1%}", "100%", tf, "<= 10 %", tf <= 0.10)
+    ok &= report("sliding: duration (mean)", f"{np.mean(sl['time_s']) / 60:.1f} min",
+                 f"{np.mean(ra['time_s']) / 60:.1f} min", float(np.mean(sl["time_s"]) / np.mean(ra["time_s"])),
+                 "(reported)", True)
+    pe = float(np.max(np.abs(sl["time_s"] / sl["price_s"] - 1)))
+    ok &= report("sliding: clock vs its price (worst)", f"{pe:.2%}", "0%", 1.0 + pe, "(reported)", True)
+    ok &= report("sliding: flagged estimates (worst)", f"{sl['flagged'].max():.1%}", "-", 1.0, "(reported)", True)
+    ok &= report("sliding: compute per scan (mean)", f"{np.mean(sl['cpu_s']):.1f} s", "-", 1.0, "(reported)", True)
+    return ok
+
+
+if __name__ == "__main__":
+    tune = "--tune" in sys.argv
+    sys.exit(0 if main("--quick" in sys.argv, seeds=TUNING_SEEDS if tune else None) else 1)
