@@ -83,10 +83,25 @@ READABLE_VERSIONS = (2, 3)
 _LIBVER = ("v110", "latest")
 
 
-def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION) -> dict:
+#: /entry/samples datasets of a sliding scan beyond a discrete scan's (one row per ramp)
+SLIDING_FIELDS = {
+    "position": ((3,), "<f8", "mm", "where the estimate was taken: stage X, Y of its readings in contact, and the "
+                                    "surface's stage Z there"),
+    "stiffness_std": ((), "<f8", "N/mm", "standard deviation of the stiffness (the contact-point fit's)"),
+    "surface_std": ((), "<f8", "mm", "standard deviation of surface_z (the contact-point fit's)"),
+}
+
+#: one reading of a sliding scan's stream (/entry/stream/readings), with a CRC-32 of the
+#: bytes before it: each ramp's readings are written with one pwrite before its row
+STREAM_DTYPE = np.dtype([("t_s", "<f8"), ("position", "<f8", (3,)), ("velocity", "<f8", (3,)), ("tau", "<f8", (3,)),
+                         ("tau_free", "<f8", (3,)), ("followed_z", "<f8"), ("noise_n", "<f8"), ("line", "<i4"),
+                         ("ramp", "<i4"), ("crc32", "<u4")])
+
+
+def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: bool = False) -> dict:
     """The /entry/samples datasets of a file (layout ``version``) whose points have
-    ``depth_steps`` force-depth points each: {name: (trailing shape, dtype, units,
-    description)}."""
+    ``depth_steps`` force-depth points each (``sliding``: a sliding scan's, one row per
+    ramp, with ``SLIDING_FIELDS``): {name: (trailing shape, dtype, units, description)}."""
     k = int(depth_steps)
     if version == 2:
         wrench = {"wrench": ((6,), "<f8", "N; N*mm", "sensed wrench [f; m] in BDS at full indentation")}
@@ -109,6 +124,7 @@ def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION) -> dict:
         "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
         "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
         "fit_rms": ((), "<f8", "N", "rms residual of the force-depth line"),
+        **(SLIDING_FIELDS if sliding else {}),
     }
 
 
@@ -118,18 +134,19 @@ WRITTEN = ("time", "tau_free", "tau_contact", "force", "moment", "normal_force",
 _FIXED = ("index", "x", "y")
 
 
-def written_fields(version: int = FORMAT_VERSION) -> tuple:
+def written_fields(version: int = FORMAT_VERSION, sliding: bool = False) -> tuple:
     """The fields a finished point writes in a file of layout ``version``, in journal order."""
     if version == 2:   # the wrench where force and moment are now
         return ("time", "tau_free", "tau_contact", "wrench") + WRITTEN[WRITTEN.index("moment") + 1:]
-    return WRITTEN
+    return WRITTEN + (tuple(SLIDING_FIELDS) if sliding else ())
 
 
-def journal_dtype(depth_steps: int = 1, version: int = FORMAT_VERSION) -> np.dtype:
+def journal_dtype(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: bool = False) -> np.dtype:
     """One journal row: the point's position, every written field, and a CRC-32 of the
     bytes before it (packed, little-endian: the row is the unit of a durable write)."""
-    f = sample_fields(depth_steps, version)
-    cols = [("x", "<f8"), ("y", "<f8")] + [(n, f[n][1], f[n][0]) for n in written_fields(version)] + [("crc32", "<u4")]
+    f = sample_fields(depth_steps, version, sliding)
+    cols = [("x", "<f8"), ("y", "<f8")] + [(n, f[n][1], f[n][0]) for n in written_fields(version, sliding)] + \
+        [("crc32", "<u4")]
     return np.dtype(cols)
 
 
@@ -571,22 +588,29 @@ def writer(path) -> str | None:
 
 # -- creating ------------------------------------------------------------------------------
 
-def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0) -> int:
-    """Bytes a new scan file of ``n`` points takes (rows, journal, fixed overhead)."""
-    row = sum(int(np.prod(s, dtype=int)) * np.dtype(d).itemsize for s, d, _, _ in sample_fields(depth_steps).values())
-    return int(n * (row + journal_dtype(depth_steps).itemsize) + text_bytes + 256 * 1024)
+def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0, *, sliding: bool = False,
+                   stream_rows: int = 0) -> int:
+    """Bytes a new scan file of ``n`` points takes (rows, journal, a sliding scan's stream,
+    fixed overhead)."""
+    row = sum(int(np.prod(s, dtype=int)) * np.dtype(d).itemsize
+              for s, d, _, _ in sample_fields(depth_steps, sliding=sliding).values())
+    return int(n * (row + journal_dtype(depth_steps, sliding=sliding).itemsize) + stream_rows * STREAM_DTYPE.itemsize
+               + text_bytes + 256 * 1024)
 
 
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
            extra: dict | None = None, depth_steps: int = 1, instrument: dict | None = None,
-           sample: dict | None = None) -> None:
+           sample: dict | None = None, stream_rows: int | None = None) -> None:
     """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
     ``depth_steps`` force-depth points per sample; ``instrument`` and ``sample`` are
-    descriptions (see ``write_description``) of /entry/instrument and /entry/sample."""
+    descriptions (see ``write_description``) of /entry/instrument and /entry/sample.
+    ``stream_rows``: a sliding scan's file, one row per planned ramp at ``xy`` (its
+    ``SLIDING_FIELDS`` too) and /entry/stream/readings allocated for that many readings."""
     h5py = _h5()
     xy = np.asarray(xy, float)
     n = len(xy)
-    fields = sample_fields(depth_steps)
+    sliding = stream_rows is not None
+    fields = sample_fields(depth_steps, sliding=sliding)
 
     def build(tmp):
         with h5py.File(tmp, "w", libver=_LIBVER, track_order=True) as f:
@@ -630,11 +654,20 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
                     if units:
                         ds.attrs["units"] = units
                     ds.attrs["long_name"] = desc
-            j = s.create_dataset("journal", data=np.zeros(n, journal_dtype(depth_steps)), track_times=False)
+            j = s.create_dataset("journal", data=np.zeros(n, journal_dtype(depth_steps, sliding=sliding)),
+                                 track_times=False)
             j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point, CRC-32 per row)"
+            if sliding:
+                g = e.create_group("stream")
+                g.attrs["NX_class"] = "NXcollection"
+                r = g.create_dataset("readings", data=np.zeros(int(stream_rows), STREAM_DTYPE), track_times=False)
+                r.attrs["long_name"] = ("every reading of the sliding scan: t_s (s, the rig's clock), position and "
+                                        "velocity (stage mm, mm/s), tau and tau_free (N), followed_z (mm), noise_n "
+                                        "(N), line, ramp; CRC-32 per row (unwritten rows fail it)")
             if sim is not None:
                 _write_sim(e, sim)
-    _atomic_replace(path, build, estimated_size(n, depth_steps, len(config_text.encode())))
+    _atomic_replace(path, build, estimated_size(n, depth_steps, len(config_text.encode()), sliding=sliding,
+                                                stream_rows=int(stream_rows or 0)))
 
 
 def write_description(parent, name: str, spec: dict):
@@ -788,6 +821,7 @@ class Recorder:
         self.xy = np.column_stack([samples["x"], samples["y"]])
         self.dtype = journal.dtype
         self.version = _layout_version(journal.dtype)
+        self.sliding = "stiffness_std" in journal.dtype.names
         self.written = _journal_fields(journal.dtype)   # in the file's own layout (a format 2 wrench)
         self._fd = os.open(self.path, os.O_RDWR)
         # repair: points in the journal whose fields were not yet written (a crash), or
@@ -804,11 +838,15 @@ class Recorder:
         return (self.flags & MEASURED) != 0
 
     def record(self, i: int, *, time, tau_free, tau_contact, normal_force, stiffness, flags, force=None,
-               moment=None, wrench=None, surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan) -> None:
+               moment=None, wrench=None, surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan,
+               position=None, stiffness_std=np.nan, surface_std=np.nan, stream=None) -> None:
         """Write point ``i``; it counts as finished once its journal row is on disk.
 
         The sensed wrench is ``force`` (3,) N and ``moment`` (3,) N*mm, or ``wrench`` (6,)
-        [f; m] in their place; what is not given is NaN."""
+        [f; m] in their place; what is not given is NaN. A sliding scan's row also takes
+        ``position`` (3,) mm, ``stiffness_std`` and ``surface_std``, and ``stream``:
+        (first row, readings as ``STREAM_DTYPE`` rows without their CRC), written before
+        the row under the same fdatasync."""
         k = self.depth_steps
         if wrench is not None:
             if force is not None or moment is not None:
@@ -821,7 +859,18 @@ class Recorder:
                     normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED,
                     surface_z=surface_z, depths=np.full(k, np.nan) if depths is None else depths,
                     forces=np.full(k, np.nan) if forces is None else forces, fit_rms=fit_rms)
+        if self.sliding:
+            vals.update(position=np.full(3, np.nan) if position is None else position, stiffness_std=stiffness_std,
+                        surface_std=surface_std)
+        elif position is not None or stream is not None:
+            raise TypeError("record: position and stream are a sliding scan's; this file is a discrete scan's")
         vals = _to_version(vals, self.version)
+        if stream is not None:
+            first, rows = stream
+            rows = np.array(rows, STREAM_DTYPE)
+            rows["crc32"] = _crc(rows)
+            off_s, row_s, _ = self._layout["stream"]
+            os.pwrite(self._fd, rows.tobytes(), off_s + int(first) * row_s)
         off, row, _ = self._layout["journal"]
         os.pwrite(self._fd, journal_row(self.xy[i, 0], self.xy[i, 1], vals, self.dtype).tobytes(), off + i * row)
         if self.sync:
@@ -1139,6 +1188,15 @@ class Samples:
     depths: np.ndarray
     forces: np.ndarray
     fit_rms: np.ndarray
+    position: np.ndarray | None = None         # a sliding scan's (SLIDING_FIELDS); None otherwise
+    stiffness_std: np.ndarray | None = None
+    surface_std: np.ndarray | None = None
+
+    @property
+    def sliding(self) -> bool:
+        """The rows are a sliding scan's ramps (x, y their planned places, ``position``
+        where they were taken)."""
+        return self.position is not None
 
     def __repr__(self) -> str:
         """One line: how many rows, how many finished and usable, the stiffness range."""
@@ -1247,8 +1305,9 @@ def _read_rows(path, layout=False):
                 raise _damaged(path, f"/entry/samples/depths has shape {k_shape}, expected (n, K)")
             data, offsets = {}, {}
             n = None
-            written = written_fields(version)
-            for name, (shape, dtype, _, _) in sample_fields(k, version).items():
+            sliding = "stiffness_std" in s
+            written = written_fields(version, sliding)
+            for name, (shape, dtype, _, _) in sample_fields(k, version, sliding).items():
                 if name not in s:
                     raise ScanFileError(f"{path}: /entry/samples/{name} is missing")
                 ds = s[name]
@@ -1272,15 +1331,21 @@ def _read_rows(path, layout=False):
             if "journal" not in s:
                 raise ScanFileError(f"{path}: /entry/samples/journal is missing")
             j = s["journal"]
-            if j.shape != (n,) or j.dtype != journal_dtype(k, version):
+            if j.shape != (n,) or j.dtype != journal_dtype(k, version, sliding):
                 raise _damaged(path, f"/entry/samples/journal has shape {j.shape} and type {j.dtype}, expected "
-                                     f"({n},) rows of {journal_dtype(k, version)}")
+                                     f"({n},) rows of {journal_dtype(k, version, sliding)}")
             journal = j[...]
             if layout:
                 off = j.id.get_offset()
                 if off is None:
                     raise ScanFileError(f"{path}: /entry/samples/journal has no contiguous storage")
                 offsets["journal"] = (off, j.dtype.itemsize, j.dtype)
+                if sliding:
+                    r = f["entry/stream/readings"] if "entry/stream/readings" in f else None
+                    if r is None or r.dtype != STREAM_DTYPE or r.id.get_offset() is None:
+                        raise ScanFileError(f"{path}: /entry/stream/readings is missing or not as palpation scan "
+                                            "writes it")
+                    offsets["stream"] = (r.id.get_offset(), STREAM_DTYPE.itemsize, STREAM_DTYPE)
         except ScanFileError:
             raise
         except Exception as exc:   # h5py on a damaged object header, heap or B-tree
@@ -1295,6 +1360,25 @@ def read_samples(path) -> Samples:
     data, journal = _read_rows(path)
     _reconcile(path, data, journal)
     return Samples(**_from_version(data, _layout_version(journal.dtype)))
+
+
+def read_stream(path) -> np.ndarray:
+    """The readings of a sliding scan's stream that were written whole (CRC good), in
+    reading order: ``STREAM_DTYPE`` rows (the CRC field dropped)."""
+    with open_checked(path) as f:
+        if "entry/stream/readings" not in f:
+            raise ScanFileError(f"{path}: has no /entry/stream: not a sliding scan's file")
+        try:
+            r = f["entry/stream/readings"]
+            if r.dtype != STREAM_DTYPE:
+                raise _damaged(path, f"/entry/stream/readings has type {r.dtype}, expected {STREAM_DTYPE}")
+            rows = r[...]
+        except ScanFileError:
+            raise
+        except Exception as exc:
+            raise _damaged(path, "/entry/stream/readings cannot be read", exc) from None
+    ok = _crc(rows) == rows["crc32"] if len(rows) else np.zeros(0, bool)
+    return rows[ok]
 
 
 def read_meta(path) -> dict:

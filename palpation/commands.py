@@ -136,6 +136,18 @@ def cmd_scan(args):
     out = Path("scan.h5" if args.output is None else args.output)
     if args.dry_run:
         d = dry_run(cfg)
+        if d["strategy"] == "sliding":
+            _print_sliding_plan(d, cfg)
+            if args.plot:
+                from maps.plots import plot_path
+                from .run import make_plan
+                pts = make_plan(cfg)[0].candidate_points()
+                with _drawing(_picture(args.plot)):
+                    plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
+                              title="Planned sliding ramps", **plan_boxes(cfg))
+                print(f"  plan picture: {args.plot}")
+            print("  dry run: nothing moved")
+            return 0
         if d["strategy"] == "adaptive":
             print(f"Plan: adaptive on the {d['grid']} lattice ({d['lattice']} points, step {cfg.scan.step_mm:g} mm): "
                   f"a coarse pass of {d['min_probes']} points (step {d['coarse_step_mm']:g} mm), then batches where "
@@ -184,7 +196,8 @@ def cmd_scan(args):
         print(f"{out}: the scan is already complete ({res.points_done} points); nothing was moved. "
               f"Rebuild its map with 'palpation map {out}', or detect again with 'palpation detect {out}'.")
         return 0
-    print(f"Scan complete: {res.points_done} points ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
+    what = "ramps" if cfg.scan.strategy == "sliding" else "points"
+    print(f"Scan complete: {res.points_done} {what} ({res.measured_now} this run) in {res.duration_s:.1f} s -> {res.path}")
     for device, stats in (res.recoveries or {}).items():
         print(f"  {device}: the serial line needed " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(stats.items())))
     for device, counts in (res.traffic or {}).items():
@@ -193,6 +206,25 @@ def cmd_scan(args):
     if res.picture:
         print(f"Map picture: {res.picture}")
     return 0
+
+
+def _print_sliding_plan(d: dict, cfg):
+    """A sliding plan's dry run: its lines, ramps, motion and price."""
+    from .jobs import hms
+    print(f"Plan: sliding, {d['lines']} lines along stage {d['axis']} ({d['line_spacing_mm']:.3g} mm apart, serpentine) "
+          f"at {d['speed_mm_s']:g} mm/s; {d['ramps_per_line']} ramps per line, {d['points']} in all "
+          f"({d['readings']} readings)")
+    print(f"  indentation {d['depth_mm'] - d['modulation_mm']:.3g} to {d['depth_mm']:g} mm below the followed surface "
+          f"at {d['modulation_hz']:g} Hz (peak Z acceleration {d['peak_z_acceleration']:.0f} mm/s^2 of "
+          f"{d['z_accel_limit']:g}); eq (21)'s plane along the slip: conditioning {d['conditioning']:.2f}")
+    if d["peak_z_acceleration"] > d["z_accel_limit"]:
+        print(f"  warning: the modulation asks more Z acceleration than the stage's {d['z_accel_limit']:g} mm/s^2: "
+              "lower [scan] modulation_hz or modulation_mm")
+    print(f"  travel between lines at Z = {d['z_travel_mm']:g} mm; the first line's start finds the surface near "
+          f"Z = {cfg.scan.surface_z_mm:g} mm")
+    print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration {hms(d['predicted_duration_s'])} "
+          f"(motion {hms(d['motion_s'])}), line turns and accelerations included")
+    print(f"  every target within the stage's soft limits {d['limits']} mm")
 
 
 def _print_detections(found, path, *, candidates=False):
@@ -282,8 +314,8 @@ def cmd_map(args):
             raise BadInput(f"--spacing-mm {args.spacing_mm:g} is coarser than the scan's {cfg.scan.step_mm:g} mm "
                            f"step: the map would fall between measured points; use {cfg.scan.step_mm:g} or less")
         cfg = cfg.updated(map={"spacing_mm": args.spacing_mm})
-    if args.smoothing is not None and (imported or cfg.scan.strategy == "adaptive"):
-        what = "an imported file's" if imported else "an adaptive scan's"
+    if args.smoothing is not None and (imported or cfg.scan.strategy in ("adaptive", "sliding")):
+        what = "an imported file's" if imported else f"{'an adaptive' if cfg.scan.strategy == 'adaptive' else 'a sliding'} scan's"
         raise BadInput(f"{args.scan}: --smoothing is for raster scans; {what} map is a Gaussian-process "
                        "posterior whose noise is fitted to the points")
     if args.smoothing is not None:
@@ -407,8 +439,9 @@ def cmd_detect(args):
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     from .run import is_imported
     # scattered points: candidates on the posterior map, balls fitted to the probes
-    scattered = is_imported(meta) or cfg.scan.strategy == "adaptive"
-    given = {"scattered" if scattered else "samples": (s.x[u], s.y[u], s.stiffness[u])}
+    scattered = is_imported(meta) or cfg.scan.strategy in ("adaptive", "sliding")
+    x, y = (s.position[:, 0], s.position[:, 1]) if s.sliding else (s.x, s.y)   # where each estimate was taken
+    given = {"scattered" if scattered else "samples": (x[u], y[u], s.stiffness[u])}
     try:
         found = maps.detect_inclusions(m, params, **given)
     except ValueError as exc:
@@ -581,7 +614,14 @@ def cmd_info(args):
     print(f"  program:    {meta['program_name']} {meta['version']}")
     print(f"  started:    {meta['start_time']}   ended: {meta['end_time'] or '-'}")
     done = s.done
-    print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
+    if s.sliding:
+        print(f"  ramps:      {int(done.sum())} of {len(done)} slid, {int(s.usable.sum())} usable (one estimate each)")
+        try:
+            print(f"  stream:     {len(scanfile.read_stream(args.scan))} readings")
+        except scanfile.ScanFileError as exc:
+            print(f"  stream:     unreadable ({exc})")
+    else:
+        print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
     from .run import is_imported
     if not is_imported(meta) and file_config(args.scan, strict=False).scan.strategy == "adaptive":
         print(f"  strategy:   adaptive: the {int((~done).sum())} lattice points not measured "
@@ -594,11 +634,16 @@ def cmd_info(args):
         k = s.stiffness[s.usable]
         if len(k):
             print(f"  stiffness:  {np.nanmin(k):.3f} .. {np.nanmax(k):.3f} N/mm (median {np.nanmedian(k):.3f})")
-        print(f"  region:     X {s.x.min():g}..{s.x.max():g} mm, Y {s.y.min():g}..{s.y.max():g} mm")
+        x, y = (s.position[done, 0], s.position[done, 1]) if s.sliding else (s.x, s.y)
+        x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+        if len(x):
+            print(f"  region:     X {x.min():g}..{x.max():g} mm, Y {y.min():g}..{y.max():g} mm")
     z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
     if len(z) and meta.get("source") == "probing import":
         print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to it "
               f"(up to {s.depths.shape[1]} force-depth points a sample)")
+    elif len(z) and s.sliding:
+        print(f"  surface:    stage Z {z.min():.3f} .. {z.max():.3f} mm where each ramp's contact-point fit put it")
     elif len(z):
         print(f"  surface:    stage Z {z.min():.3f} .. {z.max():.3f} mm where the probe met it "
               f"({s.depths.shape[1]} force-depth points a sample)")
@@ -663,8 +708,9 @@ def cmd_export(args):
         n = export_samples(args.scan, out, force=args.force)
         print(f"Wrote {n} rows, one per probed point, to {out}")
         return 0
-    n = export_probing(args.scan, out, force=args.force)
-    print(f"Wrote {n} rows of force-depth records to {out}")
+    n, sliding = export_probing(args.scan, out, force=args.force)
+    print(f"Wrote {n} rows of the sliding stream (t_s, x_mm, y_mm, z_mm, fx_n, fy_n, fz_n, nx, ny, nz) to {out}"
+          if sliding else f"Wrote {n} rows of force-depth records to {out}")
     return 0
 
 

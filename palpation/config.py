@@ -125,6 +125,7 @@ class ProbeSection:
     depth_mm: float = key(0.5, "indentation depth below the surface, mm", _pos)
     surface_normal: Vec3 = key([-1.0, 0.0, 0.0], "tissue's outward normal in BDS (normal force = f . n > 0 when it pushes back)", _nonzero3)
     surface_tangent: Vec3 = key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", _nonzero3)
+    stage_x: Vec3 = key([0.0, 1.0, 0.0], "BDS direction of stage +X (stage +Z is along the normal): a sliding scan's slip direction in BDS", _nonzero3)
     samples: int = key(10, "load-cell readings averaged per point", _upto(10_000))
     settle_s: float = key(0.2, "wait after indenting before reading, s", _within(0.0, 600.0))
     max_force_n: float = key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", _pos)
@@ -151,14 +152,19 @@ class ScanSection:
     y_mm: Vec2 = key([0.0, 20.0], "scan region along stage Y, mm", _range)
     step_mm: float = key(1.0, "grid step, mm", _within(0.01, 1000.0))
     order: str = key("serpentine", "visiting order of a raster", choices=("serpentine", "raster"))
-    strategy: str = key("raster", "probe every lattice point, or choose them adaptively from the stiffness so far",
-                        choices=("raster", "adaptive"))
+    strategy: str = key("raster", "probe every lattice point, choose them adaptively from the stiffness so far, "
+                        "or slide over the sample along lines (continuous palpation)",
+                        choices=("raster", "adaptive", "sliding"))
     budget: int = key(0, "adaptive: the most probes, coarse pass included (0 = until every point is classified)", _nonneg)
     coarse_step_mm: float = key(0.0, "adaptive: step of the staggered coarse pass, a multiple of step_mm "
                                 "(0 = 0.8 [detect] min_diameter_mm)", _nonneg)
     confidence: float = key(0.95, "adaptive: stop when each unprobed point is above or below the detection level "
                             "with this probability", lambda v: None if 0.5 < v < 1 else "must be in (0.5, 1)")
     safe_z_mm: float = key(2.0, "retract height above the surface for travel, mm", _pos)
+    line_spacing_mm: float = key(1.5, "sliding: distance between lines, mm", _within(0.05, 100.0))
+    speed_mm_s: float = key(6.0, "sliding: speed along a line, mm/s", _within(0.01, 100.0))
+    modulation_mm: float = key(0.6, "sliding: depth span of each indentation ramp (peak to peak); the deepest is [probe] depth_mm below the surface, mm", _within(0.01, 10.0))
+    modulation_hz: float = key(2.5, "sliding: indentation cycles per second (two ramps each), Hz", _within(0.01, 50.0))
     surface_z_mm: float = key(10.0, "stage Z at which the probe just touches the surface, mm")
 
 
@@ -202,6 +208,7 @@ class SimSection:
     stiffness_scale: float = key(1.0, "real robot's E relative to the model (robot mismatch)", _pos)
     kappa_offset: float = key(0.0, "real robot's kappa minus the model's")
     theta_c_offset_deg: float = key(0.0, "real robot's theta_c minus the model's, degrees")
+    tip_friction_mu: float = key(0.3, "Coulomb friction of the probe tip on the sample (a sliding scan drags it)", _nonneg)
 
 
 @dataclass(frozen=True)
@@ -500,11 +507,13 @@ def _cross_checks(cfg: Config, source: str):
     except ValueError as exc:
         raise BadInput(f"{source}: [robot] {exc}") from None
     p = cfg.probe
-    n, t = p.surface_normal, p.surface_tangent
-    cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
-    if math.hypot(*cross) <= 1e-6 * math.hypot(*n) * math.hypot(*t):
-        raise BadInput(f"{source}: [probe] surface_tangent {list(t)} is parallel to surface_normal {list(n)}; "
-                       "give a tangent in the surface plane")
+    n = p.surface_normal
+    for name, what in (("surface_tangent", "a tangent in the surface plane"),
+                       ("stage_x", "stage +X in the surface plane (stage +Z is along the normal)")):
+        t = getattr(p, name)
+        cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
+        if math.hypot(*cross) <= 1e-6 * math.hypot(*n) * math.hypot(*t):
+            raise BadInput(f"{source}: [probe] {name} {list(t)} is parallel to surface_normal {list(n)}; give {what}")
     for name in ("contact_force_n", "free_force_n"):
         if getattr(p, name) >= p.max_force_n:
             raise BadInput(f"{source}: [probe] {name} = {getattr(p, name):g} N must be below max_force_n = {p.max_force_n:g} N "

@@ -66,7 +66,8 @@ def build_rig(cfg: Config, psi=None, sample=None) -> SimRig:
                      cfg.probe.surface_normal, cfg.probe.surface_tangent,
                      cfg.scan.surface_z_mm + (cfg.sim_phantom.surface_offset_mm if sample is None else 0.0),
                      nominal=nominal,
-                     actual=actual, loadcells=lc, seed=s.seed)
+                     actual=actual, loadcells=lc, seed=s.seed, tip_friction_mu=s.tip_friction_mu,
+                     stage_x=cfg.probe.stage_x)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim] robot mismatch: {exc}") from None
     rig.moved([cfg.scan.x_mm[0], cfg.scan.y_mm[0], z0])

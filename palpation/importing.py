@@ -28,6 +28,7 @@ from maps.forcedepth import fit_force_depth
 from . import __version__
 from .errors import BadInput, RunFailed
 from .jobs import Terminate, shell_arg, sigterm_as_exception, writing
+from .stored import file_config
 from .run import (IMPORTED, build_results, check_output,
                   is_imported)
 
@@ -203,14 +204,51 @@ def _write_csv(out: Path, header, rows) -> None:
         raise BadInput(f"{out}: cannot write the CSV ({exc.strerror or exc})") from None
 
 
-def export_probing(path, out, *, force: bool = False) -> int:
-    """Write ``path``'s probing CSV to ``out`` (atomically; an existing file only with
-    ``force``, and never an HDF5 file); returns the rows written."""
+def export_probing(path, out, *, force: bool = False) -> tuple[int, bool]:
+    """Write ``path``'s force-depth records to ``out`` (atomically; an existing file only
+    with ``force``, and never an HDF5 file): a probing CSV, or a sliding scan's stream as
+    a continuous-palpation record (``sliding_rows``). Returns (rows written, sliding)."""
     out = Path(out)
     _check_csv_output(path, out, force)
+    if scanfile.read_samples(path).sliding:
+        rows = [[repr(float(v)) for v in r] for r in sliding_rows(path)]
+        _write_csv(out, SLIDING_COLUMNS, rows)
+        return len(rows), True
     rows = [[r[0]] + [repr(float(v)) for v in r[1:]] for r in probing_rows(path)]
     _write_csv(out, probing.COLUMNS, rows)
-    return len(rows)
+    return len(rows), False
+
+
+#: the columns of a continuous-palpation record (a sliding scan exported)
+SLIDING_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "fx_n", "fy_n", "fz_n", "nx", "ny", "nz")
+
+
+def sliding_rows(path) -> np.ndarray:
+    """A sliding scan's stream as another robot's continuous-palpation record (k, 10):
+    ``SLIDING_COLUMNS``, one row per reading written whole.
+
+    The frame is the probe's on the sample, in the map's coordinates: x, y are the
+    stage X, Y at which a point of the sample lies under the probe (the map's), z the
+    probe's height over the sample, -stage Z (it falls as the probe indents). That frame
+    is the stage's turned half a turn about Z (the sample moves under a still probe),
+    so the force on the probe from the sample, sensed by eq (21) through each reading's
+    slip direction, is (-f . X, -f . Y, f . Z) with X, Y, Z the stage's axes in BDS; the
+    outward normal is +z. Times are the rig's clock, s.
+    """
+    from stage.base import stage_axes_in_bds
+
+    from .slidejob import make_sliding_plan, sensor_of
+    cfg = file_config(path)
+    r = scanfile.read_stream(path)
+    if not len(r):
+        raise BadInput(f"{path}: its stream holds no reading yet")
+    plan = make_sliding_plan(cfg)
+    axes = stage_axes_in_bds(cfg.probe.surface_normal, cfg.probe.stage_x)
+    f = sensor_of(cfg).force(r["tau"], r["tau_free"], plan.axis)
+    p = r["position"]
+    out = np.column_stack([r["t_s"], p[:, 0], p[:, 1], -p[:, 2], -(f @ axes[0]), -(f @ axes[1]), f @ axes[2],
+                           np.zeros(len(r)), np.zeros(len(r)), np.ones(len(r))])
+    return out
 
 
 #: the columns of ``palpation export --csv``: (name with its unit, Samples field, component)

@@ -4,9 +4,12 @@ words for the commands a message suggests, and durations as h:mm:ss."""
 from __future__ import annotations
 
 import contextlib
+import math
 import shlex
 import signal
+import sys
 import threading
+import time
 from dataclasses import dataclass
 
 from .errors import BadInput
@@ -72,3 +75,79 @@ def hms(s: float) -> str:
     """``s`` seconds as h:mm:ss."""
     s = int(round(s))
     return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def seconds_since(iso: str) -> float:
+    """Seconds from the ISO time ``iso`` (a file's start_time) to now; 0 when unreadable."""
+    from datetime import datetime, timezone
+    try:
+        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
+    except ValueError:
+        return 0.0
+
+
+def is_terminal(stream) -> bool:
+    stream = stream or sys.stderr
+    return hasattr(stream, "isatty") and stream.isatty()
+
+
+class Progress:
+    """Progress of a scan on ``stream`` (default stderr). On a terminal, a one-line bar
+    redrawn in place; otherwise (a log file, a pipe, a batch job) one plain line at each
+    tenth of the points and at least every ``line_every_s`` seconds, so a log shows the
+    scan is alive. The ETA is the predicted time per point until ten points of this run
+    give a measured rate. ``clock``: seconds, monotonic (a test's own clock)."""
+
+    def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None, *,
+                 line_every_s: float = 30.0, clock=time.monotonic):
+        self.stream = stream or sys.stderr
+        self.bar = is_terminal(self.stream)
+        self.total, self.done0, self.done = total, done, done
+        self.predicted = predicted_s_per_point
+        self.clock = clock
+        self.t0 = clock()
+        self._last = -math.inf if self.bar else self.t0
+        self.line_every_s = line_every_s
+        self._tenth = self._tenths(done)
+
+    def _tenths(self, done: int) -> int:
+        return (10 * done) // max(self.total, 1)
+
+    def say(self, text: str):
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def _figures(self, done: int, now: float) -> tuple[float, str]:
+        n = done - self.done0
+        rate = n / max(now - self.t0, 1e-9)
+        per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
+        eta = (self.total - done) * per if per else float("inf")
+        return rate, "--:--" if not math.isfinite(eta) else hms(eta)
+
+    def update(self, done: int, stiffness: float):
+        self.done = done
+        now = self.clock()
+        k = "  -  " if not math.isfinite(stiffness) else f"{stiffness:.3f}"
+        if self.bar:
+            if now - self._last < 0.1 and done < self.total:
+                return
+            self._last = now
+            rate, eta = self._figures(done, now)
+            w = 30
+            fill = int(w * done / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {done}/{self.total} {rate:6.1f} pt/s "
+                              f"ETA {eta}  k = {k} N/mm ")
+            self.stream.flush()
+            return
+        tenth = self._tenths(done)
+        if tenth == self._tenth and now - self._last < self.line_every_s:
+            return
+        self._tenth, self._last = tenth, now
+        rate, eta = self._figures(done, now)
+        self.say(f"progress: {done}/{self.total} points ({100 * done / max(self.total, 1):.0f} %), "
+                 f"{rate:.2f} pt/s, ETA {eta}, last k = {k.strip()} N/mm")
+
+    def close(self):
+        if self.bar:
+            self.stream.write("\n")
+            self.stream.flush()

@@ -14,7 +14,6 @@ import collections
 import logging
 import math
 import os
-import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -33,8 +32,10 @@ from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
 from .adaptive import AdaptivePlan, auto_coarse_step
-from .jobs import Received, Terminate, hms, shell_arg, sigterm_as_exception, writing
+from .jobs import Progress, Received, Terminate, hms, seconds_since, shell_arg, sigterm_as_exception, writing
 from .plan import GridPlan, Levels, Plan, check_limits
+from .sliding import SlidingPlan
+from .slidejob import slip_conditioning_of
 from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
 
@@ -59,7 +60,10 @@ class ScanResult:
 def make_plan(cfg) -> tuple[Plan, Levels]:
     """The scan's plan (a raster ``GridPlan`` or an ``AdaptivePlan`` over its lattice) and Z levels."""
     s, p = cfg.scan, cfg.probe
-    if s.strategy == "adaptive":
+    if s.strategy == "sliding":
+        from .slidejob import make_sliding_plan
+        plan = make_sliding_plan(cfg)
+    elif s.strategy == "adaptive":
         d = cfg.detect.min_diameter_mm
         plan = AdaptivePlan(s.x_mm, s.y_mm, s.step_mm, budget=s.budget, confidence=s.confidence,
                             coarse_step_mm=s.coarse_step_mm or auto_coarse_step(d, s.step_mm),
@@ -90,6 +94,10 @@ def validate_job(cfg, stage_limits):
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
     st, lc = cfg.stage.driver, cfg.loadcells.driver
+    if s.strategy == "sliding" and (st, lc) != ("sim", "sim"):
+        raise BadInput(f"{cfg.source}: [scan] strategy = \"sliding\" runs on the simulated rig only in this version "
+                       f"([stage] driver = '{st}', [loadcells] driver = '{lc}'): the GRBL and LC3 drivers do not stream "
+                       "yet; use strategy = \"raster\" or \"adaptive\" on real hardware")
     if (st == "sim") != (lc == "sim"):
         raise BadInput(f"{cfg.source}: [stage] driver = '{st}' with [loadcells] driver = '{lc}': simulated load "
                        "cells can only read the simulated stage; set both to sim, or both to real devices")
@@ -302,6 +310,13 @@ def price(cfg, motion=None, *, points: int | None = None, path=None) -> Pricing:
     """
     from .factory import make_stage
     plan, levels = make_plan(cfg)
+    if motion is None:
+        motion = make_stage(cfg, None).motion
+    if isinstance(plan, SlidingPlan):   # priced whole, from its steps
+        start = (cfg.scan.x_mm[0], cfg.scan.y_mm[0], levels.travel)
+        total = plan.price(motion, surface_z_mm=cfg.scan.surface_z_mm, start=start)
+        return Pricing(len(plan), total, total - len(plan.lines) * plan.settings.baseline_readings / plan.settings.rate_hz,
+                       plan.path_length_mm(), True)
     if path is None:
         path = plan.grid.points[plan.coarse] if isinstance(plan, AdaptivePlan) else plan.points
     path = np.asarray(path, float).reshape(-1, 2)
@@ -352,68 +367,6 @@ def _context(cfg, settings: ProbeSettings, loadcells, plan: Plan) -> PointContex
 
 # -- the scan -------------------------------------------------------------------------
 
-class Progress:
-    """Progress of a scan on ``stream`` (default stderr). On a terminal, a one-line bar
-    redrawn in place; otherwise (a log file, a pipe, a batch job) one plain line at each
-    tenth of the points and at least every ``line_every_s`` seconds, so a log shows the
-    scan is alive. The ETA is the predicted time per point until ten points of this run
-    give a measured rate. ``clock``: seconds, monotonic (a test's own clock)."""
-
-    def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None, *,
-                 line_every_s: float = 30.0, clock=time.monotonic):
-        self.stream = stream or sys.stderr
-        self.bar = _is_terminal(self.stream)
-        self.total, self.done0, self.done = total, done, done
-        self.predicted = predicted_s_per_point
-        self.clock = clock
-        self.t0 = clock()
-        self._last = -math.inf if self.bar else self.t0
-        self.line_every_s = line_every_s
-        self._tenth = self._tenths(done)
-
-    def _tenths(self, done: int) -> int:
-        return (10 * done) // max(self.total, 1)
-
-    def say(self, text: str):
-        self.stream.write(text + "\n")
-        self.stream.flush()
-
-    def _figures(self, done: int, now: float) -> tuple[float, str]:
-        n = done - self.done0
-        rate = n / max(now - self.t0, 1e-9)
-        per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
-        eta = (self.total - done) * per if per else float("inf")
-        return rate, "--:--" if not math.isfinite(eta) else hms(eta)
-
-    def update(self, done: int, stiffness: float):
-        self.done = done
-        now = self.clock()
-        k = "  -  " if not math.isfinite(stiffness) else f"{stiffness:.3f}"
-        if self.bar:
-            if now - self._last < 0.1 and done < self.total:
-                return
-            self._last = now
-            rate, eta = self._figures(done, now)
-            w = 30
-            fill = int(w * done / max(self.total, 1))
-            self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {done}/{self.total} {rate:6.1f} pt/s "
-                              f"ETA {eta}  k = {k} N/mm ")
-            self.stream.flush()
-            return
-        tenth = self._tenths(done)
-        if tenth == self._tenth and now - self._last < self.line_every_s:
-            return
-        self._tenth, self._last = tenth, now
-        rate, eta = self._figures(done, now)
-        self.say(f"progress: {done}/{self.total} points ({100 * done / max(self.total, 1):.0f} %), "
-                 f"{rate:.2f} pt/s, ETA {eta}, last k = {k.strip()} N/mm")
-
-    def close(self):
-        if self.bar:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
     out = []
     for k in sorted(set(a) | set(b)):
@@ -453,7 +406,9 @@ def _check_room(cfg, out: Path, plan: GridPlan, depth_steps: int, resume: bool):
     """Refuse, before anything moves, a scan whose file and map phase the disk (or the
     file-size limit) cannot hold: the map phase writes a copy of the file with both
     maps (counted uncompressed: an upper bound) beside the file itself."""
-    rows = scanfile.estimated_size(len(plan), depth_steps, len(cfg.text.encode()))
+    sliding = isinstance(plan, SlidingPlan)
+    rows = scanfile.estimated_size(len(plan), depth_steps, len(cfg.text.encode()), sliding=sliding,
+                                   stream_rows=plan.readings if sliding else 0)
     s = cfg.scan
     ny, nx = maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm),
                                       min(cfg.map.spacing_mm, s.step_mm), s.step_mm)
@@ -477,7 +432,8 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps
     try:
         scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
                         sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps,
-                        instrument=describe.instrument(cfg, *devices), sample=describe.sample(cfg, sim))
+                        instrument=describe.instrument(cfg, *devices), sample=describe.sample(cfg, sim),
+                        stream_rows=plan.readings if isinstance(plan, SlidingPlan) else None)
     except OSError as exc:
         raise BadInput(f"{out}: cannot create the scan file: {exc.strerror or exc}") from None
 
@@ -497,6 +453,12 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
     (``maps.scattered``) in the surface's coordinates."""
     if scattered:
         return _scattered_results(samples, cfg)
+    if samples.sliding:   # each ramp's estimate where it was taken
+        u = samples.usable
+        z = u & np.isfinite(samples.surface_z)
+        p = samples.position
+        return scattered_results((p[u, 0], p[u, 1], samples.stiffness[u]), (p[z, 0], p[z, 1], samples.surface_z[z]),
+                                 cfg, {"strategy": "sliding", "estimates": int(u.sum())})
     if cfg.scan.strategy == "adaptive":
         return _adaptive_results(samples, cfg)
     u = samples.usable
@@ -547,7 +509,8 @@ def scattered_results(stiffness, surface, cfg, metadata=None):
     h = nearest_spacing(np.column_stack([x, y])) if len(x) >= 2 else 1.0
     spacing = next((s for s in (0.1, 0.2, 0.25, 0.5, 1.0) if s >= min(max(cfg.map.spacing_mm, h / 10), 1.0)),
                    1.0)
-    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg.map.spacing_mm), **(metadata or {})}
+    meta = {"coordinates": "surface", "spacing_requested_mm": float(cfg.map.spacing_mm)} if metadata is None else \
+        {"spacing_requested_mm": float(cfg.map.spacing_mm), **metadata}
     if len(x) >= 4:
         m = build_scattered_map(x, y, k, spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the points themselves
@@ -602,12 +565,7 @@ def finish_map(out: Path, cfg, *, status="complete", end=True):
     return m, found
 
 
-def _seconds_since(iso: str) -> float:
-    from datetime import datetime, timezone
-    try:
-        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
-    except ValueError:
-        return 0.0
+_seconds_since = seconds_since   # a name the tests' clock replaces
 
 
 def _diagnose(s: scanfile.Samples, cfg) -> str:
@@ -837,7 +795,11 @@ def _run_points(cfg, out, plan, levels, devices, settings, resume, progress_stre
             raise RunFailed(f"cannot start the scan, nothing was written: {exc}") from None
         _prepare_file(cfg, out, plan, resume, rig, settings.depth_steps, (stage, loadcells))
         predicted = _prediction(cfg, stage.motion)   # after the file: a scan refused is refused at once
-        scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
+        if isinstance(plan, SlidingPlan):
+            from .slidejob import SlideScan
+            scan = SlideScan(cfg, out, plan, levels, stage, loadcells, settings, term)
+        else:
+            scan = _Scan(cfg, out, plan, levels, stage, loadcells, settings, term)
         scan.run(progress_stream, predicted)
         return scan, predicted
     finally:
@@ -887,11 +849,6 @@ def _resume_hint(cfg, out: Path) -> str:
     return " ".join(["palpation", "scan", *config, "-o", shell_arg(out), "--resume"])
 
 
-def _is_terminal(stream) -> bool:
-    stream = stream or sys.stderr
-    return hasattr(stream, "isatty") and stream.isatty()
-
-
 #: points the progress display's prediction executes (the dry run prices PRICE_POINTS):
 #: the ETA it gives stands only until ten points of the run give a measured rate
 PROGRESS_PRICE_POINTS = 20
@@ -930,6 +887,17 @@ def dry_run(cfg):
     from .factory import make_stage
     stage = make_stage(cfg, None)
     plan, levels = validate_job(cfg, stage.limits)
+    if isinstance(plan, SlidingPlan):
+        pr = price(cfg, stage.motion)
+        s = plan.settings
+        return {"strategy": "sliding", "points": len(plan), "lines": len(plan.lines), "axis": "XY"[plan.axis],
+                "line_spacing_mm": plan.lines[1].across_mm - plan.lines[0].across_mm if len(plan.lines) > 1 else 0.0,
+                "ramps_per_line": plan.ramps_per_line(), "readings": plan.readings, "speed_mm_s": s.speed_mm_s,
+                "modulation_mm": s.modulation_mm, "modulation_hz": s.modulation_hz, "depth_mm": s.depth_mm,
+                "peak_z_acceleration": s.peak_z_acceleration(), "z_accel_limit": stage.motion.accel_mm_s2[2],
+                "conditioning": slip_conditioning_of(cfg)[plan.axis], "path_length_mm": pr.path_length_mm,
+                "predicted_duration_s": pr.duration_s, "motion_s": pr.motion_s, "limits": stage.limits.as_list(),
+                "z_travel_mm": levels.travel, "exact": True, "surface": cfg.probe.surface}
     try:
         pr = price(cfg, stage.motion)
     except HardwareError as exc:   # a target the checks before could not foresee

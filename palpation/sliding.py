@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import estimator as est
-from maps.forcedepth import fit_contact_line
+from maps.forcedepth import NO_RISE, fit_contact_line
 from stage.base import stage_axes_in_bds
 from stage.motion import MotionModel
 
@@ -190,6 +190,31 @@ class SlidingPlan:
         along = (self.x_mm, self.y_mm)[self.axis]
         return int(math.floor((along[1] - along[0]) / s.speed_mm_s * 2 * s.modulation_hz + 1e-9))
 
+    def candidate_points(self) -> np.ndarray:
+        """The planned ramps' places (n, 2) mm, line by line in travel order: where each
+        ramp's middle slides. Row r is line r // ramps_per_line's ramp r % ramps_per_line."""
+        s = self.settings
+        half = 1.0 / (2 * s.modulation_hz)
+        k = self.ramps_per_line()
+        out = []
+        for ln in self.lines:
+            along = ln.start_mm + ln.direction * s.speed_mm_s * (np.arange(k) + 0.5) * half
+            out.append(ln.point(along, np.zeros(k))[:, :2])
+        return np.concatenate(out) if out else np.zeros((0, 2))
+
+    def __len__(self) -> int:
+        return len(self.lines) * self.ramps_per_line()
+
+    def next_step(self, history):
+        """The first planned ramp not in ``history`` ({row: value}), or None when every one
+        is (the engine slides whole lines; this says whether anything is left)."""
+        return next((i for i in range(len(self)) if i not in history), None)
+
+    @property
+    def readings(self) -> int:
+        """Readings the stream holds when every ramp is slid whole."""
+        return len(self) * self.settings.readings_per_ramp
+
     def price(self, motion: MotionModel | None = None, *, surface_z_mm: float = 0.0, start=None) -> float:
         """Predicted duration of the scan on a flat surface at ``surface_z_mm``, s: the steps
         of ``slide``. Per line the travel ``lift_mm`` above the surface to its start, the
@@ -223,6 +248,15 @@ class SlidingPlan:
             here = end + [0, 0, clear - end[2]]
             total += m.move_time(end, here, s.feed_mm_min)
         return total
+
+    def path_length_mm(self) -> float:
+        """The stage's path, mm: the lines, the moves across between them and each line's
+        lift and descent (the modulation's own Z travel not counted)."""
+        s = self.settings
+        along = (self.x_mm, self.y_mm)[self.axis]
+        ls = self.lines
+        across = abs(ls[-1].across_mm - ls[0].across_mm)
+        return len(ls) * (along[1] - along[0] + 2 * (s.lift_mm + s.depth_mm)) + across
 
     def check(self, limits, surface_z_mm: float) -> None:
         """Raise ``LimitError`` if a line's ends, lifted or at full depth, leave the soft
@@ -338,6 +372,13 @@ class SlipSensor:
         normal (no slip: the configured tangent's plane, as a discrete scan senses)."""
         return self._fixed.normal_force(tau, tau_free)
 
+    def force(self, tau, tau_free, axis: int):
+        """The sensed contact force f (m, 3) in BDS, N (eq 21's plane through the slip)."""
+        sensor = self._fixed if not self.slip else self._per_axis.get(axis)
+        if sensor is None:
+            raise est.InsensibleError(f"slip along stage {'XY'[axis]} is not observable at this pose")
+        return sensor.wrench(tau, tau_free)[..., :3]
+
     def normal_force(self, tau, tau_free, axis: int):
         """f . n_n (m,), N, for readings taken while sliding along stage ``axis``."""
         if not self.slip:
@@ -345,6 +386,20 @@ class SlipSensor:
         if axis not in self._per_axis:
             raise est.InsensibleError(f"slip along stage {'XY'[axis]} is not observable at this pose")
         return self._per_axis[axis].normal_force(tau, tau_free)
+
+
+def flag_bits(flag: str) -> int:
+    """A ramp's flag as the scan file's row flags (``maps.scanfile``): the force limit
+    (the ramp that met it and the rest of its line), no rise of the force (no contact),
+    any other failed fit (unfit)."""
+    from maps import scanfile
+    if not flag:
+        return 0
+    if flag.startswith(("force limit", "skipped")):
+        return scanfile.FORCE_LIMIT
+    if flag == NO_RISE:
+        return scanfile.NO_CONTACT
+    return scanfile.UNFIT
 
 
 def estimate_ramp(position, followed_z, force, noise_n: float, min_in_contact: int = 5):
@@ -411,6 +466,22 @@ class SurfaceFollower:
         self.cur_a: list[float] = []
         self.cur_z: list[float] = []
 
+    @classmethod
+    def from_estimates(cls, z0: float, lines, along, surface_z, usable) -> "SurfaceFollower":
+        """The follower as it stood after ``lines`` (the line indices finished, in order),
+        rebuilt from their recorded estimates: ``along`` (each estimate's place along its
+        line, mm), ``surface_z`` (mm), ``usable`` and its line (``lines`` per estimate)
+        given as arrays of one length; exactly the one that slid them, as the estimates
+        are added in the order they were taken."""
+        f = cls(z0)
+        line_of, along, surface_z, usable = (np.asarray(a) for a in (lines, along, surface_z, usable))
+        for ln in list(dict.fromkeys(line_of.tolist())):
+            sel = (line_of == ln) & usable & np.isfinite(surface_z)
+            for a, z in zip(along[sel], surface_z[sel]):
+                f.add(float(a), float(z))
+            f.end_line()
+        return f
+
     def add(self, along: float, z: float) -> None:
         self.cur_a.append(float(along))
         self.cur_z.append(float(z))
@@ -465,7 +536,9 @@ def _search_surface(stage, loadcells, sensor: SlipSensor, tau_free, s: SlidingSe
     return hit["z"]
 
 
-def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_mm: float) -> SlidingResult:
+def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_mm: float,
+          follow: "SurfaceFollower | None" = None, first_line: int = 0, on_ramp=None, check=None,
+          stop_at_force_limit: bool = False) -> SlidingResult:
     """Run ``plan`` on the simulated devices and return its estimates and stream.
 
     Per line (``SlidingPlan.price`` prices the same steps): travel at ``lift_mm`` above
@@ -474,6 +547,15 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
     the ramp's path (Z on the surface predicted so far), its readings, their normal
     forces (checked against the force limit: past it the line stops and the ramp is
     flagged), the ramp's fit, and the prediction updated from it; then lift.
+
+    A resumed scan starts at ``first_line`` with ``follow`` rebuilt from the lines before
+    it (``SurfaceFollower.from_estimates``). ``on_ramp(row, stream, estimate)`` is called
+    after every planned ramp, in order: ``row`` is the ramp's index in the plan
+    (``SlidingPlan.candidate_points``), ``stream`` its readings (None for the ramps a
+    force stop skipped) and ``estimate`` the row of ``Estimates``' fields. ``check()`` is
+    called before each ramp (Ctrl+C, SIGTERM: it raises, the caller makes the stage safe).
+    ``stop_at_force_limit``: after a line the force limit cut short (its rest recorded as
+    skipped), lift and slide no further line.
     """
     s = plan.settings
     v = s.speed_mm_s
@@ -481,12 +563,12 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
     span, deep = s.modulation_mm, s.depth_mm
     shallow = deep - span
     m = s.readings_per_ramp
+    per_line = plan.ramps_per_line()
     accel = stage.motion.accel_mm_s2[plan.axis]
     clock0 = _clock(stage, loadcells)
     parts, rows, stops = [], [], []
-    follow = None
-    ramp_no = 0
-    for ln in plan.lines:
+    nan = float("nan")
+    for ln in plan.lines[first_line:]:
         a0 = ln.start_mm
         z_pred = follow.predict(a0) if follow is not None else surface_z_mm
         clear = ln.point([a0], [z_pred - s.lift_mm])[0]
@@ -500,9 +582,29 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
             follow = SurfaceFollower(_search_surface(stage, loadcells, sensor, tau_free, s))
             z_pred = follow.z0
             stage.move_to(z=z_pred - s.lift_mm, feed=s.feed_mm_min)
-        stage.move_to(z=z_pred + shallow, feed=s.approach_feed_mm_min)
-        i0 = 0
-        for j in range(plan.ramps_per_line()):
+        stopped = None
+        # the descent is guarded as a discrete scan's approach is: a surface nearer than
+        # predicted stops it at the force limit, and the line is skipped
+        limit = s.max_force_n
+
+        def over_limit(_pos):
+            return float(sensor.at_rest(loadcells.read(1), tau_free)[0]) > limit
+
+        if stage.guarded_move(z=z_pred + shallow, feed=s.approach_feed_mm_min, monitor=over_limit).stopped:
+            stopped = f"force limit {limit:g} N reached descending to the line"
+            stops.append(f"line {ln.index}: the force limit {limit:g} N was reached descending to its start at "
+                         f"{np.round(stage.position(), 3).tolist()}; the line was skipped")
+        for j in range(per_line):
+            row_no = ln.index * per_line + j
+            if stopped is not None:   # the rest of a line the force limit stopped
+                skipped = ln.point([a0 + ln.direction * v * (j + 0.5) * half], [nan])[0]
+                r = (skipped[0], skipped[1], nan, nan, nan, nan, f"skipped: {stopped}", nan, ln.index)
+                rows.append(r)
+                if on_ramp is not None:
+                    on_ramp(row_no, None, r)
+                continue
+            if check is not None:
+                check()
             t = (np.arange(m) + 0.5) * (half / m) + j * half          # time since the line began
             along = a0 + ln.direction * v * t
             # Z follows the prediction as it stands at the ramp's start, across the whole
@@ -517,31 +619,34 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
             vel = np.zeros_like(pos)
             vel[:, ln.axis] = ln.direction * v
             vel[:, 2] = (surf_end - surf_start) / half + span * math.pi * s.modulation_hz * np.sin(phase)
-            tau = loadcells.sim_stream(pos, vel, key=ln.index, first=i0)
+            tau = loadcells.sim_stream(pos, vel, key=ln.index, first=j * m)
             force = sensor.normal_force(tau, tau_free, ln.axis)
             over = np.nonzero(force > s.max_force_n)[0]
             cut = int(over[0]) + 1 if len(over) else m
             now = _clock(stage, loadcells) - clock0
-            t_read = now + (t[:cut] - j * half)
-            parts.append(Stream(t_read, pos[:cut], vel[:cut], tau[:cut], np.broadcast_to(tau_free, (cut, 3)).copy(),
-                                surf[:cut], np.full(cut, ln.index), np.full(cut, ramp_no), np.full(cut, noise)))
+            part = Stream(now + (t[:cut] - j * half), pos[:cut], vel[:cut], tau[:cut],
+                          np.broadcast_to(tau_free, (cut, 3)).copy(), surf[:cut], np.full(cut, ln.index),
+                          np.full(cut, row_no), np.full(cut, noise))
             # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
             stage.sim_slide(pos[:cut], cut * half / m + (v / accel if j == 0 else 0.0))
             r = estimate_ramp(pos[:cut], surf[:cut], force[:cut], noise)
             if len(over):
-                r = r[:6] + (f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)",)
-            rows.append(r + (float(t_read.mean()), ln.index))
-            ramp_no += 1
-            i0 += m
-            if len(over):
+                stopped = f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)"
+                r = r[:6] + (stopped,)
                 stops.append(f"line {ln.index}: the force limit {s.max_force_n:g} N was reached at "
                              f"{np.round(pos[over[0]], 3).tolist()}; the rest of the line was skipped")
-                break
-            if r[6] == "" and np.isfinite(r[4]):
+            r = r + (float(part.t_s.mean()), ln.index)
+            parts.append(part)
+            rows.append(r)
+            if on_ramp is not None:
+                on_ramp(row_no, part, r)
+            if stopped is None and r[6] == "" and np.isfinite(r[4]):
                 follow.add((r[0], r[1])[ln.axis], r[4])
         follow.end_line()
         here = stage.position()
         stage.move_to(z=follow.predict((here[0], here[1])[ln.axis]) - s.lift_mm, feed=s.feed_mm_min)
+        if stopped is not None and stop_at_force_limit:
+            break
     return SlidingResult(plan, _estimates(rows), Stream.concatenate(parts), _clock(stage, loadcells) - clock0,
                          stops, slip_conditioning(sensor.psi, sensor.normal, sensor.axes[0], sensor.length_mm)[plan.axis])
 

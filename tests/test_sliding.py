@@ -257,9 +257,13 @@ def test_the_force_limit_stops_the_line_flags_the_ramp_and_lifts():
     assert res.stops[0].startswith("line 0: the force limit 0.25 N was reached at [1")
     limited = [f for f in res.estimates.flags if f.startswith("force limit 0.25 N reached")]
     assert len(limited) == len(plan.lines)
-    # the rest of each line was skipped: nothing past the ball's near half
-    assert res.estimates.x[res.estimates.line == 0].max() < 20.0
-    assert res.estimates.x[res.estimates.line == 1].min() > 20.0
+    # the rest of each line was skipped: nothing slid past the ball's near half, every
+    # planned ramp has its row
+    e = res.estimates
+    slid = np.array([not f.startswith("skipped") for f in e.flags])
+    assert e.x[slid & (e.line == 0)].max() < 20.0 and e.x[slid & (e.line == 1)].min() > 20.0
+    assert len(e) == len(plan) and np.all(np.isnan(e.stiffness[~slid]))
+    assert res.stream.position[:, 0][res.stream.line == 0].max() < 20.0
     # no reading past the first one over the limit in any ramp
     force = sensor.normal_force(res.stream.tau, res.stream.tau_free, plan.axis)
     for ramp in np.unique(res.stream.ramp):

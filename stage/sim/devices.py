@@ -171,12 +171,11 @@ class SimStage(Stage):
         """Simulation only: the stage has followed ``positions`` (m, 3) mm, a streamed
         path, over ``duration_s``; it stands at the last (the sliding engine's motion,
         which the real drivers stream as G1 blocks)."""
-        self._require()
         p = np.asarray(positions, float).reshape(-1, 3)
         if len(p) == 0:
             return
-        for q in (p[0], p[-1]):
-            self.limits.check(*q)
+        self.limits.check(*p[0])
+        self._begin_move(*p[-1])   # the limits, and the injected faults, of one streamed move
         self.path_mm += float(np.linalg.norm(np.diff(np.vstack([self._pos, p]), axis=0), axis=1).sum())
         self._sleep(float(duration_s))
         self._pos = p[-1].copy()

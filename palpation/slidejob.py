@@ -1,0 +1,180 @@
+"""A sliding scan as a job: ``[scan] strategy = "sliding"`` run by ``palpation scan``.
+
+The method (``palpation.sliding``) is driven here over a scan file as durable as a
+discrete scan's: the file is created with one row per planned ramp (their places the
+plan's ``candidate_points``) and the stream allocated; every ramp's readings and then its
+row are written as it finishes (one fdatasync), so a kill -9 loses at most the ramps of
+the line being slid, and ``--resume`` starts again at the first line not finished, with
+the surface prediction rebuilt from the lines before it. Ctrl+C, SIGTERM and hardware
+faults lift the probe, keep every finished ramp and leave the file resumable.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from maps import scanfile
+from stage.errors import HardwareError
+
+from .factory import probe_psi, robot_params
+from .jobs import Progress, Received, Terminate, hms, seconds_since
+from .sliding import SlidingPlan, SlidingSettings, SlipSensor, SurfaceFollower, flag_bits, slide, slip_conditioning
+
+
+def settings_of(cfg, rate_hz: float | None = None) -> SlidingSettings:
+    """The sliding settings a config gives ([scan] line_spacing_mm, speed_mm_s,
+    modulation_mm, modulation_hz; [probe] depth_mm, max_force_n, contact_force_n,
+    search_range_mm, approach_feed_mm_min; [scan] safe_z_mm as the lift between lines)."""
+    s, p = cfg.scan, cfg.probe
+    return SlidingSettings(line_spacing_mm=s.line_spacing_mm, speed_mm_s=s.speed_mm_s, modulation_mm=s.modulation_mm,
+                           modulation_hz=s.modulation_hz, depth_mm=p.depth_mm,
+                           rate_hz=SlidingSettings.rate_hz if rate_hz is None else rate_hz, lift_mm=s.safe_z_mm,
+                           max_force_n=p.max_force_n, contact_force_n=p.contact_force_n,
+                           search_range_mm=p.search_range_mm, approach_feed_mm_min=p.approach_feed_mm_min,
+                           feed_mm_min=cfg.stage.feed_mm_min)
+
+
+def make_sliding_plan(cfg) -> SlidingPlan:
+    """The config's sliding plan, its lines along the stage axis whose slip the pose
+    observes best (ValueError naming the keys when neither is observable)."""
+    p = cfg.probe
+    return SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings_of(cfg), probe_psi(cfg), p.surface_normal,
+                                p.stage_x, robot_params(cfg).length_mm)
+
+
+def slip_conditioning_of(cfg) -> tuple[float, float]:
+    """Eq (21)'s plane conditioning for slip along stage X and Y at the config's pose."""
+    p = cfg.probe
+    return slip_conditioning(probe_psi(cfg), p.surface_normal, p.stage_x, robot_params(cfg).length_mm)
+
+
+def sensor_of(cfg) -> SlipSensor:
+    p = cfg.probe
+    return SlipSensor(probe_psi(cfg), robot_params(cfg), p.surface_normal, p.surface_tangent, p.stage_x)
+
+
+def _along(plan: SlidingPlan, samples) -> np.ndarray:
+    return samples.position[:, plan.axis]
+
+
+class SlideScan:
+    """One run of a sliding scan over an open file (the interface of ``run._Scan``: after
+    ``run``, ``reason`` says why it stopped early, ``history`` holds the finished rows)."""
+
+    def __init__(self, cfg, out, plan: SlidingPlan, levels, stage, loadcells, settings=None,
+                 term: Received | None = None):
+        self.cfg, self.out, self.plan = cfg, out, plan
+        self.stage, self.loadcells = stage, loadcells
+        self.term = term or Received()
+        self.history: dict[int, float] = {}
+        self.measured_now = 0
+        self.reason = None
+        self.bug = None
+        self.limited = False
+        self.moved = None
+
+    def _resume_point(self, rec):
+        """(first line to slide, the follower rebuilt from the lines before it)."""
+        done = rec.done()
+        per = self.plan.ramps_per_line()
+        lines = len(self.plan.lines)
+        finished = [all(done[i * per:(i + 1) * per]) for i in range(lines)]
+        first = next((i for i, f in enumerate(finished) if not f), lines)
+        if first == 0:
+            return 0, None
+        prior = scanfile.read_samples(self.out)
+        for i in np.nonzero(done[:first * per])[0]:
+            self.history[int(i)] = float(prior.stiffness[i]) if prior.usable[i] else math.nan
+        # the first line's surface search, which the follower falls back on: the Z the
+        # first ramp followed (before any estimate the prediction is that surface)
+        stream = scanfile.read_stream(self.out)
+        z0 = float(stream["followed_z"][0]) if len(stream) and stream["ramp"][0] == 0 else self.cfg.scan.surface_z_mm
+        rows = slice(0, first * per)
+        line_of = np.repeat(np.arange(first), per)
+        follow = SurfaceFollower.from_estimates(z0, line_of, _along(self.plan, prior)[rows],
+                                                prior.surface_z[rows], prior.usable[rows])
+        return first, follow
+
+    def run(self, progress_stream, predicted):
+        rec = scanfile.Recorder(self.out)
+        bar = None
+        try:
+            first, follow = self._resume_point(rec)
+            total = len(self.plan)
+            bar = Progress(total, first * self.plan.ramps_per_line(), progress_stream, predicted)
+            if predicted:
+                left = total - first * self.plan.ramps_per_line()
+                sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
+                bar.say(f"Scanning by sliding {len(self.plan.lines) - first} of {len(self.plan.lines)} lines ({left} ramps) into "
+                        f"{self.out}; predicted {hms(left * predicted)}{sim}")
+            self._slide(rec, bar, first, follow)
+        except (KeyboardInterrupt, Terminate) as exc:
+            self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
+            self.reason += self._retract()
+        except HardwareError as exc:
+            self.reason = f"hardware fault: {exc}" + self._retract()
+        except OSError as exc:
+            self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self._retract()
+        except scanfile.ScanFileMoved as exc:
+            self.moved = exc
+            self.reason = str(exc) + self._retract()
+        except Exception as exc:   # a bug: the stage is still made safe and the file marked
+            self.bug = exc
+            self.reason = f"internal error: {type(exc).__name__}: {exc}" + self._retract()
+        finally:
+            if bar is not None:
+                bar.close()
+            try:
+                rec.close()
+            except OSError as exc:
+                self.reason = self.reason or f"cannot write the scan file ({exc.strerror or exc})"
+
+    def _retract(self) -> str:
+        """Stop and lift the probe clear of the sample; what went wrong, or ""."""
+        try:
+            self.stage.stop()
+            z = float(self.stage.position()[2])
+            s = self.plan.settings
+            self.stage.move_to(z=z - s.modulation_mm - s.lift_mm, feed=s.feed_mm_min)
+            return ""
+        except Exception as exc:
+            return f"; could not retract the probe ({exc}): raise Z by hand before touching the sample"
+
+    def _slide(self, rec, bar, first, follow):
+        cfg, plan = self.cfg, self.plan
+        t_start = time.monotonic()
+        t_offset = seconds_since(scanfile.read_meta(self.out)["start_time"])
+        m = plan.settings.readings_per_ramp
+        sensor = sensor_of(cfg)
+
+        def on_ramp(row, stream, est):
+            x, y, k, k_std, z, z_std, flag, t_mid, line = est
+            stream_rows = None
+            vals = dict(tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan), normal_force=math.nan)
+            if stream is not None:
+                rows = np.zeros(len(stream), scanfile.STREAM_DTYPE)
+                for name in ("t_s", "position", "velocity", "tau", "tau_free", "followed_z", "noise_n", "line",
+                             "ramp"):
+                    rows[name] = getattr(stream, name)
+                stream_rows = (row * m, rows)
+                deepest = int(np.argmax(stream.position[:, 2] - stream.followed_z))
+                vals = dict(tau_free=stream.tau_free[0], tau_contact=stream.tau[deepest],
+                            normal_force=float(sensor.normal_force(stream.tau[deepest:deepest + 1],
+                                                                   stream.tau_free[0], plan.axis)[0]))
+            bits = flag_bits(flag)
+            rec.record(row, time=t_offset + time.monotonic() - t_start, stiffness=k, flags=bits, surface_z=z,
+                       position=np.array([x, y, z]), stiffness_std=k_std, surface_std=z_std, stream=stream_rows,
+                       **vals)
+            usable = scanfile.is_usable(bits | scanfile.MEASURED, k)
+            self.history[row] = float(k) if usable else math.nan
+            self.measured_now += 1
+            bar.update(len(self.history), k)
+
+        stop = cfg.probe.on_force_limit == "stop"
+        res = slide(plan, self.stage, self.loadcells, sensor, surface_z_mm=cfg.scan.surface_z_mm, follow=follow,
+                    first_line=first, on_ramp=on_ramp, check=self.term.check, stop_at_force_limit=stop)
+        if res.stops and stop:
+            self.reason = f"{res.stops[0]}; lifted"
+            self.limited = True
