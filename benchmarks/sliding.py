@@ -5,7 +5,8 @@
 Ten random phantoms (1-4 balls of 5-13 mm at 0.5-1.5 mm depth, fields 50-80 x 25-40 mm,
 each scanned whole) are mapped twice on the simulated rig: as the raster (one probe per
 1 mm lattice point, ``palpation scan`` with every default) and sliding
-(``palpation.sliding`` with its defaults, the tip's friction mu = 0.3 on the sample).
+(``[scan] strategy = "sliding"`` with its defaults, the tip's friction [sim] tip_friction_mu
+= 0.3 on the sample), run in memory as the job runs it.
 Both maps go through the same detector, with the defaults but [detect] min_diameter_mm =
 4.5 (the smallest inclusion of interest here is 5 mm), as in the adaptive benchmark.
 
@@ -46,7 +47,6 @@ TUNING_SEEDS = range(7000, 7005)
 SEEDS = range(7100, 7110)
 #: stage +X in BDS for the benchmark's mounting (see the module's docstring)
 STAGE_X = (0.0, math.cos(math.radians(30.0)), math.sin(math.radians(30.0)))
-MU = 0.3
 
 
 def phantom(seed: int):
@@ -58,12 +58,16 @@ def phantom(seed: int):
     return (L, W, 15.0), random_layout(rng, (L, W), n, (5.0, 13.0), (0.5, 1.5), gap_mm=4.0)
 
 
-def _config(seed, size, incs):
+def _config(seed, size, incs, strategy="raster"):
+    """The job: the whole strip, every default but the detector's smallest diameter and
+    (sliding) the stage's mounting, [probe] stage_x = ``STAGE_X``, which the simulated
+    rig takes too."""
     from palpation import config
     L, W, T = size
     return config.defaults().updated(
         sim={"seed": int(seed)}, sim_phantom={"size_mm": [L, W, T]}, inclusions=incs,
-        scan={"x_mm": [0.0, L], "y_mm": [0.0, W]}, detect={"min_diameter_mm": 4.5})
+        scan={"x_mm": [0.0, L], "y_mm": [0.0, W], "strategy": strategy}, detect={"min_diameter_mm": 4.5},
+        probe={"stage_x": list(STAGE_X)})
 
 
 def map_error(m, ph, size) -> float:
@@ -99,26 +103,24 @@ def _raster(seed, size, incs, tmp: Path):
 
 
 def _sliding(seed, size, incs):
+    """The sliding scan as ``palpation scan`` runs it (``slidejob``'s plan, sensor and
+    settings from the config), in memory; and its stream sensed again with the fixed
+    tangent."""
     from palpation import factory
     from palpation.run import scattered_results
-    from palpation.sliding import SlidingPlan, SlidingSettings, SlipSensor, estimate_stream, slide
-    cfg = _config(seed, size, incs)
+    from palpation.slidejob import make_sliding_plan, sensor_of
+    from palpation.sliding import SlipSensor, estimate_stream, slide
+    cfg = _config(seed, size, incs, "sliding")
     stage, lc, rig = factory.open_devices(cfg)
-    rig.tip_friction_mu = MU
-    from stage.base import stage_axes_in_bds
-    rig.stage_axes = stage_axes_in_bds(rig.normal, STAGE_X)
-    p, params, psi = cfg.probe, cfg.robot.params(), factory.probe_psi(cfg)
-    settings = SlidingSettings(max_force_n=p.max_force_n, contact_force_n=p.contact_force_n,
-                               search_range_mm=p.search_range_mm, approach_feed_mm_min=p.approach_feed_mm_min,
-                               feed_mm_min=cfg.stage.feed_mm_min)
-    plan = SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings, psi, p.surface_normal, STAGE_X,
-                                params.length_mm)
-    sensor = SlipSensor(psi, params, p.surface_normal, p.surface_tangent, STAGE_X)
+    plan = make_sliding_plan(cfg)
     t0 = time.perf_counter()
+    start = rig.position.copy()   # where the simulated stage starts
     with stage, lc:
-        res = slide(plan, stage, lc, sensor, surface_z_mm=cfg.scan.surface_z_mm)
+        res = slide(plan, stage, lc, sensor_of(cfg), surface_z_mm=cfg.scan.surface_z_mm)
+    p = cfg.probe
+    fixed = SlipSensor(factory.probe_psi(cfg), cfg.robot.params(), p.surface_normal, p.surface_tangent, p.stage_x,
+                       slip=False)
     out = {}
-    fixed = SlipSensor(psi, params, p.surface_normal, p.surface_tangent, STAGE_X, slip=False)
     for name, est in (("sliding", res.estimates), ("fixed", estimate_stream(res.stream, fixed, plan.axis))):
         u = est.usable
         m, found, _ = scattered_results((est.x[u], est.y[u], est.stiffness[u]), ([], [], []), cfg)
@@ -126,7 +128,7 @@ def _sliding(seed, size, incs):
         out[name] = dict(_scored(found, incs), stiffness=map_error(m, rig.phantom, size),
                          estimate_error=float(np.median(np.abs(est.stiffness[u] / truth - 1))),
                          flagged=float(1 - u.mean()), estimates=len(est), time_s=res.duration_s,
-                         price_s=plan.price(stage.motion, surface_z_mm=cfg.scan.surface_z_mm, start=(0, 0, 0)))
+                         price_s=plan.price(stage.motion, surface_z_mm=cfg.scan.surface_z_mm, start=start))
     out["sliding"]["cpu_s"] = time.perf_counter() - t0
     out["sliding"]["stops"] = len(res.stops)
     return out

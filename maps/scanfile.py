@@ -600,16 +600,18 @@ def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0, *, sliding
 
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
            extra: dict | None = None, depth_steps: int = 1, instrument: dict | None = None,
-           sample: dict | None = None, stream_rows: int | None = None) -> None:
+           sample: dict | None = None, stream_rows: int | None = None, sliding: bool | None = None) -> None:
     """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
     ``depth_steps`` force-depth points per sample; ``instrument`` and ``sample`` are
     descriptions (see ``write_description``) of /entry/instrument and /entry/sample.
     ``stream_rows``: a sliding scan's file, one row per planned ramp at ``xy`` (its
-    ``SLIDING_FIELDS`` too) and /entry/stream/readings allocated for that many readings."""
+    ``SLIDING_FIELDS`` too) and /entry/stream/readings allocated for that many readings;
+    ``sliding`` without ``stream_rows``: those rows without a stream (an imported record's
+    ramps, whose readings ``write_sliding_records`` adds)."""
     h5py = _h5()
     xy = np.asarray(xy, float)
     n = len(xy)
-    sliding = stream_rows is not None
+    sliding = stream_rows is not None if sliding is None else bool(sliding)
     fields = sample_fields(depth_steps, sliding=sliding)
 
     def build(tmp):
@@ -657,7 +659,7 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             j = s.create_dataset("journal", data=np.zeros(n, journal_dtype(depth_steps, sliding=sliding)),
                                  track_times=False)
             j.attrs["long_name"] = "durable per-point log (one pwrite + fdatasync per point, CRC-32 per row)"
-            if sliding:
+            if stream_rows is not None:
                 g = e.create_group("stream")
                 g.attrs["NX_class"] = "NXcollection"
                 r = g.create_dataset("readings", data=np.zeros(int(stream_rows), STREAM_DTYPE), track_times=False)
@@ -1340,11 +1342,10 @@ def _read_rows(path, layout=False):
                 if off is None:
                     raise ScanFileError(f"{path}: /entry/samples/journal has no contiguous storage")
                 offsets["journal"] = (off, j.dtype.itemsize, j.dtype)
-                if sliding:
-                    r = f["entry/stream/readings"] if "entry/stream/readings" in f else None
-                    if r is None or r.dtype != STREAM_DTYPE or r.id.get_offset() is None:
-                        raise ScanFileError(f"{path}: /entry/stream/readings is missing or not as palpation scan "
-                                            "writes it")
+                if sliding and "entry/stream/readings" in f:
+                    r = f["entry/stream/readings"]
+                    if r.dtype != STREAM_DTYPE or r.id.get_offset() is None:
+                        raise ScanFileError(f"{path}: /entry/stream/readings is not as palpation scan writes it")
                     offsets["stream"] = (r.id.get_offset(), STREAM_DTYPE.itemsize, STREAM_DTYPE)
         except ScanFileError:
             raise
@@ -1453,6 +1454,52 @@ def write_records(path, records: dict, source: dict) -> None:
         s["y"].attrs["long_name"] = "in-surface v of the point"
         s["surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
     rewrite(path, edit, extra_bytes=sum(v.nbytes for v in data.values()) + 64 * 1024)
+
+
+#: /entry/records of a file imported from a continuous-palpation record: {name: (units, description)}
+SLIDING_RECORD_FIELDS = {
+    "t_s": ("s", "time of each reading, as recorded"),
+    "position": ("mm", "probe position of each reading, as recorded"),
+    "force": ("N", "force on the probe from the sample, as recorded"),
+    "normal": (None, "outward surface normal of each reading (recorded, or the fitted plane's)"),
+    "ramp": (None, "the ramp (row of /entry/samples) each reading belongs to; -1: none"),
+}
+
+
+def write_sliding_records(path, records: dict, source: dict) -> None:
+    """Add an imported continuous-palpation record's readings (``SLIDING_RECORD_FIELDS``)
+    as /entry/records and /entry/source, in one rewrite."""
+    if set(records) != set(SLIDING_RECORD_FIELDS):
+        raise ValueError(f"records must hold {sorted(SLIDING_RECORD_FIELDS)}, got {sorted(records)}")
+
+    def edit(f):
+        g = f["entry"].create_group("records")
+        g.attrs["NX_class"] = "NXcollection"
+        for name, (units, desc) in SLIDING_RECORD_FIELDS.items():
+            _put(g, name, np.asarray(records[name]), units=units, long_name=desc)
+        src = f["entry"].create_group("source")
+        src.attrs["NX_class"] = "NXcollection"
+        _put_str(src, "source_json", json.dumps(source))
+        s = f["entry/samples"]
+        s["x"].attrs["long_name"] = "in-surface u of the ramp"
+        s["y"].attrs["long_name"] = "in-surface v of the ramp"
+        s["surface_z"].attrs["long_name"] = "height of the ramp's contact point above the fitted plane"
+    rewrite(path, edit, extra_bytes=sum(np.asarray(v).nbytes for v in records.values()) + 64 * 1024)
+
+
+def read_sliding_records(path) -> dict | None:
+    """An imported continuous-palpation record's readings ({name: array}), or None when
+    the file holds none."""
+    with open_checked(path) as f:
+        if "entry/records" not in f:
+            return None
+        try:
+            g = f["entry/records"]
+            return {name: _get(g, name, path, kind="if" if name == "ramp" else "f") for name in SLIDING_RECORD_FIELDS}
+        except ScanFileError:
+            raise
+        except Exception as exc:
+            raise _damaged(path, "/entry/records cannot be read", exc) from None
 
 
 def read_source(path) -> dict | None:

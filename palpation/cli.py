@@ -144,6 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps in contact a stiffness needs (default 3); fewer: the point is flagged unfit")
     i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
 
+    i = isub.add_parser("sliding", help="continuous-palpation records: t_s,x_mm,y_mm,z_mm,fx_n,fy_n,fz_n[,nx,ny,nz]")
+    i.add_argument("data", help="CSV, one row per reading of a probe sliding and indenting (the force on the probe "
+                                "from the sample, in the positions' frame)")
+    i.add_argument("-o", "--output", help="scan file to write (default: DATA with .h5)")
+    i.add_argument("--config", help="config TOML whose [map] and [detect] to use (default: the built-in ones)")
+    i.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
+
     s = sub.add_parser("export", help="write a scan file as CSV: its force-depth records (-o) or one row per point (--csv)")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", metavar="OUT.csv", help="the long force-depth probing CSV to write "

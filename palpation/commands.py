@@ -617,7 +617,11 @@ def cmd_info(args):
     if s.sliding:
         print(f"  ramps:      {int(done.sum())} of {len(done)} slid, {int(s.usable.sum())} usable (one estimate each)")
         try:
-            print(f"  stream:     {len(scanfile.read_stream(args.scan))} readings")
+            recs = scanfile.read_sliding_records(args.scan)
+            if recs is not None:
+                print(f"  records:    {len(recs['t_s'])} readings, as imported")
+            else:
+                print(f"  stream:     {len(scanfile.read_stream(args.scan))} readings")
         except scanfile.ScanFileError as exc:
             print(f"  stream:     unreadable ({exc})")
     else:
@@ -639,7 +643,10 @@ def cmd_info(args):
         if len(x):
             print(f"  region:     X {x.min():g}..{x.max():g} mm, Y {y.min():g}..{y.max():g} mm")
     z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
-    if len(z) and meta.get("source") == "probing import":
+    if len(z) and meta.get("source") == "probing import" and s.sliding:
+        print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to the probe's path "
+              "(each ramp's contact point)")
+    elif len(z) and meta.get("source") == "probing import":
         print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to it "
               f"(up to {s.depths.shape[1]} force-depth points a sample)")
     elif len(z) and s.sliding:
@@ -677,6 +684,8 @@ def cmd_import(args):
 
     if args.output is not None and not args.output.strip():
         raise BadInput("-o/--output is empty: give the scan file's name, such as probing.h5")
+    if args.what == "sliding":
+        return _import_sliding(args)
     if args.min_contact_steps < 2:
         raise BadInput(f"--min-contact-steps must be 2 or more (a line needs two points), got {args.min_contact_steps}")
     cfg = config.load(args.config)
@@ -688,6 +697,25 @@ def cmd_import(args):
         print(f"  {count} flagged {name}")
     print(f"  normal force {res.sign_how}; force noise {res.noise_n:.4g} N")
     print(f"  surface: a plane tilted {res.tilt_deg:.1f} deg, the points within {res.height_range_mm:.2f} mm of it")
+    _print_detections(res.inclusions, out)
+    if res.picture:
+        print(f"Map picture: {res.picture}")
+    return 0
+
+
+def _import_sliding(args):
+    from pathlib import Path
+
+    from . import config
+    from .importing import import_sliding
+    cfg = config.load(args.config)
+    out = Path(args.output) if args.output else Path(args.data).with_suffix(".h5")
+    res = import_sliding(cfg, args.data, out, force=args.force, save_picture=not args.no_plot)
+    print(f"Imported {res.readings} readings from {args.data}: {res.ramps} ramps, {res.usable} with a stiffness "
+          f"-> {res.path}")
+    for name, count in res.flagged.items():
+        print(f"  {count} flagged {name}")
+    print(f"  surface normal {res.normals}; a plane tilted {res.tilt_deg:.1f} deg; force noise {res.noise_n:.4g} N")
     _print_detections(res.inclusions, out)
     if res.picture:
         print(f"Map picture: {res.picture}")

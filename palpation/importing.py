@@ -107,6 +107,94 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
                         float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture)
 
 
+@dataclass
+class SlidingImport:
+    path: Path
+    readings: int
+    ramps: int
+    usable: int
+    flagged: dict
+    noise_n: float
+    tilt_deg: float
+    normals: str
+    inclusions: list
+    picture: Path | None
+
+
+def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = True) -> SlidingImport:
+    """Import the continuous-palpation CSV ``src`` (``maps.continuous``) into the scan file
+    ``out``: one row per ramp (as a sliding scan's: ``position`` in the records' frame,
+    the stiffness and contact height with their standard deviations), the readings as
+    /entry/records, the map from the ramps' estimates. BadInput (nothing written) for a
+    bad record or output path."""
+    from maps import continuous
+    src, out = Path(src), Path(out)
+    picture = out.with_suffix(".png") if save_picture else None
+    _check_output(src, out, force, picture)
+    try:
+        rec = continuous.read_sliding_csv(src)
+        est = continuous.reduce_stream(rec)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if est.usable.sum() < 4:
+        raise BadInput(f"{src}: only {int(est.usable.sum())} of {len(est)} ramps give a stiffness (a map needs 4)")
+    source = dict(rec.source, kind=IMPORTED, format="continuous palpation", ramps=len(est), points=len(est),
+                  force_noise_n=est.noise_n, frame=est.frame.to_dict(), tilt_deg=est.frame.tilt_deg,
+                  normal_force="f . n (the sample's push on the probe)", sign_chosen="as recorded",
+                  coordinates="u, v in the plane fitted to the probe's path (u along the data's x); surface_z: "
+                              "the contact point's height above that plane, mm")
+    ramp_of = np.full(len(rec), -1, np.int64)
+    for i, (a, b) in enumerate(zip(est.first, est.last)):
+        ramp_of[a:b + 1] = i
+    normals = rec.normals if rec.normals is not None else np.broadcast_to(est.frame.e3, rec.positions.shape)
+    with sigterm_as_exception() as term, writing(out, "palpation import"):
+        try:
+            from . import describe
+            scanfile.create(out, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
+                            version=__version__, extra={"source": IMPORTED}, sliding=True,
+                            instrument=describe.imported_instrument(source),
+                            sample=describe.imported_sample(src.name, est.u, est.v))
+            nan3 = np.full(3, np.nan)
+            with scanfile.Recorder(out, sync=False) as r:
+                for i in range(len(est)):
+                    a, b = est.first[i], est.last[i] + 1
+                    deep = a + int(np.argmax(-(rec.positions[a:b] - est.frame.origin) @ est.frame.e3))
+                    r.record(i, time=est.time[i], tau_free=nan3, tau_contact=nan3, force=rec.forces[deep],
+                             moment=nan3, normal_force=float(rec.forces[deep] @ normals[deep]),
+                             stiffness=est.stiffness[i], flags=int(est.flags[i]), surface_z=est.surface_h[i],
+                             fit_rms=est.fit_rms[i], position=est.position[i], stiffness_std=est.stiffness_std[i],
+                             surface_std=est.surface_std[i])
+            scanfile.write_sliding_records(out, {"t_s": rec.t, "position": rec.positions, "force": rec.forces,
+                                                 "normal": np.asarray(normals), "ramp": ramp_of}, source)
+            term.check()
+            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
+            term.check()
+            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
+                                   detections=found)
+        except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
+            out.unlink(missing_ok=True)
+            if isinstance(exc, Terminate) or term.received:
+                raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
+            if isinstance(exc, OSError):
+                raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
+                                "written") from None
+            if isinstance(exc, ValueError):
+                raise BadInput(f"{src}: {exc}; nothing was written") from None
+            raise
+    if picture is not None and m is not None:
+        from maps.plots import plot_heatmap
+        try:
+            plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
+                          f"draw it with: palpation show {shell_arg(out)}", stacklevel=1)
+            picture = None
+    flagged = {name: int(((est.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
+               if bit != scanfile.MEASURED and (est.flags & bit).any()}
+    return SlidingImport(out, len(rec), len(est), int(est.usable.sum()), flagged, est.noise_n, est.frame.tilt_deg,
+                         rec.source["normals"], list(found) if found is not None else [], picture)
+
+
 def _source(rec, pts, min_contact_steps) -> dict:
     """/entry/source: where the records came from and how they were read."""
     return dict(rec.source, kind=IMPORTED, points=len(rec), normal_force=probing.SIGN_TEXT[pts.sign],
@@ -211,7 +299,10 @@ def export_probing(path, out, *, force: bool = False) -> tuple[int, bool]:
     out = Path(out)
     _check_csv_output(path, out, force)
     if scanfile.read_samples(path).sliding:
-        rows = [[repr(float(v)) for v in r] for r in sliding_rows(path)]
+        recs = scanfile.read_sliding_records(path)
+        data = (sliding_rows(path) if recs is None else
+                np.column_stack([recs["t_s"], recs["position"], recs["force"], recs["normal"]]))
+        rows = [[repr(float(v)) for v in r] for r in data]
         _write_csv(out, SLIDING_COLUMNS, rows)
         return len(rows), True
     rows = [[r[0]] + [repr(float(v)) for v in r[1:]] for r in probing_rows(path)]
@@ -224,7 +315,8 @@ SLIDING_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "fx_n", "fy_n", "fz_n", "nx", 
 
 
 def sliding_rows(path) -> np.ndarray:
-    """A sliding scan's stream as another robot's continuous-palpation record (k, 10):
+    """A sliding scan's stream as another robot's continuous-palpation record (k, 10)
+    (``palpation import sliding`` reads it back):
     ``SLIDING_COLUMNS``, one row per reading written whole.
 
     The frame is the probe's on the sample, in the map's coordinates: x, y are the

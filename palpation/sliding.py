@@ -449,6 +449,8 @@ def _estimates(rows) -> Estimates:
 
 #: surface estimates a prediction averages
 RECENT = 8
+#: neighbouring estimates a finished line's surface profile is smoothed over
+SMOOTH = 5
 
 
 class SurfaceFollower:
@@ -487,10 +489,18 @@ class SurfaceFollower:
         self.cur_z.append(float(z))
 
     def end_line(self) -> None:
+        """The line's estimates become its profile, smoothed over ``SMOOTH`` neighbours: the
+        next line follows the profile's slope within each ramp, and the slope between two
+        single noisy estimates would tilt the ramps' depth axes by their noise."""
         a, z = np.array(self.cur_a), np.array(self.cur_z)
         o = np.argsort(a)
-        self.lines.append((a[o], z[o]) if len(a) else self.lines[-1] if self.lines else (np.array([0.0]),
-                                                                                     np.array([self.z0])))
+        a, z = a[o], z[o]
+        if len(z) >= SMOOTH:
+            k = SMOOTH // 2
+            zp = np.pad(z, k, mode="edge")
+            z = np.convolve(zp, np.ones(SMOOTH) / SMOOTH, mode="valid")
+        self.lines.append((a, z) if len(a) else self.lines[-1] if self.lines else (np.array([0.0]),
+                                                                                np.array([self.z0])))
         self.cur_a, self.cur_z = [], []
 
     def _profile(self, k: int, along):
@@ -506,13 +516,12 @@ class SurfaceFollower:
                 prev = self._profile(-1, np.array(self.cur_a[-RECENT:]))
                 base = self._profile(-1, along) + float(np.median(np.array(self.cur_z[-RECENT:]) - prev))
             return float(base)
-        if len(self.cur_a) >= 2:
+        if len(self.cur_a) >= RECENT:   # a slope from fewer would tilt the ramps by its noise
             a, z = np.array(self.cur_a[-RECENT:]), np.array(self.cur_z[-RECENT:])
-            if np.ptp(a) > 0:
-                slope, icpt = np.polyfit(a, z, 1)
-                return float(icpt + slope * along)
+            slope, icpt = np.polyfit(a, z, 1)
+            return float(icpt + slope * along)
         if self.cur_a:
-            return self.cur_z[-1]
+            return float(np.median(self.cur_z[-RECENT:]))
         return self.z0
 
 

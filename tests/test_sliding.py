@@ -192,16 +192,20 @@ def test_settings_refuse_what_cannot_fit_a_ramp():
 def test_surface_follower_carries_a_tilt_across_lines_and_an_offset_along_one():
     f = SurfaceFollower(10.0)
     assert f.predict(3.0) == 10.0
-    for a in (0.0, 1.0, 2.0, 3.0):
+    f.add(0.0, 10.0)
+    f.add(1.0, 10.1)
+    assert f.predict(5.0) == pytest.approx(10.05)     # too few for a slope: their median
+    for a in (2.0, 3.0, 4.0, 5.0, 6.0, 7.0):
         f.add(a, 10.0 + 0.1 * a)
-    assert f.predict(5.0) == pytest.approx(10.5)      # a straight line through the first line's estimates
+    assert f.predict(9.0) == pytest.approx(10.9)      # a straight line through the first line's estimates
     f.end_line()
-    for a in (0.0, 1.0, 2.0, 3.0):
-        f.add(a, 10.2 + 0.1 * a)
+    for a in range(8):
+        f.add(float(a), 10.2 + 0.1 * a)
     f.end_line()
-    assert f.predict(1.0) == pytest.approx(10.5)      # the next line extrapolated from the last two
-    f.add(0.0, 10.3)
-    assert f.predict(2.0) == pytest.approx(10.5)      # the previous profile, offset by this line's estimate
+    # profiles are smoothed over 5 neighbours (a straight one stays straight inside)
+    assert f.predict(3.0) == pytest.approx(10.7)      # the next line extrapolated from the last two
+    f.add(3.0, 10.6)
+    assert f.predict(4.0) == pytest.approx(10.7)      # the previous profile, offset by this line's estimate
 
 
 # -- a sliding scan on the simulated rig ---------------------------------------------------
@@ -230,7 +234,9 @@ def test_a_sliding_scan_estimates_stiffness_and_surface_where_it_slid():
     truth = r.phantom.stiffness(e.x[u], e.y[u])
     assert np.median(np.abs(e.stiffness[u] / truth - 1)) < 0.05
     # the surface followed a tilt it was not told of: the estimates find it
-    assert np.median(np.abs(e.surface_z[u] - r.surface_z_at(e.x[u], e.y[u]))) < 0.02
+    z = u & np.isfinite(e.surface_z)
+    assert z.sum() > 0.9 * u.sum()                    # the ramps bracket their contact point
+    assert np.median(np.abs(e.surface_z[z] - r.surface_z_at(e.x[z], e.y[z]))) < 0.02
     # the reported stiffness std is the scatter's order (within a factor of two, far from the ball)
     far = u & (np.hypot(e.x - 20, e.y - 10) > 6)
     z = (e.stiffness[far] - r.phantom.stiffness(e.x[far], e.y[far])) / e.stiffness_std[far]

@@ -166,8 +166,76 @@ def test_export_writes_the_stream_as_a_continuous_palpation_record(tmp_path):
     np.testing.assert_array_equal(data[:, 3], -stream["position"][:, 2])
     # in contact, the probe sliding toward +x over the sample is held back by friction
     # (mu = 0.3 of the push): fx = -mu fz on lines slid toward +x, +mu fz on the others
-    pushed = data[:, 6] > 0.1
-    ratio = data[pushed, 4] / data[pushed, 6]
-    forward = stream["velocity"][pushed, 0] > 0
-    assert np.median(ratio[forward]) == pytest.approx(-0.3, abs=0.03)
-    assert np.median(ratio[~forward]) == pytest.approx(0.3, abs=0.03)
+    # (the slope of fx over fz: the actuation lines' friction offsets each line's forces)
+    pushed = data[:, 6] > 0.05
+    forward = stream["velocity"][:, 0] > 0
+    for way, mu in ((forward, -0.3), (~forward, 0.3)):
+        sel = pushed & way
+        assert np.polyfit(data[sel, 6], data[sel, 4], 1)[0] == pytest.approx(mu, abs=0.03)
+
+
+# -- another robot's continuous-palpation records -------------------------------------------
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    d = tmp_path_factory.mktemp("slide")
+    cfg = job(d)
+    out = d / "s.h5"
+    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    assert cli("export", out, "-o", d / "s.csv").returncode == 0
+    return d, out, d / "s.csv"
+
+
+def test_import_of_an_exported_sliding_scan_gives_back_its_map(exported):
+    d, out, csv_path = exported
+    r = cli("import", "sliding", csv_path, "-o", d / "i.h5", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    a, b = maps.read_samples(out), maps.read_samples(d / "i.h5")
+    assert b.sliding and len(b.x) == len(a.x)            # every ramp found again
+    both = a.usable & b.usable
+    assert both.mean() > 0.9
+    # the two fits differ in their depth's origin alone (the surface the path followed;
+    # the plane of the path), by the follower's slope over a ramp
+    rel = np.abs(b.stiffness[both] / a.stiffness[both] - 1)
+    assert np.median(rel) < 0.01 and rel.max() < 0.05
+    ma, mb = maps.load(out), maps.load(d / "i.h5")
+    assert len(ma.inclusions) == len(mb.inclusions) == 1
+    ia, ib = ma.inclusions[0], mb.inclusions[0]
+    assert np.hypot(ia.center_mm[0] - ib.center_mm[0], ia.center_mm[1] - ib.center_mm[1]) < 0.15
+    assert abs(ia.diameter_mm - ib.diameter_mm) < 0.3
+    # and the import exports its records back as they were read
+    assert cli("export", d / "i.h5", "-o", d / "again.csv").returncode == 0
+    assert (d / "again.csv").read_text() == csv_path.read_text()
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda rows: [rows[0].replace("fz_n", "fz")] + rows[1:], "missing column(s) fz_n"),
+    (lambda rows: rows[:5] + [rows[5].replace(rows[5].split(",")[2], "abc", 1)] + rows[6:],
+     ":6: column y_mm: 'abc' is not a number"),
+    (lambda rows: rows[:7] + [rows[7].replace(rows[7].split(",")[4], "nan", 1)] + rows[8:],
+     ":8: column fx_n: nan is not a finite number"),
+    (lambda rows: rows[:9] + [rows[8]] + rows[10:], ":10: column t_s:"),
+    (lambda rows: rows[:4], "3 readings; a continuous-palpation record needs at least 8"),
+])
+def test_a_bad_record_is_one_line_naming_the_line_and_column(exported, edit, needle):
+    d, _, csv_path = exported
+    rows = csv_path.read_text().splitlines()
+    bad = d / "bad.csv"
+    bad.write_text("\n".join(edit(rows)) + "\n")
+    err = one_line_error(cli("import", "sliding", bad, "-o", d / "bad.h5", "--force"))
+    assert needle in err, err
+    assert not (d / "bad.h5").exists()
+
+
+def test_records_without_normals_take_the_plane_of_the_path(exported):
+    d, out, csv_path = exported
+    rows = [",".join(r.split(",")[:7]) for r in csv_path.read_text().splitlines()]
+    plain = d / "plain.csv"
+    plain.write_text("\n".join(rows) + "\n")
+    r = cli("import", "sliding", plain, "-o", d / "plain.h5", "--no-plot", "--force")
+    assert r.returncode == 0, r.stderr
+    assert "surface normal estimated: the plane through the probe's path" in r.stdout
+    a, b = maps.read_samples(out), maps.read_samples(d / "plain.h5")
+    both = a.usable & b.usable
+    rel = np.abs(b.stiffness[both] / a.stiffness[both] - 1)
+    assert both.mean() > 0.9 and np.median(rel) < 0.01 and rel.max() < 0.05
