@@ -11,7 +11,6 @@ faults lift the probe, keep every finished ramp and leave the file resumable.
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -19,7 +18,7 @@ from maps import scanfile
 from stage.errors import HardwareError
 
 from .factory import probe_psi, robot_params
-from .jobs import Progress, Received, Terminate, hms, seconds_since
+from .jobs import Progress, Received, Terminate, hms
 from .sliding import SlidingPlan, SlidingSettings, SlipSensor, SurfaceFollower, flag_bits, slide, slip_conditioning
 
 
@@ -76,14 +75,15 @@ class SlideScan:
         self.moved = None
 
     def _resume_point(self, rec):
-        """(first line to slide, the follower rebuilt from the lines before it)."""
+        """(first line to slide, the follower rebuilt from the lines before it, the rig's
+        clock at the last recorded reading)."""
         done = rec.done()
         per = self.plan.ramps_per_line()
         lines = len(self.plan.lines)
         finished = [all(done[i * per:(i + 1) * per]) for i in range(lines)]
         first = next((i for i, f in enumerate(finished) if not f), lines)
         if first == 0:
-            return 0, None
+            return 0, None, 0.0
         prior = scanfile.read_samples(self.out)
         for i in np.nonzero(done[:first * per])[0]:
             self.history[int(i)] = float(prior.stiffness[i]) if prior.usable[i] else math.nan
@@ -95,13 +95,14 @@ class SlideScan:
         line_of = np.repeat(np.arange(first), per)
         follow = SurfaceFollower.from_estimates(z0, line_of, _along(self.plan, prior)[rows],
                                                 prior.surface_z[rows], prior.usable[rows])
-        return first, follow
+        clock = float(stream["t_s"].max()) if len(stream) else 0.0
+        return first, follow, clock
 
     def run(self, progress_stream, predicted):
         rec = scanfile.Recorder(self.out)
         bar = None
         try:
-            first, follow = self._resume_point(rec)
+            first, follow, clock = self._resume_point(rec)
             total = len(self.plan)
             bar = Progress(total, first * self.plan.ramps_per_line(), progress_stream, predicted)
             if predicted:
@@ -109,7 +110,7 @@ class SlideScan:
                 sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
                 bar.say(f"Scanning by sliding {len(self.plan.lines) - first} of {len(self.plan.lines)} lines ({left} ramps) into "
                         f"{self.out}; predicted {hms(left * predicted)}{sim}")
-            self._slide(rec, bar, first, follow)
+            self._slide(rec, bar, first, follow, clock)
         except (KeyboardInterrupt, Terminate) as exc:
             self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
             self.reason += self._retract()
@@ -142,10 +143,11 @@ class SlideScan:
         except Exception as exc:
             return f"; could not retract the probe ({exc}): raise Z by hand before touching the sample"
 
-    def _slide(self, rec, bar, first, follow):
+    def _slide(self, rec, bar, first, follow, clock):
+        """Slide from line ``first``; rows and readings are timed on the rig's clock
+        (simulated seconds on the simulated rig), continued from ``clock``, the last
+        reading's time of the runs before, so a file's times say what the bench takes."""
         cfg, plan = self.cfg, self.plan
-        t_start = time.monotonic()
-        t_offset = seconds_since(scanfile.read_meta(self.out)["start_time"])
         m = plan.settings.readings_per_ramp
         sensor = sensor_of(cfg)
 
@@ -158,13 +160,14 @@ class SlideScan:
                 for name in ("t_s", "position", "velocity", "tau", "tau_free", "followed_z", "noise_n", "line",
                              "ramp"):
                     rows[name] = getattr(stream, name)
+                rows["t_s"] += clock
                 stream_rows = (row * m, rows)
                 deepest = int(np.argmax(stream.position[:, 2] - stream.followed_z))
                 vals = dict(tau_free=stream.tau_free[0], tau_contact=stream.tau[deepest],
                             normal_force=float(sensor.normal_force(stream.tau[deepest:deepest + 1],
                                                                    stream.tau_free[0], plan.axis)[0]))
             bits = flag_bits(flag)
-            rec.record(row, time=t_offset + time.monotonic() - t_start, stiffness=k, flags=bits, surface_z=z,
+            rec.record(row, time=clock + t_mid, stiffness=k, flags=bits, surface_z=z,
                        position=np.array([x, y, z]), stiffness_std=k_std, surface_std=z_std, stream=stream_rows,
                        **vals)
             usable = scanfile.is_usable(bits | scanfile.MEASURED, k)

@@ -43,6 +43,11 @@ def test_a_sliding_scan_writes_one_row_per_ramp_and_its_stream(tmp_path):
     stream = scanfile.read_stream(out)
     assert len(stream) == plan.readings
     assert np.all(np.diff(stream["t_s"]) > 0)             # the rig's clock, in reading order
+    # the rows' times are the rig's clock too: the last ramp ends where the dry run's price does
+    from palpation.run import price
+    predicted = price(config.load(cfg)).duration_s
+    assert np.all(np.diff(s.time) > 0)
+    assert s.time[-1] == pytest.approx(predicted, rel=0.02)
     with h5py.File(out, "r") as f:
         sm = f["entry/samples"]
         assert sm["position"].attrs["units"] == "mm" and sm["stiffness_std"].attrs["units"] == "N/mm"
@@ -99,6 +104,8 @@ def test_kill_9_then_resume_equals_the_uninterrupted_sliding_scan(tmp_path):
     for name in ("x", "y", "position", "stiffness", "stiffness_std", "surface_z", "surface_std", "tau_free",
                  "tau_contact", "normal_force", "flags"):
         np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+    # the rig's clock goes on across the resume
+    assert np.all(np.diff(got.time) > 0) and got.time[-1] > ref.time[-1]
     a, b = scanfile.read_stream(out), scanfile.read_stream(ref_out)
     for name in ("position", "tau", "tau_free", "followed_z", "line", "ramp"):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
