@@ -35,21 +35,16 @@ def phantom(seed: int):
     return (L, W, 15.0), random_layout(rng, (L, W), n, (5.0, 13.0), (0.5, 1.5), gap_mm=4.0)
 
 
-#: the adaptive scans' budget, a fraction of the raster's lattice
-BUDGET = 0.09
-
-
 def _config(seed, size, incs, strategy):
-    """The job: the whole strip; the coarse step for 5 mm balls (0.8 x 5 = 4 mm), the
-    detector's smallest diameter 4.5 mm (its diameters are good to about 0.5 mm)."""
+    """The job: the whole strip, with the detector's smallest diameter 4.5 mm (its
+    diameters are good to about 0.5 mm, for 5 mm balls); everything else the defaults: the
+    coarse step chosen from that diameter (the largest that leaves no hole: 4 mm) and no
+    budget, so the stopping rule alone ends the scan."""
     from palpation import config
-    from palpation.plan import GridPlan
     L, W, T = size
-    budget = int(BUDGET * len(GridPlan((0.0, L), (0.0, W), 1.0))) if strategy == "adaptive" else 0
     return config.defaults().updated(
         sim={"seed": int(seed)}, sim_phantom={"size_mm": [L, W, T]}, inclusions=incs,
-        scan={"x_mm": [0.0, L], "y_mm": [0.0, W], "strategy": strategy, "coarse_step_mm": 4.0, "budget": budget},
-        detect={"min_diameter_mm": 4.5})
+        scan={"x_mm": [0.0, L], "y_mm": [0.0, W], "strategy": strategy}, detect={"min_diameter_mm": 4.5})
 
 
 def _one(seed, tmp: Path):

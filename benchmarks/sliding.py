@@ -134,6 +134,37 @@ def _sliding(seed, size, incs):
     return out
 
 
+#: readings of the imported record (the goal: under a minute)
+IMPORT_READINGS = 30_000
+
+
+def import_timing(tmp: Path):
+    """(seconds to import a 30,000-reading continuous-palpation record with ``palpation
+    import sliding``, seconds numpy.loadtxt takes to parse it: the baseline). The record
+    is a sliding scan of the demo strip exported (``palpation export -o``), cut to its
+    first 30,000 readings."""
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+    from palpation.cli import main as cli
+    (tmp / "job.toml").write_text('[scan]\nstrategy = "sliding"\n')
+    sink = io.StringIO()
+    with redirect_stdout(sink), redirect_stderr(sink):
+        assert cli(["scan", str(tmp / "job.toml"), "-o", str(tmp / "demo.h5"), "--no-plot"]) == 0, sink.getvalue()
+        assert cli(["export", str(tmp / "demo.h5"), "-o", str(tmp / "all.csv")]) == 0
+    lines = (tmp / "all.csv").read_text().splitlines()
+    if len(lines) - 1 < IMPORT_READINGS:
+        raise RuntimeError(f"the demo strip's stream has {len(lines) - 1} readings, fewer than {IMPORT_READINGS}")
+    (tmp / "rec.csv").write_text("\n".join(lines[:IMPORT_READINGS + 1]) + "\n")
+    t0 = time.perf_counter()
+    np.loadtxt(tmp / "rec.csv", delimiter=",", skiprows=1)
+    parse = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with redirect_stdout(sink), redirect_stderr(sink):
+        assert cli(["import", "sliding", str(tmp / "rec.csv"), "-o", str(tmp / "rec.h5"), "--no-plot"]) == 0, \
+            sink.getvalue()
+    return time.perf_counter() - t0, parse
+
+
 def main(quick: bool = False, seeds=None) -> bool:
     seeds = list(seeds if seeds is not None else (SEEDS[:2] if quick else SEEDS))
     rows = []
@@ -186,6 +217,10 @@ def main(quick: bool = False, seeds=None) -> bool:
     ok &= report("sliding: clock vs its price (worst)", f"{pe:.2%}", "0%", 1.0 + pe, "(reported)", True)
     ok &= report("sliding: flagged estimates (worst)", f"{sl['flagged'].max():.1%}", "-", 1.0, "(reported)", True)
     ok &= report("sliding: compute per scan (mean)", f"{np.mean(sl['cpu_s']):.1f} s", "-", 1.0, "(reported)", True)
+    with tempfile.TemporaryDirectory() as d:
+        t_imp, t_parse = import_timing(Path(d))
+    ok &= report(f"import sliding: {IMPORT_READINGS:,} readings", f"{t_imp:.1f} s", f"{t_parse:.2f} s loadtxt",
+                 t_imp / max(t_parse, 1e-9), "< 60 s", t_imp < 60.0)
     return ok
 
 

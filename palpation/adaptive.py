@@ -53,12 +53,34 @@ BATCH = 8
 MAX_LATTICE = 100_000
 
 
-def auto_coarse_step(min_diameter_mm: float, step_mm: float) -> float:
-    """The coarse pass's step: the largest even multiple of ``step_mm`` (at least two
-    steps) no larger than 0.8 ``min_diameter_mm``, which makes the staggered pattern's
-    covering radius 5c/8 at most half the smallest inclusion of interest, mm."""
-    k = int(math.floor(0.8 * min_diameter_mm / step_mm + 1e-9))
-    return step_mm * max(2, k - k % 2)
+def coarse_covering_radius(shape: tuple[int, int], c: int) -> float:
+    """The farthest any point of an (ny, nx) lattice lies from the coarse pass of step
+    ``c`` (``coarse_pattern``), in lattice steps: its covering radius on that lattice,
+    edges and the rounding of an odd step's half-shift included."""
+    from scipy.spatial import cKDTree
+    ny, nx = shape
+    J, I = np.mgrid[0:ny, 0:nx]
+    return float(cKDTree(np.array(coarse_pattern(shape, c), float)).query(
+        np.column_stack([J.ravel(), I.ravel()]).astype(float))[0].max())
+
+
+def auto_coarse_step(min_diameter_mm: float, step_mm: float, shape: tuple[int, int] | None = None) -> float:
+    """The coarse pass's step: the largest multiple of ``step_mm`` (at least two steps)
+    whose pattern leaves no lattice point farther than half the smallest inclusion of
+    interest from a probe, mm (a ball of that diameter anywhere has a probe over it).
+
+    On the (ny, nx) lattice ``shape`` the covering radius is measured
+    (``coarse_covering_radius``); without one, on a lattice of 8 x 8 coarse steps, away
+    from edges. The staggered pattern's covering radius is about 5c/8, so the step is
+    near 0.8 ``min_diameter_mm``; an odd step is allowed where it holds (a 4.5 mm ball
+    gets a 3 mm pass on a 1 mm lattice, not the even 2 mm one).
+    """
+    half = 0.5 * min_diameter_mm / step_mm
+    for c in range(max(2, int(math.floor(0.8 * min_diameter_mm / step_mm)) + 2), 2, -1):
+        probe = shape if shape is not None else (8 * c + 1, 8 * c + 1)
+        if coarse_covering_radius(probe, c) <= half + 1e-9:
+            return step_mm * c
+    return step_mm * 2
 
 
 def coarse_pattern(shape: tuple[int, int], c: int) -> list[tuple[int, int]]:
@@ -139,9 +161,11 @@ class AdaptivePlan(Plan):
 
     @property
     def covering_radius_mm(self) -> float:
-        """The coarse pass's covering radius 5c/8, mm: with the default step, half the
-        smallest inclusion of interest."""
-        return 5.0 * self.coarse_step_mm / 8.0
+        """The coarse pass's covering radius on this lattice (``coarse_covering_radius``),
+        mm: with the default step, at most half the smallest inclusion of interest."""
+        if getattr(self, "_covering", None) is None:
+            self._covering = coarse_covering_radius(self.shape, int(round(self.coarse_step_mm / self.step_mm)))
+        return self._covering * self.step_mm
 
     @property
     def surface_radius_steps(self) -> int:

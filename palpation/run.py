@@ -65,16 +65,18 @@ def make_plan(cfg) -> tuple[Plan, Levels]:
         plan = make_sliding_plan(cfg)
     elif s.strategy == "adaptive":
         d = cfg.detect.min_diameter_mm
+        shape = GridPlan(s.x_mm, s.y_mm, s.step_mm).shape
         plan = AdaptivePlan(s.x_mm, s.y_mm, s.step_mm, budget=s.budget, confidence=s.confidence,
-                            coarse_step_mm=s.coarse_step_mm or auto_coarse_step(d, s.step_mm),
+                            coarse_step_mm=s.coarse_step_mm or auto_coarse_step(d, s.step_mm, shape),
                             level_sigma=cfg.detect.candidate_sigma)
         if plan.covering_radius_mm > max(d, s.step_mm):
             # a ball of the smallest diameter could sit with no probe within its diameter
-            most = s.step_mm * math.floor(1.6 * max(d, s.step_mm) / s.step_mm + 1e-9)
+            # the largest step whose covering radius stays within that diameter
+            most = auto_coarse_step(2 * max(d, s.step_mm), s.step_mm, shape)
             raise ValueError(f"[scan] coarse_step_mm = {s.coarse_step_mm:g} leaves up to {plan.covering_radius_mm:g} mm "
                              f"between a point and its nearest probe, more than [detect] min_diameter_mm = {d:g}: a ball "
                              f"that size could be missed; use at most {most:g} mm (or 0: "
-                             f"{auto_coarse_step(d, s.step_mm):g} mm, from min_diameter_mm) or raise min_diameter_mm")
+                             f"{auto_coarse_step(d, s.step_mm, shape):g} mm, from min_diameter_mm) or raise min_diameter_mm")
         if len(plan.coarse) < 9:
             raise ValueError(f"[scan] x_mm/y_mm: a coarse pass of {len(plan.coarse)} points (coarse step "
                              f"{plan.coarse_step_mm:g} mm) is too small a field for an adaptive scan; use strategy = \"raster\"")

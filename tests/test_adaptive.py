@@ -8,7 +8,7 @@ import pytest
 
 import maps
 from palpation import config
-from palpation.adaptive import AdaptivePlan, _short_path, auto_coarse_step, coarse_pattern
+from palpation.adaptive import AdaptivePlan, _short_path, auto_coarse_step, coarse_covering_radius, coarse_pattern
 from palpation.plan import GridPlan
 from palpation.run import make_plan
 from tests.helpers import cli, one_line_error, popen, small_config
@@ -17,9 +17,10 @@ from tests.test_scan import _kill_when, measured
 ADAPTIVE = "\n[scan]\nstrategy = \"adaptive\"\n[detect]\nmin_diameter_mm = 5.0\n"
 
 
-@pytest.mark.parametrize("diameter, shape", [(5.0, (26, 51)), (3.0, (21, 63)), (8.0, (41, 81)), (5.0, (7, 9))])
+@pytest.mark.parametrize("diameter, shape", [(5.0, (26, 51)), (3.0, (21, 63)), (8.0, (41, 81)), (5.0, (7, 9)),
+                                             (4.5, (26, 51)), (4.0, (21, 40))])
 def test_coarse_pass_leaves_no_hole_for_the_smallest_inclusion(diameter, shape):
-    c = auto_coarse_step(diameter, 1.0)
+    c = auto_coarse_step(diameter, 1.0, shape)
     pts = np.array(coarse_pattern(shape, int(c)), float)
     ny, nx = shape
     J, I = np.mgrid[0:ny, 0:nx]
@@ -32,11 +33,17 @@ def test_coarse_pass_leaves_no_hole_for_the_smallest_inclusion(diameter, shape):
     assert len(pts) < 0.3 * ny * nx if diameter >= 5 else True
 
 
-def test_auto_coarse_step_is_an_even_multiple_of_the_step():
+def test_auto_coarse_step_is_the_largest_that_leaves_no_hole():
     assert auto_coarse_step(5.0, 1.0) == 4.0
+    assert auto_coarse_step(4.5, 1.0) == 4.0     # rounded down to an even step it was 2 mm: 26 % of the lattice
+    assert auto_coarse_step(4.0, 1.0) == 3.0     # an odd step where it holds
     assert auto_coarse_step(3.0, 1.0) == 2.0
     assert auto_coarse_step(10.0, 0.5) == 8.0
     assert auto_coarse_step(1.0, 1.0) == 2.0     # at least two steps
+    # the largest: one step more leaves a lattice point farther than d / 2 from every probe
+    for d in (4.0, 4.5, 5.0, 6.0, 8.0, 11.0):
+        c = int(auto_coarse_step(d, 1.0, (31, 61)))
+        assert coarse_covering_radius((31, 61), c) <= d / 2 < coarse_covering_radius((31, 61), c + 1)
 
 
 def test_short_path_orders_a_batch_no_longer_than_nearest_neighbour():
@@ -129,8 +136,8 @@ def test_flat_silicone_needs_the_coarse_pass_alone():
     ('[scan]\nstrategy = "adaptive"\nconfidence = 1.0', "[scan] confidence must be in (0.5, 1)"),
     ('[scan]\nstrategy = "spiral"', "[scan] strategy must be one of 'raster', 'adaptive'"),
     ('[scan]\nstrategy = "adaptive"\nstep_mm = 0.04', "(100,651 points) is over the 100,000 an adaptive plan chooses from"),
-    ('[scan]\nstrategy = "adaptive"\ncoarse_step_mm = 20.0', "[scan] coarse_step_mm = 20 leaves up to 12.5 mm between a "
-     "point and its nearest probe, more than [detect] min_diameter_mm = 3: a ball that size could be missed; use at most 4 mm"),
+    ('[scan]\nstrategy = "adaptive"\ncoarse_step_mm = 20.0', "[scan] coarse_step_mm = 20 leaves up to 8.06226 mm between a "
+     "point and its nearest probe, more than [detect] min_diameter_mm = 3: a ball that size could be missed; use at most 5 mm"),
     ('[scan]\nstrategy = "adaptive"\nx_mm = [4.0, 7.0]\ny_mm = [4.0, 7.0]', "is too small a field for an adaptive scan"),
 ])
 def test_bad_adaptive_keys_are_one_line_errors(tmp_path, extra, needle):
