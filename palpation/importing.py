@@ -84,25 +84,10 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
             scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
-            out.unlink(missing_ok=True)
-            if isinstance(exc, Terminate) or term.received:   # h5py may have wrapped it
-                raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
-            if isinstance(exc, OSError):
-                raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
-                                "written") from None
-            if isinstance(exc, ValueError):   # the map: too fine a spacing for the memory
-                raise BadInput(f"{src}: {exc}; nothing was written") from None
+            _failed(exc, term, src, out)
             raise
-    if picture is not None and m is not None:
-        from maps.plots import plot_heatmap
-        try:
-            plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
-        except (OSError, ValueError) as exc:
-            warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
-                          f"draw it with: palpation show {shell_arg(out)}", stacklevel=1)
-            picture = None
-    flagged = {name: int(((pts.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
-               if bit != scanfile.MEASURED and (pts.flags & bit).any()}
+    picture = _picture(m, found, picture, out)
+    flagged = _flag_counts(pts.flags)
     return ImportResult(out, len(rec), int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
                         float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture)
 
@@ -172,27 +157,45 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
             scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
                                    detections=found)
         except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
-            out.unlink(missing_ok=True)
-            if isinstance(exc, Terminate) or term.received:
-                raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
-            if isinstance(exc, OSError):
-                raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was "
-                                "written") from None
-            if isinstance(exc, ValueError):
-                raise BadInput(f"{src}: {exc}; nothing was written") from None
+            _failed(exc, term, src, out)
             raise
-    if picture is not None and m is not None:
-        from maps.plots import plot_heatmap
-        try:
-            plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
-        except (OSError, ValueError) as exc:
-            warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
-                          f"draw it with: palpation show {shell_arg(out)}", stacklevel=1)
-            picture = None
-    flagged = {name: int(((est.flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
-               if bit != scanfile.MEASURED and (est.flags & bit).any()}
+    picture = _picture(m, found, picture, out)
+    flagged = _flag_counts(est.flags)
     return SlidingImport(out, len(rec), len(est), int(est.usable.sum()), flagged, est.noise_n, est.frame.tilt_deg,
                          rec.source["normals"], list(found) if found is not None else [], picture)
+
+
+def _failed(exc, term, src, out) -> None:
+    """An import that failed: its file removed, and the failure as the error a user reads
+    (the caller re-raises what is left: a bug)."""
+    out.unlink(missing_ok=True)
+    if isinstance(exc, Terminate) or term.received:   # h5py may have wrapped it
+        raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
+    if isinstance(exc, OSError):
+        raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was written") from None
+    if isinstance(exc, ValueError):   # the map: too fine a spacing for the memory
+        raise BadInput(f"{src}: {exc}; nothing was written") from None
+
+
+def _picture(m, found, picture, out):
+    """The imported map's picture at ``picture`` (None: not asked, or it could not be
+    written, which is a warning: the import itself is done)."""
+    if picture is None or m is None:
+        return None
+    from maps.plots import plot_heatmap
+    try:
+        plot_heatmap(m, picture, inclusions=found, title=f"{out.name}: stiffness and detections (imported)")
+    except (OSError, ValueError) as exc:
+        warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
+                      f"draw it with: palpation show {shell_arg(out)}", stacklevel=2)
+        return None
+    return picture
+
+
+def _flag_counts(flags) -> dict:
+    """{flag name: rows} of the flags set, "measured" aside."""
+    return {name: int(((flags & bit) != 0).sum()) for bit, name in scanfile.FLAG_NAMES.items()
+            if bit != scanfile.MEASURED and (flags & bit).any()}
 
 
 def _source(rec, pts, min_contact_steps) -> dict:

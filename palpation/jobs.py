@@ -151,3 +151,48 @@ class Progress:
         if self.bar:
             self.stream.write("\n")
             self.stream.flush()
+
+
+class RecordingRun:
+    """One run of a scan job over its open file (a discrete scan's or a sliding one's):
+    ``run`` records through a ``maps.scanfile.Recorder``; any failure becomes ``reason``
+    once ``retract`` has made the stage safe: Ctrl+C and SIGTERM, a hardware fault, the
+    file unwritable or moved away (``moved``), a bug (``bug``, re-raised by the caller
+    after the file is marked). Subclasses give ``_start(rec, stream, predicted)`` (the
+    progress display, after loading what the file holds), ``_work(rec, bar)`` and
+    ``retract()`` ("" or what went wrong lifting the probe)."""
+
+    reason = None
+    bug = None
+    moved = None
+    limited = False   # stopped at the force limit (on_force_limit = "stop")
+
+    def run(self, progress_stream, predicted):
+        from maps import scanfile
+        from stage.errors import HardwareError
+        rec = scanfile.Recorder(self.out)
+        bar = None
+        try:
+            bar = self._start(rec, progress_stream, predicted)
+            self._work(rec, bar)
+        except (KeyboardInterrupt, Terminate) as exc:
+            self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
+            self.reason += self.retract()
+        except HardwareError as exc:
+            self.reason = f"hardware fault: {exc}" + self.retract()
+        except OSError as exc:   # the scan file (disk full, gone): the points before are on disk
+            self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self.retract()
+        except scanfile.ScanFileMoved as exc:
+            self.moved = exc
+            self.reason = str(exc) + self.retract()
+        except Exception as exc:   # a bug: the stage is still made safe and the file marked
+            self.bug = exc
+            self.reason = f"internal error: {type(exc).__name__}: {exc}" + self.retract()
+        finally:
+            if bar is not None:
+                bar.close()
+            try:
+                rec.close()
+            except OSError as exc:
+                self.reason = self.reason or f"cannot write the scan file ({exc.strerror or exc})"
+

@@ -32,7 +32,7 @@ from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
 from .adaptive import AdaptivePlan, auto_coarse_step
-from .jobs import Progress, Received, Terminate, hms, seconds_since, shell_arg, sigterm_as_exception, writing
+from .jobs import Progress, Received, RecordingRun, Terminate, hms, seconds_since, shell_arg, sigterm_as_exception, writing
 from .plan import GridPlan, Levels, Plan, check_limits
 from .sliding import SlidingPlan
 from .slidejob import slip_conditioning_of
@@ -608,7 +608,7 @@ def recorded_history(samples: scanfile.Samples) -> dict[int, float]:
     return {int(i): float(samples.stiffness[i]) if use[i] else math.nan for i in np.nonzero(samples.done)[0]}
 
 
-class _Scan:
+class _Scan(RecordingRun):
     """One run of a scan job over an open file: probes every pending point and records
     it; any failure becomes ``self.reason`` after the stage was made safe."""
 
@@ -635,41 +635,24 @@ class _Scan:
             for i in np.nonzero(done)[0]:
                 self.ctx.predictor.add(float(prior.x[i]), float(prior.y[i]), float(prior.surface_z[i]))
 
-    def run(self, progress_stream, predicted):
-        rec = scanfile.Recorder(self.out)
-        bar = None
-        try:
-            self._load(rec)
-            total = self.plan.max_probes
-            bar = Progress(total, len(self.history), progress_stream, predicted)
-            if predicted:
-                left = total - len(self.history)
-                sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
-                what = (f"up to {left} more probes (adaptive) of the {len(self.plan)}-point lattice"
-                        if isinstance(self.plan, AdaptivePlan) else f"{left} of {len(self.plan)} points")
-                bar.say(f"Scanning {what} into {self.out}; predicted {'at most ' if isinstance(self.plan, AdaptivePlan) else ''}"
-                        f"{hms(left * predicted)}{sim}")
-            self._probe_all(rec, bar)
-        except (KeyboardInterrupt, Terminate) as exc:
-            self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
-            self.reason += self.ex.retract()
-        except HardwareError as exc:
-            self.reason = f"hardware fault: {exc}" + self.ex.retract()
-        except OSError as exc:   # the scan file (disk full, gone): the points before are on disk
-            self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self.ex.retract()
-        except scanfile.ScanFileMoved as exc:
-            self.moved = exc
-            self.reason = str(exc) + self.ex.retract()
-        except Exception as exc:   # a bug: the stage is still made safe and the file marked
-            self.bug = exc
-            self.reason = f"internal error: {type(exc).__name__}: {exc}" + self.ex.retract()
-        finally:
-            if bar is not None:
-                bar.close()
-            try:
-                rec.close()
-            except OSError as exc:
-                self.reason = self.reason or f"cannot write the scan file ({exc.strerror or exc})"
+    def _start(self, rec, progress_stream, predicted):
+        self._load(rec)
+        total = self.plan.max_probes
+        bar = Progress(total, len(self.history), progress_stream, predicted)
+        if predicted:
+            left = total - len(self.history)
+            sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
+            what = (f"up to {left} more probes (adaptive) of the {len(self.plan)}-point lattice"
+                    if isinstance(self.plan, AdaptivePlan) else f"{left} of {len(self.plan)} points")
+            bar.say(f"Scanning {what} into {self.out}; predicted {'at most ' if isinstance(self.plan, AdaptivePlan) else ''}"
+                    f"{hms(left * predicted)}{sim}")
+        return bar
+
+    def _work(self, rec, bar):
+        self._probe_all(rec, bar)
+
+    def retract(self) -> str:
+        return self.ex.retract()
 
     def _probe_all(self, rec, bar):
         s, cfg = self.settings, self.cfg

@@ -15,10 +15,9 @@ import math
 import numpy as np
 
 from maps import scanfile
-from stage.errors import HardwareError
 
 from .factory import probe_psi, robot_params
-from .jobs import Progress, Received, Terminate, hms
+from .jobs import Progress, Received, RecordingRun, hms
 from .sliding import SlidingPlan, SlidingSettings, SlipSensor, SurfaceFollower, flag_bits, slide, slip_conditioning
 
 
@@ -58,7 +57,7 @@ def _along(plan: SlidingPlan, samples) -> np.ndarray:
     return samples.position[:, plan.axis]
 
 
-class SlideScan:
+class SlideScan(RecordingRun):
     """One run of a sliding scan over an open file (the interface of ``run._Scan``: after
     ``run``, ``reason`` says why it stopped early, ``history`` holds the finished rows)."""
 
@@ -98,41 +97,22 @@ class SlideScan:
         clock = float(stream["t_s"].max()) if len(stream) else 0.0
         return first, follow, clock
 
-    def run(self, progress_stream, predicted):
-        rec = scanfile.Recorder(self.out)
-        bar = None
-        try:
-            first, follow, clock = self._resume_point(rec)
-            total = len(self.plan)
-            bar = Progress(total, first * self.plan.ramps_per_line(), progress_stream, predicted)
-            if predicted:
-                left = total - first * self.plan.ramps_per_line()
-                sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
-                bar.say(f"Scanning by sliding {len(self.plan.lines) - first} of {len(self.plan.lines)} lines ({left} ramps) into "
-                        f"{self.out}; predicted {hms(left * predicted)}{sim}")
-            self._slide(rec, bar, first, follow, clock)
-        except (KeyboardInterrupt, Terminate) as exc:
-            self.reason = ("interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)")
-            self.reason += self._retract()
-        except HardwareError as exc:
-            self.reason = f"hardware fault: {exc}" + self._retract()
-        except OSError as exc:
-            self.reason = f"cannot write the scan file ({exc.strerror or exc})" + self._retract()
-        except scanfile.ScanFileMoved as exc:
-            self.moved = exc
-            self.reason = str(exc) + self._retract()
-        except Exception as exc:   # a bug: the stage is still made safe and the file marked
-            self.bug = exc
-            self.reason = f"internal error: {type(exc).__name__}: {exc}" + self._retract()
-        finally:
-            if bar is not None:
-                bar.close()
-            try:
-                rec.close()
-            except OSError as exc:
-                self.reason = self.reason or f"cannot write the scan file ({exc.strerror or exc})"
+    def _start(self, rec, progress_stream, predicted):
+        first, follow, clock = self._resume_point(rec)
+        self._from = (first, follow, clock)
+        total = len(self.plan)
+        bar = Progress(total, first * self.plan.ramps_per_line(), progress_stream, predicted)
+        if predicted:
+            left = total - first * self.plan.ramps_per_line()
+            sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
+            bar.say(f"Scanning by sliding {len(self.plan.lines) - first} of {len(self.plan.lines)} lines ({left} ramps) "
+                    f"into {self.out}; predicted {hms(left * predicted)}{sim}")
+        return bar
 
-    def _retract(self) -> str:
+    def _work(self, rec, bar):
+        self._slide(rec, bar, *self._from)
+
+    def retract(self) -> str:
         """Stop and lift the probe clear of the sample; what went wrong, or ""."""
         try:
             self.stage.stop()
