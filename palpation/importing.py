@@ -75,17 +75,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     if pts.usable.sum() < 4:
         raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4): "
                        + probing.diagnose(pts, min_contact_steps))
-    with sigterm_as_exception() as term, writing(out, "palpation import"):
-        try:
-            _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps))
-            term.check()   # a SIGTERM whose exception a callback swallowed stops here
-            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
-            term.check()
-            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
-                                   detections=found)
-        except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
-            _failed(exc, term, src, out)
-            raise
+    m, found = _import_whole(cfg, src, out, lambda: _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps)))
     picture = _picture(m, found, picture, out)
     flagged = _flag_counts(pts.flags)
     return ImportResult(out, len(rec), int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
@@ -132,37 +122,48 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
     for i, (a, b) in enumerate(zip(est.first, est.last)):
         ramp_of[a:b + 1] = i
     normals = rec.normals if rec.normals is not None else np.broadcast_to(est.frame.e3, rec.positions.shape)
-    with sigterm_as_exception() as term, writing(out, "palpation import"):
-        try:
-            from . import describe
-            scanfile.create(out, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
-                            version=__version__, extra={"source": IMPORTED}, sliding=True,
-                            instrument=describe.imported_instrument(source),
-                            sample=describe.imported_sample(src.name, est.u, est.v))
-            nan3 = np.full(3, np.nan)
-            with scanfile.Recorder(out, sync=False) as r:
-                for i in range(len(est)):
-                    a, b = est.first[i], est.last[i] + 1
-                    deep = a + int(np.argmax(-(rec.positions[a:b] - est.frame.origin) @ est.frame.e3))
-                    r.record(i, time=est.time[i], tau_free=nan3, tau_contact=nan3, force=rec.forces[deep],
-                             moment=nan3, normal_force=float(rec.forces[deep] @ normals[deep]),
-                             stiffness=est.stiffness[i], flags=int(est.flags[i]), surface_z=est.surface_h[i],
-                             fit_rms=est.fit_rms[i], position=est.position[i], stiffness_std=est.stiffness_std[i],
-                             surface_std=est.surface_std[i])
-            scanfile.write_sliding_records(out, {"t_s": rec.t, "position": rec.positions, "force": rec.forces,
-                                                 "normal": np.asarray(normals), "ramp": ramp_of}, source)
-            term.check()
-            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
-            term.check()
-            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
-                                   detections=found)
-        except BaseException as exc:   # an import is made whole or not at all: the CSV keeps the data
-            _failed(exc, term, src, out)
-            raise
+    def write():
+        from . import describe
+        scanfile.create(out, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
+                        version=__version__, extra={"source": IMPORTED}, sliding=True,
+                        instrument=describe.imported_instrument(source),
+                        sample=describe.imported_sample(src.name, est.u, est.v))
+        nan3 = np.full(3, np.nan)
+        with scanfile.Recorder(out, sync=False) as r:
+            for i in range(len(est)):
+                a, b = est.first[i], est.last[i] + 1
+                deep = a + int(np.argmax(-(rec.positions[a:b] - est.frame.origin) @ est.frame.e3))
+                r.record(i, time=est.time[i], tau_free=nan3, tau_contact=nan3, force=rec.forces[deep],
+                         moment=nan3, normal_force=float(rec.forces[deep] @ normals[deep]),
+                         stiffness=est.stiffness[i], flags=int(est.flags[i]), surface_z=est.surface_h[i],
+                         fit_rms=est.fit_rms[i], position=est.position[i], stiffness_std=est.stiffness_std[i],
+                         surface_std=est.surface_std[i])
+        scanfile.write_sliding_records(out, {"t_s": rec.t, "position": rec.positions, "force": rec.forces,
+                                             "normal": np.asarray(normals), "ramp": ramp_of}, source)
+
+    m, found = _import_whole(cfg, src, out, write)
     picture = _picture(m, found, picture, out)
     flagged = _flag_counts(est.flags)
     return SlidingImport(out, len(rec), len(est), int(est.usable.sum()), flagged, est.noise_n, est.frame.tilt_deg,
                          rec.source["normals"], list(found) if found is not None else [], picture)
+
+
+def _import_whole(cfg, src, out, write):
+    """Run ``write()`` (the file of the records), build and store its maps, under the
+    file's writer lock with SIGTERM taken as an exception: an import is made whole or not
+    at all (the CSV keeps the data). Returns (map, detections)."""
+    with sigterm_as_exception() as term, writing(out, "palpation import"):
+        try:
+            write()
+            term.check()   # a SIGTERM whose exception a callback swallowed stops here
+            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
+            term.check()
+            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
+                                   detections=found)
+        except BaseException as exc:
+            _failed(exc, term, src, out)
+            raise
+    return m, found
 
 
 def _failed(exc, term, src, out) -> None:
