@@ -13,7 +13,9 @@ the record is cut into ramps where the depth turns (a periodic indentation's hal
 cycles, on the depth smoothed over a few readings so position noise does not cut it);
 each ramp is fitted with its contact point free (``forcedepth.fit_contact_line``): the
 stiffness, the contact depth (the surface there) and their standard deviations. The
-noise that judges a fit is the records' own: the median rms of the ramps' fits.
+noise that judges a fit is the records' own: the median rms of the ramps' fits; a ramp
+a line does not explain is fitted again with its slope free along its travel (the
+stiffness under a sliding probe changes over an inclusion's flank).
 """
 from __future__ import annotations
 
@@ -124,8 +126,9 @@ def read_sliding_csv(path) -> SlidingRecords:
 @dataclass
 class RampEstimates:
     """One row per ramp (n): ``u, v`` in the plane fitted to the path (mm, as the map's
-    x, y); ``position`` (n, 3) where it was taken in the records' frame (the mean of its
-    readings in contact), mm; ``stiffness``, ``stiffness_std`` N/mm; ``surface_h``,
+    x, y); ``position`` (n, 3) where it was taken in the records' frame (its readings'
+    mean weighted by the squared indentation, or the middle of a ramp fitted with a
+    changing slope), mm; ``stiffness``, ``stiffness_std`` N/mm; ``surface_h``,
     ``surface_std``: the contact point's height above the plane, mm; ``flags`` scan-file
     bits; ``fit_rms`` N; ``time`` the ramp's middle, s; ``first``, ``last`` its readings;
     the plane ``frame`` and the records' ``noise_n``."""
@@ -177,6 +180,18 @@ def ramp_bounds(depth, smooth: int = SMOOTH_READINGS, min_readings: int = MIN_RA
     return out
 
 
+def _along(positions, frame: SurfaceFrame):
+    """Each reading's place along a ramp's travel in the surface plane, mm, 0 at its
+    middle (None for a ramp that does not travel: an indentation in place)."""
+    u, v, _ = frame.coordinates(positions)
+    uv = np.column_stack([u, v])
+    d = uv - uv.mean(axis=0)
+    _, sv, vt = np.linalg.svd(d, full_matrices=False)
+    if sv[0] <= 1e-6 * max(1.0, float(np.abs(uv).max())):
+        return None
+    return d @ vt[0]
+
+
 def reduce_stream(rec: SlidingRecords, *, rms_factor: float = 3.0) -> RampEstimates:
     """Cut the record into ramps and fit each (see the module docstring)."""
     f = rec.forces
@@ -196,18 +211,28 @@ def reduce_stream(rec: SlidingRecords, *, rms_factor: float = 3.0) -> RampEstima
     noise = float(np.nanmedian(rms)) if np.isfinite(rms).any() else float("nan")
     rows = []
     for a, b, ft in fits:
-        k, ks, flag = ft.stiffness, ft.stiffness_std, ft.flag
+        centred, unexplained = False, False
+        if not ft.flag and np.isfinite(noise) and ft.rms_n > rms_factor * noise:
+            # a line does not explain it: the stiffness may change under the sliding probe
+            # (an inclusion's flank); fitted again with the slope free along its travel
+            along = _along(rec.positions[a:b], frame)
+            graded = None if along is None else fit_contact_line(depth[a:b], fn[a:b], noise_n=noise,
+                                                                rms_factor=rms_factor, along_mm=along)
+            if graded is not None and not graded.flag:
+                ft, centred = graded, True
+            else:
+                unexplained = True
+        k, ks = (np.nan, np.nan) if unexplained else (ft.stiffness, ft.stiffness_std)
         bits = 0
-        if flag == NO_RISE:
-            bits = scanfile.NO_CONTACT
-        elif flag:
+        if unexplained or (ft.flag and ft.flag != NO_RISE):
             bits = scanfile.UNFIT
-        elif np.isfinite(noise) and ft.rms_n > rms_factor * noise:
-            bits, k, ks = scanfile.UNFIT, np.nan, np.nan
-        inside = depth[a:b] > ft.contact_mm if np.isfinite(ft.contact_mm) else np.ones(b - a, bool)
-        if not inside.any():
-            inside = np.ones(b - a, bool)
-        pos = rec.positions[a:b][inside].mean(axis=0)
+        elif ft.flag == NO_RISE:
+            bits = scanfile.NO_CONTACT
+        d = depth[a:b]
+        h = np.maximum(d - ft.contact_mm, 0.0) if np.isfinite(ft.contact_mm) else d - d.min()
+        # where the slope applies: the least-squares slope of F = k(s) h weighs k by h^2
+        w = np.ones(b - a) if centred or not (h > 0).any() else h * h
+        pos = np.average(rec.positions[a:b], axis=0, weights=w)
         u, v, _ = frame.coordinates(pos)
         rows.append((u, v, pos, k, ks, -ft.contact_mm, ft.contact_std, bits, ft.rms_n,
                      float(rec.t[a:b].mean()), a, b - 1))

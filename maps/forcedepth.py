@@ -116,23 +116,24 @@ class ContactLineFit:
     flag: str
 
 
-def _hinge_sse(z, f, zc):
-    """Least-squares (b, k) and SSE of F = b + k max(z - zc, 0) for each candidate zc (G,)."""
-    h = np.maximum(z[None, :] - zc[:, None], 0.0)            # (G, n)
-    n = z.size
-    sh, shh = h.sum(1), (h * h).sum(1)
-    sf, shf = f.sum(), (h * f[None, :]).sum(1)
-    det = n * shh - sh * sh
+def _hinge_fit(z, f, s, zc):
+    """Least squares of F = b + (k + g s) max(z - zc, 0) for each candidate zc (G,):
+    coefficients (G, p) = (b, k[, g]) and SSE (G,); ``s`` None fits no g."""
+    h = np.maximum(z[None, :] - zc[:, None], 0.0)                       # (G, n)
+    cols = [np.ones_like(h), h] + ([h * s[None, :]] if s is not None else [])
+    A = np.stack(cols, axis=-1)                                          # (G, n, p)
+    ata = np.einsum("gni,gnj->gij", A, A)
+    atf = np.einsum("gni,n->gi", A, f)
     with np.errstate(invalid="ignore", divide="ignore"):
-        k = (n * shf - sh * sf) / det
-        b = (sf - k * sh) / n
-    r = f[None, :] - b[:, None] - k[:, None] * h
-    sse = np.where(det > 0, (r * r).sum(1), np.inf)
-    return b, k, sse
+        coef = np.linalg.pinv(ata, hermitian=True) @ atf[..., None]
+    coef = coef[..., 0]
+    r = f[None, :] - np.einsum("gni,gi->gn", A, coef)
+    rank_ok = np.linalg.matrix_rank(ata, hermitian=True) == A.shape[-1]
+    return coef, np.where(rank_ok, (r * r).sum(1), np.inf)
 
 
 def fit_contact_line(position_mm, force_n, *, noise_n: float | None = None, min_in_contact: int = 5,
-                     rms_factor: float = 3.0) -> ContactLineFit:
+                     rms_factor: float = 3.0, along_mm=None) -> ContactLineFit:
     """Fit one force-position ramp with the contact point free (a hinge at z_c).
 
     The stiffness of a linear contact is the slope beyond contact; where contact began is
@@ -140,7 +141,12 @@ def fit_contact_line(position_mm, force_n, *, noise_n: float | None = None, min_
     late by the noise over the slope, and the slope then depends on it). The profile of
     the least-squares error over z_c is searched on a grid over the ramp and refined
     twice; the standard deviations are Gauss-Newton's at the optimum, with the residual
-    variance SSE / (n - 3).
+    variance SSE / (n - p), p the parameters.
+
+    A ramp taken while sliding (``along_mm``: each reading's place along the slide, mm,
+    0 where the estimate is placed) crosses a stiffness that changes under it (over an
+    inclusion's flank, by half within a millimetre): the slope is fitted as k + g s, and
+    k is the stiffness at s = 0. Without g, such a ramp is a curve no line explains.
 
     Parameters
     ----------
@@ -172,36 +178,47 @@ def fit_contact_line(position_mm, force_n, *, noise_n: float | None = None, min_
 
     if n < max(min_in_contact, 4) or np.ptp(z) <= 0:
         return unfit("too few distinct positions to fit")
+    sl = None if along_mm is None else np.asarray(along_mm, float).ravel()
+    if sl is not None:
+        if sl.shape != ok.shape:
+            raise ValueError(f"along_mm must have one value per reading, got {sl.shape} for {ok.shape}")
+        sl = sl[ok]
     zs = np.sort(z)
     lo, hi = zs[0], zs[-min_in_contact]          # z_c beyond hi leaves too few in contact
     if hi <= lo:
         return unfit("too few distinct positions to fit")
     grid = np.linspace(lo, hi, 48)
     for _ in range(2):   # refine around the best candidate
-        b, k, sse = _hinge_sse(z, f, grid)
+        coef, sse = _hinge_fit(z, f, sl, grid)
         i = int(np.argmin(sse))
         step = grid[1] - grid[0]
         grid = np.linspace(max(lo, grid[i] - step), min(hi, grid[i] + step), 24)
-    b, k, sse = _hinge_sse(z, f, grid)
+    coef, sse = _hinge_fit(z, f, sl, grid)
     i = int(np.argmin(sse))
-    zc, b, k, sse = float(grid[i]), float(b[i]), float(k[i]), float(sse[i])
-    rms = float(np.sqrt(sse / n))
+    zc, sse = float(grid[i]), float(sse[i])
+    b, k = float(coef[i, 0]), float(coef[i, 1])
+    g = float(coef[i, 2]) if sl is not None else 0.0
+    rms = float(np.sqrt(sse / n)) if np.isfinite(sse) else nan
     inside = int(np.sum(z > zc))
-    if not np.isfinite(k):
+    if not (np.isfinite(k) and np.isfinite(sse)):
         return unfit("too few distinct positions to fit", rms, inside)
-    s2 = sse / max(n - 3, 1)
+    npar = 3 + (sl is not None)
+    s2 = sse / max(n - npar, 1)
     bracketed = zc > lo + 1e-12 * max(1.0, abs(lo))
     h = np.maximum(z - zc, 0.0)
+    extra = [h * sl] if sl is not None else []
     if bracketed:
-        J = np.column_stack([np.ones(n), h, -k * (z > zc)])
+        slope = k + (g * sl if sl is not None else 0.0)
+        J = np.column_stack([np.ones(n), h] + extra + [-slope * (z > zc)])
     else:   # in contact throughout: a line, whose intercept cannot be split into b and z_c
-        J = np.column_stack([np.ones(n), z - zs[0]])
+        d0 = z - zs[0]
+        J = np.column_stack([np.ones(n), d0] + ([d0 * sl] if sl is not None else []))
     try:
         cov = s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         return unfit("the fit is singular", rms, inside)
     k_std = float(np.sqrt(max(cov[1, 1], 0.0)))
-    c, c_std = (zc, float(np.sqrt(max(cov[2, 2], 0.0)))) if bracketed else (nan, nan)
+    c, c_std = (zc, float(np.sqrt(max(cov[-1, -1], 0.0)))) if bracketed else (nan, nan)
     if noise_n is not None and rms > rms_factor * noise_n:
         return ContactLineFit(nan, nan, c, c_std, b, rms, n, inside,
                               f"rms {rms:.3g} N beyond {rms_factor:g} x the noise {noise_n:.3g} N")

@@ -402,24 +402,39 @@ def flag_bits(flag: str) -> int:
     return scanfile.UNFIT
 
 
-def estimate_ramp(position, followed_z, force, noise_n: float, min_in_contact: int = 5):
+def estimate_ramp(position, followed_z, force, noise_n: float, axis: int, min_in_contact: int = 5):
     """One ramp's estimate: (x, y, stiffness, stiffness_std, surface_z, surface_std,
     flag) from its stage positions (m, 3) mm, the surface Z the path followed (m,) mm
-    and the normal forces (m,) N. The fit is of force against the depth below the
-    followed surface; the contact depth it finds, added to the followed surface there,
-    is the surface's stage Z."""
+    and the normal forces (m,) N, slid along stage ``axis``.
+
+    The fit is of force against the depth below the followed surface; the contact depth,
+    added to the followed surface there, is the surface's stage Z. A ramp the line
+    explains (rms within ``fit_contact_line``'s bound) gives its slope, placed where the
+    slope applies: its readings' X, Y weighted by the squared indentation (the least-squares
+    slope of F = k(s) h is the h^2-weighted mean of k along the ramp). One it does not,
+    because the stiffness under the sliding tip changes within the ramp (an inclusion's
+    flank), is fitted again with the slope free to change along the slide (``along_mm``),
+    and gives the stiffness at the ramp's middle, placed there. The plain line first: the
+    changing slope costs it about 2.5 times the noise where the tissue is uniform.
+    """
     depth = position[:, 2] - followed_z
     fit = fit_contact_line(depth, force, noise_n=noise_n, min_in_contact=min_in_contact)
+    centred = False
+    if fit.flag.startswith("rms"):
+        along = position[:, axis] - position[:, axis].mean()
+        graded = fit_contact_line(depth, force, noise_n=noise_n, min_in_contact=min_in_contact, along_mm=along)
+        if not graded.flag:
+            fit, centred = graded, True
     if np.isfinite(fit.contact_mm):
-        inside = depth > fit.contact_mm
         at = int(np.argmin(np.abs(depth - fit.contact_mm)))
         surface = float(followed_z[at] + fit.contact_mm)
+        h = np.maximum(depth - fit.contact_mm, 0.0)
     else:
-        inside = np.ones(len(position), bool)
         surface = float("nan")
-    if not inside.any():
-        inside = np.ones(len(position), bool)
-    x, y = position[inside, 0].mean(), position[inside, 1].mean()
+        h = depth - depth.min()
+    # where the slope applies: a slope fitted to F = k(s) h weighs each reading's k by h^2
+    w = np.ones(len(position)) if centred or not (h > 0).any() else h * h
+    x, y = np.average(position[:, 0], weights=w), np.average(position[:, 1], weights=w)
     return x, y, fit.stiffness, fit.stiffness_std, surface, fit.contact_std, fit.flag
 
 
@@ -432,7 +447,7 @@ def estimate_stream(stream: Stream, sensor: SlipSensor, axis: int) -> Estimates:
         bounds = list(first[np.argsort(first)]) + [len(stream)]
         for a, b in zip(bounds[:-1], bounds[1:]):
             sl = slice(a, b)
-            r = estimate_ramp(stream.position[sl], stream.followed_z[sl], force[sl], float(stream.noise_n[a]))
+            r = estimate_ramp(stream.position[sl], stream.followed_z[sl], force[sl], float(stream.noise_n[a]), axis)
             rows.append(r + (float(stream.t_s[sl].mean()), int(stream.line[a])))
     return _estimates(rows)
 
@@ -638,7 +653,7 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
                           np.full(cut, row_no), np.full(cut, noise))
             # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
             stage.sim_slide(pos[:cut], cut * half / m + (v / accel if j == 0 else 0.0))
-            r = estimate_ramp(pos[:cut], surf[:cut], force[:cut], noise)
+            r = estimate_ramp(pos[:cut], surf[:cut], force[:cut], noise, ln.axis)
             if len(over):
                 stopped = f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)"
                 r = r[:6] + (stopped,)

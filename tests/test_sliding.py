@@ -275,3 +275,43 @@ def test_the_force_limit_stops_the_line_flags_the_ramp_and_lifts():
     for ramp in np.unique(res.stream.ramp):
         f = force[res.stream.ramp == ramp]
         assert (f > 0.25).sum() <= 1 and (f[:-1] <= 0.25).all()
+
+
+def test_a_ramp_over_a_changing_stiffness_is_fitted_with_its_slope_free_along_the_slide():
+    """Over an inclusion's flank the stiffness under a sliding tip changes within a ramp:
+    a single line does not explain the ramp (flagged), the graded fit gives the stiffness
+    at the ramp's middle."""
+    rng = np.random.default_rng(21)
+    s = np.linspace(-0.6, 0.6, 40)                    # along the slide, mm
+    d = np.linspace(-0.1, 0.5, 40)                    # depth, mm
+    f = (0.5 + 0.6 * s) * np.maximum(d - 0.0, 0) + rng.normal(0, 0.003, 40)
+    plain = fit_contact_line(d, f, noise_n=0.003)
+    assert plain.flag.startswith("rms")
+    graded = fit_contact_line(d, f, noise_n=0.003, along_mm=s)
+    assert graded.flag == "" and graded.stiffness == pytest.approx(0.5, abs=3 * graded.stiffness_std)
+    assert graded.contact_mm == pytest.approx(0.0, abs=0.02)
+    with pytest.raises(ValueError, match="along_mm must have one value per reading"):
+        fit_contact_line(d, f, along_mm=s[:-1])
+
+
+def test_lines_along_y_see_an_inclusion_as_lines_along_x_do():
+    """The same ball slid across along Y (stage X mounted along z_b, unobservable) and
+    along X: every ramp over it gives a stiffness, and the peaks agree."""
+    peaks = {}
+    for stage_x, axis in (([0.0, 1.0, 0.0], 0), ([0.0, 0.0, 1.0], 1)):
+        cfg = config.defaults().updated(sim_phantom={"size_mm": [40.0, 20.0, 15.0]}, probe={"stage_x": stage_x},
+                                        inclusions=[{"center_mm": [20.0, 10.0], "diameter_mm": 8.0, "depth_mm": 0.5}])
+        stage, lc, r = factory.open_devices(cfg)
+        p = cfg.probe
+        plan = SlidingPlan.for_pose((12.0, 28.0), (4.0, 16.0), SlidingSettings(), PSI, p.surface_normal, p.stage_x,
+                                    PAPER.length_mm)
+        assert plan.axis == axis
+        sensor = SlipSensor(PSI, cfg.robot.params(), p.surface_normal, p.surface_tangent, p.stage_x)
+        with stage, lc:
+            e = slide(plan, stage, lc, sensor, surface_z_mm=cfg.scan.surface_z_mm).estimates
+        near = np.hypot(e.x - 20, e.y - 10) < 3
+        assert e.usable[near].all()
+        truth = r.phantom.stiffness(e.x[near], e.y[near])
+        assert np.median(np.abs(e.stiffness[near] / truth - 1)) < 0.1
+        peaks[axis] = e.stiffness[near].max()
+    assert peaks[1] == pytest.approx(peaks[0], rel=0.15)
