@@ -124,9 +124,13 @@ def _sliding(seed, size, incs):
     for name, est in (("sliding", res.estimates), ("fixed", estimate_stream(res.stream, fixed, plan.axis))):
         u = est.usable
         m, found, _ = scattered_results((est.x[u], est.y[u], est.stiffness[u]), ([], [], []), cfg)
-        truth = rig.phantom.stiffness(est.x[u], est.y[u])
+        # each estimate against the phantom where it was placed, more than 1 mm inside the strip
+        # (at its edge the probe's footprint hangs off it)
+        L, W = size[0], size[1]
+        inner = u & (est.x > 1) & (est.x < L - 1) & (est.y > 1) & (est.y < W - 1)
+        truth = rig.phantom.stiffness(est.x[inner], est.y[inner])
         out[name] = dict(_scored(found, incs), stiffness=map_error(m, rig.phantom, size),
-                         estimate_error=float(np.median(np.abs(est.stiffness[u] / truth - 1))),
+                         estimate_error=float(np.median(np.abs(est.stiffness[inner] / truth - 1))),
                          flagged=float(1 - u.mean()), estimates=len(est), time_s=res.duration_s,
                          price_s=plan.price(stage.motion, surface_z_mm=cfg.scan.surface_z_mm, start=start))
     out["sliding"]["cpu_s"] = time.perf_counter() - t0
