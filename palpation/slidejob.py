@@ -11,6 +11,7 @@ faults lift the probe, keep every finished ramp and leave the file resumable.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 
@@ -26,20 +27,38 @@ def settings_of(cfg, rate_hz: float | None = None) -> SlidingSettings:
     modulation_mm, modulation_hz; [probe] depth_mm, max_force_n, contact_force_n,
     search_range_mm, approach_feed_mm_min; [scan] safe_z_mm as the lift between lines)."""
     s, p = cfg.scan, cfg.probe
-    return SlidingSettings(line_spacing_mm=s.line_spacing_mm, speed_mm_s=s.speed_mm_s, modulation_mm=s.modulation_mm,
-                           modulation_hz=s.modulation_hz, depth_mm=p.depth_mm,
-                           rate_hz=SlidingSettings.rate_hz if rate_hz is None else rate_hz, lift_mm=s.safe_z_mm,
-                           max_force_n=p.max_force_n, contact_force_n=p.contact_force_n,
-                           search_range_mm=p.search_range_mm, approach_feed_mm_min=p.approach_feed_mm_min,
-                           feed_mm_min=cfg.stage.feed_mm_min)
+    try:
+        return SlidingSettings(line_spacing_mm=s.line_spacing_mm, speed_mm_s=s.speed_mm_s,
+                               modulation_mm=s.modulation_mm, modulation_hz=s.modulation_hz, depth_mm=p.depth_mm,
+                               rate_hz=SlidingSettings.rate_hz if rate_hz is None else rate_hz, lift_mm=s.safe_z_mm,
+                               max_force_n=p.max_force_n, contact_force_n=p.contact_force_n,
+                               search_range_mm=p.search_range_mm, approach_feed_mm_min=p.approach_feed_mm_min,
+                               feed_mm_min=cfg.stage.feed_mm_min)
+    except ValueError as exc:   # the settings' names as the config's keys
+        names = re.compile(r"\b(" + "|".join(_KEYS) + r")\b")
+        raise ValueError(names.sub(lambda m: _KEYS[m.group(1)], str(exc))) from None
+
+
+#: SlidingSettings' fields as the config keys that set them
+_KEYS = {"line_spacing_mm": "[scan] line_spacing_mm", "speed_mm_s": "[scan] speed_mm_s",
+         "modulation_mm": "[scan] modulation_mm", "modulation_hz": "[scan] modulation_hz",
+         "depth_mm": "[probe] depth_mm", "rate_hz": "the load cells' rate_hz", "lift_mm": "[scan] safe_z_mm"}
 
 
 def make_sliding_plan(cfg) -> SlidingPlan:
     """The config's sliding plan, its lines along the stage axis whose slip the pose
     observes best (ValueError naming the keys when neither is observable)."""
     p = cfg.probe
-    return SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings_of(cfg), probe_psi(cfg), p.surface_normal,
+    plan = SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings_of(cfg), probe_psi(cfg), p.surface_normal,
                                 p.stage_x, robot_params(cfg).length_mm)
+    if plan.ramps_per_line() < 1:
+        s = plan.settings
+        along = "xy"[plan.axis]
+        raise ValueError(f"[scan] {along}_mm spans {plan.length_mm:g} mm along the sliding axis ({along.upper()}), less "
+                         f"than one ramp ({s.speed_mm_s / (2 * s.modulation_hz):g} mm at speed_mm_s = "
+                         f"{s.speed_mm_s:g} and modulation_hz = {s.modulation_hz:g}): widen it, slide slower or "
+                         "modulate faster")
+    return plan
 
 
 def slip_conditioning_of(cfg) -> tuple[float, float]:

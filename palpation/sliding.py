@@ -184,6 +184,12 @@ class SlidingPlan:
         return tuple(SlideLine(i, self.axis, float(c), *((along[0], along[1]) if i % 2 == 0 else (along[1], along[0])))
                      for i, c in enumerate(cs))
 
+    @property
+    def length_mm(self) -> float:
+        """A line's length, mm."""
+        along = (self.x_mm, self.y_mm)[self.axis]
+        return float(along[1] - along[0])
+
     def ramps_per_line(self) -> int:
         """Whole ramps a line holds at the sliding speed."""
         s = self.settings

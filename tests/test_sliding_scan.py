@@ -246,3 +246,18 @@ def test_records_without_normals_take_the_plane_of_the_path(exported):
     both = a.usable & b.usable
     rel = np.abs(b.stiffness[both] / a.stiffness[both] - 1)
     assert both.mean() > 0.9 and np.median(rel) < 0.01 and rel.max() < 0.05
+
+
+@pytest.mark.parametrize("extra, needle", [
+    ("\n[scan]\nmodulation_mm = 1.2\n", "[probe] depth_mm = 0.5 must exceed half of [scan] modulation_mm = 1.2"),
+    ("\n[scan]\nmodulation_hz = 40.0\n", "fewer than 8 readings per ramp at [scan] modulation_hz = 40"),
+    ("\n[scan]\nx_mm = [5.0, 5.5]\n", "[scan] x_mm spans 0.5 mm along the sliding axis (X), less than one ramp"),
+    ("\n[probe]\ntheta_l_deg = 89.99\nsurface_normal = [0.0, 0.0, 1.0]\nsurface_tangent = [1.0, 0.0, 0.0]\n"
+     "stage_x = [1.0, 0.0, 0.0]\n", None),
+])
+def test_a_sliding_job_that_cannot_run_is_refused_naming_the_keys(tmp_path, extra, needle):
+    r = cli("scan", job(tmp_path, extra), "--dry-run")
+    line = one_line_error(r)
+    assert (needle or "") in line
+    if needle is None:   # the straight robot: refused, by the sensibility check or the slip's
+        assert "cannot be sensed" in line or "neither stage axis can slide" in line
