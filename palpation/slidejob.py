@@ -19,7 +19,8 @@ from maps import scanfile
 
 from .factory import probe_psi, robot_params
 from .jobs import Progress, Received, RecordingRun, hms
-from .sliding import SlidingPlan, SlidingSettings, SlipSensor, SurfaceFollower, flag_bits, slide, slip_conditioning
+from .sliding import (NoSurface, SlidingPlan, SlidingSettings, SlipSensor, SurfaceFollower, flag_bits, slide,
+                      slip_conditioning)
 
 
 def settings_of(cfg, rate_hz: float | None = None) -> SlidingSettings:
@@ -129,7 +130,10 @@ class SlideScan(RecordingRun):
         return bar
 
     def _work(self, rec, bar):
-        self._slide(rec, bar, *self._from)
+        try:
+            self._slide(rec, bar, *self._from)
+        except NoSurface as exc:   # a run that cannot start: the stage lifted, nothing lost
+            self.reason = str(exc) + self.retract()
 
     def retract(self) -> str:
         """Stop and lift the probe clear of the sample; what went wrong, or ""."""

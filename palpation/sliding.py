@@ -546,23 +546,43 @@ class SurfaceFollower:
         return self.z0
 
 
+class NoSurface(Exception):
+    """The first line's approach met no surface within its range."""
+
+
+#: readings at the start of the first line's approach that set its reference force (the
+#: probe is still ``lift_mm`` above the expected surface; 8 readings cover 0.2 mm at the
+#: default approach)
+SEARCH_REFERENCE_READINGS = 8
+
+
 def _search_surface(stage, loadcells, sensor: SlipSensor, tau_free, s: SlidingSettings) -> float:
     """The first line's surface: a guarded approach from where the stage stands (``lift_mm``
-    above the expected surface) until the normal force passes ``contact_force_n``, over
-    ``lift_mm + search_range_mm`` at most; the stage Z where it did."""
+    above the expected surface) until the normal force rises ``contact_force_n`` and five
+    noise sigmas above the approach's own first readings, over ``lift_mm +
+    search_range_mm`` at most; the stage Z where it did.
+
+    The reference is the moving probe's, not the baseline at rest: the actuation lines'
+    friction takes another value once the probe moves (Coulomb's, one way), which offsets
+    every reading of the approach alike (up to the friction's +/-5 g a line)."""
     top = float(stage.position()[2])
-    hit = {}
+    first, hit = [], {}
 
     def monitor(pos):
-        if float(sensor.at_rest(loadcells.read(1), tau_free)[0]) > s.contact_force_n:
+        f = float(sensor.at_rest(loadcells.read(1), tau_free)[0])
+        if len(first) < SEARCH_REFERENCE_READINGS:
+            first.append(f)
+            return False
+        ref, sigma = float(np.median(first)), float(np.std(first, ddof=1))
+        if f - ref > max(s.contact_force_n, 5.0 * sigma):
             hit["z"] = float(pos[2])
             return True
         return False
 
     stage.guarded_move(z=top + s.lift_mm + s.search_range_mm, feed=s.approach_feed_mm_min, monitor=monitor)
     if "z" not in hit:
-        raise RuntimeError(f"no surface found within {s.search_range_mm:g} mm past Z = {top + s.lift_mm:g} mm at "
-                           "the first line's start: check [scan] surface_z_mm")
+        raise NoSurface(f"no surface found within {s.search_range_mm:g} mm past Z = {top + s.lift_mm:g} mm at "
+                        "the first line's start (check [scan] surface_z_mm); lifted")
     return hit["z"]
 
 

@@ -261,3 +261,26 @@ def test_a_sliding_job_that_cannot_run_is_refused_naming_the_keys(tmp_path, extr
     assert (needle or "") in line
     if needle is None:   # the straight robot: refused, by the sensibility check or the slip's
         assert "cannot be sensed" in line or "neither stage axis can slide" in line
+
+
+def test_the_first_surface_is_found_whatever_the_moving_lines_friction(tmp_path):
+    """The actuation lines' friction takes a new value once the probe moves, offsetting
+    every reading of the approach: against the baseline at rest, a friction of 5 g a line
+    read as contact 0.8 mm above the surface (seed 7106 of the benchmark lost its map so).
+    Against the approach's own first readings it does not."""
+    for seed in (7106, 3, 11):
+        cfg = job(tmp_path, f"\n[sim]\nseed = {seed}\nfriction_n = 0.06\n", name=f"f{seed}.toml")
+        out = tmp_path / f"f{seed}.h5"
+        r = cli("scan", cfg, "-o", out, "--no-plot")
+        assert r.returncode == 0, r.stderr
+        s = maps.read_samples(out)
+        assert s.usable.mean() > 0.9
+        z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
+        assert np.median(np.abs(z - config.load(cfg).scan.surface_z_mm)) < 0.03
+
+
+def test_no_surface_in_range_is_a_failed_run_that_lifts_the_probe(tmp_path):
+    cfg = job(tmp_path, "\n[sim.phantom]\nsurface_offset_mm = 5.0\n")
+    r = cli("scan", cfg, "-o", tmp_path / "n.h5", "--no-plot")
+    assert r.returncode == 1 and "internal error" not in r.stderr
+    assert "no surface found within 2 mm past Z = 10 mm at the first line's start" in r.stderr
