@@ -188,6 +188,7 @@ class PointResult:
     fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
     #: stage Z of a contact the indentation after it did not confirm (no rise), or None
     unconfirmed_z: float | None = None
+    silent: bool = False      # the ramp had a gap: a line went quiet for a moment
 
     def fields(self) -> dict:
         """The values ``scanfile.Recorder.record`` takes (the wrench as force, N, and moment, N*mm)."""
@@ -408,14 +409,21 @@ def probe_search(x: float, y: float, ctx: PointContext):
     A contact after which the force does not rise with depth was no surface: a spike of
     the readings (vibration, a late line) or a baseline taken while the robot still
     moved. The point is searched once more, with a new baseline, from just above where
-    that contact was; a second unconfirmed contact is flagged ``unfit``."""
+    that contact was; a second unconfirmed contact is flagged ``unfit``. A ramp with a
+    gap (the stage or the load cells went quiet for a moment: a late status report, a
+    host that did not run the driver) is probed once more too; a second gap is flagged
+    ``unfit``."""
     res = yield from _search_once(x, y, ctx)
-    if res.unconfirmed_z is None:
-        return res
-    z_false = res.unconfirmed_z
-    res = yield from _search_once(x, y, ctx, after_z=z_false)
-    note = f"searched twice: the first contact, at Z {z_false:.3f} mm, had no rise after it"
-    res.note = f"{res.note}; {note}" if res.note else note
+    if res.unconfirmed_z is not None:
+        z_false = res.unconfirmed_z
+        res = yield from _search_once(x, y, ctx, after_z=z_false)
+        note = f"searched twice: the first contact, at Z {z_false:.3f} mm, had no rise after it"
+        res.note = f"{res.note}; {note}" if res.note else note
+    if res.silent:
+        first = res.note
+        res = yield from _search_once(x, y, ctx)
+        note = f"probed twice: {first}"
+        res.note = f"{res.note}; {note}" if res.note else note
     return res
 
 
@@ -482,12 +490,17 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     if why:
         res.flags |= scanfile.UNFIT
         res.note = why
+        res.silent = why.startswith(GAP)
         if after_z is None and why == NO_RISE and not res.flags & (scanfile.SATURATED | scanfile.FORCE_LIMIT):
             res.unconfirmed_z = z_c
     if res.normal_force > s.max_force_n:
         res.flags |= scanfile.FORCE_LIMIT
         res.note = f"normal force {res.normal_force:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
     return res
+
+
+#: how an unfit ramp's note begins when its readings have a gap
+GAP = "the ramp's readings have a gap"
 
 
 def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings) -> str:
@@ -499,8 +512,8 @@ def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings) -> str:
     d = np.sort(ramp_depths)
     gap = float(np.max(np.diff(np.concatenate([[0.0], d, [s.depth_mm]])))) if len(d) else s.depth_mm
     if gap > 1.5 * s.depth_mm / s.depth_steps:
-        return (f"the ramp's readings have a gap of {gap:.3f} mm (the load cells or the stage went silent): "
-                "the slope over it is not trusted")
+        return (f"{GAP} of {gap:.3f} mm (the load cells or the stage went silent): the slope over it is not "
+                "trusted")
     if not (fit.stiffness * s.depth_mm > threshold):
         return NO_RISE
     return ""

@@ -369,3 +369,41 @@ def test_the_rise_ahead_is_the_force_slope_over_travel_times_the_reach(rng):
     np.testing.assert_allclose(got[75:], 3 * k * reach, rtol=0.02)
     falling = RiseAhead((0.0, 0.0, -1.0), window, reach)
     assert max(falling([0.0, 0.0, -s], 1.0 - s) for s in np.arange(0.0, 0.5, 0.01)) == 0.0   # never negative
+
+
+def test_a_ramp_with_a_gap_is_probed_once_more(monkeypatch):
+    """A gap in a ramp (the line quiet for a moment: a late report on a loaded host) is
+    no property of the tissue: the point is probed again, once; a second gap is kept
+    flagged unfit."""
+    from maps import scanfile
+    from palpation import procedure
+    from palpation.procedure import GAP, PointResult, probe_search
+
+    def run(outcomes):
+        calls = []
+
+        def once(x, y, ctx, after_z=None):
+            calls.append(after_z)
+            yield from ()          # a generator of no steps, as the procedures are
+            return outcomes[len(calls) - 1]()
+        monkeypatch.setattr(procedure, "_search_once", once)
+        gen = probe_search(1.0, 2.0, None)
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value, calls
+        raise AssertionError("the procedure yielded a step of its own")
+
+    def gap():
+        return PointResult(flags=scanfile.UNFIT, note=f"{GAP} of 0.250 mm", silent=True)
+
+    def good():
+        return PointResult(stiffness=0.3)
+
+    res, calls = run([gap, good])
+    assert len(calls) == 2 and res.stiffness == 0.3 and not res.flags & scanfile.UNFIT
+    assert res.note.startswith("probed twice: the ramp's readings have a gap of 0.250 mm")
+    res, calls = run([gap, gap, good])
+    assert len(calls) == 2 and res.flags & scanfile.UNFIT      # once more, not forever
+    res, calls = run([good])
+    assert len(calls) == 1
