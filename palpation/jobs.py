@@ -162,9 +162,9 @@ class RecordingRun:
     progress display, after loading what the file holds), ``_work(rec, bar)`` and
     ``retract()`` ("" or what went wrong lifting the probe)."""
 
-    reason = None
-    bug = None
-    moved = None
+    reason = None     # why the run stopped early (None: it did not)
+    bug = None        # the exception of a bug, re-raised once the file is marked
+    moved = None      # the file was renamed or deleted under the scan (ScanFileMoved)
     limited = False   # stopped at the force limit (on_force_limit = "stop")
 
     def run(self, progress_stream, predicted):

@@ -621,10 +621,6 @@ class _Scan(RecordingRun):
         self.procedure = PROCEDURES[settings.surface]
         self.history: dict[int, float] = {}   # index: stiffness (NaN unusable), what the plan reads
         self.measured_now = 0
-        self.reason = None
-        self.bug = None
-        self.limited = False      # stopped at the force limit (on_force_limit = "stop")
-        self.moved = None         # the file was renamed or deleted under the scan (ScanFileMoved)
 
     def _load(self, rec):
         """Points already recorded (a resumed scan) are done, and seed the surface prediction."""

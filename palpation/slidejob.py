@@ -73,10 +73,6 @@ def sensor_of(cfg) -> SlipSensor:
     return SlipSensor(probe_psi(cfg), robot_params(cfg), p.surface_normal, p.surface_tangent, p.stage_x)
 
 
-def _along(plan: SlidingPlan, samples) -> np.ndarray:
-    return samples.position[:, plan.axis]
-
-
 class SlideScan(RecordingRun):
     """One run of a sliding scan over an open file (the interface of ``run._Scan``: after
     ``run``, ``reason`` says why it stopped early, ``history`` holds the finished rows)."""
@@ -88,10 +84,6 @@ class SlideScan(RecordingRun):
         self.term = term or Received()
         self.history: dict[int, float] = {}
         self.measured_now = 0
-        self.reason = None
-        self.bug = None
-        self.limited = False
-        self.moved = None
 
     def _resume_point(self, rec):
         """(first line to slide, the follower rebuilt from the lines before it, the rig's
@@ -112,7 +104,7 @@ class SlideScan(RecordingRun):
         z0 = float(stream["followed_z"][0]) if len(stream) and stream["ramp"][0] == 0 else self.cfg.scan.surface_z_mm
         rows = slice(0, first * per)
         line_of = np.repeat(np.arange(first), per)
-        follow = SurfaceFollower.from_estimates(z0, line_of, _along(self.plan, prior)[rows],
+        follow = SurfaceFollower.from_estimates(z0, line_of, prior.position[rows, self.plan.axis],
                                                 prior.surface_z[rows], prior.usable[rows])
         clock = float(stream["t_s"].max()) if len(stream) else 0.0
         return first, follow, clock
