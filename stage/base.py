@@ -81,6 +81,25 @@ class GuardedMoveResult:
     stopped: bool
 
 
+@dataclass(frozen=True)
+class PathResult:
+    """Where a streamed path (``Stage.follow_path``) ended.
+
+    position : where the stage came to rest [x, y, z], mm.
+    stopped : True when the monitor stopped it before the path's end.
+    track_t, track_position : every status report while it ran: its time (s, the
+        driver's clock) (k,) and the stage position (k, 3) mm, the run-on after a stop
+        included.
+    end : the last point of the path that was sent, mm.
+    """
+
+    position: np.ndarray
+    stopped: bool
+    track_t: np.ndarray
+    track_position: np.ndarray
+    end: np.ndarray
+
+
 #: A guarded move's monitor: called with the stage position [x, y, z] (mm) as often as
 #: the stage can report it while moving; returns True to stop the move at once.
 Monitor = Callable[[np.ndarray], bool]
@@ -131,6 +150,14 @@ class Stage(Device):
         up to ``reach_mm`` further on; a driver may go on calling the monitor until it does
         (its answer then no longer matters). Returns where the stage came to rest and
         whether the monitor stopped it."""
+
+    def follow_path(self, batches, *, monitor, ahead_s: float = 0.25) -> PathResult:
+        """Stream a path of straight segments (``batches``: an iterable of ``(points (k, 3)
+        mm, feed mm/min)``, pulled as the stage needs them) and give every position report
+        to ``monitor(t_s, position)``; True stops the path. A driver that cannot stream
+        says so here; the simulated rig slides through its own model instead."""
+        raise NotImplementedError(f"{type(self).__name__} cannot stream a path (follow_path): "
+                                  "a sliding scan needs a GRBL stage or the simulated rig")
 
     def reach_mm(self, x=None, y=None, z=None, feed=None) -> float:
         """How far past the position a guarded move's monitor was given (toward the target

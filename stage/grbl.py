@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._serial import LineReader, close_port, open_port
-from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, Stage
+from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, PathResult, Stage
 from .errors import GrblError, StageAlarm, StageDisconnected, StageError, StageTimeout
 from .motion import MotionModel
 
@@ -170,10 +170,21 @@ class _Progress:
         self.best = math.inf
         self._prev = None
 
-    def update(self, pos, state: str, override: int, now: float):
+    queued_mm = 0.0     # a streamed path's length sent so far (``_jog_path``)
+
+    def extend(self, target, mm: float):
+        """The path was extended by ``mm`` to a new end ``target``: the distance left grows
+        by as much without the stage moving away."""
+        self.target = np.asarray(target, float)
+        self.best += mm
+        if self._prev is not None:
+            self._prev += mm
+
+    def update(self, pos, state: str, override: int, now: float, remaining: float | None = None):
         # judged on two reports in a row: one garbled into a valid-looking position (a
-        # digit changed, a sign lost) is neither progress nor a move away
-        d_now = float(np.linalg.norm(np.asarray(pos, float) - self.target))
+        # digit changed, a sign lost) is neither progress nor a move away. ``remaining``:
+        # the distance left along a path, where the straight distance is not the measure
+        d_now = float(np.linalg.norm(np.asarray(pos, float) - self.target)) if remaining is None else float(remaining)
         prev, self._prev = self._prev, d_now
         if prev is None:
             return
@@ -653,32 +664,142 @@ class GrblStage(Stage):
         start, target, words = self._target(x, y, z)
         if not words or self._at(target):
             return GuardedMoveResult(start, bool(monitor(start.copy())))
-        gen = self._stops
-        axes = [i for i, v in enumerate((x, y, z)) if v is not None]
         d = float(np.linalg.norm(target - start))
-        u = (target - start) / d
         v, a = self.motion.cruise(start, target, feed)
         seg = max(0.02 * v, 0.005)
-        ahead = max(v * self.lookahead_s + v * v / (2.0 * a), 2.0 * seg)
+        n = max(1, round(d / seg))    # no sliver of a last segment
+        points = start + (target - start) * (np.arange(1, n + 1) / n)[:, None]
 
-        def jog(s_end):
-            e = start + u * s_end
-            return "$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{e[i]:.3f}" for i in axes) + f" F{feed:.0f}"
+        def call(t_rep, pos, vel, call_s):
+            # the monitor reads the load cells after this report: give it the position
+            # predicted for the middle of that reading (at 2.5 mm/s a 10 ms lag is 0.025 mm)
+            return monitor(pos + vel * (time.monotonic() - t_rep + 0.5 * call_s) if self.state != "Idle" else pos)
 
-        what = f"jogging to {np.round(target, 3).tolist()}"
-        progress = self._progress(target, what, self.motion.move_time(start, target, feed))
-        queued = 0.0           # path length up to the end of the last jog sent, mm
+        stopped, _ = self._jog_path(start, [(points, feed)], call, lambda pos: monitor(pos),
+                                    ahead_mm=max(v * self.lookahead_s + v * v / (2.0 * a), 2.0 * d / n),
+                                    what=f"jogging to {np.round(target, 3).tolist()}",
+                                    expected_s=self.motion.move_time(start, target, feed),
+                                    axes=[i for i, c in enumerate((x, y, z)) if c is not None])
+        return GuardedMoveResult(self._pos.copy(), stopped)
+
+    @_exclusive
+    def follow_path(self, batches, *, monitor, ahead_s: float = 0.25) -> PathResult:
+        """Stream a path and report every status report to ``monitor(t_s, position)``.
+
+        ``batches`` is an iterable of ``(points (k, 3) mm, feed_mm_min (k,) or scalar)``:
+        each point is the end of one straight segment, run at its feed. The driver pulls
+        batches lazily, so a caller may plan the rest of the path from what the stage has
+        done so far. The segments go as jogs (``$J=``), each answered ``ok`` before the
+        next (GRBL's send-response streaming, which keeps the RX buffer from overflowing),
+        and are kept ``ahead_s`` of travel plus the stopping distance ahead of the position
+        last reported, so the planner never starves (it plans to a stop at the end of its
+        queue) and a host that stops hearing the controller leaves the stage stopped on the
+        planned path. Jogs run at their own feed whatever the feed override (GRBL 1.1).
+
+        ``monitor(t_s, position)`` gets each report's time (``time.monotonic()``, s: the
+        middle of the query's round trip, when the controller made it) and position; True
+        cancels the path (0x85) and the driver waits until the stage is still, reporting
+        the positions of the run-on too (their answers no longer matter). Returns where the
+        stage came to rest, whether the monitor stopped it, and the track of reports.
+        """
+        start = self.position()
+        track_t, track_p = [], []
+
+        def call(t_rep, pos, vel, call_s):
+            track_t.append(t_rep)
+            track_p.append(pos.copy())
+            return monitor(t_rep, pos.copy())
+
+        def after(pos):
+            track_t.append(self._t_report)
+            track_p.append(pos.copy())
+            monitor(self._t_report, pos.copy())
+
+        def checked():
+            for points, feed in batches:
+                points = np.asarray(points, float).reshape(-1, 3)
+                for p in points:
+                    self.limits.check(*p)
+                yield points, feed
+
+        v_max = float(np.max(self.motion.max_rate_mm_min)) / 60.0
+        a_min = float(np.min(self.motion.accel_mm_s2))
+        stopped, end = self._jog_path(start, checked(), call, after,
+                                      ahead_mm=v_max * float(ahead_s) + v_max * v_max / (2.0 * a_min),
+                                      what="following a streamed path", expected_s=0.0)
+        return PathResult(self._pos.copy(), stopped, np.array(track_t), np.array(track_p).reshape(-1, 3), end)
+
+    def _jog_path(self, start, batches, call, after, *, ahead_mm: float, what: str, expected_s: float,
+                  axes=(0, 1, 2)):
+        """The jog engine of ``guarded_move`` and ``follow_path``.
+
+        ``batches`` yields ``(points (k, 3), feed)``; each point is sent as one absolute jog
+        once the queue (path length sent, less the progress last reported) is shorter than
+        ``ahead_mm``. ``call(t_report, position, velocity, call_s)`` is given every report
+        while moving; True cancels the jogs. ``after(position)`` is given the reports of the
+        run-on after a cancel. ``axes``: the axes each jog names (a guarded move names
+        those it moves). Returns (stopped, the path's last point).
+
+        Progress is measured along the path (the projection of the reported position on
+        the segments near the last one it was on), so a path that oscillates in Z while it
+        advances is judged by how far along it the stage has come, never by a stopwatch."""
+        gen = self._stops
+        pts = [np.asarray(start, float)]
+        cum = [0.0]              # path length at each point sent
+        source = iter(batches)
+        exhausted = False
+        k_on = 0                 # the segment the stage was last seen on
+        pending: list = []
+
+        def along(pos) -> tuple[float, float]:
+            """(path length up to the point nearest ``pos``, the distance off the path)"""
+            nonlocal k_on
+            best, best_s = math.inf, cum[k_on]
+            for i in range(k_on, min(len(pts) - 1, k_on + 64)):
+                p0, p1 = pts[i], pts[i + 1]
+                seg = p1 - p0
+                ll = float(seg @ seg)
+                t = 0.0 if ll == 0 else min(1.0, max(0.0, float((pos - p0) @ seg) / ll))
+                dist = float(np.linalg.norm(p0 + t * seg - pos))
+                if dist < best - 1e-12:
+                    best, best_s, k_best = dist, cum[i] + t * math.sqrt(ll), i
+            if not math.isfinite(best):     # nothing queued yet
+                return 0.0, float(np.linalg.norm(pos - pts[0]))
+            k_on = k_best
+            return best_s, best
+
+        def jog(p, f):
+            return "$J=G90 G21 " + " ".join(f"{'XYZ'[i]}{p[i]:.3f}" for i in axes) + f" F{f:.0f}"
+
         last_cmd = None
         agree, seen, last, call_s, idle_since = 0, None, None, 0.0, None
+        progress = None
         while True:
             t_loop = time.monotonic()
-            done = float((self._pos - start) @ u)
-            while queued < d - 1e-9 and queued - done < ahead:
-                queued = min(d, queued + seg)
-                if d - queued < 0.5 * seg:     # no sliver of a last segment
-                    queued = d
-                last_cmd = jog(queued)
+            done = along(self._pos)[0]
+            while cum[-1] - done < ahead_mm and not (exhausted and not pending):
+                if not pending:
+                    try:
+                        points, feed = next(source)
+                    except StopIteration:
+                        exhausted = True
+                        break
+                    fs = np.broadcast_to(np.asarray(feed, float), (len(points),))
+                    pending = [(p, f) for p, f in zip(points, fs)]
+                    continue
+                p, f = pending.pop(0)
+                if not (math.isfinite(f) and f > 0):
+                    raise ValueError(f"a streamed segment's feed must be a positive number of mm/min, got {f!r}")
+                pts.append(np.asarray(p, float))
+                cum.append(cum[-1] + float(np.linalg.norm(pts[-1] - pts[-2])))
+                last_cmd = jog(pts[-1], f)
                 self._command(last_cmd)
+            end = pts[-1]
+            if progress is None:
+                progress = self._progress(end, what, expected_s)
+            elif cum[-1] > progress.queued_mm:   # the path grew: the distance left with it
+                progress.extend(end, cum[-1] - progress.queued_mm)
+            progress.queued_mm = cum[-1]
             if self._status(self.timeout_s) is None:
                 self._check_stops(gen, last_cmd)
                 raise StageTimeout(f"no status report from GRBL while {what}")
@@ -689,28 +810,29 @@ class GrblStage(Stage):
             vel = (self._pos - last[1]) / (t_rep - last[0]) if last is not None and t_rep > last[0] else 0.0
             last = (t_rep, self._pos.copy())
             t0 = time.monotonic()
-            # the monitor reads the load cells after this report: give it the position
-            # predicted for the middle of that reading (at 2.5 mm/s a 10 ms lag is 0.025 mm)
-            stop = monitor(self._pos + vel * (t0 - t_rep + 0.5 * call_s) if self.state != "Idle" else self._pos.copy())
+            stop = call(t_rep, self._pos.copy(), vel, call_s)
             call_s = time.monotonic() - t0
             if stop:
                 self._io.write(JOG_CANCEL)
                 self.traffic["jog cancels"] += 1
-                self._wait_still(last_cmd, gen, monitor)
-                return GuardedMoveResult(self._pos.copy(), True)
+                self._wait_still(last_cmd, gen, after)
+                return True, end
             idle = self.state == "Idle"
-            if idle and queued >= d and self._at(target):
+            if idle and exhausted and not pending and self._at(end):
                 agree = agree + 1 if agree and np.array_equal(self._pos, seen) else 1
                 seen = self._pos.copy()
                 if agree >= 2:
-                    return GuardedMoveResult(self._pos.copy(), False)
+                    return False, end
                 continue
             agree = 0
             now = time.monotonic()
-            # idle short of the end of the queue: a jog was lost (its line garbled into
-            # another accepted one): the last one again, absolute, takes the stage there
-            short = queued - float((self._pos - start) @ u) > self.tolerance_mm
-            idle_since = (idle_since or now) if idle and short else None
+            # off the path counts as left to go: a stage behind the start, or beside the
+            # path, is moving away, not progressing
+            s_on, off = along(self._pos)
+            remaining = cum[-1] - s_on + off
+            # idle short of the end of the queue: the last jogs were lost (a line garbled
+            # into another accepted one): the last one again, absolute, takes the stage there
+            idle_since = (idle_since or now) if idle and remaining > self.tolerance_mm else None
             if idle_since is not None and now - idle_since > max(0.25, 25 * self.poll_s):
                 self.stats["move_resent"] += 1
                 log.warning("stage idle at %s while %s: sending %r again", np.round(self._pos, 3).tolist(), what,
@@ -718,7 +840,7 @@ class GrblStage(Stage):
                 self._command(last_cmd)
                 idle_since = None
             if not idle:
-                progress.update(self._pos, self.state, self.feed_override, now)
+                progress.update(self._pos, self.state, self.feed_override, now, remaining=remaining)
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def _wait_still(self, cmd, gen, monitor=None):
