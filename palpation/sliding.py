@@ -22,14 +22,17 @@ slip the pose observes best, and a plan whose both axes are unobservable is refu
 
 Plans are data (``SlidingPlan``: lines, ramps, price), apart from the engine that runs
 them on devices (``slide``), so a plan is checked against the soft limits and priced
-before anything moves. The engine here runs on the simulated rig (its streamed path and
-readings, ``SimStage.sim_slide`` and ``SimLoadCells.sim_stream``); the stream it keeps
+before anything moves. The engine runs on the simulated rig (its streamed path and
+readings, ``SimStage.sim_slide`` and ``SimLoadCells.sim_stream``) and on real devices
+(the path streamed with ``Stage.follow_path``, each reading paired with the stage
+position at its own time); the stream it keeps
 (readings, positions, the slip direction of each) can be sensed again with another prior
 (``estimate_stream``), which is how the fixed-tangent baseline is measured.
 """
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -354,6 +357,9 @@ class SlidingResult:
     duration_s: float
     stops: list = field(default_factory=list)     # why lines were cut short
     conditioning: float = float("nan")             # eq (21)'s plane along the slip (MIN_CONDITIONING)
+    #: real devices: the median half round trip of the stage's status queries and of the
+    #: load cells' readings, s (how uncertain each one's time, and so the pairing, is)
+    pairing_s: tuple | None = None
 
 
 class SlipSensor:
@@ -589,7 +595,10 @@ def _search_surface(stage, loadcells, sensor: SlipSensor, tau_free, s: SlidingSe
 def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_mm: float,
           follow: "SurfaceFollower | None" = None, first_line: int = 0, on_ramp=None, check=None,
           stop_at_force_limit: bool = False) -> SlidingResult:
-    """Run ``plan`` on the simulated devices and return its estimates and stream.
+    """Run ``plan`` on the devices and return its estimates and stream: on the simulated
+    rig through its model of the sliding contact (``_slide_simulated``), on real devices
+    by streaming the path and pairing readings with the stage's reports
+    (``_slide_streamed``).
 
     Per line (``SlidingPlan.price`` prices the same steps): travel at ``lift_mm`` above
     the predicted surface to its start, read the free-space baseline, (first line: find
@@ -608,16 +617,9 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
     skipped), lift and slide no further line.
     """
     s = plan.settings
-    v = s.speed_mm_s
-    half = 1.0 / (2 * s.modulation_hz)
-    span, deep = s.modulation_mm, s.depth_mm
-    shallow = deep - span
-    m = s.readings_per_ramp
-    per_line = plan.ramps_per_line()
-    accel = stage.motion.accel_mm_s2[plan.axis]
+    shallow = s.depth_mm - s.modulation_mm
     clock0 = _clock(stage, loadcells)
     parts, rows, stops = [], [], []
-    nan = float("nan")
     for ln in plan.lines[first_line:]:
         a0 = ln.start_mm
         z_pred = follow.predict(a0) if follow is not None else surface_z_mm
@@ -644,63 +646,239 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
             stopped = f"force limit {limit:g} N reached descending to the line"
             stops.append(f"line {ln.index}: the force limit {limit:g} N was reached descending to its start at "
                          f"{np.round(stage.position(), 3).tolist()}; the line was skipped")
-        for j in range(per_line):
-            row_no = ln.index * per_line + j
-            if stopped is not None:   # the rest of a line the force limit stopped
-                skipped = ln.point([a0 + ln.direction * v * (j + 0.5) * half], [nan])[0]
-                r = (skipped[0], skipped[1], nan, nan, nan, nan, f"skipped: {stopped}", nan, ln.index)
-                rows.append(r)
-                if on_ramp is not None:
-                    on_ramp(row_no, None, r)
-                continue
-            if check is not None:
-                check()
-            t = (np.arange(m) + 0.5) * (half / m) + j * half          # time since the line began
-            along = a0 + ln.direction * v * t
-            # Z follows the prediction as it stands at the ramp's start, across the whole
-            # ramp: its updates land between ramps, so their jitter never enters a ramp's
-            # depth axis (within a ramp the path's Z changes by the predicted slope alone)
-            surf_start = follow.predict(a0 + ln.direction * v * j * half)
-            surf_end = follow.predict(a0 + ln.direction * v * (j + 1) * half)
-            surf = surf_start + (surf_end - surf_start) * (t - j * half) / half
-            phase = 2 * math.pi * s.modulation_hz * t
-            z = surf + shallow + span * (1 - np.cos(phase)) / 2
-            pos = ln.point(along, z)
-            vel = np.zeros_like(pos)
-            vel[:, ln.axis] = ln.direction * v
-            vel[:, 2] = (surf_end - surf_start) / half + span * math.pi * s.modulation_hz * np.sin(phase)
-            tau = loadcells.sim_stream(pos, vel, key=ln.index, first=j * m)
-            force = sensor.normal_force(tau, tau_free, ln.axis)
-            over = np.nonzero(force > s.max_force_n)[0]
-            cut = int(over[0]) + 1 if len(over) else m
-            now = _clock(stage, loadcells) - clock0
-            part = Stream(now + (t[:cut] - j * half), pos[:cut], vel[:cut], tau[:cut],
-                          np.broadcast_to(tau_free, (cut, 3)).copy(), surf[:cut], np.full(cut, ln.index),
-                          np.full(cut, row_no), np.full(cut, noise))
-            # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
-            stage.sim_slide(pos[:cut], cut * half / m + (v / accel if j == 0 else 0.0))
-            r = estimate_ramp(pos[:cut], surf[:cut], force[:cut], noise, ln.axis)
-            if len(over):
-                stopped = f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)"
-                r = r[:6] + (stopped,)
-                stops.append(f"line {ln.index}: the force limit {s.max_force_n:g} N was reached at "
-                             f"{np.round(pos[over[0]], 3).tolist()}; the rest of the line was skipped")
-            r = r + (float(part.t_s.mean()), ln.index)
-            parts.append(part)
-            rows.append(r)
-            if on_ramp is not None:
-                on_ramp(row_no, part, r)
-            if stopped is None and r[6] == "" and np.isfinite(r[4]):
-                follow.add((r[0], r[1])[ln.axis], r[4])
+        line = _Line(ln, plan, follow, tau_free, noise, clock0, rows, parts, stops, on_ramp)
+        if stopped is None:
+            if hasattr(loadcells, "sim_stream"):
+                stopped = _slide_simulated(line, stage, loadcells, sensor, check)
+            else:
+                stopped = _slide_streamed(line, stage, loadcells, sensor, check)
+        line.skip_rest(stopped)
         follow.end_line()
         here = stage.position()
         stage.move_to(z=follow.predict((here[0], here[1])[ln.axis]) - s.lift_mm, feed=s.feed_mm_min)
         if stopped is not None and stop_at_force_limit:
             break
+    pairing = None
+    if not hasattr(loadcells, "sim_stream") and getattr(stage, "round_trips_s", None) \
+            and getattr(loadcells, "round_trips_s", None):
+        pairing = (0.5 * float(np.median(stage.round_trips_s)), 0.5 * float(np.median(loadcells.round_trips_s)))
     return SlidingResult(plan, _estimates(rows), Stream.concatenate(parts), _clock(stage, loadcells) - clock0,
-                         stops, slip_conditioning(sensor.psi, sensor.normal, sensor.axes[0], sensor.length_mm)[plan.axis])
+                         stops, slip_conditioning(sensor.psi, sensor.normal, sensor.axes[0], sensor.length_mm)[plan.axis], pairing)
+
+
+class _Line:
+    """One line's bookkeeping, shared by the simulated and the streamed engines: the ramps
+    finished (their rows, readings, the callbacks, the surface prediction updated), and the
+    rest of a line the force limit stopped."""
+
+    def __init__(self, ln, plan, follow, tau_free, noise, clock0, rows, parts, stops, on_ramp):
+        self.ln, self.plan, self.s, self.follow = ln, plan, plan.settings, follow
+        self.tau_free, self.noise, self.clock0 = tau_free, noise, clock0
+        self.rows, self.parts, self.stops, self.on_ramp = rows, parts, stops, on_ramp
+        self.per_line = plan.ramps_per_line()
+        self.half = 1.0 / (2 * self.s.modulation_hz)
+        self.done = 0            # ramps of the line finished
+
+    def ramp_start(self, j: int) -> float:
+        """Where ramp ``j`` of the line begins, mm along its axis."""
+        return self.ln.start_mm + self.ln.direction * self.s.speed_mm_s * j * self.half
+
+    def surface_of(self, j: int, t):
+        """The surface ramp ``j``'s path follows at its times ``t`` (s since the line
+        began): the prediction as it stands when the ramp is planned, from its start to
+        its end, linear across the ramp (its updates land between ramps, so their jitter
+        never enters a ramp's depth axis)."""
+        a, b = self.follow.predict(self.ramp_start(j)), self.follow.predict(self.ramp_start(j + 1))
+        return a + (b - a) * (np.asarray(t, float) - j * self.half) / self.half, (b - a) / self.half
+
+    def path_of(self, j: int, t):
+        """Ramp ``j``'s stage positions (m, 3) and velocities (m, 3) at times ``t`` (m,)
+        since the line began, and the surface they follow (m,): along the line at the
+        sliding speed, Z on the surface plus the raised-cosine indentation."""
+        s, ln = self.s, self.ln
+        surf, dz = self.surface_of(j, t)
+        phase = 2 * math.pi * s.modulation_hz * np.asarray(t, float)
+        z = surf + s.depth_mm - s.modulation_mm + s.modulation_mm * (1 - np.cos(phase)) / 2
+        pos = ln.point(self.ln.start_mm + ln.direction * s.speed_mm_s * np.asarray(t, float), z)
+        vel = np.zeros_like(pos)
+        vel[:, ln.axis] = ln.direction * s.speed_mm_s
+        vel[:, 2] = dz + s.modulation_mm * math.pi * s.modulation_hz * np.sin(phase)
+        return pos, vel, surf
+
+    def finish(self, part: "Stream", force, stopped: str | None):
+        """Ramp ``self.done``'s readings ``part`` with their normal forces: its fit, its row
+        and callback, and the prediction updated from a usable one."""
+        ln = self.ln
+        j = self.done
+        row_no = ln.index * self.per_line + j
+        r = estimate_ramp(part.position, part.followed_z, force, self.noise, ln.axis)
+        if stopped is not None:
+            r = r[:6] + (stopped,)
+        r = r + (float(part.t_s.mean()) if len(part) else float("nan"), ln.index)
+        self.parts.append(part)
+        self.rows.append(r)
+        self.done += 1
+        if self.on_ramp is not None:
+            self.on_ramp(row_no, part, r)
+        if stopped is None and r[6] == "" and np.isfinite(r[4]):
+            self.follow.add((r[0], r[1])[ln.axis], r[4])
+
+    def force_stop(self, reason: str, where) -> str:
+        self.stops.append(f"line {self.ln.index}: the force limit {self.s.max_force_n:g} N was reached at "
+                          f"{np.round(where, 3).tolist()}; the rest of the line was skipped")
+        return reason
+
+    def skip_rest(self, stopped: str | None):
+        """The ramps of a line the force limit stopped: rows flagged skipped, no readings."""
+        if stopped is None:
+            return
+        nan = float("nan")
+        ln = self.ln
+        for j in range(self.done, self.per_line):
+            skipped = ln.point([self.ramp_start(j) + ln.direction * self.s.speed_mm_s * 0.5 * self.half], [nan])[0]
+            r = (skipped[0], skipped[1], nan, nan, nan, nan, f"skipped: {stopped}", nan, ln.index)
+            self.rows.append(r)
+            if self.on_ramp is not None:
+                self.on_ramp(ln.index * self.per_line + j, None, r)
+        self.done = self.per_line
+
+    def stream(self, t_s, pos, vel, tau, surf, j) -> "Stream":
+        k = len(t_s)
+        return Stream(np.asarray(t_s, float), pos, vel, tau, np.broadcast_to(self.tau_free, (k, 3)).copy(), surf,
+                      np.full(k, self.ln.index), np.full(k, self.ln.index * self.per_line + j), np.full(k, self.noise))
+
+
+def _slide_simulated(line: _Line, stage, loadcells, sensor, check) -> str | None:
+    """The line's ramps on the simulated rig: each ramp's path computed, its readings
+    streamed from the rig's physics at once (``SimLoadCells.sim_stream``), the stage moved
+    along it (``SimStage.sim_slide``); the readings past the force limit are cut. Returns
+    why the line stopped early, or None."""
+    s, ln = line.s, line.ln
+    m = s.readings_per_ramp
+    half = line.half
+    accel = stage.motion.accel_mm_s2[ln.axis]
+    for j in range(line.per_line):
+        if check is not None:
+            check()
+        t = (np.arange(m) + 0.5) * (half / m) + j * half          # time since the line began
+        pos, vel, surf = line.path_of(j, t)
+        tau = loadcells.sim_stream(pos, vel, key=ln.index, first=j * m)
+        force = sensor.normal_force(tau, line.tau_free, ln.axis)
+        over = np.nonzero(force > s.max_force_n)[0]
+        cut = int(over[0]) + 1 if len(over) else m
+        now = _clock(stage, loadcells) - line.clock0
+        part = line.stream(now + (t[:cut] - j * half), pos[:cut], vel[:cut], tau[:cut], surf[:cut], j)
+        # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
+        stage.sim_slide(pos[:cut], cut * half / m + (s.speed_mm_s / accel if j == 0 else 0.0))
+        stopped = None
+        if len(over):
+            stopped = line.force_stop(f"force limit {s.max_force_n:g} N reached ({force[over[0]]:.2f} N)", pos[over[0]])
+        line.finish(part, force[:cut], stopped)
+        if stopped is not None:
+            return stopped
+    return None
+
+
+#: straight segments a streamed ramp's path is cut into (the raised cosine's chord error
+#: is then span / 2 (pi / 16)^2 / 2, 6 um at the default 0.6 mm span)
+SEGMENTS_PER_RAMP = 8
+
+
+def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
+    """The line's ramps on real devices: the path streamed to the stage
+    (``Stage.follow_path``), ramp by ramp as the stage needs it, each ramp's Z on the
+    prediction as it stands when the ramp is sent; one load-cell reading after every
+    status report, stamped with the middle of its exchange (``LoadCells.read_timed``).
+
+    The pairing: each reading's stage position is the reports' track interpolated at the
+    reading's own time. Both are stamped at the middle of their round trips, when the
+    devices took them, so the latency between a reading and the report it is paired with
+    is measured on every exchange, not assumed; half of each round trip is what remains
+    unknown (``pairing_s`` gives their medians). A ramp is the readings whose paired
+    position lies within its stretch of the line, fitted once the stage has passed its
+    end. The force limit stops the path where the force, run on at its present rate over
+    the stage's stopping time (``prepared_s`` and one report), would pass it. Returns why
+    the line stopped early, or None.
+    """
+    s, ln = line.s, line.ln
+    half, m, k = line.half, s.readings_per_ramp, SEGMENTS_PER_RAMP
+    ramp_len = s.speed_mm_s * half
+    run_on_s = float(getattr(stage, "prepared_s", 0.0)) + float(getattr(stage, "poll_s", 0.0))
+    followed = {}                       # ramp -> (surface at its start, slope per s)
+    rt, rtau, rf, track_t, track_p = [], [], [], [], []
+    stop = {"reason": None, "at": None}
+
+    def along(p):
+        return (np.asarray(p, float)[..., ln.axis] - ln.start_mm) * ln.direction
+
+    def batches():
+        prev = stage.position()
+        for j in range(line.per_line):
+            if check is not None:
+                check()
+            t = (np.arange(1, k + 1) / k) * half + j * half
+            surf, slope = line.surface_of(j, t)
+            followed[j] = (float(surf[-1] - slope * half), float(slope))
+            pos, _, _ = line.path_of(j, t)
+            seg = np.linalg.norm(np.diff(np.vstack([prev, pos]), axis=0), axis=1)
+            prev = pos[-1]
+            yield pos, np.maximum(seg / (half / k) * 60.0, 1.0)
+
+    def finish_ramps(upto_mm: float, final: bool = False):
+        """Fit the ramps whose stretch ends before ``upto_mm`` along the line (``final``:
+        every ramp the line reached)."""
+        last = line.per_line - 1
+        if stop["reason"] is not None:
+            last = min(last, max(0, int(along(stop["at"]) // ramp_len)))
+        if line.done > last or not (final or (line.done + 1) * ramp_len < upto_mm) or len(track_t) < 2:
+            return
+        tt, tp = np.array(track_t), np.array(track_p)
+        t_read = np.array(rt)
+        paired = np.nonzero(t_read <= tt[-1])[0]          # later ones wait for the next report
+        pos = np.column_stack([np.interp(t_read[paired], tt, tp[:, i]) for i in range(3)])
+        speed = np.gradient(tp, tt, axis=0) if len(np.unique(tt)) == len(tt) else np.zeros_like(tp)
+        a = along(pos)
+        while line.done <= last and (final or (line.done + 1) * ramp_len < upto_mm):
+            j = line.done
+            inside = (a >= j * ramp_len) | (j == 0)
+            if j < line.per_line - 1:
+                inside &= a < (j + 1) * ramp_len
+            idx = np.nonzero(inside)[0]
+            if len(idx) > m:    # the stream keeps readings_per_ramp slots a ramp: kept evenly
+                idx = idx[np.round(np.linspace(0, len(idx) - 1, m)).astype(int)]
+            rows = paired[idx]
+            z0, slope = followed.get(j, (float("nan"), 0.0))
+            surf = z0 + slope * (a[idx] - j * ramp_len) / s.speed_mm_s     # the surface the path followed there
+            vel = np.column_stack([np.interp(t_read[rows], tt, speed[:, i]) for i in range(3)])
+            part = line.stream(t_read[rows] - line.clock0, pos[idx], vel, np.array(rtau).reshape(-1, 3)[rows], surf, j)
+            line.finish(part, np.array(rf)[rows], stop["reason"] if j == last and stop["reason"] else None)
+
+    def monitor(t_rep, pos):
+        track_t.append(float(t_rep))
+        track_p.append(np.asarray(pos, float))
+        tau, t_read = loadcells.read_timed(1)
+        f = float(sensor.normal_force(tau, line.tau_free, ln.axis)[0])
+        rt.append(float(t_read[0]))
+        rtau.append(tau[0])
+        rf.append(f)
+        if stop["reason"] is not None:
+            return True
+        rate = (rf[-1] - rf[-2]) / (rt[-1] - rt[-2]) if len(rf) > 1 and rt[-1] > rt[-2] else 0.0
+        if f + max(rate, 0.0) * run_on_s > s.max_force_n:
+            stop["at"] = np.asarray(pos, float)
+            stop["reason"] = line.force_stop(f"force limit {s.max_force_n:g} N reached ({f:.2f} N)", pos)
+            return True
+        finish_ramps(float(along(pos)))
+        return False
+
+    stage.follow_path(batches(), monitor=monitor)
+    finish_ramps(math.inf, final=True)
+    return stop["reason"]
 
 
 def _clock(stage, loadcells) -> float:
-    """The rig's clock: the simulated stage's and load cells' time, s."""
-    return float(getattr(stage, "elapsed_s", 0.0)) + float(getattr(loadcells, "elapsed_s", 0.0))
+    """The rig's clock, s: the simulated stage's and load cells' time; on real devices the
+    host's monotonic clock."""
+    if not hasattr(stage, "elapsed_s"):
+        return time.monotonic()
+    return float(stage.elapsed_s) + float(getattr(loadcells, "elapsed_s", 0.0))

@@ -7,6 +7,8 @@ Z increases. Units: mm, mm/min for feeds, N for forces, s for time.
 from __future__ import annotations
 
 import abc
+import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -17,6 +19,8 @@ from .motion import MotionModel
 
 #: Soft limits of a stage whose config gives none, mm: [[x0, x1], [y0, y1], [z0, z1]].
 DEFAULT_LIMITS = ((-5.0, 100.0), (-5.0, 100.0), (-20.0, 30.0))
+#: how many of the latest exchanges' round trips a driver keeps (``round_trips_s``)
+ROUND_TRIPS_KEPT = 4096
 #: newtons per gram of weight (standard gravity): the paper states forces in grams
 N_PER_GRAM = 9.80665e-3
 
@@ -207,6 +211,20 @@ class LoadCells(Device):
     @abc.abstractmethod
     def read(self, n: int = 1) -> np.ndarray:
         """``n`` consecutive readings, shape (n, 3), N (gains applied)."""
+
+    def read_timed(self, n: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` readings (n, 3) N and the time each was taken (n,) s, ``time.monotonic()``:
+        the middle of its exchange. ``round_trips_s`` keeps each exchange's duration (the
+        half of it is how uncertain that time is)."""
+        out, when = np.empty((int(n), 3)), np.empty(int(n))
+        trips = self.__dict__.setdefault("round_trips_s", deque(maxlen=ROUND_TRIPS_KEPT))
+        for i in range(int(n)):
+            t0 = time.monotonic()
+            out[i] = self.read(1)[0]
+            t1 = time.monotonic()
+            when[i] = 0.5 * (t0 + t1)
+            trips.append(t1 - t0)
+        return out, when
 
     @abc.abstractmethod
     def tare(self) -> None:

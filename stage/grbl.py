@@ -44,13 +44,13 @@ import math
 import re
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ._serial import LineReader, close_port, open_port
-from .base import DEFAULT_LIMITS, GuardedMoveResult, Limits, PathResult, Stage
+from .base import DEFAULT_LIMITS, ROUND_TRIPS_KEPT, GuardedMoveResult, Limits, PathResult, Stage
 from .errors import GrblError, StageAlarm, StageDisconnected, StageError, StageTimeout
 from .motion import MotionModel
 
@@ -261,6 +261,7 @@ class GrblStage(Stage):
         self._awaiting = None       # the line whose reply is outstanding
         self._unanswered = 0        # lines given up on whose reply may still come
         self._t_report = 0.0        # when the last status report was made (time.monotonic)
+        self.round_trips_s = deque(maxlen=ROUND_TRIPS_KEPT)   # the latest status queries' round trips, s
         self._stops = 0             # stop() count: an operation in flight when it changes fails
         self._reset_sent = False    # stop() reset the controller: its banner is still to come
         self._reinit = False        # ... and it must be brought back before the next command
@@ -510,7 +511,9 @@ class GrblStage(Stage):
                 if kind == "status":
                     # the report was made between the question and its arrival; reports
                     # already queued behind it (a line held up, then a burst) are newer
-                    self._t_report = 0.5 * (now + time.monotonic())
+                    t_back = time.monotonic()
+                    self._t_report = 0.5 * (now + t_back)
+                    self.round_trips_s.append(t_back - now)
                     self._catch_up()
                     return self.state
                 if kind == "garbled_status":
