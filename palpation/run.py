@@ -96,10 +96,6 @@ def validate_job(cfg, stage_limits):
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
     st, lc = cfg.stage.driver, cfg.loadcells.driver
-    if s.strategy == "sliding" and (st, lc) != ("sim", "sim"):
-        raise BadInput(f"{cfg.source}: [scan] strategy = \"sliding\" runs on the simulated rig only in this version "
-                       f"([stage] driver = '{st}', [loadcells] driver = '{lc}'): the GRBL and LC3 drivers do not stream "
-                       "yet; use strategy = \"raster\" or \"adaptive\" on real hardware")
     if (st == "sim") != (lc == "sim"):
         raise BadInput(f"{cfg.source}: [stage] driver = '{st}' with [loadcells] driver = '{lc}': simulated load "
                        "cells can only read the simulated stage; set both to sim, or both to real devices")

@@ -43,15 +43,25 @@ def settings_of(cfg, rate_hz: float | None = None) -> SlidingSettings:
 #: SlidingSettings' fields as the config keys that set them
 _KEYS = {"line_spacing_mm": "[scan] line_spacing_mm", "speed_mm_s": "[scan] speed_mm_s",
          "modulation_mm": "[scan] modulation_mm", "modulation_hz": "[scan] modulation_hz",
-         "depth_mm": "[probe] depth_mm", "rate_hz": "the load cells' rate_hz", "lift_mm": "[scan] safe_z_mm"}
+         "depth_mm": "[probe] depth_mm", "rate_hz": "1 / [stage] poll_s (the reading rate)",
+         "lift_mm": "[scan] safe_z_mm"}
+
+
+def reading_rate_hz(cfg) -> float | None:
+    """The load cells' rate while sliding, Hz: the simulated rig's own (None), or on real
+    devices one reading per stage status report, 1 / ``[stage] poll_s`` (at most the
+    simulated rate: a ramp's stream keeps that many slots)."""
+    if cfg.stage.driver == "sim":
+        return None
+    return min(SlidingSettings.rate_hz, 1.0 / cfg.stage.poll_s)
 
 
 def make_sliding_plan(cfg) -> SlidingPlan:
     """The config's sliding plan, its lines along the stage axis whose slip the pose
     observes best (ValueError naming the keys when neither is observable)."""
     p = cfg.probe
-    plan = SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings_of(cfg), probe_psi(cfg), p.surface_normal,
-                                p.stage_x, robot_params(cfg).length_mm)
+    plan = SlidingPlan.for_pose(cfg.scan.x_mm, cfg.scan.y_mm, settings_of(cfg, reading_rate_hz(cfg)), probe_psi(cfg),
+                                p.surface_normal, p.stage_x, robot_params(cfg).length_mm)
     if plan.ramps_per_line() < 1:
         s = plan.settings
         along = "xy"[plan.axis]

@@ -639,8 +639,12 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
         # predicted stops it at the force limit, and the line is skipped
         limit = s.max_force_n
 
+        over = [0]
+
         def over_limit(_pos):
-            return float(sensor.at_rest(loadcells.read(1), tau_free)[0]) > limit
+            # two readings in a row: a reading garbled on the line is not the tissue
+            over[0] = over[0] + 1 if float(sensor.at_rest(loadcells.read(1), tau_free)[0]) > limit else 0
+            return over[0] >= 2
 
         if stage.guarded_move(z=z_pred + shallow, feed=s.approach_feed_mm_min, monitor=over_limit).stopped:
             stopped = f"force limit {limit:g} N reached descending to the line"
@@ -711,15 +715,23 @@ class _Line:
         ln = self.ln
         j = self.done
         row_no = ln.index * self.per_line + j
-        r = estimate_ramp(part.position, part.followed_z, force, self.noise, ln.axis)
-        if stopped is not None:
-            r = r[:6] + (stopped,)
+        if len(part) == 0:
+            # no reading paired on its stretch (a line held up for the whole ramp): flagged
+            nan = float("nan")
+            mid = ln.point([self.ramp_start(j) + ln.direction * self.s.speed_mm_s * 0.5 * self.half], [nan])[0]
+            r = (mid[0], mid[1], nan, nan, nan, nan, stopped or "unfit: no reading was paired with the stage's "
+                 "reports on this ramp (a serial line held up)")
+        else:
+            r = estimate_ramp(part.position, part.followed_z, force, self.noise, ln.axis)
+            if stopped is not None:
+                r = r[:6] + (stopped,)
         r = r + (float(part.t_s.mean()) if len(part) else float("nan"), ln.index)
-        self.parts.append(part)
+        if len(part):
+            self.parts.append(part)
         self.rows.append(r)
         self.done += 1
         if self.on_ramp is not None:
-            self.on_ramp(row_no, part, r)
+            self.on_ramp(row_no, part if len(part) else None, r)
         if stopped is None and r[6] == "" and np.isfinite(r[4]):
             self.follow.add((r[0], r[1])[ln.axis], r[4])
 
@@ -779,9 +791,26 @@ def _slide_simulated(line: _Line, stage, loadcells, sensor, check) -> str | None
     return None
 
 
+#: a report or reading whose time is less certain than this (half its exchange), s, is
+#: not paired (0.1 mm of travel at 6 mm/s): one that came late behind a held-up line
+PAIRING_MAX_S = 0.015
+
 #: straight segments a streamed ramp's path is cut into (the raised cosine's chord error
 #: is then span / 2 (pi / 16)^2 / 2, 6 um at the default 0.6 mm span)
 SEGMENTS_PER_RAMP = 8
+
+
+def _spikes(force, noise_n: float) -> np.ndarray:
+    """Readings (m,) that stand alone off their neighbours' chord by more than ten noise
+    sigmas and half the neighbours' own step: a reading garbled on the serial line into
+    a valid-looking number (a digit changed), never a tissue, whose force changes by a few
+    hundredths of a newton from one reading to the next. (m,) bool."""
+    f = np.asarray(force, float)
+    out = np.zeros(len(f), bool)
+    if len(f) >= 3:
+        chord = 0.5 * (f[:-2] + f[2:])
+        out[1:-1] = np.abs(f[1:-1] - chord) > 10.0 * noise_n + 0.5 * np.abs(f[2:] - f[:-2])
+    return out
 
 
 def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
@@ -797,8 +826,8 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
     unknown (``pairing_s`` gives their medians). A ramp is the readings whose paired
     position lies within its stretch of the line, fitted once the stage has passed its
     end. The force limit stops the path where the force, run on at its present rate over
-    the stage's stopping time (``prepared_s`` and one report), would pass it. Returns why
-    the line stopped early, or None.
+    the stage's stopping time (``prepared_s`` and one report), would pass it, on two
+    readings in a row. Returns why the line stopped early, or None.
     """
     s, ln = line.s, line.ln
     half, m, k = line.half, s.readings_per_ramp, SEGMENTS_PER_RAMP
@@ -807,6 +836,8 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
     followed = {}                       # ramp -> (surface at its start, slope per s)
     rt, rtau, rf, track_t, track_p = [], [], [], [], []
     stop = {"reason": None, "at": None}
+    last_f = [0.0, -math.inf]           # the last reading's force and time, for its rate
+    over = [0]                          # readings in a row past the force limit
 
     def along(p):
         return (np.asarray(p, float)[..., ln.axis] - ln.start_mm) * ln.direction
@@ -830,7 +861,13 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
         last = line.per_line - 1
         if stop["reason"] is not None:
             last = min(last, max(0, int(along(stop["at"]) // ramp_len)))
-        if line.done > last or not (final or (line.done + 1) * ramp_len < upto_mm) or len(track_t) < 2:
+        if line.done > last or not (final or (line.done + 1) * ramp_len < upto_mm):
+            return
+        if len(track_t) < 2:     # nothing to pair with: the ramps reached are flagged so
+            if final:
+                while line.done <= last:
+                    line.finish(line.stream([], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+                                            line.done), np.zeros(0), stop["reason"] if line.done == last else None)
             return
         tt, tp = np.array(track_t), np.array(track_p)
         t_read = np.array(rt)
@@ -847,30 +884,54 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
             if len(idx) > m:    # the stream keeps readings_per_ramp slots a ramp: kept evenly
                 idx = idx[np.round(np.linspace(0, len(idx) - 1, m)).astype(int)]
             rows = paired[idx]
+            keep = ~_spikes(np.array(rf)[rows], line.noise)
+            idx, rows = idx[keep], rows[keep]
             z0, slope = followed.get(j, (float("nan"), 0.0))
             surf = z0 + slope * (a[idx] - j * ramp_len) / s.speed_mm_s     # the surface the path followed there
             vel = np.column_stack([np.interp(t_read[rows], tt, speed[:, i]) for i in range(3)])
             part = line.stream(t_read[rows] - line.clock0, pos[idx], vel, np.array(rtau).reshape(-1, 3)[rows], surf, j)
             line.finish(part, np.array(rf)[rows], stop["reason"] if j == last and stop["reason"] else None)
 
-    def monitor(t_rep, pos):
-        track_t.append(float(t_rep))
-        track_p.append(np.asarray(pos, float))
-        tau, t_read = loadcells.read_timed(1)
+    def plausible(t_rep, pos) -> bool:
+        """A report the stage could have made: it moved from the last one trusted no
+        faster than the path goes (with the reports' 1 um resolution). A report garbled
+        into a valid-looking one (a digit changed on the line) would pair readings with a
+        place the stage never was, and finish ramps it has not reached."""
+        t_last, p_last = (track_t[-1], track_p[-1]) if track_t else (t_started, start)
+        dt = t_rep - t_last
+        return dt > 0 and float(np.linalg.norm(np.asarray(pos) - p_last)) <= 2.0 * top_speed * dt + 0.005
+
+    def monitor(t_rep, pos, unc):
+        # only what is well timed and plausible is paired: a report or a reading that came
+        # late (a line held up, a reply asked again) still counts for the force limit
+        trusted = unc <= PAIRING_MAX_S and plausible(t_rep, pos)
+        if trusted:
+            track_t.append(float(t_rep))
+            track_p.append(np.asarray(pos, float))
+        tau, t_read, t_unc = loadcells.read_timed(1)
         f = float(sensor.normal_force(tau, line.tau_free, ln.axis)[0])
-        rt.append(float(t_read[0]))
-        rtau.append(tau[0])
-        rf.append(f)
+        if t_unc[0] <= PAIRING_MAX_S:
+            rt.append(float(t_read[0]))
+            rtau.append(tau[0])
+            rf.append(f)
         if stop["reason"] is not None:
             return True
-        rate = (rf[-1] - rf[-2]) / (rt[-1] - rt[-2]) if len(rf) > 1 and rt[-1] > rt[-2] else 0.0
-        if f + max(rate, 0.0) * run_on_s > s.max_force_n:
+        rate = (f - last_f[0]) / (t_read[0] - last_f[1]) if t_read[0] > last_f[1] else 0.0
+        last_f[:] = f, float(t_read[0])
+        # two readings in a row: one garbled into a valid-looking number (a digit changed on
+        # the line) is not the tissue; the run-on covers the reading this waits for
+        over[0] = over[0] + 1 if f + max(rate, 0.0) * run_on_s > s.max_force_n else 0
+        if over[0] >= 2:
             stop["at"] = np.asarray(pos, float)
             stop["reason"] = line.force_stop(f"force limit {s.max_force_n:g} N reached ({f:.2f} N)", pos)
             return True
-        finish_ramps(float(along(pos)))
+        if trusted:
+            finish_ramps(float(along(pos)))
         return False
 
+    start, t_started = stage.position(), time.monotonic()
+    # the path's fastest: the sliding speed with the modulation's and the surface's Z speed
+    top_speed = math.hypot(s.speed_mm_s, s.modulation_mm * math.pi * s.modulation_hz + s.speed_mm_s * 0.1)
     stage.follow_path(batches(), monitor=monitor)
     finish_ramps(math.inf, final=True)
     return stop["reason"]

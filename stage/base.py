@@ -158,7 +158,7 @@ class Stage(Device):
     def follow_path(self, batches, *, monitor, ahead_s: float = 0.25) -> PathResult:
         """Stream a path of straight segments (``batches``: an iterable of ``(points (k, 3)
         mm, feed mm/min)``, pulled as the stage needs them) and give every position report
-        to ``monitor(t_s, position)``; True stops the path. A driver that cannot stream
+        to ``monitor(t_s, position, uncertainty_s)``; True stops the path. A driver that cannot stream
         says so here; the simulated rig slides through its own model instead."""
         raise NotImplementedError(f"{type(self).__name__} cannot stream a path (follow_path): "
                                   "a sliding scan needs a GRBL stage or the simulated rig")
@@ -212,19 +212,20 @@ class LoadCells(Device):
     def read(self, n: int = 1) -> np.ndarray:
         """``n`` consecutive readings, shape (n, 3), N (gains applied)."""
 
-    def read_timed(self, n: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """``n`` readings (n, 3) N and the time each was taken (n,) s, ``time.monotonic()``:
-        the middle of its exchange. ``round_trips_s`` keeps each exchange's duration (the
-        half of it is how uncertain that time is)."""
-        out, when = np.empty((int(n), 3)), np.empty(int(n))
+    def read_timed(self, n: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` readings (n, 3) N, the time each was taken (n,) s (``time.monotonic()``,
+        the middle of its exchange, retries included) and how uncertain that time is (n,)
+        s (half the exchange). ``round_trips_s`` keeps the latest exchanges' durations."""
+        n = int(n)
+        out, when, half = np.empty((n, 3)), np.empty(n), np.empty(n)
         trips = self.__dict__.setdefault("round_trips_s", deque(maxlen=ROUND_TRIPS_KEPT))
-        for i in range(int(n)):
+        for i in range(n):
             t0 = time.monotonic()
             out[i] = self.read(1)[0]
             t1 = time.monotonic()
-            when[i] = 0.5 * (t0 + t1)
+            when[i], half[i] = 0.5 * (t0 + t1), 0.5 * (t1 - t0)
             trips.append(t1 - t0)
-        return out, when
+        return out, when, half
 
     @abc.abstractmethod
     def tare(self) -> None:

@@ -261,6 +261,8 @@ class GrblStage(Stage):
         self._awaiting = None       # the line whose reply is outstanding
         self._unanswered = 0        # lines given up on whose reply may still come
         self._t_report = 0.0        # when the last status report was made (time.monotonic)
+        self._t_report_unc = 0.0    # ... known to within this, s (half its query's round trip)
+        self._open_queries = deque()   # when each ``?`` not yet answered was sent
         self.round_trips_s = deque(maxlen=ROUND_TRIPS_KEPT)   # the latest status queries' round trips, s
         self._stops = 0             # stop() count: an operation in flight when it changes fails
         self._reset_sent = False    # stop() reset the controller: its banner is still to come
@@ -495,12 +497,15 @@ class GrblStage(Stage):
         that arrive meanwhile are strays (their line was given up on) and are skipped."""
         self._require()
         deadline = time.monotonic() + timeout
+        first = True
         while True:
             now = time.monotonic()
             if now >= deadline:
                 return None
             self._io.write(b"?")
             self.traffic["status queries"] += 1
+            self._asked(now, first)
+            first = False
             ask_deadline = min(deadline, now + self.status_wait_s)
             while True:
                 raw = self._io.readline(ask_deadline)
@@ -511,12 +516,11 @@ class GrblStage(Stage):
                 if kind == "status":
                     # the report was made between the question and its arrival; reports
                     # already queued behind it (a line held up, then a burst) are newer
-                    t_back = time.monotonic()
-                    self._t_report = 0.5 * (now + t_back)
-                    self.round_trips_s.append(t_back - now)
+                    self._answered(time.monotonic())
                     self._catch_up()
                     return self.state
                 if kind == "garbled_status":
+                    self._answered(time.monotonic(), stamp=False)    # a query answered, garbled
                     self.stats["status_reasked"] += 1
                     break
                 if kind in ("ok", "error", "garbled"):
@@ -525,12 +529,40 @@ class GrblStage(Stage):
                         self.stats["late_reply_taken"] += 1
                     log.debug("stray reply while polling status: %r", raw)
 
+    def _asked(self, now: float, first: bool):
+        """A ``?`` went at ``now``. Queries not yet answered are kept in order: GRBL answers
+        them in order, so a report answers the oldest. At the first query of a status
+        poll, the older ones still open whose answer has not come within three typical
+        round trips are taken as lost (a report dropped on the line): kept, they would
+        make every later report look late. Should such an answer come after all, it
+        arrives in a burst with the next, and the burst's last report is the one used."""
+        q = self._open_queries
+        if first and q:
+            typical = float(np.median(self.round_trips_s)) if self.round_trips_s else self.status_wait_s
+            while q and now - q[0] > min(self.status_wait_s, 3.0 * typical):
+                q.popleft()
+        q.append(now)
+
+    def _answered(self, t_back: float, stamp: bool = True):
+        """A report (or a garbled one) arrived at ``t_back``: it answers the oldest open
+        query, so it was made between that query's sending and now. Its time is the middle
+        of that span, uncertain by half of it: a report that came late behind a line held
+        up, while the query was asked again, is not taken for a fresh answer."""
+        asked = self._open_queries.popleft() if self._open_queries else t_back
+        if not stamp:     # garbled: the position it carried is not known, nor is its time
+            return
+        self._t_report = 0.5 * (asked + t_back)
+        self._t_report_unc = 0.5 * (t_back - asked)
+        self.round_trips_s.append(t_back - asked)
+
     def _catch_up(self):
         """Handle every line that has already arrived, without waiting: after a late
         report, the ones behind it are fresher, and the last one is the state now."""
         while (raw := self._io.ready_line()) is not None:
-            if self._line(raw) == "status":
-                self._t_report = time.monotonic()
+            kind = self._line(raw)
+            if kind in ("status", "garbled_status"):
+                self._answered(time.monotonic(), stamp=kind == "status")
+            if kind == "status":
                 self.stats["status_caught_up"] += 1
 
     def _require(self):
@@ -699,8 +731,10 @@ class GrblStage(Stage):
         queue) and a host that stops hearing the controller leaves the stage stopped on the
         planned path. Jogs run at their own feed whatever the feed override (GRBL 1.1).
 
-        ``monitor(t_s, position)`` gets each report's time (``time.monotonic()``, s: the
-        middle of the query's round trip, when the controller made it) and position; True
+        ``monitor(t_s, position, uncertainty_s)`` gets each report's time
+        (``time.monotonic()``, s: the middle of its query's round trip, when the controller
+        made it), the stage position, and how uncertain that time is (half the round trip;
+        a report that came late, behind a line held up, has the re-ask wait); True
         cancels the path (0x85) and the driver waits until the stage is still, reporting
         the positions of the run-on too (their answers no longer matter). Returns where the
         stage came to rest, whether the monitor stopped it, and the track of reports.
@@ -711,12 +745,12 @@ class GrblStage(Stage):
         def call(t_rep, pos, vel, call_s):
             track_t.append(t_rep)
             track_p.append(pos.copy())
-            return monitor(t_rep, pos.copy())
+            return monitor(t_rep, pos.copy(), self._t_report_unc)
 
         def after(pos):
             track_t.append(self._t_report)
             track_p.append(pos.copy())
-            monitor(self._t_report, pos.copy())
+            monitor(self._t_report, pos.copy(), self._t_report_unc)
 
         def checked():
             for points, feed in batches:
@@ -725,23 +759,28 @@ class GrblStage(Stage):
                     self.limits.check(*p)
                 yield points, feed
 
-        v_max = float(np.max(self.motion.max_rate_mm_min)) / 60.0
-        a_min = float(np.min(self.motion.accel_mm_s2))
-        stopped, end = self._jog_path(start, checked(), call, after,
-                                      ahead_mm=v_max * float(ahead_s) + v_max * v_max / (2.0 * a_min),
-                                      what="following a streamed path", expected_s=0.0)
+        stopped, end = self._jog_path(start, checked(), call, after, ahead_s=float(ahead_s),
+                                      what="following a streamed path", expected_s=0.0,
+                                      reply_wait_s=self.status_wait_s)
         return PathResult(self._pos.copy(), stopped, np.array(track_t), np.array(track_p).reshape(-1, 3), end)
 
-    def _jog_path(self, start, batches, call, after, *, ahead_mm: float, what: str, expected_s: float,
-                  axes=(0, 1, 2)):
+    def _jog_path(self, start, batches, call, after, *, what: str, expected_s: float, ahead_mm: float | None = None,
+                  ahead_s: float | None = None, axes=(0, 1, 2), reply_wait_s: float | None = None):
         """The jog engine of ``guarded_move`` and ``follow_path``.
 
         ``batches`` yields ``(points (k, 3), feed)``; each point is sent as one absolute jog
         once the queue (path length sent, less the progress last reported) is shorter than
-        ``ahead_mm``. ``call(t_report, position, velocity, call_s)`` is given every report
+        ``ahead_mm``, or (``ahead_s``) once the queue's travel time at its feeds is shorter
+        than ``ahead_s`` plus the time to stop from the feed of its last jog. ``call(t_report, position, velocity, call_s)`` is given every report
         while moving; True cancels the jogs. ``after(position)`` is given the reports of the
         run-on after a cancel. ``axes``: the axes each jog names (a guarded move names
-        those it moves). Returns (stopped, the path's last point).
+        those it moves). ``reply_wait_s``: how long a jog's ``ok`` is waited for before the
+        jog is sent again (None: the timeout shared among the retries); a streamed path
+        waits no longer for an ``ok`` than for a status report (``status_wait_s``), so a
+        lost one neither starves the planner nor leaves the readings a gap (a jog sent
+        twice is a second, empty block to the same place, which GRBL's planner drops; the
+        late ``ok`` of the first is taken as a stray). Returns (stopped, the path's last
+        point).
 
         Progress is measured along the path (the projection of the reported position on
         the segments near the last one it was on), so a path that oscillates in Z while it
@@ -749,6 +788,17 @@ class GrblStage(Stage):
         gen = self._stops
         pts = [np.asarray(start, float)]
         cum = [0.0]              # path length at each point sent
+        cum_t = [0.0]            # travel time at the jogs' feeds to each point sent, s
+        a_min = float(np.min(self.motion.accel_mm_s2))
+
+        def queue_short(done: float) -> bool:
+            if ahead_mm is not None:
+                return cum[-1] - done < ahead_mm
+            t_done = float(np.interp(done, cum, cum_t))
+            v_end = feeds_sent[-1] / 60.0 if feeds_sent else 0.0
+            return cum_t[-1] - t_done < ahead_s + v_end / (2.0 * a_min)
+
+        feeds_sent: list[float] = []
         source = iter(batches)
         exhausted = False
         k_on = 0                 # the segment the stage was last seen on
@@ -780,7 +830,7 @@ class GrblStage(Stage):
         while True:
             t_loop = time.monotonic()
             done = along(self._pos)[0]
-            while cum[-1] - done < ahead_mm and not (exhausted and not pending):
+            while queue_short(done) and not (exhausted and not pending):
                 if not pending:
                     try:
                         points, feed = next(source)
@@ -795,8 +845,13 @@ class GrblStage(Stage):
                     raise ValueError(f"a streamed segment's feed must be a positive number of mm/min, got {f!r}")
                 pts.append(np.asarray(p, float))
                 cum.append(cum[-1] + float(np.linalg.norm(pts[-1] - pts[-2])))
+                cum_t.append(cum_t[-1] + (cum[-1] - cum[-2]) / (f / 60.0))
+                feeds_sent.append(float(f))
                 last_cmd = jog(pts[-1], f)
-                self._command(last_cmd)
+                if reply_wait_s is None:
+                    self._command(last_cmd)
+                else:
+                    self._command(last_cmd, retries=max(self.retries, math.ceil(self.timeout_s / reply_wait_s) - 1))
             end = pts[-1]
             if progress is None:
                 progress = self._progress(end, what, expected_s)

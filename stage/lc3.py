@@ -40,10 +40,15 @@ class Lc3LoadCells(LoadCells):
     timeout_s : budget for one command, all its retries and resynchronisations, s.
     gains : per-channel gains applied to every reading (from ``palpation calibrate loadcells``).
     range_n : full scale of each channel, N: raw readings at +/- range_n are saturated.
-    retries : how many times a command whose reply was lost or garbled is asked again.
+    retries : how many times a command whose reply was garbled is asked again.
+    reply_wait_s : how long one reply is waited for before it counts as lost, s: the LC3
+        answers within a few ms, so a lost reply costs this, not the whole timeout (while
+        sliding, a quarter of a second without readings is a ramp lost). A lost reply is
+        asked again with twice the wait each time, as often as fits in ``timeout_s``.
     """
 
-    def __init__(self, port, baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0), range_n=20.0, retries=3):
+    def __init__(self, port, baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0), range_n=20.0, retries=3,
+                 reply_wait_s=0.05):
         self.port, self.baudrate, self.timeout_s = port, int(baudrate), float(timeout_s)
         self.gains = np.asarray(gains, float)
         if self.gains.shape != (3,) or not np.all(np.isfinite(self.gains)) or np.any(self.gains == 0):
@@ -52,6 +57,9 @@ class Lc3LoadCells(LoadCells):
             raise ValueError(f"range_n must be a positive full scale in N, got {range_n}")
         self.range_n = float(range_n)
         self.retries = int(retries)
+        self.reply_wait_s = float(reply_wait_s)
+        if not (math.isfinite(self.reply_wait_s) and self.reply_wait_s > 0):
+            raise ValueError(f"reply_wait_s must be a positive time in s, got {reply_wait_s}")
         self.firmware = None
         self.stats: Counter = Counter()      # recoveries
         self.traffic: Counter = Counter()    # every exchange: commands sent, replies
@@ -75,9 +83,14 @@ class Lc3LoadCells(LoadCells):
         if self._io is None:
             raise LoadCellError("load cells are not connected (call connect() or use 'with loadcells:')")
         deadline = time.monotonic() + self.timeout_s
-        per_try = self.timeout_s / (self.retries + 1)
-        last = None
-        for attempt in range(self.retries + 1):
+        per_try = min(self.reply_wait_s, self.timeout_s / (self.retries + 1))
+        last = line = None
+        garbled = 0
+        attempt = 0
+        while garbled <= self.retries and time.monotonic() < deadline:
+            attempt += 1
+            if attempt > 1 and line is None:
+                per_try *= 2.0    # lost: a slow device (a loaded host) gets a longer wait each time
             if self._dirty and not self._resync(deadline, per_try):
                 break
             self._io.write(cmd.encode("ascii") + b"\n")
@@ -93,7 +106,7 @@ class Lc3LoadCells(LoadCells):
                 line = self._io.readline(until)
             if line is None:
                 self.stats["lost"] += 1
-                log.warning("no reply from LC3 to %r (attempt %d)", cmd, attempt + 1)
+                log.warning("no reply from LC3 to %r (attempt %d)", cmd, attempt)
                 self._dirty = True
                 continue
             if line.startswith("ERR"):
@@ -102,13 +115,14 @@ class Lc3LoadCells(LoadCells):
                 return parse(line)
             except _Garbled as exc:
                 last = f"{exc} (raw {line!r})"
+                garbled += 1
                 self.stats["garbled"] += 1
                 log.warning("garbled reply from LC3 to %r: %s", cmd, last)
                 self._dirty = True
         if last is None:
             raise LoadCellError(f"no reply from LC3 on {self.port!r} to {cmd!r} within {self.timeout_s:g} s "
                                 "(check [loadcells] port and baudrate)")
-        raise LoadCellError(f"no valid reply from LC3 to {cmd!r} in {self.retries + 1} attempts; last: {last}")
+        raise LoadCellError(f"no valid reply from LC3 to {cmd!r} in {attempt} attempts; last: {last}")
 
     def _resync(self, deadline, per_try) -> bool:
         """``ID`` until its ``LC3 ...`` answer comes; every line before it is a late reply."""

@@ -507,6 +507,21 @@ class FakeGrbl(_FakeDevice):
             return "error:15"   # a jog beyond travel is refused, not an alarm
         return self._plan(target, vals["F"], "Jog")
 
+    def velocity_mm_s(self) -> np.ndarray:
+        """The stage's velocity now (3,), mm/s of the fake's own time (``speed_scale``
+        times the programmed feed): what a bench that simulates the sample's friction on
+        the probe needs."""
+        if self._hold or not self._motion or self.state == "Alarm":
+            return np.zeros(3)
+        target, rate = self._motion[0]
+        d = target - self.pos
+        dist = float(np.linalg.norm(d))
+        if dist == 0:
+            return np.zeros(3)
+        if not self.jogging:
+            rate = rate * self.feed_override / 100.0
+        return d / dist * rate / 60.0 * self.speed_scale
+
     def tick(self):
         now = time.monotonic()
         dt, self._last = now - self._last, now

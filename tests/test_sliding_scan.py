@@ -70,12 +70,82 @@ def test_the_dry_run_prices_the_lines_and_refuses_nothing_it_can_run(tmp_path):
     assert "line turns and accelerations included" in r.stdout
 
 
-def test_sliding_on_real_drivers_is_refused_before_anything_connects(tmp_path):
-    cfg = job(tmp_path, "\n[stage]\ndriver = \"grbl\"\nport = \"/dev/nonexistent\"\n[loadcells]\ndriver = \"lc3\"\n"
-                        "port = \"/dev/nonexistent\"\n")
-    err = one_line_error(cli("scan", cfg, "-o", tmp_path / "x.h5"))
-    assert "strategy = \"sliding\" runs on the simulated rig only" in err
-    assert not (tmp_path / "x.h5").exists()
+def hardware_job(tmp_path, faults=None, speed_scale=1.0, extra=""):
+    """The sliding job through the real GRBL and LC3 drivers, on a FakeGrbl and a FakeLc3
+    whose readings are the simulated rig's physics at the fake stage's position and
+    velocity (the tip's friction along the sample's motion included): the same rig the
+    job's own config simulates. Returns (config path, the simulated config, the fakes)."""
+    from palpation.factory import build_rig
+    from stage.testing import FakeGrbl, FakeLc3
+
+    sim_cfg = job(tmp_path, extra, name="sim.toml")
+    rig = build_rig(config.load(sim_cfg))
+    grbl = FakeGrbl(speed_scale=speed_scale, faults=None if faults is None else faults(1))
+    count = [0]
+
+    def reading():
+        count[0] += 1
+        return rig.stream_readings(grbl.pos[None], grbl.velocity_mm_s()[None], key=0, first=count[0])[0]
+
+    lc3 = FakeLc3(source=reading, faults=None if faults is None else faults(2))
+    cfg = job(tmp_path, extra + f"""
+[stage]
+driver = "grbl"
+port = "{grbl.serve_pty()}"
+feed_mm_min = 1200.0
+poll_s = 0.005
+
+[loadcells]
+driver = "lc3"
+port = "{lc3.serve_pty()}"
+""", name="hw.toml")
+    return cfg, sim_cfg, grbl, lc3
+
+
+@pytest.mark.parametrize("noisy", [False, True], ids=["clean line", "garbled, dropped and late lines"])
+def test_a_sliding_scan_through_the_real_drivers(tmp_path, noisy):
+    from stage.testing import LineFaults
+    faults = (lambda k: LineFaults(garble=0.01, drop=0.005, late=0.003, late_s=0.1, seed=40 + k)) if noisy else None
+    cfg, sim_cfg, grbl, lc3 = hardware_job(tmp_path, faults)
+    out, ref = tmp_path / "hw.h5", tmp_path / "sim.h5"
+    try:
+        r = cli("scan", cfg, "-o", out, "--no-plot", timeout=600)
+    finally:
+        grbl.close()
+        lc3.close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert cli("scan", sim_cfg, "-o", ref, "--no-plot").returncode == 0
+    plan = plan_of(cfg)
+    s, t = maps.read_samples(out), maps.read_samples(ref)
+    assert s.sliding and s.done.all() and len(s.x) == len(plan) == len(t.x)
+    assert s.usable.mean() > 0.85
+    # the path was streamed as jogs, whole lines of them, and every ramp's readings were
+    # paired with positions on its own stretch of the line (within a reading's travel)
+    jogs = [ln for ln in grbl.lines if ln.startswith("$J=")]
+    assert len(jogs) > len(plan) * 8
+    stream = scanfile.read_stream(out)
+    per = plan.ramps_per_line()
+    ramp_len = plan.settings.speed_mm_s / (2 * plan.settings.modulation_hz)
+    for row in np.unique(stream["ramp"]):
+        ln = plan.lines[row // per]
+        a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
+        j = row % per
+        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len)
+    # the depth the path followed: each ramp spans the planned modulation below its surface
+    deep = stream["position"][:, 2] - stream["followed_z"]
+    s_ = plan.settings
+    assert np.percentile(deep, 99) == pytest.approx(s_.depth_mm, abs=0.05)
+    assert np.percentile(deep, 1) == pytest.approx(s_.depth_mm - s_.modulation_mm, abs=0.1)
+    # the map agrees with the simulated rig's own run of the same job: stiffness within a
+    # few per cent where both have an estimate, the ball found in both
+    both = s.usable & t.usable
+    ratio = np.median(s.stiffness[both] / t.stiffness[both])
+    assert ratio == pytest.approx(1.0, abs=0.05)
+    found = maps.load(out).inclusions
+    assert len(found) == 1 and np.hypot(*(np.array(found[0].center_mm) - (12.0, 9.0))) < 0.5
+    assert abs(found[0].diameter_mm - 8.0) < 1.0
+    if noisy:
+        assert sum(f.counts["garbled"] + f.counts["dropped"] for f in (grbl.faults, lc3.faults)) > 10
 
 
 def test_a_stage_x_along_the_normal_is_refused(tmp_path):

@@ -430,8 +430,15 @@ def test_lc3_wrong_device_and_timeout():
     with pytest.raises(LoadCellError, match="answered 'Grbl 1.1h' to 'ID'"):
         Lc3LoadCells(ScriptedSerial([(b"ID\n", b"Grbl 1.1h\n")])).connect()
     with pytest.raises(LoadCellError, match="no reply from LC3 .* to 'ID' within 0.1 s"):
-        # asked once and again ``retries`` times, no more, within the timeout
-        Lc3LoadCells(ScriptedSerial([(b"ID\n", b"")] * 4), timeout_s=0.1, retries=3).connect()
+        # asked again, with twice the wait each time, as often as fits in the timeout, no
+        # more: 25 ms (a quarter of the timeout, below reply_wait_s), then 50 ms, then the rest
+        silent = ScriptedSerial([(b"ID\n", b"")] * 8, may_stop_early=True)
+        t0 = time.monotonic()
+        try:
+            Lc3LoadCells(silent, timeout_s=0.1, retries=3).connect()
+        finally:
+            assert 0.1 <= time.monotonic() - t0 < 0.3
+            assert 2 <= 8 - len(silent.unused()) <= 4
 
 
 @pytest.mark.parametrize("kind, p", [("garble", 0.2), ("drop", 0.2), ("late", 0.05)])
