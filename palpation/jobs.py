@@ -77,13 +77,13 @@ def hms(s: float) -> str:
     return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def seconds_since(iso: str) -> float:
-    """Seconds from the ISO time ``iso`` (a file's start_time) to now; 0 when unreadable."""
-    from datetime import datetime, timezone
-    try:
-        return max(0.0, (datetime.now(timezone.utc) - datetime.fromisoformat(iso)).total_seconds())
-    except ValueError:
-        return 0.0
+def rig_clock(stage, loadcells) -> float:
+    """The rig's clock, s, which every recorded time is on: the simulated stage's and load
+    cells' time (simulated seconds: what the bench would take), or on real devices the
+    host's monotonic clock."""
+    if not hasattr(stage, "elapsed_s"):
+        return time.monotonic()
+    return float(stage.elapsed_s) + float(getattr(loadcells, "elapsed_s", 0.0))
 
 
 def is_terminal(stream) -> bool:

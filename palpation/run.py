@@ -32,7 +32,8 @@ from .errors import BadInput, RunFailed
 from .factory import (check_sensible, contact_prior, open_devices, pricing_devices, probe_psi, robot_params,
                        uses_sim)
 from .adaptive import AdaptivePlan, auto_coarse_step
-from .jobs import Progress, Received, RecordingRun, Terminate, hms, seconds_since, shell_arg, sigterm_as_exception, writing
+from .jobs import (Progress, Received, RecordingRun, Terminate, hms, rig_clock, shell_arg,
+                   sigterm_as_exception, writing)
 from .plan import GridPlan, Levels, Plan, check_limits
 from .sliding import SlidingPlan
 from .slidejob import slip_conditioning_of
@@ -563,7 +564,6 @@ def finish_map(out: Path, cfg, *, status="complete", end=True):
     return m, found
 
 
-_seconds_since = seconds_since   # a name the tests' clock replaces
 
 
 def _diagnose(s: scanfile.Samples, cfg) -> str:
@@ -648,16 +648,20 @@ class _Scan(RecordingRun):
 
     def _probe_all(self, rec, bar):
         s, cfg = self.settings, self.cfg
-        t_start = time.monotonic()
-        # row times count from the file's start_time, across resumed runs too
-        t_offset = _seconds_since(scanfile.read_meta(self.out)["start_time"])
+        # row times are the rig's clock (simulated seconds on the simulated rig), continued
+        # across resumed runs from the last row recorded: a file's times say what the bench
+        # takes, not how long the file waited between runs
+        prior = scanfile.read_samples(self.out) if rec.done().any() else None
+        t_offset = float(np.nanmax(prior.time[prior.done])) if prior is not None else 0.0
+        t_start = rig_clock(self.ex.stage, self.ex.loadcells)
         self.ex.do(Move(z=self.levels.travel, feed=s.feed_mm_min, kind="travel"))
         while (step := self.plan.next_step(self.history)) is not None:
             self.term.check()
             res = self.ex.run(self.procedure(step.x, step.y, self.ctx))
             value = float(res.stiffness) if scanfile.is_usable(res.flags | scanfile.MEASURED, res.stiffness) else math.nan
             try:
-                rec.record(step.index, time=t_offset + time.monotonic() - t_start, **res.fields())
+                rec.record(step.index, time=t_offset + rig_clock(self.ex.stage, self.ex.loadcells) - t_start,
+                           **res.fields())
             except scanfile.ScanFileMoved:   # recorded, in the file wherever it went
                 self.history[step.index] = value
                 raise

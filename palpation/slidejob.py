@@ -183,6 +183,12 @@ class SlideScan(RecordingRun):
         stop = cfg.probe.on_force_limit == "stop"
         res = slide(plan, self.stage, self.loadcells, sensor, surface_z_mm=cfg.scan.surface_z_mm, follow=follow,
                     first_line=first, on_ramp=on_ramp, check=self.term.check, stop_at_force_limit=stop)
+        if res.pairing_s is not None:
+            st, lc = res.pairing_s
+            bar.say(f"pairing: each reading with the stage position at its own time; half round trips (median) "
+                    f"{st * 1e3:.1f} ms of the stage's status queries, {lc * 1e3:.1f} ms of the load cells' "
+                    f"readings: {(st + lc) * plan.settings.speed_mm_s * 1e3:.0f} um along the line at "
+                    f"{plan.settings.speed_mm_s:g} mm/s")
         if res.stops and stop:
             self.reason = f"{res.stops[0]}; lifted"
             self.limited = True

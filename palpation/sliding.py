@@ -42,6 +42,7 @@ from maps.forcedepth import NO_RISE, fit_contact_line
 from stage.base import stage_axes_in_bds
 from stage.motion import MotionModel
 
+from .jobs import rig_clock
 from .procedure import ForceSensor
 
 #: below this conditioning of eq (21)'s plane (``estimator.contact_plane_conditioning``) a
@@ -618,7 +619,7 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
     """
     s = plan.settings
     shallow = s.depth_mm - s.modulation_mm
-    clock0 = _clock(stage, loadcells)
+    clock0 = rig_clock(stage, loadcells)
     parts, rows, stops = [], [], []
     for ln in plan.lines[first_line:]:
         a0 = ln.start_mm
@@ -666,7 +667,7 @@ def slide(plan: SlidingPlan, stage, loadcells, sensor: SlipSensor, *, surface_z_
     if not hasattr(loadcells, "sim_stream") and getattr(stage, "round_trips_s", None) \
             and getattr(loadcells, "round_trips_s", None):
         pairing = (0.5 * float(np.median(stage.round_trips_s)), 0.5 * float(np.median(loadcells.round_trips_s)))
-    return SlidingResult(plan, _estimates(rows), Stream.concatenate(parts), _clock(stage, loadcells) - clock0,
+    return SlidingResult(plan, _estimates(rows), Stream.concatenate(parts), rig_clock(stage, loadcells) - clock0,
                          stops, slip_conditioning(sensor.psi, sensor.normal, sensor.axes[0], sensor.length_mm)[plan.axis], pairing)
 
 
@@ -778,7 +779,7 @@ def _slide_simulated(line: _Line, stage, loadcells, sensor, check) -> str | None
         force = sensor.normal_force(tau, line.tau_free, ln.axis)
         over = np.nonzero(force > s.max_force_n)[0]
         cut = int(over[0]) + 1 if len(over) else m
-        now = _clock(stage, loadcells) - line.clock0
+        now = rig_clock(stage, loadcells) - line.clock0
         part = line.stream(now + (t[:cut] - j * half), pos[:cut], vel[:cut], tau[:cut], surf[:cut], j)
         # the line's speed-up (v / a, a trapezoid's extra) is spent before its first ramp
         stage.sim_slide(pos[:cut], cut * half / m + (s.speed_mm_s / accel if j == 0 else 0.0))
@@ -935,11 +936,3 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
     stage.follow_path(batches(), monitor=monitor)
     finish_ramps(math.inf, final=True)
     return stop["reason"]
-
-
-def _clock(stage, loadcells) -> float:
-    """The rig's clock, s: the simulated stage's and load cells' time; on real devices the
-    host's monotonic clock."""
-    if not hasattr(stage, "elapsed_s"):
-        return time.monotonic()
-    return float(stage.elapsed_s) + float(getattr(loadcells, "elapsed_s", 0.0))

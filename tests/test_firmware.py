@@ -227,3 +227,51 @@ def test_a_scan_on_the_firmware(tmp_path):
     k = dict(zip(zip(s.x, s.y), s.stiffness))
     assert k[(12.0, 10.0)] > 2 * k[(11.0, 9.0)]          # the ball's centre, stiffer than its edge
     assert float(rig.contact_force(path).max()) <= 2.0   # [probe] max_force_n, on the true path
+
+
+def test_a_sliding_scan_on_the_firmware(tmp_path):
+    """A sliding scan over the small ball through the product's CLI, the path streamed to
+    the firmware as jogs: every ramp finished, nearly all usable, each ramp's paired
+    positions on its own stretch of the line, the modulation kept on the firmware's true
+    path (the planner never starved into a flattened path), the force limit kept there,
+    and the stiffness the sample's."""
+    exe = find_build()
+    if exe is None:
+        pytest.skip(NO_BUILD)
+    import maps
+    from maps import scanfile
+    from palpation import config
+    from palpation.slidejob import make_sliding_plan
+    from tests.helpers import cli
+    with GrblSim(exe, record=True) as sim:
+        lc3, rig = sample_under(sim)
+        lport = lc3.serve_pty()
+        try:
+            cfg = tmp_path / "fw.toml"
+            cfg.write_text(f'[scan]\nstrategy = "sliding"\nx_mm = [8.0, 16.0]\ny_mm = [8.0, 11.0]\n[stage]\n'
+                           f'driver = "grbl"\nport = "{sim.port}"\npoll_s = 0.005\n[loadcells]\ndriver = "lc3"\n'
+                           f'port = "{lport}"\n')
+            r = cli("scan", cfg, "-o", tmp_path / "fw.h5", "--no-plot", timeout=600)
+        finally:
+            lc3.close()
+        path = sim.trajectory()
+    assert r.returncode == 0, r.stdout + r.stderr
+    plan = make_sliding_plan(config.load(cfg))
+    s = maps.read_samples(tmp_path / "fw.h5")
+    assert s.done.all() and len(s.x) == len(plan) and s.usable.mean() >= 0.9
+    stream = scanfile.read_stream(tmp_path / "fw.h5")
+    per, st = plan.ramps_per_line(), plan.settings
+    ramp_len = st.speed_mm_s / (2 * st.modulation_hz)
+    for row in np.unique(stream["ramp"]):
+        ln = plan.lines[row // per]
+        a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
+        j = row % per
+        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() <= (j + 1) * ramp_len + 1e-6)
+    # the true path indented the planned span below the surface it followed
+    deep = stream["position"][:, 2] - stream["followed_z"]
+    assert np.percentile(deep, 99) == pytest.approx(st.depth_mm, abs=0.05)
+    assert np.percentile(deep, 1) == pytest.approx(st.depth_mm - st.modulation_mm, abs=0.1)
+    assert float(rig.contact_force(path).max()) <= 2.0           # [probe] max_force_n, on the true path
+    # the stiffness is the sample's where it was taken (the ramp's h^2-weighted place)
+    truth = rig.phantom.stiffness(s.x[s.usable], s.y[s.usable])
+    assert np.median(s.stiffness[s.usable] / truth) == pytest.approx(1.0, abs=0.08)

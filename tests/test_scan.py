@@ -267,21 +267,28 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
         p.wait()
 
 
-def test_row_times_count_from_the_file_start_across_resume(tmp_path, monkeypatch):
-    from palpation import run
+def test_row_times_are_the_rigs_clock_continued_across_resume(tmp_path):
+    """Row times are simulated seconds on the simulated rig, continued from the last row
+    over a resume: the last row's time is what the dry run prices the scan at, whatever
+    the wall clock did between the runs."""
+    from palpation.run import price
     faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="a.toml")
     out = tmp_path / "t.h5"
     assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1
     first = maps.read_samples(out).done
-    # the resume an hour later: the clock it reads the file's age with, injected
-    since = run._seconds_since
-    monkeypatch.setattr(run, "_seconds_since", lambda iso: since(iso) + 3600.0)
-    assert cli("scan", small_config(tmp_path, name="b.toml"), "-o", out, "--resume", "--no-plot").returncode == 0
+    time.sleep(1.0)     # the wall clock moves on between the runs; the rig's does not
+    cfg = small_config(tmp_path, name="b.toml")
+    assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     s = maps.read_samples(out)
     assert 0 < first.sum() < len(first) and s.done.all()
-    assert np.all(s.time[first] < 600) and np.all(s.time[~first] >= 3600)     # the hour between runs shows
     t = s.time[np.argsort(s.index)]
-    assert np.all(np.diff(t) >= 0)
+    assert np.all(np.diff(t) > 0)
+    # no gap at the resume: the step across it is a point's own time, as every other
+    steps = np.diff(t)
+    assert steps.max() < 2.0 * np.median(steps)
+    # the clock is the rig's: the whole scan took what the dry run prices it at (the
+    # resume's extra travel to the first unfinished point aside)
+    assert t[-1] == pytest.approx(price(config.load(cfg)).duration_s, rel=0.05)
 
 
 def test_a_config_without_inclusions_round_trips_without_them():

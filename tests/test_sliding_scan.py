@@ -141,6 +141,7 @@ def test_a_sliding_scan_through_the_real_drivers(tmp_path, noisy):
     both = s.usable & t.usable
     ratio = np.median(s.stiffness[both] / t.stiffness[both])
     assert ratio == pytest.approx(1.0, abs=0.05)
+    assert "pairing: each reading with the stage position at its own time" in r.stderr
     found = maps.load(out).inclusions
     assert len(found) == 1 and np.hypot(*(np.array(found[0].center_mm) - (12.0, 9.0))) < 0.5
     assert abs(found[0].diameter_mm - 8.0) < 1.0

@@ -156,6 +156,75 @@ def test_grbl_guarded_move_keeps_its_lookahead_queued_and_waits_out_the_cancel()
     assert not ser.script and st.traffic["jog cancels"] == 1 and st.traffic["lines sent"] == 6 + 3   # and $$ twice, G21 G90
 
 
+def _jog(x):
+    return f"$J=G90 G21 X{x:.3f} Y0.000 Z0.000 F600\n".encode()
+
+
+def test_grbl_follow_path_streams_jogs_by_time_ahead_and_reports_every_position():
+    # segments of 0.4 mm at 600 mm/min (40 ms each), kept ahead_s = 0.1 s plus the time to
+    # stop from the last jog's feed (10 mm/s at the lowest acceleration, 100 mm/s^2: 50 ms)
+    # ahead of the last report: four before the first report, two more once it says 0.6 mm
+    script = connect_script() + [
+        (b"?", IDLE0), (b"?", IDLE0),
+        (_jog(0.4), b"ok\r\n"), (_jog(0.8), b"ok\r\n"), (_jog(1.2), b"ok\r\n"), (_jog(1.6), b"ok\r\n"),
+        (b"?", b"<Jog|MPos:0.600,0.000,0.000|FS:600,0>\r\n"),
+        (_jog(2.0), b"ok\r\n"), (_jog(2.4), b"ok\r\n"),
+        (b"?", b"<Jog|MPos:1.200,0.000,0.000|FS:600,0>\r\n"),
+        (b"?", b"<Idle|MPos:2.400,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:2.400,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st.connect()
+    pulled, seen = [], []
+
+    def batches():              # pulled lazily: the second only once the stage needs it
+        for k in (0, 1):
+            pulled.append(len(ser.script))
+            yield np.column_stack([0.4 * np.arange(3 * k + 1, 3 * k + 4), np.zeros(3), np.zeros(3)]), 600.0
+
+    res = st.follow_path(batches(), monitor=lambda t, p, unc: seen.append((t, p[0], unc)) or False, ahead_s=0.1)
+    assert not ser.script and not res.stopped
+    np.testing.assert_allclose(res.position, [2.4, 0, 0]) and np.testing.assert_allclose(res.end, [2.4, 0, 0])
+    assert pulled[1] < pulled[0]       # the second batch was asked for after the first was sent
+    t, x, unc = zip(*seen)
+    assert x == (0.6, 1.2, 2.4, 2.4) and np.all(np.diff(t) > 0) and all(0 <= u < 0.03 for u in unc)
+    np.testing.assert_allclose(res.track_position[:, 0], x) and np.testing.assert_allclose(res.track_t, t)
+
+
+def test_grbl_follow_path_stops_on_the_monitor_and_refuses_a_point_beyond_the_limits():
+    script = connect_script() + [
+        (b"?", IDLE0), (b"?", IDLE0),
+        (_jog(0.4), b"ok\r\n"), (_jog(0.8), b"ok\r\n"), (_jog(1.2), b"ok\r\n"), (_jog(1.6), b"ok\r\n"),
+        (b"?", b"<Jog|MPos:0.600,0.000,0.000|FS:600,0>\r\n"),
+        (b"\x85", b""),                       # the monitor said stop
+        (b"?", b"<Jog|MPos:0.900,0.000,0.000|FS:600,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.000,0.000,0.000|FS:0,0>\r\n"),
+        (b"?", b"<Idle|MPos:1.000,0.000,0.000|FS:0,0>\r\n"),
+    ]
+    ser = ScriptedSerial(script)
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st.connect()
+    seen = []
+    path = [(np.column_stack([0.4 * np.arange(1, 7), np.zeros(6), np.zeros(6)]), 600.0)]
+    res = st.follow_path(path, monitor=lambda t, p, unc: seen.append(p[0]) or True, ahead_s=0.1)
+    # the run-on's reports reach the monitor too, as they come (its answers no longer matter)
+    assert res.stopped and res.position[0] == pytest.approx(1.0) and seen == [0.6, 0.9]
+    assert not ser.script and st.traffic["jog cancels"] == 1
+
+
+def test_grbl_follow_path_refuses_a_point_beyond_the_soft_limits_before_sending_it():
+    # the first batch goes; the second holds a point outside: refused as it is pulled,
+    # before any of its jogs is written (the script has no room for one)
+    ser = ScriptedSerial(connect_script() + [(b"?", IDLE0), (b"?", IDLE0), (_jog(0.4), b"ok\r\n")])
+    st = GrblStage(ser, timeout_s=1.0, poll_s=0.001)
+    st.connect()
+    path = [(np.array([[0.4, 0.0, 0.0]]), 600.0), (np.array([[0.8, 0.0, 0.0], [500.0, 0.0, 0.0]]), 600.0)]
+    with pytest.raises(LimitError, match="X=500.000 mm is outside the soft limits"):
+        st.follow_path(path, monitor=lambda t, p, unc: False)
+    assert not ser.script
+
+
 def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
     st = GrblStage(ScriptedSerial([]), poll_s=0.01, prepared_s=0.06)
     st._pos = np.zeros(3)
