@@ -112,7 +112,7 @@ def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: 
         "index": ((), "<i8", None, "grid index in plan order"),
         "x": ((), "<f8", "mm", "stage X of the point"),
         "y": ((), "<f8", "mm", "stage Y of the point"),
-        "time": ((), "<f8", "s", "seconds since start_time when the point finished"),
+        "time": ((), "<f8", "s", "when the point finished, s on the rig's clock (simulated seconds on the simulated rig), continued across resumed runs: what the bench takes"),
         "tau_free": ((3,), "<f8", "N", "free-space actuator forces (mean)"),
         "tau_contact": ((3,), "<f8", "N", "actuator forces at full indentation (mean)"),
         **wrench,

@@ -6,12 +6,12 @@ counts once its checksummed journal entry is complete. A scan that is no longer 
 is drawn once."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
 import time
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +28,10 @@ class Snapshot:
     total : the points the scan will probe (an adaptive scan: at most this many).
     running : a live process is writing the file.
     status : the file's status as a user should read it.
-    rate_pt_s : points per second over the last points (NaN before two).
-    eta_s : seconds left at that rate (NaN when unknown).
-    idle_s : seconds since the last point finished (NaN when unknown).
+    rate_pt_s : points per second over the last points (NaN before two), on the rig's
+        clock, which the row times are (simulated seconds on the simulated rig).
+    eta_s : seconds left at that rate, on the same clock (NaN when unknown).
+    idle_s : wall seconds since the file was last written (NaN when unknown).
     """
 
     name: str
@@ -67,13 +68,6 @@ class Snapshot:
                 parts.append(f"no point for {hms(self.idle_s)}")
         parts.append(self.status)
         return ", ".join(parts)
-
-
-def _epoch(iso: str) -> float:
-    try:
-        return datetime.fromisoformat(iso).timestamp()
-    except (TypeError, ValueError):
-        return float("nan")
 
 
 def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
@@ -115,7 +109,10 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
             rate = (len(w) - 1) / (w[-1] - w[0])
             eta = max(total - len(idx), 0) / rate
     if len(t):
-        idle = now - (_epoch(meta["start_time"]) + t[-1])
+        # row times are the rig's clock (simulated seconds on the simulated rig), not the
+        # wall's: how long since the last point is the file's own last write
+        with contextlib.suppress(OSError):
+            idle = now - os.stat(path).st_mtime
     m = inclusions = None
     if meta["has_map"]:
         m = maps.load(path)
