@@ -827,6 +827,7 @@ class GrblStage(Stage):
         last_cmd = None
         agree, seen, last, call_s, idle_since = 0, None, None, 0.0, None
         progress = None
+        resent, resent_from = 0, 0.0     # resends of the last jog since the stage last moved on
         while True:
             t_loop = time.monotonic()
             done = along(self._pos)[0]
@@ -889,9 +890,19 @@ class GrblStage(Stage):
             s_on, off = along(self._pos)
             remaining = cum[-1] - s_on + off
             # idle short of the end of the queue: the last jogs were lost (a line garbled
-            # into another accepted one): the last one again, absolute, takes the stage there
+            # into another accepted one): the last one again, absolute, takes the stage there.
+            # Re-sent twice and still idle where it was: the controller accepts jogs but does
+            # not move (steppers disabled, a firmware fault), which no resend mends
             idle_since = (idle_since or now) if idle and remaining > self.tolerance_mm else None
+            if s_on > resent_from + self.tolerance_mm:
+                resent, resent_from = 0, s_on
             if idle_since is not None and now - idle_since > max(0.25, 25 * self.poll_s):
+                if resent >= 2:
+                    raise StageError(f"stage idle at {np.round(self._pos, 3).tolist()}, {remaining:.3f} mm short, "
+                                     f"while {what}: the controller accepted {last_cmd!r} twice more and did not move "
+                                     "(its steppers disabled or its firmware stuck); check the controller")
+                resent += 1
+                resent_from = s_on
                 self.stats["move_resent"] += 1
                 log.warning("stage idle at %s while %s: sending %r again", np.round(self._pos, 3).tolist(), what,
                             last_cmd)

@@ -253,14 +253,16 @@ class FakeGrbl(_FakeDevice):
     The feed override real-time commands (0x90 100 %, 0x91/0x92 +/-10 %, 0x93/0x94
     +/-1 %, 10-200 %) scale G0/G1 motion and never jogs, as in GRBL 1.1.
     Fault injection: ``alarm_after_moves``, ``silent_after_moves``,
-    ``disconnect_after_moves`` (on move N+1), ``garble_status`` (the next N status
+    ``disconnect_after_moves``, ``freeze_after_moves`` (on move N+1; frozen: every line is
+    answered ``ok`` and the stage stays Idle where it stopped, as the firmware's PC build
+    once did under load, its steppers dead mid-jog), ``garble_status`` (the next N status
     reports are preceded by a garbled line and one corrupt report), ``faults``
     (a LineFaults on the lines it sends).
     """
 
     def __init__(self, *, start_in_alarm=False, banner_on_wake=True, speed_scale=20.0,
                  travel_mm=((-10, 200), (-10, 200), (-50, 50)), alarm_after_moves=None,
-                 silent_after_moves=None, disconnect_after_moves=None, garble_status=0,
+                 silent_after_moves=None, disconnect_after_moves=None, freeze_after_moves=None, garble_status=0,
                  settings=None, faults: LineFaults | None = None, prepared_s=0.06, wco_every=10, ov_every=10,
                  pins=""):
         super().__init__(faults)
@@ -279,6 +281,7 @@ class FakeGrbl(_FakeDevice):
         self.travel = np.array(travel_mm, float)
         self.alarm_after_moves = alarm_after_moves
         self.silent_after_moves = silent_after_moves
+        self.freeze_after_moves = freeze_after_moves
         self.disconnect_after_moves = disconnect_after_moves
         self.garble_status = garble_status
         self.moves = 0
@@ -464,6 +467,10 @@ class FakeGrbl(_FakeDevice):
         if self.silent_after_moves is not None and n >= self.silent_after_moves:
             self.silent = True
             return ""
+        if self.freeze_after_moves is not None and n >= self.freeze_after_moves:
+            self._motion.clear()     # accepted, never run: the stage stays Idle where it is
+            self.state, self.jogging = "Idle", False
+            return "ok"
         self._motion.append((target, rate))
         self.state = state
         self.jogging = state == "Jog"

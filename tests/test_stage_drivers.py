@@ -225,6 +225,19 @@ def test_grbl_follow_path_refuses_a_point_beyond_the_soft_limits_before_sending_
     assert not ser.script
 
 
+def test_grbl_a_controller_that_accepts_jogs_and_stands_still_is_a_fault_not_a_wait():
+    """Seen on the firmware's PC build under load: its steppers stopped mid-jog, it
+    reported Idle short of the target and answered every re-sent jog ``ok`` without moving.
+    Two resends, then a fault that says so, in about a second."""
+    with FakeGrbl(speed_scale=1.0, freeze_after_moves=3) as fake:
+        with GrblStage(fake.serve_pty(), timeout_s=2.0, poll_s=0.005) as st:
+            t0 = time.monotonic()
+            with pytest.raises(StageError, match=r"idle at .* short, while jogging to \[3.0, 0.0, 0.0\]: the "
+                               r"controller accepted .* twice more and did not move"):
+                st.guarded_move(x=3.0, feed=600, monitor=lambda p: False)
+            assert time.monotonic() - t0 < 3.0 and st.stats["move_resent"] == 2
+
+
 def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
     st = GrblStage(ScriptedSerial([]), poll_s=0.01, prepared_s=0.06)
     st._pos = np.zeros(3)
