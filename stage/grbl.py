@@ -288,13 +288,18 @@ class GrblStage(Stage):
         self._ready()
         return f"Grbl {banner}"
 
-    def _ready(self):
-        """After a banner: confirm status, leave alarm, read the settings, set the modes."""
+    def _ready(self, allow_home: bool = True):
+        """After a banner: confirm status, leave alarm, read the settings, set the modes.
+        ``allow_home=False`` (a recovery mid-scan): an alarm that wants homing is a fault,
+        since the homing cycle would sweep the probe across the sample."""
         self._io.drain()
         self._awaiting = None
         if self._status(self.timeout_s) is None:
             raise StageTimeout(f"GRBL on {self.port!r} printed its banner but answers no status query '?'")
         if self.state == "Alarm":
+            if self.home_mode == "home" and not allow_home:
+                raise StageAlarm(0, "after a recovery reset the controller wants homing, which would sweep the "
+                                    "probe across the sample; lift the probe and home by hand")
             if self.home_mode == "home":
                 self._command("$H", timeout=120.0, retries=0)
                 self.left_alarm = "homed with $H"
@@ -828,6 +833,7 @@ class GrblStage(Stage):
         agree, seen, last, call_s, idle_since = 0, None, None, 0.0, None
         progress = None
         resent, resent_from = 0, 0.0     # resends of the last jog since the stage last moved on
+        reset_done = False
         while True:
             t_loop = time.monotonic()
             done = along(self._pos)[0]
@@ -897,10 +903,20 @@ class GrblStage(Stage):
             if s_on > resent_from + self.tolerance_mm:
                 resent, resent_from = 0, s_on
             if idle_since is not None and now - idle_since > max(0.25, 25 * self.poll_s):
+                if resent >= 2 and not reset_done:
+                    # a soft reset while idle keeps the position and clears whatever state
+                    # the controller is stuck in; then the rest of the path again
+                    reset_done = True
+                    self._recover_by_reset(what)
+                    for i in range(k_on + 1, len(pts)):
+                        self._command(jog(pts[i], feeds_sent[i - 1]))
+                    resent, resent_from, idle_since = 0, s_on, None
+                    continue
                 if resent >= 2:
                     raise StageError(f"stage idle at {np.round(self._pos, 3).tolist()}, {remaining:.3f} mm short, "
-                                     f"while {what}: the controller accepted {last_cmd!r} twice more and did not move "
-                                     "(its steppers disabled or its firmware stuck); check the controller")
+                                     f"while {what}: the controller accepted {last_cmd!r} twice more, and again "
+                                     "after a soft reset, and did not move (its steppers disabled or its firmware "
+                                     "stuck); check the controller")
                 resent += 1
                 resent_from = s_on
                 self.stats["move_resent"] += 1
@@ -911,6 +927,41 @@ class GrblStage(Stage):
             if not idle:
                 progress.update(self._pos, self.state, self.feed_override, now, remaining=remaining)
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
+
+    def _recover_by_reset(self, what: str):
+        """The controller stands idle short of its target and ignores the jogs sent again:
+        a soft reset (0x18) while idle keeps the position and clears its state (planner,
+        segments); then the same initialisation as after connecting (never a homing
+        cycle: the probe may be over the sample), and the feed override restored, since
+        GRBL resets it to 100 % with the system."""
+        ov = self.feed_override
+        self.stats["reset_recovery"] += 1
+        log.warning("stage stuck idle at %s while %s: soft reset to recover", np.round(self._pos, 3).tolist(), what)
+        self._io.write(b"\x18")
+        if self._wait_banner() is None:
+            raise StageTimeout(f"GRBL printed no banner within {self.timeout_s:g} s after a recovery reset")
+        self._ready(allow_home=False)
+        if ov != 100:
+            self._restore_override(ov)
+
+    def _restore_override(self, percent: int):
+        """Bring the feed override back to ``percent`` with the real-time commands (0x90,
+        then +/-10 and +/-1 steps, one at a time: the firmware keeps a flag per command,
+        not a count), and wait for a report that shows it."""
+        steps = [b"\x90"] + [b"\x91" if percent > 100 else b"\x92"] * (abs(percent - 100) // 10) \
+            + [b"\x93" if percent > 100 else b"\x94"] * (abs(percent - 100) % 10)
+        for b in steps:
+            self._io.write(b)
+            self.traffic["override commands"] += 1
+            time.sleep(0.02)
+        self._override = (0, 0, 0)     # unknown until a report carries Ov: (intermittent)
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            self._status(self.timeout_s)
+            if self.feed_override == percent:
+                return
+            time.sleep(self.poll_s)
+        log.warning("the feed override was not seen back at %d %% after the recovery reset", percent)
 
     def _wait_still(self, cmd, gen, monitor=None):
         """After a jog cancel: two reports in a row Idle at the same place. The cancel runs

@@ -255,14 +255,16 @@ class FakeGrbl(_FakeDevice):
     Fault injection: ``alarm_after_moves``, ``silent_after_moves``,
     ``disconnect_after_moves``, ``freeze_after_moves`` (on move N+1; frozen: every line is
     answered ``ok`` and the stage stays Idle where it stopped, as the firmware's PC build
-    once did under load, its steppers dead mid-jog), ``garble_status`` (the next N status
+    did at 50 % feed override, its steppers dead mid-jog, until a soft reset, or for good
+    with ``freeze_survives_reset``), ``garble_status`` (the next N status
     reports are preceded by a garbled line and one corrupt report), ``faults``
     (a LineFaults on the lines it sends).
     """
 
     def __init__(self, *, start_in_alarm=False, banner_on_wake=True, speed_scale=20.0,
                  travel_mm=((-10, 200), (-10, 200), (-50, 50)), alarm_after_moves=None,
-                 silent_after_moves=None, disconnect_after_moves=None, freeze_after_moves=None, garble_status=0,
+                 silent_after_moves=None, disconnect_after_moves=None, freeze_after_moves=None,
+                 freeze_survives_reset=False, garble_status=0,
                  settings=None, faults: LineFaults | None = None, prepared_s=0.06, wco_every=10, ov_every=10,
                  pins=""):
         super().__init__(faults)
@@ -282,6 +284,8 @@ class FakeGrbl(_FakeDevice):
         self.alarm_after_moves = alarm_after_moves
         self.silent_after_moves = silent_after_moves
         self.freeze_after_moves = freeze_after_moves
+        self.freeze_survives_reset = freeze_survives_reset
+        self.frozen = False
         self.disconnect_after_moves = disconnect_after_moves
         self.garble_status = garble_status
         self.moves = 0
@@ -359,6 +363,9 @@ class FakeGrbl(_FakeDevice):
         self._hold = False
         self._line = bytearray()
         self._woke = True
+        self.feed_override = 100          # GRBL 1.1 resets its overrides with the system
+        if self.frozen and not self.freeze_survives_reset:
+            self.frozen, self.freeze_after_moves = False, None
         if moving:   # reset in motion loses position (GRBL: ALARM:3); after a hold it does not
             self._out("ALARM:3\r\n", "alarm")
             self.state = "Alarm"
@@ -467,7 +474,8 @@ class FakeGrbl(_FakeDevice):
         if self.silent_after_moves is not None and n >= self.silent_after_moves:
             self.silent = True
             return ""
-        if self.freeze_after_moves is not None and n >= self.freeze_after_moves:
+        if self.frozen or (self.freeze_after_moves is not None and n >= self.freeze_after_moves):
+            self.frozen = True
             self._motion.clear()     # accepted, never run: the stage stays Idle where it is
             self.state, self.jogging = "Idle", False
             return "ok"

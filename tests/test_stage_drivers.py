@@ -225,17 +225,31 @@ def test_grbl_follow_path_refuses_a_point_beyond_the_soft_limits_before_sending_
     assert not ser.script
 
 
-def test_grbl_a_controller_that_accepts_jogs_and_stands_still_is_a_fault_not_a_wait():
-    """Seen on the firmware's PC build under load: its steppers stopped mid-jog, it
-    reported Idle short of the target and answered every re-sent jog ``ok`` without moving.
-    Two resends, then a fault that says so, in about a second."""
+def test_grbl_a_controller_stuck_idle_is_reset_and_the_path_goes_on_at_its_override():
+    """Seen on the firmware's PC build at 50 % feed override: its steppers stopped mid-jog,
+    it reported Idle short of the target and answered every re-sent jog ``ok`` without
+    moving. Two resends, then a soft reset (idle: the position kept), the rest of the path
+    again, and the feed override, which the reset puts back to 100 %, restored."""
     with FakeGrbl(speed_scale=1.0, freeze_after_moves=3) as fake:
+        with GrblStage(fake.serve_pty(), timeout_s=2.0, poll_s=0.005) as st:
+            for b in b"\x92" * 5:              # 50 %, as a person at the machine sets it
+                fake.feed(bytes([b]))
+            st.move_to(x=0.5, feed=600)
+            res = st.guarded_move(x=3.0, feed=600, monitor=lambda p: False)
+            assert not res.stopped and res.position[0] == pytest.approx(3.0, abs=0.01)
+            assert st.stats["move_resent"] == 2 and st.stats["reset_recovery"] == 1
+            assert fake.feed_override == 50 and st.feed_override == 50
+            assert fake.rx.count(b"\x18") == 1
+
+
+def test_grbl_a_controller_that_stands_still_after_a_reset_too_is_a_fault_not_a_wait():
+    with FakeGrbl(speed_scale=1.0, freeze_after_moves=3, freeze_survives_reset=True) as fake:
         with GrblStage(fake.serve_pty(), timeout_s=2.0, poll_s=0.005) as st:
             t0 = time.monotonic()
             with pytest.raises(StageError, match=r"idle at .* short, while jogging to \[3.0, 0.0, 0.0\]: the "
-                               r"controller accepted .* twice more and did not move"):
+                               r"controller accepted .* twice more, and again after a soft reset, and did not move"):
                 st.guarded_move(x=3.0, feed=600, monitor=lambda p: False)
-            assert time.monotonic() - t0 < 3.0 and st.stats["move_resent"] == 2
+            assert time.monotonic() - t0 < 5.0 and st.stats["move_resent"] == 4
 
 
 def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
