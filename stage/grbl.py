@@ -633,7 +633,7 @@ class GrblStage(Stage):
         """Send a move line and wait until it has arrived; a move that leaves the stage idle
         elsewhere (never executed) is sent once more."""
         gen = self._stops
-        for attempt in range(2):
+        for attempt in range(3):
             self._command(cmd)
             if self._wait_arrival(target, cmd, gen, self.motion.move_time(start, target, feed)):
                 return
@@ -641,8 +641,10 @@ class GrblStage(Stage):
                 self.stats["move_resent"] += 1
                 log.warning("stage idle at %s, not at the target of %r: sending it again",
                             np.round(self._pos, 3).tolist(), cmd)
-        raise StageError(f"stage not at target after {cmd!r}: state {self.state}, at "
-                         f"{np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
+            elif attempt == 1:   # accepted twice and never run: the controller is stuck (see _jog_path)
+                self._recover_by_reset(f"after {cmd!r}")
+        raise StageError(f"stage not at target after {cmd!r}, sent again and again after a soft reset: state "
+                         f"{self.state}, at {np.round(self._pos, 3).tolist()}, target {np.round(target, 3).tolist()}")
 
     def _wait_arrival(self, target, cmd, gen, expected_s: float) -> bool:
         """Poll until two reports in a row say Idle at ``target`` (True); False when the

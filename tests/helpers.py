@@ -122,3 +122,24 @@ def one_line_error(r, code=2):
     assert len(lines) == 1 and lines[0].startswith("palpation: error: "), r.stderr
     assert "Traceback" not in r.stderr
     return lines[0]
+
+
+def assert_streamed_ramps(plan, stream):
+    """A streamed sliding scan's readings (``scanfile.read_stream``) against its plan: each
+    ramp's paired positions lie on its own stretch of its line (from 50 um before it: a
+    ramp's first reading), and the path indented the planned span below the surface it
+    followed (the deepest readings at depth_mm, the shallowest at depth_mm -
+    modulation_mm): the planner never starved into a flattened path."""
+    import numpy as np
+    import pytest
+
+    per, st = plan.ramps_per_line(), plan.settings
+    ramp_len = st.speed_mm_s / (2 * st.modulation_hz)
+    for row in np.unique(stream["ramp"]):
+        ln = plan.lines[row // per]
+        a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
+        j = row % per
+        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len), row
+    deep = stream["position"][:, 2] - stream["followed_z"]
+    assert np.percentile(deep, 99) == pytest.approx(st.depth_mm, abs=0.05)
+    assert np.percentile(deep, 1) == pytest.approx(st.depth_mm - st.modulation_mm, abs=0.1)

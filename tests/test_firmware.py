@@ -200,26 +200,33 @@ def test_the_driver_on_the_peer_moves_stops_where_it_said_and_recovers_from_a_st
         assert st.state == "Idle"
 
 
-def test_a_scan_on_the_firmware(tmp_path):
-    """A small scan (3 x 3 points over the small ball) through the product's CLI, on the
-    firmware with the sample under it: every point usable, the force limit kept on the
-    firmware's true path."""
+def _scan_on_firmware(tmp_path, scan: str, stage: str = ""):
+    """``palpation scan`` through the CLI on the firmware, the sample under it: the
+    ``[scan]`` keys ``scan``, the ``[stage]`` keys ``stage`` besides the port. Returns (the
+    command's result, the config path, the sample's SimRig, the firmware's true path)."""
     exe = find_build()
     if exe is None:
         pytest.skip(NO_BUILD)
-    import maps
     from tests.helpers import cli
     with GrblSim(exe, record=True) as sim:
         lc3, rig = sample_under(sim)
         lport = lc3.serve_pty()
         try:
             cfg = tmp_path / "fw.toml"
-            cfg.write_text(f'[scan]\nx_mm = [11.0, 13.0]\ny_mm = [9.0, 11.0]\n[stage]\ndriver = "grbl"\n'
-                           f'port = "{sim.port}"\n[loadcells]\ndriver = "lc3"\nport = "{lport}"\n')
+            cfg.write_text(f'[scan]\n{scan}[stage]\ndriver = "grbl"\nport = "{sim.port}"\n{stage}'
+                           f'[loadcells]\ndriver = "lc3"\nport = "{lport}"\n')
             r = cli("scan", cfg, "-o", tmp_path / "fw.h5", "--no-plot", timeout=600)
         finally:
             lc3.close()
-        path = sim.trajectory()
+        return r, cfg, rig, sim.trajectory()
+
+
+def test_a_scan_on_the_firmware(tmp_path):
+    """A small scan (3 x 3 points over the small ball) through the product's CLI, on the
+    firmware with the sample under it: every point usable, the force limit kept on the
+    firmware's true path."""
+    import maps
+    r, cfg, rig, path = _scan_on_firmware(tmp_path, "x_mm = [11.0, 13.0]\ny_mm = [9.0, 11.0]\n")
     assert r.returncode == 0, r.stderr
     assert "stage: serial traffic" in r.stdout and "jog cancels" in r.stdout
     s = maps.read_samples(tmp_path / "fw.h5")
@@ -235,42 +242,19 @@ def test_a_sliding_scan_on_the_firmware(tmp_path):
     positions on its own stretch of the line, the modulation kept on the firmware's true
     path (the planner never starved into a flattened path), the force limit kept there,
     and the stiffness the sample's."""
-    exe = find_build()
-    if exe is None:
-        pytest.skip(NO_BUILD)
     import maps
     from maps import scanfile
     from palpation import config
     from palpation.slidejob import make_sliding_plan
-    from tests.helpers import cli
-    with GrblSim(exe, record=True) as sim:
-        lc3, rig = sample_under(sim)
-        lport = lc3.serve_pty()
-        try:
-            cfg = tmp_path / "fw.toml"
-            cfg.write_text(f'[scan]\nstrategy = "sliding"\nx_mm = [8.0, 16.0]\ny_mm = [8.0, 11.0]\n[stage]\n'
-                           f'driver = "grbl"\nport = "{sim.port}"\npoll_s = 0.005\n[loadcells]\ndriver = "lc3"\n'
-                           f'port = "{lport}"\n')
-            r = cli("scan", cfg, "-o", tmp_path / "fw.h5", "--no-plot", timeout=600)
-        finally:
-            lc3.close()
-        path = sim.trajectory()
+    from tests.helpers import assert_streamed_ramps
+    r, cfg, rig, path = _scan_on_firmware(tmp_path, 'strategy = "sliding"\nx_mm = [8.0, 16.0]\ny_mm = [8.0, 11.0]\n',
+                                          stage="poll_s = 0.005\n")
     assert r.returncode == 0, r.stdout + r.stderr
     plan = make_sliding_plan(config.load(cfg))
     s = maps.read_samples(tmp_path / "fw.h5")
     assert s.done.all() and len(s.x) == len(plan) and s.usable.mean() >= 0.9
-    stream = scanfile.read_stream(tmp_path / "fw.h5")
-    per, st = plan.ramps_per_line(), plan.settings
-    ramp_len = st.speed_mm_s / (2 * st.modulation_hz)
-    for row in np.unique(stream["ramp"]):
-        ln = plan.lines[row // per]
-        a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
-        j = row % per
-        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() <= (j + 1) * ramp_len + 1e-6)
     # the true path indented the planned span below the surface it followed
-    deep = stream["position"][:, 2] - stream["followed_z"]
-    assert np.percentile(deep, 99) == pytest.approx(st.depth_mm, abs=0.05)
-    assert np.percentile(deep, 1) == pytest.approx(st.depth_mm - st.modulation_mm, abs=0.1)
+    assert_streamed_ramps(plan, scanfile.read_stream(tmp_path / "fw.h5"))
     assert float(rig.contact_force(path).max()) <= 2.0           # [probe] max_force_n, on the true path
     # the stiffness is the sample's where it was taken (the ramp's h^2-weighted place)
     truth = rig.phantom.stiffness(s.x[s.usable], s.y[s.usable])

@@ -11,7 +11,7 @@ import maps
 from maps import scanfile
 from palpation import config
 from palpation.slidejob import make_sliding_plan
-from tests.helpers import cli, one_line_error, popen, small_config
+from tests.helpers import assert_streamed_ramps, cli, one_line_error, popen, small_config
 from tests.test_scan import _kill_when, _wait_rows, measured
 
 SLIDING = "\n[scan]\nstrategy = \"sliding\"\n"
@@ -119,23 +119,12 @@ def test_a_sliding_scan_through_the_real_drivers(tmp_path, noisy):
     s, t = maps.read_samples(out), maps.read_samples(ref)
     assert s.sliding and s.done.all() and len(s.x) == len(plan) == len(t.x)
     assert s.usable.mean() > 0.85
-    # the path was streamed as jogs, whole lines of them, and every ramp's readings were
-    # paired with positions on its own stretch of the line (within a reading's travel)
+    # the path was streamed as jogs, eight or more a ramp
     jogs = [ln for ln in grbl.lines if ln.startswith("$J=")]
     assert len(jogs) > len(plan) * 8
-    stream = scanfile.read_stream(out)
-    per = plan.ramps_per_line()
-    ramp_len = plan.settings.speed_mm_s / (2 * plan.settings.modulation_hz)
-    for row in np.unique(stream["ramp"]):
-        ln = plan.lines[row // per]
-        a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
-        j = row % per
-        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len)
-    # the depth the path followed: each ramp spans the planned modulation below its surface
-    deep = stream["position"][:, 2] - stream["followed_z"]
-    s_ = plan.settings
-    assert np.percentile(deep, 99) == pytest.approx(s_.depth_mm, abs=0.05)
-    assert np.percentile(deep, 1) == pytest.approx(s_.depth_mm - s_.modulation_mm, abs=0.1)
+    # every ramp's readings were paired with positions on its own stretch of the line, and
+    # the path followed the planned modulation below the surface it predicted
+    assert_streamed_ramps(plan, scanfile.read_stream(out))
     # the map agrees with the simulated rig's own run of the same job: stiffness within a
     # few per cent where both have an estimate, the ball found in both
     both = s.usable & t.usable

@@ -242,6 +242,15 @@ def test_grbl_a_controller_stuck_idle_is_reset_and_the_path_goes_on_at_its_overr
             assert fake.rx.count(b"\x18") == 1
 
 
+def test_grbl_a_g1_move_the_stuck_controller_ignores_is_sent_again_after_a_reset():
+    # seen too on the firmware at 50 %: 'G1 Z8.034 F600' accepted twice, Idle, not moved
+    with FakeGrbl(speed_scale=1.0, freeze_after_moves=1) as fake:
+        with GrblStage(fake.serve_pty(), timeout_s=2.0, poll_s=0.005) as st:
+            st.move_to(x=0.5, feed=600)
+            np.testing.assert_allclose(st.move_to(x=1.0, z=-0.5, feed=600), [1.0, 0.0, -0.5], atol=1e-3)
+            assert st.stats["move_resent"] == 1 and st.stats["reset_recovery"] == 1
+
+
 def test_grbl_a_controller_that_stands_still_after_a_reset_too_is_a_fault_not_a_wait():
     with FakeGrbl(speed_scale=1.0, freeze_after_moves=3, freeze_survives_reset=True) as fake:
         with GrblStage(fake.serve_pty(), timeout_s=2.0, poll_s=0.005) as st:
