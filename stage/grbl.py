@@ -931,11 +931,14 @@ class GrblStage(Stage):
             time.sleep(max(0.0, self.poll_s - (time.monotonic() - t_loop)))
 
     def _recover_by_reset(self, what: str):
-        """The controller stands idle short of its target and ignores the jogs sent again:
-        a soft reset (0x18) while idle keeps the position and clears its state (planner,
-        segments); then the same initialisation as after connecting (never a homing
-        cycle: the probe may be over the sample), and the feed override restored, since
-        GRBL resets it to 100 % with the system."""
+        """The controller stands idle short of its target and ignores the motion sent
+        again. GRBL 1.1 is known to do this after a jog cancel (gnea/grbl issues 195 and
+        837: Idle, status reports as usual, every line answered ``ok``, no motor driven
+        until a soft reset), and its PC build did it here at 50 % feed override. A soft
+        reset (0x18) while idle keeps the position and clears the planner and the segment
+        buffer; then the same initialisation as after connecting (never a homing cycle:
+        the probe may be over the sample), and the feed override restored, since GRBL
+        resets it to 100 % with the system."""
         ov = self.feed_override
         self.stats["reset_recovery"] += 1
         log.warning("stage stuck idle at %s while %s: soft reset to recover", np.round(self._pos, 3).tolist(), what)
