@@ -225,3 +225,22 @@ def test_surface_tilt_and_bow():
     rig = make_rig()
     rig.phantom = ph
     assert rig.surface_z_at(L / 2, W / 2) == pytest.approx(10.0 - 0.2)
+
+
+def test_the_simulated_stage_follows_a_path_as_the_real_driver_does():
+    st = SimStage(poll_s=0.01)
+    st.connect()
+    seen = []
+    path = [(np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]), 600.0), (np.array([[1.0, 1.0, 0.5]]), 300.0)]
+    res = st.follow_path(path, monitor=lambda t, p, unc: seen.append((t, *p)) or False)
+    t = np.array([s[0] for s in seen])
+    # a report every poll_s of travel at each segment's feed, on the simulated clock
+    assert not res.stopped and np.allclose(res.position, [1.0, 1.0, 0.5]) and np.allclose(res.end, [1.0, 1.0, 0.5])
+    assert len(seen) == 10 + 10 + 10 and np.allclose(np.diff(t), 0.01) and t[-1] == pytest.approx(0.3)
+    assert st.elapsed_s == pytest.approx(0.3) and st.path_mm == pytest.approx(2.5)
+    np.testing.assert_allclose(res.track_position, np.array(seen)[:, 1:])
+    # stopped: the deceleration along the segment under way, v^2 / 2a (10 mm/s, 200 mm/s^2)
+    st2 = SimStage(poll_s=0.01)
+    st2.connect()
+    res = st2.follow_path([(np.array([[5.0, 0.0, 0.0]]), 600.0)], monitor=lambda t, p, unc: p[0] >= 1.0)
+    assert res.stopped and res.position[0] == pytest.approx(1.0 + 10.0 ** 2 / (2 * min(st2.motion.accel_mm_s2)))

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from ..base import DEFAULT_LIMITS, GuardedMoveResult, Limits, LoadCells, Stage
+from ..base import DEFAULT_LIMITS, GuardedMoveResult, Limits, LoadCells, PathResult, Stage
 from ..errors import LoadCellError, StageAlarm, StageDisconnected, StageTimeout
 from ..motion import MotionModel
 
@@ -167,6 +167,42 @@ class SimStage(Stage):
         self.path_mm -= float(np.linalg.norm(end - start))
         return GuardedMoveResult(end.copy(), stopped)
 
+    def follow_path(self, batches, *, monitor, ahead_s: float = 0.25) -> PathResult:
+        """As ``GrblStage.follow_path``: the path's straight segments run at their feeds on
+        the simulated clock, a position report every ``poll_s`` to ``monitor(t_s,
+        position, 0.0)`` (the simulated line times it exactly); True stops the path after
+        the deceleration v^2 / 2a along the segment under way. ``ahead_s`` is the real
+        driver's queue, which the simulation has no need of. The rig sees each position
+        at rest (no tip friction: the sliding engine simulates that itself, with
+        ``sim_slide`` and ``SimLoadCells.sim_stream``)."""
+        self._require()
+        track_t, track_p = [], []
+        here = self._pos.copy()
+        end = here
+        stopped = False
+        for points, feed in batches:
+            points = np.asarray(points, float).reshape(-1, 3)
+            feeds = np.broadcast_to(np.asarray(feed, float), (len(points),))
+            for p, f in zip(points, feeds):
+                self.limits.check(*p)
+                end = p
+                d = float(np.linalg.norm(p - here))
+                v = float(f) / 60.0
+                n = max(1, math.ceil(d / max(v * self.poll_s, 1e-9)))
+                for i in range(1, n + 1):
+                    q = here + (p - here) * (i / n)
+                    self._sleep(d / n / v if v > 0 else 0.0)
+                    self._arrive(q)
+                    track_t.append(self.elapsed_s)
+                    track_p.append(q.copy())
+                    if monitor(self.elapsed_s, q.copy(), 0.0):
+                        u = (p - here) / d if d > 0 else np.zeros(3)
+                        a = float(np.min(self.motion.accel_mm_s2))
+                        self._arrive(q + u * min(v * v / (2 * a), float(np.linalg.norm(p - q))))
+                        return PathResult(self._pos.copy(), True, np.array(track_t), np.array(track_p), end)
+                here = p
+        return PathResult(self._pos.copy(), stopped, np.array(track_t), np.array(track_p).reshape(-1, 3), end)
+
     def sim_slide(self, positions, duration_s: float) -> None:
         """Simulation only: the stage has followed ``positions`` (m, 3) mm, a streamed
         path, over ``duration_s``; it stands at the last (the sliding engine's motion,
@@ -207,8 +243,8 @@ class SimLoadCells(LoadCells):
     """Simulated LC3 load cells reading the SimRig.
 
     Parameters (shared with Lc3LoadCells): port, baudrate, timeout_s, gains, range_n
-    (full scale; None: the simulated chain's, from the rig's LoadCellModel), retries
-    (ignored).
+    (full scale; None: the simulated chain's, from the rig's LoadCellModel), retries and
+    reply_wait_s (ignored: the simulated line loses nothing).
 
     Simulation only
     ---------------
@@ -219,7 +255,7 @@ class SimLoadCells(LoadCells):
     """
 
     def __init__(self, port="sim", baudrate=115200, *, timeout_s=1.0, gains=(1.0, 1.0, 1.0), range_n=None, retries=3,
-                 sim_rig=None, sim_sample_rate_hz=200.0, sim_time_scale=0.0, sim_fail_after_reads=None):
+                 reply_wait_s=0.05, sim_rig=None, sim_sample_rate_hz=200.0, sim_time_scale=0.0, sim_fail_after_reads=None):
         if sim_rig is None:
             raise ValueError("SimLoadCells needs sim_rig")
         self.port, self.baudrate, self.timeout_s = port, baudrate, timeout_s
