@@ -81,6 +81,18 @@ SETTING_NAMES = {100: "X steps/mm", 101: "Y steps/mm", 102: "Z steps/mm",
                  20: "soft limits", 21: "hard limits", 22: "homing cycle"}
 
 
+#: error codes that say a line was garbled on its way to the controller (interface.md):
+#: a bad command letter or number format, which no line this driver sends has; and 9
+#: (G-code lock) only for a jog line, which GRBL takes for G-code when its '$' is lost
+#: and rejects while it jogs. Everything else (an unsupported command, a limit) is the
+#: controller's own answer
+_GARBLED_LINE_ERRORS = {1, 2}
+
+
+def _misread(code: int, line: str) -> bool:
+    return code in _GARBLED_LINE_ERRORS or (code == 9 and line.startswith("$J="))
+
+
 def _exclusive(method):
     """A public operation: it holds the stage's operation lock while it runs, so that a
     stop() from another thread knows not to read the port under it."""
@@ -453,12 +465,26 @@ class GrblStage(Stage):
         per_try = total / (retries + 1)
         gen = self._stops
         self._take_late_replies()
+        misread = False
         for attempt in range(retries + 1):
             self._io.write(line.encode("ascii") + b"\n")
             self.traffic["lines sent"] += 1
             self._awaiting = line
-            outcome = self._await_reply(time.monotonic() + per_try)
-            self._awaiting = None
+            try:
+                outcome = self._await_reply(time.monotonic() + per_try)
+            except GrblError as exc:
+                # an error that says the line arrived other than it was sent (a byte lost
+                # on the way: '$J=...' without its '$' is G-code, locked out while jogging,
+                # error:9): every line here is idempotent, so once more; the same answer
+                # twice is the controller's own
+                if misread or not _misread(exc.code, line) or attempt >= retries:
+                    raise
+                misread = True
+                self.stats["resent_after_error"] += 1
+                log.warning("%s: the line may have arrived garbled; sending it again", exc)
+                outcome = "garbled"
+            finally:
+                self._awaiting = None
             self._check_stops(gen, line)   # never re-send a line across a stop
             if outcome == "ok":
                 return

@@ -261,6 +261,29 @@ def test_grbl_a_controller_that_stands_still_after_a_reset_too_is_a_fault_not_a_
             assert time.monotonic() - t0 < 5.0 and st.stats["move_resent"] == 4
 
 
+def test_grbl_a_line_that_arrived_garbled_is_sent_once_more_and_a_real_error_is_not():
+    # seen on the firmware at 50 %: a jog answered error:9 (G-code lock), which GRBL says
+    # of a line it took for G-code while jogging: '$J=...' that lost its '$' on the way
+    jog = b"$J=G90 G21 Z8.616 F600\n"
+    ser = ScriptedSerial(connect_script() + [(jog, b"error:9\r\n"), (jog, b"ok\r\n")])
+    st = GrblStage(ser, timeout_s=1.0)
+    st.connect()
+    st._command(jog.decode().strip())
+    assert not ser.script and st.stats["resent_after_error"] == 1
+    # the same answer twice is the controller's own; and a real refusal is never re-sent
+    ser = ScriptedSerial(connect_script() + [(jog, b"error:9\r\n"), (jog, b"error:9\r\n")])
+    st = GrblStage(ser, timeout_s=1.0)
+    st.connect()
+    with pytest.raises(GrblError, match="error:9"):
+        st._command(jog.decode().strip())
+    ser = ScriptedSerial(connect_script() + [(jog, b"error:15\r\n")])
+    st = GrblStage(ser, timeout_s=1.0)
+    st.connect()
+    with pytest.raises(GrblError, match="error:15"):
+        st._command(jog.decode().strip())
+    assert not ser.script
+
+
 def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
     st = GrblStage(ScriptedSerial([]), poll_s=0.01, prepared_s=0.06)
     st._pos = np.zeros(3)
