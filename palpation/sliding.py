@@ -874,7 +874,7 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
         t_read = np.array(rt)
         paired = np.nonzero(t_read <= tt[-1])[0]          # later ones wait for the next report
         pos = np.column_stack([np.interp(t_read[paired], tt, tp[:, i]) for i in range(3)])
-        speed = np.gradient(tp, tt, axis=0) if len(np.unique(tt)) == len(tt) else np.zeros_like(tp)
+        speed = np.gradient(tp, tt, axis=0)      # the track's times increase strictly (plausible())
         a = along(pos)
         while line.done <= last and (final or (line.done + 1) * ramp_len < upto_mm):
             j = line.done
@@ -931,7 +931,8 @@ def _slide_streamed(line: _Line, stage, loadcells, sensor, check) -> str | None:
         return False
 
     start, t_started = stage.position(), time.monotonic()
-    # the path's fastest: the sliding speed with the modulation's and the surface's Z speed
+    # the path's fastest: the sliding speed with the modulation's Z speed and a surface
+    # sloping up to 1 in 10
     top_speed = math.hypot(s.speed_mm_s, s.modulation_mm * math.pi * s.modulation_hz + s.speed_mm_s * 0.1)
     stage.follow_path(batches(), monitor=monitor)
     finish_ramps(math.inf, final=True)

@@ -218,7 +218,9 @@ class LoadCells(Device):
         s (half the exchange). ``round_trips_s`` keeps the latest exchanges' durations."""
         n = int(n)
         out, when, half = np.empty((n, 3)), np.empty(n), np.empty(n)
-        trips = self.__dict__.setdefault("round_trips_s", deque(maxlen=ROUND_TRIPS_KEPT))
+        trips = getattr(self, "round_trips_s", None)
+        if trips is None:       # the drivers' base has no constructor to make it in
+            trips = self.round_trips_s = deque(maxlen=ROUND_TRIPS_KEPT)
         for i in range(n):
             t0 = time.monotonic()
             out[i] = self.read(1)[0]

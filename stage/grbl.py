@@ -39,6 +39,7 @@ The controller is the firmware, not an ideal machine, and the driver models it a
 from __future__ import annotations
 
 import functools
+import itertools
 import logging
 import math
 import re
@@ -569,7 +570,9 @@ class GrblStage(Stage):
         arrives in a burst with the next, and the burst's last report is the one used."""
         q = self._open_queries
         if first and q:
-            typical = float(np.median(self.round_trips_s)) if self.round_trips_s else self.status_wait_s
+            # the last 64 round trips are typical enough, and cheap at every poll
+            recent = list(itertools.islice(reversed(self.round_trips_s), 64))
+            typical = float(np.median(recent)) if recent else self.status_wait_s
             while q and now - q[0] > min(self.status_wait_s, 3.0 * typical):
                 q.popleft()
         q.append(now)
