@@ -60,6 +60,18 @@ def live_view(scan: Path, picture: Path):
     slow.unlink()
 
 
+def contact_fit(picture: Path):
+    """A ramp of a Hertzian sample (100 kPa under a 1 mm tip, the rig's noise), the Hertz
+    fit with its contact point free, and the slope from a 5-sigma threshold contact."""
+    from maps.contact import fit_hertz, hertz_force
+    from maps.plots import plot_contact_fit
+    rng = np.random.default_rng(23)
+    d = np.linspace(0.0, 1.2, 120)
+    f = hertz_force(d, 100.0, 0.3, tip_radius_mm=1.0) + rng.normal(0, 0.004, d.size)
+    hz = fit_hertz(d, f, tip_radius_mm=1.0, noise_n=0.004)
+    plot_contact_fit(d, f, hz, threshold_n=5 * 0.004, tip_radius_mm=1.0, path=picture)
+
+
 def main():
     OUT.mkdir(exist_ok=True)
     rng = np.random.default_rng(15)
@@ -80,6 +92,7 @@ def main():
     from palpation.report import build_report
     build_report(OUT / "demo.h5", dpi=110).savefig(OUT / "report.png", dpi=80)
     live_view(OUT / "live.h5", OUT / "live.png")
+    contact_fit(OUT / "contact_fit.png")
     for junk in ("demo.h5", "demo.png", "live.h5", "kinematics.csv", "report.pdf", "photo.png"):
         (OUT / junk).unlink(missing_ok=True)
     for p in OUT.glob("*.lock"):

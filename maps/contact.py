@@ -44,6 +44,9 @@ MAX_OUTLIER_SHARE = 0.1
 #: a fit whose chi-square exceeds its degrees of freedom by this many of its standard
 #: deviations (sqrt(2 dof)) is not explained by the model
 CHI2_SIGMA = 5.0
+#: a line explains a ramp better than Hertz when its chi-square is lower by this much
+#: (a likelihood ratio of exp(12.5), the same 5 sigmas as everywhere here)
+LAW_CHI2 = 25.0
 #: a ramp needs this many points beyond its contact point for a modulus
 MIN_IN_CONTACT = 4
 
@@ -85,19 +88,20 @@ def thin_layer_factor(chi):
     return c[0] + chi * (c[1] + chi * (c[2] + chi * (c[3] + chi * c[4])))
 
 
-def _shape(depth, contact, tip_radius_mm, thickness_mm):
-    """(d - d_c)^1.5 f(chi) beyond contact, 0 before: the force per unit amplitude A."""
+def _shape(depth, contact, tip_radius_mm, thickness_mm, power=1.5):
+    """(d - d_c)^1.5 f(chi) beyond contact, 0 before: the force per unit amplitude A
+    (``power`` 1: a flat punch's line, (d - d_c), whose amplitude is the stiffness)."""
     x = np.clip(depth - contact, 0.0, None)
-    g = x ** 1.5
-    if thickness_mm is not None and math.isfinite(thickness_mm):
+    g = x ** power
+    if power != 1 and thickness_mm is not None and math.isfinite(thickness_mm):
         g = g * thin_layer_factor(np.sqrt(tip_radius_mm * x) / thickness_mm)
     return g
 
 
-def _shape_slope(depth, contact, tip_radius_mm, thickness_mm, eps=1e-7):
+def _shape_slope(depth, contact, tip_radius_mm, thickness_mm, power=1.5, eps=1e-7):
     """d shape / d d_c, by a central difference (the thin-layer factor's makes it messy)."""
-    return (_shape(depth, contact + eps, tip_radius_mm, thickness_mm)
-            - _shape(depth, contact - eps, tip_radius_mm, thickness_mm)) / (2 * eps)
+    return (_shape(depth, contact + eps, tip_radius_mm, thickness_mm, power)
+            - _shape(depth, contact - eps, tip_radius_mm, thickness_mm, power)) / (2 * eps)
 
 
 def hertz_force(depth_mm, modulus_kpa, contact_mm, *, tip_radius_mm, poisson=0.5, offset_n=0.0,
@@ -130,9 +134,9 @@ def _amplitude(modulus_kpa, tip_radius_mm, poisson):
     return 4.0 / 3.0 * (modulus_kpa / 1000.0) / (1.0 - poisson ** 2) * math.sqrt(tip_radius_mm)
 
 
-def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n):
+def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n, power=1.5):
     """(ssr, offset, amplitude) of the linear part at a fixed contact point."""
-    g = _shape(d, contact, tip_radius_mm, thickness_mm)
+    g = _shape(d, contact, tip_radius_mm, thickness_mm, power)
     if offset_n is None:
         gm, fm = g.mean(), f.mean()
         sgg = float(np.sum((g - gm) ** 2))
@@ -150,7 +154,30 @@ def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n):
     return float(np.sum(r * r)), float(off), amp
 
 
-def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n):
+def _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power):
+    """``_solve``'s residual at every contact point of ``grid`` at once, (g,): one (g, m)
+    array, not g calls (a ramp is fitted at every point of a scan)."""
+    x = np.clip(d[None, :] - grid[:, None], 0.0, None)
+    g = x ** power
+    if power != 1 and thickness_mm is not None and math.isfinite(thickness_mm):
+        g = g * thin_layer_factor(np.sqrt(tip_radius_mm * x) / thickness_mm)
+    if offset_n is None:
+        gc = g - g.mean(axis=1, keepdims=True)
+        fc = f - f.mean()
+        sgg = np.einsum("ij,ij->i", gc, gc)
+        sgf = gc @ fc
+        amp = np.where(sgg > 0, sgf / np.where(sgg > 0, sgg, 1.0), 0.0)
+        amp = np.maximum(amp, 0.0)           # a falling ramp is no contact (as _solve)
+        r = fc[None, :] - amp[:, None] * gc
+    else:
+        fo = f - float(offset_n)
+        sgg = np.einsum("ij,ij->i", g, g)
+        amp = np.maximum(0.0, np.where(sgg > 0, (g @ fo) / np.where(sgg > 0, sgg, 1.0), 0.0))
+        r = fo[None, :] - amp[:, None] * g
+    return np.einsum("ij,ij->i", r, r)
+
+
+def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power=1.5):
     """The contact point that minimises the residual: a grid over [d0 - span, d1], then
     a bounded refinement in the best cell. Returns (contact, ssr, offset, amplitude)."""
     from scipy.optimize import minimize_scalar
@@ -158,17 +185,81 @@ def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n):
     span = float(d[-1] - d[0])
     lo = d[0] - (span if offset_n is not None else 0.0)   # before the ramp only with a known offset
     grid = np.linspace(lo, d[-1], 241)
-    ssr = np.array([_solve(d, f, c, tip_radius_mm, thickness_mm, offset_n)[0] for c in grid])
+    ssr = _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power)
     i = int(np.argmin(ssr))
     a, b = grid[max(0, i - 1)], grid[min(len(grid) - 1, i + 1)]
     if b > a:
-        res = minimize_scalar(lambda c: _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n)[0], bounds=(a, b),
+        res = minimize_scalar(lambda c: _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power)[0], bounds=(a, b),
                               method="bounded", options={"xatol": 1e-6 * max(span, 1e-3)})
         c = float(res.x) if res.fun <= ssr[i] else float(grid[i])
     else:
         c = float(grid[i])
-    s, off, amp = _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n)
+    s, off, amp = _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power)
     return c, s, off, amp
+
+
+def _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, power):
+    """The contact fit of sorted points, outliers dropped: (d, f, contact, ssr, offset,
+    amplitude, offset fitted?, dropped)."""
+    n = len(d)
+
+    def fit(d, f):
+        c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power)
+        if offset_n is None and np.sum(d < c) < 2:   # begins in contact: F0 cannot be told from d_c
+            c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, 0.0, power)
+            return c, s, off, amp, False
+        return c, s, off, amp, offset_n is None
+
+    c, s, off, amp, off_free = fit(d, f)
+    # outliers (a garbled reading, a spike): the worst point, while it is off the fit by
+    # OUTLIER_SIGMA noise sigmas, one at a time (a spike drags the first fit toward it,
+    # so its neighbours would look off too)
+    dropped = 0
+    while dropped < MAX_OUTLIER_SHARE * n:
+        r = f - off - amp * _shape(d, c, tip_radius_mm, thickness_mm, power)
+        sigma = noise_n if noise_n is not None else 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        worst = int(np.argmax(np.abs(r)))
+        if not (sigma > 0 and abs(r[worst]) > OUTLIER_SIGMA * sigma):
+            break
+        d, f = np.delete(d, worst), np.delete(f, worst)
+        dropped += 1
+        c, s, off, amp, off_free = fit(d, f)
+    return d, f, c, s, off, amp, off_free, dropped
+
+
+def _sorted_points(depth_mm, force_n):
+    d = np.asarray(depth_mm, float).ravel()
+    f = np.asarray(force_n, float).ravel()
+    if d.shape != f.shape:
+        raise ValueError(f"depth_mm and force_n must have the same length, got {d.shape} and {f.shape}")
+    keep = np.isfinite(d) & np.isfinite(f)
+    d, f = d[keep], f[keep]
+    order = np.argsort(d, kind="stable")
+    return d[order], f[order]
+
+
+@dataclass(frozen=True)
+class LineContactFit:
+    """A flat punch's contact fit of one ramp, F = F0 + k (d - d_c) beyond d_c: the
+    stiffness k (N/mm), the contact point (mm), the rms residual (N), points kept and
+    dropped; NaN where there are too few points."""
+
+    stiffness: float
+    contact_mm: float
+    rms_n: float
+    points: int
+    dropped: int
+
+
+def fit_line_contact(depth_mm, force_n, *, noise_n: float | None = None, offset_n: float | None = None) -> LineContactFit:
+    """The linear contact law with its contact point free, fitted as ``fit_hertz`` fits
+    Hertz's (same profile, same outlier rule): the other law a ramp may follow, to which
+    the Hertz fit is compared. Arguments as ``fit_hertz``'s."""
+    d, f = _sorted_points(depth_mm, force_n)
+    if len(d) < MIN_IN_CONTACT + 1 or np.ptp(d) <= 0:
+        return LineContactFit(np.nan, np.nan, np.nan, len(d), 0)
+    d, f, c, s, off, amp, _, dropped = _profile_fit(d, f, 1.0, None, noise_n, offset_n, 1.0)
+    return LineContactFit(float(amp), float(c), math.sqrt(s / len(d)), len(d), dropped)
 
 
 def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, noise_n: float | None = None,
@@ -208,14 +299,7 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
                         ("thickness_mm", thickness_mm, lambda v: v is None or v > 0)):
         if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and ok(v)):
             raise ValueError(f"{name} must be a finite number in range, got {v!r}")
-    d = np.asarray(depth_mm, float).ravel()
-    f = np.asarray(force_n, float).ravel()
-    if d.shape != f.shape:
-        raise ValueError(f"depth_mm and force_n must have the same length, got {d.shape} and {f.shape}")
-    keep = np.isfinite(d) & np.isfinite(f)
-    d, f = d[keep], f[keep]
-    order = np.argsort(d, kind="stable")
-    d, f = d[order], f[order]
+    d, f = _sorted_points(depth_mm, force_n)
     n = len(d)
 
     def empty(flag, **kw):
@@ -226,27 +310,7 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
     if n < MIN_IN_CONTACT + 1 or np.ptp(d) <= 0:
         return empty(f"too few points ({n}, at least {MIN_IN_CONTACT + 1} at distinct depths)")
 
-    def fit(d, f):
-        c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n)
-        if offset_n is None and np.sum(d < c) < 2:   # begins in contact: F0 cannot be told from d_c
-            c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, 0.0)
-            return c, s, off, amp, False
-        return c, s, off, amp, offset_n is None
-
-    c, s, off, amp, off_free = fit(d, f)
-    # outliers (a garbled reading, a spike): the worst point, while it is off the fit by
-    # OUTLIER_SIGMA noise sigmas, one at a time (a spike drags the first fit toward it,
-    # so its neighbours would look off too)
-    dropped = 0
-    while dropped < MAX_OUTLIER_SHARE * n:
-        r = f - off - amp * _shape(d, c, tip_radius_mm, thickness_mm)
-        sigma = noise_n if noise_n is not None else 1.4826 * float(np.median(np.abs(r - np.median(r))))
-        worst = int(np.argmax(np.abs(r)))
-        if not (sigma > 0 and abs(r[worst]) > OUTLIER_SIGMA * sigma):
-            break
-        d, f = np.delete(d, worst), np.delete(f, worst)
-        dropped += 1
-        c, s, off, amp, off_free = fit(d, f)
+    d, f, c, s, off, amp, off_free, dropped = _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, 1.5)
     m = len(d)
     rms = math.sqrt(s / m)
     inside = int(np.sum(d > c))
@@ -278,3 +342,39 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
     return HertzFit(modulus_kpa=E if not flag else np.nan, modulus_std_kpa=sd[0] * to_kpa if not flag else np.nan,
                     contact_mm=c, contact_std_mm=float(sd[1]), offset_n=off, rms_n=rms, points=m, in_contact=inside,
                     dropped=dropped, flag=flag)
+
+
+def preferred_law(hertz: HertzFit, line: LineContactFit, noise_n: float | None) -> str:
+    """Which contact law explains a ramp decisively better: "hertz", "line", or "" when
+    neither does. Decisively: a chi-square lower by ``LAW_CHI2`` (both fits have the same
+    number of parameters, so this is their likelihood ratio). Without a noise level, the
+    residuals of the better fit stand in for it."""
+    if not (np.isfinite(hertz.rms_n) and np.isfinite(line.rms_n)):
+        return ""
+    sigma2 = noise_n ** 2 if noise_n else min(hertz.rms_n, line.rms_n) ** 2
+    if not sigma2 > 0:
+        return ""
+    diff = (hertz.rms_n ** 2 * hertz.points - line.rms_n ** 2 * line.points) / sigma2
+    return "line" if diff > LAW_CHI2 else "hertz" if diff < -LAW_CHI2 else ""
+
+
+def hertz_fits_better(hertz: HertzFit, line: LineContactFit) -> bool:
+    """Whether the Hertz fit leaves less residual than the line (both usable): which
+    contact point a ramp's linear stiffness starts from. Not "decisively": the span of a
+    curved ramp's slope must not change from point to point with the evidence."""
+    if not (hertz.ok and np.isfinite(hertz.rms_n) and np.isfinite(line.rms_n)):
+        return False
+    return hertz.rms_n ** 2 * hertz.points < line.rms_n ** 2 * line.points
+
+
+def ramp_noise(depth_mm, force_n) -> float:
+    """The force noise of a densely sampled ramp, from itself, N (std): the robust spread
+    of the second differences of the force in depth order, which cancel the ramp's own
+    slope (and nearly all of its curvature). A load-cell baseline of a few readings
+    underestimates it: motion adds noise a still probe does not show. NaN for fewer than
+    five points."""
+    d, f = _sorted_points(depth_mm, force_n)
+    if len(f) < 5:
+        return float("nan")
+    dd = f[2:] - 2 * f[1:-1] + f[:-2]          # var = 6 sigma^2 for white noise
+    return float(1.4826 * np.median(np.abs(dd - np.median(dd))) / math.sqrt(6.0))

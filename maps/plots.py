@@ -656,3 +656,38 @@ def plot_progress(x, y, done, stiffness, *, order=None, region=None, m=None, inc
     ax.set_ylabel("stage Y (mm)")
     ax.set_title(f"{title}\n{status}" if status else title, fontsize=10)
     return fig
+
+
+def plot_contact_fit(depth_mm, force_n, hertz, *, threshold_n: float | None = None, tip_radius_mm: float,
+                     poisson: float = 0.5, thickness_mm=None, path=None, title="A force-depth ramp and its contact fit"):
+    """One ramp's readings (depth mm, force N) with its Hertz fit (``maps.contact.HertzFit``)
+    and, given ``threshold_n``, the linear slope from where the force first passes that
+    threshold: what a threshold does to a curve that starts flat."""
+    from .contact import hertz_force
+    from .forcedepth import fit_force_depth
+    d = np.asarray(depth_mm, float)
+    f = np.asarray(force_n, float)
+    fig = _figure(7.0, 4.2)
+    ax = fig.add_subplot()
+    ax.plot(d, f, ".", color="0.45", ms=4, label="readings")
+    if hertz.ok:
+        dd = np.linspace(d.min(), d.max(), 400)
+        ax.plot(dd, hertz_force(dd, hertz.modulus_kpa, hertz.contact_mm, tip_radius_mm=tip_radius_mm, poisson=poisson,
+                                offset_n=hertz.offset_n, thickness_mm=thickness_mm), color="C0", lw=2,
+                label=f"Hertz fit: E = {hertz.modulus_kpa:.1f} +/- {hertz.modulus_std_kpa:.1f} kPa")
+        ax.axvline(hertz.contact_mm, color="C0", ls=":", lw=1.2, label=f"fitted contact {hertz.contact_mm:.3f} mm")
+    if threshold_n is not None:
+        above = np.nonzero(f - f[0] > threshold_n)[0]
+        if len(above):
+            c = int(above[0])
+            line = fit_force_depth(d[c:], f[c:])
+            dd = np.linspace(d[c], d.max(), 50)
+            ax.plot(dd, line.stiffness * (dd - line.zero_depth_mm), color="C3", lw=1.5, ls="--",
+                    label=f"line from the threshold contact: k = {line.stiffness:.3f} N/mm")
+            ax.axvline(d[c], color="C3", ls=":", lw=1.2, label=f"threshold contact {d[c]:.3f} mm")
+    ax.set_xlabel("depth (mm)")
+    ax.set_ylabel("normal force (N)")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _finish(fig, path)

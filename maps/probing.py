@@ -23,7 +23,14 @@ point:
   first step is in contact); the stiffness is the least-squares slope of F over d
   on the steps from contact on (``maps.forcedepth.fit_force_depth``, the one used for
   the robot's own surface-search scans), and the surface point is where that line meets
-  zero force.
+  zero force;
+- the whole ramp is also fitted with a spherical Hertz contact whose contact point is
+  free (``maps.contact``): Young's modulus with its error, unless a flat punch's line
+  explains the ramp decisively better. Where Hertz fits it better than the line,
+  contact is
+  its contact point instead of the threshold's (a threshold declares contact late on a
+  curve that starts flat, and a record that begins in contact has its contact before
+  the first step), and the stiffness's steps are those it puts in contact.
 
 Points are mapped in the surface's own coordinates (``SurfaceFrame``): a plane fitted
 to the surface points gives in-surface u, v (u along the data's x as seen in the plane)
@@ -40,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .contact import fit_hertz, fit_line_contact, hertz_fits_better, preferred_law
 from .forcedepth import fit_force_depth
 from .robust import robust_sigma
 
@@ -344,6 +352,10 @@ class ProbedPoints:
     (its first step where there is no line)
     sign : s of F = s f . n; sign_how : how it was chosen; noise_n : the force noise, N
     frame : SurfaceFrame; records : the ProbingRecords
+    modulus, modulus_std : (n,) kPa, the Hertz fit's (NaN where it gives none);
+    contact_depth : (n,) mm, its contact point from the first step; stiffness_span : (n,)
+    mm, the depth span the stiffness was fitted over; modulus_why : (n,) why a point has
+    no modulus ("" where it has one)
     """
 
     u: np.ndarray
@@ -361,6 +373,11 @@ class ProbedPoints:
     noise_n: float
     frame: SurfaceFrame
     records: ProbingRecords
+    modulus: np.ndarray = None
+    modulus_std: np.ndarray = None
+    contact_depth: np.ndarray = None
+    stiffness_span: np.ndarray = None
+    modulus_why: list = None
 
     @property
     def usable(self) -> np.ndarray:
@@ -379,7 +396,8 @@ def _choose_sign(depths, fdotn):
 
 
 def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: float = 5.0,
-                   min_contact_steps: int = 3) -> ProbedPoints:
+                   min_contact_steps: int = 3, tip_radius_mm: float = 0.75, poisson: float = 0.5,
+                   thickness_mm: float | None = None) -> ProbedPoints:
     """Indentation, normal force, contact and stiffness of each point, and the surface
     frame (see the module docstring).
 
@@ -390,6 +408,9 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
         sigmas (see the module docstring)
     min_contact_steps : a point with fewer steps in contact is flagged UNFIT (NO_CONTACT
         when its force never rises), its stiffness NaN
+    tip_radius_mm, poisson, thickness_mm : the Hertz fit's tip radius R (mm), the
+        sample's Poisson ratio and its thickness over a rigid support (mm; None: a
+        half-space), see ``maps.contact.fit_hertz``
     """
     from .scanfile import NO_CONTACT, UNFIT
 
@@ -417,15 +438,30 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     contact = np.full(n, -1, int)
     surf = np.array([p[0] for p in rec.positions], float)
     level = contact_sigma * noise if math.isfinite(noise) and noise > 0 else 0.0
+    E, E_sd, dc, span = (np.full(n, np.nan) for _ in range(4))
+    why = [""] * n
+    sig = noise if math.isfinite(noise) and noise > 0 else None
     for i, (d, f) in enumerate(zip(depths, F)):
         D[i, :len(d)] = d
         FF[i, :len(f)] = f
+        hz = fit_hertz(d, f, tip_radius_mm=tip_radius_mm, poisson=poisson, noise_n=sig, thickness_mm=thickness_mm)
+        line = fit_line_contact(d, f, noise_n=sig)
+        c_fit = None
+        law = preferred_law(hz, line, sig)
+        if not hz.ok:
+            why[i] = hz.flag
+        elif law == "line":
+            why[i] = "a flat punch's line explains the ramp decisively better than the Hertz contact"
+        else:
+            E[i], E_sd[i], dc[i] = hz.modulus_kpa, hz.modulus_std_kpa, hz.contact_mm
+            if hertz_fits_better(hz, line):
+                c_fit = int(np.searchsorted(d, hz.contact_mm, side="right"))   # the first step beyond it
         free = f[0] if abs(f[0]) <= level else 0.0
         above = np.nonzero(f - free > level)[0]
-        if not len(above):
+        if c_fit is None and not len(above):
             flags[i] |= NO_CONTACT
             continue
-        c = int(above[0])
+        c = c_fit if c_fit is not None else int(above[0])
         contact[i] = c
         if len(d) - c < min_contact_steps:
             flags[i] |= UNFIT
@@ -435,7 +471,9 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
             flags[i] |= UNFIT
             continue
         k[i], rms[i] = fit.stiffness, fit.rms_n
+        span[i] = float(d[-1] - (dc[i] if c_fit is not None else d[c]))
         surf[i] = rec.positions[i][0] - fit.zero_depth_mm * rec.normals[i]
     frame = SurfaceFrame.fit(surf, rec.normals)
     u, v, h = frame.coordinates(surf)
-    return ProbedPoints(u, v, h, k, rms, flags, contact, D, FF, surf, s, how, noise, frame, rec)
+    return ProbedPoints(u, v, h, k, rms, flags, contact, D, FF, surf, s, how, noise, frame, rec,
+                        modulus=E, modulus_std=E_sd, contact_depth=dc, stiffness_span=span, modulus_why=why)

@@ -1,6 +1,6 @@
 """The scan file: one NeXus-compatible HDF5 file per scan, and every read and write of it.
 
-Layout (``/entry@format_version`` = 3): ``/entry`` (NXentry: status, start_time,
+Layout (``/entry@format_version`` = 4): ``/entry`` (NXentry: status, start_time,
 end_time, program_name, config), ``/entry/instrument`` (NXinstrument: the robot, the
 probing configuration, the stage and the load cells), ``/entry/sample`` (NXsample),
 ``/entry/samples`` (one row per planned point, and the ``journal``), ``/entry/map`` and
@@ -8,13 +8,16 @@ probing configuration, the stage and the load cells), ``/entry/sample`` (NXsampl
 project touches HDF5.
 
 Every dataset with a physical unit has ``@units``, one unit a parser (pint, UDUNITS)
-reads: "N", "N*mm", "N/mm", "mm", "mm^2", "N*mm^2", "s", "MPa", "degree", "mm/min", "Bd".
+reads: "N", "N*mm", "N/mm", "mm", "mm^2", "N*mm^2", "s", "MPa", "kPa", "degree", "mm/min", "Bd".
 Counts, indices, flags, modes and unit vectors carry none.
 
 Format 2 (before the instrument and sample groups) stored the sensed wrench as one
 (n, 6) dataset ``wrench`` with units "N; N*mm"; format 3 stores ``force`` (n, 3) N and
 ``moment`` (n, 3) N*mm. Format 2 files are still read (their wrench split into the
-two), resumed (their rows written in their own layout), mapped and exported.
+two), resumed (their rows written in their own layout), mapped and exported. Format 4
+adds each ramp's contact mechanics (``MECHANICS_FIELDS``: the Hertz modulus, its error,
+the fitted contact point, the stiffness's span); a format 2 or 3 file reads them as NaN
+and is resumed in its own layout.
 
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
@@ -76,9 +79,9 @@ FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LI
               SATURATED: "saturated", NO_CONTACT: "no_contact", UNFIT: "unfit"}
 
 #: the layout version written to /entry@format_version
-FORMAT_VERSION = 3
-#: the layout versions read (2: the wrench as one (n, 6) dataset)
-READABLE_VERSIONS = (2, 3)
+FORMAT_VERSION = 4
+#: the layout versions read (2: the wrench as one (n, 6) dataset; 3: no mechanics fields)
+READABLE_VERSIONS = (2, 3, 4)
 #: HDF5 1.10 file format: checksummed superblock, object headers and B-trees
 _LIBVER = ("v110", "latest")
 
@@ -89,6 +92,16 @@ SLIDING_FIELDS = {
                                     "surface's stage Z there"),
     "stiffness_std": ((), "<f8", "N/mm", "standard deviation of the stiffness (the contact-point fit's)"),
     "surface_std": ((), "<f8", "mm", "standard deviation of surface_z (the contact-point fit's)"),
+}
+
+#: /entry/samples datasets of layout 4 on, of every strategy: the contact mechanics of each
+#: force-depth ramp (``maps.contact``); NaN where a point has none (a fixed-surface probe,
+#: a sliding estimate, a ramp the contact model does not explain: see ``flags``)
+MECHANICS_FIELDS = {
+    "modulus": ((), "<f8", "kPa", "Young's modulus E of the Hertz fit with the contact point free"),
+    "modulus_std": ((), "<f8", "kPa", "standard error of the modulus"),
+    "contact_z": ((), "<f8", "mm", "stage Z of the Hertz fit's contact point"),
+    "stiffness_span": ((), "<f8", "mm", "the depth span after contact that the stiffness slope was fitted over"),
 }
 
 #: one reading of a sliding scan's stream (/entry/stream/readings), with a CRC-32 of the
@@ -124,6 +137,7 @@ def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: 
         "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
         "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
         "fit_rms": ((), "<f8", "N", "rms residual of the force-depth line"),
+        **(MECHANICS_FIELDS if version >= 4 else {}),
         **(SLIDING_FIELDS if sliding else {}),
     }
 
@@ -138,7 +152,8 @@ def written_fields(version: int = FORMAT_VERSION, sliding: bool = False) -> tupl
     """The fields a finished point writes in a file of layout ``version``, in journal order."""
     if version == 2:   # the wrench where force and moment are now
         return ("time", "tau_free", "tau_contact", "wrench") + WRITTEN[WRITTEN.index("moment") + 1:]
-    return WRITTEN + (tuple(SLIDING_FIELDS) if sliding else ())
+    mech = tuple(MECHANICS_FIELDS) if version >= 4 else ()
+    return WRITTEN + mech + (tuple(SLIDING_FIELDS) if sliding else ())
 
 
 def journal_dtype(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: bool = False) -> np.dtype:
@@ -162,17 +177,20 @@ def _to_version(vals: dict, version: int) -> dict:
 
 def _layout_version(dtype: np.dtype) -> int:
     """The layout version whose journal rows have ``dtype``'s fields."""
-    return 2 if "wrench" in dtype.names else FORMAT_VERSION
+    return 2 if "wrench" in dtype.names else 4 if "modulus" in dtype.names else 3
 
 
 def _from_version(data: dict, version: int) -> dict:
     """Per-field arrays of a layout ``version`` file in the current names (a format 2
-    wrench split into force and moment)."""
-    if version != 2 or "wrench" not in data:
-        return data
+    wrench split into force and moment; before format 4, NaN mechanics)."""
     out = dict(data)
-    w = out.pop("wrench")
-    out["force"], out["moment"] = w[..., :3].copy(), w[..., 3:].copy()
+    if version == 2 and "wrench" in out:
+        w = out.pop("wrench")
+        out["force"], out["moment"] = w[..., :3].copy(), w[..., 3:].copy()
+    if version < 4:
+        n = len(out["flags"])
+        for name in MECHANICS_FIELDS:
+            out[name] = np.full(n, np.nan)
     return out
 
 
@@ -709,9 +727,9 @@ def read_description(path, name: str) -> dict | None:
                 out[key] = v.tolist() if v.ndim else v.item()
         return out
     with open_checked(path) as f:
-        if f"entry/{name}" not in f:
-            return None
-        try:
+        try:   # even the lookup reads object headers, which may be the damaged part
+            if f"entry/{name}" not in f:
+                return None
             return read(f[f"entry/{name}"])
         except ScanFileError:
             raise
@@ -841,11 +859,14 @@ class Recorder:
 
     def record(self, i: int, *, time, tau_free, tau_contact, normal_force, stiffness, flags, force=None,
                moment=None, wrench=None, surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan,
+               modulus=np.nan, modulus_std=np.nan, contact_z=np.nan, stiffness_span=np.nan,
                position=None, stiffness_std=np.nan, surface_std=np.nan, stream=None) -> None:
         """Write point ``i``; it counts as finished once its journal row is on disk.
 
         The sensed wrench is ``force`` (3,) N and ``moment`` (3,) N*mm, or ``wrench`` (6,)
-        [f; m] in their place; what is not given is NaN. A sliding scan's row also takes
+        [f; m] in their place; what is not given is NaN. The mechanics (``modulus`` kPa,
+        ``modulus_std`` kPa, ``contact_z`` mm, ``stiffness_span`` mm) are kept in a file
+        of format 4 on, and dropped in an older one being resumed. A sliding scan's row also takes
         ``position`` (3,) mm, ``stiffness_std`` and ``surface_std``, and ``stream``:
         (first row, readings as ``STREAM_DTYPE`` rows without their CRC), written before
         the row under the same fdatasync."""
@@ -861,6 +882,8 @@ class Recorder:
                     normal_force=normal_force, stiffness=stiffness, flags=int(flags) | MEASURED,
                     surface_z=surface_z, depths=np.full(k, np.nan) if depths is None else depths,
                     forces=np.full(k, np.nan) if forces is None else forces, fit_rms=fit_rms)
+        if self.version >= 4:
+            vals.update(modulus=modulus, modulus_std=modulus_std, contact_z=contact_z, stiffness_span=stiffness_span)
         if self.sliding:
             vals.update(position=np.full(3, np.nan) if position is None else position, stiffness_std=stiffness_std,
                         surface_std=surface_std)
@@ -1018,7 +1041,7 @@ def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_m
             for name, new in (("inclusions", detections), ("surface", surface_map)):
                 if new is None and name in e:
                     del e[name]
-    extra = sum(m.stiffness.nbytes * (2 if "std" in m.metadata else 1) + m.x.nbytes + m.y.nbytes
+    extra = sum(m.stiffness.nbytes * (1 + sum(k in m.metadata for k in ("std", *MAP_LAYERS))) + m.x.nbytes + m.y.nbytes
                 for m in (stiffness_map, surface_map) if m is not None)
     rewrite(path, edit, extra_bytes=extra + 64 * 1024)
 
@@ -1037,17 +1060,30 @@ def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
     g.attrs["y_indices"] = 0
     g.attrs["x_indices"] = 1
     _put(g, signal, m.stiffness, units=units, long_name=long_name, compression="gzip", shuffle=True)
+    aux = []
     std = m.metadata.get("std")
     if isinstance(std, np.ndarray) and std.shape == m.stiffness.shape:   # a posterior's uncertainty
-        g.attrs["auxiliary_signals"] = [f"{signal}_std"]
+        aux.append(f"{signal}_std")
         _put(g, f"{signal}_std", std, units=units, long_name=f"posterior standard deviation of the {long_name}",
              compression="gzip", shuffle=True)
+    for name, text in MAP_LAYERS.items():   # the Hertz modulus beside the stiffness, on its grid
+        layer = m.metadata.get(name)
+        if isinstance(layer, np.ndarray) and layer.shape == m.stiffness.shape:
+            aux.append(name)
+            _put(g, name, layer, units="kPa", long_name=text, compression="gzip", shuffle=True)
+    if aux:
+        g.attrs["auxiliary_signals"] = aux
     surface = m.metadata.get("coordinates") == "surface"
     _put(g, "x", m.x, units="mm", long_name="in-surface u (mm)" if surface else "stage X (mm)")
     _put(g, "y", m.y, units="mm", long_name="in-surface v (mm)" if surface else "stage Y (mm)")
     for k, v in m.metadata.items():
         if isinstance(v, (int, float, str, np.integer, np.floating)):
             g.attrs[k] = v
+
+
+#: /entry/map's layers beside the stiffness (``StiffnessMap.metadata`` arrays on its grid), kPa
+MAP_LAYERS = {"modulus": "Young's modulus of the Hertz fits (kPa)",
+              "modulus_std": "posterior standard deviation of the Young's modulus (kPa)"}
 
 
 def write_map(f, m):
@@ -1075,6 +1111,9 @@ def _read_nxdata(f, path, group: str, signal: str):
             if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices", "auxiliary_signals")}
     if f"{signal}_std" in g:
         meta["std"] = _get(g, f"{signal}_std", path, shape=k.shape)
+    for name in MAP_LAYERS:
+        if name in g:
+            meta[name] = _get(g, name, path, shape=k.shape)
     return StiffnessMap(x, y, k, meta)
 
 
@@ -1140,9 +1179,9 @@ def load_map(path):
     """The stored stiffness map with its stored detections (``inclusions``,
     ``background_n_per_mm``), or None when the file has none."""
     with open_checked(path) as f:
-        if "entry/map" not in f:
-            return None
-        try:
+        try:   # even the lookup reads object headers, which may be the damaged part
+            if "entry/map" not in f:
+                return None
             m = _read_nxdata(f, path, "map", "stiffness")
             if "entry/inclusions" in f:
                 m.inclusions, m.background_n_per_mm = read_inclusions(f, path)
@@ -1156,9 +1195,9 @@ def load_map(path):
 def load_surface(path):
     """The stored surface height map (values in ``.stiffness``: stage Z, mm), or None."""
     with open_checked(path) as f:
-        if "entry/surface" not in f:
-            return None
         try:
+            if "entry/surface" not in f:
+                return None
             return _read_nxdata(f, path, "surface", "surface_z")
         except ScanFileError:
             raise
@@ -1190,6 +1229,10 @@ class Samples:
     depths: np.ndarray
     forces: np.ndarray
     fit_rms: np.ndarray
+    modulus: np.ndarray                        # MECHANICS_FIELDS (NaN in a file before format 4)
+    modulus_std: np.ndarray
+    contact_z: np.ndarray
+    stiffness_span: np.ndarray
     position: np.ndarray | None = None         # a sliding scan's (SLIDING_FIELDS); None otherwise
     stiffness_std: np.ndarray | None = None
     surface_std: np.ndarray | None = None
@@ -1367,9 +1410,9 @@ def read_stream(path) -> np.ndarray:
     """The readings of a sliding scan's stream that were written whole (CRC good), in
     reading order: ``STREAM_DTYPE`` rows (the CRC field dropped)."""
     with open_checked(path) as f:
-        if "entry/stream/readings" not in f:
-            raise ScanFileError(f"{path}: has no /entry/stream: not a sliding scan's file")
         try:
+            if "entry/stream/readings" not in f:
+                raise ScanFileError(f"{path}: has no /entry/stream: not a sliding scan's file")
             r = f["entry/stream/readings"]
             if r.dtype != STREAM_DTYPE:
                 raise _damaged(path, f"/entry/stream/readings has type {r.dtype}, expected {STREAM_DTYPE}")
@@ -1491,9 +1534,9 @@ def read_sliding_records(path) -> dict | None:
     """An imported continuous-palpation record's readings ({name: array}), or None when
     the file holds none."""
     with open_checked(path) as f:
-        if "entry/records" not in f:
-            return None
         try:
+            if "entry/records" not in f:
+                return None
             g = f["entry/records"]
             return {name: _get(g, name, path, kind="if" if name == "ramp" else "f") for name in SLIDING_RECORD_FIELDS}
         except ScanFileError:
@@ -1505,11 +1548,13 @@ def read_sliding_records(path) -> dict | None:
 def read_source(path) -> dict | None:
     """/entry/source of an imported file (where its data came from), or None."""
     with open_checked(path) as f:
-        if "entry/source" not in f:
-            return None
         try:
+            if "entry/source" not in f:
+                return None
             return json.loads(_get_str(f["entry/source"], "source_json", path))
-        except (ValueError, KeyError) as exc:
+        except ScanFileError:
+            raise
+        except Exception as exc:   # bad JSON, or h5py on a damaged object
             raise _damaged(path, "/entry/source cannot be read", exc) from None
 
 

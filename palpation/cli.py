@@ -142,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "push); default: the one under which the force rises with depth")
     i.add_argument("--min-contact-steps", type=int, default=3, metavar="N",
                    help="steps in contact a stiffness needs (default 3); fewer: the point is flagged unfit")
+    i.add_argument("--tip-radius-mm", type=float, metavar="R",
+                   help="radius of the probe's spherical tip, mm, for the Hertz modulus (default [probe] tip_radius_mm)")
+    i.add_argument("--poisson", type=float, metavar="NU",
+                   help="the sample's Poisson ratio for the Hertz modulus (default [probe] poisson_ratio, 0.5)")
     i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
 
     i = isub.add_parser("sliding", help="continuous-palpation records: t_s,x_mm,y_mm,z_mm,fx_n,fy_n,fz_n[,nx,ny,nz]")

@@ -419,7 +419,7 @@ def cmd_detect(args):
     from . import config
 
     cfg = config.load(args.config) if args.config else file_config(args.scan)
-    det = dataclasses.asdict(cfg.detect)
+    det = dataclasses.asdict(cfg.detect_params())
     for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
                                 ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
         v = getattr(args, key)
@@ -538,7 +538,7 @@ def _draw(args, out, meta):
         found = m.inclusions
         if found is None and not plots.is_line(m):
             try:
-                found = maps.detect_inclusions(m, cfg.detect.params())
+                found = maps.detect_inclusions(m, cfg.detect_params())
             except ValueError:   # too small a field to detect in: the map alone
                 found = []
         if args.kind == "overlay":
@@ -638,6 +638,10 @@ def cmd_info(args):
         k = s.stiffness[s.usable]
         if len(k):
             print(f"  stiffness:  {np.nanmin(k):.3f} .. {np.nanmax(k):.3f} N/mm (median {np.nanmedian(k):.3f})")
+        e = s.modulus[s.usable & np.isfinite(s.modulus)]
+        if len(e):
+            print(f"  modulus:    {np.min(e):.4g} .. {np.max(e):.4g} kPa (median {np.median(e):.4g}; Hertz fits, "
+                  f"{len(e)} of {int(s.usable.sum())} usable ramps)")
         x, y = (s.position[done, 0], s.position[done, 1]) if s.sliding else (s.x, s.y)
         x, y = x[np.isfinite(x)], y[np.isfinite(y)]
         if len(x):
@@ -688,11 +692,18 @@ def cmd_import(args):
         return _import_sliding(args)
     if args.min_contact_steps < 2:
         raise BadInput(f"--min-contact-steps must be 2 or more (a line needs two points), got {args.min_contact_steps}")
+    import math
+    if args.tip_radius_mm is not None and not (math.isfinite(args.tip_radius_mm) and args.tip_radius_mm > 0):
+        raise BadInput(f"--tip-radius-mm must be the tip's radius in mm, > 0, got {args.tip_radius_mm}")
+    if args.poisson is not None and not (math.isfinite(args.poisson) and -1 < args.poisson <= 0.5):
+        raise BadInput(f"--poisson must be a Poisson ratio > -1 and <= 0.5 (0.5: incompressible), got {args.poisson}")
     cfg = config.load(args.config)
     out = Path(args.output) if args.output else Path(args.data).with_suffix(".h5")
     res = import_probing(cfg, args.data, out, force=args.force, sign=args.force_sign,
-                         min_contact_steps=args.min_contact_steps, save_picture=not args.no_plot)
-    print(f"Imported {res.points} points from {args.data}: {res.usable} with a stiffness -> {res.path}")
+                         min_contact_steps=args.min_contact_steps, save_picture=not args.no_plot,
+                         tip_radius_mm=args.tip_radius_mm, poisson=args.poisson)
+    print(f"Imported {res.points} points from {args.data}: {res.usable} with a stiffness, {res.with_modulus} with a "
+          f"Hertz modulus (median {res.modulus_median_kpa:.4g} kPa) -> {res.path}")
     for name, count in res.flagged.items():
         print(f"  {count} flagged {name}")
     print(f"  normal force {res.sign_how}; force noise {res.noise_n:.4g} N")

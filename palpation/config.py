@@ -14,7 +14,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import MISSING, Field, asdict, dataclass, field, fields
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -142,6 +142,9 @@ class ProbeSection:
                            lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)")
     approach_feed_mm_min: float = key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", _within(1.0, 6000.0))
     approach_margin_mm: float = key(0.1, "the slow approach starts this far above the predicted surface, mm", _pos)
+    tip_radius_mm: float = key(0.75, "radius R of the probe's spherical tip, mm: the Hertz fit of each surface-search ramp", _pos)
+    poisson_ratio: float = key(0.5, "Poisson's ratio of the sample (0.5: incompressible tissue, silicone), for the Hertz fit",
+                               lambda v: None if -1 < v <= 0.5 else "must be > -1 and <= 0.5")
 
 
 @dataclass(frozen=True)
@@ -240,6 +243,9 @@ class PhantomSection:
                                  lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees")
     surface_bow_mm: float = key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm")
     surface_offset_mm: float = key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm")
+    contact: str = key(_PHANTOM["contact"], "the tip's contact law: \"linear\" (a flat punch, force = stiffness x depth) "
+                       "or \"hertz\" (a sphere of probe_radius_mm, force ~ depth^1.5: tissue's nonlinear answer)",
+                       choices=_phantom.CONTACT_LAWS)
 
 
 @dataclass(frozen=True)
@@ -252,13 +258,24 @@ class MapSection:
 
 
 @dataclass(frozen=True)
+class SampleSection:
+    """[sample]: what is being scanned."""
+
+    thickness_mm: float = key(0.0, "the sample's thickness over its rigid support (the table, a dish), mm: the thin-layer "
+                              "law the detector's bump model follows; 0 = not given (the simulated phantom's on the "
+                              "simulated rig, else the model's reference, 15 mm)", _nonneg)
+    name: str = key("", "a name for the sample, kept in the scan file")
+    description: str = key("", "what the sample is, kept in the scan file")
+
+
+@dataclass(frozen=True)
 class DetectSection:
     """[detect]: the inclusion detector; ``params()`` is maps.DetectParams, whose checks these are."""
 
     threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
     candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
     min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
-    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", _pos)
+    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-15 mm balls), mm", _pos)
     max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos)
     trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos)
     background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
@@ -271,7 +288,7 @@ class DetectSection:
 SECTIONS = (("robot", "robot", RobotSection), ("probe", "probe", ProbeSection), ("scan", "scan", ScanSection),
             ("stage", "stage", StageSection), ("loadcells", "loadcells", LoadCellsSection), ("sim", "sim", SimSection),
             ("sim.faults", "sim_faults", SimFaultsSection), ("sim.phantom", "sim_phantom", PhantomSection),
-            ("map", "map", MapSection), ("detect", "detect", DetectSection))
+            ("sample", "sample", SampleSection), ("map", "map", MapSection), ("detect", "detect", DetectSection))
 _BY_TABLE = {table: cls for table, _, cls in SECTIONS}
 _ATTR = {table: attr for table, attr, _ in SECTIONS}
 
@@ -349,6 +366,7 @@ class Config:
     sim: SimSection = field(default_factory=SimSection)
     sim_faults: SimFaultsSection = field(default_factory=SimFaultsSection)
     sim_phantom: PhantomSection = field(default_factory=PhantomSection)
+    sample: SampleSection = field(default_factory=SampleSection)
     map: MapSection = field(default_factory=MapSection)
     detect: DetectSection = field(default_factory=DetectSection)
     inclusions: tuple[Inclusion, ...] = _phantom.PAPER_INCLUSIONS
@@ -393,6 +411,17 @@ class Config:
                 data[table][k] = _plain(_freeze(v))
         return parse(to_toml(data), f"{self.source} (updated)")
 
+    def layer_mm(self) -> float:
+        """The sample's thickness over its support, mm, as the detector takes it: [sample]
+        thickness_mm, else the simulated phantom's on the simulated rig, else 0 (not known)."""
+        if self.sample.thickness_mm > 0:
+            return self.sample.thickness_mm
+        return float(self.sim_phantom.size_mm[2]) if self.stage.driver == "sim" else 0.0
+
+    def detect_params(self) -> DetectParams:
+        """[detect] as maps.DetectParams, with the sample's thickness (``layer_mm``)."""
+        return replace(self.detect.params(), layer_mm=self.layer_mm())
+
     def comparable(self) -> dict:
         """What must be equal for --resume to continue a scan: everything that decides
         the grid, the motion and the readings (not pacing, faults, transport, what to do
@@ -400,6 +429,8 @@ class Config:
         out = self.to_dict()
         for sec in ("map", "sim.faults"):
             out.pop(sec, None)
+        # [sample] is post-processing and notes, but for the thickness an adaptive scan's detector uses
+        out["sample"] = {"thickness_mm": out["sample"]["thickness_mm"]} if self.scan.strategy == "adaptive" else {}
         # [detect] is post-processing, but for two keys that choose an adaptive scan's points
         out["detect"] = ({k: out["detect"][k] for k in ("min_diameter_mm", "candidate_sigma")}
                          if self.scan.strategy == "adaptive" else {})
@@ -523,7 +554,7 @@ def _cross_checks(cfg: Config, source: str):
         if sec.driver == lc and not sec.port:
             raise BadInput(f"{source}: [{table}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
     try:
-        cfg.detect.params()
+        cfg.detect_params()
     except ValueError as exc:
         raise BadInput(f"{source}: [detect] {exc}") from None
     size = cfg.sim_phantom.size_mm

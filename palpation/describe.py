@@ -101,19 +101,27 @@ def _region(cfg: Config) -> dict:
 
 def sample(cfg: Config, phantom: dict | None) -> dict:
     """/entry/sample of a scan: the simulated phantom (``phantom``: ``Phantom.to_dict()``)
-    or, for None, a real sample, of which the file knows the scan region only."""
+    or, for None, a real sample, of which the file knows the scan region and what [sample]
+    says (its name, description and thickness)."""
+    given = cfg.sample
     if phantom is None:
-        return {"NX_class": "NXsample", "name": "real sample", "type": "real",
-                "description": "a real sample on the stage; the config describes only where it was scanned",
-                **_region(cfg)}
+        out = {"NX_class": "NXsample", "name": given.name or "real sample", "type": "real",
+               "description": given.description or "a real sample on the stage; the config describes only where "
+                                                   "it was scanned", **_region(cfg)}
+        if given.thickness_mm > 0:
+            out["thickness"] = (float(given.thickness_mm), "mm", "thickness over its rigid support ([sample])")
+        return out
     inc = phantom.get("inclusions", [])
-    out = {"NX_class": "NXsample", "name": "silicone phantom (simulated)", "type": "simulated",
-           "description": "simulated silicone strip with stiff spherical inclusions; /entry/sim holds it as run"}
+    out = {"NX_class": "NXsample", "name": given.name or "silicone phantom (simulated)", "type": "simulated",
+           "description": given.description or "simulated silicone strip with stiff spherical inclusions; "
+                                                "/entry/sim holds it as run"}
     if "size_mm" in phantom:
         out["size"] = (np.asarray(phantom["size_mm"], float), "mm", "strip length, width, thickness")
         out["youngs_modulus"] = (float(phantom["youngs_modulus_mpa"]), "MPa", "silicone Young's modulus")
     else:   # a uniform stand-in sample
         out["stiffness"] = (float(phantom["uniform_stiffness_n_per_mm"]), "N/mm", "contact stiffness everywhere")
+    if cfg.layer_mm() > 0:
+        out["thickness"] = (float(cfg.layer_mm()), "mm", "thickness over its rigid support, as the detector takes it")
     out["inclusions"] = {
         "NX_class": "NXcollection",
         "center": (np.array([i["center_mm"] for i in inc], float).reshape(-1, 2), "mm", "centre X, Y"),

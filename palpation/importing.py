@@ -45,6 +45,8 @@ class ImportResult:
     height_range_mm: float
     inclusions: list
     picture: Path | None
+    with_modulus: int = 0
+    modulus_median_kpa: float = float("nan")
 
 
 def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
@@ -60,15 +62,21 @@ def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
 
 
 def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", min_contact_steps: int = 3,
-                   save_picture: bool = True) -> ImportResult:
+                   save_picture: bool = True, tip_radius_mm: float | None = None,
+                   poisson: float | None = None) -> ImportResult:
     """Import the probing CSV ``src`` into the scan file ``out`` with ``cfg``'s [map] and
-    [detect]. BadInput (nothing written) for a bad record or output path."""
+    [detect]; the Hertz fit with ``tip_radius_mm`` and ``poisson`` (default ``cfg``'s
+    [probe] ones) and [sample] thickness_mm. BadInput (nothing written) for a bad record
+    or output path."""
     src, out = Path(src), Path(out)
     picture = out.with_suffix(".png") if save_picture else None
     _check_output(src, out, force, picture)
     try:
         rec = probing.read_probing_csv(src)
-        pts = probing.reduce_records(rec, sign=sign, min_contact_steps=min_contact_steps)
+        pts = probing.reduce_records(rec, sign=sign, min_contact_steps=min_contact_steps,
+                                     tip_radius_mm=cfg.probe.tip_radius_mm if tip_radius_mm is None else tip_radius_mm,
+                                     poisson=cfg.probe.poisson_ratio if poisson is None else poisson,
+                                     thickness_mm=cfg.sample.thickness_mm or None)
         probing.check_layout(pts, src)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
@@ -78,8 +86,10 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     m, found = _import_whole(cfg, src, out, lambda: _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps)))
     picture = _picture(m, found, picture, out)
     flagged = _flag_counts(pts.flags)
+    has_e = np.isfinite(pts.modulus)
     return ImportResult(out, len(rec), int(pts.usable.sum()), flagged, pts.sign_how, pts.noise_n, pts.frame.tilt_deg,
-                        float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture)
+                        float(np.ptp(pts.h[pts.usable])), list(found) if found is not None else [], picture,
+                        int(has_e.sum()), float(np.median(pts.modulus[has_e])) if has_e.any() else float("nan"))
 
 
 @dataclass
@@ -227,7 +237,8 @@ def _write_import(cfg, out, rec, pts, source):
             r.record(i, time=np.nan, tau_free=np.full(3, np.nan), tau_contact=np.full(3, np.nan),
                      force=F[i, last], moment=np.full(3, np.nan), normal_force=pts.normal_forces[i, last],
                      stiffness=pts.stiffness[i], flags=int(pts.flags[i]), surface_z=pts.h[i],
-                     depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i])
+                     depths=pts.depths[i], forces=pts.normal_forces[i], fit_rms=pts.fit_rms[i],
+                     modulus=pts.modulus[i], modulus_std=pts.modulus_std[i], stiffness_span=pts.stiffness_span[i])
     scanfile.write_records(out, {"point_id": rec.ids, "probe_position": P, "probe_force": F, "normal": rec.normals,
                                  "normal_recorded": rec.recorded_normals, "surface_point": pts.surface_points,
                                  "contact_step": pts.contact_step}, source)

@@ -20,7 +20,12 @@ the point's own baseline on two readings in a row. From there the probe indents
 ``depth_mm`` more at the same slow feed, recording force and depth; the readings are
 reduced to ``depth_steps`` equally spaced force-depth points and the stiffness is the
 least-squares slope through them (which cancels the contact-threshold offset), and the
-surface Z where that line meets zero force. Then it holds (settle, averaged readings: the
+surface Z where that line meets zero force. The whole ramp, the readings before contact
+included, is also fitted with a spherical Hertz contact whose contact point is free
+(``maps.contact``): Young's modulus with its error, and the contact point. Where that fit
+is usable, the stiffness's force-depth points start at its contact point, not at the
+threshold's (which declares contact late on a curve that starts flat), and their span is
+recorded beside the stiffness. Then it holds (settle, averaged readings: the
 static force at full depth) and retracts. No contact within ``search_range_mm`` past the
 prediction: the point is flagged ``no_contact`` and the scan goes on.
 """
@@ -33,6 +38,7 @@ import numpy as np
 
 import estimator as est
 from maps import scanfile
+from maps.contact import fit_hertz, fit_line_contact, hertz_fits_better, preferred_law, ramp_noise
 from maps.forcedepth import NO_RISE, bin_force_depth, fit_force_depth
 from maps.robust import robust_sigma
 
@@ -92,6 +98,9 @@ class ProbeSettings:
     baseline: str                # "each" | "once" | "none"
     free_force_n: float = 0.2    # the most a free-space baseline may read by the model alone
     z_limits_mm: tuple[float, float] = (-np.inf, np.inf)   # the stage's Z soft limits
+    tip_radius_mm: float = 0.75  # the Hertz fit's tip radius R
+    poisson: float = 0.5         # and the sample's Poisson ratio
+    layer_mm: float | None = None   # the sample's thickness over its support (thin-layer correction), None: half-space
 
     @classmethod
     def from_config(cls, cfg) -> "ProbeSettings":
@@ -102,7 +111,8 @@ class ProbeSettings:
                    contact_force_n=p.contact_force_n, search_range_mm=p.search_range_mm,
                    approach_margin_mm=p.approach_margin_mm, feed_mm_min=cfg.stage.feed_mm_min,
                    approach_feed_mm_min=p.approach_feed_mm_min, baseline=p.baseline,
-                   free_force_n=p.free_force_n, z_limits_mm=tuple(cfg.stage.limits_mm[2]))
+                   free_force_n=p.free_force_n, z_limits_mm=tuple(cfg.stage.limits_mm[2]),
+                   tip_radius_mm=p.tip_radius_mm, poisson=p.poisson_ratio, layer_mm=cfg.layer_mm() or None)
 
 
 # -- steps ------------------------------------------------------------------------------
@@ -184,6 +194,10 @@ class PointResult:
     depths: np.ndarray | None = None
     forces: np.ndarray | None = None
     fit_rms: float = np.nan
+    modulus: float = np.nan         # kPa, the Hertz fit's (surface search)
+    modulus_std: float = np.nan     # kPa
+    contact_z: float = np.nan       # mm, stage Z of the Hertz fit's contact point
+    stiffness_span: float = np.nan  # mm, the depth span after contact the stiffness was fitted over
     note: str = ""            # why a point is flagged, for the run's message
     fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
     #: stage Z of a contact the indentation after it did not confirm (no rise), or None
@@ -193,7 +207,8 @@ class PointResult:
     def fields(self) -> dict:
         """The values ``scanfile.Recorder.record`` takes (the wrench as force, N, and moment, N*mm)."""
         out = {k: getattr(self, k) for k in ("tau_free", "tau_contact", "normal_force", "stiffness",
-                                             "flags", "surface_z", "depths", "forces", "fit_rms")}
+                                             "flags", "surface_z", "depths", "forces", "fit_rms", "modulus",
+                                             "modulus_std", "contact_z", "stiffness_span")}
         w = np.asarray(self.wrench, float).reshape(6)
         out["force"], out["moment"] = w[:3], w[3:]
         return out
@@ -391,7 +406,7 @@ def probe_fixed(x: float, y: float, ctx: PointContext):
         return _limited(res, down, "descent", s)
     r = yield from _hold(ctx, res, tau_free, travel)
     fn = res.normal_force
-    res.stiffness = fn / s.depth_mm
+    res.stiffness, res.stiffness_span = fn / s.depth_mm, s.depth_mm
     res.depths, res.forces = np.array([s.depth_mm]), np.array([fn])
     if ctx.saturated(r):
         res.flags |= scanfile.SATURATED
@@ -474,11 +489,31 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
                     f"reached {res.normal_force:.3f} N")
         return res
     z_c = float(ramp.contact[2])
+    # the contact mechanics, over the whole ramp: Hertz with the contact point free. A
+    # modulus unless a flat punch's line explains the ramp decisively better; the
+    # stiffness from the Hertz contact point on where Hertz fits better than the line (on
+    # a line, Hertz's contact comes early and the slope over its flat start reads low),
+    # else as before, from the threshold's contact. "Better", not "decisively": where the
+    # two are close, a decisive rule would mix the two spans from point to point, and a
+    # curved ramp's slope depends on its span
+    noise = ramp_noise(trace[:, 0], fn)          # the moving probe's own noise, not the still baseline's
+    noise = noise if noise > 0 else None
+    hz = fit_hertz(trace[:, 0] - z_c, fn, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, noise_n=noise,
+                   thickness_mm=s.layer_mm)
+    line = fit_line_contact(trace[:, 0] - z_c, fn, noise_n=noise)
+    span = s.depth_mm
+    if hz.ok and preferred_law(hz, line, noise) != "line":
+        res.modulus, res.modulus_std = hz.modulus_kpa, hz.modulus_std_kpa
+        res.contact_z = z_c + hz.contact_mm
+        if hertz_fits_better(hz, line) and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
+            span = s.depth_mm - hz.contact_mm      # from the fitted contact point to the ramp's end
+            z_c = res.contact_z
     depth = trace[:, 0] - z_c
-    inside = (depth >= 0) & (depth <= s.depth_mm)
+    inside = (depth >= 0) & (depth <= span)
     odd = np.zeros(len(fn), bool)
     odd[inside] = _ramp_outliers(depth[inside], fn[inside])
-    res.depths, res.forces = bin_force_depth(depth[~odd], fn[~odd], s.depth_mm, s.depth_steps)
+    res.depths, res.forces = bin_force_depth(depth[~odd], fn[~odd], span, s.depth_steps)
+    res.stiffness_span = span
     hold = yield from _hold(ctx, res, tau_free, travel)
     fit = fit_force_depth(res.depths, res.forces)
     res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
@@ -486,7 +521,7 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
         res.surface_z = z_c + fit.zero_depth_mm
     if ctx.saturated(hold) or ctx.saturated(trace[:, 1:]):
         res.flags |= scanfile.SATURATED
-    why = _unfit(res.depths, depth[inside & ~odd], fit, threshold, s)
+    why = _unfit(res.depths, depth[inside & ~odd], fit, threshold, s, span)
     if why:
         res.flags |= scanfile.UNFIT
         res.note = why
@@ -503,15 +538,17 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
 GAP = "the ramp's readings have a gap"
 
 
-def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings) -> str:
-    """Why a ramp's force-depth points are no line to trust ("" when they are one)."""
+def _unfit(depths, ramp_depths, fit, threshold: float, s: ProbeSettings, span: float | None = None) -> str:
+    """Why a ramp's force-depth points are no line to trust ("" when they are one); ``span``:
+    the depth after contact they cover, mm (default depth_mm)."""
+    span = s.depth_mm if span is None else span
     filled = np.isfinite(depths)
     if filled.sum() < 2:
         return (f"only {int(filled.sum())} of {s.depth_steps} depth steps had readings: raise depth_mm or lower "
                 "approach_feed_mm_min (or depth_steps)")
     d = np.sort(ramp_depths)
-    gap = float(np.max(np.diff(np.concatenate([[0.0], d, [s.depth_mm]])))) if len(d) else s.depth_mm
-    if gap > 1.5 * s.depth_mm / s.depth_steps:
+    gap = float(np.max(np.diff(np.concatenate([[0.0], d, [span]])))) if len(d) else span
+    if gap > 1.5 * span / s.depth_steps:
         return (f"{GAP} of {gap:.3f} mm (the load cells or the stage went silent): the slope over it is not "
                 "trusted")
     if not (fit.stiffness * s.depth_mm > threshold):

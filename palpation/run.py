@@ -473,7 +473,7 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
                                        "field of at least 7 x 7 points")
         else:
             try:
-                found = maps.detect_inclusions(m, cfg.detect.params(),
+                found = maps.detect_inclusions(m, cfg.detect_params(),
                                                samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
             except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
                 m.metadata["detection"] = f"none: {exc}"
@@ -481,14 +481,56 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
         if z.sum() >= 4:
             height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
                                     spacing_mm=spacing, step_mm=cfg.scan.step_mm)
+        modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u], step_mm=cfg.scan.step_mm)
     return m, found, height
+
+
+def modulus_layer(m, x, y, modulus, *, step_mm: float | None = None) -> None:
+    """The Hertz modulus map on the stiffness map's grid, kPa, as ``m.metadata["modulus"]``
+    (and a posterior's ``"modulus_std"``), from the points that have one (x, y mm,
+    modulus kPa): built as the stiffness map was, a spline on a lattice (``step_mm``) or
+    a Gaussian-process posterior (``step_mm`` None). Fewer than 4 such points: none, and
+    ``"modulus_note"`` says why."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from maps.scattered import build_scattered_map
+
+    if m is None:
+        return
+    ok = np.isfinite(modulus)
+    if ok.sum() < 4:
+        m.metadata["modulus_note"] = (f"no modulus map: {int(ok.sum())} point(s) with a Hertz modulus (4 needed); "
+                                      "see the samples' modulus")
+        return
+    x, y, E = np.asarray(x, float)[ok], np.asarray(y, float)[ok], np.asarray(modulus, float)[ok]
+    try:
+        if step_mm is None:
+            e = build_scattered_map(x, y, E, spacing_mm=m.spacing_mm, grid=(m.x, m.y))
+            m.metadata["modulus"], m.metadata["modulus_std"] = e.stiffness, e.metadata["std"]
+            return
+        e = maps.build_map(x, y, E, spacing_mm=m.spacing_mm, step_mm=step_mm)
+    except ValueError as exc:   # too few, or too flat, to map: the samples keep their moduli
+        m.metadata["modulus_note"] = f"no modulus map: {exc}"
+        return
+    if min(e.stiffness.shape) < 2:
+        m.metadata["modulus_note"] = "no modulus map: the points with a modulus lie on one line"
+        return
+    if e.stiffness.shape == m.stiffness.shape and np.allclose(e.x, m.x) and np.allclose(e.y, m.y):
+        m.metadata["modulus"] = e.stiffness
+        return
+    # fewer points than the stiffness (some ramps without a modulus): onto its grid
+    X, Y = np.meshgrid(m.x, m.y)
+    f = RegularGridInterpolator((e.y, e.x), e.stiffness, bounds_error=False, fill_value=np.nan)
+    m.metadata["modulus"] = f(np.column_stack([Y.ravel(), X.ravel()])).reshape(X.shape)
 
 
 def _scattered_results(samples: scanfile.Samples, cfg):
     u = samples.usable
     z = samples.done & np.isfinite(samples.surface_z)
-    return scattered_results((samples.x[u], samples.y[u], samples.stiffness[u]),
-                             (samples.x[z], samples.y[z], samples.surface_z[z]), cfg)
+    m, found, height = scattered_results((samples.x[u], samples.y[u], samples.stiffness[u]),
+                                         (samples.x[z], samples.y[z], samples.surface_z[z]), cfg)
+    modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u])
+    return m, found, height
 
 
 def scattered_results(stiffness, surface, cfg, metadata=None):
@@ -513,7 +555,7 @@ def scattered_results(stiffness, surface, cfg, metadata=None):
     if len(x) >= 4:
         m = build_scattered_map(x, y, k, spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the points themselves
-            found = maps.detect_inclusions(m, cfg.detect.params(), scattered=(x, y, k))
+            found = maps.detect_inclusions(m, cfg.detect_params(), scattered=(x, y, k))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
     zx, zy, zz = (np.asarray(a, float) for a in surface)
@@ -543,7 +585,7 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, grid=grid,
                                 margin_mm=s.step_mm, hyper=hyper, metadata=meta)
         try:
-            found = maps.detect_inclusions(m, cfg.detect.params(),
+            found = maps.detect_inclusions(m, cfg.detect_params(),
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"

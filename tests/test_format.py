@@ -1,7 +1,8 @@
-"""The scan file's layout: format 3 (force and moment, the instrument and the sample
-described) and files of format 2 (one (n, 6) wrench), which still read, resume, map,
-detect and export. The format 2 files in tests/data were written by the palpation
-version before format 3 (see tests/data/README.md)."""
+"""The scan file's layout: format 4 (force and moment, the instrument and the sample
+described, each ramp's contact mechanics) and files of formats 2 (one (n, 6) wrench)
+and 3 (no mechanics), which still read, resume, map, detect and export. The older
+files in tests/data were written by the palpation versions before formats 3 and 4 (see
+tests/data/README.md)."""
 import shutil
 from pathlib import Path
 
@@ -82,6 +83,27 @@ def test_format2_resume_writes_its_own_layout(v2):
     np.testing.assert_array_equal(s.force[before.done], before.force[before.done])
 
 
+def test_format3_reads_its_mechanics_as_nan_and_resumes_in_its_own_layout(tmp_path):
+    """A file of the format before the mechanics fields: read, they are NaN; resumed,
+    its rows stay in its own layout (no modulus dataset appears), and the points from
+    before are untouched."""
+    for name in ("format3_interrupted.h5", "format2.toml"):
+        shutil.copy(DATA / name, tmp_path / name)
+    path = tmp_path / "format3_interrupted.h5"
+    before = maps.read_samples(path)
+    assert before.done.sum() == 37 and np.isnan(before.modulus).all() and np.isnan(before.contact_z).all()
+    r = cli("scan", tmp_path / "format2.toml", "-o", path, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert "Scan complete: 99 points (62 this run)" in r.stdout
+    s = maps.read_samples(path)
+    assert s.done.all() and np.isnan(s.modulus).all()
+    with h5py.File(path, "r") as f:
+        assert f["entry"].attrs["format_version"] == 3 and "modulus" not in f["entry/samples"]
+        assert scanfile.journal_valid(f["entry/samples/journal"][...]).all()
+    np.testing.assert_array_equal(s.stiffness[before.done], before.stiffness[before.done])
+    assert cli("info", path).returncode == 0
+
+
 def test_unknown_format_is_one_line(tmp_path):
     path = tmp_path / "f.h5"
     shutil.copy(DATA / "format2_complete.h5", path)
@@ -106,7 +128,7 @@ def test_recorder_takes_force_and_moment_or_a_wrench(tmp_path):
     np.testing.assert_array_equal(s.force, [[0.1, 0.2, 0.3], [1, 2, 3]])
     np.testing.assert_array_equal(s.moment, [[1, 2, 3], [4, 5, 6]])
     with h5py.File(path, "r") as f:
-        assert f["entry"].attrs["format_version"] == scanfile.FORMAT_VERSION == 3
+        assert f["entry"].attrs["format_version"] == scanfile.FORMAT_VERSION == 4
         assert f["entry/samples/force"].attrs["units"] == "N"
         assert f["entry/samples/moment"].attrs["units"] == "N*mm"
         assert "wrench" not in f["entry/samples"]

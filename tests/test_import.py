@@ -209,8 +209,14 @@ def test_the_rig_records_imported_give_the_simulated_stiffness_and_the_inclusion
     truth = ph.stiffness(scan_s.x, scan_s.y)            # the export keeps the scan's order
     assert np.median(np.abs(imp.stiffness / truth - 1)) <= 0.02
     # the rig's ramps start in contact: all their points are fitted, by the same fit the
-    # scan used, so the import gives the scan's own stiffness back
-    np.testing.assert_allclose(imp.stiffness, scan_s.stiffness[scan_s.done], rtol=1e-9)
+    # scan used, so the import gives the scan's own stiffness back; but where the Hertz
+    # contact fits a record better than the line does, the import's span starts at that
+    # contact, before the record's first step (on this linear phantom: by chance, rarely)
+    record_span = np.nanmax(imp.depths, axis=1) - np.nanmin(imp.depths, axis=1)
+    from_hertz = imp.stiffness_span > record_span + 1e-9
+    assert from_hertz.mean() < 0.01
+    np.testing.assert_allclose(imp.stiffness[~from_hertz], scan_s.stiffness[scan_s.done][~from_hertz], rtol=1e-9)
+    np.testing.assert_allclose(imp.stiffness_span[~from_hertz], record_span[~from_hertz], rtol=1e-9)
     # the surface coordinates of a 1.2 degree tilt are the stage's, to a few micrometres
     assert np.max(np.hypot(imp.x - scan_s.x, imp.y - scan_s.y)) < 0.02
     sc = maps.score(maps.load(d / "imported.h5").inclusions, ph.to_dict()["inclusions"])
@@ -457,3 +463,72 @@ def test_a_map_of_more_points_than_the_exact_posterior_takes_is_local_and_bounde
     # the ball is where it was put, as high as it was made
     j = np.unravel_index(np.nanargmax(m.stiffness), m.stiffness.shape)
     assert abs(m.x[j[1]] - 10) < 0.5 and abs(m.y[j[0]] - 8) < 0.5 and abs(np.nanmax(m.stiffness) - 0.5) < 0.02
+
+
+# -- tissue that answers a round tip nonlinearly -------------------------------------------------
+
+@pytest.fixture(scope="module")
+def hertzian(tmp_path_factory):
+    """Records of a Hertzian sample (a 1 mm spherical tip, 100 kPa everywhere) that begin
+    0.2 mm in contact, as another lab's protocol starts each point at a light contact."""
+    d = tmp_path_factory.mktemp("hertz")
+    rng = np.random.default_rng(11)
+    ph = Phantom(size_mm=(30.0, 20.0, 15.0), seed=11, inclusions=(), contact="hertz", probe_radius_mm=1.0,
+                 nonuniformity=0.0, spikes=0)
+    sample = CurvedSample(ph, bow_x_mm=0.0, bow_y_mm=0.0, tilt_deg=0.0)
+    places = scattered_places(sample, 3.0, rng)
+    write_csv(probing_records(sample, places, rng, lift_mm=-0.2, depth_mm=1.0, step_mm=0.05, noise_n=0.002),
+              d / "h.csv")
+    (d / "layer.toml").write_text("[sample]\nthickness_mm = 15.0\n")   # the strip over its support
+    return d, len(places)
+
+
+def test_hertzian_records_that_begin_in_contact_give_the_modulus_and_keep_their_first_steps(hertzian):
+    d, n = hertzian
+    r = cli("import", "probing", d / "h.csv", "-o", d / "h.h5", "--tip-radius-mm", "1.0", "--no-plot",
+            "--config", d / "layer.toml")
+    assert r.returncode == 0, r.stderr
+    assert f"{n} with a Hertz modulus (median" in r.stdout
+    s = maps.read_samples(d / "h.h5")
+    assert np.isfinite(s.modulus).all() and np.isfinite(s.modulus_std).all()
+    err = s.modulus / 100.0 - 1
+    assert np.median(np.abs(err)) < 0.03
+    assert np.all(np.abs(err) < 4 * s.modulus_std / 100.0 + 0.01)
+    # the contact is before each record's first step: every step is in the slope, and
+    # the span reaches back to the contact (0.8 mm of record + 0.2 mm before it)
+    record_span = np.nanmax(s.depths, axis=1) - np.nanmin(s.depths, axis=1)
+    np.testing.assert_allclose(s.stiffness_span, record_span + 0.2, atol=0.03)
+    # the map carries the modulus beside the stiffness, on its grid
+    m = maps.load(d / "h.h5")
+    assert m.metadata["modulus"].shape == m.stiffness.shape
+    inside = np.isfinite(m.stiffness)
+    assert np.nanmedian(m.metadata["modulus"][inside]) == pytest.approx(100.0, rel=0.03)
+    assert np.isfinite(m.metadata["modulus_std"][inside]).all()
+
+
+def test_a_layer_read_as_a_half_space_reads_stiff(hertzian):
+    """Without the strip's thickness the thin-layer stiffening is taken for modulus: 1 mm
+    into 15 mm of silicone bonded to its support reads about 9 % stiff (Dimitriadis et
+    al.'s factor at chi = sqrt(R d) / h = 0.07)."""
+    d, _ = hertzian
+    half = import_probing(config.defaults(), d / "h.csv", d / "half.h5", tip_radius_mm=1.0, save_picture=False)
+    layer = import_probing(config.load(d / "layer.toml"), d / "h.csv", d / "layer.h5", tip_radius_mm=1.0,
+                           save_picture=False)
+    assert layer.modulus_median_kpa == pytest.approx(100.0, rel=0.03)
+    assert 1.05 < half.modulus_median_kpa / layer.modulus_median_kpa < 1.13
+
+
+def test_a_wrong_tip_radius_scales_the_modulus_as_hertz_says(hertzian):
+    """E ~ 1 / sqrt(R): the same records read with a 4 mm tip give half the modulus."""
+    d, _ = hertzian
+    a = import_probing(config.defaults(), d / "h.csv", d / "a.h5", tip_radius_mm=1.0, save_picture=False, force=True)
+    b = import_probing(config.defaults(), d / "h.csv", d / "b.h5", tip_radius_mm=4.0, save_picture=False, force=True)
+    assert b.modulus_median_kpa == pytest.approx(a.modulus_median_kpa / 2.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("flag, value, needle", [("--tip-radius-mm", "0", "--tip-radius-mm must be"),
+                                                 ("--poisson", "0.7", "--poisson must be")])
+def test_bad_mechanics_flags_are_one_line(hertzian, flag, value, needle):
+    d, _ = hertzian
+    line = one_line_error(cli("import", "probing", d / "h.csv", "-o", d / "x.h5", flag, value))
+    assert needle in line and value in line and not (d / "x.h5").exists()

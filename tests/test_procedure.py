@@ -138,6 +138,30 @@ def test_surface_search_on_a_tilted_bowed_sample_measures_stiffness_and_height(t
     assert np.nanmax(zmap) - np.nanmin(zmap) > 0.8               # the 1 degree tilt over 56 mm
 
 
+def test_a_hertzian_sample_gives_its_modulus_and_contact_point_and_a_linear_one_its_old_stiffness(tmp_path):
+    """The same tilted strip with a spherical tip (Hertz, 100 kPa with its nonuniformity)
+    and with the flat punch: the Hertz fit gives the modulus and where contact began;
+    on the linear sample the line fits better than Hertz and the stiffness is the
+    threshold contact's, over depth_mm, as it always was."""
+    from palpation.factory import build_rig
+    cfg = job(tmp_path, TILTED + 'contact = "hertz"\n')
+    s = maps.read_samples(scan(cfg, tmp_path / "hertz.h5").path)
+    rig = build_rig(cfg)
+    has = s.usable & np.isfinite(s.modulus)
+    assert has.mean() >= 0.8
+    e_true = rig.phantom.modulus(s.x, s.y) * 1000.0
+    assert np.median(np.abs(s.modulus[has] / e_true[has] - 1)) <= 0.05
+    z_true = rig.surface_z_at(s.x, s.y)
+    assert np.median(np.abs(s.contact_z[has] - z_true[has])) <= 0.05
+    # the threshold's contact comes late on a curve that starts flat: the fitted one is earlier
+    assert np.median(s.stiffness_span[has]) > cfg.probe.depth_mm + 0.1
+    m = maps.load(tmp_path / "hertz.h5")
+    assert np.nanmedian(m.metadata["modulus"]) == pytest.approx(100.0, rel=0.08)
+    lin = job(tmp_path, TILTED, name="lin.toml")
+    s = maps.read_samples(scan(lin, tmp_path / "lin.h5").path)
+    np.testing.assert_array_equal(s.stiffness_span[s.usable], lin.probe.depth_mm)
+
+
 def test_fixed_surface_on_the_same_sample_is_wrong_by_the_tilt(tmp_path):
     cfg = job(tmp_path, TILTED + '\n[probe]\nsurface = "fixed"\n')
     s = maps.read_samples(scan(cfg, tmp_path / "fixed.h5").path)

@@ -23,6 +23,13 @@ averaging k over a 7-point stencil of the contact disk. The modulus carries a sm
 nonuniformity and small isolated spikes (the paper's hand-mixed, naturally cured
 silicone). Forces are linear in the indentation depth, as the paper's
 stiffness = force / depth assumes.
+
+``contact = "hertz"`` makes the tip a sphere of radius ``probe_radius_mm`` instead, and
+the force nonlinear, as tissue answers a round tip: Hertz's
+F = 4/3 E/(1 - nu^2) sqrt(R) d^1.5, with the same bonded thin-layer correction for a
+sphere (Dimitriadis et al. 2002), f(chi) at chi = sqrt(R d) / h(x, y), so the balls
+still stiffen the response above them. It is what the Hertz fit (``maps.contact``) is
+tested on; its modulus is ``modulus`` (MPa) and its layer ``layer_thickness``.
 """
 from __future__ import annotations
 
@@ -45,6 +52,10 @@ PAPER_INCLUSIONS = (
     Inclusion((30.0, 10.0), 9.51, 0.5),
     Inclusion((50.0, 10.0), 12.69, 0.5),
 )
+
+
+#: the contact laws of the simulated tip: a flat punch (force linear in depth) or a sphere (Hertz)
+CONTACT_LAWS = ("linear", "hertz")
 
 
 def _thin_layer_factor(chi):
@@ -83,6 +94,7 @@ class Phantom:
     poisson: float = 0.5
     surface_tilt_deg: tuple[float, float] = (0.0, 0.0)
     surface_bow_mm: float = 0.0
+    contact: str = "linear"
     _field: dict = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -102,6 +114,8 @@ class Phantom:
                                  f"exceeds the strip thickness {T:g} mm")
         if len(self.surface_tilt_deg) != 2 or not all(abs(float(a)) < 45 for a in self.surface_tilt_deg):
             raise ValueError(f"surface_tilt_deg must be two angles within +/-45 degrees, got {list(self.surface_tilt_deg)}")
+        if self.contact not in CONTACT_LAWS:
+            raise ValueError(f"contact must be one of {', '.join(repr(c) for c in CONTACT_LAWS)}, got {self.contact!r}")
         if not np.isfinite(self.surface_bow_mm):
             raise ValueError(f"surface_bow_mm must be a finite length, got {self.surface_bow_mm}")
         rng = np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x5EED])
@@ -166,12 +180,35 @@ class Phantom:
         on = (x >= 0) & (x <= L) & (y >= 0) & (y <= W)
         return np.where(on, k, 0.0)
 
+    def law(self, x, y):
+        """(c, h) of the contact law at points (m,): ``force(c, h, depth)`` is the push.
+        Linear: c the stiffness, N/mm. Hertz: c = 4/3 E/(1 - nu^2) sqrt(R), N/mm^1.5, and
+        h the layer under the tip, mm."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        if self.contact == "linear":
+            return self.stiffness(x, y), np.full(x.shape, np.inf)
+        c = 4.0 / 3.0 * self.modulus(x, y) / (1 - self.poisson ** 2) * np.sqrt(self.probe_radius_mm)
+        L, W, _ = self.size_mm
+        on = (x >= 0) & (x <= L) & (y >= 0) & (y <= W)
+        return np.where(on, c, 0.0), self.layer_thickness(x, y)
+
+    def force(self, c, h, depth):
+        """The tissue's normal push, N, for law coefficients ``(c, h)`` (``law``) at
+        indentations ``depth`` > 0, mm."""
+        depth = np.asarray(depth, float)
+        if self.contact == "linear":
+            return c * depth
+        chi = np.sqrt(self.probe_radius_mm * depth) / h
+        return c * depth ** 1.5 * _thin_layer_factor(chi)
+
     def to_dict(self) -> dict:
         return {"size_mm": list(self.size_mm), "youngs_modulus_mpa": self.youngs_modulus_mpa,
                 "nonuniformity": self.nonuniformity, "spikes": self.spikes,
                 "spike_amplitude": self.spike_amplitude, "seed": self.seed,
                 "probe_radius_mm": self.probe_radius_mm, "poisson": self.poisson,
                 "surface_tilt_deg": [float(a) for a in self.surface_tilt_deg], "surface_bow_mm": self.surface_bow_mm,
+                "contact": self.contact,
                 "inclusions": [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm,
                                 "depth_mm": i.depth_mm} for i in self.inclusions]}
 
@@ -192,6 +229,14 @@ class UniformSample:
 
     def surface_height(self, x, y):
         return np.zeros(np.broadcast(np.asarray(x, float), np.asarray(y, float)).shape)
+
+    def law(self, x, y):
+        """As ``Phantom.law``: a flat punch of this stiffness."""
+        k = self.stiffness(x, y)
+        return k, np.full(k.shape, np.inf)
+
+    def force(self, c, h, depth):
+        return c * np.asarray(depth, float)
 
     def to_dict(self) -> dict:
         return {"uniform_stiffness_n_per_mm": self.stiffness_n_per_mm, "inclusions": []}

@@ -98,11 +98,11 @@ def probing_records(sample: CurvedSample, places, rng, *, lift_mm=0.3, depth_mm=
     for i, (X, Y) in enumerate(places):
         n0 = sample.normal_flat(X, Y)
         s0 = np.array([X, Y, sample.height(X, Y)])
-        k = float(sample.phantom.stiffness(X, Y))
+        c, h = sample.phantom.law(np.array([X]), np.array([Y]))   # the phantom's contact law (linear or Hertz)
         n = R @ n0
         for d in steps:
             p = sample.to_robot(s0 + (lift_mm - d) * n0)
-            F = k * max(0.0, d - lift_mm) + rng.normal(0.0, noise_n)
+            F = float(sample.phantom.force(c, h, max(0.0, d - lift_mm))[0]) + rng.normal(0.0, noise_n)
             f = sign * F * n + rng.normal(0.0, noise_n / 3, 3)     # a little tangential noise too
             rows.append((f"p{i:03d}", *p, *n, *f))
     return rows

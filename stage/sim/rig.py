@@ -168,21 +168,24 @@ class SimRig:
         return self.surface_z_mm - self.phantom.surface_height(x, y)
 
     def contact_force(self, positions) -> np.ndarray:
-        """The tissue's push along the normal at stage positions (m, 3): k (z - surface) where
-        the probe is below the surface, else 0; (m,) N."""
+        """The tissue's push along the normal at stage positions (m, 3): the phantom's
+        contact law (``Phantom.law``: k (z - surface) for the flat punch) where the probe is
+        below the surface, else 0; (m,) N."""
         p = np.asarray(positions, float).reshape(-1, 3)
         depth = p[:, 2] - self.surface_z_at(p[:, 0], p[:, 1])
         f = np.zeros(len(p))
         inside = depth > 0
-        if inside.any():   # the stiffness is the costly part: only where the probe is in, once per (x, y)
+        if inside.any():   # the contact law is the costly part: only where the probe is in, once per (x, y)
             xy = p[inside, :2]
             if np.all(xy == xy[0]):
                 key = (float(xy[0, 0]), float(xy[0, 1]))
-                if getattr(self, "_k_at", (None,))[0] != key:
-                    self._k_at = (key, float(self.phantom.stiffness(xy[:1, 0], xy[:1, 1])[0]))
-                f[inside] = self._k_at[1] * depth[inside]
+                if getattr(self, "_law_at", (None,))[0] != key:
+                    c, h = self.phantom.law(xy[:1, 0], xy[:1, 1])
+                    self._law_at = (key, float(c[0]), float(h[0]))
+                _, c, h = self._law_at
             else:
-                f[inside] = self.phantom.stiffness(xy[:, 0], xy[:, 1]) * depth[inside]
+                c, h = self.phantom.law(xy[:, 0], xy[:, 1])
+            f[inside] = self.phantom.force(c, h, depth[inside])
         return f
 
     def contact_wrench(self) -> np.ndarray:
