@@ -4,7 +4,7 @@
 
 Twelve simulated phantoms with a spherical tip (``[sim.phantom] contact = "hertz"``:
 F = 4/3 E/(1 - nu^2) sqrt(R) d^1.5 with the bonded thin-layer factor over a 15 mm strip),
-their moduli drawn log-uniformly over 5-500 kPa (with the phantom's own smooth
+their moduli spread over 5-500 kPa on a log scale (with the phantom's own smooth
 nonuniformity and stiff spots), the load cells' noise and friction as the rig's
 defaults, are each probed on a 9 x 6 mm raster (70 points) by ``palpation scan``.
 
@@ -25,9 +25,11 @@ in kPa; the thin-layer factor is the fit's own, with [sample] thickness_mm the s
 and the contact point (the stage Z at which the tip touches there). Figures: the median
 |E error| of each phantom (the worst phantom), the median |contact error|, and the share
 of ramps given no modulus (flagged). The baseline is the linear slope from the
-threshold's contact, as every scan had it: k = dF/dd is turned into a modulus with the
-Hertz contact stiffness at full depth D, k = 2 E/(1 - nu^2) sqrt(R D), and its contact is
-where that line meets zero force.
+threshold's contact, as every scan had it: the same phantom scanned again with the
+Hertz contact never chosen for the stiffness (``procedure.hertz_fits_better`` patched to
+False, so each ramp's slope starts at the threshold's contact and its surface is where
+that line meets zero force); k = dF/dd is turned into a modulus with the Hertz contact
+stiffness at full depth D, k = 2 E/(1 - nu^2) sqrt(R D), and its contact is its surface.
 
 Goals: median |E error| <= 5 %, contact point error <= 0.05 mm.
 
@@ -56,7 +58,12 @@ REGION = ((3.0, 12.0), (3.0, 8.0))
 
 
 def phantom_modulus_kpa(seed: int) -> float:
+    """The seed's modulus, kPa: the scored seeds span 5-500 kPa on a log scale (every
+    decade covered), jittered by up to 10 % by the seed; other seeds draw log-uniformly."""
     rng = np.random.default_rng([seed, 0x3EC])
+    if seed in SEEDS:
+        i = SEEDS.index(seed)
+        return float(5.0 * 100.0 ** (i / (len(SEEDS) - 1)) * rng.uniform(0.9, 1.0 if i == len(SEEDS) - 1 else 1.1))
     return float(np.exp(rng.uniform(math.log(5.0), math.log(500.0))))
 
 
@@ -70,27 +77,39 @@ def _config(seed: int, E_kpa: float):
         scan={"x_mm": list(REGION[0]), "y_mm": list(REGION[1])})
 
 
+def _scan(cfg, path, *, threshold_only=False):
+    from unittest import mock
+
+    from palpation import procedure
+    from palpation.run import run_scan
+    with open(os.devnull, "w") as null, mock.patch.object(procedure, "hertz_fits_better",
+                                                          (lambda *a: False) if threshold_only else
+                                                          procedure.hertz_fits_better):
+        run_scan(cfg, path, force=True, save_picture=False, progress_stream=null)
+
+
 def run_one(seed: int, tmp: Path) -> dict:
     import maps
     from palpation import factory
-    from palpation.run import run_scan
     E = phantom_modulus_kpa(seed)
     cfg = _config(seed, E)
     path = tmp / f"{seed}.h5"
     t0 = time.perf_counter()
-    with open(os.devnull, "w") as null:
-        run_scan(cfg, path, force=True, save_picture=False, progress_stream=null)
+    _scan(cfg, path)
     wall = time.perf_counter() - t0
+    _scan(cfg, tmp / f"{seed}-line.h5", threshold_only=True)
+    b = maps.read_samples(tmp / f"{seed}-line.h5")
     s = maps.read_samples(path)
     rig = factory.build_rig(cfg)
-    done = s.done & ~(s.flags & (maps.scanfile.NO_CONTACT | maps.scanfile.FORCE_LIMIT | maps.scanfile.SATURATED))
+    bad = maps.scanfile.NO_CONTACT | maps.scanfile.FORCE_LIMIT | maps.scanfile.SATURATED
+    done = s.done & ((s.flags & bad) == 0)
     truth_e = rig.phantom.modulus(s.x, s.y) * 1000.0
     truth_z = rig.surface_z_at(s.x, s.y)
     nu = cfg.probe.poisson_ratio
     # the baseline: the line's slope as a Hertz contact stiffness at full depth
-    e_lin = s.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
+    e_lin = b.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
     has = done & np.isfinite(s.modulus)
-    lin = done & np.isfinite(e_lin)
+    lin = b.done & ((b.flags & bad) == 0) & np.isfinite(e_lin)
     err = np.abs(s.modulus[has] / truth_e[has] - 1)
     err_lin = np.abs(e_lin[lin] / truth_e[lin] - 1)
     pull = (s.modulus[has] - truth_e[has]) / s.modulus_std[has]
@@ -98,8 +117,9 @@ def run_one(seed: int, tmp: Path) -> dict:
                 e_err=float(np.median(err)) if len(err) else np.nan,
                 e_err_lin=float(np.median(err_lin)) if len(err_lin) else np.nan,
                 c_err=float(np.median(np.abs(s.contact_z[has] - truth_z[has]))) if has.any() else np.nan,
-                c_err_lin=float(np.median(np.abs(s.surface_z[lin] - truth_z[lin]))) if lin.any() else np.nan,
-                pull=float(np.std(pull)) if len(pull) > 2 else np.nan, wall_s=wall)
+                c_err_lin=float(np.median(np.abs(b.surface_z[lin] - truth_z[lin]))) if lin.any() else np.nan,
+                pull=float(1.4826 * np.median(np.abs(pull - np.median(pull)))) if len(pull) > 2 else np.nan,
+                wall_s=wall)
 
 
 def main(quick: bool = False, seeds=None) -> bool:
@@ -125,7 +145,7 @@ def main(quick: bool = False, seeds=None) -> bool:
                  c / max(c0, 1e-9), "<= 0.05 mm", c <= 0.05)
     ok &= report("mechanics: ramps flagged (worst)", f"{np.nanmax(col['flagged']):.1%}",
                  f"{np.nanmean(col['flagged']):.1%} mean", 1.0, "(reported)", True)
-    ok &= report("mechanics: error / stated sd (worst)", f"{np.nanmax(col['pull']):.2f}", "1", float(np.nanmax(col["pull"])),
+    ok &= report("mechanics: error / stated sd (robust, worst)", f"{np.nanmax(col['pull']):.2f}", "1", float(np.nanmax(col["pull"])),
                  "(reported)", True)
     return ok
 

@@ -26,8 +26,8 @@ point:
   zero force;
 - the whole ramp is also fitted with a spherical Hertz contact whose contact point is
   free (``maps.contact``): Young's modulus with its error, unless a flat punch's line
-  explains the ramp decisively better. Where Hertz fits it better than the line,
-  contact is
+  explains the ramp decisively better. Where Hertz explains it decisively better than
+  the line (a record has few steps: weaker evidence than a scan's dense ramp), contact is
   its contact point instead of the threshold's (a threshold declares contact late on a
   curve that starts flat, and a record that begins in contact has its contact before
   the first step), and the stiffness's steps are those it puts in contact.
@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .contact import fit_hertz, fit_line_contact, hertz_fits_better, preferred_law
+from .contact import fit_hertz, fit_line_contact, preferred_law
 from .forcedepth import fit_force_depth
 from .robust import robust_sigma
 
@@ -454,7 +454,9 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
             why[i] = "a flat punch's line explains the ramp decisively better than the Hertz contact"
         else:
             E[i], E_sd[i], dc[i] = hz.modulus_kpa, hz.modulus_std_kpa, hz.contact_mm
-            if hertz_fits_better(hz, line):
+            # a record's few steps are weak evidence (the rig's own export has five): its
+            # contact moves only where Hertz explains it decisively better than a line
+            if law == "hertz":
                 c_fit = int(np.searchsorted(d, hz.contact_mm, side="right"))   # the first step beyond it
         free = f[0] if abs(f[0]) <= level else 0.0
         above = np.nonzero(f - free > level)[0]

@@ -133,7 +133,8 @@ def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: 
         "stiffness": ((), "<f8", "N/mm", "slope of normal force over indentation (fixed surface: force / depth)"),
         "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact, "
                                    "5 unfit"),
-        "surface_z": ((), "<f8", "mm", "stage Z where the force-depth line meets zero force (surface search)"),
+        "surface_z": ((), "<f8", "mm", "stage Z of the surface (surface search): where the force-depth line meets zero "
+                                       "force, or the Hertz fit's contact point where Hertz explains the ramp better"),
         "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
         "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
         "fit_rms": ((), "<f8", "N", "rms residual of the force-depth line"),

@@ -14,7 +14,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -261,9 +261,9 @@ class MapSection:
 class SampleSection:
     """[sample]: what is being scanned."""
 
-    thickness_mm: float = key(0.0, "the sample's thickness over its rigid support (the table, a dish), mm: the thin-layer "
-                              "law the detector's bump model follows; 0 = not given (the simulated phantom's on the "
-                              "simulated rig, else the model's reference, 15 mm)", _nonneg)
+    thickness_mm: float = key(0.0, "the sample's thickness over its rigid support (the table, a dish), mm: the Hertz fit's "
+                              "thin-layer correction; 0 = not given (the simulated phantom's on the simulated rig, "
+                              "else a half-space)", _nonneg)
     name: str = key("", "a name for the sample, kept in the scan file")
     description: str = key("", "what the sample is, kept in the scan file")
 
@@ -275,7 +275,7 @@ class DetectSection:
     threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
     candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
     min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
-    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-15 mm balls), mm", _pos)
+    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", _pos)
     max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos)
     trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos)
     background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
@@ -412,15 +412,12 @@ class Config:
         return parse(to_toml(data), f"{self.source} (updated)")
 
     def layer_mm(self) -> float:
-        """The sample's thickness over its support, mm, as the detector takes it: [sample]
-        thickness_mm, else the simulated phantom's on the simulated rig, else 0 (not known)."""
+        """The sample's thickness over its support, mm, as the Hertz fit's thin-layer
+        correction takes it: [sample] thickness_mm, else the simulated phantom's on the
+        simulated rig, else 0 (not known: a half-space)."""
         if self.sample.thickness_mm > 0:
             return self.sample.thickness_mm
         return float(self.sim_phantom.size_mm[2]) if self.stage.driver == "sim" else 0.0
-
-    def detect_params(self) -> DetectParams:
-        """[detect] as maps.DetectParams, with the sample's thickness (``layer_mm``)."""
-        return replace(self.detect.params(), layer_mm=self.layer_mm())
 
     def comparable(self) -> dict:
         """What must be equal for --resume to continue a scan: everything that decides
@@ -429,8 +426,8 @@ class Config:
         out = self.to_dict()
         for sec in ("map", "sim.faults"):
             out.pop(sec, None)
-        # [sample] is post-processing and notes, but for the thickness an adaptive scan's detector uses
-        out["sample"] = {"thickness_mm": out["sample"]["thickness_mm"]} if self.scan.strategy == "adaptive" else {}
+        # [sample]: notes, and the thickness each ramp's Hertz fit uses
+        out["sample"] = {"thickness_mm": out["sample"]["thickness_mm"]}
         # [detect] is post-processing, but for two keys that choose an adaptive scan's points
         out["detect"] = ({k: out["detect"][k] for k in ("min_diameter_mm", "candidate_sigma")}
                          if self.scan.strategy == "adaptive" else {})
@@ -554,7 +551,7 @@ def _cross_checks(cfg: Config, source: str):
         if sec.driver == lc and not sec.port:
             raise BadInput(f"{source}: [{table}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
     try:
-        cfg.detect_params()
+        cfg.detect.params()
     except ValueError as exc:
         raise BadInput(f"{source}: [detect] {exc}") from None
     size = cfg.sim_phantom.size_mm

@@ -25,7 +25,8 @@ included, is also fitted with a spherical Hertz contact whose contact point is f
 (``maps.contact``): Young's modulus with its error, and the contact point. Where that fit
 is usable, the stiffness's force-depth points start at its contact point, not at the
 threshold's (which declares contact late on a curve that starts flat), and their span is
-recorded beside the stiffness. Then it holds (settle, averaged readings: the
+recorded beside the stiffness, and the surface is that contact point (the next points'
+approach starts from it), not where the line meets zero force. Then it holds (settle, averaged readings: the
 static force at full depth) and retracts. No contact within ``search_range_mm`` past the
 prediction: the point is flagged ``no_contact`` and the scan goes on.
 """
@@ -501,13 +502,13 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     hz = fit_hertz(trace[:, 0] - z_c, fn, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, noise_n=noise,
                    thickness_mm=s.layer_mm)
     line = fit_line_contact(trace[:, 0] - z_c, fn, noise_n=noise)
-    span = s.depth_mm
+    span, hertzian = s.depth_mm, False
     if hz.ok and preferred_law(hz, line, noise) != "line":
         res.modulus, res.modulus_std = hz.modulus_kpa, hz.modulus_std_kpa
         res.contact_z = z_c + hz.contact_mm
         if hertz_fits_better(hz, line) and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
             span = s.depth_mm - hz.contact_mm      # from the fitted contact point to the ramp's end
-            z_c = res.contact_z
+            z_c, hertzian = res.contact_z, True
     depth = trace[:, 0] - z_c
     inside = (depth >= 0) & (depth <= span)
     odd = np.zeros(len(fn), bool)
@@ -517,8 +518,13 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     hold = yield from _hold(ctx, res, tau_free, travel)
     fit = fit_force_depth(res.depths, res.forces)
     res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
-    if math.isfinite(fit.zero_depth_mm):
-        res.surface_z = z_c + fit.zero_depth_mm
+    if hertzian:   # its surface is where contact began, not where a line through a curve meets zero
+        res.surface_z = res.contact_z
+    elif math.isfinite(fit.zero_depth_mm):
+        # where the line meets zero force; never deeper than where the force already stood
+        # above the threshold (a line that meets zero beyond it, nearly flat or falling,
+        # would send the next points' approach deep into the sample)
+        res.surface_z = min(z_c + fit.zero_depth_mm, z_c)
     if ctx.saturated(hold) or ctx.saturated(trace[:, 1:]):
         res.flags |= scanfile.SATURATED
     why = _unfit(res.depths, depth[inside & ~odd], fit, threshold, s, span)

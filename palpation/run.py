@@ -473,14 +473,17 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
                                        "field of at least 7 x 7 points")
         else:
             try:
-                found = maps.detect_inclusions(m, cfg.detect_params(),
+                found = maps.detect_inclusions(m, cfg.detect.params(),
                                                samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
             except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
                 m.metadata["detection"] = f"none: {exc}"
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
-            height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
-                                    spacing_mm=spacing, step_mm=cfg.scan.step_mm)
+            try:
+                height = maps.build_map(samples.x[z], samples.y[z], samples.surface_z[z],
+                                        spacing_mm=spacing, step_mm=cfg.scan.step_mm)
+            except ValueError as exc:   # the stiffness map stands without its height map
+                m.metadata["surface_note"] = f"no surface height map: {exc}"
         modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u], step_mm=cfg.scan.step_mm)
     return m, found, height
 
@@ -555,7 +558,7 @@ def scattered_results(stiffness, surface, cfg, metadata=None):
     if len(x) >= 4:
         m = build_scattered_map(x, y, k, spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the points themselves
-            found = maps.detect_inclusions(m, cfg.detect_params(), scattered=(x, y, k))
+            found = maps.detect_inclusions(m, cfg.detect.params(), scattered=(x, y, k))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
     zx, zy, zz = (np.asarray(a, float) for a in surface)
@@ -585,7 +588,7 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, grid=grid,
                                 margin_mm=s.step_mm, hyper=hyper, metadata=meta)
         try:
-            found = maps.detect_inclusions(m, cfg.detect_params(),
+            found = maps.detect_inclusions(m, cfg.detect.params(),
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"

@@ -106,9 +106,16 @@ def cli(*args, cwd=None, timeout=120, input=""):
     return subprocess.CompletedProcess(["palpation", *argv], code, out.getvalue(), err.getvalue())
 
 
+def _default_sigint():
+    # a suite started in the background (nohup, &) ignores SIGINT, and a child inherits
+    # that: Python then installs no KeyboardInterrupt handler, and a test's Ctrl+C is lost
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def popen(*args, cwd=None):
     return subprocess.Popen([sys.executable, "-m", "palpation", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+                            stderr=subprocess.PIPE, text=True, cwd=cwd, preexec_fn=_default_sigint)
 
 
 #: what a scan writes to stderr off a terminal besides errors: its plan line and progress lines

@@ -210,10 +210,12 @@ def test_the_rig_records_imported_give_the_simulated_stiffness_and_the_inclusion
     assert np.median(np.abs(imp.stiffness / truth - 1)) <= 0.02
     # the rig's ramps start in contact: all their points are fitted, by the same fit the
     # scan used, so the import gives the scan's own stiffness back; but where the Hertz
-    # contact fits a record better than the line does, the import's span starts at that
-    # contact, before the record's first step (on this linear phantom: by chance, rarely)
+    # contact fitted a ramp better than the line did, the slope starts at that contact (in
+    # the scan: a dense ramp fitting Hertz better; in the import: a record it explains
+    # decisively better), which on this linear phantom happens by chance, rarely
     record_span = np.nanmax(imp.depths, axis=1) - np.nanmin(imp.depths, axis=1)
-    from_hertz = imp.stiffness_span > record_span + 1e-9
+    from_hertz = (imp.stiffness_span > record_span + 1e-9) | \
+        (scan_s.stiffness_span[scan_s.done] != cfg.probe.depth_mm)
     assert from_hertz.mean() < 0.01
     np.testing.assert_allclose(imp.stiffness[~from_hertz], scan_s.stiffness[scan_s.done][~from_hertz], rtol=1e-9)
     np.testing.assert_allclose(imp.stiffness_span[~from_hertz], record_span[~from_hertz], rtol=1e-9)
