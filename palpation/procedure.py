@@ -22,8 +22,9 @@ reduced to ``depth_steps`` equally spaced force-depth points and the stiffness i
 least-squares slope through them (which cancels the contact-threshold offset), and the
 surface Z where that line meets zero force. The whole ramp, the readings before contact
 included, is also fitted with a spherical Hertz contact whose contact point is free
-(``maps.contact``): Young's modulus with its error, and the contact point. Where that fit
-is usable, the stiffness's force-depth points start at its contact point, not at the
+(``maps.contact``): Young's modulus with its error, and the contact point, unless a
+flat punch's line explains the ramp decisively better. Where Hertz fits better than the
+line, the stiffness's force-depth points start at its contact point, not at the
 threshold's (which declares contact late on a curve that starts flat), and their span is
 recorded beside the stiffness, and the surface is that contact point (the next points'
 approach starts from it), not where the line meets zero force. Then it holds (settle, averaged readings: the
@@ -491,12 +492,13 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
         return res
     z_c = float(ramp.contact[2])
     # the contact mechanics, over the whole ramp: Hertz with the contact point free. A
-    # modulus unless a flat punch's line explains the ramp decisively better; the
-    # stiffness from the Hertz contact point on where Hertz fits better than the line (on
-    # a line, Hertz's contact comes early and the slope over its flat start reads low),
-    # else as before, from the threshold's contact. "Better", not "decisively": where the
-    # two are close, a decisive rule would mix the two spans from point to point, and a
-    # curved ramp's slope depends on its span
+    # modulus unless a flat punch's line explains the ramp decisively better (at low
+    # signal the two fit alike, and soft tissue would lose its moduli); the stiffness
+    # from the Hertz contact point on where Hertz fits better than the line (on a line,
+    # Hertz's contact comes early and the slope over its flat start reads low), else as
+    # before, from the threshold's contact. "Better", not "decisively": where the two are
+    # close, a decisive rule would mix the two spans from point to point, and a curved
+    # ramp's slope depends on its span
     noise = ramp_noise(trace[:, 0], fn)          # the moving probe's own noise, not the still baseline's
     noise = noise if noise > 0 else None
     hz = fit_hertz(trace[:, 0] - z_c, fn, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, noise_n=noise,

@@ -492,8 +492,8 @@ def modulus_layer(m, x, y, modulus, *, step_mm: float | None = None) -> None:
     """The Hertz modulus map on the stiffness map's grid, kPa, as ``m.metadata["modulus"]``
     (and a posterior's ``"modulus_std"``), from the points that have one (x, y mm,
     modulus kPa): built as the stiffness map was, a spline on a lattice (``step_mm``) or
-    a Gaussian-process posterior (``step_mm`` None). Fewer than 4 such points: none, and
-    ``"modulus_note"`` says why."""
+    a Gaussian-process posterior (``step_mm`` None). Fewer than 4 such points, or than
+    half of the points: none, and ``"modulus_note"`` says why."""
     from scipy.interpolate import RegularGridInterpolator
 
     from maps.scattered import build_scattered_map
@@ -501,9 +501,9 @@ def modulus_layer(m, x, y, modulus, *, step_mm: float | None = None) -> None:
     if m is None:
         return
     ok = np.isfinite(modulus)
-    if ok.sum() < 4:
-        m.metadata["modulus_note"] = (f"no modulus map: {int(ok.sum())} point(s) with a Hertz modulus (4 needed); "
-                                      "see the samples' modulus")
+    if ok.sum() < max(4, 0.5 * len(ok)):   # a sample that answers as a flat punch has a few by chance
+        m.metadata["modulus_note"] = (f"no modulus map: {int(ok.sum())} of {len(ok)} points have a Hertz modulus (a "
+                                      "map needs 4 and half of them); see the samples' modulus")
         return
     x, y, E = np.asarray(x, float)[ok], np.asarray(y, float)[ok], np.asarray(modulus, float)[ok]
     try:
