@@ -26,8 +26,8 @@ and the contact point (the stage Z at which the tip touches there). Figures: the
 |E error| of each phantom (the worst phantom), the median |contact error|, and the share
 of ramps given no modulus (flagged). The baseline is the linear slope from the
 threshold's contact, as every scan had it: the same phantom scanned again with the
-Hertz contact never chosen for the stiffness (``procedure.hertz_fits_better`` patched to
-False, so each ramp's slope starts at the threshold's contact and its surface is where
+Hertz contact never chosen for the stiffness (``procedure.assess_ramp`` patched to say
+Hertz never fits better, so each ramp's slope starts at the threshold's contact and its surface is where
 that line meets zero force); k = dF/dd is turned into a modulus with the Hertz contact
 stiffness at full depth D, k = 2 E/(1 - nu^2) sqrt(R D), and its contact is its surface.
 
@@ -78,13 +78,14 @@ def _config(seed: int, E_kpa: float):
 
 
 def _scan(cfg, path, *, threshold_only=False):
+    from dataclasses import replace
     from unittest import mock
 
     from palpation import procedure
     from palpation.run import run_scan
-    with open(os.devnull, "w") as null, mock.patch.object(procedure, "hertz_fits_better",
-                                                          (lambda *a: False) if threshold_only else
-                                                          procedure.hertz_fits_better):
+    assess = procedure.assess_ramp
+    never = (lambda *a, **k: replace(assess(*a, **k), hertz_better=False))   # the threshold's contact always
+    with open(os.devnull, "w") as null, mock.patch.object(procedure, "assess_ramp", never if threshold_only else assess):
         run_scan(cfg, path, force=True, save_picture=False, progress_stream=null)
 
 

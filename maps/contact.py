@@ -47,6 +47,9 @@ CHI2_SIGMA = 5.0
 #: a line explains a ramp better than Hertz when its chi-square is lower by this much
 #: (a likelihood ratio of exp(12.5), the same 5 sigmas as everywhere here)
 LAW_CHI2 = 25.0
+#: contact points on the profile's first grid (the refinement then works in the best cell):
+#: enough for the profile's one valley, few enough for a fit at every point of a scan
+GRID_POINTS = 97
 #: a ramp needs this many points beyond its contact point for a modulus
 MIN_IN_CONTACT = 4
 
@@ -184,7 +187,7 @@ def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power=1.5):
 
     span = float(d[-1] - d[0])
     lo = d[0] - (span if offset_n is not None else 0.0)   # before the ramp only with a known offset
-    grid = np.linspace(lo, d[-1], 241)
+    grid = np.linspace(lo, d[-1], GRID_POINTS)
     ssr = _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power)
     i = int(np.argmin(ssr))
     a, b = grid[max(0, i - 1)], grid[min(len(grid) - 1, i + 1)]
@@ -378,3 +381,29 @@ def ramp_noise(depth_mm, force_n) -> float:
         return float("nan")
     dd = f[2:] - 2 * f[1:-1] + f[:-2]          # var = 6 sigma^2 for white noise
     return float(1.4826 * np.median(np.abs(dd - np.median(dd))) / math.sqrt(6.0))
+
+
+@dataclass(frozen=True)
+class RampMechanics:
+    """One ramp's two contact fits and how they compare: ``hertz`` and ``line`` (the fits),
+    ``law`` (``preferred_law``: "hertz", "line" or ""), and ``hertz_better``
+    (``hertz_fits_better``). ``has_modulus``: the Hertz fit is usable and the line does not
+    explain the ramp decisively better."""
+
+    hertz: HertzFit
+    line: LineContactFit
+    law: str
+    hertz_better: bool
+
+    @property
+    def has_modulus(self) -> bool:
+        return self.hertz.ok and self.law != "line"
+
+
+def assess_ramp(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, noise_n: float | None = None,
+                thickness_mm: float | None = None) -> RampMechanics:
+    """Fit a ramp with both contact laws and compare them (arguments as ``fit_hertz``'s)."""
+    hz = fit_hertz(depth_mm, force_n, tip_radius_mm=tip_radius_mm, poisson=poisson, noise_n=noise_n,
+                   thickness_mm=thickness_mm)
+    line = fit_line_contact(depth_mm, force_n, noise_n=noise_n)
+    return RampMechanics(hz, line, preferred_law(hz, line, noise_n), hertz_fits_better(hz, line))

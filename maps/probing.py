@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .contact import fit_hertz, fit_line_contact, preferred_law
+from .contact import assess_ramp
 from .forcedepth import fit_force_depth
 from .robust import robust_sigma
 
@@ -444,19 +444,18 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     for i, (d, f) in enumerate(zip(depths, F)):
         D[i, :len(d)] = d
         FF[i, :len(f)] = f
-        hz = fit_hertz(d, f, tip_radius_mm=tip_radius_mm, poisson=poisson, noise_n=sig, thickness_mm=thickness_mm)
-        line = fit_line_contact(d, f, noise_n=sig)
+        mech = assess_ramp(d, f, tip_radius_mm=tip_radius_mm, poisson=poisson, noise_n=sig, thickness_mm=thickness_mm)
+        hz = mech.hertz
         c_fit = None
-        law = preferred_law(hz, line, sig)
         if not hz.ok:
             why[i] = hz.flag
-        elif law == "line":
+        elif not mech.has_modulus:
             why[i] = "a flat punch's line explains the ramp decisively better than the Hertz contact"
         else:
             E[i], E_sd[i], dc[i] = hz.modulus_kpa, hz.modulus_std_kpa, hz.contact_mm
             # a record's few steps are weak evidence (the rig's own export has five): its
             # contact moves only where Hertz explains it decisively better than a line
-            if law == "hertz":
+            if mech.law == "hertz":
                 c_fit = int(np.searchsorted(d, hz.contact_mm, side="right"))   # the first step beyond it
         free = f[0] if abs(f[0]) <= level else 0.0
         above = np.nonzero(f - free > level)[0]

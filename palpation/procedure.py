@@ -27,8 +27,8 @@ flat punch's line explains the ramp decisively better. Where Hertz fits better t
 line, the stiffness's force-depth points start at its contact point, not at the
 threshold's (which declares contact late on a curve that starts flat), and their span is
 recorded beside the stiffness, and the surface is that contact point (the next points'
-approach starts from it), not where the line meets zero force. Then it holds (settle, averaged readings: the
-static force at full depth) and retracts. No contact within ``search_range_mm`` past the
+approach starts from it), not where the line meets zero force. Then it holds (settle,
+averaged readings: the static force at full depth) and retracts. No contact within ``search_range_mm`` past the
 prediction: the point is flagged ``no_contact`` and the scan goes on.
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ import numpy as np
 
 import estimator as est
 from maps import scanfile
-from maps.contact import fit_hertz, fit_line_contact, hertz_fits_better, preferred_law, ramp_noise
+from maps.contact import assess_ramp, ramp_noise
 from maps.forcedepth import NO_RISE, bin_force_depth, fit_force_depth
 from maps.robust import robust_sigma
 
@@ -501,14 +501,14 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     # ramp's slope depends on its span
     noise = ramp_noise(trace[:, 0], fn)          # the moving probe's own noise, not the still baseline's
     noise = noise if noise > 0 else None
-    hz = fit_hertz(trace[:, 0] - z_c, fn, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, noise_n=noise,
-                   thickness_mm=s.layer_mm)
-    line = fit_line_contact(trace[:, 0] - z_c, fn, noise_n=noise)
+    mech = assess_ramp(trace[:, 0] - z_c, fn, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, noise_n=noise,
+                       thickness_mm=s.layer_mm)
+    hz = mech.hertz
     span, hertzian = s.depth_mm, False
-    if hz.ok and preferred_law(hz, line, noise) != "line":
+    if mech.has_modulus:
         res.modulus, res.modulus_std = hz.modulus_kpa, hz.modulus_std_kpa
         res.contact_z = z_c + hz.contact_mm
-        if hertz_fits_better(hz, line) and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
+        if mech.hertz_better and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
             span = s.depth_mm - hz.contact_mm      # from the fitted contact point to the ramp's end
             z_c, hertzian = res.contact_z, True
     depth = trace[:, 0] - z_c
