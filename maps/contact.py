@@ -48,8 +48,9 @@ CHI2_SIGMA = 5.0
 #: (a likelihood ratio of exp(12.5), the same 5 sigmas as everywhere here)
 LAW_CHI2 = 25.0
 #: contact points on the profile's first grid (the refinement then works in the best cell):
-#: enough for the profile's one valley, few enough for a fit at every point of a scan
-GRID_POINTS = 97
+#: at low signal the profile is bumpy, and 97 put the softest benchmark phantom's median
+#: error at 5.3 % and 54 um instead of 4.5 % and 49 um
+GRID_POINTS = 241
 #: a ramp needs this many points beyond its contact point for a modulus
 MIN_IN_CONTACT = 4
 
