@@ -2,8 +2,10 @@
 ``maps/bump_table.py``: ``python -m benchmarks.calibrate_bump [--quick] [--dry-run]``.
 
 Phantoms of calibration seeds 1000-1039 (``benchmarks._sim.CALIBRATION_SEEDS``; the
-benchmark never scores them): 60 x 40 mm strips with up to six balls of 3-13 mm at
-0.5-3 mm depth, 4 mm or more apart, scanned end to end on a 1 mm grid. The
+benchmark never scores them): 60 x 40 mm strips 12-25 mm thick with up to six balls of
+3-15 mm (less where the strip is too thin for them) at 0.5-3 mm depth, 4 mm or more
+apart, scanned end to end on a 1 mm grid. The thicknesses vary so that the thin-layer
+law's shape is told apart from any one strip's background. The
 coefficients are fitted to the samples near the true balls, over a background fitted
 to the rest (as the detector does, with the true balls masked). The systematic errors
 are then measured by running the detector with the new coefficients on seeds 1040-1059
@@ -27,13 +29,21 @@ from maps.stiffness import noise_sigma
 
 from ._sim import CALIBRATION_SEEDS, random_layout, scan, usable
 
-SIZE = (60.0, 40.0, 20.0)
+LENGTH_MM, WIDTH_MM = 60.0, 40.0
+DIAMETERS_MM, DEPTHS_MM, LAYERS_MM = (3.0, 15.0), (0.5, 3.0), (12.0, 25.0)
+#: the reference thickness, mm: the stored model's, for a sample whose thickness is not
+#: given (the simulated rig's default strip)
+REFERENCE_LAYER_MM = 15.0
 TABLE = Path(__file__).resolve().parents[1] / "maps" / "bump_table.py"
 
 
 def layout(seed):
+    """(size_mm, balls) of a calibration seed: its thickness first, then balls that fit in it."""
     rng = np.random.default_rng([seed, 11])
-    return random_layout(rng, SIZE, 6, (3.0, 13.0), (0.5, 3.0), gap_mm=4.0)
+    T = round(float(rng.uniform(*LAYERS_MM)), 1)
+    d_hi = min(DIAMETERS_MM[1], T - DEPTHS_MM[1] - 0.2)
+    return (LENGTH_MM, WIDTH_MM, T), random_layout(rng, (LENGTH_MM, WIDTH_MM), 6, (DIAMETERS_MM[0], d_hi), DEPTHS_MM,
+                                                   gap_mm=4.0)
 
 
 def true_background(x, y, k, balls, trend_mm):
@@ -60,28 +70,36 @@ def main(quick: bool = False, write: bool = True) -> bool:
     with tempfile.TemporaryDirectory() as d:
         scans = []
         for s in fit_seeds:
-            incs = layout(s)
-            _, smp = scan(s, SIZE, incs, Path(d) / "c.h5")
+            size, incs = layout(s)
+            _, smp = scan(s, size, incs, Path(d) / "c.h5")
             x, y, k = usable(smp)
             balls = np.array([[*i["center_mm"], i["diameter_mm"], i["depth_mm"]] for i in incs])
             bg, sg = true_background(x, y, k, balls, p.trend_mm)
-            scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls))
+            scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls, layer_mm=size[2]))
         n_balls = sum(len(s["balls"]) for s in scans)
-        model = bump.calibrate(scans)
-        print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls")
-        print(f"  coefficients c0..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
+        model = bump.calibrate(scans, start=bump.BumpModel((0.8, 0.6, 0.4, 0.05), 0.45, REFERENCE_LAYER_MM))
+        print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls, "
+              f"{min(s['layer_mm'] for s in scans):g}-{max(s['layer_mm'] for s in scans):g} mm thick")
+        print(f"  coefficients c1..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
         # systematic errors, on other seeds, through the whole detector
         errs, stats = [], []
+        by_size = []
         for s in sys_seeds:
-            incs = layout(s)
-            _, smp = scan(s, SIZE, incs, Path(d) / "s.h5")
-            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model)
+            size, incs = layout(s)
+            _, smp = scan(s, size, incs, Path(d) / "s.h5")
+            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model.with_layer(size[2]))
             sc = maps.score(res, incs)
             for mt in sc["matches"]:
                 det, t = res[mt["detection"]], incs[mt["truth"]]
                 errs.append((det.diameter_mm - t["diameter_mm"], det.depth_mm - t["depth_mm"]))
                 stats.append((det.diameter_std_mm, det.depth_std_mm))
-        errs, stats = np.array(errs), np.array(stats)
+                by_size.append(t["diameter_mm"])
+        errs, stats, by_size = np.array(errs), np.array(stats), np.array(by_size)
+        for lo, hi in ((3, 6), (6, 9), (9, 12), (12, 15.01)):
+            sel = (by_size >= lo) & (by_size < hi)
+            if sel.any():
+                print(f"    balls of {lo:g}-{hi:g} mm: {int(sel.sum())}, diameter error mean {errs[sel, 0].mean():+.3f} "
+                      f"worst {errs[sel, 0][np.argmax(np.abs(errs[sel, 0]))]:+.3f} mm")
         # the held-out rms error itself (not less the statistical part): the fit's own
         # error can collapse where the model's edge is steep, and the stated error must
         # still cover the truth
@@ -90,14 +108,16 @@ def main(quick: bool = False, write: bool = True) -> bool:
               f" rms {np.sqrt(np.mean(errs[:, 0] ** 2)):.3f} mm, depth error mean {errs[:, 1].mean():+.3f}"
               f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")
         print(f"  systematic terms: diameter {sys_[0]:.3f} mm, depth {sys_[1]:.3f} mm")
-        model = bump.BumpModel(model.coeffs, model.rho_mm, float(sys_[0]), float(sys_[1]), (3.0, 13.0), (0.5, 3.0),
+        model = bump.BumpModel(model.coeffs, model.rho_mm, REFERENCE_LAYER_MM, float(sys_[0]), float(sys_[1]),
+                               DIAMETERS_MM, DEPTHS_MM, LAYERS_MM,
                                f"fitted by benchmarks.calibrate_bump on {len(scans)} simulated phantoms (seeds "
-                               f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-13 mm at 0.5-3 mm); systematic "
-                               f"terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
+                               f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-15 mm at 0.5-3 mm, in strips "
+                               f"12-25 mm thick); systematic terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
         worst = 0.0
         for s in free_seeds:
-            _, smp = scan(s, SIZE, [], Path(d) / "f.h5", phantom={"spikes": 12, "nonuniformity": 0.08})
-            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model,
+            size, _ = layout(s)
+            _, smp = scan(s, size, [], Path(d) / "f.h5", phantom={"spikes": 12, "nonuniformity": 0.08})
+            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model.with_layer(size[2]),
                                     threshold_sigma=1e9)
             # the threshold is checked first, so every candidate says "below": judge the
             # rest here, as the detector would
@@ -115,10 +135,12 @@ def main(quick: bool = False, write: bool = True) -> bool:
             "TABLE = {\n"
             f"    \"coeffs\": ({', '.join(repr(round(c, 6)) for c in model.coeffs)}),\n"
             f"    \"rho_mm\": {round(model.rho_mm, 6)!r},\n"
+            f"    \"layer_mm\": {model.layer_mm!r},\n"
             f"    \"diameter_sys_mm\": {round(model.diameter_sys_mm, 4)!r},\n"
             f"    \"depth_sys_mm\": {round(model.depth_sys_mm, 4)!r},\n"
             f"    \"diameter_range_mm\": {model.diameter_range_mm!r},\n"
             f"    \"depth_range_mm\": {model.depth_range_mm!r},\n"
+            f"    \"layer_range_mm\": {model.layer_range_mm!r},\n"
             f"    \"note\": {model.note!r},\n"
             "}\n")
         print(f"  wrote {TABLE}")

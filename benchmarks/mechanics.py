@@ -33,8 +33,22 @@ stiffness at full depth D, k = 2 E/(1 - nu^2) sqrt(R D), and its contact is its 
 
 Goals: median |E error| <= 5 %, contact point error <= 0.05 mm.
 
+Viscoelastic phantoms (``VISCO_SEEDS``): ten more, a standard linear solid each
+(``[sim.phantom] relaxation_time_s`` tau log-uniform over 0.3-4 s, ``relaxed_ratio``
+E_inf / E_0 uniform over 0.3-0.8, relaxed modulus E_inf over 5-500 kPa on a log scale),
+scanned with ``[probe] hold_s = 6`` s, so tau <= 2 s are held at least 3 time constants
+and the longer ones show what a short hold gives, and ``[probe] max_force_n = 5`` N (a
+stiff sample's instantaneous modulus pushes up to 4 N at full depth; the simulated
+robot takes it). Scored:
+the relaxation time where the hold is >= 3 tau (goal: median |error| <= 10 %), the
+ratio, and the relaxed modulus (the hold's relaxed force through the Hertz contact)
+against E_inf (goal <= 5 %), beside the same two baselines: the threshold line's slope
+as a modulus, and the ramp's own Hertz modulus (which a viscoelastic sample raises
+toward E_0 by the ramp's speed); and the share of holds flagged ``relax_unresolved``.
+
 Seeds: the fit's constants were chosen on ``TUNING_SEEDS`` (``--tune``); the benchmark
-scores ``SEEDS``.
+scores ``SEEDS`` and ``VISCO_SEEDS``. The relaxation fit's constants (5 sigmas, one time
+constant, a 20 % error) were set from its definition, not tuned.
 """
 from __future__ import annotations
 
@@ -51,6 +65,9 @@ from ._common import report
 
 SEEDS = range(7300, 7312)
 TUNING_SEEDS = range(7290, 7294)
+VISCO_SEEDS = range(7320, 7330)
+HOLD_S = 6.0
+VISCO_FORCE_N = 5.0
 TIP_MM = 2.0
 DEPTH_MM = 1.0
 SIZE_MM = (15.0, 12.0, 15.0)
@@ -67,13 +84,27 @@ def phantom_modulus_kpa(seed: int) -> float:
     return float(np.exp(rng.uniform(math.log(5.0), math.log(500.0))))
 
 
-def _config(seed: int, E_kpa: float):
+def visco_phantom(seed: int) -> tuple[float, float, float]:
+    """(E_inf kPa, tau s, ratio) of a viscoelastic seed: E_inf over 5-500 kPa on a log
+    scale by its place in ``VISCO_SEEDS``, tau and the ratio drawn."""
+    rng = np.random.default_rng([seed, 0x5E5])
+    i = VISCO_SEEDS.index(seed)
+    E = 5.0 * 100.0 ** (i / (len(VISCO_SEEDS) - 1)) * rng.uniform(0.9, 1.0 if i == len(VISCO_SEEDS) - 1 else 1.1)
+    # E_0 = E_inf / ratio at most 1 MPa: the ramp's peak force then stays under 4 N at
+    # 1 mm with the 2 mm tip (the stiffest phantom draws a ratio of 0.5-0.8)
+    lo = max(0.3, E / 1000.0)
+    return float(E), float(np.exp(rng.uniform(math.log(0.3), math.log(4.0)))), float(rng.uniform(lo, 0.8))
+
+
+def _config(seed: int, E_kpa: float, tau_s: float = 0.0, ratio: float = 1.0, hold_s: float = 0.0,
+            max_force_n: float = 2.0):
     from palpation import config
     return config.defaults().updated(
         sim={"seed": int(seed)}, inclusions=[],
         sim_phantom={"size_mm": list(SIZE_MM), "contact": "hertz", "youngs_modulus_mpa": E_kpa / 1000.0,
-                     "probe_radius_mm": TIP_MM},
-        probe={"tip_radius_mm": TIP_MM, "depth_mm": DEPTH_MM, "contact_force_n": 0.005, "approach_margin_mm": 0.4},
+                     "probe_radius_mm": TIP_MM, "relaxation_time_s": tau_s, "relaxed_ratio": ratio},
+        probe={"tip_radius_mm": TIP_MM, "depth_mm": DEPTH_MM, "contact_force_n": 0.005, "approach_margin_mm": 0.4,
+               "hold_s": hold_s, "max_force_n": max_force_n},
         scan={"x_mm": list(REGION[0]), "y_mm": list(REGION[1])})
 
 
@@ -123,6 +154,69 @@ def run_one(seed: int, tmp: Path) -> dict:
                 wall_s=wall)
 
 
+def run_visco(seed: int, tmp: Path) -> dict:
+    import maps
+    from palpation import factory
+    E, tau, ratio = visco_phantom(seed)
+    cfg = _config(seed, E, tau, ratio, HOLD_S, VISCO_FORCE_N)
+    path = tmp / f"{seed}-v.h5"
+    _scan(cfg, path)
+    _scan(_config(seed, E, tau, ratio, max_force_n=VISCO_FORCE_N), tmp / f"{seed}-v-line.h5", threshold_only=True)
+    s = maps.read_samples(path)
+    b = maps.read_samples(tmp / f"{seed}-v-line.h5")
+    rig = factory.build_rig(cfg)
+    bad = maps.scanfile.NO_CONTACT | maps.scanfile.FORCE_LIMIT | maps.scanfile.SATURATED
+    done = s.done & ((s.flags & bad) == 0)
+    truth = rig.phantom.modulus(s.x, s.y) * 1000.0
+    nu = cfg.probe.poisson_ratio
+    e_lin = b.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
+    lin = b.done & ((b.flags & bad) == 0) & np.isfinite(e_lin)
+    res = done & np.isfinite(s.relax_time)
+    rel = done & np.isfinite(s.relaxed_modulus)
+    ramp = done & np.isfinite(s.modulus)
+
+    def med(v):
+        return float(np.median(v)) if len(v) else np.nan
+    return dict(seed=seed, E=E, tau=tau, ratio=ratio, held=HOLD_S >= 3 * tau, n=int(done.sum()),
+                flagged=1.0 - res.sum() / max(1, done.sum()),
+                tau_err=med(np.abs(s.relax_time[res] / tau - 1)), ratio_err=med(np.abs(s.relaxed_ratio[res] - ratio)),
+                e_err=med(np.abs(s.relaxed_modulus[rel] / truth[rel] - 1)),
+                e_err_ramp=med(np.abs(s.modulus[ramp] / truth[ramp] - 1)),
+                e_err_lin=med(np.abs(e_lin[lin] / truth[lin] - 1)))
+
+
+def main_visco(quick: bool = False) -> bool:
+    seeds = list(VISCO_SEEDS[::3] if quick else VISCO_SEEDS)
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in seeds:
+            r = run_visco(seed, Path(d))
+            rows.append(r)
+            print(f"  seed {seed}: E_inf {r['E']:6.1f} kPa, tau {r['tau']:.2f} s, ratio {r['ratio']:.2f}, hold "
+                  f"{HOLD_S / r['tau']:.1f} tau; unresolved {r['flagged']:.0%}; |tau error| {r['tau_err']:.1%}, "
+                  f"|ratio error| {r['ratio_err']:.3f}, |E_inf error| {r['e_err']:.1%} (ramp's Hertz "
+                  f"{r['e_err_ramp']:.1%}, line {r['e_err_lin']:.1%})")
+    held = [r for r in rows if r["held"]]
+    short = [r for r in rows if not r["held"]]
+    print(f"mechanics: {len(rows)} viscoelastic phantoms (seeds {seeds[0]}-{seeds[-1]}), hold {HOLD_S:g} s; "
+          f"{len(held)} held >= 3 tau; the worst phantom of each figure")
+    ok = True
+    t = max((r["tau_err"] for r in held), default=np.nan)
+    ok &= report("mechanics: median |relaxation time error|, hold >= 3 tau (worst)", f"{t:.1%}", "-", 1.0, "<= 10 %",
+                 bool(held) and t <= 0.10)
+    ok &= report("mechanics: median |E_inf / E_0 error|, hold >= 3 tau (worst)",
+                 f"{max((r['ratio_err'] for r in held), default=np.nan):.3f}", "-", 1.0, "(reported)", True)
+    e = float(np.nanmax([r["e_err"] for r in rows]))
+    e_ramp = float(np.nanmax([r["e_err_ramp"] for r in rows]))
+    e_lin = float(np.nanmax([r["e_err_lin"] for r in rows]))
+    ok &= report("mechanics: median |relaxed E error| (worst)", f"{e:.1%}",
+                 f"{e_lin:.1%} line, {e_ramp:.1%} ramp's Hertz", e / max(e_lin, 1e-9), "<= 5 %", e <= 0.05)
+    ok &= report("mechanics: holds flagged unresolved, hold >= 3 tau / shorter (worst)",
+                 f"{max((r['flagged'] for r in held), default=np.nan):.0%}",
+                 f"{min((r['flagged'] for r in short), default=np.nan):.0%} shorter (least)", 1.0, "(reported)", True)
+    return ok
+
+
 def main(quick: bool = False, seeds=None) -> bool:
     seeds = list(seeds if seeds is not None else (SEEDS[:3] if quick else SEEDS))
     rows = []
@@ -148,6 +242,8 @@ def main(quick: bool = False, seeds=None) -> bool:
                  f"{np.nanmean(col['flagged']):.1%} mean", 1.0, "(reported)", True)
     ok &= report("mechanics: error / stated sd (robust, worst)", f"{np.nanmax(col['pull']):.2f}", "1", float(np.nanmax(col["pull"])),
                  "(reported)", True)
+    if seeds is None or list(seeds) == list(SEEDS):
+        ok &= main_visco(quick)
     return ok
 
 

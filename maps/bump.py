@@ -5,27 +5,34 @@ Why this form
 Pressing a flat probe into silicone above a ball deforms the layer between the probe
 and the ball's top, so the measured stiffness rises as that layer thins: the bonded
 thin-layer contact law (Dimitriadis et al., Biophys. J. 2002) is a low-order polynomial
-in 1/h, with h(r) = z + R - sqrt(R^2 - r^2) the silicone above a ball of radius R whose
-top is z below the surface, at lateral distance r < R from its centre. The map shows
-the relative excess over the local background,
+in 1/h, k(h) = k_inf (1 + P(1/h)) with P(u) = c1 u + c2 u^2 + c3 u^3 + c4 u^4, where h is
+the silicone over whatever is rigid below the probe. Over a ball of radius R whose top
+is z below the surface, at lateral distance r < R from its centre, that is
+h(r) = z + R - sqrt(R^2 - r^2); away from any ball it is the sample's own thickness T
+over its rigid support (``layer_mm``). The map's background is k(T), so the map shows
+the relative excess
 
-    e(x, y) = mean over the probe footprint of  c0 + c1/h + c2/h^2 + c3/h^3 + c4/h^4  (r < R),
-              0 beyond the ball,
+    e(x, y) = mean over the probe footprint of (1 + P(1/h)) / (1 + P(1/T)) - 1,
+    h = min(T, the thinnest layer over any ball),
 
 with the footprint a 7-point disk stencil (centre and hexagon) of radius ``rho_mm``.
 Several balls combine through the thinnest layer (the smallest h), as in the contact
-law, so touching balls are one model. The coefficients c0..c4 and rho_mm are not taken
-from any simulator's source: they are fitted (``calibrate``) to scans of phantoms with
-known balls, and a lab recalibrates them on its own phantoms the same way. The stored
-table (``bump_table.py``) was produced by ``python -m benchmarks.calibrate_bump`` on
-the simulated rig with calibration seeds that the benchmark never scores.
+law, so touching balls are one model. The thickness matters most for large balls: at
+their rim the layer is z + R, not much thinner than T, and a model of the wrong T
+mistakes that small step for the rim (a 13 mm ball in a 15 mm strip read 1 mm small
+with a model fitted on 20 mm strips). The coefficients c1..c4 and rho_mm are not taken
+from any simulator's source: they are fitted (``calibrate``) to scans of phantoms of
+known balls and thicknesses, and a lab recalibrates them on its own phantoms the same
+way. The stored table (``bump_table.py``) was produced by
+``python -m benchmarks.calibrate_bump`` on the simulated rig with calibration seeds that
+the benchmark never scores.
 
 Peak height fixes the depth (the thinnest layer, z), the width where the layer stays
 thin fixes the radius; so one fit gives both, with error bars from the sample noise.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,14 +47,18 @@ class BumpModel:
 
     Attributes
     ----------
-    coeffs : (5,) float
-        c0..c4 of the excess polynomial in 1/h (h in mm; ck in mm^k).
+    coeffs : (4,) float
+        c1..c4 of the thin-layer polynomial P(1/h) (h in mm; ck in mm^k).
     rho_mm : float
         Radius of the footprint stencil, mm.
+    layer_mm : float
+        The sample's thickness T over its rigid support, mm (``inf``: a half-space).
+        ``with_layer`` gives the model of another sample; the stored table's is its
+        reference thickness, used when a sample's is not known.
     diameter_sys_mm, depth_sys_mm : float
         Systematic (model) error of a fitted diameter and depth, mm, measured on the
         calibration phantoms; added in quadrature to the statistical error.
-    diameter_range_mm, depth_range_mm : (2,) float
+    diameter_range_mm, depth_range_mm, layer_range_mm : (2,) float
         The ranges it was calibrated over.
     note : str
         How the table was produced.
@@ -55,17 +66,35 @@ class BumpModel:
 
     coeffs: tuple
     rho_mm: float
+    layer_mm: float = 15.0
     diameter_sys_mm: float = 0.0
     depth_sys_mm: float = 0.0
-    diameter_range_mm: tuple = (3.0, 13.0)
+    diameter_range_mm: tuple = (3.0, 15.0)
     depth_range_mm: tuple = (0.5, 3.0)
+    layer_range_mm: tuple = (12.0, 25.0)
     note: str = ""
+
+    def __post_init__(self):
+        if len(self.coeffs) != 4:
+            raise ValueError(f"coeffs must be c1..c4 (4 numbers), got {len(self.coeffs)}")
+        if not (self.layer_mm > 0):
+            raise ValueError(f"layer_mm must be a positive thickness in mm (or inf), got {self.layer_mm}")
 
     @classmethod
     def stored(cls) -> "BumpModel":
         """The table committed with the package (see ``bump_table.py``)."""
         from .bump_table import TABLE
         return cls(**TABLE)
+
+    def with_layer(self, layer_mm: float) -> "BumpModel":
+        """The same calibration for a sample ``layer_mm`` thick over its support, mm."""
+        return replace(self, layer_mm=float(layer_mm))
+
+    def law(self, u):
+        """P(u) of the thin-layer law, u = 1/h in 1/mm: k(h) / k_inf - 1."""
+        c1, c2, c3, c4 = self.coeffs
+        u = np.asarray(u, float)
+        return u * (c1 + u * (c2 + u * (c3 + u * c4)))
 
     def excess(self, x, y, balls) -> np.ndarray:
         """Relative stiffness excess e over the background at points (x, y).
@@ -87,17 +116,15 @@ class BumpModel:
         b = np.atleast_2d(np.asarray(balls, float))
         px = x[:, None] + self.rho_mm * _STENCIL[:, 0]          # (n, 7)
         py = y[:, None] + self.rho_mm * _STENCIL[:, 1]
-        h = np.full(px.shape, np.inf)
+        h = np.full(px.shape, float(self.layer_mm))
         for x0, y0, d, z in b:
             R = d / 2
             r2 = (px - x0) ** 2 + (py - y0) ** 2
             inside = r2 < R * R
             hb = np.where(inside, z + R - np.sqrt(np.where(inside, R * R - r2, 0.0)), np.inf)
             h = np.minimum(h, hb)
-        u = np.where(np.isfinite(h), 1.0 / np.maximum(h, 1e-3), 0.0)
-        c = self.coeffs
-        p = c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * c[4])))
-        return np.where(np.isfinite(h), p, 0.0).mean(axis=1)
+        base = 1.0 + self.law(1.0 / float(self.layer_mm))
+        return (1.0 + self.law(1.0 / np.maximum(h, 1e-3))).mean(axis=1) / base - 1.0
 
 
 @dataclass(frozen=True)
@@ -188,10 +215,13 @@ def calibrate(scans, *, start: BumpModel | None = None, support_mm: float = 2.5)
     ----------
     scans : iterable of dict
         Each with ``x, y, k`` (n,) sample positions (mm) and stiffness (N/mm),
-        ``background`` (n,) N/mm, ``sigma`` N/mm, and ``balls`` (m, 4) true rows
-        (x0, y0, diameter, depth), mm.
+        ``background`` (n,) N/mm, ``sigma`` N/mm, ``balls`` (m, 4) true rows
+        (x0, y0, diameter, depth), mm, and ``layer_mm``, the phantom's thickness over
+        its support, mm. Phantoms of several thicknesses tell the law's shape P apart
+        from any one background.
     start : BumpModel, optional
-        Starting coefficients (default: a rough thin-layer guess).
+        Starting coefficients (default: a rough thin-layer guess); its ``layer_mm`` is
+        the returned model's.
     support_mm : float
         Samples within a ball's radius + this are used.
 
@@ -203,7 +233,7 @@ def calibrate(scans, *, start: BumpModel | None = None, support_mm: float = 2.5)
     """
     from scipy.optimize import least_squares
 
-    start = start or BumpModel((0.0, 0.8, 0.8, 0.4, 0.05), 0.45)
+    start = start or BumpModel((0.8, 0.6, 0.4, 0.05), 0.45)
     data = []
     for s in scans:
         balls = np.atleast_2d(np.asarray(s["balls"], float))
@@ -212,14 +242,15 @@ def calibrate(scans, *, start: BumpModel | None = None, support_mm: float = 2.5)
         for x0, y0, d, _ in balls:
             near |= np.hypot(x - x0, y - y0) < d / 2 + support_mm
         data.append((x[near], y[near], np.asarray(s["k"], float)[near], np.asarray(s["background"], float)[near],
-                     float(s["sigma"]), balls))
+                     float(s["sigma"]), balls, float(s["layer_mm"])))
     if not data:
         raise ValueError("calibrate needs at least one scan")
 
     def resid(p):
-        mod = BumpModel(tuple(p[:5]), float(p[5]))
-        return np.concatenate([(k - bg * (1 + mod.excess(x, y, balls))) / sg for x, y, k, bg, sg, balls in data])
+        mod = BumpModel(tuple(p[:4]), float(p[4]))
+        return np.concatenate([(k - bg * (1 + mod.with_layer(t).excess(x, y, balls))) / sg
+                               for x, y, k, bg, sg, balls, t in data])
 
     p0 = np.array(list(start.coeffs) + [start.rho_mm])
-    sol = least_squares(resid, p0, bounds=([-1, -10, -10, -10, -10, 0.0], [1, 10, 10, 10, 10, 2.0]), x_scale="jac")
-    return BumpModel(tuple(float(v) for v in sol.x[:5]), float(sol.x[5]))
+    sol = least_squares(resid, p0, bounds=([-10, -10, -10, -10, 0.0], [10, 10, 10, 10, 2.0]), x_scale="jac")
+    return replace(start, coeffs=tuple(float(v) for v in sol.x[:4]), rho_mm=float(sol.x[4]), note="")

@@ -92,20 +92,39 @@ def thin_layer_factor(chi):
     return c[0] + chi * (c[1] + chi * (c[2] + chi * (c[3] + chi * c[4])))
 
 
-def _shape(depth, contact, tip_radius_mm, thickness_mm, power=1.5):
+def _shape(depth, contact, tip_radius_mm, thickness_mm, power=1.5, relaxation=None):
     """(d - d_c)^1.5 f(chi) beyond contact, 0 before: the force per unit amplitude A
-    (``power`` 1: a flat punch's line, (d - d_c), whose amplitude is the stiffness)."""
+    (``power`` 1: a flat punch's line, (d - d_c), whose amplitude is the stiffness);
+    with ``relaxation``, that of a standard linear solid (``_hereditary``)."""
     x = np.clip(depth - contact, 0.0, None)
     g = x ** power
     if power != 1 and thickness_mm is not None and math.isfinite(thickness_mm):
         g = g * thin_layer_factor(np.sqrt(tip_radius_mm * x) / thickness_mm)
-    return g
+    return g if relaxation is None else _hereditary(g, depth, relaxation)
 
 
-def _shape_slope(depth, contact, tip_radius_mm, thickness_mm, power=1.5, eps=1e-7):
+def _hereditary(g, depth, relaxation):
+    """The elastic shapes ``g`` (..., m) at sorted ``depth`` (m,) of a ramp driven at a
+    constant speed, as a standard linear solid answers them (``maps.relaxation``):
+    g + (E_0/E_inf - 1) int exp(-(t - s)/tau) dg(s), the integral exact for g linear in
+    time between points. ``relaxation`` = (tau s, E_0/E_inf - 1, speed mm/s); the
+    amplitude of the result is the relaxed modulus's."""
+    tau, gain, speed = relaxation
+    dt = np.diff(np.asarray(depth, float)) / speed
+    e = np.exp(-dt / tau)
+    w = np.where(dt > 0, tau / np.where(dt > 0, dt, 1.0) * (1.0 - e), 1.0)
+    g = np.asarray(g, float)
+    p = np.empty_like(g)
+    p[..., 0] = g[..., 0]
+    for i in range(1, g.shape[-1]):
+        p[..., i] = p[..., i - 1] * e[i - 1] + (g[..., i] - g[..., i - 1]) * w[i - 1]
+    return g + gain * p
+
+
+def _shape_slope(depth, contact, tip_radius_mm, thickness_mm, power=1.5, relaxation=None, eps=1e-7):
     """d shape / d d_c, by a central difference (the thin-layer factor's makes it messy)."""
-    return (_shape(depth, contact + eps, tip_radius_mm, thickness_mm, power)
-            - _shape(depth, contact - eps, tip_radius_mm, thickness_mm, power)) / (2 * eps)
+    return (_shape(depth, contact + eps, tip_radius_mm, thickness_mm, power, relaxation)
+            - _shape(depth, contact - eps, tip_radius_mm, thickness_mm, power, relaxation)) / (2 * eps)
 
 
 def hertz_force(depth_mm, modulus_kpa, contact_mm, *, tip_radius_mm, poisson=0.5, offset_n=0.0,
@@ -138,9 +157,9 @@ def _amplitude(modulus_kpa, tip_radius_mm, poisson):
     return 4.0 / 3.0 * (modulus_kpa / 1000.0) / (1.0 - poisson ** 2) * math.sqrt(tip_radius_mm)
 
 
-def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n, power=1.5):
+def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n, power=1.5, relaxation=None):
     """(ssr, offset, amplitude) of the linear part at a fixed contact point."""
-    g = _shape(d, contact, tip_radius_mm, thickness_mm, power)
+    g = _shape(d, contact, tip_radius_mm, thickness_mm, power, relaxation)
     if offset_n is None:
         gm, fm = g.mean(), f.mean()
         sgg = float(np.sum((g - gm) ** 2))
@@ -158,13 +177,15 @@ def _solve(d, f, contact, tip_radius_mm, thickness_mm, offset_n, power=1.5):
     return float(np.sum(r * r)), float(off), amp
 
 
-def _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power):
+def _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power, relaxation=None):
     """``_solve``'s residual at every contact point of ``grid`` at once, (g,): one (g, m)
     array, not g calls (a ramp is fitted at every point of a scan)."""
     x = np.clip(d[None, :] - grid[:, None], 0.0, None)
     g = x ** power
     if power != 1 and thickness_mm is not None and math.isfinite(thickness_mm):
         g = g * thin_layer_factor(np.sqrt(tip_radius_mm * x) / thickness_mm)
+    if relaxation is not None:
+        g = _hereditary(g, d, relaxation)
     if offset_n is None:
         gc = g - g.mean(axis=1, keepdims=True)
         fc = f - f.mean()
@@ -181,7 +202,7 @@ def _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power):
     return np.einsum("ij,ij->i", r, r)
 
 
-def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power=1.5):
+def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power=1.5, relaxation=None):
     """The contact point that minimises the residual: a grid over [d0 - span, d1], then
     a bounded refinement in the best cell. Returns (contact, ssr, offset, amplitude)."""
     from scipy.optimize import minimize_scalar
@@ -189,28 +210,29 @@ def _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power=1.5):
     span = float(d[-1] - d[0])
     lo = d[0] - (span if offset_n is not None else 0.0)   # before the ramp only with a known offset
     grid = np.linspace(lo, d[-1], GRID_POINTS)
-    ssr = _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power)
+    ssr = _grid_ssr(d, f, grid, tip_radius_mm, thickness_mm, offset_n, power, relaxation)
     i = int(np.argmin(ssr))
     a, b = grid[max(0, i - 1)], grid[min(len(grid) - 1, i + 1)]
     if b > a:
-        res = minimize_scalar(lambda c: _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power)[0], bounds=(a, b),
+        res = minimize_scalar(lambda c: _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power, relaxation)[0],
+                              bounds=(a, b),
                               method="bounded", options={"xatol": 1e-6 * max(span, 1e-3)})
         c = float(res.x) if res.fun <= ssr[i] else float(grid[i])
     else:
         c = float(grid[i])
-    s, off, amp = _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power)
+    s, off, amp = _solve(d, f, c, tip_radius_mm, thickness_mm, offset_n, power, relaxation)
     return c, s, off, amp
 
 
-def _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, power):
+def _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, power, relaxation=None):
     """The contact fit of sorted points, outliers dropped: (d, f, contact, ssr, offset,
     amplitude, offset fitted?, dropped)."""
     n = len(d)
 
     def fit(d, f):
-        c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power)
+        c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, offset_n, power, relaxation)
         if offset_n is None and np.sum(d < c) < 2:   # begins in contact: F0 cannot be told from d_c
-            c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, 0.0, power)
+            c, s, off, amp = _best_contact(d, f, tip_radius_mm, thickness_mm, 0.0, power, relaxation)
             return c, s, off, amp, False
         return c, s, off, amp, offset_n is None
 
@@ -220,7 +242,7 @@ def _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, power):
     # so its neighbours would look off too)
     dropped = 0
     while dropped < MAX_OUTLIER_SHARE * n:
-        r = f - off - amp * _shape(d, c, tip_radius_mm, thickness_mm, power)
+        r = f - off - amp * _shape(d, c, tip_radius_mm, thickness_mm, power, relaxation)
         sigma = noise_n if noise_n is not None else 1.4826 * float(np.median(np.abs(r - np.median(r))))
         worst = int(np.argmax(np.abs(r)))
         if not (sigma > 0 and abs(r[worst]) > OUTLIER_SIGMA * sigma):
@@ -267,7 +289,8 @@ def fit_line_contact(depth_mm, force_n, *, noise_n: float | None = None, offset_
 
 
 def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, noise_n: float | None = None,
-              offset_n: float | None = None, thickness_mm: float | None = None) -> HertzFit:
+              offset_n: float | None = None, thickness_mm: float | None = None,
+              relaxation: tuple | None = None) -> HertzFit:
     """Fit the Hertz model with a free contact point to one ramp.
 
     Parameters
@@ -291,6 +314,10 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
         the ramp's first point.
     thickness_mm : float, optional
         Thickness of a layer bonded to a rigid support, mm: the thin-layer correction.
+    relaxation : (tau s, E_0/E_inf - 1, speed mm/s), optional
+        A viscoelastic sample (``maps.relaxation``, from a hold) probed by a ramp at a
+        constant speed: the model is then the standard linear solid's hereditary
+        integral of the Hertz force, and the modulus the relaxed one, E_inf.
 
     Returns
     -------
@@ -314,7 +341,8 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
     if n < MIN_IN_CONTACT + 1 or np.ptp(d) <= 0:
         return empty(f"too few points ({n}, at least {MIN_IN_CONTACT + 1} at distinct depths)")
 
-    d, f, c, s, off, amp, off_free, dropped = _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, 1.5)
+    d, f, c, s, off, amp, off_free, dropped = _profile_fit(d, f, tip_radius_mm, thickness_mm, noise_n, offset_n, 1.5,
+                                                           relaxation)
     m = len(d)
     rms = math.sqrt(s / m)
     inside = int(np.sum(d > c))
@@ -327,8 +355,8 @@ def fit_hertz(depth_mm, force_n, *, tip_radius_mm: float, poisson: float = 0.5, 
     if amp <= 0:
         return empty("no contact in the ramp: the force does not rise with depth", **common)
     # standard errors: Jacobian of (A, d_c[, F0])
-    g = _shape(d, c, tip_radius_mm, thickness_mm)
-    cols = [g, -amp * _shape_slope(d, c, tip_radius_mm, thickness_mm)] + ([np.ones(m)] if off_free else [])
+    g = _shape(d, c, tip_radius_mm, thickness_mm, relaxation=relaxation)
+    cols = [g, -amp * _shape_slope(d, c, tip_radius_mm, thickness_mm, relaxation=relaxation)] + ([np.ones(m)] if off_free else [])
     J = np.column_stack(cols)
     var = s / dof
     if noise_n is not None:

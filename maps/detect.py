@@ -36,7 +36,7 @@ seeds 0-99 and on hand-placed phantoms.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -118,12 +118,15 @@ class DetectParams:
     min_diameter_mm : a smaller fitted ball is a stiff spot of the silicone (the bump model is
         calibrated on balls from 3 mm), mm.
     max_diameter_mm, max_depth_mm : a fitted ball larger or deeper than these is the
-        silicone's slow variation (the bump model is calibrated on balls of 3-13 mm
+        silicone's slow variation (the bump model is calibrated on balls of 3-15 mm
         at 0.5-3 mm), mm.
     trend_mm : the background trend gains one polynomial degree per this length of
         field (at most cubic), mm.
     background_mm : scale of the masked smoothing that follows the drift the trend
         cannot, mm.
+    layer_mm : the sample's thickness over its rigid support, mm, for the bump model's
+        thin-layer law (``BumpModel.with_layer``); 0 = not known, the model's own
+        (``[sample] thickness_mm`` in a config).
     """
 
     threshold_sigma: float = 5.0
@@ -133,6 +136,7 @@ class DetectParams:
     max_depth_mm: float = 4.0
     trend_mm: float = 15.0
     background_mm: float = 5.0
+    layer_mm: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -143,6 +147,8 @@ class DetectParams:
             raise ValueError("threshold_sigma and candidate_sigma must be > 0")
         if self.min_diameter_mm < 0:
             raise ValueError(f"min_diameter_mm must be >= 0, got {self.min_diameter_mm}")
+        if self.layer_mm < 0:
+            raise ValueError(f"layer_mm must be a thickness >= 0 mm (0 = not known), got {self.layer_mm}")
         for name in ("trend_mm", "background_mm", "max_diameter_mm", "max_depth_mm"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -504,7 +510,8 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         bump model describes the stiffness at a probed point, not a posterior's blur of
         it. Not with ``samples``.
     model : BumpModel, optional
-        Bump model; default the stored calibration.
+        Bump model; default the stored calibration. ``params.layer_mm``, when given,
+        sets its thickness; the result's parameters name the thickness used.
 
     Returns
     -------
@@ -523,6 +530,10 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
             raise TypeError(f"unknown detection parameter(s): {', '.join(sorted(unknown))}")
         p = DetectParams(**{**asdict(p), **overrides})
     model = model or BumpModel.stored()
+    if p.layer_mm > 0:
+        model = model.with_layer(p.layer_mm)
+    if math.isfinite(model.layer_mm):   # the result names the thickness it assumed
+        p = replace(p, layer_mm=float(model.layer_mm))
     pts = None
     if scattered is not None:
         if samples is not None:

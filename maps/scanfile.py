@@ -17,7 +17,9 @@ Format 2 (before the instrument and sample groups) stored the sensed wrench as o
 two), resumed (their rows written in their own layout), mapped and exported. Format 4
 adds each ramp's contact mechanics (``MECHANICS_FIELDS``: the Hertz modulus, its error,
 the fitted contact point, the stiffness's span); a format 2 or 3 file reads them as NaN
-and is resumed in its own layout.
+and is resumed in its own layout. Format 5 adds each hold's stress relaxation
+(``RELAXATION_FIELDS``: the relaxation time, its error, the relaxed-to-instant modulus
+ratio and the relaxed modulus); older files read them as NaN the same way.
 
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
@@ -74,14 +76,17 @@ FORCE_LIMIT = 4       # the normal force exceeded probe.max_force_n; the probe r
 SATURATED = 8         # a load-cell reading hit full scale
 NO_CONTACT = 16       # the normal force never rose above the noise: the probe met no surface
 UNFIT = 32            # the force-depth points give no line: too few, a gap (a silent line), or no rise
+RELAX_UNRESOLVED = 64  # the hold's relaxation was not resolved (too short to tell, no decay above the noise)
 
 FLAG_NAMES = {MEASURED: "measured", BASELINE_REUSED: "baseline_reused", FORCE_LIMIT: "force_limit",
-              SATURATED: "saturated", NO_CONTACT: "no_contact", UNFIT: "unfit"}
+              SATURATED: "saturated", NO_CONTACT: "no_contact", UNFIT: "unfit",
+              RELAX_UNRESOLVED: "relax_unresolved"}
 
 #: the layout version written to /entry@format_version
-FORMAT_VERSION = 4
-#: the layout versions read (2: the wrench as one (n, 6) dataset; 3: no mechanics fields)
-READABLE_VERSIONS = (2, 3, 4)
+FORMAT_VERSION = 5
+#: the layout versions read (2: the wrench as one (n, 6) dataset; 3: no mechanics fields;
+#: 4: no relaxation fields)
+READABLE_VERSIONS = (2, 3, 4, 5)
 #: HDF5 1.10 file format: checksummed superblock, object headers and B-trees
 _LIBVER = ("v110", "latest")
 
@@ -102,6 +107,17 @@ MECHANICS_FIELDS = {
     "modulus_std": ((), "<f8", "kPa", "standard error of the modulus"),
     "contact_z": ((), "<f8", "mm", "stage Z of the Hertz fit's contact point"),
     "stiffness_span": ((), "<f8", "mm", "the depth span after contact that the stiffness slope was fitted over"),
+}
+
+#: /entry/samples datasets of layout 5 on: the stress relaxation of each hold at full depth
+#: (``maps.relaxation``, with ``[probe] hold_s`` > 0); NaN where a point has none (no hold,
+#: or a relaxation not resolved: flag ``relax_unresolved``)
+RELAXATION_FIELDS = {
+    "relax_time": ((), "<f8", "s", "relaxation time tau of the standard linear solid fitted to the hold"),
+    "relax_time_std": ((), "<f8", "s", "standard error of the relaxation time"),
+    "relaxed_ratio": ((), "<f8", None, "relaxed over instantaneous modulus, E_inf / E_0, of the standard linear solid"),
+    "relaxed_modulus": ((), "<f8", "kPa", "relaxed Young's modulus E_inf: the ramp's Hertz fit as the standard linear "
+                                          "solid of the hold answers it"),
 }
 
 #: one reading of a sliding scan's stream (/entry/stream/readings), with a CRC-32 of the
@@ -132,13 +148,14 @@ def sample_fields(depth_steps: int = 1, version: int = FORMAT_VERSION, sliding: 
         "normal_force": ((), "<f8", "N", "f . n at full indentation, positive when the tissue pushes back"),
         "stiffness": ((), "<f8", "N/mm", "slope of normal force over indentation (fixed surface: force / depth)"),
         "flags": ((), "<u4", None, "bit 0 measured, 1 baseline reused, 2 force limit, 3 saturated, 4 no contact, "
-                                   "5 unfit"),
+                                   "5 unfit" + (", 6 relaxation unresolved" if version >= 5 else "")),
         "surface_z": ((), "<f8", "mm", "stage Z of the surface (surface search): where the force-depth line meets zero "
                                        "force, or the Hertz fit's contact point where Hertz explains the ramp better"),
         "depths": ((k,), "<f8", "mm", "indentation of each force-depth point, from the contact"),
         "forces": ((k,), "<f8", "N", "normal force of each force-depth point"),
         "fit_rms": ((), "<f8", "N", "rms residual of the force-depth line"),
         **(MECHANICS_FIELDS if version >= 4 else {}),
+        **(RELAXATION_FIELDS if version >= 5 else {}),
         **(SLIDING_FIELDS if sliding else {}),
     }
 
@@ -153,7 +170,7 @@ def written_fields(version: int = FORMAT_VERSION, sliding: bool = False) -> tupl
     """The fields a finished point writes in a file of layout ``version``, in journal order."""
     if version == 2:   # the wrench where force and moment are now
         return ("time", "tau_free", "tau_contact", "wrench") + WRITTEN[WRITTEN.index("moment") + 1:]
-    mech = tuple(MECHANICS_FIELDS) if version >= 4 else ()
+    mech = (tuple(MECHANICS_FIELDS) if version >= 4 else ()) + (tuple(RELAXATION_FIELDS) if version >= 5 else ())
     return WRITTEN + mech + (tuple(SLIDING_FIELDS) if sliding else ())
 
 
@@ -178,12 +195,15 @@ def _to_version(vals: dict, version: int) -> dict:
 
 def _layout_version(dtype: np.dtype) -> int:
     """The layout version whose journal rows have ``dtype``'s fields."""
-    return 2 if "wrench" in dtype.names else 4 if "modulus" in dtype.names else 3
+    if "wrench" in dtype.names:
+        return 2
+    return 5 if "relax_time" in dtype.names else 4 if "modulus" in dtype.names else 3
 
 
 def _from_version(data: dict, version: int) -> dict:
     """Per-field arrays of a layout ``version`` file in the current names (a format 2
-    wrench split into force and moment; before format 4, NaN mechanics)."""
+    wrench split into force and moment; before format 4, NaN mechanics; before 5, NaN
+    relaxation)."""
     out = dict(data)
     if version == 2 and "wrench" in out:
         w = out.pop("wrench")
@@ -191,6 +211,10 @@ def _from_version(data: dict, version: int) -> dict:
     if version < 4:
         n = len(out["flags"])
         for name in MECHANICS_FIELDS:
+            out[name] = np.full(n, np.nan)
+    if version < 5:
+        n = len(out["flags"])
+        for name in RELAXATION_FIELDS:
             out[name] = np.full(n, np.nan)
     return out
 
@@ -861,13 +885,16 @@ class Recorder:
     def record(self, i: int, *, time, tau_free, tau_contact, normal_force, stiffness, flags, force=None,
                moment=None, wrench=None, surface_z=np.nan, depths=None, forces=None, fit_rms=np.nan,
                modulus=np.nan, modulus_std=np.nan, contact_z=np.nan, stiffness_span=np.nan,
+               relax_time=np.nan, relax_time_std=np.nan, relaxed_ratio=np.nan, relaxed_modulus=np.nan,
                position=None, stiffness_std=np.nan, surface_std=np.nan, stream=None) -> None:
         """Write point ``i``; it counts as finished once its journal row is on disk.
 
         The sensed wrench is ``force`` (3,) N and ``moment`` (3,) N*mm, or ``wrench`` (6,)
         [f; m] in their place; what is not given is NaN. The mechanics (``modulus`` kPa,
         ``modulus_std`` kPa, ``contact_z`` mm, ``stiffness_span`` mm) are kept in a file
-        of format 4 on, and dropped in an older one being resumed. A sliding scan's row also takes
+        of format 4 on, the relaxation (``relax_time`` s, ``relax_time_std`` s, ``relaxed_ratio``,
+        ``relaxed_modulus`` kPa) of format 5 on; each is dropped in an older file being
+        resumed. A sliding scan's row also takes
         ``position`` (3,) mm, ``stiffness_std`` and ``surface_std``, and ``stream``:
         (first row, readings as ``STREAM_DTYPE`` rows without their CRC), written before
         the row under the same fdatasync."""
@@ -885,6 +912,9 @@ class Recorder:
                     forces=np.full(k, np.nan) if forces is None else forces, fit_rms=fit_rms)
         if self.version >= 4:
             vals.update(modulus=modulus, modulus_std=modulus_std, contact_z=contact_z, stiffness_span=stiffness_span)
+        if self.version >= 5:
+            vals.update(relax_time=relax_time, relax_time_std=relax_time_std, relaxed_ratio=relaxed_ratio,
+                        relaxed_modulus=relaxed_modulus)
         if self.sliding:
             vals.update(position=np.full(3, np.nan) if position is None else position, stiffness_std=stiffness_std,
                         surface_std=surface_std)
@@ -1067,11 +1097,11 @@ def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
         aux.append(f"{signal}_std")
         _put(g, f"{signal}_std", std, units=units, long_name=f"posterior standard deviation of the {long_name}",
              compression="gzip", shuffle=True)
-    for name, text in MAP_LAYERS.items():   # the Hertz modulus beside the stiffness, on its grid
+    for name, (units, text) in MAP_LAYERS.items():   # the mechanics beside the stiffness, on its grid
         layer = m.metadata.get(name)
         if isinstance(layer, np.ndarray) and layer.shape == m.stiffness.shape:
             aux.append(name)
-            _put(g, name, layer, units="kPa", long_name=text, compression="gzip", shuffle=True)
+            _put(g, name, layer, units=units, long_name=text, compression="gzip", shuffle=True)
     if aux:
         g.attrs["auxiliary_signals"] = aux
     surface = m.metadata.get("coordinates") == "surface"
@@ -1082,9 +1112,13 @@ def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
             g.attrs[k] = v
 
 
-#: /entry/map's layers beside the stiffness (``StiffnessMap.metadata`` arrays on its grid), kPa
-MAP_LAYERS = {"modulus": "Young's modulus of the Hertz fits (kPa)",
-              "modulus_std": "posterior standard deviation of the Young's modulus (kPa)"}
+#: /entry/map's layers beside the stiffness (``StiffnessMap.metadata`` arrays on its grid):
+#: name: (units, long name)
+MAP_LAYERS = {"modulus": ("kPa", "Young's modulus of the Hertz fits (kPa)"),
+              "modulus_std": ("kPa", "posterior standard deviation of the Young's modulus (kPa)"),
+              "relax_time": ("s", "relaxation time of the holds (s)"),
+              "relaxed_ratio": (None, "relaxed over instantaneous modulus of the holds"),
+              "relaxed_modulus": ("kPa", "relaxed Young's modulus of the holds (kPa)")}
 
 
 def write_map(f, m):
@@ -1234,6 +1268,10 @@ class Samples:
     modulus_std: np.ndarray
     contact_z: np.ndarray
     stiffness_span: np.ndarray
+    relax_time: np.ndarray                     # RELAXATION_FIELDS (NaN in a file before format 5)
+    relax_time_std: np.ndarray
+    relaxed_ratio: np.ndarray
+    relaxed_modulus: np.ndarray
     position: np.ndarray | None = None         # a sliding scan's (SLIDING_FIELDS); None otherwise
     stiffness_std: np.ndarray | None = None
     surface_std: np.ndarray | None = None

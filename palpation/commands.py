@@ -419,7 +419,7 @@ def cmd_detect(args):
     from . import config
 
     cfg = config.load(args.config) if args.config else file_config(args.scan)
-    det = dataclasses.asdict(cfg.detect.params())
+    det = dataclasses.asdict(cfg.detect_params())
     for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
                                 ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
         v = getattr(args, key)
@@ -538,7 +538,7 @@ def _draw(args, out, meta):
         found = m.inclusions
         if found is None and not plots.is_line(m):
             try:
-                found = maps.detect_inclusions(m, cfg.detect.params())
+                found = maps.detect_inclusions(m, cfg.detect_params())
             except ValueError:   # too small a field to detect in: the map alone
                 found = []
         if args.kind == "overlay":

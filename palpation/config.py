@@ -14,7 +14,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import MISSING, Field, asdict, dataclass, field, fields
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -128,6 +128,10 @@ class ProbeSection:
     stage_x: Vec3 = key([0.0, 1.0, 0.0], "BDS direction of stage +X (stage +Z is along the normal): a sliding scan's slip direction in BDS", _nonzero3)
     samples: int = key(10, "load-cell readings averaged per point", _upto(10_000))
     settle_s: float = key(0.2, "wait after indenting before reading, s", _within(0.0, 600.0))
+    hold_s: float = key(0.0, "surface search: record the force this long at full depth and fit its relaxation (a "
+                        "standard linear solid's time constant and relaxed/instant modulus ratio; hold 3 time "
+                        "constants for a 10 % error), s; 0 = no hold, the settle and averaged readings",
+                        _within(0.0, 600.0))
     max_force_n: float = key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", _pos)
     on_force_limit: str = key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on",
                               choices=("stop", "skip"))
@@ -246,6 +250,12 @@ class PhantomSection:
     contact: str = key(_PHANTOM["contact"], "the tip's contact law: \"linear\" (a flat punch, force = stiffness x depth) "
                        "or \"hertz\" (a sphere of probe_radius_mm, force ~ depth^1.5: tissue's nonlinear answer)",
                        choices=_phantom.CONTACT_LAWS)
+    relaxation_time_s: float = key(_PHANTOM["relaxation_time_s"], "viscoelastic silicone: the relaxation time tau of a "
+                                   "standard linear solid, s (0: elastic); youngs_modulus_mpa is then the relaxed modulus",
+                                   _nonneg)
+    relaxed_ratio: float = key(_PHANTOM["relaxed_ratio"], "viscoelastic silicone: relaxed over instantaneous modulus, "
+                               "E_inf / E_0 (1: elastic)",
+                               lambda v: None if 0 < v <= 1 else "must be in (0, 1] (1: elastic)")
 
 
 @dataclass(frozen=True)
@@ -262,8 +272,9 @@ class SampleSection:
     """[sample]: what is being scanned."""
 
     thickness_mm: float = key(0.0, "the sample's thickness over its rigid support (the table, a dish), mm: the Hertz fit's "
-                              "thin-layer correction; 0 = not given (the simulated phantom's on the simulated rig, "
-                              "else a half-space)", _nonneg)
+                              "thin-layer correction and the thin-layer law of the detector's bump model; 0 = not "
+                              "given (the simulated phantom's on the simulated rig, else a half-space for the Hertz "
+                              "fit and the model's reference, 15 mm, for the detector)", _nonneg)
     name: str = key("", "a name for the sample, kept in the scan file")
     description: str = key("", "what the sample is, kept in the scan file")
 
@@ -275,7 +286,7 @@ class DetectSection:
     threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
     candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
     min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
-    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-13 mm balls), mm", _pos)
+    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-15 mm balls), mm", _pos)
     max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos)
     trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos)
     background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
@@ -413,11 +424,16 @@ class Config:
 
     def layer_mm(self) -> float:
         """The sample's thickness over its support, mm, as the Hertz fit's thin-layer
-        correction takes it: [sample] thickness_mm, else the simulated phantom's on the
-        simulated rig, else 0 (not known: a half-space)."""
+        correction and the detector's bump model take it: [sample] thickness_mm, else the
+        simulated phantom's on the simulated rig, else 0 (not known: a half-space for the
+        Hertz fit, the bump model's reference thickness for the detector)."""
         if self.sample.thickness_mm > 0:
             return self.sample.thickness_mm
         return float(self.sim_phantom.size_mm[2]) if self.stage.driver == "sim" else 0.0
+
+    def detect_params(self) -> DetectParams:
+        """[detect] as maps.DetectParams, with the sample's thickness (``layer_mm``)."""
+        return replace(self.detect.params(), layer_mm=self.layer_mm())
 
     def comparable(self) -> dict:
         """What must be equal for --resume to continue a scan: everything that decides
@@ -546,12 +562,19 @@ def _cross_checks(cfg: Config, source: str):
         if getattr(p, name) >= p.max_force_n:
             raise BadInput(f"{source}: [probe] {name} = {getattr(p, name):g} N must be below max_force_n = {p.max_force_n:g} N "
                            "(the force limit would stop the probe before it could tell)")
+    if p.hold_s > 0 and (p.surface != "search" or cfg.scan.strategy == "sliding"):
+        raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s needs a discrete scan with surface = \"search\" (the "
+                       "relaxation is fitted from the ramp's contact on); set hold_s = 0 or surface = \"search\"")
+    ph = cfg.sim_phantom
+    if cfg.scan.strategy == "sliding" and ph.relaxation_time_s > 0 and ph.relaxed_ratio < 1:
+        raise BadInput(f"{source}: [sim.phantom] relaxation_time_s = {ph.relaxation_time_s:g} s: a sliding scan on a "
+                       "viscoelastic phantom is not simulated; set relaxation_time_s = 0 or a raster or adaptive strategy")
     for table, lc in (("stage", "grbl"), ("loadcells", "lc3")):
         sec = cfg.section(table)
         if sec.driver == lc and not sec.port:
             raise BadInput(f"{source}: [{table}] port is empty but driver = '{lc}'; set port = \"/dev/ttyUSB0\" (or socket://host:port)")
     try:
-        cfg.detect.params()
+        cfg.detect_params()
     except ValueError as exc:
         raise BadInput(f"{source}: [detect] {exc}") from None
     size = cfg.sim_phantom.size_mm

@@ -121,7 +121,7 @@ def sample(cfg: Config, phantom: dict | None) -> dict:
     else:   # a uniform stand-in sample
         out["stiffness"] = (float(phantom["uniform_stiffness_n_per_mm"]), "N/mm", "contact stiffness everywhere")
     if cfg.layer_mm() > 0:
-        out["thickness"] = (float(cfg.layer_mm()), "mm", "thickness over its rigid support, as the Hertz fit takes it")
+        out["thickness"] = (float(cfg.layer_mm()), "mm", "thickness over its rigid support, as the Hertz fit and the detector take it")
     out["inclusions"] = {
         "NX_class": "NXcollection",
         "center": (np.array([i["center_mm"] for i in inc], float).reshape(-1, 2), "mm", "centre X, Y"),

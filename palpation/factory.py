@@ -45,7 +45,8 @@ def build_phantom(cfg: Config) -> Phantom:
                        nonuniformity=ph.nonuniformity, spikes=ph.spikes,
                        spike_amplitude=ph.spike_amplitude, inclusions=cfg.inclusions, seed=cfg.sim.seed,
                        probe_radius_mm=ph.probe_radius_mm, surface_tilt_deg=tuple(ph.surface_tilt_deg),
-                       surface_bow_mm=ph.surface_bow_mm, contact=ph.contact)
+                       surface_bow_mm=ph.surface_bow_mm, contact=ph.contact,
+                       relaxation_time_s=ph.relaxation_time_s, relaxed_ratio=ph.relaxed_ratio)
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: [sim.phantom] {exc}") from None
 

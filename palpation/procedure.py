@@ -28,7 +28,11 @@ line, the stiffness's force-depth points start at its contact point, not at the
 threshold's (which declares contact late on a curve that starts flat), and their span is
 recorded beside the stiffness, and the surface is that contact point (the next points'
 approach starts from it), not where the line meets zero force. Then it holds (settle,
-averaged readings: the static force at full depth) and retracts. No contact within ``search_range_mm`` past the
+averaged readings: the static force at full depth) and retracts. With ``[probe] hold_s``
+> 0 the hold is a record instead: every reading for that long, each with its time, and
+the force's relaxation is fitted (``maps.relaxation``: a standard linear solid's
+relaxation time, relaxed-to-instant modulus ratio and relaxed modulus); the static
+force is then the hold's last readings'. No contact within ``search_range_mm`` past the
 prediction: the point is flagged ``no_contact`` and the scan goes on.
 """
 from __future__ import annotations
@@ -40,8 +44,9 @@ import numpy as np
 
 import estimator as est
 from maps import scanfile
-from maps.contact import assess_ramp, ramp_noise
+from maps.contact import assess_ramp, fit_hertz, ramp_noise
 from maps.forcedepth import NO_RISE, bin_force_depth, fit_force_depth
+from maps.relaxation import fit_relaxation, recent_load_share, relaxed_ratio
 from maps.robust import robust_sigma
 
 NAN3 = np.full(3, np.nan)
@@ -103,6 +108,7 @@ class ProbeSettings:
     tip_radius_mm: float = 0.75  # the Hertz fit's tip radius R
     poisson: float = 0.5         # and the sample's Poisson ratio
     layer_mm: float | None = None   # the sample's thickness over its support (thin-layer correction), None: half-space
+    hold_s: float = 0.0          # a recorded hold at full depth for the relaxation fit (surface search), s; 0: none
 
     @classmethod
     def from_config(cls, cfg) -> "ProbeSettings":
@@ -114,7 +120,8 @@ class ProbeSettings:
                    approach_margin_mm=p.approach_margin_mm, feed_mm_min=cfg.stage.feed_mm_min,
                    approach_feed_mm_min=p.approach_feed_mm_min, baseline=p.baseline,
                    free_force_n=p.free_force_n, z_limits_mm=tuple(cfg.stage.limits_mm[2]),
-                   tip_radius_mm=p.tip_radius_mm, poisson=p.poisson_ratio, layer_mm=cfg.layer_mm() or None)
+                   tip_radius_mm=p.tip_radius_mm, poisson=p.poisson_ratio, layer_mm=cfg.layer_mm() or None,
+                   hold_s=p.hold_s if p.surface == "search" else 0.0)
 
 
 # -- steps ------------------------------------------------------------------------------
@@ -168,6 +175,15 @@ class Dwell:
     seconds: float
 
 
+@dataclass(frozen=True)
+class Record:
+    """Read the load cells continuously for ``seconds``, each reading with its time on
+    the rig's clock; the outcome is an (m, 4) array [t s from the step's start, tau1,
+    tau2, tau3 N]."""
+
+    seconds: float
+
+
 @dataclass
 class MoveResult:
     """Outcome of a Move: where it came to rest (mm); why it stopped early (None,
@@ -200,6 +216,10 @@ class PointResult:
     modulus_std: float = np.nan     # kPa
     contact_z: float = np.nan       # mm, stage Z of the Hertz fit's contact point
     stiffness_span: float = np.nan  # mm, the depth span after contact the stiffness was fitted over
+    relax_time: float = np.nan      # s, the hold's relaxation time (hold_s > 0)
+    relax_time_std: float = np.nan  # s
+    relaxed_ratio: float = np.nan   # E_inf / E_0
+    relaxed_modulus: float = np.nan  # kPa, E_inf
     note: str = ""            # why a point is flagged, for the run's message
     fatal: bool = False       # the scan must stop whatever on_force_limit says (the probe touches at travel)
     #: stage Z of a contact the indentation after it did not confirm (no rise), or None
@@ -210,7 +230,8 @@ class PointResult:
         """The values ``scanfile.Recorder.record`` takes (the wrench as force, N, and moment, N*mm)."""
         out = {k: getattr(self, k) for k in ("tau_free", "tau_contact", "normal_force", "stiffness",
                                              "flags", "surface_z", "depths", "forces", "fit_rms", "modulus",
-                                             "modulus_std", "contact_z", "stiffness_span")}
+                                             "modulus_std", "contact_z", "stiffness_span", "relax_time",
+                                             "relax_time_std", "relaxed_ratio", "relaxed_modulus")}
         w = np.asarray(self.wrench, float).reshape(6)
         out["force"], out["moment"] = w[:3], w[3:]
         return out
@@ -381,13 +402,19 @@ def _hold(ctx: PointContext, res: PointResult, tau_free, travel: float):
     the paper measures it), retract. Fills the result's tau_contact, wrench and normal
     force; returns the readings."""
     s = ctx.settings
-    yield Dwell(s.settle_s)
-    r = yield Read(s.samples)
+    if s.hold_s > 0:   # recorded from the ramp's end on: the relaxation starts there
+        rec = yield Record(s.hold_s)
+        r = rec[:, 1:]
+        static = r[-s.samples:]    # the static force: the hold's last readings, the most relaxed
+    else:
+        yield Dwell(s.settle_s)
+        rec = None
+        static = r = yield Read(s.samples)
     yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
-    res.tau_contact = robust_mean(r)
+    res.tau_contact = robust_mean(static)
     res.wrench = ctx.sensor.wrench(res.tau_contact, tau_free)
     res.normal_force = float(res.wrench[:3] @ ctx.sensor.normal)
-    return r
+    return r if rec is None else rec
 
 
 def probe_fixed(x: float, y: float, ctx: PointContext):
@@ -517,7 +544,11 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     odd[inside] = _ramp_outliers(depth[inside], fn[inside])
     res.depths, res.forces = bin_force_depth(depth[~odd], fn[~odd], span, s.depth_steps)
     res.stiffness_span = span
+    z_ramp = z_c    # where the ramp's load began: the Hertz contact of a Hertzian ramp, else the threshold's
     hold = yield from _hold(ctx, res, tau_free, travel)
+    if s.hold_s > 0:
+        _relaxation(ctx, res, hold, tau_free, trace[:, 0], fn, z_ramp, float(ramp.position[2]), mech, noise)
+        hold = hold[:, 1:]
     fit = fit_force_depth(res.depths, res.forces)
     res.stiffness, res.fit_rms = fit.stiffness, fit.rms_n
     if hertzian:   # its surface is where contact began, not where a line through a curve meets zero
@@ -540,6 +571,58 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
         res.flags |= scanfile.FORCE_LIMIT
         res.note = f"normal force {res.normal_force:.3f} N exceeded probe.max_force_n = {s.max_force_n:g} N"
     return res
+
+
+def _relaxation(ctx: PointContext, res: PointResult, rec, tau_free, ramp_z, ramp_f, z_load: float, z_rest: float,
+                mech, noise) -> None:
+    """The hold's stress relaxation (``maps.relaxation``) into ``res``: the relaxation time
+    from the recorded hold ``rec`` (m, 4) [t s, tau N]; the relaxed-to-instant ratio with
+    the ramp's own history (stage Z ``ramp_z`` (k,) mm and normal force ``ramp_f`` (k,) N,
+    its load from ``z_load`` on, at the approach feed until the stage came to rest at
+    ``z_rest``); where the ramp has a Hertz modulus, the ramp fitted again as the solid
+    answers it (its contact point, which the elastic fit puts early on a ramp that relaxed
+    while it rose) and the relaxed modulus E_inf, that fit's. Unresolved: NaN and the ``relax_unresolved`` flag."""
+    s = ctx.settings
+    fit = fit_relaxation(rec[:, 0], ctx.sensor.normal_force(rec[:, 1:], tau_free), noise_n=noise)
+    if not fit.ok:
+        res.flags |= scanfile.RELAX_UNRESOLVED
+        return
+    res.relax_time, res.relax_time_std = fit.time_s, fit.time_std_s
+    v = s.approach_feed_mm_min / 60.0   # the ramp's readings are at this speed: their times before the hold
+    hertz = mech.has_modulus
+    power = 1.5 if hertz else 1.0
+
+    def ratio_from(contact, offset):
+        d = ramp_z - contact
+        depth = np.concatenate([[0.0], d[d > 0], [z_rest - contact]])
+        if not depth[-1] > 0:
+            return np.nan
+        t = -(depth[-1] - depth) / v
+        return relaxed_ratio(fit, recent_load_share(t, depth ** power, fit.time_s), offset)[0]
+
+    contact, offset = (res.contact_z, mech.hertz.offset_n) if hertz else (z_load, 0.0)
+    ratio = ratio_from(contact, offset)
+    ve = None
+    if hertz:
+        for _ in range(2):   # the ratio and the contact each follow from the other: two rounds settle them
+            if not 0 < ratio < 1:
+                break
+            # the ramp alone: with the hold's readings as points too, the hold (ten times as
+            # many readings, at rest, with their own noise) outweighs the ramp's shape, and
+            # the fit's E_inf came out worse (11-22 % on the softest phantoms, against 2-5 %)
+            again = fit_hertz(ramp_z - z_rest, ramp_f, tip_radius_mm=s.tip_radius_mm, poisson=s.poisson,
+                              noise_n=noise, thickness_mm=s.layer_mm, relaxation=(fit.time_s, 1.0 / ratio - 1.0, v))
+            if not again.ok:
+                break
+            ve = again
+            contact, offset = z_rest + ve.contact_mm, ve.offset_n
+            ratio = ratio_from(contact, offset)
+    res.relaxed_ratio = ratio
+    if ve is not None:
+        # E_inf from the ramp as the solid answers it: through the hold's relaxed force
+        # alone it carries the elastic contact point's error at the hold's depth 1.5-fold
+        # (on the mechanics benchmark's three softest viscoelastic phantoms 6-14 %)
+        res.relaxed_modulus = ve.modulus_kpa
 
 
 #: how an unfit ramp's note begins when its readings have a gap

@@ -107,7 +107,7 @@ def build_report(path, *, dpi: int = 200):
             why_not = "a one-line map (the detector needs a 2-D field)"
         elif found is None:
             try:
-                found = maps.detect_inclusions(m, (cfg.detect.params() if cfg else None))
+                found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None))
             except ValueError as exc:   # a field too small to detect in: not run, so not scored
                 why_not = str(exc)
     truth = meta["sim"]["inclusions"] if meta["sim"] else None

@@ -37,7 +37,7 @@ from .jobs import (Progress, Received, RecordingRun, Terminate, hms, rig_clock, 
 from .plan import GridPlan, Levels, Plan, check_limits
 from .sliding import SlidingPlan
 from .slidejob import slip_conditioning_of
-from .procedure import PROCEDURES, Dwell, ForceSensor, Move, MoveResult, PointContext, ProbeSettings, Read, \
+from .procedure import PROCEDURES, Dwell, ForceSensor, Record, Move, MoveResult, PointContext, ProbeSettings, Read, \
     SurfacePredictor
 
 log = logging.getLogger("palpation.run")
@@ -204,7 +204,29 @@ class Executor:
         if isinstance(step, Dwell):
             self.stage.dwell(step.seconds)
             return None
+        if isinstance(step, Record):
+            return self._record(step.seconds)
         raise TypeError(f"unknown procedure step {step!r}")
+
+    #: readings per request of a recorded hold: each chunk's readings are spaced evenly
+    #: between the clock before and after it
+    RECORD_CHUNK = 10
+
+    def _record(self, seconds: float) -> np.ndarray:
+        """Readings for ``seconds`` of the rig's clock, each with its time from the start:
+        (m, 4) [t s, tau1, tau2, tau3 N]."""
+        clock = (lambda: rig_clock(self.stage, self.loadcells))
+        t0 = clock()
+        rows, t = [], t0
+        while t - t0 < seconds:
+            r = np.asarray(self.loadcells.read(self.RECORD_CHUNK), float).reshape(-1, 3)
+            t1 = clock()
+            if not t1 > t:   # a hold that could never end
+                raise RuntimeError("the rig's clock did not advance over a load-cell read: the hold cannot be timed")
+            times = t + (t1 - t) * np.arange(1, len(r) + 1) / len(r)
+            rows.append(np.column_stack([times - t0, r]))
+            t = t1
+        return np.vstack(rows)
 
     def _guarded(self, step: Move) -> MoveResult:
         w = step.watch
@@ -473,7 +495,7 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
                                        "field of at least 7 x 7 points")
         else:
             try:
-                found = maps.detect_inclusions(m, cfg.detect.params(),
+                found = maps.detect_inclusions(m, cfg.detect_params(),
                                                samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
             except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
                 m.metadata["detection"] = f"none: {exc}"
@@ -485,46 +507,68 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
             except ValueError as exc:   # the stiffness map stands without its height map
                 m.metadata["surface_note"] = f"no surface height map: {exc}"
         modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u], step_mm=cfg.scan.step_mm)
+        relaxation_layers(m, samples, u, step_mm=cfg.scan.step_mm)
     return m, found, height
 
 
 def modulus_layer(m, x, y, modulus, *, step_mm: float | None = None) -> None:
     """The Hertz modulus map on the stiffness map's grid, kPa, as ``m.metadata["modulus"]``
     (and a posterior's ``"modulus_std"``), from the points that have one (x, y mm,
-    modulus kPa): built as the stiffness map was, a spline on a lattice (``step_mm``) or
-    a Gaussian-process posterior (``step_mm`` None). Fewer than 4 such points, or than
-    half of the points: none, and ``"modulus_note"`` says why."""
+    modulus kPa): ``mechanics_layer``'s rules."""
+    mechanics_layer(m, x, y, modulus, name="modulus", what="a Hertz modulus", step_mm=step_mm)
+
+
+def relaxation_layers(m, samples: scanfile.Samples, u, *, step_mm: float | None = None) -> None:
+    """The holds' relaxation time (s), relaxed-to-instant ratio and relaxed modulus (kPa)
+    on the stiffness map's grid, where the scan held (``[probe] hold_s``)."""
+    if m is None or not np.isfinite(samples.relax_time[u]).any() and not (samples.flags[u] & scanfile.RELAX_UNRESOLVED).any():
+        return   # no hold: no layers, no notes
+    for name, what in (("relax_time", "a resolved relaxation"), ("relaxed_ratio", "a relaxed ratio"),
+                       ("relaxed_modulus", "a relaxed modulus")):
+        mechanics_layer(m, samples.x[u], samples.y[u], getattr(samples, name)[u], name=name, what=what,
+                        step_mm=step_mm, with_std=False)
+
+
+def mechanics_layer(m, x, y, values, *, name: str, what: str, step_mm: float | None = None,
+                    with_std: bool = True) -> None:
+    """A per-point mechanical quantity (x, y mm; ``values`` NaN where a point has none)
+    mapped on the stiffness map's grid as ``m.metadata[name]`` (and a posterior's
+    ``name + "_std"`` when ``with_std``): built as the stiffness map was, a spline on a
+    lattice (``step_mm``) or a Gaussian-process posterior (``step_mm`` None). Fewer than
+    4 such points, or than half of the points: none, and ``name + "_note"`` says why."""
     from scipy.interpolate import RegularGridInterpolator
 
     from maps.scattered import build_scattered_map
 
     if m is None:
         return
-    ok = np.isfinite(modulus)
-    if ok.sum() < max(4, 0.5 * len(ok)):   # a sample that answers as a flat punch has a few by chance
-        m.metadata["modulus_note"] = (f"no modulus map: {int(ok.sum())} of {len(ok)} points have a Hertz modulus (a "
-                                      "map needs 4 and half of them); see the samples' modulus")
+    ok = np.isfinite(values)
+    if ok.sum() < max(4, 0.5 * len(ok)):   # a sample that answers as a flat punch has a few moduli by chance
+        m.metadata[f"{name}_note"] = (f"no {name} map: {int(ok.sum())} of {len(ok)} points have {what} (a map "
+                                      f"needs 4 and half of them); see the samples' {name}")
         return
-    x, y, E = np.asarray(x, float)[ok], np.asarray(y, float)[ok], np.asarray(modulus, float)[ok]
+    x, y, v = np.asarray(x, float)[ok], np.asarray(y, float)[ok], np.asarray(values, float)[ok]
     try:
         if step_mm is None:
-            e = build_scattered_map(x, y, E, spacing_mm=m.spacing_mm, grid=(m.x, m.y))
-            m.metadata["modulus"], m.metadata["modulus_std"] = e.stiffness, e.metadata["std"]
+            e = build_scattered_map(x, y, v, spacing_mm=m.spacing_mm, grid=(m.x, m.y))
+            m.metadata[name] = e.stiffness
+            if with_std:
+                m.metadata[f"{name}_std"] = e.metadata["std"]
             return
-        e = maps.build_map(x, y, E, spacing_mm=m.spacing_mm, step_mm=step_mm)
-    except ValueError as exc:   # too few, or too flat, to map: the samples keep their moduli
-        m.metadata["modulus_note"] = f"no modulus map: {exc}"
+        e = maps.build_map(x, y, v, spacing_mm=m.spacing_mm, step_mm=step_mm)
+    except ValueError as exc:   # too few, or too flat, to map: the samples keep their values
+        m.metadata[f"{name}_note"] = f"no {name} map: {exc}"
         return
     if min(e.stiffness.shape) < 2:
-        m.metadata["modulus_note"] = "no modulus map: the points with a modulus lie on one line"
+        m.metadata[f"{name}_note"] = f"no {name} map: the points with {what} lie on one line"
         return
     if e.stiffness.shape == m.stiffness.shape and np.allclose(e.x, m.x) and np.allclose(e.y, m.y):
-        m.metadata["modulus"] = e.stiffness
+        m.metadata[name] = e.stiffness
         return
-    # fewer points than the stiffness (some ramps without a modulus): onto its grid
+    # fewer points than the stiffness (some without a value): onto its grid
     X, Y = np.meshgrid(m.x, m.y)
     f = RegularGridInterpolator((e.y, e.x), e.stiffness, bounds_error=False, fill_value=np.nan)
-    m.metadata["modulus"] = f(np.column_stack([Y.ravel(), X.ravel()])).reshape(X.shape)
+    m.metadata[name] = f(np.column_stack([Y.ravel(), X.ravel()])).reshape(X.shape)
 
 
 def _scattered_results(samples: scanfile.Samples, cfg):
@@ -533,6 +577,7 @@ def _scattered_results(samples: scanfile.Samples, cfg):
     m, found, height = scattered_results((samples.x[u], samples.y[u], samples.stiffness[u]),
                                          (samples.x[z], samples.y[z], samples.surface_z[z]), cfg)
     modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u])
+    relaxation_layers(m, samples, u)
     return m, found, height
 
 
@@ -558,7 +603,7 @@ def scattered_results(stiffness, surface, cfg, metadata=None):
     if len(x) >= 4:
         m = build_scattered_map(x, y, k, spacing_mm=spacing, metadata=meta)
         try:   # found on the posterior map, the balls fitted to the points themselves
-            found = maps.detect_inclusions(m, cfg.detect.params(), scattered=(x, y, k))
+            found = maps.detect_inclusions(m, cfg.detect_params(), scattered=(x, y, k))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
     zx, zy, zz = (np.asarray(a, float) for a in surface)
@@ -588,7 +633,7 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
         m = build_scattered_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing, grid=grid,
                                 margin_mm=s.step_mm, hyper=hyper, metadata=meta)
         try:
-            found = maps.detect_inclusions(m, cfg.detect.params(),
+            found = maps.detect_inclusions(m, cfg.detect_params(),
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"

@@ -172,6 +172,38 @@ def test_bump_model_inverts():
         assert abs(fx - 15.3) < 0.3 and abs(fy - 14.6) < 0.3
 
 
+def test_the_sample_thickness_sizes_a_large_ball():
+    """A 13 mm ball 1 mm deep, in a 14 mm and in a 25 mm strip: at its rim the layer is
+    7.5 mm, a step out of the thin strip's background smaller than out of the thick
+    one's. With the strip's own thickness the detector sizes the ball; with the other
+    one it misreads it, the way a model fitted on 20 mm strips read 13 mm balls in 15 mm
+    strips 1 mm small."""
+    ball = [Inclusion((20.0, 15.0), 13.0, 1.0)]
+    for T, other in ((14.0, 25.0), (25.0, 14.0)):
+        (x, y, k), m = samples(ball, seed=41, size=(40.0, 30.0, T), spikes=0)
+        err = {}
+        for assumed in (T, other):
+            res = maps.detect_inclusions(m, maps.DetectParams(layer_mm=assumed), samples=(x, y, k))
+            assert len(res) == 1 and res.params.layer_mm == assumed
+            err[assumed] = res[0].diameter_mm - 13.0
+        assert abs(err[T]) <= 0.4, (T, err)
+        assert abs(err[other]) >= abs(err[T]) + 0.3, (T, err)
+
+
+def test_a_bump_model_thickness_must_be_positive_and_the_law_vanishes_far_from_any_ball():
+    model = BumpModel.stored()
+    with pytest.raises(ValueError, match="layer_mm"):
+        model.with_layer(0.0)
+    with pytest.raises(ValueError, match="layer_mm"):
+        maps.DetectParams(layer_mm=-1.0)
+    far = model.excess(np.array([50.0]), np.array([0.0]), [[0.0, 0.0, 6.0, 1.0]])
+    assert far[0] == pytest.approx(0.0, abs=1e-12)
+    # a half-space (no support) is the limit of ever thicker samples
+    half = model.with_layer(np.inf).excess(np.array([0.0]), np.array([0.0]), [[0.0, 0.0, 6.0, 1.0]])
+    thick = model.with_layer(1e6).excess(np.array([0.0]), np.array([0.0]), [[0.0, 0.0, 6.0, 1.0]])
+    assert half[0] == pytest.approx(thick[0], rel=1e-5)
+
+
 def test_stored_bump_table_agrees_with_a_quick_refit():
     """Refit the coefficients on two phantoms (noise-free layer model, known balls) and
     compare the bump the two tables predict."""
@@ -181,9 +213,9 @@ def test_stored_bump_table_agrees_with_a_quick_refit():
                        (32, [Inclusion((10, 12), 12.0, 1.0), Inclusion((27, 10), 4.0, 1.2), Inclusion((28, 23), 8.0, 3.0)])]:
         (x, y, k), _ = samples(incs, seed=seed, spikes=0)
         bg = Phantom(size_mm=(40.0, 30.0, 15.0), inclusions=(), seed=seed, spikes=0).stiffness(x, y)
-        scans.append(dict(x=x, y=y, k=k, background=bg, sigma=NOISE,
+        scans.append(dict(x=x, y=y, k=k, background=bg, sigma=NOISE, layer_mm=15.0,
                           balls=[[*i.center_mm, i.diameter_mm, i.depth_mm] for i in incs]))
-    refit, stored = calibrate(scans), BumpModel.stored()
+    refit, stored = calibrate(scans), BumpModel.stored().with_layer(15.0)
     r = np.array([0.0, 1.0, 2.0])
     for d, z in [(6.0, 1.0), (10.0, 2.0)]:
         a = refit.excess(r, 0 * r, [[0, 0, d, z]])

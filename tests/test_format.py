@@ -104,6 +104,28 @@ def test_format3_reads_its_mechanics_as_nan_and_resumes_in_its_own_layout(tmp_pa
     assert cli("info", path).returncode == 0
 
 
+def test_format4_reads_its_relaxation_as_nan_and_resumes_in_its_own_layout(tmp_path):
+    """A file of the format before the relaxation fields: read, they are NaN and its
+    moduli are kept; resumed, its rows stay in format 4 (no relax_time dataset appears)."""
+    for name in ("format4_interrupted.h5", "format2.toml"):
+        shutil.copy(DATA / name, tmp_path / name)
+    path = tmp_path / "format4_interrupted.h5"
+    before = maps.read_samples(path)
+    assert before.done.sum() == 37 and np.isnan(before.relax_time).all() and np.isnan(before.relaxed_ratio).all()
+    assert np.isfinite(before.stiffness_span[before.done]).all()
+    r = cli("scan", tmp_path / "format2.toml", "-o", path, "--resume", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert "Scan complete: 99 points (62 this run)" in r.stdout
+    s = maps.read_samples(path)
+    assert s.done.all() and np.isnan(s.relax_time).all() and np.isnan(s.relaxed_modulus).all()
+    with h5py.File(path, "r") as f:
+        assert f["entry"].attrs["format_version"] == 4 and "relax_time" not in f["entry/samples"]
+        assert "modulus" in f["entry/samples"]
+        assert scanfile.journal_valid(f["entry/samples/journal"][...]).all()
+    np.testing.assert_array_equal(s.stiffness[before.done], before.stiffness[before.done])
+    np.testing.assert_array_equal(s.modulus[before.done], before.modulus[before.done])
+
+
 def test_unknown_format_is_one_line(tmp_path):
     path = tmp_path / "f.h5"
     shutil.copy(DATA / "format2_complete.h5", path)
@@ -128,7 +150,7 @@ def test_recorder_takes_force_and_moment_or_a_wrench(tmp_path):
     np.testing.assert_array_equal(s.force, [[0.1, 0.2, 0.3], [1, 2, 3]])
     np.testing.assert_array_equal(s.moment, [[1, 2, 3], [4, 5, 6]])
     with h5py.File(path, "r") as f:
-        assert f["entry"].attrs["format_version"] == scanfile.FORMAT_VERSION == 4
+        assert f["entry"].attrs["format_version"] == scanfile.FORMAT_VERSION == 5
         assert f["entry/samples/force"].attrs["units"] == "N"
         assert f["entry/samples/moment"].attrs["units"] == "N*mm"
         assert "wrench" not in f["entry/samples"]

@@ -86,6 +86,8 @@ class SimStage(Stage):
 
     def _sleep(self, seconds):
         self.elapsed_s += seconds
+        if self.rig is not None:   # the rig's clock, which a viscoelastic phantom relaxes on
+            self.rig.time_s += seconds
         if self.time_scale > 0 and seconds > 0:
             time.sleep(seconds * self.time_scale)
 
@@ -142,15 +144,18 @@ class SimStage(Stage):
             s = np.minimum(d, step * np.arange(1, n + 1))
             path = start + (target - start) * (s / d)[:, None]
             rig = self.rig
+            t_start = rig.time_s if rig is not None else 0.0
+            at = t_start + s / v          # when the stage passes each (a viscoelastic phantom's force depends on it)
             # the readings along the path, computed at once (bit for bit the ones read one by one)
-            ahead = (rig.path_readings(path, moving_from=start) if rig is not None and rig.external_wrench is None
-                     else None)
+            ahead = (rig.path_readings(path, moving_from=start, times=at)
+                     if rig is not None and rig.external_wrench is None else None)
             if rig is not None:
                 rig.in_motion = True
             try:
                 for i in range(n):
                     self._pos = path[i]
                     if rig is not None:
+                        rig.time_s = float(at[i])
                         rig.moved(path[i], None if ahead is None else ahead[i])
                     if monitor(path[i].copy()):
                         stopped = True
@@ -160,6 +165,7 @@ class SimStage(Stage):
             finally:
                 if rig is not None:
                     rig.in_motion = False
+                    rig.time_s = t_start   # the whole move's time is added once, below
         self._sleep(self.motion.move_time(start, end, feed))
         self.path_mm += float(np.linalg.norm(end - start))
         self._pos = start
@@ -293,6 +299,7 @@ class SimLoadCells(LoadCells):
             self.elapsed_s += dt
             if self.time_scale > 0:
                 time.sleep(dt * self.time_scale)
+            return self.rig.read(int(n), period_s=1.0 / self.rate) * self.gains
         return self.rig.read(int(n)) * self.gains
 
     def sim_stream(self, positions, velocities, key: int, first: int = 0) -> np.ndarray:

@@ -30,6 +30,14 @@ F = 4/3 E/(1 - nu^2) sqrt(R) d^1.5, with the same bonded thin-layer correction f
 sphere (Dimitriadis et al. 2002), f(chi) at chi = sqrt(R d) / h(x, y), so the balls
 still stiffen the response above them. It is what the Hertz fit (``maps.contact``) is
 tested on; its modulus is ``modulus`` (MPa) and its layer ``layer_thickness``.
+
+``relaxation_time_s`` > 0 makes the silicone viscoelastic, a standard linear solid of
+relaxation modulus E(t) = E_inf + (E_0 - E_inf) exp(-t / tau) with E_inf = ``modulus``
+(the relaxed modulus: what a slow press feels) and E_0 = E_inf / ``relaxed_ratio``:
+the force is the hereditary integral of either contact law's elastic force over the
+indentation's history (Lee & Radok 1960; ``maps.relaxation`` derives it), which the
+rig integrates on its simulated clock (``SimRig.time_s``). Each probed site starts
+relaxed: a new (x, y) is fresh material.
 """
 from __future__ import annotations
 
@@ -81,6 +89,9 @@ class Phantom:
         +Y, about_y lowers it by tan(about_y) mm per mm of +X.
     surface_bow_mm : the strip's centre stands this much nearer the probe than its two
         ends (a parabolic bow along its length, X).
+    contact : the tip's contact law, "linear" (a flat punch) or "hertz" (a sphere).
+    relaxation_time_s : tau of the standard linear solid, s (0: elastic).
+    relaxed_ratio : E_inf / E_0 of the standard linear solid (1: elastic).
     """
 
     size_mm: tuple[float, float, float] = (62.0, 20.0, 15.0)
@@ -95,6 +106,8 @@ class Phantom:
     surface_tilt_deg: tuple[float, float] = (0.0, 0.0)
     surface_bow_mm: float = 0.0
     contact: str = "linear"
+    relaxation_time_s: float = 0.0
+    relaxed_ratio: float = 1.0
     _field: dict = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -116,6 +129,10 @@ class Phantom:
             raise ValueError(f"surface_tilt_deg must be two angles within +/-45 degrees, got {list(self.surface_tilt_deg)}")
         if self.contact not in CONTACT_LAWS:
             raise ValueError(f"contact must be one of {', '.join(repr(c) for c in CONTACT_LAWS)}, got {self.contact!r}")
+        if not (self.relaxation_time_s >= 0 and np.isfinite(self.relaxation_time_s)):
+            raise ValueError(f"relaxation_time_s must be a time >= 0 s (0: elastic), got {self.relaxation_time_s}")
+        if not (0 < self.relaxed_ratio <= 1):
+            raise ValueError(f"relaxed_ratio must be E_inf / E_0 in (0, 1] (1: elastic), got {self.relaxed_ratio}")
         if not np.isfinite(self.surface_bow_mm):
             raise ValueError(f"surface_bow_mm must be a finite length, got {self.surface_bow_mm}")
         rng = np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x5EED])
@@ -202,13 +219,19 @@ class Phantom:
         chi = np.sqrt(self.probe_radius_mm * depth) / h
         return c * depth ** 1.5 * _thin_layer_factor(chi)
 
+    @property
+    def viscoelastic(self) -> bool:
+        """The force relaxes under a held depth (``relaxation_time_s`` > 0, ``relaxed_ratio`` < 1)."""
+        return self.relaxation_time_s > 0 and self.relaxed_ratio < 1
+
     def to_dict(self) -> dict:
         return {"size_mm": list(self.size_mm), "youngs_modulus_mpa": self.youngs_modulus_mpa,
                 "nonuniformity": self.nonuniformity, "spikes": self.spikes,
                 "spike_amplitude": self.spike_amplitude, "seed": self.seed,
                 "probe_radius_mm": self.probe_radius_mm, "poisson": self.poisson,
                 "surface_tilt_deg": [float(a) for a in self.surface_tilt_deg], "surface_bow_mm": self.surface_bow_mm,
-                "contact": self.contact,
+                "contact": self.contact, "relaxation_time_s": self.relaxation_time_s,
+                "relaxed_ratio": self.relaxed_ratio,
                 "inclusions": [{"center_mm": list(i.center_mm), "diameter_mm": i.diameter_mm,
                                 "depth_mm": i.depth_mm} for i in self.inclusions]}
 

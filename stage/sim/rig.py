@@ -145,6 +145,7 @@ class SimRig:
     in_motion: bool = False   # a guarded move is under way (readings overlap the motion)
     tip_friction_mu: float = 0.0   # Coulomb friction of the tip on the sample (sliding)
     stage_x: np.ndarray | None = None   # BDS direction of stage +X (None: the tangent)
+    time_s: float = 0.0   # the simulated clock a viscoelastic phantom relaxes on (the devices advance it)
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
@@ -162,6 +163,40 @@ class SimRig:
         self.reads_since_move = 0
         self._tau = None          # noise-free forces at this position, computed on first read
         self._next = reading
+        if self._viscous():
+            self._ve = self._relax(self.position[None], np.array([self.time_s]))[1]
+
+    # -- a viscoelastic phantom: the standard linear solid's hereditary integral ---------
+    def _viscous(self) -> bool:
+        return bool(getattr(self.phantom, "viscoelastic", False)) and self.external_wrench is None
+
+    def _relax(self, positions, times):
+        """The viscoelastic push at stage positions (m, 3) reached at times (m,) s, from the
+        state left by the positions before: (forces (m,) N, the state after the last).
+
+        With w the elastic (relaxed-modulus) force of the contact law at each position,
+        F = w + (E_0/E_inf - 1) p, where p(t) = int exp(-(t - s)/tau) dw(s) is the
+        Maxwell arm's share, advanced exactly between samples for w linear in time. A new
+        (x, y) is fresh material (p = 0). The tip pushes only while it is in: F = 0
+        where w = 0, and never a pull."""
+        ph = self.phantom
+        tau, g = float(ph.relaxation_time_s), 1.0 / float(ph.relaxed_ratio) - 1.0
+        w = self.contact_force(positions)
+        t_prev, w_prev, p_prev, xy = getattr(self, "_ve", None) or (float(times[0]), 0.0, 0.0, None)
+        out = np.empty(len(w))
+        for i in range(len(w)):
+            here = (float(positions[i, 0]), float(positions[i, 1]))
+            if xy is None or abs(here[0] - xy[0]) > 1e-6 or abs(here[1] - xy[1]) > 1e-6:
+                t_prev, w_prev, p_prev, xy = float(times[i]), 0.0, 0.0, here
+            dt = float(times[i]) - t_prev
+            if dt > 0:
+                e = math.exp(-dt / tau)
+                p_prev = p_prev * e + (w[i] - w_prev) * tau / dt * (1.0 - e)
+            else:
+                p_prev += w[i] - w_prev
+            t_prev, w_prev = float(times[i]), float(w[i])
+            out[i] = max(0.0, w[i] + g * p_prev) if w[i] > 0 else 0.0
+        return out, (t_prev, w_prev, p_prev, xy)
 
     def surface_z_at(self, x, y):
         """Stage Z at which the probe touches the surface at (x, y), mm."""
@@ -227,17 +262,23 @@ class SimRig:
         np.clip(raw, -lc.range_n, lc.range_n - q, out=raw)
         return raw - self.tare_offset_n
 
-    def path_readings(self, positions, moving_from=None) -> np.ndarray:
+    def path_readings(self, positions, moving_from=None, times=None) -> np.ndarray:
         """The first reading at each of the stage positions (m, 3), all at once: (m, 3) N.
 
         Without ``moving_from``, each is bit for bit what ``moved(p); read(1)`` gives.
         With it, the readings of one continuous move from that position: the friction in
         the actuation lines is Coulomb's while they slide one way, one draw for the whole
-        move (keyed by its start) instead of a new one per dwell.
+        move (keyed by its start) instead of a new one per dwell. ``times`` (m,) s: when the
+        stage passes each position (a viscoelastic phantom's force depends on it; default:
+        all now).
         """
         p = np.asarray(positions, float).reshape(-1, 3)
         t0, tn = self._affine()
-        tau = t0 + self.contact_force(p)[:, None] * tn
+        if self._viscous():
+            at = np.full(len(p), self.time_s) if times is None else np.asarray(times, float)
+            tau = t0 + self._relax(p, at)[0][:, None] * tn
+        else:
+            tau = t0 + self.contact_force(p)[:, None] * tn
         if moving_from is None:
             u = hashed_uniforms_rows(self._keys(p, 1), 3)
         else:
@@ -290,12 +331,27 @@ class SimRig:
         noise = _box_muller(hashed_uniforms_rows(keys, 4), 3)
         return self._raw(tau, fric[None, :], noise)
 
-    def read(self, n: int) -> np.ndarray:
-        """n raw readings (n, 3), N, as the load cells would report them."""
+    def read(self, n: int, period_s: float = 0.0) -> np.ndarray:
+        """n raw readings (n, 3), N, as the load cells would report them, one every
+        ``period_s`` of the simulated clock (which they advance)."""
         if n == 1 and self.reads_since_move == 0 and getattr(self, "_next", None) is not None:
             out, self._next = self._next[None], None
             self.reads_since_move = 1
+            self.time_s += period_s
             return out
+        if self._viscous():   # the force relaxes from reading to reading
+            times = self.time_s + period_s * np.arange(1, n + 1)
+            f, self._ve = self._relax(np.repeat(self.position[None], n, axis=0), times)
+            self.time_s = float(times[-1])
+            t0, tn = self._affine()
+            if getattr(self, "_tau", None) is None:
+                self._tau = t0
+                self._fric = self.loadcells.friction_n * (2.0 * hashed_uniforms_rows(self._keys(self.position, 1), 3)[0] - 1.0)
+                self._noise_key = [int(k) for k in self._keys(self.position, 2)[0]]
+            noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
+            self.reads_since_move += n
+            return self._raw(t0 + f[:, None] * tn, self._fric, noise)
+        self.time_s += n * period_s
         if getattr(self, "_tau", None) is None:   # once per dwell: forces, friction, noise key
             if self.external_wrench is not None:
                 wkey = self.external_wrench.tobytes()
