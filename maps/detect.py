@@ -470,6 +470,23 @@ def _spikes(Z, valid, sigma):
 
 #: how far beyond the scanned area a fitted centre may lie (and at most a quarter diameter), mm
 EDGE_MM = 1.0
+#: the share of a fitted ball's disc that must lie in the scanned area: a ball centred on
+#: the scan's corner has a quarter. With less, the fit extrapolates into the corner, where
+#: the background's trend is least held; on inclusion-free calibration phantoms (seeds
+#: 1060-1099) the only false detections were corner fits with 0.20-0.23 of their disc
+#: inside, and every true one had all of it
+MIN_INSIDE_SHARE = 0.25
+
+
+def inside_share(x0: float, y0: float, diameter: float, box) -> float:
+    """The share of the disc of ``diameter`` centred at (x0, y0) that lies in ``box`` =
+    (x_min, x_max, y_min, y_max), all mm: the disc sampled on a 64 x 64 midpoint grid."""
+    r = diameter / 2.0
+    u = (np.arange(64) + 0.5) / 64 * 2.0 - 1.0
+    U, V = np.meshgrid(u, u)
+    disc = U * U + V * V <= 1.0
+    X, Y = x0 + r * U[disc], y0 + r * V[disc]
+    return float(np.mean((X >= box[0]) & (X <= box[1]) & (Y >= box[2]) & (Y <= box[3])))
 
 
 def _implausible(ball, p: DetectParams, box) -> str | None:
@@ -483,6 +500,8 @@ def _implausible(ball, p: DetectParams, box) -> str | None:
     m = min(d / 4, EDGE_MM)
     if not (box[0] - m <= x0 <= box[1] + m and box[2] - m <= y0 <= box[3] + m):
         return "centre outside the scan"
+    if inside_share(x0, y0, d, box) < MIN_INSIDE_SHARE:
+        return f"less than {MIN_INSIDE_SHARE:.0%} of its disc in the scan (a corner's fit)"
     return None
 
 

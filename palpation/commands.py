@@ -642,6 +642,17 @@ def cmd_info(args):
         if len(e):
             print(f"  modulus:    {np.min(e):.4g} .. {np.max(e):.4g} kPa (median {np.median(e):.4g}; Hertz fits, "
                   f"{len(e)} of {int(s.usable.sum())} usable ramps)")
+        held = s.usable & (np.isfinite(s.relax_time) | ((s.flags & scanfile.RELAX_UNRESOLVED) != 0))
+        if held.any():
+            ok = held & np.isfinite(s.relax_time)
+            line = f"  relaxation: {int(ok.sum())} of {int(held.sum())} holds resolved"
+            if ok.any():
+                line += (f"; time constant median {np.median(s.relax_time[ok]):.3g} s, E_inf / E_0 median "
+                         f"{np.nanmedian(s.relaxed_ratio[ok]):.3g}")
+                r = s.relaxed_modulus[ok & np.isfinite(s.relaxed_modulus)]
+                if len(r):
+                    line += f", relaxed modulus median {np.median(r):.4g} kPa"
+            print(line)
         x, y = (s.position[done, 0], s.position[done, 1]) if s.sliding else (s.x, s.y)
         x, y = x[np.isfinite(x)], y[np.isfinite(y)]
         if len(x):
