@@ -671,7 +671,9 @@ def cmd_info(args):
               f"({s.depths.shape[1]} force-depth points a sample)")
     if meta["has_map"]:
         m = maps.load(args.scan)
-        print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm")
+        layers = [k for k in scanfile.MAP_LAYERS if isinstance(m.metadata.get(k), np.ndarray)]
+        print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm"
+              + (f" (stiffness; also {', '.join(layers)})" if layers else ""))
         print(f"  inclusions: {len(m.inclusions or [])}")
     else:
         print("  map:        none (palpation map builds it)")

@@ -355,3 +355,29 @@ def test_a_trend_of_mostly_equal_values_is_not_clipped_to_nothing():
     t = Trend.fit(x, y, k, (0, 0), (0.0, 5.0, -1.0, 1.0))
     level = float(t(np.array([2.0]), np.array([0.0]))[0])
     assert 0.2 <= level <= k.mean() + 1e-9
+
+
+def test_inside_share_of_a_disc_in_the_scan():
+    box = (0.0, 40.0, 0.0, 30.0)
+    assert maps.detect.inside_share(20.0, 15.0, 8.0, box) == 1.0
+    assert maps.detect.inside_share(0.0, 15.0, 8.0, box) == pytest.approx(0.5, abs=0.02)
+    assert maps.detect.inside_share(0.0, 0.0, 8.0, box) == pytest.approx(0.25, abs=0.02)
+    assert maps.detect.inside_share(-5.0, 15.0, 8.0, box) == 0.0
+
+
+@pytest.mark.parametrize("corner, reported", [(3.6, False), (2.0, True)])
+def test_a_ball_mostly_beyond_the_scans_corner_is_a_candidate_not_an_inclusion(corner, reported):
+    """A 10 mm ball centred 0.6 mm beyond both edges of the scan's corner (18 % of its disc
+    scanned) is fitted where it is, but only listed as a candidate: a fit that far into a
+    corner is what the background's corner gives on plain silicone. Scanned from 1 mm
+    before its centre on (38 % of its disc), it is an inclusion."""
+    ph = Phantom(size_mm=(40.0, 30.0, 15.0), inclusions=(Inclusion((3.0, 3.0), 10.0, 1.0),), seed=5, spikes=0)
+    X, Y = np.meshgrid(np.arange(corner, 40.0 + 1e-9), np.arange(corner, 30.0 + 1e-9))
+    x, y = X.ravel(), Y.ravel()
+    k = ph.stiffness(x, y) + np.random.default_rng([5, 1]).normal(0, NOISE, x.shape)
+    res = maps.detect_inclusions(maps.build_map(x, y, k), samples=(x, y, k))
+    near = [c for c in res.candidates if np.hypot(c.center_mm[0] - 3, c.center_mm[1] - 3) < 1.0]
+    if reported:
+        assert len(res) == 1 and np.hypot(res[0].center_mm[0] - 3, res[0].center_mm[1] - 3) < 0.5
+    else:
+        assert len(res) == 0 and len(near) == 1 and "corner" in near[0].reason
