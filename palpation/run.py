@@ -218,7 +218,9 @@ class Executor:
         clock = (lambda: rig_clock(self.stage, self.loadcells))
         t0 = clock()
         rows, t = [], t0
-        while t - t0 < seconds:
+        # a nanosecond short counts as done: a hold of whole chunks ends on the same chunk
+        # whatever the clock's rounding (a resumed scan's clock starts elsewhere)
+        while t - t0 < seconds - 1e-9:
             r = np.asarray(self.loadcells.read(self.RECORD_CHUNK), float).reshape(-1, 3)
             t1 = clock()
             if not t1 > t:   # a hold that could never end

@@ -164,3 +164,28 @@ def test_bad_relaxation_keys_are_one_line_errors(tmp_path, text, words):
     line = one_line_error(r)
     assert r.returncode == 2 and all(w in line for w in words), line
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_viscoelastic_scan_resumed_after_a_fault_reads_what_the_whole_one_did(tmp_path):
+    """Each site relaxes on its own clock from the tip's arrival: a scan stopped by a
+    stage alarm and resumed reads, point for point, what the uninterrupted one did. The
+    hold's reading times come from the rig's clock, which a resumed run starts elsewhere:
+    the fits agree to rounding, not to the bit."""
+    good = _visco_config(hold_s=2.0)
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(config.to_toml(good.to_dict()))
+    faulty = tmp_path / "f.toml"
+    faulty.write_text(config.to_toml(good.updated(sim_faults={"alarm_after_moves": 30}).to_dict()))
+    out, ref = tmp_path / "v.h5", tmp_path / "ref.h5"
+    r = cli("scan", faulty, "-o", out, "--no-plot")
+    assert r.returncode == 1 and "resume" in r.stderr
+    kept = maps.read_samples(out).done.sum()
+    assert 0 < kept < 12
+    assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
+    assert cli("scan", cfg, "-o", ref, "--no-plot").returncode == 0
+    got, want = maps.read_samples(out), maps.read_samples(ref)
+    assert got.done.all()
+    for name in ("tau_contact", "stiffness", "modulus", "flags"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    for name in ("relax_time", "relaxed_ratio", "relaxed_modulus"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, err_msg=name)

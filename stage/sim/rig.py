@@ -145,7 +145,7 @@ class SimRig:
     in_motion: bool = False   # a guarded move is under way (readings overlap the motion)
     tip_friction_mu: float = 0.0   # Coulomb friction of the tip on the sample (sliding)
     stage_x: np.ndarray | None = None   # BDS direction of stage +X (None: the tangent)
-    time_s: float = 0.0   # the simulated clock a viscoelastic phantom relaxes on (the devices advance it)
+    time_s: float = 0.0   # the clock a viscoelastic phantom relaxes on: s since the tip came to this site (the devices advance it)
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
@@ -164,6 +164,11 @@ class SimRig:
         self._tau = None          # noise-free forces at this position, computed on first read
         self._next = reading
         if self._viscous():
+            xy = getattr(self, "_ve", None) and self._ve[3]
+            if not xy or abs(self.position[0] - xy[0]) > 1e-6 or abs(self.position[1] - xy[1]) > 1e-6:
+                # fresh material, and a clock of its own from 0: the same increments from the
+                # same start give the same floats, so a resumed scan reads what the whole one did
+                self.time_s, self._ve = 0.0, None
             self._ve = self._relax(self.position[None], np.array([self.time_s]))[1]
 
     # -- a viscoelastic phantom: the standard linear solid's hereditary integral ---------
