@@ -737,7 +737,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         for i in members:
             r, c = start.get(i + 1, kept[i])
             guess.append([xs[0] + h * float(c), ys[0] + h * float(r), *templates[best[kept[i]]][:2]])
-        fit = fit_balls(model, *data, guess)
+        fit = _fit_cluster(model, data, guess)
         for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members
             # are strongest first) and without fits no ball explains (they would bend
@@ -755,7 +755,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             guess = [g for j, g in enumerate(guess) if j not in drop]
             if not members:
                 break
-            fit = fit_balls(model, *data, guess)
+            fit = _fit_cluster(model, data, guess)
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
     out = []
@@ -775,6 +775,32 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             reason = "bump model fit failed"
         out.append({"ball": ball, "std": std, "snr": snr, "segment": labels == i + 1, "reason": reason})
     return out
+
+
+#: a lone ball's fit also starts from these multiples of its template's diameter: the
+#: templates are few (3-13 mm), and from the nearest one alone a fit on a sparse field (an
+#: import every 4 mm, tests/test_import.py's seed 4) settled 0.8 mm off a 12.7 mm ball's centre
+LONE_STARTS = (1.35, 0.75)
+
+
+def _fit_cluster(model, data, guess):
+    """``fit_balls`` of a cluster; a lone ball from several starting diameters, the best
+    chi-square kept among the fits that land in the range the model was calibrated on
+    (touching balls start from their own segments' sizes). Beyond that range a better
+    chi-square is the background's slow variation fitted as a broad deep ball: on the
+    inclusion-free calibration phantoms an unbounded choice added a 15.7 mm ball 3.7 mm
+    deep at a field's edge."""
+    fit = fit_balls(model, *data, guess)
+    if len(guess) != 1:
+        return fit
+    (d_lo, d_hi), (_, z_hi) = model.diameter_range_mm, model.depth_range_mm
+    for f in LONE_STARTS:
+        g = [list(guess[0][:2]) + [guess[0][2] * f, guess[0][3]]]
+        alt = fit_balls(model, *data, g)
+        d, z = alt.params[0, 2], alt.params[0, 3]
+        if alt.ok and d_lo <= d <= d_hi and z <= z_hi and (not fit.ok or alt.chi2_red < fit.chi2_red):
+            fit = alt
+    return fit
 
 
 def _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
