@@ -368,6 +368,11 @@ SAMPLE_COLUMNS = (
     ("mx_nmm", "moment", 0), ("my_nmm", "moment", 1), ("mz_nmm", "moment", 2),
     ("tau_free_1_n", "tau_free", 0), ("tau_free_2_n", "tau_free", 1), ("tau_free_3_n", "tau_free", 2),
     ("tau_contact_1_n", "tau_contact", 0), ("tau_contact_2_n", "tau_contact", 1), ("tau_contact_3_n", "tau_contact", 2),
+    # the ramp's contact mechanics and the hold's relaxation (NaN where a point has none)
+    ("modulus_kpa", "modulus", None), ("modulus_std_kpa", "modulus_std", None), ("contact_z_mm", "contact_z", None),
+    ("stiffness_span_mm", "stiffness_span", None), ("relax_time_s", "relax_time", None),
+    ("relax_time_std_s", "relax_time_std", None), ("relaxed_ratio", "relaxed_ratio", None),
+    ("relaxed_modulus_kpa", "relaxed_modulus", None),
 )
 
 

@@ -268,6 +268,11 @@ def _check_csv_matches(csv_path, h5_path, n_expected):
         np.testing.assert_array_equal(a[f"m{c}_nmm"], s.moment[done, k])
         np.testing.assert_array_equal(a[f"tau_free_{k + 1}_n"], s.tau_free[done, k])
         np.testing.assert_array_equal(a[f"tau_contact_{k + 1}_n"], s.tau_contact[done, k])
+    for col, field in (("modulus_kpa", "modulus"), ("modulus_std_kpa", "modulus_std"), ("contact_z_mm", "contact_z"),
+                       ("stiffness_span_mm", "stiffness_span"), ("relax_time_s", "relax_time"),
+                       ("relax_time_std_s", "relax_time_std"), ("relaxed_ratio", "relaxed_ratio"),
+                       ("relaxed_modulus_kpa", "relaxed_modulus")):
+        np.testing.assert_array_equal(a[col], getattr(s, field)[done], err_msg=col)
     for r, fl in zip(rows, s.flags[done]):
         names = r["flag_names"].split("|")
         assert names[0] == "measured" and all(

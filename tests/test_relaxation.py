@@ -189,3 +189,19 @@ def test_a_viscoelastic_scan_resumed_after_a_fault_reads_what_the_whole_one_did(
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
     for name in ("relax_time", "relaxed_ratio", "relaxed_modulus"):
         np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, err_msg=name)
+
+
+def test_the_relaxation_is_exported_per_point(tmp_path):
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(config.to_toml(_visco_config(hold_s=3.0).to_dict()))
+    assert cli("scan", cfg, "-o", tmp_path / "v.h5", "--no-plot").returncode == 0
+    assert cli("export", tmp_path / "v.h5", "--csv", tmp_path / "p.csv").returncode == 0
+    a = np.genfromtxt(tmp_path / "p.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    s = maps.read_samples(tmp_path / "v.h5")
+    np.testing.assert_array_equal(a["relax_time_s"], s.relax_time)
+    assert np.median(a["relax_time_s"]) == pytest.approx(1.0, rel=0.05)
+    r = cli("info", tmp_path / "v.h5")
+    import re
+    got = re.search(r"relaxation: 12 of 12 holds resolved; time constant median ([0-9.]+) s", r.stdout)
+    assert got and float(got.group(1)) == pytest.approx(1.0, rel=0.05), r.stdout
+    assert "also modulus, relax_time, relaxed_ratio, relaxed_modulus" in r.stdout
