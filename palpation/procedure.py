@@ -581,9 +581,11 @@ def _relaxation(ctx: PointContext, res: PointResult, rec, tau_free, ramp_z, ramp
     its load from ``z_load`` on, at the approach feed until the stage came to rest at
     ``z_rest``); where the ramp has a Hertz modulus, the ramp fitted again as the solid
     answers it (its contact point, which the elastic fit puts early on a ramp that relaxed
-    while it rose) and the relaxed modulus E_inf, that fit's. Unresolved: NaN and the ``relax_unresolved`` flag."""
+    while it rose) and the relaxed modulus E_inf, that fit's. Unresolved: NaN and the
+    ``relax_unresolved`` flag."""
     s = ctx.settings
-    fit = fit_relaxation(rec[:, 0], ctx.sensor.normal_force(rec[:, 1:], tau_free), noise_n=noise)
+    # the hold's noise from its own residual (hundreds of readings at rest: not the moving ramp's)
+    fit = fit_relaxation(rec[:, 0], ctx.sensor.normal_force(rec[:, 1:], tau_free))
     if not fit.ok:
         res.flags |= scanfile.RELAX_UNRESOLVED
         return
