@@ -112,7 +112,7 @@ def _hereditary(g, depth, relaxation):
     tau, gain, speed = relaxation
     dt = np.diff(np.asarray(depth, float)) / speed
     e = np.exp(-dt / tau)
-    w = np.where(dt > 0, tau / np.where(dt > 0, dt, 1.0) * (1.0 - e), 1.0)
+    w = np.where(dt > 0, -tau / np.where(dt > 0, dt, 1.0) * np.expm1(-dt / tau), 1.0)
     g = np.asarray(g, float)
     p = np.empty_like(g)
     p[..., 0] = g[..., 0]

@@ -476,6 +476,12 @@ EDGE_MM = 1.0
 #: 1060-1099) the only false detections were corner fits with 0.20-0.23 of their disc
 #: inside, and every true one had all of it
 MIN_INSIDE_SHARE = 0.25
+#: ... and a ball fitted deeper than the model was calibrated for must have this share in
+#: the scan (its centre inside): there the fit extrapolates the model in depth and the
+#: background past the edge at once (on a crowded evaluation field a 3.7 mm ball fitted
+#: 3.2 mm deep with 28 % of its disc inside was a corner's; no true ball of the
+#: calibration phantoms came near: all had the whole disc inside)
+MIN_INSIDE_SHARE_DEEP = 0.5
 
 
 def inside_share(x0: float, y0: float, diameter: float, box) -> float:
@@ -489,7 +495,7 @@ def inside_share(x0: float, y0: float, diameter: float, box) -> float:
     return float(np.mean((X >= box[0]) & (X <= box[1]) & (Y >= box[2]) & (Y <= box[3])))
 
 
-def _implausible(ball, p: DetectParams, box) -> str | None:
+def _implausible(ball, p: DetectParams, box, model: BumpModel | None = None) -> str | None:
     """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
     x0, y0, d, z = ball
     if d > p.max_diameter_mm or z > p.max_depth_mm:
@@ -500,8 +506,12 @@ def _implausible(ball, p: DetectParams, box) -> str | None:
     m = min(d / 4, EDGE_MM)
     if not (box[0] - m <= x0 <= box[1] + m and box[2] - m <= y0 <= box[3] + m):
         return "centre outside the scan"
-    if inside_share(x0, y0, d, box) < MIN_INSIDE_SHARE:
+    share = inside_share(x0, y0, d, box)
+    if share < MIN_INSIDE_SHARE:
         return f"less than {MIN_INSIDE_SHARE:.0%} of its disc in the scan (a corner's fit)"
+    if model is not None and z > model.depth_range_mm[1] and share < MIN_INSIDE_SHARE_DEEP:
+        return (f"deeper than the model's calibration ({model.depth_range_mm[1]:g} mm) with less than "
+                f"{MIN_INSIDE_SHARE_DEEP:.0%} of its disc in the scan (an edge's fit)")
     return None
 
 
@@ -746,7 +756,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
                     if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
             for j, i in enumerate(members):
-                if j not in drop and _implausible(P[j], p, box):
+                if j not in drop and _implausible(P[j], p, box, model):
                     fitted[i] = (P[j], fit.std[j], fit.ok)
                     drop.add(j)
             if not drop:
@@ -769,8 +779,8 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             reason = "below threshold_sigma"
         elif ball[2] < p.min_diameter_mm:
             reason = "smaller than min_diameter_mm"
-        elif _implausible(ball, p, box):
-            reason = _implausible(ball, p, box)
+        elif _implausible(ball, p, box, model):
+            reason = _implausible(ball, p, box, model)
         elif not ok:
             reason = "bump model fit failed"
         out.append({"ball": ball, "std": std, "snr": snr, "segment": labels == i + 1, "reason": reason})

@@ -113,8 +113,11 @@ def fit_relaxation(t_s, force_n, *, noise_n: float | None = None) -> RelaxationF
     f = np.asarray(force_n, float).ravel()
     if t.shape != f.shape:
         raise ValueError(f"t_s and force_n must have the same length, got {t.shape} and {f.shape}")
+    if noise_n is not None and not (math.isfinite(noise_n) and noise_n > 0):
+        raise ValueError(f"noise_n must be a positive force in N (or None: from the residual), got {noise_n!r}")
     ok = np.isfinite(t) & np.isfinite(f)
-    t, f = t[ok], f[ok]
+    order = np.argsort(t[ok], kind="stable")   # in time order: the decay test compares the hold's two ends
+    t, f = t[ok][order], f[ok][order]
     n = len(t)
     nan = float("nan")
     if n < 8:
@@ -133,7 +136,7 @@ def fit_relaxation(t_s, force_n, *, noise_n: float | None = None) -> RelaxationF
     tau = math.exp(float(sol.x))
     f_inf, amp, s = _solve(t, f, tau)
     rms = math.sqrt(s / n)
-    sigma = float(noise_n) if noise_n is not None and noise_n > 0 else math.sqrt(s / max(n - 3, 1))
+    sigma = float(noise_n) if noise_n is not None else math.sqrt(s / max(n - 3, 1))
     e = np.exp(-t / tau)
     J = np.column_stack([np.ones_like(t), e, amp * t / tau ** 2 * e])
     try:
@@ -179,7 +182,7 @@ def recent_load_share(t_s, shape, tau_s: float) -> float:
     dt = np.diff(t)
     dphi = np.diff(phi)
     # int over [t0, t1] of exp(-(th - s)/tau) ds / (t1 - t0), times dPhi
-    w = np.where(dt > 0, tau_s * (np.exp(-(th - t[1:]) / tau_s) - np.exp(-(th - t[:-1]) / tau_s))
+    w = np.where(dt > 0, -tau_s * np.exp(-(th - t[1:]) / tau_s) * np.expm1(-dt / tau_s)
                  / np.where(dt > 0, dt, 1.0), np.exp(-(th - t[1:]) / tau_s))
     return float(np.sum(w * dphi) / phi[-1])
 

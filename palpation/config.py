@@ -544,6 +544,10 @@ def _check_value(source, where, kind, v, check=None, choices=()):
     return v
 
 
+#: the shortest hold a relaxation is fitted from, s (a few dozen readings)
+MIN_HOLD_S = 0.1
+
+
 def _cross_checks(cfg: Config, source: str):
     """The checks that span keys; the domain objects make their own (RobotParams, DetectParams)."""
     try:
@@ -562,10 +566,20 @@ def _cross_checks(cfg: Config, source: str):
         if getattr(p, name) >= p.max_force_n:
             raise BadInput(f"{source}: [probe] {name} = {getattr(p, name):g} N must be below max_force_n = {p.max_force_n:g} N "
                            "(the force limit would stop the probe before it could tell)")
-    if p.hold_s > 0 and (p.surface != "search" or cfg.scan.strategy == "sliding"):
-        raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s needs a discrete scan with surface = \"search\" (the "
-                       "relaxation is fitted from the ramp's contact on); set hold_s = 0 or surface = \"search\"")
+    if p.hold_s > 0 and p.surface != "search":
+        raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s needs surface = \"search\" (the relaxation is fitted "
+                       "from the ramp's contact on); set hold_s = 0 or surface = \"search\"")
+    if p.hold_s > 0 and cfg.scan.strategy == "sliding":
+        raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s: a sliding scan does not hold; set hold_s = 0 or "
+                       "[scan] strategy = \"raster\" (or \"adaptive\")")
+    if 0 < p.hold_s < MIN_HOLD_S:
+        raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s is too short to fit a relaxation; set 0 (no hold) "
+                       f"or at least {MIN_HOLD_S:g} s (3 time constants of the sample for a 10 % error)")
     ph = cfg.sim_phantom
+    if (ph.relaxation_time_s > 0) != (ph.relaxed_ratio < 1):
+        raise BadInput(f"{source}: [sim.phantom] relaxation_time_s = {ph.relaxation_time_s:g} s and relaxed_ratio = "
+                       f"{ph.relaxed_ratio:g}: a viscoelastic phantom needs both (a time > 0 and a ratio < 1), an "
+                       "elastic one neither (0 and 1)")
     if cfg.scan.strategy == "sliding" and ph.relaxation_time_s > 0 and ph.relaxed_ratio < 1:
         raise BadInput(f"{source}: [sim.phantom] relaxation_time_s = {ph.relaxation_time_s:g} s: a sliding scan on a "
                        "viscoelastic phantom is not simulated; set relaxation_time_s = 0 or a raster or adaptive strategy")

@@ -76,6 +76,21 @@ def summary_lines(path, meta, cfg, samples) -> list[str]:
         f"Map: spacing {cfg.map.spacing_mm:g} mm; detection: threshold {cfg.detect.threshold_sigma:g} sigma, "
         f"min diameter {cfg.detect.min_diameter_mm:g} mm",
     ]
+    u = samples.usable
+    e = samples.modulus[u & np.isfinite(samples.modulus)]
+    if len(e):
+        lines.append(f"Mechanics: Hertz modulus median {np.median(e):.4g} kPa ({len(e)} of {int(u.sum())} ramps; tip "
+                     f"radius {p.tip_radius_mm:g} mm, Poisson {p.poisson_ratio:g})")
+    if p.hold_s > 0:
+        ok = u & np.isfinite(samples.relax_time)
+        line = f"Holds of {p.hold_s:g} s: {int(ok.sum())} of {int(u.sum())} relaxations resolved"
+        if ok.any():
+            line += (f"; time constant median {np.median(samples.relax_time[ok]):.3g} s, E_inf / E_0 median "
+                     f"{np.nanmedian(samples.relaxed_ratio[ok]):.3g}")
+            r = samples.relaxed_modulus[ok & np.isfinite(samples.relaxed_modulus)]
+            if len(r):
+                line += f", relaxed modulus median {np.median(r):.4g} kPa"
+        lines.append(line)
     return lines
 
 

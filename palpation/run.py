@@ -218,9 +218,7 @@ class Executor:
         clock = (lambda: rig_clock(self.stage, self.loadcells))
         t0 = clock()
         rows, t = [], t0
-        # a nanosecond short counts as done: a hold of whole chunks ends on the same chunk
-        # whatever the clock's rounding (a resumed scan's clock starts elsewhere)
-        while t - t0 < seconds - 1e-9:
+        while True:   # at least one chunk, however short the hold
             r = np.asarray(self.loadcells.read(self.RECORD_CHUNK), float).reshape(-1, 3)
             t1 = clock()
             if not t1 > t:   # a hold that could never end
@@ -228,6 +226,10 @@ class Executor:
             times = t + (t1 - t) * np.arange(1, len(r) + 1) / len(r)
             rows.append(np.column_stack([times - t0, r]))
             t = t1
+            # a nanosecond short counts as done: a hold of whole chunks ends on the same
+            # chunk whatever the clock's rounding (a resumed scan's clock starts elsewhere)
+            if t - t0 >= seconds - 1e-9:
+                break
         return np.vstack(rows)
 
     def _guarded(self, step: Move) -> MoveResult:

@@ -47,6 +47,31 @@ def test_a_hold_too_short_or_an_elastic_sample_is_flagged_not_guessed():
         fit_relaxation(t, f[:-1])
 
 
+def test_the_fit_takes_readings_in_any_order_and_refuses_a_meaningless_noise():
+    t, f = _hold(1.0, 0.15, 0.12, seconds=3.0)
+    want = fit_relaxation(t, f)
+    for order in (slice(None, None, -1), np.random.default_rng(4).permutation(len(t))):
+        got = fit_relaxation(t[order], f[order])
+        assert got.ok and got.time_s == pytest.approx(want.time_s, rel=1e-9)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="noise_n"):
+            fit_relaxation(t, f, noise_n=bad)
+
+
+def test_a_very_slow_solid_answers_with_its_instantaneous_modulus():
+    """tau far beyond the test: the arm never relaxes, and the push is E_0's (1 - exp(-x)
+    for x near 1e-16 must not round to 0)."""
+    cfg = config.defaults().updated(inclusions=[], sim_phantom={
+        "contact": "hertz", "spikes": 0, "nonuniformity": 0.0, "relaxation_time_s": 1e20, "relaxed_ratio": 0.4})
+    rig = build_rig(cfg)
+    z0 = float(rig.surface_z_at(20.0, 10.0))
+    times = np.linspace(0.01, 0.5, 50)
+    pos = np.column_stack([np.full(50, 20.0), np.full(50, 10.0), z0 + 2.0 * times])
+    rig.moved([20.0, 10.0, z0])
+    got, _ = rig._relax(pos, times)
+    np.testing.assert_allclose(got, rig.contact_force(pos) / 0.4, rtol=1e-9)
+
+
 def test_recent_load_share_is_the_hereditary_weight_of_the_ramp():
     # a step (all the load at the hold's start) relaxed nothing yet
     assert recent_load_share([0.0, 0.0], [0.0, 1.0], 1.0) == pytest.approx(1.0)
@@ -156,6 +181,10 @@ def test_a_short_hold_is_flagged_and_keeps_the_point(tmp_path):
     ('[scan]\nstrategy = "sliding"\n[sim.phantom]\nrelaxation_time_s = 1.0\nrelaxed_ratio = 0.5\n',
      ("relaxation_time_s", "sliding")),
     ('[sim.phantom]\nrelaxed_ratio = 1.5\n', ("relaxed_ratio",)),
+    ('[probe]\nhold_s = 1e-9\n', ("hold_s", "too short")),
+    ('[sim.phantom]\nrelaxation_time_s = 1.0\n', ("relaxation_time_s", "relaxed_ratio", "both")),
+    ('[sim.phantom]\nrelaxed_ratio = 0.5\n', ("relaxation_time_s", "relaxed_ratio", "both")),
+    ('[scan]\nstrategy = "sliding"\n[probe]\nhold_s = 2.0\n', ("hold_s", "sliding", "strategy = \"raster\"")),
 ])
 def test_bad_relaxation_keys_are_one_line_errors(tmp_path, text, words):
     cfg = tmp_path / "c.toml"
@@ -205,3 +234,8 @@ def test_the_relaxation_is_exported_per_point(tmp_path):
     got = re.search(r"relaxation: 12 of 12 holds resolved; time constant median ([0-9.]+) s", r.stdout)
     assert got and float(got.group(1)) == pytest.approx(1.0, rel=0.05), r.stdout
     assert "also modulus, relax_time, relaxed_ratio, relaxed_modulus" in r.stdout
+    from palpation.report import summary_lines
+    from palpation.stored import file_config
+    lines = summary_lines(tmp_path / "v.h5", maps.read_meta(tmp_path / "v.h5"), file_config(tmp_path / "v.h5"), s)
+    assert any(line.startswith("Holds of 3 s: 12 of 12 relaxations resolved; time constant median") for line in lines)
+    assert any(line.startswith("Mechanics: Hertz modulus median") for line in lines)

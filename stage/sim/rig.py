@@ -195,8 +195,8 @@ class SimRig:
                 t_prev, w_prev, p_prev, xy = float(times[i]), 0.0, 0.0, here
             dt = float(times[i]) - t_prev
             if dt > 0:
-                e = math.exp(-dt / tau)
-                p_prev = p_prev * e + (w[i] - w_prev) * tau / dt * (1.0 - e)
+                # 1 - exp(-dt/tau) as -expm1: a tau of 1e15 s would round it to 0
+                p_prev = p_prev * math.exp(-dt / tau) - (w[i] - w_prev) * tau / dt * math.expm1(-dt / tau)
             else:
                 p_prev += w[i] - w_prev
             t_prev, w_prev = float(times[i]), float(w[i])
