@@ -641,6 +641,8 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
+        modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u])   # posteriors on its grid too
+        relaxation_layers(m, samples, u)
     z = u & np.isfinite(samples.surface_z)
     if z.sum() >= 4:
         height = build_scattered_map(samples.x[z], samples.y[z], samples.surface_z[z], spacing_mm=spacing, grid=grid,

@@ -239,3 +239,16 @@ def test_the_relaxation_is_exported_per_point(tmp_path):
     lines = summary_lines(tmp_path / "v.h5", maps.read_meta(tmp_path / "v.h5"), file_config(tmp_path / "v.h5"), s)
     assert any(line.startswith("Holds of 3 s: 12 of 12 relaxations resolved; time constant median") for line in lines)
     assert any(line.startswith("Mechanics: Hertz modulus median") for line in lines)
+
+
+def test_an_adaptive_scan_maps_the_modulus_and_the_relaxation_as_posteriors(tmp_path):
+    cfg = _visco_config(hold_s=2.0).updated(
+        scan={"strategy": "adaptive", "x_mm": [0.0, 14.0], "y_mm": [0.0, 11.0]})
+    run_scan(cfg, tmp_path / "a.h5", force=True, save_picture=False, progress_stream=open("/dev/null", "w"))
+    m = maps.load(tmp_path / "a.h5")
+    s = maps.read_samples(tmp_path / "a.h5")
+    rig = build_rig(cfg)
+    assert m.metadata["modulus_std"].shape == m.stiffness.shape
+    assert np.nanmedian(m.metadata["relax_time"]) == pytest.approx(1.0, rel=0.05)
+    E = rig.phantom.modulus(s.x[s.usable], s.y[s.usable]) * 1000.0
+    assert np.nanmedian(m.metadata["relaxed_modulus"]) == pytest.approx(np.median(E), rel=0.06)
