@@ -120,6 +120,19 @@ def _scan(cfg, path, *, threshold_only=False):
         run_scan(cfg, path, force=True, save_picture=False, progress_stream=null)
 
 
+def _kept(s):
+    """Finished ramps that met a surface within the force limit and the cells' range."""
+    from maps import scanfile
+    return s.done & ((s.flags & (scanfile.NO_CONTACT | scanfile.FORCE_LIMIT | scanfile.SATURATED)) == 0)
+
+
+def _line_modulus(b, nu: float):
+    """The baseline: the threshold line's slope as a Hertz contact stiffness at full depth D,
+    k = 2 E/(1 - nu^2) sqrt(R D); (moduli kPa, the ramps that have one)."""
+    e = b.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
+    return e, _kept(b) & np.isfinite(e)
+
+
 def run_one(seed: int, tmp: Path) -> dict:
     import maps
     from palpation import factory
@@ -133,15 +146,11 @@ def run_one(seed: int, tmp: Path) -> dict:
     b = maps.read_samples(tmp / f"{seed}-line.h5")
     s = maps.read_samples(path)
     rig = factory.build_rig(cfg)
-    bad = maps.scanfile.NO_CONTACT | maps.scanfile.FORCE_LIMIT | maps.scanfile.SATURATED
-    done = s.done & ((s.flags & bad) == 0)
+    done = _kept(s)
     truth_e = rig.phantom.modulus(s.x, s.y) * 1000.0
     truth_z = rig.surface_z_at(s.x, s.y)
-    nu = cfg.probe.poisson_ratio
-    # the baseline: the line's slope as a Hertz contact stiffness at full depth
-    e_lin = b.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
+    e_lin, lin = _line_modulus(b, cfg.probe.poisson_ratio)
     has = done & np.isfinite(s.modulus)
-    lin = b.done & ((b.flags & bad) == 0) & np.isfinite(e_lin)
     err = np.abs(s.modulus[has] / truth_e[has] - 1)
     err_lin = np.abs(e_lin[lin] / truth_e[lin] - 1)
     pull = (s.modulus[has] - truth_e[has]) / s.modulus_std[has]
@@ -165,12 +174,9 @@ def run_visco(seed: int, tmp: Path) -> dict:
     s = maps.read_samples(path)
     b = maps.read_samples(tmp / f"{seed}-v-line.h5")
     rig = factory.build_rig(cfg)
-    bad = maps.scanfile.NO_CONTACT | maps.scanfile.FORCE_LIMIT | maps.scanfile.SATURATED
-    done = s.done & ((s.flags & bad) == 0)
+    done = _kept(s)
     truth = rig.phantom.modulus(s.x, s.y) * 1000.0
-    nu = cfg.probe.poisson_ratio
-    e_lin = b.stiffness * (1 - nu ** 2) / (2.0 * math.sqrt(TIP_MM * DEPTH_MM)) * 1000.0
-    lin = b.done & ((b.flags & bad) == 0) & np.isfinite(e_lin)
+    e_lin, lin = _line_modulus(b, cfg.probe.poisson_ratio)
     res = done & np.isfinite(s.relax_time)
     rel = done & np.isfinite(s.relaxed_modulus)
     ramp = done & np.isfinite(s.modulus)

@@ -495,7 +495,7 @@ def inside_share(x0: float, y0: float, diameter: float, box) -> float:
     return float(np.mean((X >= box[0]) & (X <= box[1]) & (Y >= box[2]) & (Y <= box[3])))
 
 
-def _implausible(ball, p: DetectParams, box, model: BumpModel | None = None) -> str | None:
+def _implausible(ball, p: DetectParams, box, model: BumpModel) -> str | None:
     """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
     x0, y0, d, z = ball
     if d > p.max_diameter_mm or z > p.max_depth_mm:
@@ -509,7 +509,7 @@ def _implausible(ball, p: DetectParams, box, model: BumpModel | None = None) -> 
     share = inside_share(x0, y0, d, box)
     if share < MIN_INSIDE_SHARE:
         return f"less than {MIN_INSIDE_SHARE:.0%} of its disc in the scan (a corner's fit)"
-    if model is not None and z > model.depth_range_mm[1] and share < MIN_INSIDE_SHARE_DEEP:
+    if z > model.depth_range_mm[1] and share < MIN_INSIDE_SHARE_DEEP:
         return (f"deeper than the model's calibration ({model.depth_range_mm[1]:g} mm) with less than "
                 f"{MIN_INSIDE_SHARE_DEEP:.0%} of its disc in the scan (an edge's fit)")
     return None
@@ -779,8 +779,8 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             reason = "below threshold_sigma"
         elif ball[2] < p.min_diameter_mm:
             reason = "smaller than min_diameter_mm"
-        elif _implausible(ball, p, box, model):
-            reason = _implausible(ball, p, box, model)
+        elif why := _implausible(ball, p, box, model):
+            reason = why
         elif not ok:
             reason = "bump model fit failed"
         out.append({"ball": ball, "std": std, "snr": snr, "segment": labels == i + 1, "reason": reason})

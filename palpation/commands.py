@@ -11,7 +11,7 @@ import numpy as np
 from .errors import BadInput, RunFailed
 from .figures import fmt_number
 from .jobs import writing
-from .stored import file_config, plan_boxes, scanned_region
+from .stored import file_config, plan_boxes, relaxation_summary, scanned_region
 
 
 def _fmt_matrix(m, fmt="{:9.4f}"):
@@ -642,17 +642,9 @@ def cmd_info(args):
         if len(e):
             print(f"  modulus:    {np.min(e):.4g} .. {np.max(e):.4g} kPa (median {np.median(e):.4g}; Hertz fits, "
                   f"{len(e)} of {int(s.usable.sum())} usable ramps)")
-        held = s.usable & (np.isfinite(s.relax_time) | ((s.flags & scanfile.RELAX_UNRESOLVED) != 0))
-        if held.any():
-            ok = held & np.isfinite(s.relax_time)
-            line = f"  relaxation: {int(ok.sum())} of {int(held.sum())} holds resolved"
-            if ok.any():
-                line += (f"; time constant median {np.median(s.relax_time[ok]):.3g} s, E_inf / E_0 median "
-                         f"{np.nanmedian(s.relaxed_ratio[ok]):.3g}")
-                r = s.relaxed_modulus[ok & np.isfinite(s.relaxed_modulus)]
-                if len(r):
-                    line += f", relaxed modulus median {np.median(r):.4g} kPa"
-            print(line)
+        holds = relaxation_summary(s)
+        if holds:
+            print(f"  relaxation: {holds}")
         x, y = (s.position[done, 0], s.position[done, 1]) if s.sliding else (s.x, s.y)
         x, y = x[np.isfinite(x)], y[np.isfinite(y)]
         if len(x):

@@ -55,6 +55,8 @@ DETECTION_COLUMNS = ["#", "x (mm)", "y (mm)", "diameter (mm)", "depth (mm)", "pe
 def summary_lines(path, meta, cfg, samples) -> list[str]:
     """The run and its configuration, one fact per line."""
     from maps import scanfile
+
+    from .stored import relaxation_summary
     done = samples.done
     lines = [f"File: {Path(path).name}    status: {scanfile.describe_status(path, meta)}",
              f"Program: {meta['program_name']} {meta['version']}    started {meta['start_time']}    "
@@ -81,16 +83,9 @@ def summary_lines(path, meta, cfg, samples) -> list[str]:
     if len(e):
         lines.append(f"Mechanics: Hertz modulus median {np.median(e):.4g} kPa ({len(e)} of {int(u.sum())} ramps; tip "
                      f"radius {p.tip_radius_mm:g} mm, Poisson {p.poisson_ratio:g})")
-    if p.hold_s > 0:
-        ok = u & np.isfinite(samples.relax_time)
-        line = f"Holds of {p.hold_s:g} s: {int(ok.sum())} of {int(u.sum())} relaxations resolved"
-        if ok.any():
-            line += (f"; time constant median {np.median(samples.relax_time[ok]):.3g} s, E_inf / E_0 median "
-                     f"{np.nanmedian(samples.relaxed_ratio[ok]):.3g}")
-            r = samples.relaxed_modulus[ok & np.isfinite(samples.relaxed_modulus)]
-            if len(r):
-                line += f", relaxed modulus median {np.median(r):.4g} kPa"
-        lines.append(line)
+    holds = relaxation_summary(samples)
+    if holds:
+        lines.append(f"Relaxation (holds of {p.hold_s:g} s): {holds}")
     return lines
 
 

@@ -55,3 +55,25 @@ def plan_boxes(cfg, meta=None) -> dict:
     if size is not None:   # the simulated strip: its corner at stage X = Y = 0
         boxes["outline"] = (0.0, float(size[0]), 0.0, float(size[1]))
     return boxes
+
+
+def relaxation_summary(samples) -> str | None:
+    """One line on a file's holds (``maps.Samples``): how many relaxations were resolved
+    of the usable points that held, their median time constant, E_inf / E_0 and relaxed
+    modulus; None when no point held."""
+    import numpy as np
+
+    from maps import scanfile
+    u = samples.usable
+    ok = u & np.isfinite(samples.relax_time)
+    held = ok | (u & ((samples.flags & scanfile.RELAX_UNRESOLVED) != 0))
+    if not held.any():
+        return None
+    line = f"{int(ok.sum())} of {int(held.sum())} holds resolved"
+    if ok.any():
+        line += (f"; time constant median {np.median(samples.relax_time[ok]):.3g} s, E_inf / E_0 median "
+                 f"{np.nanmedian(samples.relaxed_ratio[ok]):.3g}")
+        r = samples.relaxed_modulus[ok & np.isfinite(samples.relaxed_modulus)]
+        if len(r):
+            line += f", relaxed modulus median {np.median(r):.4g} kPa"
+    return line

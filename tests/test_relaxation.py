@@ -237,7 +237,8 @@ def test_the_relaxation_is_exported_per_point(tmp_path):
     from palpation.report import summary_lines
     from palpation.stored import file_config
     lines = summary_lines(tmp_path / "v.h5", maps.read_meta(tmp_path / "v.h5"), file_config(tmp_path / "v.h5"), s)
-    assert any(line.startswith("Holds of 3 s: 12 of 12 relaxations resolved; time constant median") for line in lines)
+    assert any(line.startswith("Relaxation (holds of 3 s): 12 of 12 holds resolved; time constant median")
+               for line in lines)
     assert any(line.startswith("Mechanics: Hertz modulus median") for line in lines)
 
 

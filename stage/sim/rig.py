@@ -344,19 +344,6 @@ class SimRig:
             self.reads_since_move = 1
             self.time_s += period_s
             return out
-        if self._viscous():   # the force relaxes from reading to reading
-            times = self.time_s + period_s * np.arange(1, n + 1)
-            f, self._ve = self._relax(np.repeat(self.position[None], n, axis=0), times)
-            self.time_s = float(times[-1])
-            t0, tn = self._affine()
-            if getattr(self, "_tau", None) is None:
-                self._tau = t0
-                self._fric = self.loadcells.friction_n * (2.0 * hashed_uniforms_rows(self._keys(self.position, 1), 3)[0] - 1.0)
-                self._noise_key = [int(k) for k in self._keys(self.position, 2)[0]]
-            noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
-            self.reads_since_move += n
-            return self._raw(t0 + f[:, None] * tn, self._fric, noise)
-        self.time_s += n * period_s
         if getattr(self, "_tau", None) is None:   # once per dwell: forces, friction, noise key
             if self.external_wrench is not None:
                 wkey = self.external_wrench.tobytes()
@@ -368,9 +355,16 @@ class SimRig:
                 self._tau = t0 + self.contact_force(self.position)[0] * tn
             self._fric = self.loadcells.friction_n * (2.0 * hashed_uniforms_rows(self._keys(self.position, 1, *extra), 3)[0] - 1.0)
             self._noise_key = [int(k) for k in self._keys(self.position, 2, *extra)[0]]
+        tau = self._tau
+        if self._viscous():   # the force relaxes from reading to reading
+            times = self.time_s + period_s * np.arange(1, n + 1)
+            f, self._ve = self._relax(np.repeat(self.position[None], n, axis=0), times)
+            t0, tn = self._affine()
+            tau = t0 + f[:, None] * tn
+        self.time_s += n * period_s
         noise = hashed_normals(self._noise_key + [self.reads_since_move], n * 3).reshape(n, 3)
         self.reads_since_move += n
-        return self._raw(self._tau, self._fric, noise)
+        return self._raw(tau, self._fric, noise)
 
     def free_space_tau(self) -> np.ndarray:
         """Noise-free actuator forces at the probing configuration with no contact, N."""
