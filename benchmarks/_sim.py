@@ -60,6 +60,9 @@ def random_layout(rng, size_mm, n, diameters, depths, gap_mm, edge_mm=3.0, tries
     return out
 
 
-def usable(samples):
-    u = samples.usable
-    return samples.x[u], samples.y[u], samples.stiffness[u]
+def usable(samples, signal: str = "stiffness"):
+    """(x, y, value) of the usable points that have the signal: the stiffness (N/mm) or
+    the Hertz modulus (kPa)."""
+    v = samples.modulus if signal == "modulus" else samples.stiffness
+    u = samples.usable & np.isfinite(v)
+    return samples.x[u], samples.y[u], v[u]

@@ -1,5 +1,6 @@
 """Calibrate the bump model (``maps.bump``) on the simulated rig and write
-``maps/bump_table.py``: ``python -m benchmarks.calibrate_bump [--quick] [--dry-run]``.
+``maps/bump_table.py``: ``python -m benchmarks.calibrate_bump [--quick] [--dry-run]
+[--signal stiffness|modulus] [--jobs N]``.
 
 Phantoms of calibration seeds 1000-1039 (``benchmarks._sim.CALIBRATION_SEEDS``; the
 benchmark never scores them): 60 x 40 mm strips 12-25 mm thick with up to six balls of
@@ -13,11 +14,21 @@ and comparing its fitted diameters and depths with the truth: the systematic ter
 their rms error, added in quadrature to each fit's own. Seeds 1060-1079
 (inclusion-free, with more spikes) give the largest false-candidate significance, to
 check the threshold against.
+
+``--signal modulus`` calibrates the table of the Hertz modulus instead (``MODULUS_TABLE``,
+what ``[detect] signal = "modulus"`` uses): the same phantoms with a spherical tip
+(``[sim.phantom] contact = "hertz"``), whose ramps the surface search fits. Over a ball
+the modulus rises by the sphere's thin-layer factor f(sqrt(R d) / h) averaged over the
+ramp's depths d, again a polynomial in 1/h, so the model's form holds with its own
+coefficients. Each such scan takes about a minute, so this table is fitted on the first
+16 fitting seeds, its systematic terms on 10 and its threshold check on 8 (``--jobs 2``
+scans two phantoms at a time).
 """
 from __future__ import annotations
 
 import sys
 import tempfile
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -60,79 +71,35 @@ def true_background(x, y, k, balls, trend_mm):
     return t(x, y), noise_sigma(np.where(free, Z, np.nan))
 
 
-def main(quick: bool = False, write: bool = True) -> bool:
-    n_fit, n_sys, n_free = (8, 6, 4) if quick else (40, 20, 20)
-    seeds = list(CALIBRATION_SEEDS)
-    fit_seeds = seeds[:n_fit]
-    sys_seeds = seeds[40:40 + n_sys]
-    free_seeds = seeds[60:60 + n_free]
-    p = DetectParams()
+#: per signal: the phantom's extra [sim.phantom] keys, the table's name in bump_table.py,
+#: the (fit, systematic, inclusion-free) seed counts, the search's start
+SIGNALS = {
+    "stiffness": dict(phantom={}, table="TABLE", counts=(40, 20, 20), start=((0.8, 0.6, 0.4, 0.05), 0.45)),
+    "modulus": dict(phantom={"contact": "hertz"}, table="MODULUS_TABLE", counts=(16, 10, 8),
+                    start=((0.5, 0.5, 0.2, 0.02), 0.3)),
+}
+
+
+def _scan_one(job):
+    """(seed, size, balls, x, y, value) of one calibration scan (a process pool's task)."""
+    seed, size, incs, signal, extra = job
     with tempfile.TemporaryDirectory() as d:
-        scans = []
-        for s in fit_seeds:
-            size, incs = layout(s)
-            _, smp = scan(s, size, incs, Path(d) / "c.h5")
-            x, y, k = usable(smp)
-            balls = np.array([[*i["center_mm"], i["diameter_mm"], i["depth_mm"]] for i in incs])
-            bg, sg = true_background(x, y, k, balls, p.trend_mm)
-            scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls, layer_mm=size[2]))
-        n_balls = sum(len(s["balls"]) for s in scans)
-        model = bump.calibrate(scans, start=bump.BumpModel((0.8, 0.6, 0.4, 0.05), 0.45, REFERENCE_LAYER_MM))
-        print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls, "
-              f"{min(s['layer_mm'] for s in scans):g}-{max(s['layer_mm'] for s in scans):g} mm thick")
-        print(f"  coefficients c1..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
-        # systematic errors, on other seeds, through the whole detector
-        errs, stats = [], []
-        by_size = []
-        for s in sys_seeds:
-            size, incs = layout(s)
-            _, smp = scan(s, size, incs, Path(d) / "s.h5")
-            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model.with_layer(size[2]))
-            sc = maps.score(res, incs)
-            for mt in sc["matches"]:
-                det, t = res[mt["detection"]], incs[mt["truth"]]
-                errs.append((det.diameter_mm - t["diameter_mm"], det.depth_mm - t["depth_mm"]))
-                stats.append((det.diameter_std_mm, det.depth_std_mm))
-                by_size.append(t["diameter_mm"])
-        errs, stats, by_size = np.array(errs), np.array(stats), np.array(by_size)
-        for lo, hi in ((3, 6), (6, 9), (9, 12), (12, 15.01)):
-            sel = (by_size >= lo) & (by_size < hi)
-            if sel.any():
-                print(f"    balls of {lo:g}-{hi:g} mm: {int(sel.sum())}, diameter error mean {errs[sel, 0].mean():+.3f} "
-                      f"worst {errs[sel, 0][np.argmax(np.abs(errs[sel, 0]))]:+.3f} mm")
-        # the held-out rms error itself (not less the statistical part): the fit's own
-        # error can collapse where the model's edge is steep, and the stated error must
-        # still cover the truth
-        sys_ = np.sqrt(np.mean(errs ** 2, axis=0))
-        print(f"  held-out seeds {sys_seeds[0]}-{sys_seeds[-1]}: {len(errs)} balls; diameter error mean {errs[:, 0].mean():+.3f}"
-              f" rms {np.sqrt(np.mean(errs[:, 0] ** 2)):.3f} mm, depth error mean {errs[:, 1].mean():+.3f}"
-              f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")
-        print(f"  systematic terms: diameter {sys_[0]:.3f} mm, depth {sys_[1]:.3f} mm")
-        model = bump.BumpModel(model.coeffs, model.rho_mm, REFERENCE_LAYER_MM, float(sys_[0]), float(sys_[1]),
-                               DIAMETERS_MM, DEPTHS_MM, LAYERS_MM,
-                               f"fitted by benchmarks.calibrate_bump on {len(scans)} simulated phantoms (seeds "
-                               f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-15 mm at 0.5-3 mm, in strips "
-                               f"12-25 mm thick); systematic terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
-        worst = 0.0
-        for s in free_seeds:
-            size, _ = layout(s)
-            _, smp = scan(s, size, [], Path(d) / "f.h5", phantom={"spikes": 12, "nonuniformity": 0.08})
-            res = detect_inclusions(maps.build_map(*usable(smp)), samples=usable(smp), model=model.with_layer(size[2]),
-                                    threshold_sigma=1e9)
-            # the threshold is checked first, so every candidate says "below": judge the
-            # rest here, as the detector would
-            x, y, _ = usable(smp)
-            big = [c.snr for c in res.candidates
-                   if p.min_diameter_mm <= c.diameter_mm <= p.max_diameter_mm and c.depth_mm <= p.max_depth_mm
-                   and x.min() <= c.center_mm[0] <= x.max() and y.min() <= c.center_mm[1] <= y.max()]
-            worst = max([worst] + big)
-        print(f"  inclusion-free seeds {free_seeds[0]}-{free_seeds[-1]}: strongest false candidate of "
-              f"plausible size and depth at {worst:.2f} sigma (threshold_sigma {p.threshold_sigma:g})")
-    if write:
-        TABLE.write_text(
-            '"""The bump model\'s calibration table. Generated by ``python -m benchmarks.calibrate_bump``;\n'
-            'do not edit by hand (rerun it, on the lab\'s own phantoms for real silicone)."""\n'
-            "TABLE = {\n"
+        _, smp = scan(seed, size, incs, Path(d) / "c.h5", phantom={**SIGNALS[signal]["phantom"], **extra})
+    return usable(smp, signal)
+
+
+def _scans(seeds, signal, jobs, *, free=False):
+    """The scans of ``seeds`` (their layouts; inclusion-free and spikier when ``free``), in order."""
+    extra = {"spikes": 12, "nonuniformity": 0.08} if free else {}
+    work = [(s, layout(s)[0], [] if free else layout(s)[1], signal, extra) for s in seeds]
+    if jobs <= 1:
+        return [_scan_one(w) for w in work]
+    with ProcessPoolExecutor(jobs) as pool:
+        return list(pool.map(_scan_one, work))
+
+
+def _table_text(name: str, model) -> str:
+    return (f"{name} = {{\n"
             f"    \"coeffs\": ({', '.join(repr(round(c, 6)) for c in model.coeffs)}),\n"
             f"    \"rho_mm\": {round(model.rho_mm, 6)!r},\n"
             f"    \"layer_mm\": {model.layer_mm!r},\n"
@@ -143,9 +110,97 @@ def main(quick: bool = False, write: bool = True) -> bool:
             f"    \"layer_range_mm\": {model.layer_range_mm!r},\n"
             f"    \"note\": {model.note!r},\n"
             "}\n")
-        print(f"  wrote {TABLE}")
+
+
+def write_table(signal: str, model) -> None:
+    """Write ``model`` as the signal's table in ``maps/bump_table.py``, keeping the other
+    signal's stored table."""
+    tables = {sig: (model if sig == signal else bump.BumpModel.stored(sig)) for sig in SIGNALS}
+    TABLE.write_text(
+        '"""The bump model\'s calibration tables: ``TABLE`` for the stiffness map, ``MODULUS_TABLE``\n'
+        'for the Hertz modulus map. Generated by ``python -m benchmarks.calibrate_bump [--signal modulus]``;\n'
+        'do not edit by hand (rerun it, on the lab\'s own phantoms for real silicone)."""\n'
+        + "".join(_table_text(SIGNALS[sig]["table"], m) for sig, m in tables.items()))
+    print(f"  wrote {TABLE} ({SIGNALS[signal]['table']})")
+
+
+def main(quick: bool = False, write: bool = True, signal: str = "stiffness", jobs: int = 1) -> bool:
+    spec = SIGNALS[signal]
+    n_fit, n_sys, n_free = (8, 6, 4) if quick else spec["counts"]
+    seeds = list(CALIBRATION_SEEDS)
+    fit_seeds = seeds[:n_fit]
+    sys_seeds = seeds[40:40 + n_sys]
+    free_seeds = seeds[60:60 + n_free]
+    p = DetectParams()
+    print(f"calibrate_bump ({signal}): scanning {n_fit + n_sys + n_free} phantoms", flush=True)
+    scans = []
+    for s, (x, y, k) in zip(fit_seeds, _scans(fit_seeds, signal, jobs)):
+        size, incs = layout(s)
+        balls = np.array([[*i["center_mm"], i["diameter_mm"], i["depth_mm"]] for i in incs])
+        bg, sg = true_background(x, y, k, balls, p.trend_mm)
+        scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls, layer_mm=size[2]))
+    n_balls = sum(len(s["balls"]) for s in scans)
+    model = bump.calibrate(scans, start=bump.BumpModel(*spec["start"], REFERENCE_LAYER_MM))
+    print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls, "
+          f"{min(s['layer_mm'] for s in scans):g}-{max(s['layer_mm'] for s in scans):g} mm thick")
+    print(f"  coefficients c1..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
+    # systematic errors, on other seeds, through the whole detector
+    errs, stats = [], []
+    by_size = []
+    for s, got in zip(sys_seeds, _scans(sys_seeds, signal, jobs)):
+        size, incs = layout(s)
+        res = detect_inclusions(maps.build_map(*got), samples=got, model=model.with_layer(size[2]))
+        sc = maps.score(res, incs)
+        for mt in sc["matches"]:
+            det, t = res[mt["detection"]], incs[mt["truth"]]
+            errs.append((det.diameter_mm - t["diameter_mm"], det.depth_mm - t["depth_mm"]))
+            stats.append((det.diameter_std_mm, det.depth_std_mm))
+            by_size.append(t["diameter_mm"])
+    errs, stats, by_size = np.array(errs), np.array(stats), np.array(by_size)
+    for lo, hi in ((3, 6), (6, 9), (9, 12), (12, 15.01)):
+        sel = (by_size >= lo) & (by_size < hi)
+        if sel.any():
+            print(f"    balls of {lo:g}-{hi:g} mm: {int(sel.sum())}, diameter error mean {errs[sel, 0].mean():+.3f} "
+                  f"worst {errs[sel, 0][np.argmax(np.abs(errs[sel, 0]))]:+.3f} mm")
+    # the held-out rms error itself (not less the statistical part): the fit's own
+    # error can collapse where the model's edge is steep, and the stated error must
+    # still cover the truth
+    sys_ = np.sqrt(np.mean(errs ** 2, axis=0))
+    print(f"  held-out seeds {sys_seeds[0]}-{sys_seeds[-1]}: {len(errs)} balls; diameter error mean {errs[:, 0].mean():+.3f}"
+          f" rms {np.sqrt(np.mean(errs[:, 0] ** 2)):.3f} mm, depth error mean {errs[:, 1].mean():+.3f}"
+          f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")
+    print(f"  systematic terms: diameter {sys_[0]:.3f} mm, depth {sys_[1]:.3f} mm")
+    model = bump.BumpModel(model.coeffs, model.rho_mm, REFERENCE_LAYER_MM, float(sys_[0]), float(sys_[1]),
+                           DIAMETERS_MM, DEPTHS_MM, LAYERS_MM,
+                           f"fitted by benchmarks.calibrate_bump --signal {signal} on {len(scans)} simulated phantoms"
+                           f"{' with a spherical tip' if signal == 'modulus' else ''} (seeds "
+                           f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-15 mm at 0.5-3 mm, in strips "
+                           f"12-25 mm thick); systematic terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
+    worst = 0.0
+    for s, got in zip(free_seeds, _scans(free_seeds, signal, jobs, free=True)):
+        size, _ = layout(s)
+        res = detect_inclusions(maps.build_map(*got), samples=got, model=model.with_layer(size[2]),
+                                threshold_sigma=1e9)
+        # the threshold is checked first, so every candidate says "below": judge the
+        # rest here, as the detector would
+        x, y, _ = got
+        big = [c.snr for c in res.candidates
+               if p.min_diameter_mm <= c.diameter_mm <= p.max_diameter_mm and c.depth_mm <= p.max_depth_mm
+               and x.min() <= c.center_mm[0] <= x.max() and y.min() <= c.center_mm[1] <= y.max()]
+        worst = max([worst] + big)
+    print(f"  inclusion-free seeds {free_seeds[0]}-{free_seeds[-1]}: strongest false candidate of "
+          f"plausible size and depth at {worst:.2f} sigma (threshold_sigma {p.threshold_sigma:g})")
+    if write:
+        write_table(signal, model)
     return True
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main("--quick" in sys.argv, write="--dry-run" not in sys.argv) else 1)
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.calibrate_bump", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="a few phantoms only (a smoke run; not for the table)")
+    ap.add_argument("--dry-run", action="store_true", help="print the fit, write no table")
+    ap.add_argument("--signal", choices=tuple(SIGNALS), default="stiffness", help="the map the table is for")
+    ap.add_argument("--jobs", type=int, default=1, help="phantoms scanned at once (processes)")
+    a = ap.parse_args()
+    sys.exit(0 if main(a.quick, write=not a.dry_run, signal=a.signal, jobs=max(1, a.jobs)) else 1)

@@ -81,10 +81,15 @@ class BumpModel:
             raise ValueError(f"layer_mm must be a positive thickness in mm (or inf), got {self.layer_mm}")
 
     @classmethod
-    def stored(cls) -> "BumpModel":
-        """The table committed with the package (see ``bump_table.py``)."""
-        from .bump_table import TABLE
-        return cls(**TABLE)
+    def stored(cls, signal: str = "stiffness") -> "BumpModel":
+        """The table committed with the package (see ``bump_table.py``) for the map of
+        ``signal``: "stiffness" (a flat probe's slope, N/mm) or "modulus" (the Hertz
+        modulus of a spherical tip's ramps, kPa)."""
+        from . import bump_table
+        names = {"stiffness": "TABLE", "modulus": "MODULUS_TABLE"}
+        if signal not in names:
+            raise ValueError(f"signal must be one of {', '.join(map(repr, names))}, got {signal!r}")
+        return cls(**getattr(bump_table, names[signal]))
 
     def with_layer(self, layer_mm: float) -> "BumpModel":
         """The same calibration for a sample ``layer_mm`` thick over its support, mm."""
