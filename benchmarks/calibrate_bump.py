@@ -29,6 +29,7 @@ from __future__ import annotations
 import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -81,11 +82,26 @@ SIGNALS = {
 
 
 def _scan_one(job):
-    """(seed, size, balls, x, y, value) of one calibration scan (a process pool's task)."""
+    """((x, y, value), contact size) of one calibration scan (a process pool's task): the
+    usable points with the signal, and for the modulus the tip's contact size at full
+    indentation, sqrt(R D) mm (``maps.contact.contact_size_mm``; NaN for the stiffness)."""
+    from maps.contact import contact_size_mm
+    from palpation import config
+
     seed, size, incs, signal, extra = job
     with tempfile.TemporaryDirectory() as d:
         _, smp = scan(seed, size, incs, Path(d) / "c.h5", phantom={**SIGNALS[signal]["phantom"], **extra})
-    return usable(smp, signal)
+    got = usable(smp, signal)
+    if signal != "modulus":
+        return got, float("nan")
+    ok = smp.usable & np.isfinite(smp.modulus)
+    return got, contact_size_mm(smp.stiffness_span[ok], config.defaults().probe.tip_radius_mm)
+
+
+def _model_for(model, contact_mm, layer_mm):
+    """The model carried to one scan: its thickness, and for a modulus table its contact size."""
+    model = model.with_layer(layer_mm)
+    return model.at_contact(contact_mm) if np.isfinite(model.contact_mm) and np.isfinite(contact_mm) else model
 
 
 def _scans(seeds, signal, jobs, *, free=False):
@@ -109,7 +125,8 @@ def _table_text(name: str, model) -> str:
             f"    \"depth_range_mm\": {model.depth_range_mm!r},\n"
             f"    \"layer_range_mm\": {model.layer_range_mm!r},\n"
             f"    \"note\": {model.note!r},\n"
-            "}\n")
+            + (f"    \"contact_mm\": {round(model.contact_mm, 5)!r},\n" if np.isfinite(model.contact_mm) else "")
+            + "}\n")
 
 
 def write_table(signal: str, model) -> None:
@@ -133,23 +150,29 @@ def main(quick: bool = False, write: bool = True, signal: str = "stiffness", job
     free_seeds = seeds[60:60 + n_free]
     p = DetectParams()
     print(f"calibrate_bump ({signal}): scanning {n_fit + n_sys + n_free} phantoms", flush=True)
-    scans = []
-    for s, (x, y, k) in zip(fit_seeds, _scans(fit_seeds, signal, jobs)):
+    scans, contacts = [], []
+    for s, ((x, y, k), contact) in zip(fit_seeds, _scans(fit_seeds, signal, jobs)):
+        contacts.append(contact)
         size, incs = layout(s)
         balls = np.array([[*i["center_mm"], i["diameter_mm"], i["depth_mm"]] for i in incs])
         bg, sg = true_background(x, y, k, balls, p.trend_mm)
         scans.append(dict(x=x, y=y, k=k, background=bg, sigma=sg, balls=balls, layer_mm=size[2]))
     n_balls = sum(len(s["balls"]) for s in scans)
     model = bump.calibrate(scans, start=bump.BumpModel(*spec["start"], REFERENCE_LAYER_MM))
+    # the fitting scans share one silicone, tip and depth, so one contact size: their median
+    s0 = float(np.nanmedian(contacts)) if np.isfinite(contacts).any() else float("nan")
+    model = replace(model, contact_mm=s0)
+    if np.isfinite(s0):
+        print(f"  contact size sqrt(R D) {s0:.4f} mm (scans {np.nanmin(contacts):.4f}-{np.nanmax(contacts):.4f} mm)")
     print(f"calibrate_bump: {len(scans)} phantoms (seeds {fit_seeds[0]}-{fit_seeds[-1]}), {n_balls} balls, "
           f"{min(s['layer_mm'] for s in scans):g}-{max(s['layer_mm'] for s in scans):g} mm thick")
     print(f"  coefficients c1..c4 = {', '.join(f'{c:.5g}' for c in model.coeffs)}; footprint rho = {model.rho_mm:.4f} mm")
     # systematic errors, on other seeds, through the whole detector
     errs, stats = [], []
     by_size = []
-    for s, got in zip(sys_seeds, _scans(sys_seeds, signal, jobs)):
+    for s, (got, contact) in zip(sys_seeds, _scans(sys_seeds, signal, jobs)):
         size, incs = layout(s)
-        res = detect_inclusions(maps.build_map(*got), samples=got, model=model.with_layer(size[2]))
+        res = detect_inclusions(maps.build_map(*got), samples=got, model=_model_for(model, contact, size[2]))
         sc = maps.score(res, incs)
         for mt in sc["matches"]:
             det, t = res[mt["detection"]], incs[mt["truth"]]
@@ -171,15 +194,15 @@ def main(quick: bool = False, write: bool = True, signal: str = "stiffness", job
           f" rms {np.sqrt(np.mean(errs[:, 1] ** 2)):.3f} mm")
     print(f"  systematic terms: diameter {sys_[0]:.3f} mm, depth {sys_[1]:.3f} mm")
     model = bump.BumpModel(model.coeffs, model.rho_mm, REFERENCE_LAYER_MM, float(sys_[0]), float(sys_[1]),
-                           DIAMETERS_MM, DEPTHS_MM, LAYERS_MM,
+                           DIAMETERS_MM, DEPTHS_MM, LAYERS_MM, contact_mm=s0, note=(
                            f"fitted by benchmarks.calibrate_bump --signal {signal} on {len(scans)} simulated phantoms"
                            f"{' with a spherical tip' if signal == 'modulus' else ''} (seeds "
                            f"{fit_seeds[0]}-{fit_seeds[-1]}, {n_balls} balls of 3-15 mm at 0.5-3 mm, in strips "
-                           f"12-25 mm thick); systematic terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}")
+                           f"12-25 mm thick); systematic terms from seeds {sys_seeds[0]}-{sys_seeds[-1]}"))
     worst = 0.0
-    for s, got in zip(free_seeds, _scans(free_seeds, signal, jobs, free=True)):
+    for s, (got, contact) in zip(free_seeds, _scans(free_seeds, signal, jobs, free=True)):
         size, _ = layout(s)
-        res = detect_inclusions(maps.build_map(*got), samples=got, model=model.with_layer(size[2]),
+        res = detect_inclusions(maps.build_map(*got), samples=got, model=_model_for(model, contact, size[2]),
                                 threshold_sigma=1e9)
         # the threshold is checked first, so every candidate says "below": judge the
         # rest here, as the detector would

@@ -4,7 +4,7 @@ from __future__ import annotations
 from .bump import BumpModel
 from .detect import Candidate, DetectionResult, DetectParams, Inclusion, detect_inclusions, score
 from .scanfile import ScanFileError, read_meta, read_samples
-from .stiffness import StiffnessMap, build_map
+from .stiffness import StiffnessMap, build_map, layer_map
 
 
 def load(path) -> StiffnessMap:
@@ -43,4 +43,4 @@ def load_surface(path) -> StiffnessMap | None:
 
 
 __all__ = ["BumpModel", "Candidate", "DetectParams", "DetectionResult", "Inclusion", "ScanFileError", "StiffnessMap",
-           "build_map", "detect_inclusions", "load", "load_surface", "read_meta", "read_samples", "score"]
+           "build_map", "detect_inclusions", "layer_map", "load", "load_surface", "read_meta", "read_samples", "score"]

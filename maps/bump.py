@@ -29,9 +29,19 @@ the benchmark never scores.
 
 Peak height fixes the depth (the thinnest layer, z), the width where the layer stays
 thin fixes the radius; so one fit gives both, with error bars from the sample noise.
+
+The Hertz modulus map (``stored("modulus")``) has a table of its own. A spherical tip's
+thin-layer factor is f(chi) at chi = sqrt(R d) / h (the sphere's contact radius over
+the layer), and the fitted modulus averages it over the ramp's depths d up to the full
+indentation D; so its excess is the same kind of polynomial in 1/h, but scaled by the
+contact size s = sqrt(R D): coefficient ck goes as s^k. The table records the s it was
+calibrated at (``contact_mm``), and ``at_contact`` carries it to a scan's own (a
+softer tissue, whose threshold contact comes later, indents deeper; another tip or
+depth). A flat punch's footprint is its fixed radius: the stiffness table has no s.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -62,6 +72,9 @@ class BumpModel:
         The ranges it was calibrated over.
     note : str
         How the table was produced.
+    contact_mm : float
+        A modulus table's contact size s = sqrt(R D) at full indentation, mm, that it was
+        calibrated at (``at_contact``); NaN for the stiffness's.
     """
 
     coeffs: tuple
@@ -73,6 +86,7 @@ class BumpModel:
     depth_range_mm: tuple = (0.5, 3.0)
     layer_range_mm: tuple = (12.0, 25.0)
     note: str = ""
+    contact_mm: float = float("nan")
 
     def __post_init__(self):
         if len(self.coeffs) != 4:
@@ -90,6 +104,18 @@ class BumpModel:
         if signal not in names:
             raise ValueError(f"signal must be one of {', '.join(map(repr, names))}, got {signal!r}")
         return cls(**getattr(bump_table, names[signal]))
+
+    def at_contact(self, contact_mm: float) -> "BumpModel":
+        """A modulus table carried to a scan whose sphere contact at full indentation is
+        ``contact_mm`` = sqrt(R D), mm: ck scaled by (s / s0)^k and the footprint by s / s0,
+        since the excess depends on chi = s / h alone (see the module docstring)."""
+        if not math.isfinite(self.contact_mm):
+            raise ValueError("this table has no contact size (contact_mm): a flat punch's footprint does not scale")
+        if not (isinstance(contact_mm, (int, float)) and math.isfinite(contact_mm) and contact_mm > 0):
+            raise ValueError(f"contact_mm must be a positive size in mm, got {contact_mm!r}")
+        q = float(contact_mm) / self.contact_mm
+        return replace(self, coeffs=tuple(c * q ** (k + 1) for k, c in enumerate(self.coeffs)),
+                       rho_mm=self.rho_mm * q, contact_mm=float(contact_mm))
 
     def with_layer(self, layer_mm: float) -> "BumpModel":
         """The same calibration for a sample ``layer_mm`` thick over its support, mm."""

@@ -92,6 +92,20 @@ def thin_layer_factor(chi):
     return c[0] + chi * (c[1] + chi * (c[2] + chi * (c[3] + chi * c[4])))
 
 
+def contact_size_mm(span_mm, tip_radius_mm: float) -> float:
+    """The sphere's contact size at full indentation, s = sqrt(R D), mm, of a scan's
+    ramps: R the tip radius (mm), D the median of ``span_mm`` (each ramp's indentation
+    from its fitted contact point to its end, mm; NaN entries skipped). The thin-layer
+    factor's argument over a layer h is s / h (Dimitriadis et al. 2002), so a modulus
+    map's bump over a ball scales with it (``maps.bump.BumpModel.at_contact``). NaN when
+    no span is finite and positive."""
+    d = np.asarray(span_mm, float)
+    d = d[np.isfinite(d) & (d > 0)]
+    if not len(d) or not (tip_radius_mm > 0):
+        return float("nan")
+    return float(math.sqrt(tip_radius_mm * float(np.median(d))))
+
+
 def _shape(depth, contact, tip_radius_mm, thickness_mm, power=1.5, relaxation=None):
     """(d - d_c)^1.5 f(chi) beyond contact, 0 before: the force per unit amplitude A
     (``power`` 1: a flat punch's line, (d - d_c), whose amplitude is the stiffness);

@@ -29,6 +29,16 @@ when no samples are given.
    diameter reaches ``min_diameter_mm`` (smaller ones are the silicone's stiff spots)
    is an inclusion; the rest are listed as candidates.
 
+The signal is the stiffness map, or (``signal="modulus"``) the map's Hertz modulus
+layer with the moduli of the samples. The detector works on the relative excess over
+the tissue's background either way, but the two excesses differ in shape: a flat
+probe's slope rises with its footprint over the thinned layer, a sphere's fitted
+modulus with the thin-layer factor of its growing contact, f(sqrt(R d) / h), averaged
+over the ramp's depths d. Each signal has its own calibrated bump table
+(``BumpModel.stored(signal)``), so sizes and depths hold on either; the peak stays the
+stiffness map's (N/mm), and the modulus's peak and background are given in kPa beside
+it.
+
 The thresholds and the bump model were tuned and calibrated on phantom seeds
 1000-1099 (``benchmarks.calibrate_bump``); the benchmark and the tests score on
 seeds 0-99 and on hand-placed phantoms.
@@ -42,7 +52,7 @@ import numpy as np
 
 from .bump import BumpModel, fit_balls
 from .robust import robust_sigma
-from .stiffness import StiffnessMap, noise_sigma
+from .stiffness import StiffnessMap, layer_map, noise_sigma
 
 CLIP_SIGMA = 3.0           # sigma clipping of the background fit (above it)
 LOW_CLIP_SIGMA = 5.0       # ... and below it (only the silicone's own dips are there)
@@ -65,6 +75,8 @@ class Inclusion:
     snr : matched-filter significance, sigmas of the sample noise.
     depth_mm, depth_std_mm : the fitted depth (surface to the ball's top) and its
         standard error, mm.
+    peak_kpa : highest Hertz modulus over the ball, kPa, when detected on the modulus
+        (``contrast`` is then the modulus's); NaN otherwise.
     """
 
     center_mm: tuple[float, float]
@@ -76,11 +88,13 @@ class Inclusion:
     diameter_std_mm: float = float("nan")
     depth_mm: float = float("nan")
     depth_std_mm: float = float("nan")
+    peak_kpa: float = float("nan")
 
     def __repr__(self) -> str:
         d = "" if not math.isfinite(self.depth_mm) else f", depth {self.depth_mm:.2f} mm"
+        e = "" if not math.isfinite(self.peak_kpa) else f", peak modulus {self.peak_kpa:.4g} kPa"
         return (f"Inclusion(centre ({self.center_mm[0]:.2f}, {self.center_mm[1]:.2f}) mm, "
-                f"diameter {self.diameter_mm:.2f} mm{d}, peak {self.peak_n_per_mm:.3f} N/mm, "
+                f"diameter {self.diameter_mm:.2f} mm{d}, peak {self.peak_n_per_mm:.3f} N/mm{e}, "
                 f"contrast {self.contrast:.2f}, SNR {self.snr:.1f})")
 
     def to_dict(self) -> dict:
@@ -279,10 +293,14 @@ class DetectionResult:
 
     inclusions : list of Inclusion.
     candidates : list of Candidate (peaks not reported as inclusions, strongest first).
-    background_n_per_mm : median of the background over the field, N/mm.
-    noise_n_per_mm : sample noise sigma, N/mm.
+    background_n_per_mm : median of the background over the field, N/mm (NaN when
+        detected on the modulus).
+    noise_n_per_mm : sample noise sigma, N/mm (NaN when detected on the modulus).
     params : the DetectParams used.
-    background : Background, callable B(x, y) (mm) in N/mm.
+    background : Background, callable B(x, y) (mm), in the signal's units.
+    signal : "stiffness" or "modulus", what the balls were found in.
+    background_kpa, noise_kpa : the modulus's background and noise, kPa (NaN when
+        detected on the stiffness).
     """
 
     inclusions: list
@@ -291,11 +309,16 @@ class DetectionResult:
     noise_n_per_mm: float
     params: DetectParams
     background: Background | None = field(default=None, repr=False)
+    signal: str = "stiffness"
+    background_kpa: float = float("nan")
+    noise_kpa: float = float("nan")
 
     def __repr__(self) -> str:
         incs = "".join(f"\n  #{k + 1} {inc!r}" for k, inc in enumerate(self.inclusions))
-        return (f"DetectionResult({len(self.inclusions)} inclusion(s), {len(self.candidates)} candidate(s), "
-                f"background {self.background_n_per_mm:.3f} N/mm, noise {self.noise_n_per_mm:.4f} N/mm){incs}")
+        bg = (f"background {self.background_kpa:.4g} kPa, noise {self.noise_kpa:.3g} kPa (the modulus)"
+              if self.signal == "modulus" else
+              f"background {self.background_n_per_mm:.3f} N/mm, noise {self.noise_n_per_mm:.4f} N/mm")
+        return f"DetectionResult({len(self.inclusions)} inclusion(s), {len(self.candidates)} candidate(s), {bg}){incs}"
 
     def __iter__(self):
         return iter(self.inclusions)
@@ -307,8 +330,13 @@ class DetectionResult:
         return self.inclusions[i]
 
     def to_dict(self, candidates: bool = False) -> dict:
-        out = {"background_n_per_mm": self.background_n_per_mm, "noise_n_per_mm": self.noise_n_per_mm,
-               "inclusions": [i.to_dict() for i in self.inclusions], "parameters": asdict(self.params)}
+        def num(v):
+            return None if not math.isfinite(v) else v
+        out = {"background_n_per_mm": num(self.background_n_per_mm), "noise_n_per_mm": num(self.noise_n_per_mm),
+               "signal": self.signal, "inclusions": [i.to_dict() for i in self.inclusions],
+               "parameters": asdict(self.params)}
+        if self.signal == "modulus":
+            out.update(background_kpa=num(self.background_kpa), noise_kpa=num(self.noise_kpa))
         if candidates:
             out["candidates"] = [c.to_dict() for c in self.candidates]
         return out
@@ -517,8 +545,12 @@ def _implausible(ball, p: DetectParams, box, model: BumpModel) -> str | None:
 
 # -- the detector --------------------------------------------------------------------
 
+#: what detection can run on
+SIGNALS = ("stiffness", "modulus")
+
+
 def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, samples=None, scattered=None,
-                      model: BumpModel | None = None, **overrides) -> DetectionResult:
+                      model: BumpModel | None = None, signal: str = "stiffness", **overrides) -> DetectionResult:
     """Find hard inclusions in a stiffness scan (see the module docstring).
 
     Parameters
@@ -539,8 +571,14 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         bump model describes the stiffness at a probed point, not a posterior's blur of
         it. Not with ``samples``.
     model : BumpModel, optional
-        Bump model; default the stored calibration. ``params.layer_mm``, when given,
+        Bump model; default the stored calibration of the signal. ``params.layer_mm``, when given,
         sets its thickness; the result's parameters name the thickness used.
+    signal : {"stiffness", "modulus"}
+        What the balls are found in: the stiffness map, or its Hertz modulus layer
+        (``m.metadata["modulus"]``, kPa, on its grid), ``samples`` then giving the moduli
+        (kPa) of the points that have one. Not with ``scattered``. Its default model is the
+        stored modulus table carried to the map's ``metadata["modulus_contact_mm"]``
+        (``BumpModel.at_contact``) when the map has one.
 
     Returns
     -------
@@ -550,6 +588,10 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     """
     if not isinstance(m, StiffnessMap):
         raise TypeError(f"m must be a StiffnessMap, got {type(m).__name__}")
+    if signal not in SIGNALS:
+        raise ValueError(f"signal must be one of {', '.join(map(repr, SIGNALS))}, got {signal!r}")
+    if signal == "modulus":
+        return _on_modulus(m, params, samples, scattered, model, overrides)
     p = params or DetectParams()
     if not isinstance(p, DetectParams):
         raise TypeError(f"params must be a DetectParams, got {type(p).__name__}")
@@ -643,6 +685,35 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     inclusions = reading_order(inclusions)
     candidates.sort(key=lambda c: -c.snr)
     return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
+
+
+def _on_modulus(m: StiffnessMap, params, samples, scattered, model, overrides) -> DetectionResult:
+    """``detect_inclusions`` on the map's modulus layer: found and measured there, the
+    peak also read on the stiffness map."""
+    if scattered is not None:
+        raise ValueError("signal 'modulus' is detected on a lattice of ramps (a raster scan): scattered points "
+                         "(an import, an adaptive or sliding scan) are detected on their stiffness")
+    try:
+        field_map = layer_map(m, "modulus")   # its noise is measured, not the stiffness's
+    except ValueError as exc:
+        raise ValueError(f"{exc}; detect on the stiffness (signal = \"stiffness\")") from None
+    field_map.metadata.pop("std", None)      # a lattice's samples: the detector measures the noise
+    if model is None:   # the stored table, carried to this scan's contact size where the map says it
+        model = BumpModel.stored("modulus")
+        s = m.metadata.get("modulus_contact_mm")
+        if isinstance(s, (int, float)) and math.isfinite(s) and s > 0:
+            model = model.at_contact(float(s))
+    res = detect_inclusions(field_map, params, samples=samples, model=model, **overrides)
+    finite = np.isfinite(m.stiffness)
+    MX, MY = np.meshgrid(m.x, m.y)
+    incs = []
+    for inc in res.inclusions:
+        x0, y0 = inc.center_mm
+        near = finite & ((MX - x0) ** 2 + (MY - y0) ** 2 <= (inc.diameter_mm / 2) ** 2)
+        peak = float(np.max(m.stiffness[near])) if near.any() else float("nan")
+        incs.append(replace(inc, peak_n_per_mm=peak, peak_kpa=inc.peak_n_per_mm))
+    return replace(res, inclusions=incs, background_n_per_mm=float("nan"), noise_n_per_mm=float("nan"),
+                   signal="modulus", background_kpa=res.background_n_per_mm, noise_kpa=res.noise_n_per_mm)
 
 
 def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams, h: float, rounds: int = 4):
@@ -900,4 +971,4 @@ def score(found, truth: list[dict], *, match_mm: float | None = None, region=Non
 
 #: the fields stored per detected inclusion, and their units (None: a pure number)
 DETECTION_FIELDS = {"diameter_mm": "mm", "peak_n_per_mm": "N/mm", "contrast": None, "area_mm2": "mm^2", "snr": None,
-                    "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm"}
+                    "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm", "peak_kpa": "kPa"}

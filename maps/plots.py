@@ -190,12 +190,27 @@ def _inside(truth, region):
     return [t for t in truth if x0 <= t["center_mm"][0] <= x1 and y0 <= t["center_mm"][1] <= y1]
 
 
-def plot_profile(m, path=None, *, label="stiffness (N/mm)", inclusions=None, truth=None, title="Stiffness profile"):
+#: what a map's values are (``m.metadata["quantity"]``, default the stiffness), as axes name them
+QUANTITY_LABELS = {"stiffness": "stiffness (N/mm)", "modulus": "Hertz modulus (kPa)"}
+
+
+def quantity(m) -> str:
+    """What map ``m`` holds: "stiffness" (N/mm), or "modulus" (kPa) for a map of the Hertz
+    modulus layer (``maps.layer_map``)."""
+    return getattr(m, "metadata", {}).get("quantity", "stiffness")
+
+
+def _label(m) -> str:
+    return QUANTITY_LABELS[quantity(m)]
+
+
+def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title="Stiffness profile"):
     """A one-row (or one-column) map ``m`` as a line over its axis (mm); detections and
     true balls (simulation) as spans. A 1-D map has no surface or heatmap to draw.
     Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
+    label = _label(m) if label is None else label
     along_x = len(m.y) == 1
     t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
     fig = _figure(10, 4.2)
@@ -259,16 +274,16 @@ def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250):
     xl, yl = _axes_names(m)
     ax.set_xlabel(xl, labelpad=8)
     ax.set_ylabel(yl, labelpad=8)
-    ax.set_zlabel("stiffness (N/mm)", labelpad=6)
+    ax.set_zlabel(_label(m), labelpad=6)
     _ticks(ax, "x", sx, longest)
     _ticks(ax, "y", sy, longest)
     zt = MaxNLocator(4).tick_values(max(lo, 0.0), hi)
-    ax.set_zticks(zt[(zt >= lo - 1e-12) & (zt <= hi + 1e-12)])   # no stiffness ticks on the contour floor
+    ax.set_zticks(zt[(zt >= lo - 1e-12) & (zt <= hi + 1e-12)])   # no value ticks on the contour floor
     ax.set_box_aspect((max(sx, 1e-9), max(sy, 1e-9), 0.35 * longest), zoom=1.25)
     ax.view_init(elev=25, azim=-60)
     ax.set_title(title + ("" if len(levels) else "\n(no contour: nothing stands 3 sigma above the tissue)"))
     # below, not beside: a bar at the side covers the z axis's label
-    cb = fig.colorbar(surf, ax=ax, location="bottom", shrink=0.5, aspect=40, pad=0.02, label="stiffness (N/mm)")
+    cb = fig.colorbar(surf, ax=ax, location="bottom", shrink=0.5, aspect=40, pad=0.02, label=_label(m))
     cb.formatter.set_useOffset(False)
     return _finish(fig, path)
 
@@ -289,7 +304,9 @@ def _label_inclusions(ax, inclusions, *, color="red"):
         r = inc.diameter_mm / 2
         ax.add_patch(Circle((cx, cy), r, fill=False, ec=color, lw=1.8))
         above = cy + r + 0.12 * (top - ax.get_ylim()[0]) < top
-        ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm, {inc.peak_n_per_mm:.2f} N/mm",
+        peak = (f"{inc.peak_kpa:.4g} kPa" if np.isfinite(getattr(inc, "peak_kpa", np.nan)) else
+                f"{inc.peak_n_per_mm:.2f} N/mm")
+        ax.annotate(f"#{k + 1} {inc.diameter_mm:.1f} mm, {peak}",
                     (cx, cy + r if above else cy - r), xytext=(0, 3 if above else -3), textcoords="offset points",
                     color=color, fontsize=8, ha="center", va="bottom" if above else "top", annotation_clip=True,
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
@@ -302,7 +319,7 @@ def _region_box(ax, region, **kw):
 
 
 def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections"):
-    """Map ``m`` (N/mm over stage mm) as an image, pixels centred on the grid nodes, with
+    """Map ``m`` (N/mm, or kPa for a modulus map: :func:`quantity`, over stage mm) as an image, pixels centred on the grid nodes, with
     every detection outlined and numbered and the true balls (simulation) dashed.
 
     ``region``: (x0, x1, y0, y1) mm, the planned scan region; the axes span it (a partial
@@ -328,7 +345,7 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
     ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
-    _colorbar(fig, im, ax, "stiffness (N/mm)")
+    _colorbar(fig, im, ax, _label(m))
     handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")] \
         if inclusions else []
     if region is not None and view != ext:
@@ -576,8 +593,9 @@ def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stif
         K = m.stiffness
         cs = ax.contour(m.x, m.y, np.where(np.isfinite(K), K, np.nanmin(K)), levels=levels, cmap="plasma",
                         linewidths=1.4, zorder=2)
-        _colorbar(fig, cs, ax, "stiffness contour (N/mm)")
-        handles.append(Line2D([], [], color="C1", lw=1.4, label="stiffness contours (from 3 sigma above the tissue)"))
+        name, unit = _label(m).rsplit(" ", 1)
+        _colorbar(fig, cs, ax, f"{name} contour {unit}")
+        handles.append(Line2D([], [], color="C1", lw=1.4, label=f"{name} contours (from 3 sigma above the tissue)"))
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
     ax.set_aspect("equal")

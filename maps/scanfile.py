@@ -1177,12 +1177,16 @@ def write_inclusions(f, found, bg: float | None = None):
         del e["inclusions"]
     g = e.create_group("inclusions")
     g.attrs["NX_class"] = "NXcollection"
+    g.attrs["signal"] = res.signal if res is not None else "stiffness"   # what the balls were found in
     _put(g, "background_n_per_mm", np.array(float(bg)), units="N/mm")
     _put(g, "center_mm", np.array([i.center_mm for i in incs], float).reshape(-1, 2), units="mm")
     for name, unit in _inclusion_fields().items():
         _put(g, name, np.array([getattr(i, name) for i in incs], float), units=unit)
     if res is not None:
         _put(g, "noise_n_per_mm", np.array(float(res.noise_n_per_mm)), units="N/mm")
+        if res.signal == "modulus":
+            _put(g, "background_kpa", np.array(float(res.background_kpa)), units="kPa")
+            _put(g, "noise_kpa", np.array(float(res.noise_kpa)), units="kPa")
         pg = g.create_group("parameters")
         pg.attrs["NX_class"] = "NXparameters"
         for k, v in asdict(res.params).items():
@@ -1196,10 +1200,20 @@ def read_inclusions(f, path="scan file"):
     c = _get(g, "center_mm", path, ndim=2)
     if c.shape[1:] != (2,):
         raise _damaged(path, f"/entry/inclusions/center_mm has shape {c.shape}, expected (n, 2)")
-    cols = {name: _get(g, name, path, shape=(len(c),)) for name in _inclusion_fields()}
+    # a field newer than the file (peak_kpa) reads as NaN
+    cols = {name: (_get(g, name, path, shape=(len(c),)) if name in g else np.full(len(c), np.nan))
+            for name in _inclusion_fields()}
     out = [Inclusion((float(c[i, 0]), float(c[i, 1])), *(float(cols[n][i]) for n in _inclusion_fields()))
            for i in range(len(c))]
     return out, float(_get(g, "background_n_per_mm", path, ndim=0))
+
+
+def detection_signal(f) -> str:
+    """What the stored detections were found in: "stiffness" (also a file from before the
+    choice) or "modulus"."""
+    g = f["entry"].get("inclusions")
+    v = g.attrs.get("signal", "stiffness") if g is not None else "stiffness"
+    return v.decode() if isinstance(v, bytes) else str(v)
 
 
 def read_parameters(f, path="scan file") -> dict | None:
@@ -1212,7 +1226,8 @@ def read_parameters(f, path="scan file") -> dict | None:
 
 def load_map(path):
     """The stored stiffness map with its stored detections (``inclusions``,
-    ``background_n_per_mm``), or None when the file has none."""
+    ``background_n_per_mm``, and ``metadata["detection_signal"]``: what they were found
+    in), or None when the file has none."""
     with open_checked(path) as f:
         try:   # even the lookup reads object headers, which may be the damaged part
             if "entry/map" not in f:
@@ -1220,6 +1235,7 @@ def load_map(path):
             m = _read_nxdata(f, path, "map", "stiffness")
             if "entry/inclusions" in f:
                 m.inclusions, m.background_n_per_mm = read_inclusions(f, path)
+                m.metadata["detection_signal"] = detection_signal(f)
         except ScanFileError:
             raise
         except Exception as exc:   # h5py on a damaged object

@@ -50,6 +50,24 @@ class StiffnessMap:
         return float("nan")
 
 
+def layer_map(m: StiffnessMap, name: str = "modulus") -> StiffnessMap:
+    """Map ``m``'s layer ``name`` (``m.metadata[name]``, on its grid: the Hertz modulus,
+    kPa) as a map of its own, ``metadata["quantity"]`` naming it; its standard deviation
+    (``name + "_std"``) as the map's ``std`` when there is one. ``m`` is not changed.
+
+    Raises ValueError (naming why) when the map has no such layer."""
+    layer = m.metadata.get(name)
+    if not (isinstance(layer, np.ndarray) and layer.shape == m.stiffness.shape):
+        why = m.metadata.get(f"{name}_note", f"the map has no {name} layer")
+        raise ValueError(f"no {name} map ({why})")
+    keep = {k: v for k, v in m.metadata.items() if k in ("lattice_step_mm", "coordinates", "axes")}
+    keep["quantity"] = name
+    std = m.metadata.get(f"{name}_std")
+    if isinstance(std, np.ndarray) and std.shape == layer.shape:
+        keep["std"] = std
+    return StiffnessMap(m.x, m.y, np.asarray(layer, float), keep)
+
+
 def lattice_step(v):
     """The smallest spacing between distinct values of ``v`` (to 1 um), mm: a lattice's step."""
     u = np.unique(np.round(v, 6))

@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threshold-sigma", type=float, metavar="X", help="significance an inclusion needs, sigmas")
     s.add_argument("--min-diameter-mm", type=float, metavar="D", help="smallest fitted diameter of an inclusion, mm")
     s.add_argument("--candidates", action="store_true", help="also list the peaks not reported, with their SNR")
+    s.add_argument("--signal", choices=["stiffness", "modulus"], default=None,
+                   help="detect on the stiffness map or on the Hertz modulus map (default [detect] signal)")
 
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")
@@ -87,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="surface: Fig. 15; heatmap: map and detections; path: the scan path; "
                         "height: the measured surface height (surface search); overlay: the stiffness contours "
                         "on a photo of the sample (--photo, --photo-extent-mm)")
+    s.add_argument("--signal", choices=["stiffness", "modulus"], default=None,
+                   help="with --kind surface, heatmap or overlay: the map drawn, the stiffness or the Hertz modulus "
+                        "(default: what the stored detections were found in, else [detect] signal)")
     s.add_argument("--photo", metavar="IMAGE", help="with --kind overlay: a photo of the sample (PNG or JPEG)")
     s.add_argument("--photo-extent-mm", type=_floats(4, "0,62,0,20"), metavar="X0,X1,Y0,Y1",
                    help="with --kind overlay: the stage X, Y (mm) of the photo's left, right, bottom, top edges")

@@ -238,12 +238,15 @@ def _print_detections(found, path, *, candidates=False):
         attempted = not note.startswith("none: ")
         print("No inclusions detected." if attempted else f"No detection: {note[len('none: '):]}.")
     else:
-        print(f"{len(found)} inclusion(s):")
-        print("   #   x (mm)   y (mm)   diameter (mm)     depth (mm)   peak (N/mm)  contrast  area (mm^2)    SNR")
+        modulus = any(math.isfinite(i.peak_kpa) for i in found)
+        print(f"{len(found)} inclusion(s)" + (" (found on the Hertz modulus map; contrast of the modulus):" if modulus
+                                              else ":"))
+        print("   #   x (mm)   y (mm)   diameter (mm)     depth (mm)   peak (N/mm)  contrast  area (mm^2)    SNR"
+              + ("  peak (kPa)" if modulus else ""))
         for k, i in enumerate(found):
             print(f"  {k + 1:>2} {i.center_mm[0]:8.2f} {i.center_mm[1]:8.2f} {_pm(i.diameter_mm, i.diameter_std_mm):>15} "
                   f"{_pm(i.depth_mm, i.depth_std_mm):>14} {i.peak_n_per_mm:13.3f} {i.contrast:9.2f} {i.area_mm2:12.1f} "
-                  f"{i.snr:6.1f}")
+                  f"{i.snr:6.1f}" + (f" {i.peak_kpa:11.4g}" if modulus else ""))
     if candidates:
         cands = getattr(found, "candidates", [])
         print(f"{len(cands)} candidate(s) not reported:" if cands else "No other candidates.")
@@ -441,9 +444,13 @@ def cmd_detect(args):
     # scattered points: candidates on the posterior map, balls fitted to the probes
     scattered = is_imported(meta) or cfg.scan.strategy in ("adaptive", "sliding")
     x, y = (s.position[:, 0], s.position[:, 1]) if s.sliding else (s.x, s.y)   # where each estimate was taken
-    given = {"scattered" if scattered else "samples": (x[u], y[u], s.stiffness[u])}
+    from .run import detect_on_signal
+    signal = args.signal or cfg.detect.signal
     try:
-        found = maps.detect_inclusions(m, params, **given)
+        if scattered:
+            found = maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]), signal=signal)
+        else:
+            found = detect_on_signal(m, s, cfg, params, signal=signal)
     except ValueError as exc:
         raise BadInput(f"{args.scan}: {exc}") from None
     stored, why = False, "the file has no map yet"
@@ -463,8 +470,12 @@ def cmd_detect(args):
             out["score"] = maps.score(found, meta["sim"]["inclusions"], region=scanned_region(args.scan))
         print(json.dumps(out))
     else:
-        print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "
-              f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
+        if found.signal == "modulus":
+            print(f"Detected on the Hertz modulus map: background {found.background_kpa:.4g} kPa, sample noise "
+                  f"{found.noise_kpa:.3g} kPa ({args.scan})")
+        else:
+            print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "
+                  f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
         pr = found.params
         print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
               f"({'stored in the file' if stored else 'not stored: ' + why})")
@@ -512,6 +523,9 @@ def _draw(args, out, meta):
     imported = meta.get("source") == "probing import"
     cfg = file_config(args.scan, strict=False)
     region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
+    if getattr(args, "signal", None) and args.kind in ("path", "height"):
+        raise BadInput(f"--signal {args.signal} chooses the map drawn by --kind surface, heatmap or overlay; "
+                       f"--kind {args.kind} draws no map of it")
     if args.kind == "path":
         s = maps.read_samples(args.scan)
         adaptive = not imported and cfg.scan.strategy == "adaptive"
@@ -532,13 +546,22 @@ def _draw(args, out, meta):
         plots.plot_height(h, out, title=f"{name}: surface height", label=label)
     else:
         m = maps.load(args.scan)
+        # the map drawn: --signal, else what the stored detections were found in, else [detect] signal
+        signal = getattr(args, "signal", None) or m.metadata.get("detection_signal") or cfg.detect.signal
+        view = m
+        if signal == "modulus":
+            try:
+                view = maps.layer_map(m, "modulus")
+            except ValueError as exc:
+                raise BadInput(f"{args.scan}: {exc}; draw the stiffness (--signal stiffness)") from None
+        what = "Hertz modulus" if signal == "modulus" else "stiffness"
         if args.kind == "surface":
-            plots.plot_surface(m, out, title=f"{name}: stiffness surface")
+            plots.plot_surface(view, out, title=f"{name}: {what} surface")
             return
         found = m.inclusions
         if found is None and not plots.is_line(m):
             try:
-                found = maps.detect_inclusions(m, cfg.detect_params())
+                found = maps.detect_inclusions(m, cfg.detect_params(), signal=signal)
             except ValueError:   # too small a field to detect in: the map alone
                 found = []
         if args.kind == "overlay":
@@ -548,12 +571,13 @@ def _draw(args, out, meta):
                 raise BadInput(f"--photo-extent-mm {x0:g},{x1:g},{y0:g},{y1:g}: the photo does not overlap the map "
                                f"(X {e[0]:g} to {e[1]:g}, Y {e[2]:g} to {e[3]:g} mm); give the stage X, Y of the "
                                "photo's edges")
-            plots.plot_overlay(m, args.photo_image, args.photo_extent_mm, out, inclusions=found,
-                               title=f"{name}: stiffness contours on the sample")
+            plots.plot_overlay(view, args.photo_image, args.photo_extent_mm, out, inclusions=found,
+                               title=f"{name}: {what} contours on the sample")
             return
         truth = meta["sim"]["inclusions"] if meta["sim"] else None
-        plots.plot_heatmap(m, out, inclusions=found, truth=truth, region=region,
-                           title=f"{name}: stiffness and detections")
+        on = m.metadata.get("detection_signal", signal) if m.inclusions is not None else signal
+        plots.plot_heatmap(view, out, inclusions=found, truth=truth, region=region,
+                           title=f"{name}: {what} and detections" + (f" (found on the {on})" if on != signal else ""))
 
 
 @_scan_errors
@@ -666,7 +690,8 @@ def cmd_info(args):
         layers = [k for k in scanfile.MAP_LAYERS if isinstance(m.metadata.get(k), np.ndarray)]
         print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm"
               + (f" (stiffness; also {', '.join(layers)})" if layers else ""))
-        print(f"  inclusions: {len(m.inclusions or [])}")
+        print(f"  inclusions: {len(m.inclusions or [])}" + (" (found on the modulus map)"
+                                                          if m.metadata.get("detection_signal") == "modulus" else ""))
     else:
         print("  map:        none (palpation map builds it)")
     if meta["sim"]:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from estimator.params import RobotParams
-from maps.detect import DetectParams
+from maps.detect import SIGNALS, DetectParams
 from stage.base import DEFAULT_LIMITS
 from stage.sim import phantom as _phantom
 from stage.sim.phantom import Inclusion
@@ -281,8 +281,12 @@ class SampleSection:
 
 @dataclass(frozen=True)
 class DetectSection:
-    """[detect]: the inclusion detector; ``params()`` is maps.DetectParams, whose checks these are."""
+    """[detect]: the inclusion detector; ``params()`` is maps.DetectParams, whose checks these
+    are, and ``signal`` what it runs on."""
 
+    signal: str = key("stiffness", "what inclusions are found in: \"stiffness\" (the map) or \"modulus\" (the Hertz "
+                      "modulus map of a raster scan with surface search; its sizes from the same bump model)",
+                      choices=SIGNALS)
     threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
     candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
     min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
@@ -292,7 +296,7 @@ class DetectSection:
     background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
 
     def params(self) -> DetectParams:
-        return DetectParams(**{f.name: getattr(self, f.name) for f in fields(self)})
+        return DetectParams(**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "signal"})
 
 
 #: (TOML table, Config attribute, section class), in the order ``palpation config`` prints them
@@ -572,6 +576,9 @@ def _cross_checks(cfg: Config, source: str):
     if p.hold_s > 0 and cfg.scan.strategy == "sliding":
         raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s: a sliding scan does not hold; set hold_s = 0 or "
                        "[scan] strategy = \"raster\" (or \"adaptive\")")
+    if cfg.detect.signal == "modulus" and (p.surface != "search" or cfg.scan.strategy != "raster"):
+        raise BadInput(f"{source}: [detect] signal = \"modulus\" needs a raster scan with [probe] surface = \"search\" "
+                       "(a Hertz modulus for every ramp, on a lattice); set signal = \"stiffness\"")
     if 0 < p.hold_s < MIN_HOLD_S:
         raise BadInput(f"{source}: [probe] hold_s = {p.hold_s:g} s is too short to fit a relaxation; set 0 (no hold) "
                        f"or at least {MIN_HOLD_S:g} s (3 time constants of the sample for a 10 % error)")

@@ -37,16 +37,28 @@ def _fmt(v, fmt):
 
 def detection_rows(found) -> list[list[str]]:
     """The detections table: #, x, y (mm), diameter, depth (mm, with standard errors),
-    peak (N/mm), contrast, SNR, one row per inclusion in the order detected."""
+    peak (N/mm), contrast, SNR, one row per inclusion in the order detected; and the
+    peak modulus (kPa) when they were found on the modulus (``detection_columns``)."""
     rows = []
+    modulus = _on_modulus(found)
     for k, i in enumerate(found or []):
         rows.append([f"{k + 1}", f"{i.center_mm[0]:.2f}", f"{i.center_mm[1]:.2f}",
                      _fmt(i.diameter_mm, "{:.2f}") + ("" if not np.isfinite(i.diameter_std_mm)
                                                        else f" ± {i.diameter_std_mm:.2f}"),
                      _fmt(i.depth_mm, "{:.2f}") + ("" if not np.isfinite(i.depth_std_mm)
                                                    else f" ± {i.depth_std_mm:.2f}"),
-                     f"{i.peak_n_per_mm:.3f}", f"{i.contrast:.2f}", _fmt(i.snr, "{:.1f}")])
+                     f"{i.peak_n_per_mm:.3f}", f"{i.contrast:.2f}", _fmt(i.snr, "{:.1f}")]
+                    + ([_fmt(i.peak_kpa, "{:.4g}")] if modulus else []))
     return rows
+
+
+def _on_modulus(found) -> bool:
+    return any(np.isfinite(getattr(i, "peak_kpa", np.nan)) for i in found or [])
+
+
+def detection_columns(found) -> list[str]:
+    """The table's column labels for ``found``."""
+    return DETECTION_COLUMNS + (["peak (kPa)"] if _on_modulus(found) else [])
 
 
 DETECTION_COLUMNS = ["#", "x (mm)", "y (mm)", "diameter (mm)", "depth (mm)", "peak (N/mm)", "contrast", "SNR"]
@@ -75,8 +87,8 @@ def summary_lines(path, meta, cfg, samples) -> list[str]:
         f"step {sc.step_mm:g} mm, {sc.order}",
         f"Devices: stage {cfg.stage.driver}" + (f" on {cfg.stage.port}" if cfg.stage.driver != "sim" else "")
         + f", load cells {cfg.loadcells.driver}" + (f" on {cfg.loadcells.port}" if cfg.loadcells.driver != "sim" else ""),
-        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection: threshold {cfg.detect.threshold_sigma:g} sigma, "
-        f"min diameter {cfg.detect.min_diameter_mm:g} mm",
+        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection on the {cfg.detect.signal}: threshold "
+        f"{cfg.detect.threshold_sigma:g} sigma, min diameter {cfg.detect.min_diameter_mm:g} mm",
     ]
     u = samples.usable
     e = samples.modulus[u & np.isfinite(samples.modulus)]
@@ -117,7 +129,8 @@ def build_report(path, *, dpi: int = 200):
             why_not = "a one-line map (the detector needs a 2-D field)"
         elif found is None:
             try:
-                found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None))
+                found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
+                                               signal=cfg.detect.signal if cfg else "stiffness")
             except ValueError as exc:   # a field too small to detect in: not run, so not scored
                 why_not = str(exc)
     truth = meta["sim"]["inclusions"] if meta["sim"] else None
@@ -140,9 +153,14 @@ def build_report(path, *, dpi: int = 200):
     map_ax = page.add_subplot(g[2])
     surf_ax = page.add_subplot(g[3])
     if m is not None:
-        _picture(map_ax, plots.plot_heatmap(m, inclusions=found or [], truth=truth, region=region,
-                                            title="Stiffness and detections"),
-                 dpi, "Map: stiffness (N/mm), detections numbered as in the table")
+        # the map the detections were found in (the stored ones say; else [detect] signal)
+        signal = m.metadata.get("detection_signal") or (cfg.detect.signal if cfg else "stiffness")
+        view, what = m, "stiffness (N/mm)"
+        if signal == "modulus" and isinstance(m.metadata.get("modulus"), np.ndarray):
+            view, what = maps.layer_map(m, "modulus"), "Hertz modulus (kPa)"
+        _picture(map_ax, plots.plot_heatmap(view, inclusions=found or [], truth=truth, region=region,
+                                            title=what.split(" (")[0].capitalize() + " and detections"),
+                 dpi, f"Map: {what}, detections numbered as in the table")
         _picture(surf_ax, plots.plot_surface(m, title="Stiffness surface"), dpi,
                  "Surface (Fig. 15): contours from 3 sigma above the tissue")
     else:
@@ -155,7 +173,7 @@ def build_report(path, *, dpi: int = 200):
     tab.set_axis_off()
     rows = detection_rows(found)
     if rows:
-        t = tab.table(cellText=rows, colLabels=DETECTION_COLUMNS, loc="upper center", cellLoc="center")
+        t = tab.table(cellText=rows, colLabels=detection_columns(found), loc="upper center", cellLoc="center")
         t.auto_set_font_size(False)
         t.set_fontsize(7.5)
         t.scale(1.0, 1.2)

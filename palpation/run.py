@@ -494,13 +494,14 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
         smoothing = None if cfg.map.smoothing < 0 else cfg.map.smoothing
         m = maps.build_map(samples.x[u], samples.y[u], samples.stiffness[u], spacing_mm=spacing,
                            smoothing=smoothing, step_mm=cfg.scan.step_mm)
+        modulus_layer(m, samples, u, cfg, step_mm=cfg.scan.step_mm)
+        relaxation_layers(m, samples, u, step_mm=cfg.scan.step_mm)
         if min(m.stiffness.shape) == 1:     # a single row or column: a 1-D map, nothing to detect in
             m.metadata["detection"] = ("none: a one-row (or one-column) scan gives a profile; detection needs a "
                                        "field of at least 7 x 7 points")
         else:
             try:
-                found = maps.detect_inclusions(m, cfg.detect_params(),
-                                               samples=(samples.x[u], samples.y[u], samples.stiffness[u]))
+                found = detect_on_signal(m, samples, cfg)
             except ValueError as exc:   # a scan too small, or too flat, to detect in: the map stands alone
                 m.metadata["detection"] = f"none: {exc}"
         z = u & np.isfinite(samples.surface_z)
@@ -510,16 +511,37 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
                                         spacing_mm=spacing, step_mm=cfg.scan.step_mm)
             except ValueError as exc:   # the stiffness map stands without its height map
                 m.metadata["surface_note"] = f"no surface height map: {exc}"
-        modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u], step_mm=cfg.scan.step_mm)
-        relaxation_layers(m, samples, u, step_mm=cfg.scan.step_mm)
     return m, found, height
 
 
-def modulus_layer(m, x, y, modulus, *, step_mm: float | None = None) -> None:
+def detect_on_signal(m, samples: scanfile.Samples, cfg, params=None, *, signal: str | None = None):
+    """Detect on a lattice scan's map with its samples, on ``signal`` (default ``[detect]
+    signal``): the stiffness, or the Hertz modulus (its layer, and the moduli of the
+    usable points that have one)."""
+    u = samples.usable
+    signal = signal or cfg.detect.signal
+    v = samples.modulus if signal == "modulus" else samples.stiffness
+    ok = u & np.isfinite(v)
+    return maps.detect_inclusions(m, params or cfg.detect_params(), samples=(samples.x[ok], samples.y[ok], v[ok]),
+                                  signal=signal)
+
+
+def modulus_layer(m, samples: scanfile.Samples, u, cfg, *, step_mm: float | None = None) -> None:
     """The Hertz modulus map on the stiffness map's grid, kPa, as ``m.metadata["modulus"]``
-    (and a posterior's ``"modulus_std"``), from the points that have one (x, y mm,
-    modulus kPa): ``mechanics_layer``'s rules."""
-    mechanics_layer(m, x, y, modulus, name="modulus", what="a Hertz modulus", step_mm=step_mm)
+    (and a posterior's ``"modulus_std"``), from the points ``u`` that have one:
+    ``mechanics_layer``'s rules; with a lattice's map (``step_mm`` given)
+    ``"modulus_contact_mm"``, the tip's contact size at full indentation, sqrt(R D) mm
+    (``maps.contact.contact_size_mm``), which carries the modulus bump table to this scan."""
+    from maps.contact import contact_size_mm
+    if m is None:
+        return
+    mechanics_layer(m, samples.x[u], samples.y[u], samples.modulus[u], name="modulus", what="a Hertz modulus",
+                    step_mm=step_mm)
+    if "modulus" in m.metadata and step_mm is not None:   # a lattice's map: what signal "modulus" detects on
+        ok = u & np.isfinite(samples.modulus)
+        s = contact_size_mm(samples.stiffness_span[ok], cfg.probe.tip_radius_mm)
+        if np.isfinite(s):
+            m.metadata["modulus_contact_mm"] = s
 
 
 def relaxation_layers(m, samples: scanfile.Samples, u, *, step_mm: float | None = None) -> None:
@@ -580,7 +602,7 @@ def _scattered_results(samples: scanfile.Samples, cfg):
     z = samples.done & np.isfinite(samples.surface_z)
     m, found, height = scattered_results((samples.x[u], samples.y[u], samples.stiffness[u]),
                                          (samples.x[z], samples.y[z], samples.surface_z[z]), cfg)
-    modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u])
+    modulus_layer(m, samples, u, cfg)
     relaxation_layers(m, samples, u)
     return m, found, height
 
@@ -641,7 +663,7 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
                                            scattered=(samples.x[u], samples.y[u], samples.stiffness[u]))
         except ValueError as exc:
             m.metadata["detection"] = f"none: {exc}"
-        modulus_layer(m, samples.x[u], samples.y[u], samples.modulus[u])   # posteriors on its grid too
+        modulus_layer(m, samples, u, cfg)   # posteriors on its grid too
         relaxation_layers(m, samples, u)
     z = u & np.isfinite(samples.surface_z)
     if z.sum() >= 4:

@@ -1,0 +1,165 @@
+"""Detection on the Hertz modulus map (``[detect] signal = "modulus"``): a spherical tip
+on the simulated rig's Hertzian phantom, its modulus map, its own bump table, and the
+commands that show, store and report which signal the balls were found in."""
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+import maps
+from maps.bump import BumpModel
+from tests.helpers import cli, one_line_error, small_config
+
+#: a Hertzian strip (the simulated phantom's 0.1 MPa silicone, a 0.75 mm spherical tip)
+#: with one 8 mm ball at 1 mm depth, scanned on 21 x 15 points with detection on the modulus
+HERTZ = """
+[scan]
+x_mm = [2.0, 22.0]
+y_mm = [2.0, 16.0]
+
+[sim.phantom]
+contact = "hertz"
+
+[[sim.phantom.inclusions]]
+center_mm = [12.0, 9.0]
+diameter_mm = 8.0
+depth_mm = 1.0
+
+[detect]
+signal = "modulus"
+"""
+
+
+@pytest.fixture(scope="module")
+def hertz_scan(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hertz")
+    # the small job's own ball replaced: [[sim.phantom.inclusions]] given here is the only one
+    cfg = small_config(d, extra=HERTZ)
+    text = cfg.read_text()
+    assert text.count("[[sim.phantom.inclusions]]") == 1, text
+    out = d / "h.h5"
+    r = cli("scan", cfg, "-o", out, "--no-plot", timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_the_modulus_has_its_own_bump_table():
+    stiff, mod = BumpModel.stored("stiffness"), BumpModel.stored("modulus")
+    assert "--signal modulus" in mod.note and "spherical tip" in mod.note
+    r = np.array([0.0, 2.0, 3.5])
+    a = stiff.excess(r, 0 * r, [[0, 0, 8.0, 1.0]])
+    b = mod.excess(r, 0 * r, [[0, 0, 8.0, 1.0]])
+    # a sphere's fitted modulus rises less over the ball than a flat punch's slope: its
+    # contact (sqrt(R d) ~ 0.6 mm at 0.5 mm) is what meets the thinned layer
+    assert np.all(b < a) and np.all(b > 0)
+    with pytest.raises(ValueError, match="signal must be one of"):
+        BumpModel.stored("height")
+
+
+def test_the_ball_is_found_on_the_modulus_map_with_its_size_and_depth(hertz_scan):
+    r = cli("detect", hertz_scan, "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["signal"] == "modulus"
+    assert out["background_n_per_mm"] is None
+    # the phantom's silicone is 0.1 MPa: the background modulus is its 100 kPa
+    assert out["background_kpa"] == pytest.approx(100.0, rel=0.08)
+    incs = out["inclusions"]
+    assert len(incs) == 1, incs
+    inc = incs[0]
+    assert np.hypot(inc["center_mm"][0] - 12.0, inc["center_mm"][1] - 9.0) < 0.6
+    # within three of the fit's stated errors (the table's systematic term included)
+    assert abs(inc["diameter_mm"] - 8.0) < 3 * inc["diameter_std_mm"], inc
+    assert abs(inc["depth_mm"] - 1.0) < 3 * inc["depth_std_mm"], inc
+    assert inc["peak_kpa"] > 1.3 * out["background_kpa"]
+    # the peak in N/mm is read on the stiffness map, under the ball
+    m = maps.load(hertz_scan)
+    assert inc["peak_n_per_mm"] <= np.nanmax(m.stiffness) + 1e-12
+    assert inc["peak_n_per_mm"] > np.nanmedian(m.stiffness)
+
+
+def test_info_show_and_report_name_the_signal(hertz_scan, tmp_path):
+    r = cli("info", hertz_scan)
+    assert r.returncode == 0, r.stderr
+    assert "(found on the modulus map)" in r.stdout and "also modulus" in r.stdout
+    m = maps.load(hertz_scan)
+    assert m.metadata["detection_signal"] == "modulus"
+    assert np.isfinite(m.inclusions[0].peak_kpa)
+    # show: the map drawn is the one the balls were found in, labelled in kPa
+    png = tmp_path / "m.png"
+    r = cli("show", hertz_scan, "--kind", "heatmap", "-o", png)
+    assert r.returncode == 0 and png.stat().st_size > 0, r.stderr
+    from maps import plots
+    view = maps.layer_map(m, "modulus")
+    fig = plots.plot_heatmap(view, inclusions=m.inclusions)
+    labels = [ax.get_xlabel() + ax.get_ylabel() for ax in fig.axes]
+    assert any("Hertz modulus (kPa)" in t for t in labels), labels
+    assert any("kPa" in t.get_text() for t in fig.axes[0].texts)   # the ball's label gives its peak modulus
+    np.testing.assert_array_equal(view.stiffness, m.metadata["modulus"])
+    assert "quantity" not in m.metadata   # layer_map leaves its input alone
+    # the report: the modulus map with the table's peak modulus column
+    from palpation.report import build_report
+    page = build_report(hertz_scan, dpi=60)
+    texts = [t.get_text() for ax in page.axes for t in ax.texts]
+    assert any("detection on the modulus" in t for t in texts), texts
+    assert any("Map: Hertz modulus (kPa)" in t for t in texts), texts
+    cells = [c.get_text().get_text() for ax in page.axes for tab in ax.tables for c in tab.get_celld().values()]
+    assert "peak (kPa)" in cells
+
+
+def test_detect_again_on_the_stiffness_stores_that_signal(hertz_scan, tmp_path):
+    f = tmp_path / "again.h5"
+    f.write_bytes(hertz_scan.read_bytes())
+    r = cli("detect", f, "--signal", "stiffness", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["signal"] == "stiffness" and "background_kpa" not in out
+    assert all(i["peak_kpa"] is None for i in out["inclusions"])
+    assert maps.load(f).metadata["detection_signal"] == "stiffness"
+    assert "found on the modulus" not in cli("info", f).stdout
+
+
+def test_a_file_from_before_the_choice_reads_as_stiffness_detections(hertz_scan, tmp_path):
+    f = tmp_path / "old.h5"
+    f.write_bytes(hertz_scan.read_bytes())
+    with h5py.File(f, "r+") as h:
+        g = h["entry/inclusions"]
+        del g["peak_kpa"]
+        del g.attrs["signal"]
+    m = maps.load(f)
+    assert m.metadata["detection_signal"] == "stiffness"
+    assert len(m.inclusions) == 1 and np.isnan(m.inclusions[0].peak_kpa)
+
+
+@pytest.mark.parametrize("extra, words", [
+    ('[probe]\nsurface = "fixed"\nsurface_z_mm = 10.0\n[detect]\nsignal = "modulus"', ['signal = "modulus"', "raster", "search"]),
+    ('[scan]\nstrategy = "sliding"\n[detect]\nsignal = "modulus"', ['signal = "modulus"', "raster"]),
+    ('[detect]\nsignal = "elastic"', ["[detect] signal", "elastic"]),
+])
+def test_a_modulus_detection_the_scan_cannot_give_is_a_one_line_error(tmp_path, extra, words):
+    r = cli("scan", small_config(tmp_path, extra=extra), "-o", tmp_path / "o.h5", "--no-plot")
+    line = one_line_error(r)
+    assert all(w in line for w in words), line
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_map_without_a_modulus_layer_says_so(scanned_linear_map=None):
+    x, y = np.meshgrid(np.arange(0.0, 20.0), np.arange(0.0, 15.0))
+    k = 0.2 + 0.001 * x
+    m = maps.build_map(x.ravel(), y.ravel(), k.ravel())
+    with pytest.raises(ValueError, match="no modulus map .*signal = \"stiffness\""):
+        maps.detect_inclusions(m, signal="modulus")
+    with pytest.raises(ValueError, match="signal must be one of"):
+        maps.detect_inclusions(m, signal="height")
+    with pytest.raises(ValueError, match="no modulus map"):
+        maps.layer_map(m, "modulus")
+
+
+def test_show_refuses_a_signal_for_a_picture_without_a_map(hertz_scan, tmp_path):
+    r = cli("show", hertz_scan, "--kind", "path", "--signal", "modulus", "-o", tmp_path / "p.png")
+    line = one_line_error(r)
+    assert "--signal modulus" in line and "--kind path" in line
+    assert not (tmp_path / "p.png").exists()
