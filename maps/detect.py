@@ -818,7 +818,19 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         for i in members:
             r, c = start.get(i + 1, kept[i])
             guess.append([xs[0] + h * float(c), ys[0] + h * float(r), *templates[best[kept[i]]][:2]])
-        fit = _fit_cluster(model, data, guess)
+        # a lone ball also starts from its segment's size (the disc of equal area): where
+        # the map has a hole over the ball's top (a modulus map over a shallow ball, whose
+        # ramps no Hertz contact explains) the templates, matched to the rim, come out small
+        seg_d = [2.0 * h * math.sqrt(float((labels == members[0] + 1).sum()) / math.pi)] if len(members) == 1 else []
+        fit = _fit_cluster(model, data, guess, seg_d)
+        if len(members) > 1:
+            # or one ball under the whole cluster: a ring of peaks around a hole is one
+            # ball's rim, and one ball that explains the cluster about as well as several
+            # is the simpler answer (Bayesian information criterion)
+            one, d_one = _one_ball(model, data, [guess[j] for j in range(len(members))],
+                                   [S[kept[i]] for i in members], np.isin(labels, [i + 1 for i in members]), h)
+            if _bic(one, len(data[0])) < _bic(fit, len(data[0])):
+                members, guess, fit, seg_d = members[:1], [list(one.params[0])], one, [d_one]
         for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members
             # are strongest first) and without fits no ball explains (they would bend
@@ -832,11 +844,21 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
                     drop.add(j)
             if not drop:
                 break
+            # the refit starts where this fit left each kept ball, a ball whose weaker
+            # duplicates converged on it from the widest of them (the duplicates of one
+            # ball come out smaller the further their marker sits from its centre)
+            warm = {}
+            for a in range(len(members)):
+                if a in drop:
+                    continue
+                same = [a] + [b for b in drop if b > a and np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])
+                              and not _implausible(P[b], p, box, model)]
+                warm[a] = list(P[max(same, key=lambda j: P[j, 2])])
             members = [i for j, i in enumerate(members) if j not in drop]
-            guess = [g for j, g in enumerate(guess) if j not in drop]
+            guess = [warm[j] for j in sorted(warm)]
             if not members:
                 break
-            fit = _fit_cluster(model, data, guess)
+            fit = _fit_cluster(model, data, guess, seg_d if len(members) == 1 else ())
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
     out = []
@@ -864,19 +886,41 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
 LONE_STARTS = (1.35, 0.75)
 
 
-def _fit_cluster(model, data, guess):
-    """``fit_balls`` of a cluster; a lone ball from several starting diameters, the best
-    chi-square kept among the fits that land in the range the model was calibrated on
-    (touching balls start from their own segments' sizes). Beyond that range a better
-    chi-square is the background's slow variation fitted as a broad deep ball: on the
-    inclusion-free calibration phantoms an unbounded choice added a 15.7 mm ball 3.7 mm
-    deep at a field's edge."""
+def _bic(fit, n: int) -> float:
+    """The Bayesian information criterion of a fit to ``n`` samples: its chi-square plus
+    ln(n) per parameter (four a ball and the background's scale); inf for a failed fit."""
+    if not (fit.ok and np.isfinite(fit.chi2_red)):
+        return math.inf
+    k = 4 * len(fit.params) + 1
+    return fit.chi2_red * max(1, n - k) + k * math.log(max(n, 2))
+
+
+def _one_ball(model, data, guess, weights, segment, h: float):
+    """(fit, start diameter): one ball fitted under a cluster of several markers, from
+    their significance-weighted centre, the deepest guess's depth, and the disc of the
+    cluster's segments' area as its diameter."""
+    w = np.asarray(weights, float)
+    w = w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
+    g = np.asarray(guess, float)
+    d0 = 2.0 * h * math.sqrt(float(segment.sum()) / math.pi)
+    start = [float(w @ g[:, 0]), float(w @ g[:, 1]), d0, float(g[:, 3].max())]
+    return _fit_cluster(model, data, [start], [d0]), d0
+
+
+def _fit_cluster(model, data, guess, sizes=()):
+    """``fit_balls`` of a cluster; a lone ball from several starting diameters (multiples
+    of its template's, and ``sizes`` mm), the best chi-square kept among the fits that
+    land in the range the model was calibrated on (touching balls start from their own
+    segments' sizes). Beyond that range a better chi-square is the background's slow
+    variation fitted as a broad deep ball: on the inclusion-free calibration phantoms an
+    unbounded choice added a 15.7 mm ball 3.7 mm deep at a field's edge."""
     fit = fit_balls(model, *data, guess)
     if len(guess) != 1:
         return fit
     (d_lo, d_hi), (_, z_hi) = model.diameter_range_mm, model.depth_range_mm
-    for f in LONE_STARTS:
-        g = [list(guess[0][:2]) + [guess[0][2] * f, guess[0][3]]]
+    starts = [guess[0][2] * f for f in LONE_STARTS] + [d for d in sizes if d_lo <= d <= d_hi]
+    for d0 in starts:
+        g = [list(guess[0][:2]) + [d0, guess[0][3]]]
         alt = fit_balls(model, *data, g)
         d, z = alt.params[0, 2], alt.params[0, 3]
         if alt.ok and d_lo <= d <= d_hi and z <= z_hi and (not fit.ok or alt.chi2_red < fit.chi2_red):
