@@ -142,7 +142,7 @@ def _shape_slope(depth, contact, tip_radius_mm, thickness_mm, power=1.5, relaxat
 
 
 def hertz_force(depth_mm, modulus_kpa, contact_mm, *, tip_radius_mm, poisson=0.5, offset_n=0.0,
-                thickness_mm=None):
+                thickness_mm=None, relaxation=None):
     """The model's force at each depth, N (see the module docstring).
 
     Parameters
@@ -161,9 +161,13 @@ def hertz_force(depth_mm, modulus_kpa, contact_mm, *, tip_radius_mm, poisson=0.5
         Force before contact F0, N.
     thickness_mm : float, optional
         Thickness h of a layer bonded to a rigid support, mm; None: a half-space.
+    relaxation : (tau s, E_0/E_inf - 1, speed mm/s), optional
+        A standard linear solid pressed at a constant speed (as ``fit_hertz``'s): the
+        depths are then the ramp's in order, and ``modulus_kpa`` the relaxed modulus.
     """
     amp = _amplitude(modulus_kpa, tip_radius_mm, poisson)
-    return offset_n + amp * _shape(np.asarray(depth_mm, float), contact_mm, tip_radius_mm, thickness_mm)
+    return offset_n + amp * _shape(np.asarray(depth_mm, float), contact_mm, tip_radius_mm, thickness_mm,
+                                   relaxation=relaxation)
 
 
 def _amplitude(modulus_kpa, tip_radius_mm, poisson):

@@ -187,11 +187,18 @@ def recent_load_share(t_s, shape, tau_s: float) -> float:
     return float(np.sum(w * dphi) / phi[-1])
 
 
-def relaxed_ratio(fit: RelaxationFit, kappa: float, offset_n: float = 0.0) -> tuple[float, float]:
+def relaxed_ratio(fit: RelaxationFit, kappa: float, offset_n: float = 0.0, *,
+                  peak_force_n: float | None = None) -> tuple[float, float]:
     """r = E_inf / E_0 and its standard error from a resolved fit and the ramp's
     ``recent_load_share`` kappa: A / F_inf = (1/r - 1) kappa (see the module docstring),
-    with F_inf net of the force before contact ``offset_n``, N. NaN when not resolved."""
-    f_inf = fit.relaxed_force_n - float(offset_n)
+    with F_inf net of the force before contact ``offset_n``, N. NaN when not resolved.
+
+    ``peak_force_n``: the tissue's push when the hold began, N, net of any offset (from
+    the ramp's fit, whose offset is the ramp's own); F_inf is then that less the decay's
+    amplitude A, and the hold's own level, which carries the actuation lines' friction at
+    rest (another offset than the moving ramp's), is not used."""
+    f_inf = (float(peak_force_n) - fit.amplitude_n if peak_force_n is not None
+             else fit.relaxed_force_n - float(offset_n))
     if not fit.ok or not (f_inf > 0) or not (kappa > 0):
         return float("nan"), float("nan")
     q = fit.amplitude_n / (f_inf * kappa)

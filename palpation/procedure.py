@@ -44,7 +44,7 @@ import numpy as np
 
 import estimator as est
 from maps import scanfile
-from maps.contact import assess_ramp, fit_hertz, ramp_noise
+from maps.contact import assess_ramp, fit_hertz, hertz_force, ramp_noise
 from maps.forcedepth import NO_RISE, bin_force_depth, fit_force_depth
 from maps.relaxation import fit_relaxation, recent_load_share, relaxed_ratio
 from maps.robust import robust_sigma
@@ -594,16 +594,24 @@ def _relaxation(ctx: PointContext, res: PointResult, rec, tau_free, ramp_z, ramp
     hertz = mech.has_modulus
     power = 1.5 if hertz else 1.0
 
-    def ratio_from(contact, offset):
+    def ratio_from(contact, offset, peak=None):
         d = ramp_z - contact
         depth = np.concatenate([[0.0], d[d > 0], [z_rest - contact]])
         if not depth[-1] > 0:
             return np.nan
         t = -(depth[-1] - depth) / v
-        return relaxed_ratio(fit, recent_load_share(t, depth ** power, fit.time_s), offset)[0]
+        return relaxed_ratio(fit, recent_load_share(t, depth ** power, fit.time_s), offset, peak_force_n=peak)[0]
 
     contact, offset = (res.contact_z, mech.hertz.offset_n) if hertz else (z_load, 0.0)
-    ratio = ratio_from(contact, offset)
+    peak = None
+    # F_inf as the push at the ramp's end (the ramp's own fit, net of its own offset) less
+    # the decay's amplitude, not the hold's level: that carries the actuation lines'
+    # friction at rest, a draw of its own (on the mechanics benchmark's softest phantom,
+    # 5 kPa, the ratio erred 0.039 from the level, 0.010 this way)
+    if hertz:
+        peak = float(hertz_force(np.array([z_rest - contact]), mech.hertz.modulus_kpa, 0.0, tip_radius_mm=s.tip_radius_mm,
+                                 poisson=s.poisson, thickness_mm=s.layer_mm)[0])
+    ratio = ratio_from(contact, offset, peak)
     ve = None
     if hertz:
         for _ in range(2):   # the ratio and the contact each follow from the other: two rounds settle them
@@ -618,7 +626,11 @@ def _relaxation(ctx: PointContext, res: PointResult, rec, tau_free, ramp_z, ramp
                 break
             ve = again
             contact, offset = z_rest + ve.contact_mm, ve.offset_n
-            ratio = ratio_from(contact, offset)
+            order = np.sort(ramp_z - z_rest)
+            peak = float(hertz_force(np.append(order[order < 0], 0.0), ve.modulus_kpa, ve.contact_mm,
+                                     tip_radius_mm=s.tip_radius_mm, poisson=s.poisson, thickness_mm=s.layer_mm,
+                                     relaxation=(fit.time_s, 1.0 / ratio - 1.0, v))[-1])
+            ratio = ratio_from(contact, offset, peak)
     res.relaxed_ratio = ratio
     if ve is not None:
         # E_inf from the ramp as the solid answers it: through the hold's relaxed force

@@ -46,15 +46,39 @@ def hertz_scan(tmp_path_factory):
     return out
 
 
-def test_the_modulus_has_its_own_bump_table():
-    stiff, mod = BumpModel.stored("stiffness"), BumpModel.stored("modulus")
-    assert "--signal modulus" in mod.note and "spherical tip" in mod.note
-    r = np.array([0.0, 2.0, 3.5])
-    a = stiff.excess(r, 0 * r, [[0, 0, 8.0, 1.0]])
-    b = mod.excess(r, 0 * r, [[0, 0, 8.0, 1.0]])
-    # a sphere's fitted modulus rises less over the ball than a flat punch's slope: its
-    # contact (sqrt(R d) ~ 0.6 mm at 0.5 mm) is what meets the thinned layer
-    assert np.all(b < a) and np.all(b > 0)
+def _ideal_excess(h_mm, indent_mm, *, R=0.75, T=15.0):
+    """The fitted modulus's relative excess over a layer h against the sample's own T,
+    for a noise-free ramp to ``indent_mm`` through the sphere's thin-layer law
+    (Dimitriadis et al. 2002) and the Hertz fit with T's correction: the physics the
+    modulus table is fitted to, without the rig."""
+    from maps.contact import fit_hertz, hertz_force, thin_layer_factor
+
+    d = np.linspace(-0.1, indent_mm, 60)
+    dd = np.clip(d, 0.0, None)
+    f = hertz_force(dd, 100.0, 0.0, tip_radius_mm=R) * thin_layer_factor(np.sqrt(R * dd) / h_mm)
+    e = fit_hertz(d, f, tip_radius_mm=R, thickness_mm=T).modulus_kpa
+    f0 = hertz_force(dd, 100.0, 0.0, tip_radius_mm=R) * thin_layer_factor(np.sqrt(R * dd) / T)
+    return e / fit_hertz(d, f0, tip_radius_mm=R, thickness_mm=T).modulus_kpa - 1.0
+
+
+def test_the_modulus_table_is_the_spheres_thin_layer_law_at_its_contact_size():
+    """The stored modulus table (fitted to the rig's scans) against an ideal ramp to the
+    indentation its contact size records, D = s^2 / R; and carried to another contact
+    size (a deeper ramp, a softer tissue), against the ideal ramp to that depth. Over the
+    top of balls 1-3 mm deep, within 15 %, as the stiffness table is held to its refit."""
+    mod = BumpModel.stored("modulus").with_layer(15.0)
+    assert "--signal modulus" in mod.note and np.isfinite(mod.contact_mm)
+    R = 0.75
+    for s in (mod.contact_mm, 1.3 * mod.contact_mm):
+        m = mod.at_contact(s)
+        for z in (1.0, 2.0, 3.0):
+            got = m.excess(np.array([0.0]), np.array([0.0]), [[0.0, 0.0, 8.0, z]])[0]
+            assert got == pytest.approx(_ideal_excess(z, s * s / R), rel=0.15), (s, z)
+    # the stiffness table has no contact size to carry: a flat punch's footprint is fixed
+    with pytest.raises(ValueError, match="no contact size"):
+        BumpModel.stored("stiffness").at_contact(0.7)
+    with pytest.raises(ValueError, match="contact_mm must be a positive"):
+        mod.at_contact(-1.0)
     with pytest.raises(ValueError, match="signal must be one of"):
         BumpModel.stored("height")
 

@@ -109,6 +109,27 @@ def test_the_ratio_from_a_hold_after_a_finite_ramp_is_the_solids_own():
     assert naive > ratio + 0.05
 
 
+def test_the_ratio_from_the_ramps_peak_ignores_the_friction_at_rest():
+    """The hold read with a constant offset (the actuation lines' friction at rest, a
+    draw of its own): from the hold's level the ratio errs; from the push at the ramp's
+    end (the ramp's fit, net of the ramp's own offset) less the decay's amplitude, it is
+    the solid's again, whatever the offset."""
+    tau, ratio = 0.8, 0.4
+    depth_of = lambda s: 2.0 * min(max(s, 0.0), 0.5)
+    t = 0.5 + np.arange(1, 801) / 200.0
+    f = np.array([_sls_hertz_force(ti, 1.0, ratio, tau, depth_of) for ti in t])
+    peak = _sls_hertz_force(0.5, 1.0, ratio, tau, depth_of)      # the push when the hold began
+    ramp_t = np.linspace(-0.5, 0.0, 101)
+    kappa = recent_load_share(ramp_t, (2.0 * (ramp_t + 0.5)) ** 1.5, tau)
+    for offset in (-0.1, 0.0, 0.1):
+        fit = fit_relaxation(t - 0.5, f + offset, noise_n=1e-6)
+        level, _ = relaxed_ratio(fit, kappa)
+        r, _ = relaxed_ratio(fit, kappa, peak_force_n=peak)
+        assert r == pytest.approx(ratio, rel=2e-3), offset
+        if offset:
+            assert abs(level - ratio) > 0.01, offset
+
+
 def test_the_simulated_phantom_integrates_the_same_hereditary_law():
     """The rig's recursion (exact for a force linear in time between samples) against
     quadrature of Lee & Radok's integral, on a Hertzian ramp and hold."""
