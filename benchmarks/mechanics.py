@@ -41,8 +41,8 @@ and the longer ones show what a short hold gives, and ``[probe] max_force_n = 5`
 stiff sample's instantaneous modulus pushes up to 4 N at full depth; the simulated
 robot takes it). Scored:
 the relaxation time where the hold is >= 3 tau (goal: median |error| <= 10 %), the
-ratio, and the relaxed modulus (the hold's relaxed force through the Hertz contact)
-against E_inf (goal <= 5 %), beside the same two baselines: the threshold line's slope
+ratio, and the relaxed modulus (the ramp fitted again as the solid answers it, with the
+hold's time constant and ratio) against E_inf (goal <= 5 %), beside the same two baselines: the threshold line's slope
 as a modulus, and the ramp's own Hertz modulus (which a viscoelastic sample raises
 toward E_0 by the ramp's speed); and the share of holds flagged ``relax_unresolved``.
 
