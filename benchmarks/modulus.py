@@ -14,10 +14,10 @@ the baseline, on the stiffness (the map, the slopes and the stiffness table, cal
 on a flat punch's linear phantoms, which is all a scan had before the modulus).
 
 Figures over all phantoms: recall and precision (a detection within half a diameter of
-a true ball), and the rms diameter and depth errors of the matched balls. The goal: the
-modulus finds the balls at least as well as the stiffness (recall and precision no lower)
-and sizes them within the stiffness's own calibrated error on its linear phantoms
-(``diameter_sys_mm``, 0.35 mm) doubled.
+a true ball), and the rms diameter and depth errors of the matched balls. The goal: on
+tissue that answers a round tip as Hertz says, the modulus is the better signal to find
+and size balls in: recall and precision no lower than the stiffness's, rms diameter and
+depth errors no higher.
 """
 from __future__ import annotations
 
@@ -72,8 +72,6 @@ def _pooled(rows, signal):
 
 
 def main(quick: bool = False) -> bool:
-    from maps.bump import BumpModel
-
     seeds = list(SEEDS[:2] if quick else SEEDS)
     rows = []
     with tempfile.TemporaryDirectory() as d:
@@ -85,7 +83,6 @@ def main(quick: bool = False) -> bool:
                   f"stiffness {st['found']} with {st['detections']}; {r['wall_s']:.0f} s")
     rec, prec, d_rms, z_rms = _pooled(rows, "modulus")
     rec0, prec0, d_rms0, z_rms0 = _pooled(rows, "stiffness")
-    sys_mm = BumpModel.stored("stiffness").diameter_sys_mm
     print(f"modulus: {len(rows)} Hertzian phantoms (seeds {seeds[0]}-{seeds[-1]}), {sum(r['balls'] for r in rows)} "
           "balls; baseline: the same scans detected on the stiffness")
     ok = True
@@ -93,9 +90,9 @@ def main(quick: bool = False) -> bool:
     ok &= report("modulus: precision", f"{prec:.2f}", f"{prec0:.2f}", prec / max(prec0, 1e-9), ">= baseline",
                  bool(prec >= prec0))
     ok &= report("modulus: rms diameter error", f"{d_rms:.2f} mm", f"{d_rms0:.2f} mm", d_rms / max(d_rms0, 1e-9),
-                 f"<= {2 * sys_mm:.2f} mm", d_rms <= 2 * sys_mm)
+                 "<= baseline", bool(d_rms <= d_rms0))
     ok &= report("modulus: rms depth error", f"{z_rms:.2f} mm", f"{z_rms0:.2f} mm", z_rms / max(z_rms0, 1e-9),
-                 "(reported)", True)
+                 "<= baseline", bool(z_rms <= z_rms0))
     return ok
 
 

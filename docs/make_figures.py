@@ -72,6 +72,16 @@ def contact_fit(picture: Path):
     plot_contact_fit(d, f, hz, threshold_n=5 * 0.004, tip_radius_mm=1.0, path=picture)
 
 
+def modulus_map():
+    """The demo strip as a Hertzian sample (the default 0.75 mm tip as a sphere), its
+    inclusions found on the Hertz modulus map (``[detect] signal = "modulus"``)."""
+    (OUT / "hertz.toml").write_text('[sim.phantom]\ncontact = "hertz"\n\n[detect]\nsignal = "modulus"\n')
+    palpation("scan", "hertz.toml", "-o", "hertz.h5", "--force", "--no-plot")
+    palpation("show", "hertz.h5", "--kind", "heatmap", "-o", "modulus_heatmap.png")
+    for junk in ("hertz.toml", "hertz.h5"):
+        (OUT / junk).unlink(missing_ok=True)
+
+
 def main():
     OUT.mkdir(exist_ok=True)
     rng = np.random.default_rng(15)
@@ -93,6 +103,7 @@ def main():
     build_report(OUT / "demo.h5", dpi=110).savefig(OUT / "report.png", dpi=80)
     live_view(OUT / "live.h5", OUT / "live.png")
     contact_fit(OUT / "contact_fit.png")
+    modulus_map()
     for junk in ("demo.h5", "demo.png", "live.h5", "kinematics.csv", "report.pdf", "photo.png"):
         (OUT / junk).unlink(missing_ok=True)
     for p in OUT.glob("*.lock"):

@@ -16,10 +16,11 @@ MODULUS_TABLE = {
     "coeffs": (0.837675, 1.505171, -0.240408, 0.338073),
     "rho_mm": 0.000196,
     "layer_mm": 15.0,
-    "diameter_sys_mm": 0.9412,
-    "depth_sys_mm": 0.1603,
+    "diameter_sys_mm": 0.6852,
+    "depth_sys_mm": 0.1469,
     "diameter_range_mm": (3.0, 15.0),
     "depth_range_mm": (0.5, 3.0),
     "layer_range_mm": (12.0, 25.0),
     "note": 'fitted by benchmarks.calibrate_bump --signal modulus on 16 simulated phantoms with a spherical tip (seeds 1000-1015, 96 balls of 3-15 mm at 0.5-3 mm, in strips 12-25 mm thick); systematic terms from seeds 1040-1049',
+    "contact_mm": 0.77347,
 }

@@ -535,7 +535,9 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     if mech.has_modulus:
         res.modulus, res.modulus_std = hz.modulus_kpa, hz.modulus_std_kpa
         res.contact_z = z_c + hz.contact_mm
-        if mech.hertz_better and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
+        # a contact within the recorded ramp: soft tissue's comes well before the
+        # threshold's (30 kPa under the default tip: 0.6 mm, more than depth_mm)
+        if mech.hertz_better and trace[0, 0] - z_c <= hz.contact_mm < 0.5 * s.depth_mm:
             span = s.depth_mm - hz.contact_mm      # from the fitted contact point to the ramp's end
             z_c, hertzian = res.contact_z, True
     depth = trace[:, 0] - z_c

@@ -63,17 +63,20 @@ def _ideal_excess(h_mm, indent_mm, *, R=0.75, T=15.0):
 
 def test_the_modulus_table_is_the_spheres_thin_layer_law_at_its_contact_size():
     """The stored modulus table (fitted to the rig's scans) against an ideal ramp to the
-    indentation its contact size records, D = s^2 / R; and carried to another contact
-    size (a deeper ramp, a softer tissue), against the ideal ramp to that depth. Over the
-    top of balls 1-3 mm deep, within 15 %, as the stiffness table is held to its refit."""
+    indentation its contact size records, D = s^2 / R: over the top of balls 1-3 mm deep
+    within 15 %, as the stiffness table is held to its refit (the rig's ramps read a
+    little lower: its tip travels less than its stage). Carried to a 1.3 times larger
+    contact (a deeper ramp, a softer tissue), it grows as that law grows, within 5 %."""
     mod = BumpModel.stored("modulus").with_layer(15.0)
     assert "--signal modulus" in mod.note and np.isfinite(mod.contact_mm)
-    R = 0.75
-    for s in (mod.contact_mm, 1.3 * mod.contact_mm):
-        m = mod.at_contact(s)
-        for z in (1.0, 2.0, 3.0):
-            got = m.excess(np.array([0.0]), np.array([0.0]), [[0.0, 0.0, 8.0, z]])[0]
-            assert got == pytest.approx(_ideal_excess(z, s * s / R), rel=0.15), (s, z)
+    R, s0 = 0.75, mod.contact_mm
+    top = lambda m, z: m.excess(np.array([0.0]), np.array([0.0]), [[0.0, 0.0, 8.0, z]])[0]  # noqa: E731
+    for z in (1.0, 2.0, 3.0):
+        assert top(mod, z) == pytest.approx(_ideal_excess(z, s0 * s0 / R), rel=0.15), z
+        grown = top(mod.at_contact(1.3 * s0), z) / top(mod, z)
+        law = _ideal_excess(z, (1.3 * s0) ** 2 / R) / _ideal_excess(z, s0 * s0 / R)
+        assert grown == pytest.approx(law, rel=0.05), z
+        assert grown > 1.3   # and it does grow: the stored table alone would miss it
     # the stiffness table has no contact size to carry: a flat punch's footprint is fixed
     with pytest.raises(ValueError, match="no contact size"):
         BumpModel.stored("stiffness").at_contact(0.7)
@@ -119,7 +122,8 @@ def test_info_show_and_report_name_the_signal(hertz_scan, tmp_path):
     from maps import plots
     view = maps.layer_map(m, "modulus")
     fig = plots.plot_heatmap(view, inclusions=m.inclusions)
-    labels = [ax.get_xlabel() + ax.get_ylabel() for ax in fig.axes]
+    axes = fig.axes + [c for ax in fig.axes for c in ax.child_axes]   # the colour bar is an inset
+    labels = [ax.get_xlabel() + ax.get_ylabel() for ax in axes]
     assert any("Hertz modulus (kPa)" in t for t in labels), labels
     assert any("kPa" in t.get_text() for t in fig.axes[0].texts)   # the ball's label gives its peak modulus
     np.testing.assert_array_equal(view.stiffness, m.metadata["modulus"])
@@ -129,7 +133,8 @@ def test_info_show_and_report_name_the_signal(hertz_scan, tmp_path):
     page = build_report(hertz_scan, dpi=60)
     texts = [t.get_text() for ax in page.axes for t in ax.texts]
     assert any("detection on the modulus" in t for t in texts), texts
-    assert any("Map: Hertz modulus (kPa)" in t for t in texts), texts
+    captions = [ax.get_title(loc="left") for ax in page.axes]
+    assert any(t.startswith("Map: Hertz modulus (kPa)") for t in captions), captions
     cells = [c.get_text().get_text() for ax in page.axes for tab in ax.tables for c in tab.get_celld().values()]
     assert "peak (kPa)" in cells
 
@@ -159,7 +164,7 @@ def test_a_file_from_before_the_choice_reads_as_stiffness_detections(hertz_scan,
 
 
 @pytest.mark.parametrize("extra, words", [
-    ('[probe]\nsurface = "fixed"\nsurface_z_mm = 10.0\n[detect]\nsignal = "modulus"', ['signal = "modulus"', "raster", "search"]),
+    ('[probe]\nsurface = "fixed"\n[detect]\nsignal = "modulus"', ['signal = "modulus"', "raster", "search"]),
     ('[scan]\nstrategy = "sliding"\n[detect]\nsignal = "modulus"', ['signal = "modulus"', "raster"]),
     ('[detect]\nsignal = "elastic"', ["[detect] signal", "elastic"]),
 ])
@@ -187,3 +192,24 @@ def test_show_refuses_a_signal_for_a_picture_without_a_map(hertz_scan, tmp_path)
     line = one_line_error(r)
     assert "--signal modulus" in line and "--kind path" in line
     assert not (tmp_path / "p.png").exists()
+
+
+def test_a_softer_tissue_indents_deeper_and_the_table_follows(tmp_path):
+    """A 30 kPa strip: the 0.02 N threshold contact comes later than on the 100 kPa the
+    table was fitted on, so the ramps indent deeper, the contact size the map records is
+    larger, and the ball's bump higher at the same depth. The table carried to that size
+    reads the ball's depth; the table as stored reads it shallow."""
+    cfg = small_config(tmp_path, extra=HERTZ + "\n[sim.phantom]\nyoungs_modulus_mpa = 0.03\n")
+    out = tmp_path / "soft.h5"
+    r = cli("scan", cfg, "-o", out, "--no-plot", timeout=300)
+    assert r.returncode == 0, r.stderr
+    m, s = maps.load(out), maps.read_samples(out)
+    stored = BumpModel.stored("modulus")
+    assert m.metadata["modulus_contact_mm"] > 1.1 * stored.contact_mm
+    u = s.usable & np.isfinite(s.modulus)
+    carried = maps.detect_inclusions(m, samples=(s.x[u], s.y[u], s.modulus[u]), signal="modulus")
+    as_stored = maps.detect_inclusions(m, samples=(s.x[u], s.y[u], s.modulus[u]), signal="modulus", model=stored)
+    assert len(carried) == 1 and len(as_stored) == 1
+    assert abs(carried[0].depth_mm - 1.0) < 3 * carried[0].depth_std_mm, carried[0]
+    assert as_stored[0].depth_mm < carried[0].depth_mm
+    assert abs(as_stored[0].depth_mm - 1.0) > abs(carried[0].depth_mm - 1.0)
