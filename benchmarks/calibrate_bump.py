@@ -87,6 +87,7 @@ def _scan_one(job):
     indentation, sqrt(R D) mm (``maps.contact.contact_size_mm``; NaN for the stiffness)."""
     from maps.contact import contact_size_mm
     from palpation import config
+    from palpation.procedure import indentation_mm
 
     seed, size, incs, signal, extra = job
     with tempfile.TemporaryDirectory() as d:
@@ -94,8 +95,8 @@ def _scan_one(job):
     got = usable(smp, signal)
     if signal != "modulus":
         return got, float("nan")
-    ok = smp.usable & np.isfinite(smp.modulus)
-    return got, contact_size_mm(smp.stiffness_span[ok], config.defaults().probe.tip_radius_mm)
+    probe = config.defaults().probe
+    return got, contact_size_mm(indentation_mm(smp, probe.depth_mm)[smp.usable], probe.tip_radius_mm)
 
 
 def _model_for(model, contact_mm, layer_mm):

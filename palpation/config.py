@@ -285,7 +285,7 @@ class DetectSection:
     are, and ``signal`` what it runs on."""
 
     signal: str = key("stiffness", "what inclusions are found in: \"stiffness\" (the map) or \"modulus\" (the Hertz "
-                      "modulus map of a raster scan with surface search; its sizes from the same bump model)",
+                      "modulus map of a raster scan with surface search, with its own bump table)",
                       choices=SIGNALS)
     threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
     candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)

@@ -535,9 +535,7 @@ def _search_once(x: float, y: float, ctx: PointContext, after_z: float | None = 
     if mech.has_modulus:
         res.modulus, res.modulus_std = hz.modulus_kpa, hz.modulus_std_kpa
         res.contact_z = z_c + hz.contact_mm
-        # a contact within the recorded ramp: soft tissue's comes well before the
-        # threshold's (30 kPa under the default tip: 0.6 mm, more than depth_mm)
-        if mech.hertz_better and trace[0, 0] - z_c <= hz.contact_mm < 0.5 * s.depth_mm:
+        if mech.hertz_better and -s.depth_mm < hz.contact_mm < 0.5 * s.depth_mm:
             span = s.depth_mm - hz.contact_mm      # from the fitted contact point to the ramp's end
             z_c, hertzian = res.contact_z, True
     depth = trace[:, 0] - z_c
@@ -639,6 +637,25 @@ def _relaxation(ctx: PointContext, res: PointResult, rec, tau_free, ramp_z, ramp
         # alone it carries the elastic contact point's error at the hold's depth 1.5-fold
         # (on the mechanics benchmark's three softest viscoelastic phantoms 6-14 %)
         res.relaxed_modulus = ve.modulus_kpa
+
+
+def indentation_mm(samples, depth_mm: float) -> np.ndarray:
+    """Each surface-search ramp's indentation from its Hertz contact point to its end, mm
+    (NaN where it has no modulus), from what the scan file keeps: the ramp ends
+    ``depth_mm`` past its threshold contact; a ramp whose stiffness starts at the Hertz
+    contact has that as its surface and its span as the indentation, the others have the
+    threshold contact back from where their line meets zero force (``fit_force_depth``
+    of the stored points, as the procedure placed their surface)."""
+    out = np.full(len(samples.x), np.nan)
+    has = np.isfinite(samples.modulus) & np.isfinite(samples.contact_z) & np.isfinite(samples.surface_z)
+    for i in np.nonzero(has)[0]:
+        if samples.surface_z[i] == samples.contact_z[i]:   # hertzian: its span starts at the contact
+            out[i] = samples.stiffness_span[i]
+            continue
+        zero = fit_force_depth(samples.depths[i], samples.forces[i]).zero_depth_mm
+        z_c = samples.surface_z[i] - min(zero, 0.0) if math.isfinite(zero) else samples.surface_z[i]
+        out[i] = z_c + depth_mm - samples.contact_z[i]
+    return out
 
 
 #: how an unfit ramp's note begins when its readings have a gap

@@ -538,8 +538,8 @@ def modulus_layer(m, samples: scanfile.Samples, u, cfg, *, step_mm: float | None
     mechanics_layer(m, samples.x[u], samples.y[u], samples.modulus[u], name="modulus", what="a Hertz modulus",
                     step_mm=step_mm)
     if "modulus" in m.metadata and step_mm is not None:   # a lattice's map: what signal "modulus" detects on
-        ok = u & np.isfinite(samples.modulus)
-        s = contact_size_mm(samples.stiffness_span[ok], cfg.probe.tip_radius_mm)
+        from .procedure import indentation_mm
+        s = contact_size_mm(indentation_mm(samples, cfg.probe.depth_mm)[u], cfg.probe.tip_radius_mm)
         if np.isfinite(s):
             m.metadata["modulus_contact_mm"] = s
 

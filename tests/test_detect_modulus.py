@@ -204,7 +204,13 @@ def test_a_softer_tissue_indents_deeper_and_the_table_follows(tmp_path):
     r = cli("scan", cfg, "-o", out, "--no-plot", timeout=300)
     assert r.returncode == 0, r.stderr
     m, s = maps.load(out), maps.read_samples(out)
+    assert np.mean(s.surface_z == s.contact_z) < 0.5   # most ramps' stiffness starts at the threshold
     stored = BumpModel.stored("modulus")
+    # the ramps' indentation: the threshold's lag, where Hertz's push reaches 0.02 N
+    # (4/3 E/(1 - nu^2) sqrt(R) d^1.5), and the 0.5 mm past it
+    from palpation.procedure import indentation_mm
+    lag = (0.02 / (4 / 3 * 30e3 / 0.75 * np.sqrt(0.75e-3))) ** (2 / 3) * 1e3
+    assert np.nanmedian(indentation_mm(s, 0.5)) == pytest.approx(lag + 0.5, rel=0.1)
     assert m.metadata["modulus_contact_mm"] > 1.1 * stored.contact_mm
     u = s.usable & np.isfinite(s.modulus)
     carried = maps.detect_inclusions(m, samples=(s.x[u], s.y[u], s.modulus[u]), signal="modulus")
