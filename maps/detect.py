@@ -828,18 +828,24 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             # ball's rim, and one ball that explains the cluster about as well as several
             # is the simpler answer (Bayesian information criterion)
             one, d_one = _one_ball(model, data, [guess[j] for j in range(len(members))],
-                                   [S[kept[i]] for i in members], np.isin(labels, [i + 1 for i in members]), h)
+                                   np.isin(labels, [i + 1 for i in members]), excess, X, Y, h)
             if _bic(one, len(data[0])) < _bic(fit, len(data[0])):
                 members, guess, fit, seg_d = members[:1], [list(one.params[0])], one, [d_one]
         for _ in range(3):
             # refit without the markers that converged on a stronger one's ball (members
             # are strongest first) and without fits no ball explains (they would bend
-            # their neighbours'); the latter stay candidates
+            # their neighbours'); the latter stay candidates. A fit no ball explains
+            # absorbs no plausible one beside it: the plausible one stays, and the other
+            # goes (on a modulus map's ring a deep misfit sat 2.8 mm from a 12.7 mm ball)
             P = fit.params
-            drop = {b for a in range(len(members)) for b in range(a + 1, len(members))
-                    if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])}
+            bad = {j for j in range(len(members)) if _implausible(P[j], p, box, model)}
+            drop = set()
+            for a in range(len(members)):
+                for b in range(a + 1, len(members)):
+                    if np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2]):
+                        drop.add(a if a in bad and b not in bad else b)
             for j, i in enumerate(members):
-                if j not in drop and _implausible(P[j], p, box, model):
+                if j not in drop and j in bad:
                     fitted[i] = (P[j], fit.std[j], fit.ok)
                     drop.add(j)
             if not drop:
@@ -895,16 +901,19 @@ def _bic(fit, n: int) -> float:
     return fit.chi2_red * max(1, n - k) + k * math.log(max(n, 2))
 
 
-def _one_ball(model, data, guess, weights, segment, h: float):
+def _one_ball(model, data, guess, segment, excess, X, Y, h: float):
     """(fit, start diameter): one ball fitted under a cluster of several markers, from
-    their significance-weighted centre, the deepest guess's depth, and the disc of the
-    cluster's segments' area as its diameter."""
-    w = np.asarray(weights, float)
-    w = w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
-    g = np.asarray(guess, float)
+    the excess-weighted centroid of the cluster's segments (a ring's is its centre, where
+    the markers on it are not), the disc of their area as its diameter, and the
+    shallowest or the deepest of the markers' depths, whichever fits better."""
+    w = np.where(segment, excess, 0.0)
+    if not w.sum() > 0:
+        w = segment.astype(float)
+    cx, cy = float((w * X).sum() / w.sum()), float((w * Y).sum() / w.sum())
     d0 = 2.0 * h * math.sqrt(float(segment.sum()) / math.pi)
-    start = [float(w @ g[:, 0]), float(w @ g[:, 1]), d0, float(g[:, 3].max())]
-    return _fit_cluster(model, data, [start], [d0]), d0
+    z = np.asarray(guess, float)[:, 3]
+    fits = [_fit_cluster(model, data, [[cx, cy, d0, float(z0)]], [d0]) for z0 in sorted({z.min(), z.max()})]
+    return min(fits, key=lambda f: _bic(f, len(data[0]))), d0
 
 
 def _fit_cluster(model, data, guess, sizes=()):
