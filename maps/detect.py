@@ -857,8 +857,8 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             for a in range(len(members)):
                 if a in drop:
                     continue
-                same = [a] + [b for b in drop if b > a and np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])
-                              and not _implausible(P[b], p, box, model)]
+                same = [a] + [b for b in drop - bad
+                              if b > a and np.hypot(*(P[a, :2] - P[b, :2])) < 0.25 * max(P[a, 2], P[b, 2])]
                 warm[a] = list(P[max(same, key=lambda j: P[j, 2])])
             members = [i for j, i in enumerate(members) if j not in drop]
             guess = [warm[j] for j in sorted(warm)]
