@@ -381,3 +381,23 @@ def test_a_ball_mostly_beyond_the_scans_corner_is_a_candidate_not_an_inclusion(c
         assert len(res) == 1 and np.hypot(res[0].center_mm[0] - 3, res[0].center_mm[1] - 3) < 0.5
     else:
         assert len(res) == 0 and len(near) == 1 and "corner" in near[0].reason
+
+
+@pytest.mark.parametrize("seed", [41, 43])
+def test_balls_whose_tops_have_no_samples_are_one_ball_each_not_rings_of_small_ones(seed):
+    """The paper's strip with the samples over each ball's top taken away (holes of 1.5-3 mm
+    radius, as a modulus map has where no Hertz contact explains the ramps over a shallow
+    ball): the peaks on each ring are one ball's rim, fitted as that ball, with no ring of
+    small detections around it (the detector before found 9 and 10 balls here)."""
+    from stage.sim.phantom import PAPER_INCLUSIONS
+    (x, y, k), _ = samples(PAPER_INCLUSIONS, seed=seed, size=(62.0, 20.0, 15.0), spikes=0)
+    keep = np.ones(len(x), bool)
+    for i in PAPER_INCLUSIONS:
+        keep &= np.hypot(x - i.center_mm[0], y - i.center_mm[1]) > 3.0 * i.diameter_mm / 12.69
+    x, y, k = x[keep], y[keep], k[keep]
+    res = maps.detect_inclusions(maps.build_map(x, y, k), samples=(x, y, k))
+    sc = maps.score(res, truth(PAPER_INCLUSIONS))
+    assert len(res) == 3 and sc["recall"] == 1.0, res
+    for mt in sc["matches"]:
+        inc, t = res[mt["detection"]], PAPER_INCLUSIONS[mt["truth"]]
+        assert abs(inc.diameter_mm - t.diameter_mm) < 3 * inc.diameter_std_mm, (inc, t)
