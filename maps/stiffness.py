@@ -36,7 +36,8 @@ class StiffnessMap:
         """One line: the grid, its extent and the value range (the arrays are attributes)."""
         K = np.asarray(self.stiffness, float)
         fin = np.isfinite(K)
-        rng = f"{np.nanmin(K):.3g} to {np.nanmax(K):.3g} N/mm" if fin.any() else "no values"
+        unit = "kPa" if self.metadata.get("quantity") == "modulus" else "N/mm"   # a modulus layer's map
+        rng = f"{np.nanmin(K):.3g} to {np.nanmax(K):.3g} {unit}" if fin.any() else "no values"
         holes = f", {int((~fin).sum())} unmeasured" if (~fin).any() and fin.any() else ""
         inc = "" if self.inclusions is None else f", {len(self.inclusions)} inclusion(s)"
         return (f"StiffnessMap({len(self.x)} x {len(self.y)} nodes, x {self.x[0]:g}..{self.x[-1]:g} mm, "
@@ -58,8 +59,8 @@ def layer_map(m: StiffnessMap, name: str = "modulus") -> StiffnessMap:
     Raises ValueError (naming why) when the map has no such layer."""
     layer = m.metadata.get(name)
     if not (isinstance(layer, np.ndarray) and layer.shape == m.stiffness.shape):
-        why = m.metadata.get(f"{name}_note", f"the map has no {name} layer")
-        raise ValueError(f"no {name} map ({why})")
+        note = m.metadata.get(f"{name}_note")
+        raise ValueError(str(note) if note else f"no {name} map (the map has no {name} layer)")
     keep = {k: v for k, v in m.metadata.items() if k in ("lattice_step_mm", "coordinates", "axes")}
     keep["quantity"] = name
     std = m.metadata.get(f"{name}_std")

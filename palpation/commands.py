@@ -227,14 +227,15 @@ def _print_sliding_plan(d: dict, cfg):
     print(f"  every target within the stage's soft limits {d['limits']} mm")
 
 
-def _print_detections(found, path, *, candidates=False):
+def _print_detections(found, path, *, candidates=False, ran=False):
     """Print detections (a DetectionResult or a list of Inclusion) and, for a
-    simulated scan, the score naming each missed ball and each false detection."""
+    simulated scan, the score naming each missed ball and each false detection.
+    ``ran``: the detector has just run (the map's note of an earlier attempt is stale)."""
     import maps
     from maps import read_meta
     attempted = True
     if not len(found):
-        note = maps.load(path).metadata.get("detection", "") if read_meta(path)["has_map"] else ""
+        note = "" if ran or not read_meta(path)["has_map"] else maps.load(path).metadata.get("detection", "")
         attempted = not note.startswith("none: ")
         print("No inclusions detected." if attempted else f"No detection: {note[len('none: '):]}.")
     else:
@@ -441,11 +442,18 @@ def cmd_detect(args):
     if u.sum() < 9:
         raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
     from .run import is_imported
-    # scattered points: candidates on the posterior map, balls fitted to the probes
-    scattered = is_imported(meta) or cfg.scan.strategy in ("adaptive", "sliding")
+    # scattered points: candidates on the posterior map, balls fitted to the probes (the
+    # file's own strategy decides, whatever config --config gives [detect] from)
+    own = None if is_imported(meta) else file_config(args.scan, strict=False)
+    scattered = own is None or own.scan.strategy in ("adaptive", "sliding")
     x, y = (s.position[:, 0], s.position[:, 1]) if s.sliding else (s.x, s.y)   # where each estimate was taken
     from .run import detect_on_signal
     signal = args.signal or cfg.detect.signal
+    if scattered and signal == "modulus":
+        what = ("an import's records" if own is None else
+                f"the points of {'an' if own.scan.strategy[0] in 'aeiou' else 'a'} {own.scan.strategy} scan")
+        raise BadInput(f"{args.scan}: detection on the modulus needs a raster scan's lattice of ramps; {what} are "
+                       "scattered and detected on their stiffness: use --signal stiffness")
     try:
         if scattered:
             found = maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]), signal=signal)
@@ -457,7 +465,10 @@ def cmd_detect(args):
     if meta["has_map"]:
         try:   # best effort: the detections are printed whatever happens
             with writing(args.scan, "palpation detect"):
-                scanfile.rewrite(args.scan, lambda f: scanfile.write_inclusions(f, found))
+                def store(f):
+                    scanfile.write_inclusions(f, found)
+                    f["entry/map"].attrs.pop("detection", None)   # why an earlier attempt gave none: stale now
+                scanfile.rewrite(args.scan, store)
             stored = True
         except BadInput:
             why = "a scan is writing it"
@@ -479,7 +490,7 @@ def cmd_detect(args):
         pr = found.params
         print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
               f"({'stored in the file' if stored else 'not stored: ' + why})")
-        _print_detections(found, args.scan, candidates=args.candidates)
+        _print_detections(found, args.scan, candidates=args.candidates, ran=True)
     return 0
 
 
@@ -727,7 +738,7 @@ def cmd_import(args):
         raise BadInput(f"--tip-radius-mm must be the tip's radius in mm, > 0, got {args.tip_radius_mm}")
     if args.poisson is not None and not (math.isfinite(args.poisson) and -1 < args.poisson <= 0.5):
         raise BadInput(f"--poisson must be a Poisson ratio > -1 and <= 0.5 (0.5: incompressible), got {args.poisson}")
-    cfg = config.load(args.config)
+    cfg = _scattered_config(config.load(args.config), args.config, "an import's records")
     out = Path(args.output) if args.output else Path(args.data).with_suffix(".h5")
     res = import_probing(cfg, args.data, out, force=args.force, sign=args.force_sign,
                          min_contact_steps=args.min_contact_steps, save_picture=not args.no_plot,
@@ -744,12 +755,21 @@ def cmd_import(args):
     return 0
 
 
+def _scattered_config(cfg, source, what: str):
+    """``cfg`` for points off a lattice: ``[detect] signal = "modulus"`` is refused, since
+    scattered points are detected on their stiffness."""
+    if cfg.detect.signal == "modulus":
+        raise BadInput(f"{source or 'the default config'}: [detect] signal = \"modulus\": {what} are scattered "
+                       "points, detected on their stiffness; set signal = \"stiffness\"")
+    return cfg
+
+
 def _import_sliding(args):
     from pathlib import Path
 
     from . import config
     from .importing import import_sliding
-    cfg = config.load(args.config)
+    cfg = _scattered_config(config.load(args.config), args.config, "a sliding record's ramps")
     out = Path(args.output) if args.output else Path(args.data).with_suffix(".h5")
     res = import_sliding(cfg, args.data, out, force=args.force, save_picture=not args.no_plot)
     print(f"Imported {res.readings} readings from {args.data}: {res.ramps} ramps, {res.usable} with a stiffness "

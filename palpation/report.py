@@ -64,8 +64,9 @@ def detection_columns(found) -> list[str]:
 DETECTION_COLUMNS = ["#", "x (mm)", "y (mm)", "diameter (mm)", "depth (mm)", "peak (N/mm)", "contrast", "SNR"]
 
 
-def summary_lines(path, meta, cfg, samples) -> list[str]:
-    """The run and its configuration, one fact per line."""
+def summary_lines(path, meta, cfg, samples, signal: str | None = None) -> list[str]:
+    """The run and its configuration, one fact per line; ``signal``: what the detections
+    shown were found in (default ``[detect] signal``)."""
     from maps import scanfile
 
     from .stored import relaxation_summary
@@ -87,7 +88,7 @@ def summary_lines(path, meta, cfg, samples) -> list[str]:
         f"step {sc.step_mm:g} mm, {sc.order}",
         f"Devices: stage {cfg.stage.driver}" + (f" on {cfg.stage.port}" if cfg.stage.driver != "sim" else "")
         + f", load cells {cfg.loadcells.driver}" + (f" on {cfg.loadcells.port}" if cfg.loadcells.driver != "sim" else ""),
-        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection on the {cfg.detect.signal}: threshold "
+        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection on the {signal or cfg.detect.signal}: threshold "
         f"{cfg.detect.threshold_sigma:g} sigma, min diameter {cfg.detect.min_diameter_mm:g} mm",
     ]
     u = samples.usable
@@ -141,7 +142,10 @@ def build_report(path, *, dpi: int = 200):
     g = page.add_gridspec(6, 1, height_ratios=[0.8, 1.1, 1.1, 1.6, 0.8, 0.15])
     head = page.add_subplot(g[0])
     head.set_axis_off()
-    lines = [w for line in summary_lines(path, meta, cfg, samples) for w in textwrap.wrap(line, 110)]
+    # the map the detections were found in (the stored ones say; else [detect] signal)
+    signal = (m.metadata.get("detection_signal") if m is not None and m.inclusions is not None else None) \
+        or (cfg.detect.signal if cfg else "stiffness")
+    lines = [w for line in summary_lines(path, meta, cfg, samples, signal) for w in textwrap.wrap(line, 110)]
     head.text(0, 1, "\n".join(lines), va="top", ha="left", fontsize=7.5, family="monospace",
               transform=head.transAxes)
 
@@ -153,8 +157,6 @@ def build_report(path, *, dpi: int = 200):
     map_ax = page.add_subplot(g[2])
     surf_ax = page.add_subplot(g[3])
     if m is not None:
-        # the map the detections were found in (the stored ones say; else [detect] signal)
-        signal = m.metadata.get("detection_signal") or (cfg.detect.signal if cfg else "stiffness")
         view, what = m, "stiffness (N/mm)"
         if signal == "modulus" and isinstance(m.metadata.get("modulus"), np.ndarray):
             view, what = maps.layer_map(m, "modulus"), "Hertz modulus (kPa)"

@@ -219,3 +219,35 @@ def test_a_softer_tissue_indents_deeper_and_the_table_follows(tmp_path):
     assert abs(carried[0].depth_mm - 1.0) < 3 * carried[0].depth_std_mm, carried[0]
     assert as_stored[0].depth_mm < carried[0].depth_mm
     assert abs(as_stored[0].depth_mm - 1.0) > abs(carried[0].depth_mm - 1.0)
+
+
+def test_the_report_and_a_fresh_detection_name_the_signal_last_used(hertz_scan, tmp_path):
+    """Detected again on the stiffness: the report's header says so (not the config's
+    modulus), and a note the scan left about an earlier detection attempt is gone."""
+    from palpation.report import build_report
+    f = tmp_path / "again.h5"
+    f.write_bytes(hertz_scan.read_bytes())
+    with h5py.File(f, "r+") as h:   # as a scan whose modulus detection gave nothing leaves it
+        h["entry/map"].attrs["detection"] = "none: no modulus map"
+    r = cli("detect", f, "--signal", "stiffness")
+    assert r.returncode == 0 and "No detection" not in r.stdout, r.stdout
+    with h5py.File(f, "r") as h:
+        assert "detection" not in h["entry/map"].attrs
+    texts = [t.get_text() for ax in build_report(f, dpi=40).axes for t in ax.texts]
+    assert any("detection on the stiffness" in t for t in texts), texts
+
+
+def test_scattered_points_refuse_the_modulus_with_the_fix(hertz_scan, tmp_path):
+    """Imports are scattered points, detected on their stiffness: a config asking for the
+    modulus is refused before anything is written, and so is --signal modulus on a file
+    of scattered points, each naming the fix."""
+    csv = tmp_path / "records.csv"
+    assert cli("export", hertz_scan, "-o", csv).returncode == 0
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[detect]\nsignal = "modulus"\n')
+    line = one_line_error(cli("import", "probing", csv, "-o", tmp_path / "imp.h5", "--config", cfg))
+    assert 'signal = "modulus"' in line and 'set signal = "stiffness"' in line
+    assert not (tmp_path / "imp.h5").exists()
+    assert cli("import", "probing", csv, "-o", tmp_path / "imp.h5", "--no-plot").returncode == 0
+    line = one_line_error(cli("detect", tmp_path / "imp.h5", "--signal", "modulus"))
+    assert "scattered" in line and "--signal stiffness" in line
