@@ -477,6 +477,8 @@ def cmd_detect(args):
     if args.json:
         out = found.to_dict(candidates=args.candidates)
         out["stored"] = bool(stored)
+        if found.signal == "modulus":
+            out["ramps_without_modulus"] = int((u & ~np.isfinite(s.modulus)).sum())
         if meta["sim"]:
             out["score"] = maps.score(found, meta["sim"]["inclusions"], region=scanned_region(args.scan))
         print(json.dumps(out))
@@ -484,6 +486,10 @@ def cmd_detect(args):
         if found.signal == "modulus":
             print(f"Detected on the Hertz modulus map: background {found.background_kpa:.4g} kPa, sample noise "
                   f"{found.noise_kpa:.3g} kPa ({args.scan})")
+            none = int((u & ~np.isfinite(s.modulus)).sum())
+            if none:   # where they cluster, the map has a hole the detector cannot see into
+                print(f"  {none} of {int(u.sum())} usable ramps have no modulus (no Hertz contact explains them): over "
+                      "a shallow or stiff inclusion they leave a hole in the map; compare with --signal stiffness")
         else:
             print(f"Background stiffness {found.background_n_per_mm:.3f} N/mm, sample noise "
                   f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
