@@ -18,8 +18,8 @@ a true ball), and the rms diameter and depth errors of the matched balls, each b
 stiffness's on the same scans. They are reported, not held to a goal: the choice of
 signal is the user's, and the figures say which serves what. (A goal of "no worse than
 the stiffness" was set first and is not met: the stiffness finds 47 of the 48 balls and
-sizes them to 0.25 mm rms, the modulus 45 and 0.45 mm; the modulus reads depths better,
-0.18 mm rms against 0.25.)
+sizes them to 0.27 mm rms, the modulus 44 and 0.45 mm; the modulus reads depths better,
+0.17 mm rms against 0.25.)
 """
 from __future__ import annotations
 
