@@ -698,7 +698,8 @@ def _on_modulus(m: StiffnessMap, params, samples, scattered, model, overrides) -
     except ValueError as exc:
         why = (" (the file has no stored map yet: palpation map builds it with its layers)"
                if m.metadata.get("map_source") == "samples" else "")
-        raise ValueError(f"{exc}{why}; detect on the stiffness (signal \"stiffness\")") from None
+        raise ValueError(f"{exc}{why}; detect on the stiffness ([detect] signal = \"stiffness\", or --signal "
+                         "stiffness)") from None
     field_map.metadata.pop("std", None)      # a lattice's samples: the detector measures the noise
     if model is None:   # the stored table, carried to this scan's contact size where the map says it
         model = BumpModel.stored("modulus")

@@ -179,7 +179,7 @@ def test_a_map_without_a_modulus_layer_says_so(scanned_linear_map=None):
     x, y = np.meshgrid(np.arange(0.0, 20.0), np.arange(0.0, 15.0))
     k = 0.2 + 0.001 * x
     m = maps.build_map(x.ravel(), y.ravel(), k.ravel())
-    with pytest.raises(ValueError, match="no modulus map .*signal = \"stiffness\""):
+    with pytest.raises(ValueError, match="no modulus map .*signal = \"stiffness\", or --signal stiffness"):
         maps.detect_inclusions(m, signal="modulus")
     with pytest.raises(ValueError, match="signal must be one of"):
         maps.detect_inclusions(m, signal="height")
