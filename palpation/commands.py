@@ -456,7 +456,7 @@ def cmd_detect(args):
                        "scattered and detected on their stiffness: use --signal stiffness")
     try:
         if scattered:
-            found = maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]), signal=signal)
+            found = maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]))
         else:
             found = detect_on_signal(m, s, cfg, params, signal=signal)
     except ValueError as exc:
@@ -540,7 +540,7 @@ def _draw(args, out, meta):
     imported = meta.get("source") == "probing import"
     cfg = file_config(args.scan, strict=False)
     region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
-    if getattr(args, "signal", None) and args.kind in ("path", "height"):
+    if args.signal and args.kind in ("path", "height"):
         raise BadInput(f"--signal {args.signal} chooses the map drawn by --kind surface, heatmap or overlay; "
                        f"--kind {args.kind} draws no map of it")
     if args.kind == "path":
@@ -564,7 +564,7 @@ def _draw(args, out, meta):
     else:
         m = maps.load(args.scan)
         # the map drawn: --signal, else what the stored detections were found in, else [detect] signal
-        signal = getattr(args, "signal", None) or m.metadata.get("detection_signal") or cfg.detect.signal
+        signal = args.signal or m.metadata.get("detection_signal") or cfg.detect.signal
         view = m
         if signal == "modulus":
             try:
