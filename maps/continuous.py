@@ -66,16 +66,9 @@ def read_sliding_csv(path) -> SlidingRecords:
     number, not finite, a zero normal), a missing column, time that does not increase, or
     fewer readings than one ramp needs.
     """
+    from .textinput import read_input
     p = Path(path)
-    if not p.exists():
-        raise RecordError(f"{p}: no such file")
-    if p.is_dir():
-        raise RecordError(f"{p}: is a directory, not a continuous-palpation CSV")
-    raw = p.read_bytes()
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise RecordError(f"{p}: is not UTF-8 text (a CSV with columns {','.join(COLUMNS)})") from None
+    raw, text = read_input(p, what=f"a continuous-palpation CSV (columns {','.join(COLUMNS)})", error=RecordError)
     rows = list(csv.reader(text.splitlines()))
     if not rows:
         raise RecordError(f"{p}: is empty; expected a header {','.join(COLUMNS)}")

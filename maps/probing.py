@@ -101,17 +101,9 @@ def read_probing_csv(path) -> ProbingRecords:
         one step, a depth that goes back, a point whose rows are not together, two
         points at the same place.
     """
+    from .textinput import read_input
     path = Path(path)
-    if path.is_dir():
-        raise ProbingError(f"{path}: is a directory, not a probing CSV")
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ProbingError(f"{path}: cannot read it ({exc.strerror or exc})") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise ProbingError(f"{path}: is not UTF-8 text (byte {exc.start}); re-save it as UTF-8 CSV") from None
+    raw, text = read_input(path, what="a probing CSV", error=ProbingError)
     # the csv module's own line splitting: a quoted field may hold a line break, and the
     # line numbers stay those of the file
     rows = csv.reader(io.StringIO(text, newline=""))

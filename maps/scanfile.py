@@ -957,18 +957,23 @@ class Recorder:
             raise ScanFileMoved(f"{self.path}: was moved away during the scan" +
                                 (f" (to {where}); its {n} finished points went with it" if where else
                                  f"; its {n} finished points went with it"), where)
-        dest = self.path if there is None else self.path.with_name(self.path.stem + ".recovered" + self.path.suffix)
         try:
-            self._restore(dest)
+            dest = self._restore(self.path if there is None else None)
         except OSError as exc:
             raise ScanFileMoved(f"{self.path}: was deleted during the scan, and its {n} finished points could not "
                                 f"be restored ({exc.strerror or exc})", None) from None
         raise ScanFileMoved(f"{self.path}: was deleted during the scan; its {n} finished points are restored "
                             f"to {dest}", dest)
 
-    def _restore(self, dest: Path):
-        """Copy the (unlinked) file being written to ``dest``, which must not exist."""
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(dest), suffix=".tmp", dir=dest.parent)
+    def _restore(self, dest: Path | None) -> Path:
+        """Copy the (unlinked) file being written to ``dest`` if it is free, else to the
+        first free ``<stem>.recovered[-N]<suffix>`` beside it; returns where it went. A
+        name taken meanwhile is never written over (link(2) refuses it): the next is tried."""
+        names = [self.path.with_name(self.path.stem + ".recovered" + ("" if k == 0 else f"-{k}") + self.path.suffix)
+                 for k in range(1000)]
+        if dest is not None:
+            names.insert(0, dest)
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(names[0]), suffix=".tmp", dir=names[0].parent)
         try:
             size, off = os.fstat(self._fd).st_size, 0
             while off < size:
@@ -979,8 +984,14 @@ class Recorder:
                 off += len(chunk)
             os.fchmod(fd, 0o666 & ~current_umask())
             os.fsync(fd)
-            os.link(tmp, dest)   # never over a file that appeared there meanwhile
-            _fsync_dir(dest)
+            for dest in names:
+                try:
+                    os.link(tmp, dest)   # never over a file that appeared there meanwhile
+                except FileExistsError:
+                    continue
+                _fsync_dir(dest)
+                return dest
+            raise OSError(errno.EEXIST, f"every name from {names[0].name} to {names[-1].name} is taken")
         finally:
             os.close(fd)
             os.unlink(tmp)
@@ -1525,8 +1536,12 @@ RECORD_FIELDS = {
 
 
 def is_hdf5(path) -> bool:
-    """The file at ``path`` starts with the HDF5 signature (False when it cannot be read)."""
+    """The regular file at ``path`` starts with the HDF5 signature (False when it cannot
+    be read, and for a pipe, FIFO or device: a sniff would take bytes a stream gives once,
+    or wait for a writer forever)."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
         with open(path, "rb") as fh:
             return fh.read(8) == b"\x89HDF\r\n\x1a\n"
     except OSError:
@@ -1619,10 +1634,17 @@ def read_records(path) -> dict:
     with open_checked(path) as f:
         try:
             s = f["entry/samples"]
-            out = {name: s[name][...] for name in RECORD_FIELDS}
-        except Exception as exc:   # a missing or damaged dataset
+        except Exception as exc:   # a missing or damaged group
             raise _damaged(path, "the imported records cannot be read", exc) from None
-    out["point_id"] = [b.decode() for b in out["point_id"]]
+        # each written whole with its @crc32: a flipped byte is a damaged file, never a number
+        out = {name: _get(s, name, path, kind="S" if name == "point_id" else "iuf") for name in RECORD_FIELDS}
+    ids = []
+    for k, b in enumerate(out["point_id"]):
+        try:
+            ids.append(bytes(b).decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise _damaged(path, f"/entry/samples/point_id row {k} is not UTF-8", exc) from None
+    out["point_id"] = ids
     return out
 
 

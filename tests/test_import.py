@@ -214,7 +214,9 @@ def test_the_rig_records_imported_give_the_simulated_stiffness_and_the_inclusion
     # the scan: a dense ramp fitting Hertz better; in the import: a record it explains
     # decisively better), which on this linear phantom happens by chance, rarely
     record_span = np.nanmax(imp.depths, axis=1) - np.nanmin(imp.depths, axis=1)
-    from_hertz = (imp.stiffness_span > record_span + 1e-9) | \
+    # (the contact found may lie before the record's first step or after it: either way the
+    # slope's span is not the record's)
+    from_hertz = ~np.isclose(imp.stiffness_span, record_span, rtol=1e-9, atol=0) | \
         (scan_s.stiffness_span[scan_s.done] != cfg.probe.depth_mm)
     assert from_hertz.mean() < 0.01
     np.testing.assert_allclose(imp.stiffness[~from_hertz], scan_s.stiffness[scan_s.done][~from_hertz], rtol=1e-9)
