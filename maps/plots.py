@@ -19,50 +19,45 @@ FORMATS = {".png": (b"\x89PNG",), ".pdf": (b"%PDF",), ".svg": (b"<?xml", b"<svg"
            ".jpeg": (b"\xff\xd8",)}
 
 
-def check_picture_path(path) -> Path:
+def check_picture_path(path, default_format: str = ".png") -> Path:
     """The file a picture written to ``path`` replaces (a symlink's target), checked:
     a known extension, a directory that exists and is writable, and nothing there but
-    a picture of that format. ValueError (one line, naming the path) otherwise."""
-    import os
+    a picture of that format. ``-`` (standard output) and streams (a FIFO, /dev/stdout)
+    are written as they are, in their name's format or ``default_format``. ValueError
+    (one line, naming the path) otherwise (``maps.outputs`` says what is written how)."""
+    from . import outputs
     p = Path(path)
-    ext = p.suffix.lower()
-    if ext not in FORMATS:
+    k = outputs.kind(p)
+    ext = picture_format(p, default_format)
+    if k != "file":
+        return p
+    if p.suffix.lower() not in FORMATS:
         raise ValueError(f"{p}: a picture needs one of the extensions {', '.join(FORMATS)}"
                          + (f" (not {p.suffix})" if p.suffix else ""))
-    target = Path(os.path.realpath(p))
-    if not target.parent.is_dir():
-        raise ValueError(f"{p}: directory {target.parent} does not exist")
+    target = outputs.target(p)
     if target.exists():
-        if not target.is_file():
-            raise ValueError(f"{p}: is {'a directory' if target.is_dir() else 'not a regular file'}; "
-                             "give the path of a picture")
-        with open(target, "rb") as fh:
+        with open(target, "rb") as fh:   # a regular file (outputs.kind): a sniff never waits
             head = fh.read(8)
         if head and not head.lstrip().startswith(FORMATS[ext]):
             raise ValueError(f"{p}: exists and is not a {ext[1:].upper()} picture"
                              + (f" (it is {target})" if target != p.absolute() else "") + "; not overwritten")
-    if not os.access(target.parent, os.W_OK):
-        raise ValueError(f"{p}: cannot write in {target.parent} (read-only); give another -o")
     return target
 
 
-def save_figure(fig, path, **kw):
-    """Save atomically beside the (checked) target: an interrupted save leaves the old
-    picture, or none."""
-    import os
-    import tempfile
+def picture_format(path, default_format: str = ".png") -> str:
+    """The picture format (".png", ".pdf", ...) a write to ``path`` makes: its extension's,
+    else (``-``, /dev/stdout) ``default_format``."""
+    ext = Path(str(path)).suffix.lower()
+    return ext if ext in FORMATS else default_format
 
-    from .scanfile import current_umask
-    target = check_picture_path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120, **kw)
-        os.chmod(tmp, 0o666 & ~current_umask())
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+def save_figure(fig, path, default_format: str = ".png", **kw):
+    """Save whole or not at all (``maps.outputs.open_output``): an interrupted save leaves
+    the old picture, or none; ``-`` and streams get the bytes as they come."""
+    from . import outputs
+    check_picture_path(path, default_format)
+    with outputs.open_output(path) as fh:
+        fig.savefig(fh, dpi=120, format=picture_format(path, default_format)[1:], **kw)
 
 
 #: the middle of the viridis scale: a legend's marker for "coloured by stiffness"

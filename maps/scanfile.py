@@ -388,6 +388,18 @@ def _fsync_dir(path: Path):
         pass
 
 
+def write_hint(exc: OSError) -> str:
+    """How to fix a failed write, by its errno (nothing was changed: every write here is
+    a temporary file renamed into place)."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "free some space on that disk, or write elsewhere; nothing was changed"
+    if exc.errno == errno.EFBIG:
+        return "raise the file-size limit (ulimit -f), or write elsewhere; nothing was changed"
+    if exc.errno == errno.EROFS:
+        return "the file system is read-only: write elsewhere; nothing was changed"
+    return "nothing was changed"
+
+
 def _tmp_prefix(target: Path) -> str:
     return f"{target.name}.palpation-{os.getpid()}-"
 
@@ -395,16 +407,8 @@ def _tmp_prefix(target: Path) -> str:
 def _stale_tmps(target: Path):
     """Temporary files of ``target`` left by writers of this host that are gone (named
     ``<file>.palpation-<pid>-<random>.tmp``: nobody else's file matches)."""
-    for tmp in target.parent.glob(f"{target.name}.palpation-*-*.tmp"):
-        pid = tmp.name[len(target.name) + len(".palpation-"):].split("-", 1)[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            yield tmp
-        except OSError:   # alive, someone else's
-            pass
+    from .outputs import stale_temps
+    return stale_temps(target.parent, f"{target.name}.")
 
 
 def _atomic_replace(path, build, need_bytes: int) -> None:
@@ -436,6 +440,34 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def new_temp(path) -> Path:
+    """A new empty file beside ``path``'s target, named as its writers' temporary files
+    are (unique, made with O_EXCL): a file built there whole and then ``publish``-ed is
+    never seen half-made under the name, and one left by a kill -9 is removed by the next
+    writer of ``path`` (``WriterLock``)."""
+    target = resolve(path)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(target), suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def publish(tmp, path) -> None:
+    """Give the finished file ``tmp`` (from ``new_temp``) the name ``path``: fsync'd,
+    moved under this process's WriterLock of ``path`` first, then renamed into place."""
+    target = resolve(path)
+    os.chmod(tmp, 0o666 & ~current_umask())
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    held = _HELD.get(target)
+    if held is not None:
+        held.relock(tmp)
+    os.replace(tmp, target)
+    _fsync_dir(target)
 
 
 # -- ownership -------------------------------------------------------------------------
@@ -498,11 +530,19 @@ class WriterLock:
         if self.target in _HELD:
             raise FileBusy(f"{self.target}: is already being written by this process")
         for _ in range(10):
-            try:
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~current_umask())
+            try:   # never through a symlink, never waiting on a FIFO
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK,
+                             0o666 & ~current_umask())
             except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    raise ScanFileError(f"{self.lock_path}: is a symlink; palpation's lock file is never followed: "
+                                        "remove it (no palpation command makes one)") from None
                 raise ScanFileError(f"{self.target}: cannot write beside it ({self.lock_path}: "
                                     f"{exc.strerror}); write the scan file somewhere writable") from None
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                os.close(fd)
+                raise ScanFileError(f"{self.lock_path}: is not a regular file (a FIFO, socket or device); "
+                                    "palpation keeps its lock there: move it away")
             try:
                 fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
@@ -535,8 +575,13 @@ class WriterLock:
             raise
         info = {"pid": os.getpid(), "host": socket.gethostname(), "boot_id": _boot_id(), "since": now_iso(),
                 "command": self.command}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(info).encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(info).encode(), 0)
+        except OSError as exc:   # a full disk: no lock file is left behind (empty, it would name nobody)
+            self._release()
+            raise ScanFileError(f"{self.target}: cannot write its lock file {self.lock_path.name} "
+                                f"({exc.strerror or exc}); {write_hint(exc)}") from None
         _HELD[self.target] = self
         for stale in _stale_tmps(self.target):
             try:

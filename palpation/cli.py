@@ -3,9 +3,11 @@ their own --help are all this CLI needs)."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .errors import BadInput, RunFailed
+from .jobs import Terminate
 
 PROG = "palpation"
 
@@ -181,10 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _dispatch(args) -> int:
+    """Run the command with SIGTERM and Ctrl+C as exceptions (every command cleans up the
+    same way for both); a signal whose exception Python swallowed (in a __del__) still
+    ends the command as interrupted."""
     from . import commands
+    from .jobs import signals_as_exceptions
 
     handler = getattr(commands, f"cmd_{args.command}")
-    return handler(args) or 0
+    with signals_as_exceptions() as term:
+        code = handler(args) or 0
+        term.check()
+    return code
 
 
 def _warn(message, category, filename, lineno, file=None, line=None):
@@ -258,9 +267,19 @@ def _main(argv) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        print(f"{PROG}: error: interrupted", file=sys.stderr)
+        print(f"{PROG}: error: interrupted by Ctrl+C; nothing half-written is left", file=sys.stderr)
         return 1
-    except BrokenPipeError:
+    except Terminate:
+        if debug:
+            raise
+        print(f"{PROG}: error: terminated (SIGTERM); nothing half-written is left", file=sys.stderr)
+        return 1
+    except BrokenPipeError:   # the reader left (| head): quietly, and no second error at exit's flush
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):   # a stdout without a descriptor (in-process)
+            pass
         return 1
     except Exception as exc:  # a bug: still one line, but say how to see it
         if debug:

@@ -85,11 +85,11 @@ def _scan_errors(fn):
     return wrapper
 
 
-def _picture(path):
+def _picture(path, default_format=".png"):
     """Check a picture's path before any work (BadInput, one line, when it cannot be written)."""
     from maps.plots import check_picture_path
     try:
-        check_picture_path(path)
+        check_picture_path(path, default_format)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     return path
@@ -103,8 +103,15 @@ def _drawing(path):
     def guard():
         try:
             yield
+        except BrokenPipeError:
+            raise
         except OSError as exc:
-            raise BadInput(f"{path}: cannot write the picture ({exc.strerror or exc})") from None
+            import errno
+
+            from maps.scanfile import write_hint
+            # a path the user can fix is bad input; a full disk or a failing device is a failed run
+            err = BadInput if exc.errno in (errno.EACCES, errno.EPERM, errno.ENOENT, errno.EISDIR) else RunFailed
+            raise err(f"{path}: cannot write the picture ({exc.strerror or exc}); {write_hint(exc)}") from None
         except ValueError as exc:   # the path changed under us (check_picture_path again)
             if str(path) in str(exc):
                 raise BadInput(str(exc)) from None
@@ -526,7 +533,7 @@ def cmd_show(args):
     meta = maps.read_meta(args.scan)
     with _drawing(out):
         _draw(args, out, meta)
-    print(f"Wrote {out}")
+    _said(out, f"Wrote {out}")
     return 0
 
 
@@ -603,13 +610,19 @@ def cmd_report(args):
 
     from .report import write_report
 
+    from maps import outputs
+
     out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + "_report.pdf")
-    if out.suffix.lower() != ".pdf":
-        raise BadInput(f"{out}: a report is a PDF; give -o a name ending in .pdf")
-    _picture(out)
+    try:
+        stream = outputs.kind(out) != "file"
+    except outputs.OutputError as exc:
+        raise BadInput(str(exc)) from None
+    if not stream and out.suffix.lower() != ".pdf":
+        raise BadInput(f"{out}: a report is a PDF; give -o a name ending in .pdf (or - for standard output)")
+    _picture(out, ".pdf")
     with _drawing(out):
         write_report(args.scan, out)
-    print(f"Wrote {out}")
+    _said(out, f"Wrote {out}")
     return 0
 
 
@@ -801,12 +814,23 @@ def cmd_export(args):
         raise BadInput(f"{flag} is empty: give the CSV's name")
     if args.csv is not None:
         n = export_samples(args.scan, out, force=args.force)
-        print(f"Wrote {n} rows, one per probed point, to {out}")
+        _said(out, f"Wrote {n} rows, one per probed point, to {out}")
         return 0
     n, sliding = export_probing(args.scan, out, force=args.force)
-    print(f"Wrote {n} rows of the sliding stream (t_s, x_mm, y_mm, z_mm, fx_n, fy_n, fz_n, nx, ny, nz) to {out}"
+    _said(out, f"Wrote {n} rows of the sliding stream (t_s, x_mm, y_mm, z_mm, fx_n, fy_n, fz_n, nx, ny, nz) to {out}"
           if sliding else f"Wrote {n} rows of force-depth records to {out}")
     return 0
+
+
+def _said(out, text: str):
+    """What was written, on stdout, or on stderr when the output itself went to a stream
+    (``-``, /dev/stdout): the message never lands inside the data."""
+    from maps import outputs
+    try:
+        stream = outputs.kind(out) != "file"
+    except outputs.OutputError:
+        stream = True
+    print(text, file=sys.stderr if stream else sys.stdout)
 
 
 # -- hardware ----------------------------------------------------------------------------

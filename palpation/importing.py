@@ -27,7 +27,7 @@ from maps.forcedepth import fit_force_depth
 
 from . import __version__
 from .errors import BadInput, RunFailed
-from .jobs import Terminate, shell_arg, sigterm_as_exception, writing
+from .jobs import Terminate, shell_arg, signals_as_exceptions, writing
 from .stored import file_config
 from .run import (IMPORTED, build_results, check_output,
                   is_imported)
@@ -49,12 +49,12 @@ class ImportResult:
     modulus_median_kpa: float = float("nan")
 
 
-def _check_output(src: Path, out: Path, force: bool, picture: Path | None):
+def _check_output(src: Path, out: Path, force: bool, picture: Path | None, config=None):
     if src.is_dir():
         raise BadInput(f"{src}: is a directory, not a probing CSV")
     if scanfile.is_hdf5(src):
         raise BadInput(f"{src}: is an HDF5 file (a scan file?), not a probing CSV")
-    target = check_output(out, picture)
+    target = check_output(out, picture, {"the records": src, "the config": config})
     if src.exists() and target == Path(os.path.realpath(src)):
         raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
     if out.exists() and not force:
@@ -70,7 +70,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     or output path."""
     src, out = Path(src), Path(out)
     picture = out.with_suffix(".png") if save_picture else None
-    _check_output(src, out, force, picture)
+    _check_output(src, out, force, picture, cfg.source)
     try:
         rec = probing.read_probing_csv(src)
         pts = probing.reduce_records(rec, sign=sign, min_contact_steps=min_contact_steps,
@@ -83,7 +83,7 @@ def import_probing(cfg, src, out, *, force: bool = False, sign: str = "auto", mi
     if pts.usable.sum() < 4:
         raise BadInput(f"{src}: only {int(pts.usable.sum())} of {len(rec)} points give a stiffness (a map needs 4): "
                        + probing.diagnose(pts, min_contact_steps))
-    m, found = _import_whole(cfg, src, out, lambda: _write_import(cfg, out, rec, pts, _source(rec, pts, min_contact_steps)))
+    m, found = _import_whole(cfg, src, out, lambda path: _write_import(cfg, path, rec, pts, _source(rec, pts, min_contact_steps)))
     picture = _picture(m, found, picture, out)
     flagged = _flag_counts(pts.flags)
     has_e = np.isfinite(pts.modulus)
@@ -115,7 +115,7 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
     from maps import continuous
     src, out = Path(src), Path(out)
     picture = out.with_suffix(".png") if save_picture else None
-    _check_output(src, out, force, picture)
+    _check_output(src, out, force, picture, cfg.source)
     try:
         rec = continuous.read_sliding_csv(src)
         est = continuous.reduce_stream(rec)
@@ -132,14 +132,14 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
     for i, (a, b) in enumerate(zip(est.first, est.last)):
         ramp_of[a:b + 1] = i
     normals = rec.normals if rec.normals is not None else np.broadcast_to(est.frame.e3, rec.positions.shape)
-    def write():
+    def write(path):
         from . import describe
-        scanfile.create(out, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
+        scanfile.create(path, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
                         version=__version__, extra={"source": IMPORTED}, sliding=True,
                         instrument=describe.imported_instrument(source),
                         sample=describe.imported_sample(src.name, est.u, est.v))
         nan3 = np.full(3, np.nan)
-        with scanfile.Recorder(out, sync=False) as r:
+        with scanfile.Recorder(path, sync=False) as r:
             for i in range(len(est)):
                 a, b = est.first[i], est.last[i] + 1
                 deep = a + int(np.argmax(-(rec.positions[a:b] - est.frame.origin) @ est.frame.e3))
@@ -148,7 +148,7 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
                          stiffness=est.stiffness[i], flags=int(est.flags[i]), surface_z=est.surface_h[i],
                          fit_rms=est.fit_rms[i], position=est.position[i], stiffness_std=est.stiffness_std[i],
                          surface_std=est.surface_std[i])
-        scanfile.write_sliding_records(out, {"t_s": rec.t, "position": rec.positions, "force": rec.forces,
+        scanfile.write_sliding_records(path, {"t_s": rec.t, "position": rec.positions, "force": rec.forces,
                                              "normal": np.asarray(normals), "ramp": ramp_of}, source)
 
     m, found = _import_whole(cfg, src, out, write)
@@ -159,29 +159,38 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
 
 
 def _import_whole(cfg, src, out, write):
-    """Run ``write()`` (the file of the records), build and store its maps, under the
-    file's writer lock with SIGTERM taken as an exception: an import is made whole or not
-    at all (the CSV keeps the data). Returns (map, detections)."""
-    with sigterm_as_exception() as term, writing(out, "palpation import"):
+    """Run ``write(path)`` (the file of the records), build and store its maps, in a
+    temporary file beside ``out`` under ``out``'s writer lock, with SIGTERM and Ctrl+C
+    taken as exceptions, then rename it into place: an import is made whole or not at
+    all, even killed with -9 (an existing ``out`` stays as it was until then; the CSV
+    keeps the data). Returns (map, detections)."""
+    with signals_as_exceptions() as term, writing(out, "palpation import"):
+        tmp = None
         try:
-            write()
-            term.check()   # a SIGTERM whose exception a callback swallowed stops here
-            m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=True)
+            tmp = scanfile.new_temp(out)
+            write(tmp)
+            term.check()   # a signal whose exception a callback swallowed stops here
+            m, found, height = build_results(scanfile.read_samples(tmp), cfg, scattered=True)
             term.check()
-            scanfile.store_results(out, status="complete", end=True, stiffness_map=m, surface_map=height,
+            scanfile.store_results(tmp, status="complete", end=True, stiffness_map=m, surface_map=height,
                                    detections=found)
+            term.check()
+            scanfile.publish(tmp, out)
         except BaseException as exc:
+            if tmp is not None:
+                tmp.unlink(missing_ok=True)
             _failed(exc, term, src, out)
             raise
     return m, found
 
 
 def _failed(exc, term, src, out) -> None:
-    """An import that failed: its file removed, and the failure as the error a user reads
-    (the caller re-raises what is left: a bug)."""
-    out.unlink(missing_ok=True)
+    """An import that failed: the failure as the error a user reads (the caller re-raises
+    what is left: a bug). ``out`` was not touched."""
     if isinstance(exc, Terminate) or term.received:   # h5py may have wrapped it
         raise RunFailed(f"terminated (SIGTERM) while importing {src}; nothing was written") from None
+    if isinstance(exc, KeyboardInterrupt) or term.interrupted:
+        raise RunFailed(f"interrupted by Ctrl+C while importing {src}; nothing was written") from None
     if isinstance(exc, OSError):
         raise RunFailed(f"{out}: could not write the scan file ({exc.strerror or exc}); nothing was written") from None
     if isinstance(exc, ValueError):   # the map: too fine a spacing for the memory
@@ -275,43 +284,56 @@ def probing_rows(path):
 
 
 def _check_csv_output(path, out: Path, force: bool):
-    """Refuse (BadInput) a CSV path that is a directory, the scan file, an HDF5 file, an
-    existing file without ``force``, or in a directory that does not exist."""
-    if out.is_dir():
-        raise BadInput(f"{out}: is a directory; give the path of the CSV to write")
-    if out.exists():
-        if Path(os.path.realpath(out)) == Path(os.path.realpath(path)):
-            raise BadInput(f"{out}: is the scan file itself; give the CSV another name")
-        if scanfile.is_hdf5(out):
+    """Refuse (BadInput) a CSV path that is a directory, a socket, the scan file, an HDF5
+    file, an existing file without ``force``, or in a directory that does not exist. ``-``
+    and streams (a FIFO, /dev/stdout) are written as they are (``maps.outputs``)."""
+    from maps import outputs
+    try:
+        if outputs.kind(out) != "file":
+            return
+        outputs.refuse_inputs(out, {"the scan file": path})
+        target = outputs.target(out)
+    except outputs.OutputError as exc:
+        raise BadInput(str(exc)) from None
+    if target.exists():
+        if scanfile.is_hdf5(target):
             raise BadInput(f"{out}: is an HDF5 file (a scan file?); a CSV is never written over one")
         if not force:
             raise BadInput(f"{out}: already exists; use --force to overwrite it")
-    if not out.parent.is_dir():
-        raise BadInput(f"{out}: directory {out.parent} does not exist")
+
+
+class _Utf8:
+    """A text sink over a binary file for ``csv.writer``."""
+
+    def __init__(self, fh):
+        self.fh = fh
+
+    def write(self, text):
+        return self.fh.write(text.encode("utf-8"))
 
 
 def _write_csv(out: Path, header, rows) -> None:
-    """``header`` and ``rows`` as a CSV at ``out``, atomically: a temporary file beside it,
-    fsync'd and renamed into place (a reader sees the old file or the whole new one)."""
-    tmp = out.with_name(f".{out.name}.palpation-export.tmp")
+    """``header`` and ``rows`` as a CSV at ``out``, whole or not at all (a file) or as a
+    stream (``-``, a FIFO): ``maps.outputs.open_output``."""
+    from maps import outputs
     try:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.writer(fh, lineterminator="\n")
+        with outputs.open_output(out) as fh:
+            w = csv.writer(_Utf8(fh), lineterminator="\n")
             w.writerow(header)
             w.writerows(rows)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(out)
+    except outputs.OutputError as exc:
+        raise BadInput(str(exc)) from None
+    except BrokenPipeError:
+        raise
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise BadInput(f"{out}: cannot write the CSV ({exc.strerror or exc})") from None
+        raise RunFailed(f"{out}: cannot write the CSV ({exc.strerror or exc}); "
+                        + (scanfile.write_hint(exc) if outputs.kind(out) == "file" else "the stream is cut short")) from None
 
 
 def export_probing(path, out, *, force: bool = False) -> tuple[int, bool]:
     """Write ``path``'s force-depth records to ``out`` (atomically; an existing file only
     with ``force``, and never an HDF5 file): a probing CSV, or a sliding scan's stream as
     a continuous-palpation record (``sliding_rows``). Returns (rows written, sliding)."""
-    out = Path(out)
     _check_csv_output(path, out, force)
     if scanfile.read_samples(path).sliding:
         recs = scanfile.read_sliding_records(path)
@@ -405,7 +427,6 @@ def export_samples(path, out, *, force: bool = False) -> int:
     (``sample_rows``; the first line names the columns, each with its unit);
     atomically, an existing file only with ``force``, never an HDF5 file. Returns the
     rows written."""
-    out = Path(out)
     _check_csv_output(path, out, force)
     rows = list(sample_rows(path))
     _write_csv(out, [c[0] for c in SAMPLE_COLUMNS], rows)

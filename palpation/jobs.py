@@ -21,20 +21,28 @@ class Terminate(Exception):
 
 @dataclass
 class Received:
-    received: bool = False
+    """The signals that came while a ``signals_as_exceptions`` block ran."""
+    received: bool = False    # a SIGTERM came
+    interrupted: bool = False  # a SIGINT (Ctrl+C) came
 
     def check(self):
-        """Raise Terminate when a SIGTERM came: the handler's exception is lost when the
-        signal lands in a weakref callback or a __del__ (Python prints and drops it)."""
+        """Raise Terminate (or KeyboardInterrupt) when a SIGTERM (or a SIGINT) came: the
+        handler's exception is lost when the signal lands in a weakref callback or a
+        __del__ (Python can only print it there)."""
         if self.received:
             raise Terminate()
+        if self.interrupted:
+            raise KeyboardInterrupt()
 
 
 @contextlib.contextmanager
-def sigterm_as_exception():
-    """SIGTERM raises Terminate in the main thread while the block runs (then Ctrl+C and
-    SIGTERM take the same clean path). Yields a record whose ``received`` says a SIGTERM
-    came: raised inside h5py, the exception may reach us as another error."""
+def signals_as_exceptions():
+    """SIGTERM raises Terminate and SIGINT KeyboardInterrupt in the main thread while the
+    block runs, so both take the same clean path (temporary files removed, locks released,
+    a scan marked interrupted). Yields a ``Received`` saying which came: raised inside h5py,
+    the exception may reach us as another error, and raised in a __del__ or a weakref
+    callback it reaches nobody; there Python's "Exception ignored" report is silenced (the
+    record keeps the signal, and the caller's ``check`` raises it where it can act)."""
     term = Received()
     if threading.current_thread() is not threading.main_thread():   # signals reach the main thread only
         yield term
@@ -43,11 +51,33 @@ def sigterm_as_exception():
     def on_term(signum, frame):
         term.received = True
         raise Terminate()
+
+    def on_int(signum, frame):
+        term.interrupted = True
+        raise KeyboardInterrupt()
+
+    def unraisable(info, _old=sys.unraisablehook):
+        if isinstance(info.exc_value, (Terminate, KeyboardInterrupt)):
+            return   # recorded by the handler; the caller's check() raises it again
+        _old(info)
+    old_int = signal.getsignal(signal.SIGINT)
+    # a job started with Ctrl+C ignored (nohup, &) keeps it ignored; None: not Python's to restore
+    take_int = old_int is not signal.SIG_IGN and old_int is not None
     old = signal.signal(signal.SIGTERM, on_term)
+    if take_int:
+        signal.signal(signal.SIGINT, on_int)
+    old_hook, sys.unraisablehook = sys.unraisablehook, unraisable
     try:
         yield term
     finally:
+        sys.unraisablehook = old_hook
         signal.signal(signal.SIGTERM, old)
+        if take_int:
+            signal.signal(signal.SIGINT, old_int)
+
+
+#: the name the scan and import paths use
+sigterm_as_exception = signals_as_exceptions
 
 
 @contextlib.contextmanager

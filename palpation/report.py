@@ -203,6 +203,6 @@ def write_report(path, out, *, dpi: int = 200) -> Path:
     metadata name the scan file."""
     from maps.plots import save_figure
     page = build_report(path, dpi=dpi)
-    save_figure(page, out, metadata={"Title": f"Stiffness map report: {Path(path).name}",
+    save_figure(page, out, ".pdf", metadata={"Title": f"Stiffness map report: {Path(path).name}",
                                      "Subject": str(Path(path).resolve()), "Creator": "palpation report"})
     return Path(out)

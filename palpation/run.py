@@ -794,10 +794,18 @@ class _Scan(RecordingRun):
                 return
 
 
-def check_output(out: Path, picture: Path | None) -> Path:
+def check_output(out: Path, picture: Path | None, inputs: dict | None = None) -> Path:
     """The file a write to ``out`` replaces, checked with the map ``picture`` beside it
-    before any work: BadInput (one line) when either cannot be written."""
+    before any work: BadInput (one line) when either cannot be written, or is one of the
+    command's ``inputs`` ({what: path}: the config it runs, the data it reads)."""
+    from maps import outputs
+    if str(out) == "-":
+        raise BadInput("-o -: a scan file is HDF5, written in place as it grows, and cannot go to standard output; "
+                       "give a file name such as scan.h5")
     try:
+        for p in (out, picture):
+            if p is not None:
+                outputs.refuse_inputs(p, {k: v for k, v in (inputs or {}).items() if v and v != "<defaults>"})
         target = scanfile.resolve(out)
         if picture is not None and scanfile.resolve(picture) == target:
             raise BadInput(f"{out}: the map picture would be written over the scan file itself; name the scan "
@@ -821,7 +829,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     """
     out = Path(out)
     picture = out.with_suffix(".png") if save_picture else None
-    target = check_output(out, picture)
+    target = check_output(out, picture, {"the config": cfg.source})
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
     with sigterm_as_exception() as term, writing(out, "palpation scan" + (" --resume" if resume else "")):
@@ -924,6 +932,9 @@ def _finish(out: Path, cfg, n: int, term: "Received | None" = None):
             raise
     except (KeyboardInterrupt, Terminate) as exc:
         why = "interrupted by Ctrl+C" if isinstance(exc, KeyboardInterrupt) else "terminated (SIGTERM)"
+        if _stored_complete(out):   # the signal came after the map's rename: the scan is done, keep it so
+            raise RunFailed(f"{why} after the map was stored: the scan is complete ({n} points and the map in "
+                            f"{out})") from None
         _mark_interrupted(out, f"{why} while building the map")
         raise RunFailed(f"{why} while building the map; all {n} points are kept in {out}; build the map with: "
                         f"palpation map {shell_arg(out)}") from None
@@ -961,6 +972,14 @@ def _prediction(cfg, motion) -> float | None:
         return price(cfg, motion, points=PROGRESS_PRICE_POINTS).per_point_s
     except Exception:   # a prediction is a nicety; it never stops a scan
         return None
+
+
+def _stored_complete(out: Path) -> bool:
+    """The file's status on disk is "complete" (its map stored)."""
+    try:
+        return scanfile.read_meta(out)["status"] == "complete"
+    except (OSError, scanfile.ScanFileError):
+        return False
 
 
 def _mark_interrupted(out: Path, reason: str):

@@ -1,11 +1,17 @@
 """Every command as safe as scan: what a file holds is checked on every read path,
 outputs follow one policy, signals stop every command cleanly, and a full disk or an odd
 lock path is one line."""
+import contextlib
 import os
 import signal
+import stat
+import subprocess
+import sys
+import time
 
 import h5py
 import numpy as np
+import pytest
 
 import maps
 from maps import scanfile
@@ -92,3 +98,127 @@ def test_a_record_from_a_pipe_is_read_whole_once(tmp_path):
 def popen_cat(src, fifo):
     import subprocess
     return subprocess.Popen(["sh", "-c", f"cat '{src}' > '{fifo}'"])
+
+
+# -- item 1: one output policy ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    d = tmp_path_factory.mktemp("base")
+    out = d / "base.h5"
+    assert cli("scan", small_config(d), "-o", out, "--no-plot").returncode == 0
+    return out
+
+
+def _run(*args, **kw):
+    """``palpation ARGS`` in a process of its own (real descriptors: /dev/stdout, pipes)."""
+    return subprocess.run([sys.executable, "-m", "palpation", *map(str, args)], capture_output=True, timeout=120, **kw)
+
+
+def test_a_dash_is_standard_output_and_the_message_goes_to_stderr(base, tmp_path):
+    ref = tmp_path / "ref.csv"
+    assert cli("export", base, "--csv", ref).returncode == 0
+    r = _run("export", base, "--csv", "-")
+    assert r.returncode == 0 and r.stdout == ref.read_bytes()
+    assert r.stderr.decode().startswith("Wrote ") and b"Wrote" not in r.stdout
+    png = _run("show", base, "-o", "-")
+    assert png.returncode == 0 and png.stdout.startswith(b"\x89PNG") and b"Wrote -" in png.stderr
+    pdf = _run("report", base, "-o", "-")
+    assert pdf.returncode == 0 and pdf.stdout.startswith(b"%PDF")
+    assert "a scan file is HDF5" in one_line_error(cli("scan", "-o", "-"))
+
+
+def test_dev_stdout_and_devices_are_written_as_streams_never_replaced(base, tmp_path):
+    ref = tmp_path / "ref.csv"
+    assert cli("export", base, "--csv", ref).returncode == 0
+    f = tmp_path / "f.csv"
+    with open(f, "wb") as fh:   # palpation export base.h5 --csv /dev/stdout --force > f.csv
+        r = subprocess.run([sys.executable, "-m", "palpation", "export", str(base), "--csv", "/dev/stdout", "--force"],
+                           stdout=fh, stderr=subprocess.PIPE, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert os.path.islink("/dev/stdout") and f.read_bytes() == ref.read_bytes()
+    assert cli("export", base, "--csv", "/dev/null").returncode == 0
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    assert "is a directory" in one_line_error(cli("export", base, "--csv", tmp_path))
+
+
+def test_a_fifo_is_written_as_a_stream_or_refused_at_once_when_nobody_reads_it(base, tmp_path):
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    t = time.monotonic()
+    assert "is a FIFO that no process is reading; start its reader first" in \
+        one_line_error(cli("export", base, "--csv", fifo, timeout=30), code=2)
+    assert time.monotonic() - t < 20 and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    got = tmp_path / "got.csv"
+    reader = subprocess.Popen(["sh", "-c", f"cat '{fifo}' > '{got}'"])
+    time.sleep(0.3)
+    try:
+        for _ in range(100):   # the reader opens the FIFO when it is scheduled
+            r = cli("export", base, "--csv", fifo)
+            if r.returncode == 0:
+                break
+            time.sleep(0.1)
+        assert r.returncode == 0, r.stderr
+    finally:
+        reader.wait(timeout=30)
+    ref = tmp_path / "ref.csv"
+    assert cli("export", base, "--csv", ref).returncode == 0
+    assert got.read_bytes() == ref.read_bytes() and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    os.mkfifo(tmp_path / "in.h5")   # a FIFO given as a scan file: never opened, never waited on
+    assert "is not a regular file" in one_line_error(cli("export", tmp_path / "in.h5", "--csv", tmp_path / "n.csv",
+                                                         timeout=30))
+
+
+def test_a_reader_that_leaves_early_ends_the_export_quietly(base):
+    p = subprocess.run(f"'{sys.executable}' -m palpation export '{base}' --csv - | head -c 100 > /dev/null",
+                       shell=True, capture_output=True, timeout=120)
+    assert p.returncode == 0 and b"Traceback" not in p.stderr and b"Exception" not in p.stderr
+
+
+def test_a_symlinked_csv_is_followed_and_a_planted_temp_name_is_never_written_through(base, tmp_path):
+    real = tmp_path / "real.csv"
+    real.write_text("old\n")
+    link = tmp_path / "link.csv"
+    link.symlink_to(real)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    for name in ("link.csv", "real.csv"):   # the old fixed temp names
+        (tmp_path / f".{name}.palpation-export.tmp").symlink_to(victim)
+    assert cli("export", base, "--csv", link, "--force").returncode == 0
+    assert link.is_symlink() and real.read_text().startswith("index,x_mm,")
+    assert victim.read_text() == "keep me\n"
+    assert not [p for p in tmp_path.iterdir() if ".palpation-" in p.name and p.name.endswith(".tmp")
+                and not p.is_symlink()]
+
+
+def test_two_exports_to_one_target_give_one_whole_file(tmp_path, base):
+    small = tmp_path / "small.h5"
+    assert cli("scan", small_config(tmp_path, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 10.0]\n"), "-o",
+               small, "--no-plot").returncode == 0
+    want = {}
+    for src in (base, small):
+        f = tmp_path / f"want_{src.stem}.csv"
+        assert cli("export", src, "-o", f).returncode == 0
+        want[src] = f.read_bytes()
+    assert len(set(want.values())) == 2
+    target = tmp_path / "both.csv"
+    for _ in range(3):
+        ps = [subprocess.Popen([sys.executable, "-m", "palpation", "export", str(src), "-o", str(target), "--force"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for src in (base, small)]
+        for p in ps:
+            assert p.wait(timeout=120) == 0, p.stderr.read()
+        assert target.read_bytes() in want.values()
+    assert not list(tmp_path.glob(".both.csv.*"))
+
+
+def test_no_command_writes_over_its_own_input(tmp_path):
+    cfg = small_config(tmp_path)
+    before = cfg.read_bytes()
+    line = one_line_error(cli("scan", cfg, "-o", cfg, "--force"))
+    assert f"{cfg}: is the config, which this command reads" in line and cfg.read_bytes() == before
+    rec = _ramp_csv(tmp_path)
+    line = one_line_error(cli("import", "probing", rec, "--config", cfg, "-o", cfg, "--force", "--no-plot"))
+    assert "is the config" in line and cfg.read_bytes() == before
+    alias = tmp_path / "alias.toml"
+    os.link(cfg, alias)            # a hard link is the same file under another name
+    assert "is the config" in one_line_error(cli("scan", cfg, "-o", alias, "--force"))

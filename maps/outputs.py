@@ -1,0 +1,190 @@
+"""One policy for every file the product writes other than a scan file's own rows (CSV,
+PNG, PDF; the scan file's new versions follow it through ``scanfile``):
+
+- ``-`` is standard output (for what can be a stream: CSV, PNG, PDF);
+- a FIFO, a pipe, a terminal or another character device (``/dev/stdout``, ``>(gzip)``)
+  is written as a stream: opened, written, never replaced, never read first; a FIFO
+  that nobody reads is refused at once rather than waited on;
+- a socket, a block device or a directory is refused;
+- anything else is a file, reached through its symlinks (the target is written, as the
+  scan files' are), written whole or not at all: a temporary file beside it made with
+  O_EXCL and O_NOFOLLOW (``tempfile.mkstemp``) and a name no other writer shares,
+  fsync'd and renamed over the target, removed on every way out (an error, Ctrl+C,
+  SIGTERM);
+- an output is never one of the command's inputs (the config it runs, the data it reads).
+
+Errors are ``OutputError`` (a ValueError), one line naming the path.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import stat
+import sys
+import tempfile
+from pathlib import Path
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written (one line naming it)."""
+
+
+#: where a system's special files live: written as streams, never replaced by a file
+_SPECIAL_ROOTS = ("/dev/", "/proc/")
+
+
+def kind(path) -> str:
+    """How ``path`` is written: "stdout" (``-``), "stream" (a FIFO, pipe or character
+    device, or a name under /dev or /proc) or "file"; OutputError for what cannot be
+    written at all (a socket, a block device, a directory)."""
+    if str(path) == "-":
+        return "stdout"
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise OutputError(f"{p}: cannot be written ({exc.strerror or exc})") from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputError(f"{p}: is a directory; give the path of the file to write")
+        if stat.S_ISSOCK(st.st_mode) or stat.S_ISBLK(st.st_mode):
+            what = "a socket" if stat.S_ISSOCK(st.st_mode) else "a block device"
+            raise OutputError(f"{p}: is {what}; give a file name, or - for standard output")
+        if stat.S_ISFIFO(st.st_mode) or stat.S_ISCHR(st.st_mode):
+            return "stream"
+    if str(p.absolute()).startswith(_SPECIAL_ROOTS) or os.path.realpath(p).startswith(_SPECIAL_ROOTS):
+        return "stream"   # /dev/stdout onto a redirected file: written there, never replaced
+    return "file"
+
+
+def target(path) -> Path:
+    """The file a write to ``path`` replaces (its symlinks followed), checked: its
+    directory exists and is writable. For a stream or ``-``, ``path`` itself."""
+    k = kind(path)
+    if k != "file":
+        return Path(path)
+    t = Path(os.path.realpath(path))
+    if not t.parent.is_dir():
+        raise OutputError(f"{path}: directory {t.parent} does not exist")
+    if not os.access(t.parent, os.W_OK):
+        raise OutputError(f"{path}: cannot write in {t.parent} (read-only); write it elsewhere")
+    return t
+
+
+def same_file(a, b) -> bool:
+    """Whether ``a`` and ``b`` name one existing file (symlinks and hard links too)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def refuse_inputs(path, inputs: dict) -> None:
+    """OutputError when the output ``path`` is one of ``inputs`` ({what: path or None}):
+    a command never writes over what it reads (``scan cfg.toml -o cfg.toml --force``)."""
+    if str(path) == "-":
+        return
+    for what, p in inputs.items():
+        if p is not None and str(p) != "-" and (same_file(path, p) or
+                                               Path(os.path.realpath(path)) == Path(os.path.realpath(p))):
+            raise OutputError(f"{path}: is {what}, which this command reads; give the output another name")
+
+
+def _open_stream(path):
+    """A FIFO or device opened for writing (O_NONBLOCK first: a FIFO nobody reads is
+    ENXIO at once, not a wait forever; then blocking, as a writer expects)."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:
+            raise OutputError(f"{path}: is a FIFO that no process is reading; start its reader first") from None
+        raise OutputError(f"{path}: cannot be written ({exc.strerror or exc})") from None
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "wb")
+
+
+@contextlib.contextmanager
+def open_output(path, *, mode_of=None):
+    """A binary file object to write ``path``'s new content to; on a clean exit of the
+    block it is in place (a file renamed over the target atomically; a stream flushed);
+    on any other exit a file's temporary is removed and the target is as it was.
+
+    ``mode_of``: keep this existing file's permission bits (default the target's own, or
+    0666 less the umask for a new file)."""
+    k = kind(path)
+    if k == "stdout":
+        out = sys.stdout.buffer if hasattr(sys.stdout, "buffer") else None
+        if out is None:   # a text stream (a test's capture): bytes as latin-1 round-trip
+            yield _TextBytes(sys.stdout)
+        else:
+            yield out
+            out.flush()
+        return
+    if k == "stream":
+        fh = _open_stream(path)
+        try:
+            yield fh
+        finally:
+            try:
+                fh.close()
+            except BrokenPipeError:
+                pass
+        return
+    t = target(path)
+    from .scanfile import current_umask
+    for stale in stale_temps(t.parent, f".{t.name}."):
+        with contextlib.suppress(OSError):
+            stale.unlink()
+    fd, tmp = tempfile.mkstemp(prefix=f".{t.name}.palpation-{os.getpid()}-", suffix=".tmp", dir=t.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            mode = stat.S_IMODE(os.stat(mode_of or t).st_mode)
+        except OSError:
+            mode = 0o666 & ~current_umask()
+        os.chmod(tmp, mode)
+        os.replace(tmp, t)
+        with contextlib.suppress(OSError):
+            dfd = os.open(t.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def stale_temps(directory: Path, prefix: str):
+    """Temporary files ``<prefix>palpation-<pid>-<random>.tmp`` in ``directory`` whose
+    writer (a process of this host) is gone: a kill -9's leftovers, nobody else's."""
+    for tmp in Path(directory).glob(f"{prefix}palpation-*-*.tmp"):
+        pid = tmp.name[len(prefix) + len("palpation-"):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            yield tmp
+        except OSError:   # alive, someone else's
+            pass
+
+
+class _TextBytes:
+    """Bytes written to a text stream that has no buffer (an in-process test's stdout)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, b):
+        self.stream.write(bytes(b).decode("utf-8", "replace"))
+        return len(b)
+
+    def flush(self):
+        self.stream.flush()
