@@ -334,9 +334,17 @@ def _get_str(group, name: str, path) -> str:
 def resolve(path) -> Path:
     """The file a write to ``path`` replaces: the symlink's target, checked to be a
     regular file or not yet there, in a directory that exists."""
+    from . import outputs
     p = Path(path)
     if str(path) == "":
         raise ScanFileError("the output path is empty: give a file name such as scan.h5")
+    try:
+        k = outputs.kind(path)
+    except outputs.OutputError as exc:
+        raise ScanFileError(str(exc)) from None
+    if k != "file":   # - , /dev/stdout, a FIFO: a scan file is written in place as it grows
+        raise ScanFileError(f"{p}: is {'standard output' if k == 'stdout' else 'not a regular file (a device or pipe)'}; "
+                            "a scan file is HDF5, written in place as it grows: give a file name such as scan.h5")
     target = Path(os.path.realpath(p))
     if target.exists() and not target.is_file():
         kind = "a directory" if target.is_dir() else "not a regular file (a device, pipe or socket)"

@@ -191,7 +191,11 @@ def _dispatch(args) -> int:
 
     handler = getattr(commands, f"cmd_{args.command}")
     with signals_as_exceptions() as term:
-        code = handler(args) or 0
+        try:
+            code = handler(args) or 0
+        except Exception:
+            term.check()   # a signal that surfaced as another error (h5py wraps what it meets) is the signal
+            raise
         term.check()
     return code
 

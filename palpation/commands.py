@@ -477,8 +477,8 @@ def cmd_detect(args):
                     f["entry/map"].attrs.pop("detection", None)   # why an earlier attempt gave none: stale now
                 scanfile.rewrite(args.scan, store)
             stored = True
-        except BadInput:
-            why = "a scan is writing it"
+        except BadInput as exc:   # the lock: busy, or its path is not a lock file's
+            why = "a scan is writing it" if "is being written by" in str(exc) else str(exc)
         except (OSError, scanfile.ScanFileError) as exc:
             why = f"it cannot be updated ({getattr(exc, 'strerror', None) or exc})"
     if args.json:

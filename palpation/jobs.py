@@ -15,8 +15,9 @@ from dataclasses import dataclass
 from .errors import BadInput
 
 
-class Terminate(Exception):
-    """SIGTERM, handled like Ctrl+C."""
+class Terminate(BaseException):
+    """SIGTERM, handled like Ctrl+C: a BaseException as KeyboardInterrupt is, so no
+    ``except Exception`` that turns a library's failure into a message takes it."""
 
 
 @dataclass

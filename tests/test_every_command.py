@@ -222,3 +222,187 @@ def test_no_command_writes_over_its_own_input(tmp_path):
     alias = tmp_path / "alias.toml"
     os.link(cfg, alias)            # a hard link is the same file under another name
     assert "is the config" in one_line_error(cli("scan", cfg, "-o", alias, "--force"))
+
+
+# -- item 3: signals in every command -------------------------------------------------------------
+
+def test_a_signal_swallowed_in_a_destructor_still_stops_the_command(capfd):
+    """Python cannot raise from a __del__: the handler's exception is lost there, and
+    Python prints "Exception ignored". The block records the signal, says nothing, and
+    ``check`` raises it where the command can act."""
+    from palpation.jobs import Terminate, signals_as_exceptions
+
+    class Lands:
+        def __init__(self, sig):
+            self.sig = sig
+
+        def __del__(self):
+            os.kill(os.getpid(), self.sig)
+
+    for sig, exc in ((signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminate)):
+        with signals_as_exceptions() as term:
+            Lands(sig)   # collected at once: the signal lands inside its __del__
+            with pytest.raises(exc):
+                term.check()
+        assert "Exception ignored" not in capfd.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_sigterm_anywhere_in_a_command_is_one_line_not_an_internal_error(base, monkeypatch):
+    from palpation import commands
+    from palpation.jobs import Terminate
+
+    def killed(args):
+        raise Terminate()
+    monkeypatch.setattr(commands, "cmd_info", killed)
+    line = one_line_error(cli("info", base), code=1)
+    assert line == "palpation: error: terminated (SIGTERM); nothing half-written is left"
+
+
+def _sigterm_when(cond, args, timeout=60):
+    """Start ``palpation ARGS``, SIGTERM it once ``cond()`` holds (the command is mid-way),
+    and return (returncode, stderr)."""
+    p = popen(*args)
+    t = time.monotonic()
+    while not cond() and p.poll() is None and time.monotonic() - t < timeout:
+        time.sleep(0.005)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    return p.returncode, err
+
+
+def _leftovers(d):
+    return sorted(p.name for p in d.iterdir() if p.name.endswith((".lock", ".tmp")))
+
+
+def test_sigterm_in_map_o_leaves_no_copy_lock_or_temporary(base, tmp_path):
+    src = tmp_path / "src.h5"
+    src.write_bytes(base.read_bytes())
+    new = tmp_path / "new.h5"
+    rc, err = _sigterm_when(lambda: (tmp_path / "new.h5.lock").exists(),
+                            ("map", src, "-o", new, "--spacing-mm", "0.02"))
+    assert rc == 1 and err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
+    assert not new.exists() and _leftovers(tmp_path) == [] and src.read_bytes() == base.read_bytes()
+
+
+@pytest.mark.parametrize("args", [("detect", "{f}"), ("map", "{f}", "--spacing-mm", "0.02"),
+                                  ("report", "{f}", "-o", "{d}/r.pdf"), ("show", "{f}", "-o", "{d}/s.png")])
+def test_sigterm_mid_command_leaves_the_scan_file_as_it_was_or_whole(base, tmp_path, args):
+    f = tmp_path / "s.h5"
+    f.write_bytes(base.read_bytes())
+    argv = [a.format(f=f, d=tmp_path) for a in args]
+    # once the command has imported its libraries and begun (its first temporary or lock,
+    # or a moment after start for those that take none)
+    t0 = time.monotonic()
+    rc, err = _sigterm_when(lambda: _leftovers(tmp_path) or time.monotonic() - t0 > 2.5, argv)
+    assert rc in (0, 1), err
+    if rc == 1:
+        assert err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
+        assert "Traceback" not in err and "internal error" not in err
+    assert _leftovers(tmp_path) == []
+    maps.load(f)   # whole: the old version or the new one
+    for out in ("r.pdf", "s.png"):
+        if (tmp_path / out).exists():
+            assert rc == 0 and (tmp_path / out).read_bytes()[:4] in (b"%PDF", b"\x89PNG")
+
+
+def test_a_sigterm_after_the_map_is_stored_leaves_the_scan_complete(tmp_path, monkeypatch):
+    from palpation.jobs import Terminate
+    real = scanfile.store_results
+
+    def stored_then_killed(*a, **kw):
+        real(*a, **kw)
+        raise Terminate()
+    monkeypatch.setattr(scanfile, "store_results", stored_then_killed)
+    out = tmp_path / "late.h5"
+    line = one_line_error(cli("scan", small_config(tmp_path), "-o", out, "--no-plot"), code=1)
+    assert "terminated (SIGTERM) after the map was stored: the scan is complete" in line
+    assert maps.read_meta(out)["status"] == "complete" and maps.read_meta(out)["has_map"]
+
+
+def _big_records(tmp_path, n=30):
+    """A level record of n x n points (each a ramp of 13 steps): an import of a few seconds."""
+    lines = ["point,x_mm,y_mm,z_mm,nx,ny,nz,fx_n,fy_n,fz_n"]
+    rng = np.random.default_rng(11)
+    for i in range(n * n):
+        x, y = i % n, i // n
+        for d in np.arange(0, 1.21, 0.1):
+            f = 0.3 * max(0.0, d - 0.2) + rng.normal(0, 0.001)
+            lines.append(f"p{i},{x}.0,{y}.0,{5.0 - d:.4f},0,0,1,0,0,{f:.6f}")
+    src = tmp_path / "big.csv"
+    src.write_text("\n".join(lines) + "\n")
+    return src
+
+
+def test_a_kill_9_of_an_import_leaves_no_half_made_file(tmp_path):
+    src = _big_records(tmp_path)
+    out = tmp_path / "big.h5"
+    out.write_bytes(b"the old file, kept until the new one is whole")   # --force replaces it only at the end
+    p = popen("import", "probing", src, "-o", out, "--force", "--no-plot")
+    wait_for(lambda: any(q.name.startswith("big.h5.palpation-") for q in tmp_path.iterdir()) or p.poll() is not None)
+    assert p.poll() is None, "the import ended before its temporary file was seen"
+    p.kill()
+    p.wait()
+    assert out.read_bytes() == b"the old file, kept until the new one is whole"
+    assert "not an HDF5 file" in one_line_error(cli("info", out))
+    r = cli("import", "probing", src, "-o", out, "--force", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert maps.read_meta(out)["status"] == "complete" and _leftovers(tmp_path) == []
+
+
+# -- item 6: a full disk, and lock paths that are not files ----------------------------------------
+
+@pytest.fixture
+def full_disk(tmp_path, base):
+    """A small tmpfs (needs root, as CI here has) holding a scan file, its records and its
+    config, then filled to its last few kilobytes: the real ENOSPC, not a simulated one."""
+    d = tmp_path / "full"
+    d.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1200k", "tmpfs", str(d)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    try:
+        (d / "s.h5").write_bytes(base.read_bytes())
+        (d / "job.toml").write_text(small_config(tmp_path).read_text())
+        assert cli("export", base, "-o", d / "rec.csv").returncode == 0
+        free = os.statvfs(d).f_bavail * os.statvfs(d).f_frsize
+        with open(d / "fill", "wb") as fh:
+            fh.write(b"\0" * max(0, free - 12 * 1024))
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_a_full_disk_is_one_line_in_every_command_and_changes_nothing(full_disk):
+    d = full_disk
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+    for args in (("scan", d / "job.toml", "-o", d / "n.h5", "--no-plot"), ("map", d / "s.h5"),
+                 ("map", d / "s.h5", "-o", d / "m.h5"), ("import", "probing", d / "rec.csv", "-o", d / "i.h5"),
+                 ("report", d / "s.h5", "-o", d / "r.pdf"), ("show", d / "s.h5", "-o", d / "p.png"),
+                 ("export", d / "s.h5", "--csv", d / "e.csv")):
+        r = cli(*args)
+        line = one_line_error(r, code=r.returncode)
+        assert r.returncode in (1, 2) and "internal error" not in line, (args, line)
+        assert ("free" in line and ("space" in line or "MB" in line)), (args, line)
+        assert {p.name: p.read_bytes() for p in d.iterdir()} == before, args   # no lock, temporary or half file
+    r = cli("detect", d / "s.h5")   # prints the detections; storing them is best effort
+    assert r.returncode == 0 and "not stored: it cannot be updated" in r.stdout
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == before
+
+
+def test_a_lock_path_that_is_a_fifo_or_a_symlink_is_refused_and_left_alone(base, tmp_path):
+    f = tmp_path / "s.h5"
+    f.write_bytes(base.read_bytes())
+    lock = tmp_path / "s.h5.lock"
+    os.mkfifo(lock)
+    line = one_line_error(cli("map", f, timeout=30))
+    assert f"{lock}: is not a regular file (a FIFO, socket or device)" in line
+    assert stat.S_ISFIFO(os.lstat(lock).st_mode)
+    lock.unlink()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    lock.symlink_to(victim)
+    assert f"{lock}: is a symlink; palpation's lock file is never followed" in one_line_error(cli("map", f))
+    r = cli("detect", f)   # the detections printed, not stored, and why
+    assert r.returncode == 0 and f"not stored: {lock}: is a symlink" in r.stdout
+    assert victim.read_text() == "keep me\n" and lock.is_symlink()
