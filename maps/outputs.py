@@ -2,9 +2,11 @@
 PNG, PDF; the scan file's new versions follow it through ``scanfile``):
 
 - ``-`` is standard output (for what can be a stream: CSV, PNG, PDF);
-- a FIFO, a pipe, a terminal or another character device (``/dev/stdout``, ``>(gzip)``)
-  is written as a stream: opened, written, never replaced, never read first; a FIFO
-  that nobody reads is refused at once rather than waited on;
+- a FIFO, a terminal or another character device, and the names of the process's own
+  descriptors (``/dev/stdout``, ``>(gzip)``'s /dev/fd/63) are written as streams: opened
+  (a descriptor: duplicated, keeping the shell's offset and append mode), written, never
+  replaced, never read first; a FIFO that nobody reads is refused at once rather than
+  waited on;
 - a socket, a block device or a directory is refused;
 - anything else is a file, reached through its symlinks (the target is written, as the
   scan files' are), written whole or not at all: a temporary file beside it made with
@@ -20,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import stat
 import sys
 import tempfile
@@ -30,8 +33,19 @@ class OutputError(ValueError):
     """An output path that cannot be written (one line naming it)."""
 
 
-#: where a system's special files live: written as streams, never replaced by a file
-_SPECIAL_ROOTS = ("/dev/", "/proc/")
+#: names of this process's own descriptors: written through the descriptor itself (its
+#: offset and append mode, as the shell opened it), never replaced by a file
+_DESCRIPTOR = re.compile(r"^/(?:dev/fd|proc/self/fd)/(\d+)$")
+_STD = {"/dev/stdin": 0, "/dev/stdout": 1, "/dev/stderr": 2}
+
+
+def _descriptor(path) -> int | None:
+    """The descriptor ``path`` names (/dev/stdout, /dev/fd/N, /proc/self/fd/N), or None."""
+    text = str(path)
+    if text in _STD:
+        return _STD[text]
+    m = _DESCRIPTOR.match(text)
+    return int(m.group(1)) if m else None
 
 
 def kind(path) -> str:
@@ -40,6 +54,8 @@ def kind(path) -> str:
     written at all (a socket, a block device, a directory)."""
     if str(path) == "-":
         return "stdout"
+    if _descriptor(path) is not None:
+        return "stream"
     p = Path(path)
     try:
         st = os.stat(p)
@@ -55,8 +71,6 @@ def kind(path) -> str:
             raise OutputError(f"{p}: is {what}; give a file name, or - for standard output")
         if stat.S_ISFIFO(st.st_mode) or stat.S_ISCHR(st.st_mode):
             return "stream"
-    if str(p.absolute()).startswith(_SPECIAL_ROOTS) or os.path.realpath(p).startswith(_SPECIAL_ROOTS):
-        return "stream"   # /dev/stdout onto a redirected file: written there, never replaced
     return "file"
 
 
@@ -95,7 +109,14 @@ def refuse_inputs(path, inputs: dict) -> None:
 
 def _open_stream(path):
     """A FIFO or device opened for writing (O_NONBLOCK first: a FIFO nobody reads is
-    ENXIO at once, not a wait forever; then blocking, as a writer expects)."""
+    ENXIO at once, not a wait forever; then blocking, as a writer expects); a name of
+    one of this process's descriptors, that descriptor (duplicated)."""
+    fd = _descriptor(path)
+    if fd is not None:
+        try:
+            return os.fdopen(os.dup(fd), "wb")
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot be written ({exc.strerror or exc})") from None
     try:
         fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK | os.O_NOCTTY)
     except OSError as exc:

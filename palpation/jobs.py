@@ -77,10 +77,6 @@ def signals_as_exceptions():
             signal.signal(signal.SIGINT, old_int)
 
 
-#: the name the scan and import paths use
-sigterm_as_exception = signals_as_exceptions
-
-
 @contextlib.contextmanager
 def writing(path, command: str):
     """Hold the file's WriterLock for the block; a busy file is BadInput naming its writer."""

@@ -33,7 +33,7 @@ from .factory import (check_sensible, contact_prior, open_devices, pricing_devic
                        uses_sim)
 from .adaptive import AdaptivePlan, auto_coarse_step
 from .jobs import (Progress, Received, RecordingRun, Terminate, hms, rig_clock, shell_arg,
-                   sigterm_as_exception, writing)
+                   signals_as_exceptions, writing)
 from .plan import GridPlan, Levels, Plan, check_limits
 from .sliding import SlidingPlan
 from .slidejob import slip_conditioning_of
@@ -832,7 +832,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     target = check_output(out, picture, {"the config": cfg.source})
     stage, loadcells, rig = open_devices(cfg)
     plan, levels = validate_job(cfg, stage.limits)
-    with sigterm_as_exception() as term, writing(out, "palpation scan" + (" --resume" if resume else "")):
+    with signals_as_exceptions() as term, writing(out, "palpation scan" + (" --resume" if resume else "")):
         if resume:
             meta, samples = _check_resumable(cfg, out, plan)
             if meta["status"] == "complete" and (samples.done.all() or isinstance(plan, AdaptivePlan)):

@@ -1,7 +1,6 @@
 """Every command as safe as scan: what a file holds is checked on every read path,
 outputs follow one policy, signals stop every command cleanly, and a full disk or an odd
 lock path is one line."""
-import contextlib
 import os
 import signal
 import stat
@@ -137,6 +136,19 @@ def test_dev_stdout_and_devices_are_written_as_streams_never_replaced(base, tmp_
                            stdout=fh, stderr=subprocess.PIPE, timeout=120)
     assert r.returncode == 0, r.stderr
     assert os.path.islink("/dev/stdout") and f.read_bytes() == ref.read_bytes()
+    f.write_bytes(b"kept\n")
+    with open(f, "ab") as fh:   # ... >> f.csv: the shell's append mode is the descriptor's, kept
+        r = subprocess.run([sys.executable, "-m", "palpation", "export", str(base), "--csv", "/dev/stdout"],
+                           stdout=fh, stderr=subprocess.PIPE, timeout=120)
+    assert r.returncode == 0 and f.read_bytes() == b"kept\n" + ref.read_bytes()
+    if os.path.isdir("/dev/shm"):   # a real directory under /dev: its files are files
+        shm = f"/dev/shm/palpation-test-{os.getpid()}.csv"
+        try:
+            assert cli("export", base, "--csv", shm).returncode == 0
+            assert stat.S_ISREG(os.lstat(shm).st_mode) and open(shm, "rb").read() == ref.read_bytes()
+        finally:
+            if os.path.exists(shm):
+                os.unlink(shm)
     assert cli("export", base, "--csv", "/dev/null").returncode == 0
     assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
     assert "is a directory" in one_line_error(cli("export", base, "--csv", tmp_path))
