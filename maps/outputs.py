@@ -29,6 +29,20 @@ import tempfile
 from pathlib import Path
 
 
+def current_umask() -> int:
+    """This process's umask, read without changing it (/proc; else set and restored)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    m = os.umask(0o022)   # no /proc: read it by setting it (and put it back at once)
+    os.umask(m)
+    return m
+
+
 class OutputError(ValueError):
     """An output path that cannot be written (one line naming it)."""
 
@@ -155,7 +169,6 @@ def open_output(path, *, mode_of=None):
                 pass
         return
     t = target(path)
-    from .scanfile import current_umask
     for stale in stale_temps(t.parent, f".{t.name}."):
         with contextlib.suppress(OSError):
             stale.unlink()

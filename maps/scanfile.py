@@ -69,6 +69,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import outputs
+from .outputs import current_umask
+
 # Row flags
 MEASURED = 1          # the row holds a finished point
 BASELINE_REUSED = 2   # tau_free is the run's single baseline, not this point's own
@@ -334,7 +337,6 @@ def _get_str(group, name: str, path) -> str:
 def resolve(path) -> Path:
     """The file a write to ``path`` replaces: the symlink's target, checked to be a
     regular file or not yet there, in a directory that exists."""
-    from . import outputs
     p = Path(path)
     if str(path) == "":
         raise ScanFileError("the output path is empty: give a file name such as scan.h5")
@@ -352,20 +354,6 @@ def resolve(path) -> Path:
     if not target.parent.is_dir():
         raise ScanFileError(f"{p}: directory {target.parent} does not exist")
     return target
-
-
-def current_umask() -> int:
-    """This process's umask, read without changing it (/proc; else set and restored)."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except OSError:
-        pass
-    m = os.umask(0o022)   # no /proc: read it by setting it (and put it back at once)
-    os.umask(m)
-    return m
 
 
 def check_space(path, need_bytes: int, *, file_bytes: int | None = None) -> None:
@@ -415,8 +403,7 @@ def _tmp_prefix(target: Path) -> str:
 def _stale_tmps(target: Path):
     """Temporary files of ``target`` left by writers of this host that are gone (named
     ``<file>.palpation-<pid>-<random>.tmp``: nobody else's file matches)."""
-    from .outputs import stale_temps
-    return stale_temps(target.parent, f"{target.name}.")
+    return outputs.stale_temps(target.parent, f"{target.name}.")
 
 
 def _atomic_replace(path, build, need_bytes: int) -> None:

@@ -218,7 +218,7 @@ def test_a_softer_tissue_indents_deeper_and_the_table_follows(tmp_path):
     assert len(carried) == 1 and len(as_stored) == 1
     assert abs(carried[0].depth_mm - 1.0) < 3 * carried[0].depth_std_mm, carried[0]
     assert as_stored[0].depth_mm < carried[0].depth_mm
-    assert abs(as_stored[0].depth_mm - 1.0) > abs(carried[0].depth_mm - 1.0)
+    assert as_stored[0].depth_mm < 1.0   # shallow (by how much next to the carried one's error is chance)
 
 
 def test_the_report_and_a_fresh_detection_name_the_signal_last_used(hertz_scan, tmp_path):

@@ -387,7 +387,8 @@ def test_sigterm_during_an_import_leaves_nothing(rig_records, tmp_path):
     out = tmp_path / "t.h5"
     p = popen("import", "probing", d / "rig.csv", "-o", out)
     t0 = time.monotonic()
-    while not out.exists() and time.monotonic() - t0 < 60:   # the file exists: the map is being built
+    # the import's temporary file exists (the scan file is made there, whole, then renamed)
+    while not any(x.name.startswith("t.h5.palpation-") for x in tmp_path.iterdir()) and time.monotonic() - t0 < 60:
         time.sleep(0.01)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=60)
