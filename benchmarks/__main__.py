@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ["estimator", "scan", "surface", "maps", "scattered", "detection", "calibration", "integrity", "importing", "adaptive", "sliding", "mechanics", "modulus",
+ALL = ["estimator", "scan", "surface", "maps", "scattered", "detection", "calibration", "integrity", "importing", "adaptive", "sliding", "mechanics", "modulus", "memory",
        "firmware"]
 
 

@@ -111,9 +111,32 @@ def grid_axis(lo: float, hi: float, spacing: float) -> np.ndarray:
     return lo + spacing * np.arange(int(np.floor((hi - lo) / spacing + 1e-9)) + 1)
 
 
-def map_shape(x, y, spacing_mm: float, step_mm: float | None = None) -> tuple[int, int]:
-    """(ny, nx) of the map ``build_map`` makes of samples at x, y (mm); ValueError, with the
-    figures and what to change, when it or its sample lattice is too large to build."""
+#: peak bytes of memory a raster map's build takes per map pixel (the spline's evaluation,
+#: the map, its mask and the surface map, the detector's filtered copies), and per further
+#: layer beside them (the modulus and its standard deviation; a hold's three relaxation
+#: maps): measured by ``python -m benchmarks memory`` (39 and 9 bytes there), with margin
+MAP_BYTES_PER_PIXEL = 48
+LAYER_BYTES_PER_PIXEL = 12
+
+
+def map_memory(pixels: int, layers: int = 0) -> int:
+    """Bytes a raster map of ``pixels`` with ``layers`` further layers takes to build, at
+    its peak (``MAP_BYTES_PER_PIXEL``, ``LAYER_BYTES_PER_PIXEL``)."""
+    return int(pixels) * (MAP_BYTES_PER_PIXEL + int(layers) * LAYER_BYTES_PER_PIXEL)
+
+
+def sample_layers(modulus=None, relax_time=None) -> int:
+    """The layers a map of these samples carries beside the stiffness: 2 where any has a
+    modulus (the map and its standard deviation), 3 more where any hold relaxed."""
+    has = lambda v: v is not None and bool(np.isfinite(np.asarray(v, float)).any())   # noqa: E731
+    return 2 * has(modulus) + 3 * has(relax_time)
+
+
+def map_shape(x, y, spacing_mm: float, step_mm: float | None = None, layers: int = 0) -> tuple[int, int]:
+    """(ny, nx) of the map ``build_map`` makes of samples at x, y (mm), with ``layers``
+    further layers (``sample_layers``); ValueError, with the figures and what to change,
+    when it or its sample lattice is too large to build, or its build (``map_memory``)
+    would take more than half the memory this machine has free."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     if not (np.isfinite(spacing_mm) and spacing_mm > 0):
@@ -127,7 +150,7 @@ def map_shape(x, y, spacing_mm: float, step_mm: float | None = None) -> tuple[in
         raise ValueError(f"a map of {span_x:g} x {span_y:g} mm at spacing {spacing_mm:g} mm is {nx:,} x {ny:,} = {pixels:,} "
                          f"pixels, over the limit of {MAX_MAP_PIXELS:,}: use a larger [map] spacing_mm "
                          f"(or palpation map --spacing-mm), e.g. {float(f'{fits:.2g}'):g}")
-    need = 4 * 8 * pixels        # the map, its mask and the spline's evaluation
+    need = map_memory(pixels, layers)
     avail = available_memory()
     if need > 0.5 * avail:
         raise ValueError(f"a map of {nx} x {ny} pixels needs about {need / 2**30:.1f} GiB, more than half the "

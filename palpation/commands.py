@@ -295,11 +295,12 @@ def _status_after_writer(path, meta) -> str:
 
 
 def _check_map_size(samples, cfg, path):
-    from maps.stiffness import map_shape
+    from maps.stiffness import map_shape, sample_layers
     u = samples.usable
     if u.sum() >= 4:
         try:
-            map_shape(samples.x[u], samples.y[u], min(cfg.map.spacing_mm, cfg.scan.step_mm), cfg.scan.step_mm)
+            map_shape(samples.x[u], samples.y[u], min(cfg.map.spacing_mm, cfg.scan.step_mm), cfg.scan.step_mm,
+                      layers=sample_layers(samples.modulus[u], samples.relax_time[u]))
         except ValueError as exc:
             raise BadInput(f"{path}: {exc}") from None
 

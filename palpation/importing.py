@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +53,7 @@ def _check_output(src: Path, out: Path, force: bool, picture: Path | None, confi
         raise BadInput(f"{src}: is a directory, not a probing CSV")
     if scanfile.is_hdf5(src):
         raise BadInput(f"{src}: is an HDF5 file (a scan file?), not a probing CSV")
-    target = check_output(out, picture, {"the records": src, "the config": config})
-    if src.exists() and target == Path(os.path.realpath(src)):
-        raise BadInput(f"{out}: is the probing CSV itself; give the scan file another name (-o OUT.h5)")
+    check_output(out, picture, {"the records CSV": src, "the config": config})
     if out.exists() and not force:
         raise BadInput(f"{out}: already exists; use --force to overwrite it")
 

@@ -93,7 +93,8 @@ def validate_job(cfg, stage_limits):
     try:
         plan, levels = make_plan(cfg)
         s = cfg.scan
-        maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm), min(cfg.map.spacing_mm, s.step_mm), s.step_mm)
+        maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm), min(cfg.map.spacing_mm, s.step_mm), s.step_mm,
+                                 layers=planned_layers(cfg))
     except ValueError as exc:
         raise BadInput(f"{cfg.source}: {exc}") from None
     st, lc = cfg.stage.driver, cfg.loadcells.driver
@@ -435,9 +436,11 @@ def _check_room(cfg, out: Path, plan: GridPlan, depth_steps: int, resume: bool):
     rows = scanfile.estimated_size(len(plan), depth_steps, len(cfg.text.encode()), sliding=sliding,
                                    stream_rows=plan.readings if sliding else 0)
     s = cfg.scan
+    layers = planned_layers(cfg)
     ny, nx = maps.stiffness.map_shape(np.array(s.x_mm), np.array(s.y_mm),
-                                      min(cfg.map.spacing_mm, s.step_mm), s.step_mm)
-    copy = rows + 2 * 8 * (nx * ny + nx + ny) + 2 * 64 * 1024 + 256 * 1024   # as store_results asks
+                                      min(cfg.map.spacing_mm, s.step_mm), s.step_mm, layers=layers)
+    # as store_results asks: the stiffness map and its mask, each further layer, the axes
+    copy = rows + (2 + layers) * 8 * (nx * ny) + 2 * 8 * (nx + ny) + 2 * 64 * 1024 + 256 * 1024
     new = (0 if resume else rows) + copy
     try:
         scanfile.check_space(scanfile.resolve(out), new, file_bytes=copy)
@@ -792,6 +795,13 @@ class _Scan(RecordingRun):
                 self.reason = f"{res.note} at point {step.index} (x = {step.x:g}, y = {step.y:g} mm); retracted"
                 self.limited = not res.fatal
                 return
+
+
+def planned_layers(cfg) -> int:
+    """The layers a raster scan's map may carry beside the stiffness (``maps.stiffness.
+    sample_layers``): the modulus and its standard deviation (a ramp may fit Hertz on any
+    sample), and a hold's three relaxation maps."""
+    return 2 + (3 if cfg.probe.hold_s > 0 else 0)
 
 
 def check_output(out: Path, picture: Path | None, inputs: dict | None = None) -> Path:

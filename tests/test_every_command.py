@@ -418,3 +418,19 @@ def test_a_lock_path_that_is_a_fifo_or_a_symlink_is_refused_and_left_alone(base,
     r = cli("detect", f)   # the detections printed, not stored, and why
     assert r.returncode == 0 and f"not stored: {lock}: is a symlink" in r.stdout
     assert victim.read_text() == "keep me\n" and lock.is_symlink()
+
+
+# -- item 5: the map memory guard counts every layer ---------------------------------------------
+
+def test_the_map_memory_guard_counts_the_layers_a_map_carries(monkeypatch):
+    from maps import stiffness
+    x, y = np.meshgrid(np.arange(10.0), np.arange(10.0))
+    pixels = 901 * 901   # at 0.01 mm
+    # half the free memory (what a build may take) lies between the two builds' needs
+    free = stiffness.map_memory(pixels, 0) + stiffness.map_memory(pixels, 5)
+    monkeypatch.setattr(stiffness, "available_memory", lambda: free)
+    assert stiffness.map_shape(x.ravel(), y.ravel(), 0.01, 1.0, layers=0) == (901, 901)
+    with pytest.raises(ValueError, match="needs about .* GiB, more than half"):
+        stiffness.map_shape(x.ravel(), y.ravel(), 0.01, 1.0, layers=5)
+    assert stiffness.sample_layers([np.nan, 1.0], [np.nan, np.nan]) == 2
+    assert stiffness.sample_layers([np.nan], [2.0]) == 3 and stiffness.sample_layers(None, None) == 0

@@ -148,7 +148,7 @@ def test_bad_records_are_one_line_naming_the_line_and_column(tmp_path, edit, nee
 
 def test_import_refuses_what_it_must_not_write_over(tmp_path):
     src = _ramp_csv(tmp_path)
-    assert "is the probing CSV itself" in one_line_error(cli("import", "probing", src, "-o", src))
+    assert "is the records CSV, which this command reads" in one_line_error(cli("import", "probing", src, "-o", src))
     out = tmp_path / "o.h5"
     out.write_text("keep me")
     assert "already exists; use --force" in one_line_error(cli("import", "probing", src, "-o", out))
