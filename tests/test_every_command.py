@@ -434,3 +434,90 @@ def test_the_map_memory_guard_counts_the_layers_a_map_carries(monkeypatch):
         stiffness.map_shape(x.ravel(), y.ravel(), 0.01, 1.0, layers=5)
     assert stiffness.sample_layers([np.nan, 1.0], [np.nan, np.nan]) == 2
     assert stiffness.sample_layers([np.nan], [2.0]) == 3 and stiffness.sample_layers(None, None) == 0
+
+
+# -- the policy as a property: any output path, any writing command -------------------------------
+
+def _snapshot(d):
+    """Every entry under ``d`` (not following symlinks): kind, and a regular file's bytes."""
+    out = {}
+    for p in sorted(d.rglob("*")):
+        st = os.lstat(p)
+        out[str(p.relative_to(d))] = (stat.S_IFMT(st.st_mode), p.read_bytes() if stat.S_ISREG(st.st_mode) else
+                                      os.readlink(p) if stat.S_ISLNK(st.st_mode) else None)
+    return out
+
+
+_PLACES = ("new", "file", "dir", "fifo", "link_to_file", "dangling_link", "link_loop", "missing_dir", "hdf5", "readonly_dir")
+
+
+def _place(d, kind, name):
+    """An output path of ``kind`` in ``d``; returns it and whether a successful write may
+    change it (and what)."""
+    p = d / name
+    if kind == "file":
+        p.write_bytes(b"someone's file\n")
+    elif kind == "dir":
+        p.mkdir()
+    elif kind == "fifo":
+        os.mkfifo(p)
+    elif kind == "link_to_file":
+        (d / "target.bin").write_bytes(b"the link's target\n")
+        p.symlink_to(d / "target.bin")
+    elif kind == "dangling_link":
+        p.symlink_to(d / "nowhere.bin")
+    elif kind == "link_loop":
+        p.symlink_to(p)
+    elif kind == "missing_dir":
+        p = d / "no" / "such" / name
+    elif kind == "hdf5":
+        with h5py.File(p, "w") as f:
+            f["x"] = 1
+    elif kind == "readonly_dir":
+        (d / "ro").mkdir()
+        p = d / "ro" / name
+        os.chmod(d / "ro", 0o555)
+    return p
+
+
+def test_any_output_path_is_written_as_the_policy_says_or_refused_in_one_line(base, tmp_path_factory):
+    from hypothesis import HealthCheck, given, settings, strategies as st
+
+    commands = {"export-csv": (("export", "{scan}", "--csv", "{out}"), ".csv"),
+                "export-o": (("export", "{scan}", "-o", "{out}"), ".csv"),
+                "show": (("show", "{scan}", "--kind", "path", "-o", "{out}"), ".png"),
+                "map-o": (("map", "{scan}", "-o", "{out}"), ".h5")}
+
+    @settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+    @given(st.sampled_from(sorted(commands)), st.sampled_from(_PLACES), st.booleans(), st.sampled_from(["", ".x"]))
+    def check(command, place, force, odd_suffix):
+        d = tmp_path_factory.mktemp("out")
+        scan = d / "s.h5"
+        scan.write_bytes(base.read_bytes())
+        args, suffix = commands[command]
+        out = _place(d, place, "o" + suffix + odd_suffix)
+        before = _snapshot(d)
+        argv = [a.format(scan=scan, out=out) for a in args] + (["--force"] if force and command != "show" else [])
+        try:
+            r = cli(*argv, timeout=60)
+        finally:
+            if (d / "ro").exists():
+                os.chmod(d / "ro", 0o755)
+        after = _snapshot(d)
+        assert "internal error" not in r.stderr and "Traceback" not in r.stderr, (argv, r.stderr)
+        if r.returncode != 0:
+            assert r.returncode in (1, 2) and len(r.stderr.strip().splitlines()) == 1, (argv, r.stderr)
+            assert after == before, (argv, r.stderr)   # a refusal changes nothing
+            return
+        # written: only the output (its link's target for a symlink; a map -o's picture
+        # beside it), never the scan file, a directory, a FIFO, an HDF5 file or a link
+        changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
+        name = str(out.relative_to(d))
+        allowed = {name, name.rsplit(".", 1)[0] + ".png", "target.bin", "nowhere.bin"}
+        assert changed <= allowed, (argv, changed)
+        assert place not in ("dir", "fifo", "hdf5", "link_loop", "missing_dir", "readonly_dir"), (argv, place)
+        assert place != "file" or force, argv
+        assert after["s.h5"] == before["s.h5"]
+        if place.endswith("link") or place == "link_to_file":
+            assert stat.S_ISLNK(os.lstat(out).st_mode)   # the link stays; its target was written
+    check()
