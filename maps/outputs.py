@@ -62,6 +62,24 @@ def _descriptor(path) -> int | None:
     return int(m.group(1)) if m else None
 
 
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT and SIGTERM held back (blocked) while the block runs, in the main thread:
+    a step that must happen whole (a lock taken and recorded, released and its file
+    removed) is never cut in two; a signal that came meanwhile is delivered at the end."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def kind(path) -> str:
     """How ``path`` is written: "stdout" (``-``), "stream" (a FIFO, pipe or character
     device, or a name under /dev or /proc) or "file"; OutputError for what cannot be

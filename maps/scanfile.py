@@ -426,10 +426,11 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
             os.chmod(tmp, 0o666 & ~current_umask())
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        held = _HELD.get(target)
-        if held is not None:   # the new inode is locked before it takes the name
-            held.relock(tmp)
-        os.replace(tmp, target)
+        with outputs.signals_deferred():   # the lock moves with the name, never one without the other
+            held = _HELD.get(target)
+            if held is not None:   # the new inode is locked before it takes the name
+                held.relock(tmp)
+            os.replace(tmp, target)
         _fsync_dir(target)
     except BaseException:
         if os.path.exists(tmp):
@@ -458,10 +459,11 @@ def publish(tmp, path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-    held = _HELD.get(target)
-    if held is not None:
-        held.relock(tmp)
-    os.replace(tmp, target)
+    with outputs.signals_deferred():
+        held = _HELD.get(target)
+        if held is not None:
+            held.relock(tmp)
+        os.replace(tmp, target)
     _fsync_dir(target)
 
 
@@ -522,6 +524,10 @@ class WriterLock:
         self._data_fd = None
 
     def __enter__(self):
+        with outputs.signals_deferred():   # taken whole or not at all: no lock file a signal strands
+            return self._enter()
+
+    def _enter(self):
         if self.target in _HELD:
             raise FileBusy(f"{self.target}: is already being written by this process")
         for _ in range(10):
@@ -620,9 +626,10 @@ class WriterLock:
                 setattr(self, attr, None)
 
     def __exit__(self, *exc):
-        if _HELD.get(self.target) is self:
-            del _HELD[self.target]
-        self._release()
+        with outputs.signals_deferred():
+            if _HELD.get(self.target) is self:
+                del _HELD[self.target]
+            self._release()
         return False
 
 

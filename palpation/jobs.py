@@ -83,9 +83,15 @@ def writing(path, command: str):
     from maps import scanfile   # here: a command that writes nothing starts without h5py
     try:
         lock = scanfile.WriterLock(path, command)
+    except scanfile.ScanFileError as exc:
+        raise BadInput(str(exc)) from None
+    try:
         lock.__enter__()
     except scanfile.ScanFileError as exc:
         raise BadInput(str(exc)) from None
+    except BaseException:   # a signal delivered as the lock was taken: released, its file removed
+        lock.__exit__(None, None, None)
+        raise
     try:
         yield lock
     finally:

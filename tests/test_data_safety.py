@@ -562,8 +562,8 @@ def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path):
     assert not (tmp_path / "q.h5").exists() and victim.read_bytes() == base.read_bytes()
     (tmp_path / "d").mkdir()
     os.mkfifo(tmp_path / "ff.png")
-    for out, needle in (("d", "a picture needs one of the extensions .png, .pdf, .svg"),
-                        ("v.h5", "(not .h5)"), ("ff.png", "ff.png: is not a regular file"),
+    for out, needle in (("d", "d: is a directory; give the path of the file to write"),
+                        ("v.h5", "(not .h5)"), ("ff.png", "ff.png: is a FIFO that no process is reading"),
                         ("base.h5.png", None)):
         r = cli("show", base, "-o", tmp_path / out)
         if needle is None:

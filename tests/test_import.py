@@ -422,7 +422,7 @@ def test_what_is_wrong_is_named_for_what_it_is(tmp_path):
     still = [lines[0]] + [",".join(r.split(",")[:3] + ["5.0"] + r.split(",")[4:]) for r in lines[1:]]
     (tmp_path / "s.csv").write_text("\n".join(still) + "\n")
     assert "every depth is 0" in one_line_error(cli("import", "probing", tmp_path / "s.csv", "-o", tmp_path / "s.h5"))
-    assert "is a directory; give the path of the CSV" in one_line_error(cli("export", tmp_path / "q.csv", "-o", tmp_path))
+    assert "is a directory; give the path of the file to write" in one_line_error(cli("export", tmp_path / "q.csv", "-o", tmp_path))
 
 
 def _field_points(rng, n):
