@@ -25,10 +25,11 @@ def as_unit_vector(value, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a 3-vector, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
-    norm = float(np.linalg.norm(arr))
-    if norm == 0.0:
+    big = float(np.max(np.abs(arr)))
+    if big == 0.0:
         raise ValueError(f"{name} is the zero vector; give a direction such as [1, 0, 0]")
-    return arr / norm
+    arr = arr / big   # scaled first: the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
+    return arr / np.linalg.norm(arr)
 
 
 def positive(value, name: str) -> float:

@@ -500,6 +500,11 @@ def cmd_detect(args):
     return 0
 
 
+#: the narrowest photo an overlay draws, mm (a narrower span is a typing error, and
+#: matplotlib refuses the aspect of a vanishing one)
+MIN_PHOTO_MM = 0.001
+
+
 @_scan_errors
 def cmd_show(args):
     from pathlib import Path
@@ -512,10 +517,15 @@ def cmd_show(args):
         if args.photo is None or args.photo_extent_mm is None:
             raise BadInput("--kind overlay needs --photo IMAGE and --photo-extent-mm X0,X1,Y0,Y1 (the stage X, Y "
                            "in mm of the photo's left, right, bottom and top edges)")
+        from .config import MAX_MM
         x0, x1, y0, y1 = args.photo_extent_mm
-        if not (x1 > x0 and y1 > y0):
-            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0, got "
-                           f"{','.join(f'{v:g}' for v in args.photo_extent_mm)}")
+        got = ','.join(f'{v:g}' for v in args.photo_extent_mm)
+        if not all(abs(v) <= MAX_MM for v in args.photo_extent_mm):
+            # a finite but absurd edge overflows the photo's span (1e308 - -1e308 = inf)
+            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 within +/-{MAX_MM:g} mm, got {got}")
+        if not (x1 - x0 >= MIN_PHOTO_MM and y1 - y0 >= MIN_PHOTO_MM):
+            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0 (a photo at least "
+                           f"{MIN_PHOTO_MM:g} mm wide and high), got {got}")
         try:
             args.photo_image = plots.read_photo(args.photo)
         except ValueError as exc:

@@ -48,15 +48,24 @@ Limits = tuple[Vec2, Vec2, Vec2]
 _KINDS = {"float": "float", "int": "int", "str": "str", "Vec2": "vec2", "Vec3": "vec3", "Limits": "limits"}
 
 
-def _pos(v):
-    return None if v > 0 else "must be > 0"
+# Every number a config holds has a range: a finite but absurd value (1e300 mm, 1e11
+# spikes) is refused at load, naming the key, the value and the range, instead of
+# overflowing or allocating far into the run. The ranges are generous (ten times any
+# bench rig) but finite; lengths in mm, forces in N, times in s, angles in degrees.
 
-
-def _nonneg(v):
-    return None if v >= 0 else "must be >= 0"
+#: the largest length or coordinate a config takes, mm (10 m: any stage, any sample)
+MAX_MM = 10_000.0
+#: the largest force a config takes, N
+MAX_N = 1_000.0
+#: the most small stiff spots of a simulated phantom: each is evaluated at every probe
+#: position (points x spikes floats), so their count bounds the simulation's memory and time
+MAX_SPIKES = 10_000
+#: the largest integer a count or seed takes (int64, as the scan file stores integers)
+MAX_INT = 2 ** 63 - 1
 
 
 def _within(lo, hi, open_low=False):
+    """``lo <= v <= hi`` (``lo < v`` with ``open_low``), its message naming the range."""
     def check(v):
         if (v > lo if open_low else v >= lo) and v <= hi:
             return None
@@ -64,27 +73,70 @@ def _within(lo, hi, open_low=False):
     return check
 
 
+def _pos(hi):
+    """A positive number up to ``hi`` (in the key's unit)."""
+    return _within(0.0, hi, open_low=True)
+
+
+def _nonneg(hi):
+    """A number from 0 to ``hi`` (in the key's unit)."""
+    return _within(0.0, hi)
+
+
+def _signed(hi):
+    """A number from -``hi`` to ``hi`` (in the key's unit)."""
+    return _within(-hi, hi)
+
+
+def _ints(lo, hi):
+    """An integer from ``lo`` to ``hi``."""
+    return lambda v: None if lo <= v <= hi else f"must be an integer from {lo:,} to {hi:,}"
+
+
 def _upto(hi):
     return lambda v: None if 1 <= v <= hi else f"must be 1 to {hi:,}"
 
 
 def _range(v):
+    if not all(abs(x) <= MAX_MM for x in v):
+        return f"must be [low, high] within +/-{MAX_MM:g} mm"
     return None if v[0] < v[1] else "must be [low, high] with low < high (one row or column: a span " \
                                     "shorter than step_mm, such as [10.0, 10.5])"
 
 
 def _nonzero3(v):
+    # any length but zero is a direction, 1e-320 and 1e308 too (``unit3`` scales by the
+    # largest component before it normalises)
     return None if any(abs(x) > 0 for x in v) else "is the zero vector; give a direction such as [1, 0, 0]"
 
 
-def _positive3(v):
-    return None if all(x > 0 for x in v) else "must be three positive numbers"
+def _positive3(lo, hi):
+    """Three positive numbers, each from ``lo`` to ``hi``."""
+    return lambda v: None if all(lo <= x <= hi for x in v) else f"must be three numbers, each >= {lo:g} and <= {hi:g}"
+
+
+def _center(v):
+    return None if all(abs(x) <= MAX_MM for x in v) else f"must be two numbers within +/-{MAX_MM:g} mm"
 
 
 def _limits(v):
     if len(v) != 3 or any(len(r) != 2 or not r[0] < r[1] for r in v):
         return "must be [[x0, x1], [y0, y1], [z0, z1]] with x0 < x1, y0 < y1, z0 < z1"
+    if not all(abs(x) <= MAX_MM for r in v for x in r):
+        return f"must be [[x0, x1], [y0, y1], [z0, z1]] within +/-{MAX_MM:g} mm"
     return None
+
+
+def unit3(v) -> tuple[float, float, float]:
+    """The unit vector along the finite, non-zero 3-vector ``v``, scaled by its largest
+    |component| first (1e-320 does not underflow to zero, nor 1e308 overflow to inf);
+    ValueError for a zero or non-finite vector."""
+    big = max(abs(float(x)) for x in v)
+    if not (math.isfinite(big) and big > 0):
+        raise ValueError(f"{list(v)} is not a direction (zero or not finite)")
+    u = [float(x) / big for x in v]
+    n = math.hypot(*u)
+    return (u[0] / n, u[1] / n, u[2] / n)
 
 
 def _freeze(v):
@@ -101,13 +153,13 @@ def key(default, doc: str, check: Callable[[Any], str | None] | None = None, cho
 class RobotSection:
     """[robot]: the continuum robot (Table II, eq 32); ``params()`` is its model."""
 
-    length_mm: float = key(_ROBOT.length_mm, "primary backbone length L, mm (Table II)", _pos)
-    pitch_radius_mm: float = key(_ROBOT.pitch_radius_mm, "pitch-circle radius r of the secondary backbones, mm", _pos)
-    youngs_modulus_mpa: float = key(_ROBOT.youngs_modulus_mpa, "NiTi Young's modulus E, MPa (62 GPa)", _pos)
-    tube_outer_mm: float = key(_ROBOT.tube_outer_mm, "backbone tube outer diameter, mm", _pos)
-    tube_inner_mm: float = key(_ROBOT.tube_inner_mm, "backbone tube inner diameter, mm", _nonneg)
-    kappa: float = key(_ROBOT.kappa, "eq (32) correction slope (palpation calibrate kinematics)", _pos)
-    theta_c_deg: float = key(round(math.degrees(_ROBOT.theta_c), 9), "eq (32) correction offset, degrees")
+    length_mm: float = key(_ROBOT.length_mm, "primary backbone length L, mm (Table II)", _pos(1000.0))
+    pitch_radius_mm: float = key(_ROBOT.pitch_radius_mm, "pitch-circle radius r of the secondary backbones, mm", _pos(100.0))
+    youngs_modulus_mpa: float = key(_ROBOT.youngs_modulus_mpa, "NiTi Young's modulus E, MPa (62 GPa)", _pos(1e6))
+    tube_outer_mm: float = key(_ROBOT.tube_outer_mm, "backbone tube outer diameter, mm", _pos(100.0))
+    tube_inner_mm: float = key(_ROBOT.tube_inner_mm, "backbone tube inner diameter, mm", _nonneg(100.0))
+    kappa: float = key(_ROBOT.kappa, "eq (32) correction slope (palpation calibrate kinematics)", _pos(10.0))
+    theta_c_deg: float = key(round(math.degrees(_ROBOT.theta_c), 9), "eq (32) correction offset, degrees", _signed(180.0))
 
     def params(self) -> RobotParams:
         """The robot model; raises ValueError from RobotParams' own checks (tubes, r pi < L)."""
@@ -121,8 +173,8 @@ class ProbeSection:
 
     theta_l_deg: float = key(60.0, "probing configuration theta_L, degrees (90 = straight)",
                              lambda v: None if 0 < v < 90 else "must be in (0, 90): the straight robot cannot sense a 2-D contact force")
-    delta_deg: float = key(0.0, "probing configuration delta, degrees")
-    depth_mm: float = key(0.5, "indentation depth below the surface, mm", _pos)
+    delta_deg: float = key(0.0, "probing configuration delta, degrees", _signed(360.0))
+    depth_mm: float = key(0.5, "indentation depth below the surface, mm", _pos(100.0))
     surface_normal: Vec3 = key([-1.0, 0.0, 0.0], "tissue's outward normal in BDS (normal force = f . n > 0 when it pushes back)", _nonzero3)
     surface_tangent: Vec3 = key([0.0, 1.0, 0.0], "a surface tangent in BDS (with the normal: the plane of the contact force, eq 21)", _nonzero3)
     stage_x: Vec3 = key([0.0, 1.0, 0.0], "BDS direction of stage +X (stage +Z is along the normal): a sliding scan's slip direction in BDS", _nonzero3)
@@ -132,21 +184,21 @@ class ProbeSection:
                         "standard linear solid's time constant and relaxed/instant modulus ratio; hold 3 time "
                         "constants for a 10 % error), s; 0 = no hold, the settle and averaged readings",
                         _within(0.0, 600.0))
-    max_force_n: float = key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", _pos)
+    max_force_n: float = key(2.0, "normal force limit, checked at every reading while the probe moves in (safety), N", _pos(MAX_N))
     on_force_limit: str = key("stop", "at the force limit: retract and stop the scan (resumable), or retract, flag the point and go on",
                               choices=("stop", "skip"))
     baseline: str = key("each", "free-space reading for tau_free: each point, once per run, or none (model only)",
                         choices=("each", "once", "none"))
     surface: str = key("search", "find the surface at each point (force-depth slope), or trust [scan] surface_z_mm (force / depth)",
                        choices=("search", "fixed"))
-    contact_force_n: float = key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", _pos)
-    free_force_n: float = key(0.2, "a free-space baseline the robot model reads above this means the probe touches at travel height, N", _pos)
-    search_range_mm: float = key(2.0, "how far past the predicted surface to search for contact, mm", _pos)
+    contact_force_n: float = key(0.02, "contact is a normal force above this and 5 noise sigmas of the point's baseline, N", _pos(MAX_N))
+    free_force_n: float = key(0.2, "a free-space baseline the robot model reads above this means the probe touches at travel height, N", _pos(MAX_N))
+    search_range_mm: float = key(2.0, "how far past the predicted surface to search for contact, mm", _pos(1000.0))
     depth_steps: int = key(5, "force-depth points from contact to depth_mm (surface search)",
                            lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)")
     approach_feed_mm_min: float = key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", _within(1.0, 6000.0))
-    approach_margin_mm: float = key(0.1, "the slow approach starts this far above the predicted surface, mm", _pos)
-    tip_radius_mm: float = key(0.75, "radius R of the probe's spherical tip, mm: the Hertz fit of each surface-search ramp", _pos)
+    approach_margin_mm: float = key(0.1, "the slow approach starts this far above the predicted surface, mm", _pos(100.0))
+    tip_radius_mm: float = key(0.75, "radius R of the probe's spherical tip, mm: the Hertz fit of each surface-search ramp", _pos(100.0))
     poisson_ratio: float = key(0.5, "Poisson's ratio of the sample (0.5: incompressible tissue, silicone), for the Hertz fit",
                                lambda v: None if -1 < v <= 0.5 else "must be > -1 and <= 0.5")
 
@@ -162,17 +214,17 @@ class ScanSection:
     strategy: str = key("raster", "probe every lattice point, choose them adaptively from the stiffness so far, "
                         "or slide over the sample along lines (continuous palpation)",
                         choices=("raster", "adaptive", "sliding"))
-    budget: int = key(0, "adaptive: the most probes, coarse pass included (0 = until every point is classified)", _nonneg)
+    budget: int = key(0, "adaptive: the most probes, coarse pass included (0 = until every point is classified)", _ints(0, 1_000_000))
     coarse_step_mm: float = key(0.0, "adaptive: step of the staggered coarse pass, a multiple of step_mm "
-                                "(0 = 0.8 [detect] min_diameter_mm)", _nonneg)
+                                "(0 = 0.8 [detect] min_diameter_mm)", _nonneg(1000.0))
     confidence: float = key(0.95, "adaptive: stop when each unprobed point is above or below the detection level "
                             "with this probability", lambda v: None if 0.5 < v < 1 else "must be in (0.5, 1)")
-    safe_z_mm: float = key(2.0, "retract height above the surface for travel, mm", _pos)
+    safe_z_mm: float = key(2.0, "retract height above the surface for travel, mm", _pos(1000.0))
     line_spacing_mm: float = key(1.5, "sliding: distance between lines, mm", _within(0.05, 100.0))
     speed_mm_s: float = key(6.0, "sliding: speed along a line, mm/s", _within(0.01, 100.0))
     modulation_mm: float = key(0.6, "sliding: depth span of each indentation ramp (peak to peak); the deepest is [probe] depth_mm below the surface, mm", _within(0.01, 10.0))
     modulation_hz: float = key(2.5, "sliding: indentation cycles per second (two ramps each), Hz", _within(0.01, 50.0))
-    surface_z_mm: float = key(10.0, "stage Z at which the probe just touches the surface, mm")
+    surface_z_mm: float = key(10.0, "stage Z at which the probe just touches the surface, mm", _signed(MAX_MM))
 
 
 @dataclass(frozen=True)
@@ -181,13 +233,14 @@ class StageSection:
 
     driver: str = key("sim", "sim or grbl", choices=("sim", "grbl"))
     port: str = key("", "pyserial URL: /dev/ttyUSB0, socket://host:port, loop://")
-    baudrate: int = key(115200, "serial baud rate", _pos)
+    baudrate: int = key(115200, "serial baud rate", _ints(1, 10_000_000))
     feed_mm_min: float = key(600.0, "feed for moves, mm/min", _within(10.0, 60000.0))
     limits_mm: Limits = key(DEFAULT_LIMITS, "soft limits [[x0, x1], [y0, y1], [z0, z1]], mm", _limits)
     home: str = key("unlock", "leave alarm on connect with $X (unlock) or $H (home)", choices=("unlock", "home"))
     timeout_s: float = key(5.0, "reply timeout, s", _within(0.0, 3600.0, open_low=True))
-    tolerance_mm: float = key(0.01, "arrival tolerance, mm", _pos)
-    poll_s: float = key(0.01, "status polling and load-cell reading period while moving, s", _within(0.0, 0.05, open_low=True))
+    tolerance_mm: float = key(0.01, "arrival tolerance, mm", _pos(10.0))
+    # from 1 ms: a shorter period sizes the simulated readings' buffers beyond memory
+    poll_s: float = key(0.01, "status polling and load-cell reading period while moving, s", _within(0.001, 0.05))
 
 
 @dataclass(frozen=True)
@@ -196,36 +249,36 @@ class LoadCellsSection:
 
     driver: str = key("sim", "sim or lc3", choices=("sim", "lc3"))
     port: str = key("", "pyserial URL of the LC3 interface")
-    baudrate: int = key(115200, "serial baud rate", _pos)
+    baudrate: int = key(115200, "serial baud rate", _ints(1, 10_000_000))
     timeout_s: float = key(1.0, "reply timeout, s", _within(0.0, 3600.0, open_low=True))
-    gains: Vec3 = key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", _positive3)
-    range_n: float = key(_CELLS["range_n"], "full scale of each channel, +/- N (a reading there is flagged saturated)", _pos)
+    gains: Vec3 = key([1.0, 1.0, 1.0], "per-channel gains (palpation calibrate loadcells)", _positive3(1e-3, 1000.0))
+    range_n: float = key(_CELLS["range_n"], "full scale of each channel, +/- N (a reading there is flagged saturated)", _pos(10 * MAX_N))
 
 
 @dataclass(frozen=True)
 class SimSection:
     """[sim]: the simulated rig (simulation only)."""
 
-    seed: int = key(0, "seed of every simulated draw", _nonneg)
+    seed: int = key(0, "seed of every simulated draw", _ints(0, MAX_INT))
     time_scale: float = key(0.0, "0 = as fast as possible, 1 = real time", _within(0.0, 100.0))
-    loadcell_noise_n: float = key(round(_CELLS["noise_n"], 7), "white noise per reading, N (std; 2 g)", _nonneg)
-    friction_n: float = key(round(_CELLS["friction_n"], 7), "friction per dwell, N (uniform +/-; 5 g)", _nonneg)
-    preload_n: float = key(_CELLS["preload_n"], "common-mode backbone preload, N")
-    loadcell_gains: Vec3 = key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", _positive3)
-    stiffness_scale: float = key(1.0, "real robot's E relative to the model (robot mismatch)", _pos)
-    kappa_offset: float = key(0.0, "real robot's kappa minus the model's")
-    theta_c_offset_deg: float = key(0.0, "real robot's theta_c minus the model's, degrees")
-    tip_friction_mu: float = key(0.3, "Coulomb friction of the probe tip on the sample (a sliding scan drags it)", _nonneg)
+    loadcell_noise_n: float = key(round(_CELLS["noise_n"], 7), "white noise per reading, N (std; 2 g)", _nonneg(100.0))
+    friction_n: float = key(round(_CELLS["friction_n"], 7), "friction per dwell, N (uniform +/-; 5 g)", _nonneg(100.0))
+    preload_n: float = key(_CELLS["preload_n"], "common-mode backbone preload, N", _signed(MAX_N))
+    loadcell_gains: Vec3 = key([1.0, 1.0, 1.0], "raw gain of each simulated channel (calibrate loadcells undoes it)", _positive3(1e-3, 1000.0))
+    stiffness_scale: float = key(1.0, "real robot's E relative to the model (robot mismatch)", _pos(100.0))
+    kappa_offset: float = key(0.0, "real robot's kappa minus the model's", _signed(10.0))
+    theta_c_offset_deg: float = key(0.0, "real robot's theta_c minus the model's, degrees", _signed(180.0))
+    tip_friction_mu: float = key(0.3, "Coulomb friction of the probe tip on the sample (a sliding scan drags it)", _nonneg(10.0))
 
 
 @dataclass(frozen=True)
 class SimFaultsSection:
     """[sim.faults]: faults the simulated devices inject (simulation only; -1 = never)."""
 
-    alarm_after_moves: int = key(-1, "stage ALARM:1 on move N+1 (-1: never)")
-    disconnect_after_moves: int = key(-1, "stage port vanishes on move N+1 (-1: never)")
-    timeout_after_moves: int = key(-1, "stage stops answering on move N+1 (-1: never)")
-    loadcell_fail_after_reads: int = key(-1, "load cells fail on read call N+1 (-1: never)")
+    alarm_after_moves: int = key(-1, "stage ALARM:1 on move N+1 (-1: never)", _ints(-1, MAX_INT))
+    disconnect_after_moves: int = key(-1, "stage port vanishes on move N+1 (-1: never)", _ints(-1, MAX_INT))
+    timeout_after_moves: int = key(-1, "stage stops answering on move N+1 (-1: never)", _ints(-1, MAX_INT))
+    loadcell_fail_after_reads: int = key(-1, "load cells fail on read call N+1 (-1: never)", _ints(-1, MAX_INT))
 
     def stage_faults(self) -> dict[str, int]:
         """The armed stage faults, as SimStage's ``sim_faults``."""
@@ -237,22 +290,22 @@ class SimFaultsSection:
 class PhantomSection:
     """[sim.phantom]: the simulated sample (simulation only; its balls are ``Config.inclusions``)."""
 
-    size_mm: Vec3 = key(_PHANTOM["size_mm"], "strip [length, width, thickness], mm; corner at stage X = Y = 0", _positive3)
-    youngs_modulus_mpa: float = key(_PHANTOM["youngs_modulus_mpa"], "silicone Young's modulus, MPa", _pos)
-    nonuniformity: float = key(_PHANTOM["nonuniformity"], "smooth relative modulus variation", _nonneg)
-    spikes: int = key(_PHANTOM["spikes"], "number of small stiff spots (hand-mixed silicone)", _nonneg)
-    spike_amplitude: float = key(_PHANTOM["spike_amplitude"], "relative height of the spots", _nonneg)
-    probe_radius_mm: float = key(_PHANTOM["probe_radius_mm"], "contact radius of the probe tip, mm", _pos)
+    size_mm: Vec3 = key(_PHANTOM["size_mm"], "strip [length, width, thickness], mm; corner at stage X = Y = 0", _positive3(0.1, MAX_MM))
+    youngs_modulus_mpa: float = key(_PHANTOM["youngs_modulus_mpa"], "silicone Young's modulus, MPa", _pos(1e4))
+    nonuniformity: float = key(_PHANTOM["nonuniformity"], "smooth relative modulus variation", _nonneg(10.0))
+    spikes: int = key(_PHANTOM["spikes"], "number of small stiff spots (hand-mixed silicone)", _ints(0, MAX_SPIKES))
+    spike_amplitude: float = key(_PHANTOM["spike_amplitude"], "relative height of the spots", _nonneg(100.0))
+    probe_radius_mm: float = key(_PHANTOM["probe_radius_mm"], "contact radius of the probe tip, mm", _pos(100.0))
     surface_tilt_deg: Vec2 = key(_PHANTOM["surface_tilt_deg"], "the real surface's tilt [about X, about Y], degrees (not told to the scan)",
                                  lambda v: None if all(abs(a) < 45 for a in v) else "must be two angles within +/-45 degrees")
-    surface_bow_mm: float = key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm")
-    surface_offset_mm: float = key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm")
+    surface_bow_mm: float = key(_PHANTOM["surface_bow_mm"], "the strip's centre stands this much nearer the probe than its ends, mm", _signed(100.0))
+    surface_offset_mm: float = key(0.0, "the real surface lies this much further (stage +Z) than [scan] surface_z_mm says, mm", _signed(1000.0))
     contact: str = key(_PHANTOM["contact"], "the tip's contact law: \"linear\" (a flat punch, force = stiffness x depth) "
                        "or \"hertz\" (a sphere of probe_radius_mm, force ~ depth^1.5: tissue's nonlinear answer)",
                        choices=_phantom.CONTACT_LAWS)
     relaxation_time_s: float = key(_PHANTOM["relaxation_time_s"], "viscoelastic silicone: the relaxation time tau of a "
                                    "standard linear solid, s (0: elastic); youngs_modulus_mpa is then the relaxed modulus",
-                                   _nonneg)
+                                   _nonneg(3600.0))
     relaxed_ratio: float = key(_PHANTOM["relaxed_ratio"], "viscoelastic silicone: relaxed over instantaneous modulus, "
                                "E_inf / E_0 (1: elastic)",
                                lambda v: None if 0 < v <= 1 else "must be in (0, 1] (1: elastic)")
@@ -262,9 +315,9 @@ class PhantomSection:
 class MapSection:
     """[map]: the stiffness map built from the samples."""
 
-    spacing_mm: float = key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", _pos)
+    spacing_mm: float = key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", _within(0.001, 100.0))
     smoothing: float = key(-1.0, "spline smoothing; -1 = from the measured noise",
-                           lambda v: None if v >= 0 or v == -1 else "must be >= 0, or -1 for automatic")
+                           lambda v: None if 0 <= v <= 1e9 or v == -1 else "must be >= 0 and <= 1e+09, or -1 for automatic")
 
 
 @dataclass(frozen=True)
@@ -274,7 +327,8 @@ class SampleSection:
     thickness_mm: float = key(0.0, "the sample's thickness over its rigid support (the table, a dish), mm: the Hertz fit's "
                               "thin-layer correction and the thin-layer law of the detector's bump model; 0 = not "
                               "given (the simulated phantom's on the simulated rig, else a half-space for the Hertz "
-                              "fit and the model's reference, 15 mm, for the detector)", _nonneg)
+                              "fit and the model's reference, 15 mm, for the detector)",
+                              lambda v: None if v == 0 or 0.01 <= v <= 1000 else "must be 0 (not given) or >= 0.01 and <= 1000")
     name: str = key("", "a name for the sample, kept in the scan file")
     description: str = key("", "what the sample is, kept in the scan file")
 
@@ -287,13 +341,13 @@ class DetectSection:
     signal: str = key("stiffness", "what inclusions are found in: \"stiffness\" (the map) or \"modulus\" (the Hertz "
                       "modulus map of a raster scan with surface search, with its own bump table)",
                       choices=SIGNALS)
-    threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos)
-    candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos)
-    min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg)
-    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-15 mm balls), mm", _pos)
-    max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos)
-    trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos)
-    background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos)
+    threshold_sigma: float = key(_DETECT["threshold_sigma"], "an inclusion's matched-filter significance, in sigmas of the sample noise", _pos(1000.0))
+    candidate_sigma: float = key(_DETECT["candidate_sigma"], "peaks from this significance on are candidates (masked from the background; detect --candidates)", _pos(1000.0))
+    min_diameter_mm: float = key(_DETECT["min_diameter_mm"], "a smaller fitted ball is a stiff spot of the silicone, not an inclusion (the bump model is calibrated from 3 mm), mm", _nonneg(1000.0))
+    max_diameter_mm: float = key(_DETECT["max_diameter_mm"], "a larger fitted ball is the silicone's slow variation (model calibrated on 3-15 mm balls), mm", _pos(1000.0))
+    max_depth_mm: float = key(_DETECT["max_depth_mm"], "a deeper fitted ball is the silicone's slow variation (model calibrated to 3 mm depth), mm", _pos(1000.0))
+    trend_mm: float = key(_DETECT["trend_mm"], "the background trend gains one polynomial degree per this length of field (at most cubic), mm", _pos(MAX_MM))
+    background_mm: float = key(_DETECT["background_mm"], "scale of the masked smoothing that follows the drift the trend cannot, mm", _pos(MAX_MM))
 
     def params(self) -> DetectParams:
         return DetectParams(**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "signal"})
@@ -311,9 +365,9 @@ _ATTR = {table: attr for table, attr, _ in SECTIONS}
 MOVED = {("sim", "range_n"): "[loadcells] range_n (the simulated load cells use it too)"}
 
 #: [[sim.phantom.inclusions]] tables: stage.sim.phantom.Inclusion's fields
-INCLUSION_DOCS = {"center_mm": ("vec2", "inclusion centre [x, y] in stage mm", None),
-                  "diameter_mm": ("float", "ball diameter, mm", _pos),
-                  "depth_mm": ("float", "surface to top of the ball, mm", _pos)}
+INCLUSION_DOCS = {"center_mm": ("vec2", "inclusion centre [x, y] in stage mm", _center),
+                  "diameter_mm": ("float", "ball diameter, mm", _pos(1000.0)),
+                  "depth_mm": ("float", "surface to top of the ball, mm", _pos(1000.0))}
 
 _TYPE_NAMES = {"float": "a number", "int": "an integer", "str": "a string", "bool": "true or false",
                "vec2": "a list of 2 numbers", "vec3": "a list of 3 numbers", "limits": "a list of 3 [low, high] pairs"}
@@ -559,13 +613,14 @@ def _cross_checks(cfg: Config, source: str):
     except ValueError as exc:
         raise BadInput(f"{source}: [robot] {exc}") from None
     p = cfg.probe
-    n = p.surface_normal
+    n = unit3(p.surface_normal)   # unit vectors: products of 1e-320 or 1e308 components neither vanish nor overflow
     for name, what in (("surface_tangent", "a tangent in the surface plane"),
                        ("stage_x", "stage +X in the surface plane (stage +Z is along the normal)")):
-        t = getattr(p, name)
+        t = unit3(getattr(p, name))
         cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
-        if math.hypot(*cross) <= 1e-6 * math.hypot(*n) * math.hypot(*t):
-            raise BadInput(f"{source}: [probe] {name} {list(t)} is parallel to surface_normal {list(n)}; give {what}")
+        if math.hypot(*cross) <= 1e-6:
+            raise BadInput(f"{source}: [probe] {name} {list(getattr(p, name))} is parallel to surface_normal "
+                           f"{list(p.surface_normal)}; give {what}")
     for name in ("contact_force_n", "free_force_n"):
         if getattr(p, name) >= p.max_force_n:
             raise BadInput(f"{source}: [probe] {name} = {getattr(p, name):g} N must be below max_force_n = {p.max_force_n:g} N "

@@ -326,7 +326,7 @@ def test_a_contact_threshold_above_what_the_sample_gives_is_named(tmp_path):
 @pytest.mark.parametrize("extra, needle", [
     ("[probe]\ndepth_steps = 40\n", "depth_steps = 40 but the ramp takes about 20 readings"),
     ("[probe]\ncontact_force_n = 2.0\n", "contact_force_n = 2 N must be below max_force_n = 2 N"),
-    ("[stage]\npoll_s = 1000.0\n", "[stage] poll_s must be > 0 and <= 0.05"),
+    ("[stage]\npoll_s = 1000.0\n", "[stage] poll_s must be >= 0.001 and <= 0.05"),
     ("[probe]\napproach_feed_mm_min = 1e-6\n", "[probe] approach_feed_mm_min must be >= 1 and <= 6000"),
 ])
 def test_settings_that_cannot_work_are_refused_before_anything_moves(tmp_path, extra, needle):
