@@ -28,7 +28,8 @@ def as_unit_vector(value, name: str) -> np.ndarray:
     big = float(np.max(np.abs(arr)))
     if big == 0.0:
         raise ValueError(f"{name} is the zero vector; give a direction such as [1, 0, 0]")
-    arr = arr / big   # scaled first: the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
+    if not 1e-150 < big < 1e150:
+        arr = arr / big   # the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
     return arr / np.linalg.norm(arr)
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import scanfile
 from .forcedepth import NO_RISE, fit_contact_line
-from .probing import SurfaceFrame
+from .probing import SurfaceFrame, out_of_bounds, unit_rows
 
 COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "fx_n", "fy_n", "fz_n")
 NORMAL_COLUMNS = ("nx", "ny", "nz")
@@ -101,6 +101,9 @@ def read_sliding_csv(path) -> SlidingRecords:
                 raise RecordError(f"{p}:{line}: column {c}: {r[i].strip()!r} is not a number") from None
             if not math.isfinite(v):
                 raise RecordError(f"{p}:{line}: column {c}: {r[i].strip()} is not a finite number")
+            why = out_of_bounds(c, v)
+            if why:
+                raise RecordError(f"{p}:{line}: column {c}: {why}")
             data[k, j] = v
     if len(data) < MIN_RAMP_READINGS:
         raise RecordError(f"{p}: {len(data)} readings; a continuous-palpation record needs at least "
@@ -112,12 +115,10 @@ def read_sliding_csv(path) -> SlidingRecords:
                           f"{data[back[0], 0]:g} s on the line before (readings in time order)")
     normals = None
     if has_n:
-        normals = data[:, 7:10]
-        norm = np.linalg.norm(normals, axis=1)
-        bad = np.nonzero(norm < 1e-9)[0]
+        normals = unit_rows(data[:, 7:10])   # any length but zero (1e-320 and 1e308 too) is a direction
+        bad = np.nonzero(~np.all(np.isfinite(normals), axis=1))[0]
         if len(bad):
             raise RecordError(f"{p}:{body[int(bad[0])][0]}: columns nx,ny,nz: the normal is zero")
-        normals = normals / norm[:, None]
     source = {"name": p.name, "sha256": hashlib.sha256(raw).hexdigest(), "rows": len(data),
               "normals": "recorded" if has_n else "estimated: the plane through the probe's path"}
     return SlidingRecords(data[:, 0], data[:, 1:4], data[:, 4:7], normals, source)

@@ -60,6 +60,36 @@ SAME_POINT_MM = 1e-6
 #: a depth may go back this far (mm) before it counts as a reversal (float round-off)
 DEPTH_TOL_MM = 1e-6
 
+# What a record may hold, checked while it is read and before any array is sized from it:
+# a finite but absurd cell (1e300 mm, 1e305 N) overflows the fits' squares, and the
+# reduced records are dense (points x longest ramp) arrays, as is the scan file's copy.
+#: the largest |coordinate| of a probe position, mm (10 m)
+MAX_POSITION_MM = 1e4
+#: the largest |component| of a force, N
+MAX_FORCE_N = 1e4
+#: the largest |time| of a reading, s (about 30 years)
+MAX_TIME_S = 1e9
+#: the longest point id, characters (stored as a fixed-width string: each id costs the
+#: longest one's width)
+MAX_ID_CHARS = 256
+#: the most depth steps of one point (a rig's surface-search ramp has 5, an export 13)
+MAX_STEPS = 10_000
+#: the most cells of the dense (points x longest ramp) arrays, about 50 MB per 3-vector
+MAX_CELLS = 2_000_000
+#: the magnitude bound and unit of each numeric column (normals: any length but zero)
+BOUNDS = {"x_mm": (MAX_POSITION_MM, "mm"), "y_mm": (MAX_POSITION_MM, "mm"), "z_mm": (MAX_POSITION_MM, "mm"),
+          "fx_n": (MAX_FORCE_N, "N"), "fy_n": (MAX_FORCE_N, "N"), "fz_n": (MAX_FORCE_N, "N"),
+          "t_s": (MAX_TIME_S, "s")}
+
+
+def out_of_bounds(column: str, v: float) -> str | None:
+    """Why the value ``v`` of ``column`` is beyond what a record may hold (None: it is
+    not), as the end of a message naming the file, line and column."""
+    bound = BOUNDS.get(column)
+    if bound is None or abs(v) <= bound[0]:
+        return None
+    return f"{v:g} is beyond +/-{bound[0]:g} {bound[1]}; check the units (mm, N, s) or drop the row"
+
 
 class ProbingError(ValueError):
     """A probing record that cannot be read; the message names the file, line and column."""
@@ -148,6 +178,9 @@ def read_probing_csv(path) -> ProbingRecords:
         pid = row[col["point"]].strip()
         if not pid:
             raise ProbingError(f"{path} line {lineno}, column 'point': empty; every row names its point")
+        if len(pid) > MAX_ID_CHARS:
+            raise ProbingError(f"{path} line {lineno}, column 'point': an id of {len(pid):,} characters, over the "
+                               f"limit of {MAX_ID_CHARS}; give each point a shorter id")
         vals = []
         for c in COLUMNS[1:]:
             s = row[col[c]].strip()
@@ -160,6 +193,9 @@ def read_probing_csv(path) -> ProbingRecords:
             if not math.isfinite(v):
                 raise ProbingError(f"{path} line {lineno}, column '{c}': {s} is not a finite number; drop the row "
                                    "or the point")
+            why = out_of_bounds(c, v)
+            if why:
+                raise ProbingError(f"{path} line {lineno}, column '{c}': {why}")
             vals.append(v)
         nrows += 1
         if not ids or ids[-1] != pid:
@@ -171,8 +207,17 @@ def read_probing_csv(path) -> ProbingRecords:
             lines.append(lineno)
             blocks.append([])
         blocks[-1].append((lineno, vals))
+        if len(blocks[-1]) > MAX_STEPS:
+            raise ProbingError(f"{path} line {lineno}: point {pid!r} has more than {MAX_STEPS:,} depth steps, the "
+                               f"limit of a point (its rows began on line {lines[-1]}); thin its ramp or split the record")
     if not ids:
         raise ProbingError(f"{path}: has a header but no rows")
+    longest = max(range(len(blocks)), key=lambda i: len(blocks[i]))
+    if len(ids) * len(blocks[longest]) > MAX_CELLS:
+        # the reduced records are (points x longest ramp) arrays: refused before they are made
+        raise ProbingError(f"{path}: {len(ids):,} points x {len(blocks[longest]):,} steps (point {ids[longest]!r}, "
+                           f"line {lines[longest]}, has the longest ramp) = {len(ids) * len(blocks[longest]):,} "
+                           f"force-depth cells, over the limit of {MAX_CELLS:,}; thin the ramps or split the record")
     positions, forces, normals, recorded = [], [], [], []
     units = []
     for pid, first, block in zip(ids, lines, blocks):
@@ -181,7 +226,7 @@ def read_probing_csv(path) -> ProbingRecords:
             raise ProbingError(f"{path} line {first}: point {pid!r} has one step; a stiffness needs a force-depth "
                                "ramp of at least two steps")
         n = a[:, 3:6]
-        u = _unit(n)
+        u = unit_rows(n)
         if not np.all(np.isfinite(u[0])):
             raise ProbingError(f"{path} line {first}, columns nx,ny,nz: point {pid!r} has a zero normal; give its "
                                "outward surface normal")
@@ -220,7 +265,7 @@ def read_probing_csv(path) -> ProbingRecords:
     return ProbingRecords(ids, positions, forces, np.array(normals), lines, source, np.array(recorded))
 
 
-def _unit(n):
+def unit_rows(n):
     """Rows of ``n`` (m, 3) scaled to unit length without over- or underflow (any length
     but zero is a direction); NaN rows for zero vectors."""
     n = np.asarray(n, float)
@@ -327,7 +372,7 @@ def diagnose(pts: "ProbedPoints", min_contact_steps: int) -> str:
     """Why few points gave a stiffness, for the user."""
     from .scanfile import NO_CONTACT, UNFIT
     n = len(pts.u)
-    if not np.nanmax(pts.depths) > 0:
+    if not np.nanmax(pts.depths) > DEPTH_TOL_MM:
         return "no point's probe moves along -n (every depth is 0): check the positions and the normals"
     none = int(((pts.flags & NO_CONTACT) != 0).sum())
     unfit = int(((pts.flags & UNFIT) != 0).sum())
@@ -423,12 +468,16 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     n = len(rec)
     depths = [(p[0] - p) @ nu for p, nu in zip(rec.positions, rec.normals)]
     fdotn = [f @ nu for f, nu in zip(rec.forces, rec.normals)]
+    # a ramp whose probe does not move (a sub-micrometre span, whose squares underflow
+    # the fits) tells neither the sign nor the noise, and is flagged below
+    moving = [bool(np.ptp(d) > DEPTH_TOL_MM) for d in depths]
+    ramps = [(d, f) for d, f, m in zip(depths, fdotn, moving) if m]
     if sign == "auto":
-        s, how = _choose_sign(depths, fdotn)
+        s, how = _choose_sign([d for d, _ in ramps], [f for _, f in ramps])
     else:
         s, how = SIGNS[sign], "as given (--force-sign " + sign + ")"
     F = [s * f for f in fdotn]
-    noise = step_noise(depths, F)
+    noise = step_noise([d for d, _ in ramps], [s * f for _, f in ramps])
     K = max(len(d) for d in depths)
     D = np.full((n, K), np.nan)
     FF = np.full((n, K), np.nan)
@@ -444,6 +493,10 @@ def reduce_records(rec: ProbingRecords, *, sign: str = "auto", contact_sigma: fl
     for i, (d, f) in enumerate(zip(depths, F)):
         D[i, :len(d)] = d
         FF[i, :len(f)] = f
+        if not moving[i]:
+            flags[i] |= UNFIT
+            why[i] = f"the probe moves {np.ptp(d):.3g} mm along -n: no ramp to fit"
+            continue
         mech = assess_ramp(d, f, tip_radius_mm=tip_radius_mm, poisson=poisson, noise_n=sig, thickness_mm=thickness_mm)
         hz = mech.hertz
         c_fit = None

@@ -35,12 +35,13 @@ def stage_axes_in_bds(normal, stage_x) -> np.ndarray:
     n = np.asarray(normal, float)
     if not (n.shape == (3,) and np.all(np.isfinite(n)) and np.any(n != 0)):
         raise ValueError(f"normal must be a finite non-zero 3-vector, got {np.asarray(normal).tolist()}")
-    n = n / np.max(np.abs(n))   # scaled first: the norm of 1e-320 components underflows, of 1e308 ones overflows
+    if not 1e-150 < np.max(np.abs(n)) < 1e150:
+        n = n / np.max(np.abs(n))   # the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
     n = n / np.linalg.norm(n)
     x = np.asarray(stage_x, float)
     if x.shape != (3,) or not np.all(np.isfinite(x)):
         raise ValueError(f"stage_x must be a finite 3-vector, got {np.asarray(stage_x).tolist()}")
-    if np.any(x != 0):
+    if np.any(x != 0) and not 1e-150 < np.max(np.abs(x)) < 1e150:
         x = x / np.max(np.abs(x))
     x = x - (x @ n) * n
     if not np.linalg.norm(x) > 1e-6:

@@ -243,8 +243,10 @@ def probing_csvs(draw):
     for _ in range(draw(st.integers(0, 3))):   # single cells
         r = draw(st.integers(0, len(rows) - 1))
         rows[r][draw(col)] = draw(st.sampled_from(CELLS))
-    if draw(st.booleans()):
-        rows[0][0] = draw(st.sampled_from(("p0" * 200, "q" * 300, "é", "a,b", "")))
+    if draw(st.booleans()):   # the first point's id, on each of its rows
+        pid = draw(st.sampled_from(("p0" * 128, "q" * 257, "é", "a,b", "", " ")))
+        for r in rows:
+            r[0] = pid if r[0] == "p0" else r[0]
     lines = [HEADER] + [",".join(f'"{c}"' if "," in c else c for c in r) for r in rows]
     return "\n".join(lines) + "\n"
 
