@@ -3,6 +3,7 @@ the paper's Experiment I (forces from known weights)."""
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,16 +29,29 @@ MASSES_G = tuple(5.4 + 10.0 * i for i in range(6))   # 5.4 ... 55.4 g
 REPEATS = 3
 
 
+#: the largest |value| a calibration CSV cell takes, by the column's unit suffix: angles
+#: in degrees, forces in N (a finite but absurd cell overflows the fits' squares)
+CELL_LIMITS = {"_deg": 360.0, "_n": 1e4}
+
+
+def _cell_limit(column: str) -> float:
+    return next((lim for suffix, lim in CELL_LIMITS.items() if column.endswith(suffix)), math.inf)
+
+
 def read_csv(path, columns: list[str], *, min_rows: int, optional: tuple = ()) -> dict[str, np.ndarray]:
-    """Read numeric columns from a CSV with a header; BadInput names the file and row."""
+    """Read numeric columns from a CSV with a header; BadInput names the file and row
+    (a cell beyond ``CELL_LIMITS`` too)."""
     p = Path(path)
     try:
-        fh = p.open(newline="", encoding="utf-8-sig")   # a BOM (Excel writes one) is no error
+        # read whole (a calibration CSV is small): a byte that is not UTF-8 is refused here
+        text = p.read_bytes().decode("utf-8-sig")   # a BOM (Excel writes one) is no error
     except FileNotFoundError:
         raise BadInput(f"{p}: no such file") from None
     except OSError as exc:
         raise BadInput(f"{p}: cannot read: {exc}") from None
-    with fh:
+    except UnicodeDecodeError as exc:
+        raise BadInput(f"{p}: is not UTF-8 text (byte {exc.start}); re-save it as UTF-8 CSV") from None
+    with io.StringIO(text, newline="") as fh:
         reader = csv.reader(row for row in fh if row.strip() and not row.lstrip().startswith("#"))
         try:
             header = [h.strip() for h in next(reader)]
@@ -61,6 +75,8 @@ def read_csv(path, columns: list[str], *, min_rows: int, optional: tuple = ()) -
                     raise BadInput(f"{p}: row {n}, column {c}: {row[i].strip()!r} is not a number") from None
                 if not math.isfinite(v):
                     raise BadInput(f"{p}: row {n}, column {c}: {row[i].strip()!r} is not finite")
+                if abs(v) > _cell_limit(c):
+                    raise BadInput(f"{p}: row {n}, column {c}: must be within +/-{_cell_limit(c):g} (got {v:g})")
                 vals.append(v)
             rows.append(vals)
     if len(rows) < min_rows:
@@ -101,6 +117,9 @@ def fit_kinematics(desired_deg, actual_deg) -> KinematicFit:
     a = np.asarray(actual_deg, float)
     if d.shape != a.shape or d.ndim != 1 or len(d) < 3:
         raise ValueError("need at least 3 (desired, actual) pairs of equal length")
+    if np.ptp(a) <= 1e-9 * max(1.0, float(np.max(np.abs(a)))):
+        # one actual angle: the slope kappa is not determined (X^T X is singular)
+        raise ValueError(f"every actual_deg is {a[0]:g}: the fit of kappa needs at least two different actual angles")
     X = np.column_stack([a, -np.ones_like(a)])
     coef, *_ = np.linalg.lstsq(X, d, rcond=None)
     res = d - X @ coef

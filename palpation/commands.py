@@ -22,13 +22,15 @@ def cmd_analyze(args):
     import estimator as est
 
     length = est.RobotParams.paper().length_mm if args.length_mm is None else args.length_mm
-    if not (math.isfinite(length) and length > 0):
-        raise BadInput(f"--length-mm must be a positive length in mm, got {args.length_mm}")
+    if not (math.isfinite(length) and 0 < length <= 1000):   # [robot] length_mm's range
+        raise BadInput(f"--length-mm must be a length in mm, > 0 and <= 1000, got {args.length_mm}")
     for flag, v in (("--theta-l", args.theta_l), ("--delta", args.delta)):
         if not math.isfinite(v):
             raise BadInput(f"{flag} must be a finite angle in degrees, got {v}")
     if not (0 < args.theta_l <= 180):
         raise BadInput(f"--theta-l must be in (0, 180] degrees (90 = straight), got {args.theta_l}")
+    if not abs(args.delta) <= 360:   # [probe] delta_deg's range
+        raise BadInput(f"--delta must be within +/-360 degrees, got {args.delta:g}")
     psi = np.radians([args.theta_l, args.delta])
     try:
         s = est.sensibility(psi, length, normal=args.normal)
@@ -882,8 +884,13 @@ def cmd_calibrate(args):
 def _cal_kinematics(args):
     from .calibrate import fit_kinematics, plot_kinematics, read_csv
 
+    if args.plot:
+        _picture(args.plot)   # before any work: a picture that cannot be written is refused first
     d = read_csv(args.data, ["desired_deg", "actual_deg"], min_rows=3)
-    fit = fit_kinematics(d["desired_deg"], d["actual_deg"])
+    try:
+        fit = fit_kinematics(d["desired_deg"], d["actual_deg"])
+    except ValueError as exc:
+        raise BadInput(f"{args.data}: {exc}") from None
     if args.plot:
         plot_kinematics(d["desired_deg"], d["actual_deg"], fit, args.plot)
     if args.json:
@@ -958,12 +965,18 @@ def _step(args, text):
 
 
 def _cal_forces(args):
+    import estimator as est
+
     from . import config
     from .calibrate import error_table, estimate_forces, plot_forces, read_force_csv, simulate_experiment_one
     from .factory import build_rig, robot_params
 
     if bool(args.sim) == bool(args.data):
         raise BadInput("calibrate forces takes either DATA.csv or --sim")
+    if args.plot:
+        _picture(args.plot)   # before any work: a picture that cannot be written is refused first
+    if args.sim and not 0 <= args.seed <= config.MAX_INT:
+        raise BadInput(f"--seed must be an integer from 0 to {config.MAX_INT:,} (got {args.seed})")
     cfg = config.load(args.config)
     params = robot_params(cfg)
     if args.sim:
@@ -972,13 +985,18 @@ def _cal_forces(args):
     else:
         trials = read_force_csv(args.data)
     use_free = bool(np.all(np.isfinite(trials.tau_free)))
-    sensed_model = estimate_forces(trials, params, use_free=False)
+    where = "the simulated rig" if args.sim else str(args.data)
+    try:
+        sensed_model = estimate_forces(trials, params, use_free=False)
+        free_sensed = estimate_forces(trials, params, use_free=True) if use_free else None
+    except est.InsensibleError as exc:   # a configuration (theta_L = 90: straight) that cannot sense the force
+        raise BadInput(f"{where}: {exc}; use configurations with theta_l_deg in (0, 90)") from None
     table = error_table(trials, sensed_model)
     out = {"mean_error_g": table["mean_error_g"], "std_error_g": table["std_error_g"],
            "mean_abs_error_g": table["mean_abs_error_g"], "max_abs_error_g": table["max_abs_error_g"],
            "estimate": "model", "tables": table["tables"]}
     if use_free:
-        free = error_table(trials, estimate_forces(trials, params, use_free=True))
+        free = error_table(trials, free_sensed)
         out["with_tau_free"] = {k: free[k] for k in ("mean_error_g", "std_error_g", "mean_abs_error_g", "max_abs_error_g")}
     if args.plot:
         plot_forces(trials, sensed_model, args.plot)

@@ -345,3 +345,118 @@ def test_a_command_line_of_extremes_is_a_result_or_one_line(imported, line):
         r = cli(*[a.format(d=d) for a in argv], cwd=d, timeout=60)
         assert_clean(r)
         assert_unchanged(before, d, may_write=writes if r.returncode == 0 else ())
+
+
+# -- the cases the issue names -----------------------------------------------------------
+
+def _record(tmp_path, rows, name="p.csv"):
+    p = tmp_path / name
+    p.write_text("\n".join([HEADER] + [",".join(r) for r in rows]) + "\n")
+    return p
+
+
+@pytest.mark.parametrize("col, by, needle", [
+    (9, 1e305, "line 2, column 'fz_n': -8.02e+301 is beyond +/-10000 N"),   # KeyError / OverflowError before
+    (1, 1e300, "line 15, column 'x_mm': 3e+300 is beyond +/-10000 mm"),     # a raw scipy message before
+])
+def test_absurd_csv_magnitudes_are_one_line_naming_the_file_row_and_column(tmp_path, col, by, needle):
+    rows = _ramp_rows()
+    for r in rows:
+        r[col] = repr(float(r[col]) * by)
+    src = _record(tmp_path, rows)
+    line = one_line_error(cli("import", "probing", src, "-o", tmp_path / "o.h5", "--no-plot"))
+    assert str(src) in line and needle in line, line
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_point_of_too_many_steps_is_refused_before_it_is_allocated(tmp_path):
+    # one point of 200,000 depth steps (12 MB) made 5.4 GiB of dense arrays before
+    rows = _ramp_rows(4)
+    deep = [["deep", "20.0", "20.0", f"{5.0 - 1e-5 * j:.5f}", "0", "0", "1", "0", "0", "0.0"] for j in range(10_001)]
+    src = _record(tmp_path, rows + deep)
+    line = one_line_error(cli("import", "probing", src, "-o", tmp_path / "o.h5", "--no-plot"))
+    assert f"line {len(rows) + 10_002}: point 'deep' has more than 10,000 depth steps, the limit of a point" in line
+    assert f"(its rows began on line {len(rows) + 2})" in line
+
+
+def test_points_times_steps_are_capped_before_the_dense_arrays(tmp_path, monkeypatch):
+    monkeypatch.setattr(probing, "MAX_CELLS", 100)   # the same check as at 2,000,000, on a tiny record
+    src = _record(tmp_path, _ramp_rows())
+    line = one_line_error(cli("import", "probing", src, "-o", tmp_path / "o.h5", "--no-plot"))
+    assert "9 points x 13 steps (point 'p0', line 2, has the longest ramp) = 117 force-depth cells, over the " \
+           "limit of 100" in line, line
+
+
+def test_a_long_point_id_is_refused_naming_the_row(tmp_path):
+    # a 130,000-character id made a 477 MB file in 4 min (fixed-width strings) before
+    rows = _ramp_rows()
+    for r in rows[13:26]:
+        r[0] = "x" * 130_000
+    line = one_line_error(cli("import", "probing", _record(tmp_path, rows), "-o", tmp_path / "o.h5", "--no-plot"))
+    assert "line 15, column 'point': an id of 130,000 characters, over the limit of 256" in line, line
+    ok = _ramp_rows()
+    for r in ok[13:26]:
+        r[0] = "y" * 256
+    assert cli("import", "probing", _record(tmp_path, ok, "ok.csv"), "-o", tmp_path / "ok.h5",
+               "--no-plot").returncode == 0
+
+
+def test_a_sliding_record_of_absurd_magnitudes_is_one_line(tmp_path):
+    head = "t_s,x_mm,y_mm,z_mm,fx_n,fy_n,fz_n,nx,ny,nz\n"
+    body = "".join(f"{0.01 * i},{0.1 * i},0,0,0,0,{1e305 if i == 3 else 0.0},0,0,1\n" for i in range(20))
+    (tmp_path / "s.csv").write_text(head + body)
+    line = one_line_error(cli("import", "sliding", tmp_path / "s.csv", "-o", tmp_path / "s.h5", "--no-plot"))
+    assert "s.csv:5: column fz_n: 1e+305 is beyond +/-10000 N" in line, line
+
+
+def test_a_photo_extent_of_extremes_is_one_line(imported, tmp_path):
+    # 1e308 - -1e308 overflowed matplotlib's aspect before (an internal error)
+    line = one_line_error(cli("show", imported / "s.h5", "--kind", "overlay", "--photo", imported / "photo.png",
+                              "--photo-extent-mm", "-1e308,1e308,0,20", "-o", tmp_path / "o.png"))
+    assert "--photo-extent-mm must be X0,X1,Y0,Y1 within +/-10000 mm, got -1e+308,1e+308,0,20" in line
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_calibrate_kinematics_of_one_angle_or_a_non_utf8_byte_is_one_line(tmp_path):
+    (tmp_path / "k.csv").write_text("desired_deg,actual_deg\n" + "30,30\n" * 4)   # LinAlgError before
+    line = one_line_error(cli("calibrate", "kinematics", tmp_path / "k.csv"))
+    assert "k.csv: every actual_deg is 30: the fit of kappa needs at least two different actual angles" in line
+    (tmp_path / "b.csv").write_bytes(b"desired_deg,actual_deg\n10,9\n20,19\xff\n30,29\n")
+    line = one_line_error(cli("calibrate", "kinematics", tmp_path / "b.csv"))
+    assert "b.csv: is not UTF-8 text (byte 33); re-save it as UTF-8 CSV" in line
+    (tmp_path / "h.csv").write_text("desired_deg,actual_deg\n10,1e308\n20,19\n30,29\n")
+    line = one_line_error(cli("calibrate", "kinematics", tmp_path / "h.csv"))
+    assert "h.csv: row 2, column actual_deg: must be within +/-360 (got 1e+308)" in line
+
+
+def test_calibrate_forces_on_the_straight_robot_is_one_line(tmp_path):
+    (tmp_path / "f.csv").write_text("theta_l_deg,delta_deg,fx_n,fy_n,fz_n,tau1_n,tau2_n,tau3_n\n"
+                                    "90,0,0.1,0,0,1,1,1\n90,0,0,0.1,0,1,1,1\n")   # InsensibleError before
+    line = one_line_error(cli("calibrate", "forces", tmp_path / "f.csv"))
+    assert "f.csv: the contact force cannot be sensed at theta_L = 90.000 deg" in line
+    assert "use configurations with theta_l_deg in (0, 90)" in line
+
+
+@pytest.mark.parametrize("argv", [["calibrate", "kinematics", "{d}/k.csv"], ["calibrate", "forces", "--sim"]])
+def test_a_bad_plot_path_is_refused_before_any_work(tmp_path, monkeypatch, argv):
+    from palpation import calibrate
+    (tmp_path / "k.csv").write_text("desired_deg,actual_deg\n10,9\n20,19\n30,29\n40,39\n")
+
+    def never(*a, **k):
+        raise AssertionError("the work began before the picture's path was checked")
+    monkeypatch.setattr(calibrate, "fit_kinematics", never)
+    monkeypatch.setattr(calibrate, "simulate_experiment_one", never)
+    for plot, needle in (("nodir/x.png", "nodir does not exist"), ("x.txt", "a picture needs one of the extensions")):
+        line = one_line_error(cli(*[a.format(d=tmp_path) for a in argv], "--plot", tmp_path / plot))
+        assert needle in line, line
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["analyze", "--theta-l", "60", "--delta", "1e308"], "--delta must be within +/-360 degrees, got 1e+308"),
+    (["analyze", "--theta-l", "60", "--delta", "0", "--length-mm", "1e308"],
+     "--length-mm must be a length in mm, > 0 and <= 1000, got 1e+308"),
+    (["calibrate", "forces", "--sim", "--seed", "-1"], "--seed must be an integer from 0 to 9,223,372,036,854,775,807"),
+])
+def test_absurd_flags_are_one_line(argv, needle):
+    line = one_line_error(cli(*argv))
+    assert needle in line, line
