@@ -525,9 +525,10 @@ def cmd_show(args):
         if not all(abs(v) <= MAX_MM for v in args.photo_extent_mm):
             # a finite but absurd edge overflows the photo's span (1e308 - -1e308 = inf)
             raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 within +/-{MAX_MM:g} mm, got {got}")
+        if not (x1 > x0 and y1 > y0):
+            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0, got {got}")
         if not (x1 - x0 >= MIN_PHOTO_MM and y1 - y0 >= MIN_PHOTO_MM):
-            raise BadInput(f"--photo-extent-mm must be X0,X1,Y0,Y1 with X1 > X0 and Y1 > Y0 (a photo at least "
-                           f"{MIN_PHOTO_MM:g} mm wide and high), got {got}")
+            raise BadInput(f"--photo-extent-mm must span at least {MIN_PHOTO_MM:g} mm in X and in Y, got {got}")
         try:
             args.photo_image = plots.read_photo(args.photo)
         except ValueError as exc:
