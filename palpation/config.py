@@ -315,7 +315,8 @@ class PhantomSection:
 class MapSection:
     """[map]: the stiffness map built from the samples."""
 
-    spacing_mm: float = key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", _within(0.001, 100.0))
+    # from 1 nm: the map-size check names a finer spacing's pixels (1e-300 overflowed their count)
+    spacing_mm: float = key(0.1, "map grid spacing, mm (a finer [scan] step_mm refines it)", _within(1e-6, 100.0))
     smoothing: float = key(-1.0, "spline smoothing; -1 = from the measured noise",
                            lambda v: None if 0 <= v <= 1e9 or v == -1 else "must be >= 0 and <= 1e+09, or -1 for automatic")
 

@@ -153,7 +153,7 @@ def _dry_run(tmp_path, extra, name="job.toml"):
     ("[robot]\ntube_outer_mm = 1e300\n", "[robot] tube_outer_mm must be > 0 and <= 100 (got 1e+300)"),
     ("[sim.phantom]\nspikes = 100000000000\n",
      "[sim.phantom] spikes must be an integer from 0 to 10,000 (got 100000000000)"),
-    ("[map]\nspacing_mm = 1e-300\n", "[map] spacing_mm must be >= 0.001 and <= 100 (got 1e-300)"),
+    ("[map]\nspacing_mm = 1e-300\n", "[map] spacing_mm must be >= 1e-06 and <= 100 (got 1e-300)"),
     ("[scan]\nx_mm = [0.0, 1e308]\n", "[scan] x_mm must be [low, high] within +/-10000 mm (got [0.0, 1e+308])"),
     ("[scan]\nsurface_z_mm = 1e308\n", "[scan] surface_z_mm must be >= -10000 and <= 10000 (got 1e+308)"),
     ("[stage]\npoll_s = 1e-9\n", "[stage] poll_s must be >= 0.001 and <= 0.05 (got 1e-09)"),
