@@ -305,7 +305,7 @@ class PhantomSection:
                        choices=_phantom.CONTACT_LAWS)
     relaxation_time_s: float = key(_PHANTOM["relaxation_time_s"], "viscoelastic silicone: the relaxation time tau of a "
                                    "standard linear solid, s (0: elastic); youngs_modulus_mpa is then the relaxed modulus",
-                                   _nonneg(3600.0))
+                                   _nonneg(1e20))   # to 1e20 s: a solid that never relaxes within a scan, a limit case
     relaxed_ratio: float = key(_PHANTOM["relaxed_ratio"], "viscoelastic silicone: relaxed over instantaneous modulus, "
                                "E_inf / E_0 (1: elastic)",
                                lambda v: None if 0 < v <= 1 else "must be in (0, 1] (1: elastic)")
