@@ -114,7 +114,7 @@ def grid_axis(lo: float, hi: float, spacing: float) -> np.ndarray:
 #: peak bytes of memory a raster map's build takes per map pixel (the spline's evaluation,
 #: the map, its mask and the surface map, the detector's filtered copies), and per further
 #: layer beside them (the modulus and its standard deviation; a hold's three relaxation
-#: maps): measured by ``python -m benchmarks memory`` (39 and 9 bytes there), with margin
+#: maps): measured by ``python -m benchmarks memory`` (40-41 bytes, and about 10 a layer, there), with margin
 MAP_BYTES_PER_PIXEL = 48
 LAYER_BYTES_PER_PIXEL = 12
 
