@@ -128,14 +128,33 @@ def same_file(a, b) -> bool:
         return False
 
 
+def _identity(path):
+    """(st_dev, st_ino) of what a write to ``path`` reaches: the file, or for ``-`` and a
+    descriptor's name the open file behind the descriptor; None when there is none yet."""
+    try:
+        if str(path) == "-":
+            return _key(os.fstat(sys.stdout.fileno()))
+        fd = _descriptor(path)
+        return _key(os.fstat(fd) if fd is not None else os.stat(path))
+    except (OSError, ValueError, AttributeError):   # nothing there yet; a stdout without a descriptor
+        return None
+
+
+def _key(st):
+    return (st.st_dev, st.st_ino)
+
+
 def refuse_inputs(path, inputs: dict) -> None:
     """OutputError when the output ``path`` is one of ``inputs`` ({what: path or None}):
-    a command never writes over what it reads (``scan cfg.toml -o cfg.toml --force``)."""
-    if str(path) == "-":
-        return
+    a command never writes over what it reads (``scan cfg.toml -o cfg.toml --force``, a
+    hard link to it, or ``report s.h5 -o - 1<>s.h5``: standard output or a descriptor
+    opened on the input)."""
+    out = _identity(path)
     for what, p in inputs.items():
-        if p is not None and str(p) != "-" and (same_file(path, p) or
-                                               Path(os.path.realpath(path)) == Path(os.path.realpath(p))):
+        if p is None or str(p) == "-":
+            continue
+        same = out is not None and out == _identity(p)
+        if same or (str(path) != "-" and Path(os.path.realpath(path)) == Path(os.path.realpath(p))):
             raise OutputError(f"{path}: is {what}, which this command reads; give the output another name")
 
 

@@ -60,6 +60,19 @@ def save_figure(fig, path, default_format: str = ".png", **kw):
         fig.savefig(fh, dpi=120, format=picture_format(path, default_format)[1:], **kw)
 
 
+#: the most pixels a drawn map keeps along each side: a page shows about 1200 (10 in at
+#: 120 dpi); a finer map is drawn strided, so its picture costs no more memory than this
+DISPLAY_PIXELS = 2000
+
+
+def _display(x, y, *maps):
+    """The axes ``x`` (nx,), ``y`` (ny,) and the maps (ny, nx) strided to at most
+    ``DISPLAY_PIXELS`` along each side, for drawing only (the map itself is untouched)."""
+    sx = max(1, -(-len(x) // DISPLAY_PIXELS))
+    sy = max(1, -(-len(y) // DISPLAY_PIXELS))
+    return (np.asarray(x)[::sx], np.asarray(y)[::sy], *(np.asarray(z)[::sy, ::sx] for z in maps))
+
+
 #: the middle of the viridis scale: a legend's marker for "coloured by stiffness"
 _MID = "#21918c"
 
@@ -335,7 +348,7 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
         view = ext
     fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
     ax = fig.add_subplot()
-    im = ax.imshow(np.ma.masked_invalid(m.stiffness), origin="lower", cmap="viridis", aspect="equal",
+    im = ax.imshow(np.ma.masked_invalid(_display(m.x, m.y, m.stiffness)[2]), origin="lower", cmap="viridis", aspect="equal",
                    extent=ext, interpolation="nearest")
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
@@ -505,14 +518,15 @@ def plot_height(h, path=None, *, title="Surface height", label="stage Z of the s
     ext = _extent(h)
     fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
     ax = fig.add_subplot()
-    Z = np.ma.masked_invalid(h.stiffness)
+    hx, hy, Z = _display(h.x, h.y, h.stiffness)
+    Z = np.ma.masked_invalid(Z)
     im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=ext, interpolation="nearest")
     _colorbar(fig, im, ax, label)
     if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
         levels = MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]).tick_values(float(Z.min()), float(Z.max()))
         levels = levels[(levels > float(Z.min())) & (levels < float(Z.max()))]
         if len(levels):
-            cs = ax.contour(h.x, h.y, Z, levels=levels, colors="k", linewidths=0.6)
+            cs = ax.contour(hx, hy, Z, levels=levels, colors="k", linewidths=0.6)
             ax.clabel(cs, fmt=f"%.{_decimals(levels)}f", fontsize=7)
     ax.set_xlabel(_axes_names(h)[0])
     ax.set_ylabel(_axes_names(h)[1])
@@ -585,8 +599,8 @@ def plot_overlay(m, photo, extent_mm, path=None, *, inclusions=None, title="Stif
     _region_box(ax, ext, ec="0.3", lw=0.8, ls=":", zorder=1)
     levels = contour_levels(m.stiffness) if not is_line(m) else np.array([])
     if len(levels):
-        K = m.stiffness
-        cs = ax.contour(m.x, m.y, np.where(np.isfinite(K), K, np.nanmin(K)), levels=levels, cmap="plasma",
+        mx, my, K = _display(m.x, m.y, m.stiffness)
+        cs = ax.contour(mx, my, np.where(np.isfinite(K), K, np.nanmin(K)), levels=levels, cmap="plasma",
                         linewidths=1.4, zorder=2)
         name, unit = _label(m).rsplit(" ", 1)
         _colorbar(fig, cs, ax, f"{name} contour {unit}")

@@ -889,7 +889,8 @@ def _reconcile(path, data: dict, journal: np.ndarray) -> list[int]:
     if len(lost):
         warnings.warn(ScanFileWarning(
             f"{path}: {len(lost)} point(s) whose journal rows fail their checksum (first: point {int(lost[0])}) "
-            "are not trusted: they count as not measured, and --resume measures them again"), stacklevel=3)
+            "are not trusted: they count as not measured (a scan's --resume measures them again; an imported "
+            "file's records can be imported again)"), stacklevel=3)
     return repaired
 
 

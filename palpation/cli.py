@@ -196,7 +196,7 @@ def _dispatch(args) -> int:
         except Exception:
             term.check()   # a signal that surfaced as another error (h5py wraps what it meets) is the signal
             raise
-        term.check()
+        term.check_lost()   # one Python swallowed; one the command caught was its to act on
     return code
 
 

@@ -97,6 +97,16 @@ def _picture(path, default_format=".png"):
     return path
 
 
+def _not_an_input(out, inputs: dict):
+    """BadInput when the output ``out`` is one of the command's ``inputs`` (a descriptor
+    or standard output opened on it too: ``maps.outputs.refuse_inputs``)."""
+    from maps import outputs
+    try:
+        outputs.refuse_inputs(out, inputs)
+    except outputs.OutputError as exc:
+        raise BadInput(str(exc)) from None
+
+
 def _drawing(path):
     """A context in which a failed write of the picture ``path`` is one line (exit 2)."""
     import contextlib
@@ -344,26 +354,38 @@ def cmd_map(args):
         if not imported:
             _check_map_size(samples, cfg, args.scan)
         status = _status_after_writer(args.scan, meta)
+        work = target
         if new:   # only the copy is written: the scan file (even one being scanned) is only read
-            if samples.usable.sum() < 4:   # before an existing NEW.h5 is replaced
+            if samples.usable.sum() < 4:
                 raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map, nothing written")
             if meta["status"] == "running" and scanfile.writer(args.scan) is not None:
                 status = "interrupted: copied by palpation map -o from a scan file still being written"
+            # the copy is made and mapped in a temporary file, renamed over NEW.h5 only when
+            # whole: an existing NEW.h5 (--force) stays as it was until then, whatever happens
             try:
-                scanfile.copy(args.scan, target)
+                work = scanfile.new_temp(target)
+                scanfile.copy(args.scan, work)
             except OSError as exc:
+                if work != target:
+                    work.unlink(missing_ok=True)
                 raise RunFailed(f"{target}: could not write the copy ({exc.strerror or exc}); nothing was "
                                 "written") from None
+            except BaseException:
+                if work != target:
+                    work.unlink(missing_ok=True)
+                raise
         try:
-            m, found = finish_map(target, cfg, status=status, end=False)
+            m, found = finish_map(work, cfg, status=status, end=False)
+            if new:
+                scanfile.publish(work, target)
         except OSError as exc:
             if new:
-                target.unlink(missing_ok=True)
+                work.unlink(missing_ok=True)
             raise RunFailed(f"{target}: could not store the map ({exc.strerror or exc}); "
-                            + ("the copy was removed" if new else "the file is unchanged")) from None
+                            + ("nothing was written" if new else "the file is unchanged")) from None
         except BaseException:   # a map that cannot be built (or Ctrl+C): no half-made copy stays behind
             if new:
-                target.unlink(missing_ok=True)
+                work.unlink(missing_ok=True)
             raise
     if m is None:
         raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map")
@@ -544,6 +566,7 @@ def cmd_show(args):
     elif args.photo is not None or args.photo_extent_mm is not None:
         raise BadInput(f"--photo and --photo-extent-mm are for --kind overlay, not --kind {args.kind}")
     _picture(out)
+    _not_an_input(out, {"the scan file": args.scan, "the photo": args.photo})
     meta = maps.read_meta(args.scan)
     with _drawing(out):
         _draw(args, out, meta)
@@ -634,6 +657,7 @@ def cmd_report(args):
     if not stream and out.suffix.lower() != ".pdf":
         raise BadInput(f"{out}: a report is a PDF; give -o a name ending in .pdf (or - for standard output)")
     _picture(out, ".pdf")
+    _not_an_input(out, {"the scan file": args.scan})
     with _drawing(out):
         write_report(args.scan, out)
     _said(out, f"Wrote {out}")
@@ -767,8 +791,9 @@ def cmd_import(args):
     if args.min_contact_steps < 2:
         raise BadInput(f"--min-contact-steps must be 2 or more (a line needs two points), got {args.min_contact_steps}")
     import math
-    if args.tip_radius_mm is not None and not (math.isfinite(args.tip_radius_mm) and args.tip_radius_mm > 0):
-        raise BadInput(f"--tip-radius-mm must be the tip's radius in mm, > 0, got {args.tip_radius_mm}")
+    lo, hi = config.TIP_RADIUS_MM
+    if args.tip_radius_mm is not None and not (math.isfinite(args.tip_radius_mm) and lo <= args.tip_radius_mm <= hi):
+        raise BadInput(f"--tip-radius-mm must be the tip's radius in mm, {lo:g} to {hi:g}, got {args.tip_radius_mm}")
     if args.poisson is not None and not (math.isfinite(args.poisson) and -1 < args.poisson <= 0.5):
         raise BadInput(f"--poisson must be a Poisson ratio > -1 and <= 0.5 (0.5: incompressible), got {args.poisson}")
     cfg = _scattered_config(config.load(args.config), args.config, "an import's records")

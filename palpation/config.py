@@ -60,6 +60,9 @@ MAX_N = 1_000.0
 #: the most small stiff spots of a simulated phantom: each is evaluated at every probe
 #: position (points x spikes floats), so their count bounds the simulation's memory and time
 MAX_SPIKES = 10_000
+#: the tip radii a Hertz fit takes, mm: from 1 um (below it the fit's R^-1/2 overflows
+#: what the contact size can be) to 100 mm
+TIP_RADIUS_MM = (1e-3, 100.0)
 #: the largest integer a count or seed takes (int64, as the scan file stores integers)
 MAX_INT = 2 ** 63 - 1
 
@@ -198,7 +201,8 @@ class ProbeSection:
                            lambda v: None if 2 <= v <= 100 else "must be 2 to 100 (a slope needs two depths)")
     approach_feed_mm_min: float = key(150.0, "feed of the guarded approach and indentation (surface search), mm/min", _within(1.0, 6000.0))
     approach_margin_mm: float = key(0.1, "the slow approach starts this far above the predicted surface, mm", _pos(100.0))
-    tip_radius_mm: float = key(0.75, "radius R of the probe's spherical tip, mm: the Hertz fit of each surface-search ramp", _pos(100.0))
+    tip_radius_mm: float = key(0.75, "radius R of the probe's spherical tip, mm: the Hertz fit of each surface-search ramp",
+                               _within(TIP_RADIUS_MM[0], TIP_RADIUS_MM[1]))
     poisson_ratio: float = key(0.5, "Poisson's ratio of the sample (0.5: incompressible tissue, silicone), for the Hertz fit",
                                lambda v: None if -1 < v <= 0.5 else "must be > -1 and <= 0.5")
 
@@ -543,6 +547,12 @@ def parse(text: str, source: str = "<string>") -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"{source}: not valid TOML: {exc}") from None
+    except ValueError as exc:   # valid TOML Python will not hold: an integer of thousands of digits
+        raise BadInput(f"{source}: a value is out of range ({str(exc).splitlines()[0]}); no key takes such a "
+                       "number") from None
+    except RecursionError:
+        raise BadInput(f"{source}: arrays or tables nested too deep to read; no key takes more than two "
+                       "levels") from None
     incl = None
     sim = data.get("sim")
     if isinstance(sim, dict) and isinstance(sim.get("phantom"), dict) and "inclusions" in sim["phantom"]:
@@ -670,14 +680,18 @@ def load(path: str | Path | None) -> Config:
     """Load a config file (None: the defaults). Raises BadInput for a missing or bad file."""
     if path is None:
         return defaults()
+    from maps.textinput import read_input
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")   # a BOM (some Windows editors write one) is no error
-    except FileNotFoundError:
-        raise BadInput(f"{p}: config file not found (palpation config > {p.name} writes the defaults)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInput(f"{p}: cannot read config: {exc}") from None
+    if not p.exists() and not p.is_symlink():
+        raise BadInput(f"{p}: config file not found (palpation config > {p.name} writes the defaults)")
+    # once, bounded, a pipe too; a BOM (some Windows editors write one) is no error
+    _, text = read_input(p, what="a config TOML", error=BadInput, max_bytes=MAX_CONFIG_BYTES)
     return parse(text, str(p))
+
+
+#: the largest config file read, bytes (the default config is 10 kB; a thousand
+#: inclusions listed take about 100 kB)
+MAX_CONFIG_BYTES = 4 << 20
 
 
 # -- TOML output --------------------------------------------------------------------

@@ -286,9 +286,9 @@ def _check_csv_output(path, out: Path, force: bool):
     and streams (a FIFO, /dev/stdout) are written as they are (``maps.outputs``)."""
     from maps import outputs
     try:
+        outputs.refuse_inputs(out, {"the scan file": path})
         if outputs.kind(out) != "file":
             return
-        outputs.refuse_inputs(out, {"the scan file": path})
         target = outputs.target(out)
     except outputs.OutputError as exc:
         raise BadInput(str(exc)) from None

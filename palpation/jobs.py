@@ -25,6 +25,14 @@ class Received:
     """The signals that came while a ``signals_as_exceptions`` block ran."""
     received: bool = False    # a SIGTERM came
     interrupted: bool = False  # a SIGINT (Ctrl+C) came
+    lost: type | None = None   # the exception of a signal Python swallowed (raised in a __del__)
+
+    def check_lost(self):
+        """Raise the exception of a signal whose handler's exception reached nobody (it
+        landed in a __del__ or a weakref callback); one a command caught and acted on (a
+        watch stopped by Ctrl+C) was not lost."""
+        if self.lost is not None:
+            raise self.lost()
 
     def check(self):
         """Raise Terminate (or KeyboardInterrupt) when a SIGTERM (or a SIGINT) came: the
@@ -59,7 +67,8 @@ def signals_as_exceptions():
 
     def unraisable(info, _old=sys.unraisablehook):
         if isinstance(info.exc_value, (Terminate, KeyboardInterrupt)):
-            return   # recorded by the handler; the caller's check() raises it again
+            term.lost = type(info.exc_value)   # the caller's check() or check_lost() raises it again
+            return
         _old(info)
     old_int = signal.getsignal(signal.SIGINT)
     # a job started with Ctrl+C ignored (nohup, &) keeps it ignored; None: not Python's to restore

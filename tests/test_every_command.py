@@ -223,6 +223,48 @@ def test_two_exports_to_one_target_give_one_whole_file(tmp_path, base):
     assert not list(tmp_path.glob(".both.csv.*"))
 
 
+def test_a_descriptor_opened_on_the_input_is_not_an_output(base, tmp_path):
+    """``export v.h5 --csv /dev/fd/3 3<>v.h5``, ``report v.h5 -o - 1<>v.h5``: the
+    descriptor reaches the scan file itself, which no command writes over."""
+    v = tmp_path / "v.h5"
+    v.write_bytes(base.read_bytes())
+    py = f"'{sys.executable}' -m palpation"
+    for cmd in (f"{py} export '{v}' --csv /dev/fd/3 3<>'{v}'", f"{py} report '{v}' -o - 1<>'{v}'",
+                f"{py} export '{v}' --csv - >>'{v}'", f"{py} show '{v}' -o /dev/fd/3 3>>'{v}'"):
+        r = subprocess.run(cmd, shell=True, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and "is the scan file, which this command reads" in r.stderr, (cmd, r.stderr)
+        assert v.read_bytes() == base.read_bytes(), cmd
+
+
+def test_ctrl_c_stops_a_watch_with_exit_0_and_the_scan_goes_on(tmp_path):
+    cfg = small_config(tmp_path, time_scale=0.05)
+    out, pic = tmp_path / "run.h5", tmp_path / "w.png"
+    scan = popen("scan", cfg, "-o", out, "--no-plot")
+    try:
+        wait_for(lambda: measured(out) >= 3)
+        w = popen("watch", out, "--no-window", "-o", pic, "--interval", "0.5")
+        wait_for(lambda: pic.exists())
+        w.send_signal(signal.SIGINT)
+        wout, werr = w.communicate(timeout=60)
+        assert w.returncode == 0 and "Stopped watching; the scan goes on." in wout and werr == "", werr
+        assert scan.poll() is None   # the scan was not touched
+    finally:
+        scan.send_signal(signal.SIGINT)
+        scan.communicate(timeout=60)
+
+
+def test_toml_that_python_cannot_hold_is_one_line(tmp_path):
+    for name, text, needle in (("big.toml", "[sim]\nseed = " + "9" * 5000 + "\n", "a value is out of range"),
+                               ("deep.toml", "[sim]\nseed = " + "[" * 100_000 + "]" * 100_000 + "\n",
+                                "arrays or tables nested too deep")):
+        (tmp_path / name).write_text(text)
+        line = one_line_error(cli("scan", tmp_path / name, "--dry-run"))
+        assert f"{tmp_path / name}: {needle}" in line
+    line = one_line_error(cli("import", "probing", _ramp_csv(tmp_path), "-o", tmp_path / "t.h5", "--tip-radius-mm",
+                              "1e-320", "--no-plot"))
+    assert "--tip-radius-mm must be the tip's radius in mm, 0.001 to 100, got 1e-320" in line
+
+
 def test_no_command_writes_over_its_own_input(tmp_path):
     cfg = small_config(tmp_path)
     before = cfg.read_bytes()
@@ -255,7 +297,7 @@ def test_a_signal_swallowed_in_a_destructor_still_stops_the_command(capfd):
         with signals_as_exceptions() as term:
             Lands(sig)   # collected at once: the signal lands inside its __del__
             with pytest.raises(exc):
-                term.check()
+                term.check_lost()
         assert "Exception ignored" not in capfd.readouterr().err
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
@@ -295,6 +337,13 @@ def test_sigterm_in_map_o_leaves_no_copy_lock_or_temporary(base, tmp_path):
                             ("map", src, "-o", new, "--spacing-mm", "0.02"))
     assert rc == 1 and err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
     assert not new.exists() and _leftovers(tmp_path) == [] and src.read_bytes() == base.read_bytes()
+    # with --force over an old NEW.h5: the old one stays until the new one is whole (a map
+    # of 6 million pixels: the signal lands while it is built, not after its rename)
+    new.write_bytes(b"the old copy")
+    rc, err = _sigterm_when(lambda: any(p.name.startswith("new.h5.palpation-") for p in tmp_path.iterdir()),
+                            ("map", src, "-o", new, "--spacing-mm", "0.005", "--force"))
+    assert rc == 1 and "terminated (SIGTERM)" in err, err
+    assert new.read_bytes() == b"the old copy" and _leftovers(tmp_path) == []
 
 
 @pytest.mark.parametrize("args", [("detect", "{f}"), ("map", "{f}", "--spacing-mm", "0.02"),
@@ -521,3 +570,18 @@ def test_any_output_path_is_written_as_the_policy_says_or_refused_in_one_line(ba
         if place.endswith("link") or place == "link_to_file":
             assert stat.S_ISLNK(os.lstat(out).st_mode)   # the link stays; its target was written
     check()
+
+
+def test_a_map_finer_than_a_page_is_drawn_strided_and_left_untouched():
+    """A picture of a 4000 x 4000 map holds at most DISPLAY_PIXELS a side (a page shows
+    about 1200): its memory is the picture's, not the map's; the map is not changed."""
+    from maps import plots
+    from maps.stiffness import StiffnessMap
+    x = np.linspace(0.0, 40.0, 4000)
+    K = np.add.outer(np.sin(x), np.cos(x))
+    m = StiffnessMap(x, x.copy(), K.copy(), {})
+    fig = plots.plot_heatmap(m)
+    img = fig.axes[0].images[0].get_array()
+    assert img.shape == (plots.DISPLAY_PIXELS, plots.DISPLAY_PIXELS)   # every second pixel
+    np.testing.assert_array_equal(img, K[::2, ::2])
+    np.testing.assert_array_equal(m.stiffness, K)
