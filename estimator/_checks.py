@@ -25,12 +25,19 @@ def as_unit_vector(value, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a 3-vector, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
-    big = float(np.max(np.abs(arr)))
-    if big == 0.0:
+    if not np.any(arr != 0):
         raise ValueError(f"{name} is the zero vector; give a direction such as [1, 0, 0]")
-    if not 1e-150 < big < 1e150:
-        arr = arr / big   # the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
+    arr = well_scaled(arr)
     return arr / np.linalg.norm(arr)
+
+
+def well_scaled(arr) -> np.ndarray:
+    """``arr`` (finite, not all zero) divided by its largest |component| when that is so
+    small or so large that its norm would underflow to 0 (1e-320) or overflow to inf
+    (1e308); otherwise ``arr`` itself, so ordinary vectors keep their bits."""
+    arr = np.asarray(arr, float)
+    big = float(np.max(np.abs(arr)))
+    return arr / big if not 1e-150 < big < 1e150 else arr
 
 
 def positive(value, name: str) -> float:

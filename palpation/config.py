@@ -18,6 +18,7 @@ from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replac
 from pathlib import Path
 from typing import Any, Callable
 
+import estimator as est
 from estimator.params import RobotParams
 from maps.detect import SIGNALS, DetectParams
 from stage.base import DEFAULT_LIMITS
@@ -108,8 +109,8 @@ def _range(v):
 
 
 def _nonzero3(v):
-    # any length but zero is a direction, 1e-320 and 1e308 too (``unit3`` scales by the
-    # largest component before it normalises)
+    # any length but zero is a direction, 1e-320 and 1e308 too (``estimator.unit_vector``
+    # scales by the largest component before it normalises)
     return None if any(abs(x) > 0 for x in v) else "is the zero vector; give a direction such as [1, 0, 0]"
 
 
@@ -128,18 +129,6 @@ def _limits(v):
     if not all(abs(x) <= MAX_MM for r in v for x in r):
         return f"must be [[x0, x1], [y0, y1], [z0, z1]] within +/-{MAX_MM:g} mm"
     return None
-
-
-def unit3(v) -> tuple[float, float, float]:
-    """The unit vector along the finite, non-zero 3-vector ``v``, scaled by its largest
-    |component| first (1e-320 does not underflow to zero, nor 1e308 overflow to inf);
-    ValueError for a zero or non-finite vector."""
-    big = max(abs(float(x)) for x in v)
-    if not (math.isfinite(big) and big > 0):
-        raise ValueError(f"{list(v)} is not a direction (zero or not finite)")
-    u = [float(x) / big for x in v]
-    n = math.hypot(*u)
-    return (u[0] / n, u[1] / n, u[2] / n)
 
 
 def _freeze(v):
@@ -624,10 +613,11 @@ def _cross_checks(cfg: Config, source: str):
     except ValueError as exc:
         raise BadInput(f"{source}: [robot] {exc}") from None
     p = cfg.probe
-    n = unit3(p.surface_normal)   # unit vectors: products of 1e-320 or 1e308 components neither vanish nor overflow
+    # unit vectors: products of 1e-320 or 1e308 components neither vanish nor overflow
+    n = est.unit_vector(p.surface_normal, "surface_normal")
     for name, what in (("surface_tangent", "a tangent in the surface plane"),
                        ("stage_x", "stage +X in the surface plane (stage +Z is along the normal)")):
-        t = unit3(getattr(p, name))
+        t = est.unit_vector(getattr(p, name), name)
         cross = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
         if math.hypot(*cross) <= 1e-6:
             raise BadInput(f"{source}: [probe] {name} {list(getattr(p, name))} is parallel to surface_normal "

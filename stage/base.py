@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from estimator import well_scaled
+
 from .errors import LimitError
 from .motion import MotionModel
 
@@ -35,14 +37,13 @@ def stage_axes_in_bds(normal, stage_x) -> np.ndarray:
     n = np.asarray(normal, float)
     if not (n.shape == (3,) and np.all(np.isfinite(n)) and np.any(n != 0)):
         raise ValueError(f"normal must be a finite non-zero 3-vector, got {np.asarray(normal).tolist()}")
-    if not 1e-150 < np.max(np.abs(n)) < 1e150:
-        n = n / np.max(np.abs(n))   # the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
+    n = well_scaled(n)   # 1e-320 or 1e308 components: a norm that neither vanishes nor overflows
     n = n / np.linalg.norm(n)
     x = np.asarray(stage_x, float)
     if x.shape != (3,) or not np.all(np.isfinite(x)):
         raise ValueError(f"stage_x must be a finite 3-vector, got {np.asarray(stage_x).tolist()}")
-    if np.any(x != 0) and not 1e-150 < np.max(np.abs(x)) < 1e150:
-        x = x / np.max(np.abs(x))
+    if np.any(x != 0):
+        x = well_scaled(x)
     x = x - (x @ n) * n
     if not np.linalg.norm(x) > 1e-6:
         raise ValueError(f"stage_x {np.asarray(stage_x).tolist()} is parallel to the normal {n.tolist()}: "

@@ -149,10 +149,7 @@ class SimRig:
 
     def __post_init__(self):
         self.psi = np.asarray(self.psi, float)
-        n = np.asarray(self.normal, float)
-        if not 1e-150 < np.max(np.abs(n)) < 1e150:
-            n = n / np.max(np.abs(n))   # the norm of 1e-320 components underflows to 0, of 1e308 ones overflows
-        self.normal = n / np.linalg.norm(n)
+        self.normal = est.unit_vector(self.normal, "normal")   # 1e-320 and 1e308 components too
         self.stage_axes = stage_axes_in_bds(self.normal, self.tangent if self.stage_x is None else self.stage_x)
         self.actual = self.actual or self.nominal
         q = est.joint_values(self.psi, self.nominal)
