@@ -4,7 +4,8 @@ Layout (``/entry@format_version`` = 4): ``/entry`` (NXentry: status, start_time,
 end_time, program_name, config), ``/entry/instrument`` (NXinstrument: the robot, the
 probing configuration, the stage and the load cells), ``/entry/sample`` (NXsample),
 ``/entry/samples`` (one row per planned point, and the ``journal``), ``/entry/map`` and
-``/entry/surface`` (NXdata), ``/entry/inclusions``, ``/entry/sim``. Nothing else in the
+``/entry/surface`` (NXdata), ``/entry/inclusions`` (the current detections) and
+``/entry/detection_runs`` (the earlier ones), ``/entry/sim``. Nothing else in the
 project touches HDF5.
 
 Every dataset with a physical unit has ``@units``, one unit a parser (pint, UDUNITS)
@@ -1114,8 +1115,10 @@ def set_status(path, status: str, *, end: bool = False, pid: int | None = None, 
     rewrite(path, edit, extra_bytes=len((config_text or "").encode()))
 
 
-def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_map=None, detections=None) -> None:
-    """One atomic rewrite: the status, the maps and the detections of a scan."""
+def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_map=None, detections=None,
+                  stored_by: str = "palpation") -> None:
+    """One atomic rewrite: the status, the maps and the detections of a scan (those
+    stored before kept as an earlier run, see ``write_inclusions``)."""
     def edit(f):
         e = f["entry"]
         _put_str(e, "status", status)
@@ -1126,11 +1129,12 @@ def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_m
         if surface_map is not None:
             write_surface(f, surface_map)
         if detections is not None:
-            write_inclusions(f, detections)
+            write_inclusions(f, detections, stored_by=stored_by)
         if stiffness_map is not None:   # a new map: what the old one had and this one has not goes
-            for name, new in (("inclusions", detections), ("surface", surface_map)):
-                if new is None and name in e:
-                    del e[name]
+            if detections is None:
+                retire_inclusions(f)   # the old map's detections: kept as an earlier run, no longer current
+            if surface_map is None and "surface" in e:
+                del e["surface"]
     extra = sum(m.stiffness.nbytes * (1 + sum(k in m.metadata for k in ("std", *MAP_LAYERS))) + m.x.nbytes + m.y.nbytes
                 for m in (stiffness_map, surface_map) if m is not None)
     rewrite(path, edit, extra_bytes=extra + 64 * 1024)
@@ -1216,9 +1220,11 @@ def _inclusion_fields():
     return DETECTION_FIELDS
 
 
-def write_inclusions(f, found, bg: float | None = None):
+def write_inclusions(f, found, bg: float | None = None, *, stored_by: str = "palpation"):
     """/entry/inclusions: one dataset per field (same names as ``Inclusion``), the
-    background, the noise and the parameters used (group ``parameters``).
+    background, the noise and the parameters used (group ``parameters``), with
+    ``@stored_at`` (UTC, ISO 8601) and ``@stored_by`` (the command). The detections
+    stored before are kept, moved to ``/entry/detection_runs`` (``retire_inclusions``).
 
     ``found`` is a DetectionResult (``bg`` then defaults to its background) or a list
     of Inclusion with ``bg`` given.
@@ -1232,11 +1238,12 @@ def write_inclusions(f, found, bg: float | None = None):
     if bg is None:
         raise ValueError("write_inclusions: give the background (bg) with a plain list of inclusions")
     e = f["entry"]
-    if "inclusions" in e:
-        del e["inclusions"]
+    retire_inclusions(f)
     g = e.create_group("inclusions")
     g.attrs["NX_class"] = "NXcollection"
     g.attrs["signal"] = res.signal if res is not None else "stiffness"   # what the balls were found in
+    g.attrs["stored_at"] = now_iso()
+    g.attrs["stored_by"] = stored_by
     _put(g, "background_n_per_mm", np.array(float(bg)), units="N/mm")
     _put(g, "center_mm", np.array([i.center_mm for i in incs], float).reshape(-1, 2), units="mm")
     for name, unit in _inclusion_fields().items():
@@ -1252,10 +1259,59 @@ def write_inclusions(f, found, bg: float | None = None):
             _put(pg, k, np.array(v))
 
 
-def read_inclusions(f, path="scan file"):
-    """The stored detections and background."""
+#: /entry/detection_runs: every set of detections the file stored before the current
+#: /entry/inclusions, oldest first (``run_000``, ``run_001``, ...): a re-tuned detection
+#: never destroys what an earlier one stored
+DETECTION_RUNS = "detection_runs"
+
+
+def retire_inclusions(f) -> str | None:
+    """Move /entry/inclusions, if any, to the next ``/entry/detection_runs/run_NNN``
+    (its name returned): the current detections become the latest earlier run."""
+    e = f["entry"]
+    if "inclusions" not in e:
+        return None
+    runs = e.require_group(DETECTION_RUNS)
+    runs.attrs["NX_class"] = "NXcollection"
+    runs.attrs["description"] = "detections stored before /entry/inclusions, oldest first, each with its parameters"
+    name = f"run_{len(runs):03d}"
+    e.move("inclusions", f"{DETECTION_RUNS}/{name}")
+    return name
+
+
+def detection_runs(path) -> list[dict]:
+    """Every set of detections the scan file holds, oldest first; the last is the
+    current one (``/entry/inclusions``, what ``maps.load`` gives) when the file has
+    detections. Each: ``name`` (its HDF5 group), ``current`` (bool), ``stored_at``,
+    ``stored_by`` (str, "" in files from before they were recorded), ``signal``,
+    ``inclusions`` (list of Inclusion), ``background_n_per_mm`` and ``parameters``
+    (dict, or None)."""
+    out = []
+    with open_checked(path) as f:
+        try:
+            e = f["entry"]
+            groups = [e[DETECTION_RUNS][k] for k in sorted(e[DETECTION_RUNS])] if DETECTION_RUNS in e else []
+            if "inclusions" in e:
+                groups.append(e["inclusions"])
+            for g in groups:
+                incs, bg = read_inclusions(f, path, g.name)
+                attr = lambda k, d="": (lambda v: v.decode() if isinstance(v, bytes) else str(v))(g.attrs.get(k, d))  # noqa: E731
+                out.append({"name": g.name, "current": g.name == "/entry/inclusions", "stored_at": attr("stored_at"),
+                            "stored_by": attr("stored_by"), "signal": attr("signal", "stiffness"),
+                            "inclusions": incs, "background_n_per_mm": bg,
+                            "parameters": read_parameters(f, path, g.name)})
+        except ScanFileError:
+            raise
+        except Exception as exc:   # h5py on a damaged object
+            raise _damaged(path, "the stored detections cannot be read", exc) from None
+    return out
+
+
+def read_inclusions(f, path="scan file", group: str = "entry/inclusions"):
+    """The stored detections and background (of ``group``: the current ones, or one of
+    ``/entry/detection_runs``)."""
     from .detect import Inclusion
-    g = f["entry/inclusions"]
+    g = f[group]
     c = _get(g, "center_mm", path, ndim=2)
     if c.shape[1:] != (2,):
         raise _damaged(path, f"/entry/inclusions/center_mm has shape {c.shape}, expected (n, 2)")
@@ -1275,9 +1331,9 @@ def detection_signal(f) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def read_parameters(f, path="scan file") -> dict | None:
-    """The detection parameters stored with the detections, or None."""
-    g = f["entry/inclusions"]
+def read_parameters(f, path="scan file", group: str = "entry/inclusions") -> dict | None:
+    """The detection parameters stored with the detections (of ``group``), or None."""
+    g = f[group]
     if "parameters" not in g:
         return None
     return {k: float(_get(g["parameters"], k, path, kind="fiub", ndim=0)) for k in g["parameters"]}

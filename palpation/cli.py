@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                             "picture, NEW.png) instead; the scan file is not changed")
     s.add_argument("--force", action="store_true", help="with -o: overwrite an existing NEW.h5")
 
-    s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning) and store them")
+    s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning); --store keeps them")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--config", help="config TOML whose [detect] to use (default: the file's own)")
@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--candidates", action="store_true", help="also list the peaks not reported, with their SNR")
     s.add_argument("--signal", choices=["stiffness", "modulus"], default=None,
                    help="detect on the stiffness map or on the Hertz modulus map (default [detect] signal)")
+    s.add_argument("--store", action="store_true",
+                   help="store these detections as the file's own (the earlier ones are kept as a run of "
+                        "/entry/detection_runs); without it, a trial: the file is not changed")
 
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")

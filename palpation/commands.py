@@ -375,7 +375,8 @@ def cmd_map(args):
                     work.unlink(missing_ok=True)
                 raise
         try:
-            m, found = finish_map(work, cfg, status=status, end=False)
+            m, found = finish_map(work, cfg, status=status, end=False,
+                                  stored_by="palpation map -o" if new else "palpation map")
             if new:
                 scanfile.publish(work, target)
         except OSError as exc:
@@ -400,6 +401,8 @@ def cmd_map(args):
         print(f"  (at {m.spacing_mm:g} mm, not the {args.spacing_mm:g} asked: a tenth of the points' "
               f"{m.metadata['point_spacing_mm']:.2g} mm spacing is as fine as a map of them gets)")
     _print_detections(found if found is not None else [], target)
+    if picture is None and not new:
+        picture = _own_picture(target)   # the scan's own picture follows its new map
     if picture is not None:
         _map_picture(m, found, target, picture, meta)
     return 0
@@ -428,7 +431,7 @@ def _map_output(args):
     return out, picture
 
 
-def _map_picture(m, found, path, picture, meta):
+def _map_picture(m, found, path, picture, meta, *, stream=None):
     """The heat map with its detections, as a scan saves it; a failure is a warning (the
     map is stored)."""
     import warnings
@@ -442,7 +445,7 @@ def _map_picture(m, found, path, picture, meta):
         warnings.warn(f"{picture}: the map picture was not written ({getattr(exc, 'strerror', None) or exc}); "
                       f"draw it with: palpation show {path} --kind heatmap", stacklevel=1)
         return
-    print(f"Map picture: {picture}")
+    print(f"Map picture: {picture}", file=stream or sys.stdout)
 
 
 @_scan_errors
@@ -493,12 +496,15 @@ def cmd_detect(args):
             found = detect_on_signal(m, s, cfg, params, signal=signal)
     except ValueError as exc:
         raise BadInput(f"{args.scan}: {exc}") from None
-    stored, why = False, "the file has no map yet"
-    if meta["has_map"]:
-        try:   # best effort: the detections are printed whatever happens
+    # a trial unless --store: a re-tuning never silently replaces what the file holds
+    stored, why = False, "a trial; --store keeps these as the file's detections"
+    if args.store and not meta["has_map"]:
+        why = "the file has no map yet (palpation map builds it)"
+    elif args.store:
+        try:   # the detections are printed whatever happens
             with writing(args.scan, "palpation detect"):
                 def store(f):
-                    scanfile.write_inclusions(f, found)
+                    scanfile.write_inclusions(f, found, stored_by=_detect_command(args))   # the old: an earlier run
                     f["entry/map"].attrs.pop("detection", None)   # why an earlier attempt gave none: stale now
                 scanfile.rewrite(args.scan, store)
             stored = True
@@ -527,9 +533,35 @@ def cmd_detect(args):
                   f"{found.noise_n_per_mm:.4f} N/mm ({args.scan})")
         pr = found.params
         print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
-              f"({'stored in the file' if stored else 'not stored: ' + why})")
+              f"({'stored in the file, the earlier detections kept' if stored else 'not stored: ' + why})")
         _print_detections(found, args.scan, candidates=args.candidates, ran=True)
+    if stored:
+        picture = _own_picture(args.scan)
+        if picture is not None:   # the scan's map picture follows what the file holds
+            m.inclusions = list(found)
+            _map_picture(m, found, args.scan, picture, meta, stream=sys.stderr if args.json else sys.stdout)
+    elif args.store:   # asked for and not done: said, after the detections (nothing is lost)
+        raise RunFailed(f"{args.scan}: --store: the detections were not stored: {why}")
     return 0
+
+
+def _detect_command(args) -> str:
+    """What stored a detection run: the command and the options that chose its parameters."""
+    words = ["palpation detect"]
+    for flag, v in (("--config", args.config), ("--signal", args.signal), ("--threshold-sigma", args.threshold_sigma),
+                    ("--min-diameter-mm", args.min_diameter_mm)):
+        if v is not None:
+            words.append(f"{flag} {v:g}" if isinstance(v, float) else f"{flag} {v}")
+    return " ".join(words + ["--store"])
+
+
+def _own_picture(path):
+    """The map picture a scan saved beside its file (SCAN.png), if it is there: redrawn
+    when the file's detections change, so that it shows what the file holds."""
+    from pathlib import Path
+
+    picture = Path(path).with_suffix(".png")
+    return picture if picture.is_file() else None
 
 
 #: the narrowest photo an overlay draws, mm (a narrower span is a typing error, and
@@ -760,6 +792,13 @@ def cmd_info(args):
               + (f" (stiffness; also {', '.join(layers)})" if layers else ""))
         print(f"  inclusions: {len(m.inclusions or [])}" + (" (found on the modulus map)"
                                                           if m.metadata.get("detection_signal") == "modulus" else ""))
+        runs = scanfile.detection_runs(args.scan)
+        for r in runs if len(runs) > 1 or any(r["stored_by"] for r in runs) else ():
+            pr = r["parameters"] or {}
+            how = ", ".join(f"{k} {pr[k]:g}" for k in ("threshold_sigma", "min_diameter_mm") if k in pr)
+            print(f"              {'current' if r['current'] else r['name'].rsplit('/', 1)[-1]}: "
+                  f"{len(r['inclusions'])} on the {r['signal']}" + (f" ({how})" if how else "")
+                  + (f", stored {r['stored_at']} by {r['stored_by']}" if r["stored_by"] else ""))
     else:
         print("  map:        none (palpation map builds it)")
     if meta["sim"]:

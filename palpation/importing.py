@@ -170,7 +170,7 @@ def _import_whole(cfg, src, out, write):
             m, found, height = build_results(scanfile.read_samples(tmp), cfg, scattered=True)
             term.check()
             scanfile.store_results(tmp, status="complete", end=True, stiffness_map=m, surface_map=height,
-                                   detections=found)
+                                   detections=found, stored_by="palpation import")
             term.check()
             scanfile.publish(tmp, out)
         except BaseException as exc:

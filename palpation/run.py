@@ -675,13 +675,14 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
     return m, found, height
 
 
-def finish_map(out: Path, cfg, *, status="complete", end=True):
+def finish_map(out: Path, cfg, *, status="complete", end=True, stored_by="palpation scan"):
     """Build the map, the surface height map and the detections from the file's samples
-    and store them with ``status`` in one atomic rewrite. The caller holds the file's
-    WriterLock."""
+    and store them with ``status`` in one atomic rewrite (``stored_by``: the command, kept
+    with the detections). The caller holds the file's WriterLock."""
     scattered = is_imported(scanfile.read_meta(out))
     m, found, height = build_results(scanfile.read_samples(out), cfg, scattered=scattered)
-    scanfile.store_results(out, status=status, end=end, stiffness_map=m, surface_map=height, detections=found)
+    scanfile.store_results(out, status=status, end=end, stiffness_map=m, surface_map=height, detections=found,
+                           stored_by=stored_by)
     return m, found
 
 

@@ -253,7 +253,7 @@ def test_background_noise_unmoved_by_a_third_of_the_field_over_balls():
 def test_detect_json_keys_and_stored_parameters(scanned, tmp_path):
     f = tmp_path / "a.h5"
     f.write_bytes(scanned.read_bytes())
-    d = json.loads(cli("detect", f, "--json", "--candidates").stdout)
+    d = json.loads(cli("detect", f, "--json", "--candidates", "--store").stdout)
     assert {"background_n_per_mm", "noise_n_per_mm", "inclusions", "parameters", "candidates", "score"} <= set(d)
     (inc,) = d["inclusions"]
     assert {"center_mm", "diameter_mm", "peak_n_per_mm", "contrast", "area_mm2", "snr", "diameter_std_mm",
@@ -270,7 +270,7 @@ def test_threshold_flag_retunes_without_rescanning(scanned, tmp_path):
     f = tmp_path / "b.h5"
     f.write_bytes(scanned.read_bytes())
     rows = maps.read_samples(f).stiffness.copy()
-    d = json.loads(cli("detect", f, "--json", "--threshold-sigma", "1e6").stdout)
+    d = json.loads(cli("detect", f, "--json", "--threshold-sigma", "1e6", "--store").stdout)
     assert d["inclusions"] == [] and d["parameters"]["threshold_sigma"] == 1e6
     assert d["score"]["precision"] is None and d["score"]["recall"] == 0.0
     assert len(d["score"]["missed"]) == 1

@@ -142,7 +142,7 @@ def test_info_show_and_report_name_the_signal(hertz_scan, tmp_path):
 def test_detect_again_on_the_stiffness_stores_that_signal(hertz_scan, tmp_path):
     f = tmp_path / "again.h5"
     f.write_bytes(hertz_scan.read_bytes())
-    r = cli("detect", f, "--signal", "stiffness", "--json")
+    r = cli("detect", f, "--signal", "stiffness", "--json", "--store")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["signal"] == "stiffness" and "background_kpa" not in out
@@ -229,7 +229,7 @@ def test_the_report_and_a_fresh_detection_name_the_signal_last_used(hertz_scan, 
     f.write_bytes(hertz_scan.read_bytes())
     with h5py.File(f, "r+") as h:   # as a scan whose modulus detection gave nothing leaves it
         h["entry/map"].attrs["detection"] = "none: no modulus map"
-    r = cli("detect", f, "--signal", "stiffness")
+    r = cli("detect", f, "--signal", "stiffness", "--store")
     assert r.returncode == 0 and "No detection" not in r.stdout, r.stdout
     with h5py.File(f, "r") as h:
         assert "detection" not in h["entry/map"].attrs

@@ -446,8 +446,9 @@ def test_a_full_disk_is_one_line_in_every_command_and_changes_nothing(full_disk)
         assert r.returncode in (1, 2) and "internal error" not in line, (args, line)
         assert ("free" in line and ("space" in line or "MB" in line)), (args, line)
         assert {p.name: p.read_bytes() for p in d.iterdir()} == before, args   # no lock, temporary or half file
-    r = cli("detect", d / "s.h5")   # prints the detections; storing them is best effort
-    assert r.returncode == 0 and "not stored: it cannot be updated" in r.stdout
+    r = cli("detect", d / "s.h5", "--store")   # prints the detections, then says why they were not stored
+    assert r.returncode == 1 and "not stored: it cannot be updated" in r.stdout
+    assert "--store: the detections were not stored: it cannot be updated" in one_line_error(r, code=1)
     assert {p.name: p.read_bytes() for p in d.iterdir()} == before
 
 
@@ -464,8 +465,8 @@ def test_a_lock_path_that_is_a_fifo_or_a_symlink_is_refused_and_left_alone(base,
     victim.write_text("keep me\n")
     lock.symlink_to(victim)
     assert f"{lock}: is a symlink; palpation's lock file is never followed" in one_line_error(cli("map", f))
-    r = cli("detect", f)   # the detections printed, not stored, and why
-    assert r.returncode == 0 and f"not stored: {lock}: is a symlink" in r.stdout
+    r = cli("detect", f, "--store")   # the detections printed, not stored, and why
+    assert r.returncode == 1 and f"not stored: {lock}: is a symlink" in r.stdout
     assert victim.read_text() == "keep me\n" and lock.is_symlink()
 
 

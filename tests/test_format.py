@@ -50,7 +50,7 @@ def test_format2_info_map_detect(v2):
     r = cli("map", path)
     assert r.returncode == 0, r.stderr
     assert "Map rebuilt" in r.stdout and "1 inclusion(s)" in r.stdout
-    r = cli("detect", path, "--json")
+    r = cli("detect", path, "--json", "--store")
     assert r.returncode == 0, r.stderr
     assert '"stored": true' in r.stdout
     assert _raw_wrench(path).shape == (99, 6)   # a rewrite keeps the file's own layout

@@ -244,7 +244,7 @@ def test_an_imported_file_works_with_every_command_and_says_where_it_came_from(r
         assert (tmp_path / f"{kind}.png").read_bytes()[:4] == b"\x89PNG"
     stored = maps.load(f)
     assert "stiffness_std" not in stored.metadata and stored.metadata["std"].shape == stored.stiffness.shape
-    det = cli("detect", f, "--json")
+    det = cli("detect", f, "--json", "--store")
     assert det.returncode == 0, det.stderr
     import json
     found = json.loads(det.stdout)

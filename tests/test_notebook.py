@@ -1,0 +1,92 @@
+"""The lab notebook: what a scan file keeps of every detection run, and the pictures
+drawn from it follow what it holds."""
+import dataclasses
+import hashlib
+import json
+
+import h5py
+import pytest
+
+import maps
+from maps import scanfile
+from tests.helpers import cli, one_line_error
+
+
+def _rows(incs) -> list:
+    """Inclusions as comparable rows (NaN fields equal to NaN)."""
+    return [repr(dataclasses.astuple(i)) for i in incs]
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture
+def copy(scanned, tmp_path):
+    f = tmp_path / "s.h5"
+    f.write_bytes(scanned.read_bytes())
+    return f
+
+
+def test_a_trial_detection_changes_nothing_in_the_file(copy):
+    before = _digest(copy)
+    stored = maps.load(copy).inclusions
+    r = cli("detect", copy, "--threshold-sigma", "1e6")
+    assert r.returncode == 0, r.stderr
+    assert "No inclusions detected." in r.stdout
+    assert "not stored: a trial; --store keeps these as the file's detections" in r.stdout
+    assert json.loads(cli("detect", copy, "--json", "--threshold-sigma", "1e6").stdout)["stored"] is False
+    assert _digest(copy) == before and _rows(maps.load(copy).inclusions) == _rows(stored)
+
+
+def test_every_stored_run_is_kept_with_its_parameters_the_latest_current(copy):
+    first = maps.load(copy).inclusions
+    assert len(first) == 1
+    r = cli("detect", copy, "--threshold-sigma", "1e6", "--store")
+    assert r.returncode == 0, r.stderr
+    assert "stored in the file, the earlier detections kept" in r.stdout
+    assert maps.load(copy).inclusions == []   # the latest is what the file's readers get
+    runs = scanfile.detection_runs(copy)
+    assert [r["current"] for r in runs] == [False, True]
+    assert _rows(runs[0]["inclusions"]) == _rows(first) and runs[0]["stored_by"] == "palpation scan"
+    assert runs[0]["parameters"]["threshold_sigma"] == 5.0
+    assert runs[1]["parameters"]["threshold_sigma"] == 1e6
+    assert runs[1]["stored_by"] == "palpation detect --threshold-sigma 1e+06 --store"
+    assert runs[0]["stored_at"] <= runs[1]["stored_at"]
+    # a third run: the two before it stay, in order
+    assert cli("detect", copy, "--store").returncode == 0
+    runs = scanfile.detection_runs(copy)
+    assert [len(r["inclusions"]) for r in runs] == [1, 0, 1]
+    with h5py.File(copy, "r") as h:
+        assert sorted(h["entry/detection_runs"]) == ["run_000", "run_001"]
+    info = cli("info", copy).stdout
+    assert "run_000: 1 on the stiffness (threshold_sigma 5, min_diameter_mm 3), stored" in info
+    assert "run_001: 0 on the stiffness (threshold_sigma 1e+06" in info and "current: 1 on the stiffness" in info
+
+
+def test_a_rebuilt_map_keeps_the_old_detections_as_a_run(copy):
+    assert cli("map", copy, "--spacing-mm", "0.5").returncode == 0
+    runs = scanfile.detection_runs(copy)
+    assert [r["stored_by"] for r in runs] == ["palpation scan", "palpation map"]
+
+
+def test_the_scans_picture_follows_a_stored_detection_and_not_a_trial(copy):
+    picture = copy.with_suffix(".png")
+    assert cli("show", copy, "--kind", "heatmap", "-o", picture).returncode == 0
+    before = _digest(picture)
+    assert cli("detect", copy, "--threshold-sigma", "1e6").returncode == 0
+    assert _digest(picture) == before   # a trial draws nothing
+    r = cli("detect", copy, "--threshold-sigma", "1e6", "--store")
+    assert r.returncode == 0 and f"Map picture: {picture}" in r.stdout
+    assert _digest(picture) != before
+
+
+def test_store_on_a_file_without_a_map_says_why_and_exits_1(copy):
+    with h5py.File(copy, "r+") as h:
+        del h["entry/map"]
+    before = _digest(copy)
+    r = cli("detect", copy, "--store")
+    line = one_line_error(r, code=1)
+    assert "--store: the detections were not stored: the file has no map yet (palpation map builds it)" in line
+    assert "inclusion(s)" in r.stdout   # what was found is printed all the same
+    assert _digest(copy) == before
