@@ -100,7 +100,7 @@ def main():
     palpation("calibrate", "forces", "--sim", "--plot", "fig13.png")
     palpation("report", "demo.h5", "-o", "report.pdf")
     from palpation.report import build_report
-    build_report(OUT / "demo.h5", dpi=110).savefig(OUT / "report.png", dpi=80)
+    build_report(OUT / "demo.h5")[0].savefig(OUT / "report.png", dpi=80)   # its first page
     live_view(OUT / "live.h5", OUT / "live.png")
     contact_fit(OUT / "contact_fit.png")
     modulus_map()

@@ -77,6 +77,8 @@ class Inclusion:
         standard error, mm.
     peak_kpa : highest Hertz modulus over the ball, kPa, when detected on the modulus
         (``contrast`` is then the modulus's); NaN otherwise.
+    x_std_mm, y_std_mm : the standard errors of the fitted centre's x and y, mm (NaN in
+        detections stored before they were).
     """
 
     center_mm: tuple[float, float]
@@ -89,6 +91,8 @@ class Inclusion:
     depth_mm: float = float("nan")
     depth_std_mm: float = float("nan")
     peak_kpa: float = float("nan")
+    x_std_mm: float = float("nan")
+    y_std_mm: float = float("nan")
 
     def __repr__(self) -> str:
         d = "" if not math.isfinite(self.depth_mm) else f", depth {self.depth_mm:.2f} mm"
@@ -681,7 +685,8 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
         peak = float(np.max(m.stiffness[near])) if near.any() else float(np.nanmax(np.where(f["segment"], Z, np.nan)))
         b0 = float(background(x0, y0))
         inclusions.append(Inclusion((float(x0), float(y0)), float(d), peak, peak / b0 if b0 > 0 else float("inf"),
-                                    float(np.pi * d * d / 4), snr, float(std[2]), float(z), float(std[3])))
+                                    float(np.pi * d * d / 4), snr, float(std[2]), float(z), float(std[3]),
+                                    x_std_mm=float(std[0]), y_std_mm=float(std[1])))
     inclusions = reading_order(inclusions)
     candidates.sort(key=lambda c: -c.snr)
     return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
@@ -1027,4 +1032,5 @@ def score(found, truth: list[dict], *, match_mm: float | None = None, region=Non
 
 #: the fields stored per detected inclusion, and their units (None: a pure number)
 DETECTION_FIELDS = {"diameter_mm": "mm", "peak_n_per_mm": "N/mm", "contrast": None, "area_mm2": "mm^2", "snr": None,
-                    "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm", "peak_kpa": "kPa"}
+                    "diameter_std_mm": "mm", "depth_mm": "mm", "depth_std_mm": "mm", "peak_kpa": "kPa",
+                    "x_std_mm": "mm", "y_std_mm": "mm"}

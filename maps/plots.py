@@ -60,6 +60,18 @@ def save_figure(fig, path, default_format: str = ".png", **kw):
         fig.savefig(fh, dpi=120, format=picture_format(path, default_format)[1:], **kw)
 
 
+def save_pages(figures, path, *, metadata=None):
+    """Save ``figures`` as the pages of one PDF, whole or not at all (as
+    :func:`save_figure`); ``metadata``: the PDF's document information (Title, ...)."""
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    from . import outputs
+    check_picture_path(path, ".pdf")
+    with outputs.open_output(path) as fh, PdfPages(fh, metadata=metadata) as pdf:
+        for fig in figures:
+            pdf.savefig(fig)
+
+
 #: the most pixels a drawn map keeps along each side: a page shows about 1200 (10 in at
 #: 120 dpi); a finer map is drawn strided, so its picture costs no more memory than this
 DISPLAY_PIXELS = 2000
@@ -81,6 +93,12 @@ def _figure(width_in: float, height_in: float):
     """A Figure of its own (no pyplot, no global state), laid out by constrained layout."""
     from matplotlib.figure import Figure
     return Figure(figsize=(width_in, height_in), layout="constrained")
+
+
+def _canvas(figure, width_in: float, height_in: float):
+    """``figure``: a Figure or SubFigure to draw into (a panel of a report's page), or
+    None for a new Figure of its own of that size (inches)."""
+    return figure if figure is not None else _figure(width_in, height_in)
 
 
 def _finish(fig, path, **kw):
@@ -212,7 +230,7 @@ def _label(m) -> str:
     return QUANTITY_LABELS[quantity(m)]
 
 
-def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title="Stiffness profile"):
+def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title="Stiffness profile", figure=None):
     """A one-row (or one-column) map ``m`` as a line over its axis (mm); detections and
     true balls (simulation) as spans. A 1-D map has no surface or heatmap to draw.
     Returns the Figure (saved to ``path`` when given)."""
@@ -221,7 +239,7 @@ def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title
     label = _label(m) if label is None else label
     along_x = len(m.y) == 1
     t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
-    fig = _figure(10, 4.2)
+    fig = _canvas(figure, 10, 4.2)
     ax = fig.add_subplot()
     ax.plot(t, v, "-", color="C0", lw=1.5)
     for inc in inclusions or []:
@@ -251,19 +269,19 @@ def _ticks(ax, axis: str, span: float, longest: float):
     getattr(ax, f"{axis}axis").set_major_locator(MaxNLocator(nbins=n, steps=[1, 2, 2.5, 5, 10]))
 
 
-def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250):
+def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250, figure=None):
     """The paper's Fig. 15: the stiffness surface of map ``m`` (N/mm over stage mm), x and
     y to scale, with the contours that stand out of the tissue (:func:`contour_levels`)
     projected beneath it. ``max_facets``: the most facets drawn along a side (a finer map
     is strided). Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.ticker import MaxNLocator
     if min(m.stiffness.shape) < 3:   # one or two lines: no surface to speak of
-        return plot_profile(m if is_line(m) else _first_line(m), path, title=title)
+        return plot_profile(m if is_line(m) else _first_line(m), path, title=title, figure=figure)
     K = m.stiffness
     X, Y = np.meshgrid(m.x, m.y)
     sx, sy = float(np.ptp(m.x)), float(np.ptp(m.y))
     longest = max(sx, sy, 1e-9)
-    fig = _figure(9.0, float(np.clip(3.2 + 4.0 * sy / longest, 4.0, 8.0)))
+    fig = _canvas(figure, 9.0, float(np.clip(3.2 + 4.0 * sy / longest, 4.0, 8.0)))
     ax = fig.add_subplot(projection="3d")
     fin = np.isfinite(K)
     lo = float(np.nanmin(K)) if fin.any() else 0.0
@@ -326,7 +344,8 @@ def _region_box(ax, region, **kw):
     return ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, **kw))
 
 
-def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections"):
+def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections",
+                 figure=None):
     """Map ``m`` (N/mm, or kPa for a modulus map: :func:`quantity`, over stage mm) as an image, pixels centred on the grid nodes, with
     every detection outlined and numbered and the true balls (simulation) dashed.
 
@@ -338,7 +357,7 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     from matplotlib.patches import Patch
     inclusions = m.inclusions if inclusions is None else inclusions
     if is_line(m):
-        return plot_profile(m, path, inclusions=inclusions, truth=_inside(truth, region), title=title)
+        return plot_profile(m, path, inclusions=inclusions, truth=_inside(truth, region), title=title, figure=figure)
     ext = _extent(m)
     if region is not None:
         hx, hy = _half(m.x), _half(m.y)
@@ -346,10 +365,10 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
                 min(ext[2], region[2] - hy), max(ext[3], region[3] + hy)]
     else:
         view = ext
-    fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
+    fig = _canvas(figure, *_plan_size(view[1] - view[0], view[3] - view[2]))
     ax = fig.add_subplot()
     im = ax.imshow(np.ma.masked_invalid(_display(m.x, m.y, m.stiffness)[2]), origin="lower", cmap="viridis", aspect="equal",
-                   extent=ext, interpolation="nearest")
+                   extent=ext, interpolation="none")   # in a PDF: the map's own pixels
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
     ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
@@ -420,7 +439,7 @@ def _overview(ax, limits, outline, region, view):
 
 
 def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None, order=None, outline=None,
-              limits=None, region=None):
+              limits=None, region=None, figure=None):
     """The path of a scan: the planned points ``x``, ``y`` (n,) mm in visiting order, the
     finished ones (``done``, (n,) bool) coloured by ``stiffness`` (n,) N/mm, arrowheads
     in the direction travelled and the start and end marked.
@@ -430,7 +449,8 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
     points not probed). ``outline``: (x0, x1, y0, y1) mm of the sample (the simulated
     strip); ``limits``: the stage's soft limits (x0, x1, y0, y1) mm; ``region``: the
     planned region. Each is drawn when given, so a plan shows where the probe will go
-    before anything moves. Returns the Figure (saved to ``path`` when given)."""
+    before anything moves. ``figure``: a Figure or SubFigure to draw into (a report's
+    panel; default a new one). Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     x, y, done = np.asarray(x, float), np.asarray(y, float), np.asarray(done, bool)
@@ -447,7 +467,7 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
         view = (min(view[0], limits[0] - pad), max(view[1], limits[1] + pad),
                 min(view[2], limits[2] - pad), max(view[3], limits[3] + pad))
     w, h = _plan_size(view[1] - view[0], view[3] - view[2], extra=2.0)
-    fig = _figure(w + (2.5 if overview else 0), h)
+    fig = _canvas(figure, w + (2.5 if overview else 0), h)
     if overview:
         ax, ov = fig.subplots(1, 2, width_ratios=[4, 1])
         _overview(ov, limits, outline, region, view)
@@ -507,20 +527,20 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
     return _finish(fig, path)
 
 
-def plot_height(h, path=None, *, title="Surface height", label="stage Z of the surface (mm)"):
+def plot_height(h, path=None, *, title="Surface height", label="stage Z of the surface (mm)", figure=None):
     """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
     mm), as the surface search found it, with labelled contours at round heights. Its
     slope is the sample's tilt, its curvature the bow; the scan followed it point by
     point. Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.ticker import MaxNLocator
     if is_line(h):
-        return plot_profile(h, path, label=label, title=title)
+        return plot_profile(h, path, label=label, title=title, figure=figure)
     ext = _extent(h)
-    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
+    fig = _canvas(figure, *_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
     ax = fig.add_subplot()
     hx, hy, Z = _display(h.x, h.y, h.stiffness)
     Z = np.ma.masked_invalid(Z)
-    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=ext, interpolation="nearest")
+    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=ext, interpolation="none")
     _colorbar(fig, im, ax, label)
     if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
         levels = MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]).tick_values(float(Z.min()), float(Z.max()))

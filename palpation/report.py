@@ -1,10 +1,15 @@
-"""``palpation report``: one page for a lab notebook. The run (file, status, times,
-program), the configuration that matters (robot, probing, plan, devices, map and
-detection settings), the plan, the stiffness map with its detections, the surface
-(Fig. 15), the detections table and, for a simulated run, the score against the truth.
+"""``palpation report``: a PDF for a lab notebook, A4 portrait, vector throughout (the
+map's own pixels are the only image in it).
 
-The page is one :class:`matplotlib.figure.Figure` (A4 portrait); text and table are
-vector, the three pictures are the tool's own figures rendered in (at ``dpi``)."""
+Page 1: the run (file, status, times, program), the configuration that matters (robot,
+probing, plan, devices, map and detection settings), the map with its detections, the
+detections table (position, diameter and depth each with its standard error, peak,
+contrast, SNR) and, for a simulated run, the score against the truth. A table longer
+than the page goes on over further pages. Then the plan as planned beside the path as
+taken, and the stiffness surface (Fig. 15) with the surface height map and the modulus
+map when the file has them.
+
+No text is set smaller than ``MIN_FONT_PT``."""
 from __future__ import annotations
 
 import textwrap
@@ -14,39 +19,36 @@ import numpy as np
 
 #: A4 portrait, inches
 PAGE_IN = (8.27, 11.69)
-
-
-def _raster(fig, dpi: int) -> np.ndarray:
-    """``fig`` drawn to an RGBA array (one of the report's pictures)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    fig.set_dpi(dpi)
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())
-
-
-def _picture(ax, fig, dpi, caption):
-    ax.imshow(_raster(fig, dpi), interpolation="antialiased")
-    ax.set_axis_off()
-    ax.set_title(caption, fontsize=8, loc="left", pad=2)
+#: the smallest type on any page, pt: readable when the page is printed or pasted whole
+MIN_FONT_PT = 7.0
+#: the report's body type, pt
+BODY_PT = 8.0
+#: detection rows on the first page, and on each page that continues the table
+FIRST_PAGE_ROWS = 12
+MORE_PAGE_ROWS = 45
+#: characters per line of the run's summary (monospace at BODY_PT across the page)
+SUMMARY_WIDTH = 105
 
 
 def _fmt(v, fmt):
     return "-" if v is None or not np.isfinite(v) else fmt.format(v)
 
 
+def _pm(v, std, fmt="{:.2f}") -> str:
+    """``v ± std`` (the standard error), or ``v`` alone when it has none."""
+    return _fmt(v, fmt) + ("" if std is None or not np.isfinite(std) else " ± " + fmt.format(std))
+
+
 def detection_rows(found) -> list[list[str]]:
-    """The detections table: #, x, y (mm), diameter, depth (mm, with standard errors),
+    """The detections table: #, x, y, diameter, depth (mm, each ± its standard error),
     peak (N/mm), contrast, SNR, one row per inclusion in the order detected; and the
     peak modulus (kPa) when they were found on the modulus (``detection_columns``)."""
     rows = []
     modulus = _on_modulus(found)
     for k, i in enumerate(found or []):
-        rows.append([f"{k + 1}", f"{i.center_mm[0]:.2f}", f"{i.center_mm[1]:.2f}",
-                     _fmt(i.diameter_mm, "{:.2f}") + ("" if not np.isfinite(i.diameter_std_mm)
-                                                       else f" ± {i.diameter_std_mm:.2f}"),
-                     _fmt(i.depth_mm, "{:.2f}") + ("" if not np.isfinite(i.depth_std_mm)
-                                                   else f" ± {i.depth_std_mm:.2f}"),
+        rows.append([f"{k + 1}", _pm(i.center_mm[0], getattr(i, "x_std_mm", np.nan)),
+                     _pm(i.center_mm[1], getattr(i, "y_std_mm", np.nan)),
+                     _pm(i.diameter_mm, i.diameter_std_mm), _pm(i.depth_mm, i.depth_std_mm),
                      f"{i.peak_n_per_mm:.3f}", f"{i.contrast:.2f}", _fmt(i.snr, "{:.1f}")]
                     + ([_fmt(i.peak_kpa, "{:.4g}")] if modulus else []))
     return rows
@@ -102,107 +104,205 @@ def summary_lines(path, meta, cfg, samples, signal: str | None = None) -> list[s
     return lines
 
 
-def build_report(path, *, dpi: int = 200):
-    """The one-page report of scan file ``path`` as a Figure (A4 portrait)."""
-    from matplotlib.figure import Figure
+def _plan_height(x_span: float, y_span: float, *, extra: float = 1.5) -> float:
+    """Inches a to-scale plan view of ``x_span`` x ``y_span`` mm takes across the page:
+    the drawing (about 6.3 in wide) plus ``extra`` for its title, labels and legend."""
+    return float(np.clip(6.3 * y_span / max(x_span, 1e-9), 0.6, 6.5) + extra)
 
+
+def _stack(page, heights):
+    """Subfigures of ``page`` stacked top down, ``heights`` inches each, the rest of the
+    page left blank at the bottom (a page is filled from its top, not stretched)."""
+    free = PAGE_IN[1] - 0.6 - sum(heights)   # 0.6 in: the page title
+    ratios = list(heights) + ([free] if free > 0.05 else [])
+    figs = list(np.atleast_1d(page.subfigures(len(ratios), 1, height_ratios=ratios)))
+    return figs[:len(heights)]
+
+
+def _page(title: str):
+    from matplotlib.figure import Figure
+    page = Figure(figsize=PAGE_IN, layout="constrained")
+    page.suptitle(title, fontsize=12, fontweight="bold")
+    return page
+
+
+def _text(fig, text: str, *, size: float = BODY_PT, **kw):
+    fig.text(0.0, 1.0, text, va="top", ha="left", fontsize=size, transform=fig.transSubfigure, **kw)
+
+
+def _table(fig, rows, columns, title: str):
+    """The detections ``rows`` as a table filling ``fig`` from its top."""
+    ax = fig.add_subplot()
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=9, loc="left")
+    t = ax.table(cellText=rows, colLabels=columns, loc="upper center", cellLoc="center")
+    t.auto_set_font_size(False)
+    t.set_fontsize(BODY_PT)
+    t.auto_set_column_width(list(range(len(columns))))
+    t.scale(1.0, 1.25)
+    return t
+
+
+def _no_map(fig, why: str):
+    fig.text(0.5, 0.5, "\n".join(textwrap.wrap(f"no map: {why}", 80)), ha="center", va="center", fontsize=BODY_PT,
+             transform=fig.transSubfigure)
+
+
+def _analysis(path, cfg, meta, m):
+    """The detections a report shows (the file's stored ones, else found as ``show`` finds
+    them) and, when there are none, why."""
     import maps
     from maps import plots
 
-    from .stored import file_config, plan_boxes
+    if m is None:
+        return None, "no map"
+    if m.inclusions is not None:
+        return m.inclusions, ""
+    if plots.is_line(m):
+        return None, "a one-line map (the detector needs a 2-D field)"
+    try:
+        return maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
+                                      signal=cfg.detect.signal if cfg else "stiffness"), ""
+    except ValueError as exc:   # a field too small to detect in: not run, so not scored
+        return None, str(exc)
+
+
+def _planned(samples, cfg):
+    """The plan as planned: the points (x, y) mm and the visiting order a plan drawing
+    shows, and its caption. A file's rows are its plan's points in planned order; an
+    adaptive plan fixes only its coarse pass in advance."""
+    x, y = samples.x, samples.y
+    if cfg is not None and cfg.scan.strategy == "adaptive":
+        from .run import make_plan
+        try:
+            coarse = np.asarray(make_plan(cfg)[0].coarse, int)
+        except (ValueError, AttributeError):
+            coarse = None
+        if coarse is not None and len(coarse) and coarse.max() < len(x):
+            most = f"at most {cfg.scan.budget} probes" if cfg.scan.budget else "until every point is classified"
+            return x, y, coarse, f"as planned: a coarse pass, the rest chosen as the scan learns ({most})"
+    return x, y, None, "as planned"
+
+
+def _taken(samples):
+    """The path as taken: the finished points in the order they were measured (a resumed
+    or adaptive scan's own order), as indices into the rows."""
+    done = np.nonzero(samples.done)[0]
+    t = samples.time[done]
+    return done[np.argsort(np.where(np.isfinite(t), t, np.inf), kind="stable")]
+
+
+def build_report(path) -> list:
+    """The report of scan file ``path``: its pages, each an A4 portrait
+    :class:`matplotlib.figure.Figure` (see the module's docstring for what is on them)."""
+    import maps
+    from maps import plots
+
     from .run import is_imported
+    from .stored import file_config, plan_boxes, scanned_region
 
     meta = maps.read_meta(path)
     samples = maps.read_samples(path)
     imported = is_imported(meta)
     cfg = None if imported else file_config(path, strict=False)
     name = Path(path).name
-    m = found = None
-    no_map = ""
+    m, no_map = None, ""
     try:
         m = maps.load(path)
     except maps.ScanFileError as exc:   # no map can be made: the page says why
         no_map = str(exc).split(": ", 1)[-1]
-    why_not = "no map" if m is None else ""
-    if m is not None:
-        found = m.inclusions
-        if found is None and plots.is_line(m):
-            why_not = "a one-line map (the detector needs a 2-D field)"
-        elif found is None:
-            try:
-                found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
-                                               signal=cfg.detect.signal if cfg else "stiffness")
-            except ValueError as exc:   # a field too small to detect in: not run, so not scored
-                why_not = str(exc)
+    found, why_not = _analysis(path, cfg, meta, m)
     truth = meta["sim"]["inclusions"] if meta["sim"] else None
     region = None if cfg is None else (*cfg.scan.x_mm, *cfg.scan.y_mm)
-
-    page = Figure(figsize=PAGE_IN, layout="constrained")
-    page.suptitle(f"Stiffness map report: {name}", fontsize=13, fontweight="bold")
-    g = page.add_gridspec(6, 1, height_ratios=[0.8, 1.1, 1.1, 1.6, 0.8, 0.15])
-    head = page.add_subplot(g[0])
-    head.set_axis_off()
     # the map the detections were found in (the stored ones say; else [detect] signal)
     signal = (m.metadata.get("detection_signal") if m is not None and m.inclusions is not None else None) \
         or (cfg.detect.signal if cfg else "stiffness")
-    lines = [w for line in summary_lines(path, meta, cfg, samples, signal) for w in textwrap.wrap(line, 110)]
-    head.text(0, 1, "\n".join(lines), va="top", ha="left", fontsize=7.5, family="monospace",
-              transform=head.transAxes)
+    title = f"Stiffness map report: {name}"
+    pages = []
 
-    plan_ax = page.add_subplot(g[1])
-    boxes = {} if cfg is None else plan_boxes(cfg, meta)
-    _picture(plan_ax, plots.plot_path(samples.x, samples.y, samples.done, samples.stiffness, title="Plan",
-                                      names=plots.SURFACE_AXES if imported else None, **boxes),
-             dpi, "Plan: the points in visiting order, start and end, sample and soft limits")
-    map_ax = page.add_subplot(g[2])
-    surf_ax = page.add_subplot(g[3])
+    # -- page 1: the run, the map, the detections ---------------------------------------
+    rows = detection_rows(found)
+    first = rows[:FIRST_PAGE_ROWS]
+    page = _page(title)
+    lines = [w for line in summary_lines(path, meta, cfg, samples, signal) for w in textwrap.wrap(line, SUMMARY_WIDTH)]
+    table_h = 0.5 + 0.24 * (len(first) + 1) if first else 0.6
+    spans = (np.ptp(region[:2]), np.ptp(region[2:])) if region else \
+        ((np.ptp(m.x), np.ptp(m.y)) if m is not None else (1.0, 0.5))
+    head, picture, tab, foot = _stack(page, [0.15 + 0.135 * len(lines), _plan_height(*spans), table_h, 0.4])
+    _text(head, "\n".join(lines), family="monospace")
     if m is not None:
         view, what = m, "stiffness (N/mm)"
         if signal == "modulus" and isinstance(m.metadata.get("modulus"), np.ndarray):
             view, what = maps.layer_map(m, "modulus"), "Hertz modulus (kPa)"
-        _picture(map_ax, plots.plot_heatmap(view, inclusions=found or [], truth=truth, region=region,
-                                            title=what.split(" (")[0].capitalize() + " and detections"),
-                 dpi, f"Map: {what}, detections numbered as in the table")
-        _picture(surf_ax, plots.plot_surface(m, title="Stiffness surface"), dpi,
-                 "Surface (Fig. 15): contours from 3 sigma above the tissue")
+        plots.plot_heatmap(view, inclusions=found or [], truth=truth, region=region, figure=picture,
+                           title=f"Map: {what.split(' (')[0]}, detections numbered as in the table")
     else:
-        for ax in (map_ax, surf_ax):
-            ax.set_axis_off()
-            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(f"no map: {no_map}", 80)), ha="center", va="center",
-                    transform=ax.transAxes, fontsize=8)
-
-    tab = page.add_subplot(g[4])
-    tab.set_axis_off()
-    rows = detection_rows(found)
-    if rows:
-        t = tab.table(cellText=rows, colLabels=detection_columns(found), loc="upper center", cellLoc="center")
-        t.auto_set_font_size(False)
-        t.set_fontsize(7.5)
-        t.scale(1.0, 1.2)
-        tab.set_title(f"{len(rows)} inclusion(s) detected", fontsize=9, loc="left")
+        _no_map(picture, no_map)
+    if first:
+        more = f" (rows 1-{len(first)} here, the rest on the pages after)" if len(rows) > len(first) else ""
+        _table(tab, first, detection_columns(found), f"{len(rows)} inclusion(s) detected on the {signal}{more}; "
+                                                      "± one standard error of the fit")
     else:
-        tab.text(0.0, 0.9, "No inclusions detected." if found is not None else
-                 "\n".join(textwrap.wrap(f"No detection: {why_not}.", 110)), fontsize=9, transform=tab.transAxes,
-                 va="top")
-    foot = page.add_subplot(g[5])
-    foot.set_axis_off()
-    note = ""
+        _text(tab, "No inclusions detected." if found is not None else
+              "\n".join(textwrap.wrap(f"No detection: {why_not}.", SUMMARY_WIDTH)), size=9)
     if truth is not None and found is not None:
-        from .stored import scanned_region
         sc = maps.score(found, truth, region=scanned_region(path))   # as detect scores it: the scanned area
         fmt = lambda v, f: "n/a" if v is None else f.format(v)  # noqa: E731
-        note = (f"Against the simulation truth: recall {fmt(sc['recall'], '{:.2f}')}, precision "
-                f"{fmt(sc['precision'], '{:.2f}')}, mean centre error {fmt(sc['mean_center_error_mm'], '{:.2f} mm')}, "
-                f"mean diameter error {fmt(sc['mean_diameter_error_mm'], '{:+.2f} mm')}")
-    foot.text(0, 1, note, fontsize=8, va="top", transform=foot.transAxes)
-    return page
+        _text(foot, f"Against the simulation truth: recall {fmt(sc['recall'], '{:.2f}')}, precision "
+                    f"{fmt(sc['precision'], '{:.2f}')}, mean centre error {fmt(sc['mean_center_error_mm'], '{:.2f} mm')}, "
+                    f"mean diameter error {fmt(sc['mean_diameter_error_mm'], '{:+.2f} mm')}")
+    pages.append(page)
+    for k in range(len(first), len(rows), MORE_PAGE_ROWS):   # the table goes on
+        page = _page(f"{title}: detections, continued")
+        chunk = rows[k:k + MORE_PAGE_ROWS]
+        _table(page, chunk, detection_columns(found), f"inclusions {k + 1}-{k + len(chunk)} of {len(rows)}")
+        pages.append(page)
+
+    # -- page 2: the plan as planned, the path as taken ---------------------------------
+    page = _page(f"{title}: plan and path")
+    sx, sy = (samples.position[:, 0], samples.position[:, 1]) if samples.sliding else (samples.x, samples.y)
+    fin = np.isfinite(sx) & np.isfinite(sy)
+    spans = (np.ptp(sx[fin]), np.ptp(sy[fin])) if fin.any() else (1.0, 0.5)
+    h = min(_plan_height(*spans, extra=2.0), (PAGE_IN[1] - 0.7) / 2)
+    planned_fig, taken_fig = _stack(page, [h, h])
+    boxes = {} if cfg is None else plan_boxes(cfg, meta)
+    names = plots.SURFACE_AXES if imported else None
+    x, y, coarse, caption = _planned(samples, cfg)
+    plots.plot_path(x, y, np.zeros(len(x), bool), samples.stiffness, names=names, order=coarse, figure=planned_fig,
+                    title="Plan " + caption, **boxes)
+    order = _taken(samples)
+    plots.plot_path(sx, sy, samples.done, samples.stiffness, names=names, order=order, figure=taken_fig,
+                    title="Path as taken, in the order measured", **boxes)
+    pages.append(page)
+
+    # -- page 3: the surface (Fig. 15), and the height and modulus maps -----------------
+    if m is not None:
+        extra = []
+        height = maps.load_surface(path)
+        if height is not None and not plots.is_line(height):
+            extra.append("height")
+        if isinstance(m.metadata.get("modulus"), np.ndarray) and signal != "modulus" and not plots.is_line(m):
+            extra.append("modulus")
+        page = _page(f"{title}: surfaces")
+        figs = page.subfigures(1 + len(extra), 1, height_ratios=[1.4] + [1.0] * len(extra)) if extra else [page]
+        figs = list(np.atleast_1d(figs))
+        plots.plot_surface(m, figure=figs[0], title="Stiffness surface (Fig. 15): contours from 3 sigma above the "
+                                                    "tissue")
+        for fig, kind in zip(figs[1:], extra):
+            if kind == "height":
+                label = "height above the fitted plane (mm)" if imported else "stage Z of the surface (mm)"
+                plots.plot_height(height, figure=fig, title="Surface height", label=label)
+            else:
+                plots.plot_heatmap(maps.layer_map(m, "modulus"), inclusions=[], region=region, figure=fig,
+                                   title="Hertz modulus map")
+        pages.append(page)
+    return pages
 
 
-def write_report(path, out, *, dpi: int = 200) -> Path:
+def write_report(path, out) -> Path:
     """Write the report of scan file ``path`` to the PDF ``out`` (atomically); its
     metadata name the scan file."""
-    from maps.plots import save_figure
-    page = build_report(path, dpi=dpi)
-    save_figure(page, out, ".pdf", metadata={"Title": f"Stiffness map report: {Path(path).name}",
-                                     "Subject": str(Path(path).resolve()), "Creator": "palpation report"})
+    from maps.plots import save_pages
+    save_pages(build_report(path), out, metadata={"Title": f"Stiffness map report: {Path(path).name}",
+                                                  "Subject": str(Path(path).resolve()), "Creator": "palpation report"})
     return Path(out)

@@ -130,11 +130,12 @@ def test_info_show_and_report_name_the_signal(hertz_scan, tmp_path):
     assert "quantity" not in m.metadata   # layer_map leaves its input alone
     # the report: the modulus map with the table's peak modulus column
     from palpation.report import build_report
-    page = build_report(hertz_scan, dpi=60)
-    texts = [t.get_text() for ax in page.axes for t in ax.texts]
+    from matplotlib.text import Text
+    page = build_report(hertz_scan)[0]
+    texts = [t.get_text() for t in page.findobj(Text)]
     assert any("detection on the modulus" in t for t in texts), texts
-    captions = [ax.get_title(loc="left") for ax in page.axes]
-    assert any(t.startswith("Map: Hertz modulus (kPa)") for t in captions), captions
+    captions = [ax.get_title() for ax in page.axes]
+    assert any(t.startswith("Map: Hertz modulus, detections") for t in captions), captions
     cells = [c.get_text().get_text() for ax in page.axes for tab in ax.tables for c in tab.get_celld().values()]
     assert "peak (kPa)" in cells
 
@@ -233,7 +234,8 @@ def test_the_report_and_a_fresh_detection_name_the_signal_last_used(hertz_scan, 
     assert r.returncode == 0 and "No detection" not in r.stdout, r.stdout
     with h5py.File(f, "r") as h:
         assert "detection" not in h["entry/map"].attrs
-    texts = [t.get_text() for ax in build_report(f, dpi=40).axes for t in ax.texts]
+    from matplotlib.text import Text
+    texts = [t.get_text() for t in build_report(f)[0].findobj(Text)]
     assert any("detection on the stiffness" in t for t in texts), texts
 
 
