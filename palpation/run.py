@@ -393,12 +393,18 @@ def _context(cfg, settings: ProbeSettings, loadcells, plan: Plan) -> PointContex
 
 # -- the scan -------------------------------------------------------------------------
 
-def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
+def config_diff(a: dict, b: dict, defaults: dict | None = None, prefix="") -> list[str]:
+    """The keys in which the nested config dicts ``a`` (the file's) and ``b`` (the
+    config's) differ, one "key: file has .., config has .." each. A key one side leaves
+    out (``Config.comparable`` drops those that do not matter to its scan) reads as its
+    value in ``defaults``, so only real differences are named."""
     out = []
+    defaults = defaults or {}
     for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        ref = defaults.get(k, "<absent>")
+        va, vb = a.get(k, ref), b.get(k, ref)
         if isinstance(va, dict) and isinstance(vb, dict):
-            out += _config_diff(va, vb, f"{prefix}{k}.")
+            out += config_diff(va, vb, ref if isinstance(ref, dict) else None, f"{prefix}{k}.")
         elif va != vb:
             out.append(f"{prefix}{k}: file has {va!r}, config has {vb!r}")
     return out
@@ -418,7 +424,7 @@ def _check_resumable(cfg, out: Path, plan: GridPlan):
         old = config_mod.parse(meta["config"], f"{out}:/entry/config")
     except BadInput as exc:
         raise BadInput(f"cannot resume: the file's own config does not load: {exc}") from None
-    diff = _config_diff(old.comparable(), cfg.comparable())
+    diff = config_diff(old.comparable(), cfg.comparable(), config_mod.defaults().to_dict())
     if diff:
         raise BadInput(f"{out}: cannot resume, the config differs: " + "; ".join(diff[:4])
                        + (f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""))

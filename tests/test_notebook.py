@@ -90,3 +90,33 @@ def test_store_on_a_file_without_a_map_says_why_and_exits_1(copy):
     assert "--store: the detections were not stored: the file has no map yet (palpation map builds it)" in line
     assert "inclusion(s)" in r.stdout   # what was found is printed all the same
     assert _digest(copy) == before
+
+
+# -- resume: only real differences are named ----------------------------------------------
+
+def test_the_resume_mismatch_names_only_real_differences():
+    from palpation import config
+    from palpation.run import config_diff
+    ref = config.defaults().to_dict()
+    raster = config.parse("", "file")
+    adaptive = config.parse('[scan]\nstrategy = "adaptive"\n', "cfg")
+    # [detect]'s two keys matter to an adaptive scan only: absent from the raster file's
+    # comparable config, at their defaults in the adaptive one, they are no difference
+    assert config_diff(raster.comparable(), adaptive.comparable(), ref) == [
+        "scan.strategy: file has 'raster', config has 'adaptive'"]
+    tuned = config.parse('[scan]\nstrategy = "adaptive"\n[detect]\nmin_diameter_mm = 5.0\n', "cfg")
+    assert config_diff(raster.comparable(), tuned.comparable(), ref) == [
+        "detect.min_diameter_mm: file has 3.0, config has 5.0", "scan.strategy: file has 'raster', config has 'adaptive'"]
+    # without the defaults, the absent keys would be named (the old message)
+    assert len(config_diff(raster.comparable(), adaptive.comparable())) == 3
+
+
+def test_resume_with_another_strategy_names_that_alone(tmp_path):
+    from tests.helpers import small_config
+    out = tmp_path / "s.h5"
+    assert cli("scan", small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 12"), "-o", out,
+               "--no-plot").returncode == 1
+    other = small_config(tmp_path, extra='[scan]\nstrategy = "adaptive"', name="adaptive.toml")
+    line = one_line_error(cli("scan", other, "-o", out, "--resume", "--no-plot"))
+    assert "cannot resume, the config differs: scan.strategy: file has 'raster', config has 'adaptive'" in line
+    assert "detect." not in line and "<absent>" not in line
