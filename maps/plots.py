@@ -212,34 +212,102 @@ def _label(m) -> str:
     return QUANTITY_LABELS[quantity(m)]
 
 
-def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title="Stiffness profile"):
+#: the gid of the probe markers ``points=`` draws: the usable probes, and the measured ones
+#: the map left out (flagged: force limit, no contact, unfit, ...)
+PROBES_USABLE, PROBES_UNUSABLE = "probes: usable", "probes: not usable"
+
+
+def _probes(ax, points, handles):
+    """The measured probes over a plan view: ``points`` = (x, y, usable) (n,) each, mm
+    and bool; small hollow dots for the usable ones (the map's data), red crosses for the
+    rest; one legend entry each, with its count."""
+    from matplotlib.lines import Line2D
+    if points is None:
+        return
+    x, y, ok = (np.asarray(a) for a in points)
+    ok = ok.astype(bool)
+    if ok.any():
+        ax.scatter(x[ok], y[ok], s=5, facecolors="none", edgecolors="k", linewidths=0.4, alpha=0.7, zorder=3,
+                   gid=PROBES_USABLE)
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="k", mew=0.6, ms=3.5,
+                              label=f"probe ({int(ok.sum())} usable)"))
+    if (~ok).any():
+        ax.scatter(x[~ok], y[~ok], s=10, marker="x", color="red", linewidths=0.7, zorder=3, gid=PROBES_UNUSABLE)
+        handles.append(Line2D([], [], ls="", marker="x", color="red", ms=4,
+                              label=f"probe not usable ({int((~ok).sum())}: flagged, left out of the map)"))
+
+
+def _image(ax, m, Z, *, cmap, outline=None, **kw):
+    """Map ``m``'s values ``Z`` (its grid) as an image, pixels centred on the nodes. With
+    ``outline`` (a closed polygon (k, 2) mm, or a list of them: ``maps.views.probed_outline``)
+    the image is clipped to it, its NaN pixels within filled from their nearest for
+    drawing, so the edge of a scattered map's probed area is its true smooth shape, not
+    its pixels' stairs; the outline is drawn as a thin line."""
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MPath
+    ext = _extent(m)
+    Z = _display(m.x, m.y, Z)[2]
+    if outline is not None:
+        from .views import fill_nearest
+        polys = [np.asarray(outline, float)] if np.ndim(outline) == 2 else [np.asarray(p, float) for p in outline]
+        im = ax.imshow(np.ma.masked_invalid(fill_nearest(Z)), origin="lower", cmap=cmap, aspect="equal", extent=ext,
+                       interpolation="nearest", **kw)
+        clip = PathPatch(MPath.make_compound_path(*(MPath(p, closed=True) for p in polys)), transform=ax.transData,
+                         fc="none", ec="0.35", lw=0.6, zorder=2, gid="probed outline")
+        ax.add_patch(clip)
+        im.set_clip_path(clip)
+        return im
+    return ax.imshow(np.ma.masked_invalid(Z), origin="lower", cmap=cmap, aspect="equal", extent=ext,
+                     interpolation="nearest", **kw)
+
+
+def plot_profile(m, path=None, *, label=None, inclusions=None, truth=None, title="Stiffness profile",
+                 samples=None, where=None):
     """A one-row (or one-column) map ``m`` as a line over its axis (mm); detections and
-    true balls (simulation) as spans. A 1-D map has no surface or heatmap to draw.
-    Returns the Figure (saved to ``path`` when given)."""
+    true balls (simulation) as spans. A 1-D map has no surface or heatmap to draw. Where
+    ``m`` carries a standard deviation (``metadata["std"]``, as ``maps.views.section``
+    cuts it) a band of +-2 of it is drawn about the line. ``samples``: (t, v) the
+    measured values near the line (t along it, mm), drawn as points; ``where``: the
+    title's words for the line's place (default "one line, at Y = ..."). Returns the
+    Figure (saved to ``path`` when given)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     label = _label(m) if label is None else label
     along_x = len(m.y) == 1
     t, v = (m.x, m.stiffness[0]) if along_x else (m.y, m.stiffness[:, 0])
+    std = m.metadata.get("std")
+    std = np.ravel(std) if isinstance(std, np.ndarray) and std.size == v.size else None
     fig = _figure(10, 4.2)
     ax = fig.add_subplot()
-    ax.plot(t, v, "-", color="C0", lw=1.5)
+    handles = []
+    if std is not None:
+        ax.fill_between(t, v - 2 * std, v + 2 * std, color="C0", alpha=0.22, lw=0, gid="error band")
+    ax.plot(t, v, "-", color="C0", lw=1.5, gid="profile")
+    handles.append(Line2D([], [], color="C0", lw=1.5, label=label))
+    if std is not None:
+        handles.append(Patch(color="C0", alpha=0.22, label="+-2 standard deviations"))
+    if samples is not None and len(samples[0]):
+        ax.plot(samples[0], samples[1], "o", ms=3, mfc="none", mec="k", mew=0.6, gid="samples near the line")
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="k", ms=4,
+                              label="measured, within half a step of the line"))
     for inc in inclusions or []:
         c = inc.center_mm[0 if along_x else 1]
         ax.axvspan(c - inc.diameter_mm / 2, c + inc.diameter_mm / 2, color="red", alpha=0.15)
     for tr in truth or []:
         c = tr["center_mm"][0 if along_x else 1]
         ax.axvspan(c - tr["diameter_mm"] / 2, c + tr["diameter_mm"] / 2, fill=False, ec="0.4", ls="--")
-    handles = [Line2D([], [], color="C0", lw=1.5, label=label)]
     if inclusions:
         handles.append(Patch(color="red", alpha=0.15, label="detected"))
     if truth:
         handles.append(Patch(fill=False, ec="0.4", ls="--", label="true ball (simulation)"))
     _legend_below(fig, handles)
-    where = f"Y = {m.y[0]:g} mm" if along_x else f"X = {m.x[0]:g} mm"
-    ax.set_xlabel(_axes_names(m)[0 if along_x else 1])
+    names = _axes_names(m)
+    if where is None:
+        at = f"{names[1 if along_x else 0].split(' (')[0]} = {(m.y[0] if along_x else m.x[0]):g} mm"
+        where = f"one line, at {at}"
+    ax.set_xlabel(names[0 if along_x else 1])
     ax.set_ylabel(label)
-    ax.set_title(f"{title} (one line, at {where})")
+    ax.set_title(f"{title} ({where})")
     ax.grid(alpha=0.3)
     return _finish(fig, path)
 
@@ -326,14 +394,18 @@ def _region_box(ax, region, **kw):
     return ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, **kw))
 
 
-def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections"):
+def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, title="Stiffness map and detections",
+                 points=None, outline=None):
     """Map ``m`` (N/mm, or kPa for a modulus map: :func:`quantity`, over stage mm) as an image, pixels centred on the grid nodes, with
     every detection outlined and numbered and the true balls (simulation) dashed.
 
     ``region``: (x0, x1, y0, y1) mm, the planned scan region; the axes span it (a partial
     scan keeps the whole plan's extent, its unscanned part blank) and only the true balls
-    inside it are drawn. ``inclusions``: default ``m.inclusions``. Returns the Figure
-    (saved to ``path`` when given)."""
+    inside it are drawn. ``inclusions``: default ``m.inclusions``. ``points``: the
+    probes (x, y, usable), drawn small (``PROBES_USABLE``, ``PROBES_UNUSABLE``);
+    ``outline``: the probed area's polygon, the image clipped to it (a scattered map's
+    smooth edge: ``maps.views.probed_outline``). Returns the Figure (saved to ``path``
+    when given)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     inclusions = m.inclusions if inclusions is None else inclusions
@@ -348,14 +420,14 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
         view = ext
     fig = _figure(*_plan_size(view[1] - view[0], view[3] - view[2]))
     ax = fig.add_subplot()
-    im = ax.imshow(np.ma.masked_invalid(_display(m.x, m.y, m.stiffness)[2]), origin="lower", cmap="viridis", aspect="equal",
-                   extent=ext, interpolation="nearest")
+    im = _image(ax, m, m.stiffness, cmap="viridis", outline=outline)
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
     ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
     _colorbar(fig, im, ax, _label(m))
     handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")] \
         if inclusions else []
+    _probes(ax, points, handles)
     if region is not None and view != ext:
         _region_box(ax, region, ec="0.3", lw=1.0, ls=":")
         handles.append(Patch(fill=False, ec="0.3", ls=":", label="planned region (not all scanned)"))
@@ -370,6 +442,47 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     ax.set_xlabel(_axes_names(m)[0])
     ax.set_ylabel(_axes_names(m)[1])
     ax.set_title(title)
+    return _finish(fig, path)
+
+
+#: what a standard deviation map's colour bar names, by the map's quantity
+STD_LABELS = {"stiffness": "standard deviation of the stiffness (N/mm)",
+              "modulus": "standard deviation of the Hertz modulus (kPa)"}
+
+
+def plot_std(s, path=None, *, inclusions=None, points=None, outline=None, title="Map uncertainty"):
+    """The standard deviation map ``s`` (``maps.views.std_map``: N/mm, or kPa for the
+    modulus) as an image on the map's grid, with the detections outlined, the probes
+    (``points`` = (x, y, usable)) and the probed area's ``outline`` as ``plot_heatmap``
+    draws them; how it was found under the title (``s.metadata["std_method"]``). A
+    one-line map is drawn as its profile. Returns the Figure (saved to ``path`` when
+    given)."""
+    from matplotlib.lines import Line2D
+    label = STD_LABELS[quantity(s)]
+    how = s.metadata.get("std_method", "")
+    if is_line(s):
+        return plot_profile(s, path, label=label, title=title)
+    ext = _extent(s)
+    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2], extra=1.9))
+    ax = fig.add_subplot()
+    S = np.asarray(s.stiffness, float)
+    im = _image(ax, s, S, cmap="magma", outline=outline, vmin=0.0,
+                vmax=float(np.nanmax(S)) if np.isfinite(S).any() and np.nanmax(S) > 0 else 1.0)
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
+    ax.set_facecolor("0.92")
+    _colorbar(fig, im, ax, label)
+    handles = []
+    if inclusions:
+        _label_inclusions(ax, inclusions, color="cyan")
+        handles.append(Line2D([], [], color="cyan", lw=1.8, label="detected"))
+    _probes(ax, points, handles)
+    _legend_below(fig, handles)
+    ax.set_xlabel(_axes_names(s)[0])
+    ax.set_ylabel(_axes_names(s)[1])
+    fin = S[np.isfinite(S)]
+    rng = f": {fin.min():.3g} to {fin.max():.3g} {label.rsplit('(', 1)[1][:-1]}" if len(fin) else ""
+    ax.set_title(f"{title}{rng}" + (f"\n{how}" if how else ""), fontsize=10)
     return _finish(fig, path)
 
 
@@ -507,21 +620,29 @@ def plot_path(x, y, done, stiffness, path=None, *, title="Scan path", names=None
     return _finish(fig, path)
 
 
-def plot_height(h, path=None, *, title="Surface height", label="stage Z of the surface (mm)"):
+def plot_height(h, path=None, *, title="Surface height", label="stage Z of the surface (mm)", unit="mm",
+                points=None, outline=None, caption=None):
     """The measured surface: the stage Z of contact at each point (``h.stiffness`` holds it,
     mm), as the surface search found it, with labelled contours at round heights. Its
     slope is the sample's tilt, its curvature the bow; the scan followed it point by
-    point. Returns the Figure (saved to ``path`` when given)."""
+    point. ``h`` may hold any height (``maps.views.plane_departure``'s, in ``unit``, as
+    ``label`` says); ``points``, ``outline`` as ``plot_heatmap`` draws them; ``caption``
+    a line under the title. Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.ticker import MaxNLocator
     if is_line(h):
         return plot_profile(h, path, label=label, title=title)
     ext = _extent(h)
-    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
+    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2], extra=1.6 + (0.3 if caption else 0)))
     ax = fig.add_subplot()
     hx, hy, Z = _display(h.x, h.y, h.stiffness)
     Z = np.ma.masked_invalid(Z)
-    im = ax.imshow(Z, origin="lower", cmap="cividis", aspect="equal", extent=ext, interpolation="nearest")
+    im = _image(ax, h, h.stiffness, cmap="cividis", outline=outline)
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
     _colorbar(fig, im, ax, label)
+    handles = []
+    _probes(ax, points, handles)
+    _legend_below(fig, handles)
     if Z.count() > 4 and float(Z.max() - Z.min()) > 0:
         levels = MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]).tick_values(float(Z.min()), float(Z.max()))
         levels = levels[(levels > float(Z.min())) & (levels < float(Z.max()))]
@@ -530,7 +651,9 @@ def plot_height(h, path=None, *, title="Surface height", label="stage Z of the s
             ax.clabel(cs, fmt=f"%.{_decimals(levels)}f", fontsize=7)
     ax.set_xlabel(_axes_names(h)[0])
     ax.set_ylabel(_axes_names(h)[1])
-    ax.set_title(f"{title}: {float(Z.min()):.3f} to {float(Z.max()):.3f} mm" if Z.count() else title)
+    digits = 3 if unit == "mm" else 1
+    text = f"{title}: {float(Z.min()):.{digits}f} to {float(Z.max()):.{digits}f} {unit}" if Z.count() else title
+    ax.set_title(text + (f"\n{caption}" if caption else ""), fontsize=10 if caption else None)
     return _finish(fig, path)
 
 

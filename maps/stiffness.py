@@ -164,7 +164,7 @@ def map_shape(x, y, spacing_mm: float, step_mm: float | None = None, layers: int
 
 
 def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | None = None,
-              step_mm: float | None = None, metadata: dict | None = None) -> StiffnessMap:
+              step_mm: float | None = None, metadata: dict | None = None, std: bool = False) -> StiffnessMap:
     """Interpolate stiffness samples onto a regular map grid.
 
     Parameters
@@ -179,6 +179,9 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
         FITPACK s (sum of squared residuals allowed, (N/mm)^2). None: m sigma^2.
     step_mm : float, optional
         The sample lattice pitch; None infers it from the positions.
+    std : bool
+        Also give the fit's standard deviation on the map grid (``metadata["std"]``,
+        (ny, nx), the values' units, NaN where the map is): ``spline_std``'s bound.
 
     Returns
     -------
@@ -222,7 +225,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     xs = x0 + h * np.arange(nx)
     ys = y0 + h * np.arange(ny)
     if ny == 1 or nx == 1:
-        return _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata)
+        return _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std)
     Z = np.full((ny, nx), np.nan)
     measured = np.zeros((ny, nx), bool)
     if on_lattice:
@@ -252,12 +255,14 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     M = spline(yf, xf)
     method = "RectBivariateSpline on the sample lattice (RBF gap fill)"
     nodes = spline(ys, xs)
+    through_nodes = False
     if not _within_nodes(M, nodes, jn, inn, sigma):
         # FITPACK's regrid can put a knot at every node near an edge, where the
         # spline then has more freedom than data and swings between the nodes
         # (seen: +-10 N/mm over samples of 0.13-0.41). Its values at the nodes are
         # sound; the interpolating spline through them is well posed.
         M = RectBivariateSpline(ys, xs, nodes, kx=ky, ky=kx, s=0)(yf, xf)
+        through_nodes = True
         method = "RectBivariateSpline on the sample lattice (RBF gap fill), interpolated through its node values"
         if not _within_nodes(M, nodes, jn, inn, sigma):
             raise ValueError("the spline through the samples is unstable (it swings far beyond them between "
@@ -273,7 +278,63 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=int(ok.sum()),
                 method=method)
+    if std:
+        ty, tx = spline.get_knots()   # the spline's first axis is y
+        qx = _hat_row_norms(xs, xf, tx, kx, through=xs if through_nodes else None)
+        qy = _hat_row_norms(ys, yf, ty, ky, through=ys if through_nodes else None)
+        S = sigma * np.sqrt(np.outer(qy, qx))
+        S[~inside] = np.nan
+        meta.update(std=S, std_method=SPLINE_STD_METHOD)
     return StiffnessMap(xf, yf, M, meta)
+
+
+#: how ``build_map``'s standard deviation is found (``metadata["std_method"]``)
+SPLINE_STD_METHOD = ("spline fit: the sample noise through the least-squares spline on the fitted knots "
+                     "(an upper bound: the smoothing only lowers it)")
+
+
+def _hat_row_norms(data_at, at, knots, k: int, through=None, chunk: int = 4096) -> np.ndarray:
+    """The squared norm of each row of the linear map from values at ``data_at`` to the
+    spline's values ``at``, along one axis: the least-squares spline of degree ``k`` on
+    ``knots`` (and, given ``through``, then the interpolating spline through its values
+    at those nodes). See ``spline_std``."""
+    from scipy.interpolate import BSpline, make_interp_spline
+    lo, hi = knots[k], knots[-k - 1]
+    basis = lambda t: BSpline.design_matrix(np.clip(np.asarray(t, float), lo, hi), knots, k).toarray()   # noqa: E731
+    B = basis(data_at)                                               # (n, nb)
+    G = np.linalg.pinv(B.T @ B)                                      # (nb, nb)
+    if through is not None:
+        through = np.asarray(through, float)
+        P = make_interp_spline(through, np.eye(len(through)), k=min(k, len(through) - 1))
+        Bt = basis(through)
+    at = np.asarray(at, float)
+    out = np.empty(len(at))
+    for i in range(0, len(at), chunk):
+        E = P(at[i:i + chunk]) @ Bt if through is not None else basis(at[i:i + chunk])
+        out[i:i + chunk] = np.einsum("ij,ij->i", E @ G, E)
+    return out
+
+
+def spline_std(m: StiffnessMap) -> np.ndarray:
+    """The standard deviation (the values' units) of a lattice spline map ``m`` built
+    with ``std=True`` (``metadata["std"]``).
+
+    How: with its knots fixed, the spline is linear in the node values, and on a full
+    lattice the tensor product's least-squares fit is separable: the value at (x, y) is
+    e_y^T G_y B_y^T Z B_x G_x e_x (B the B-spline basis at the nodes, G = (B^T B)^-1, e
+    the basis at the point). With independent node noise sigma
+    (``metadata["noise_sigma_n_per_mm"]``, measured from the data) its variance is
+    sigma^2 (e_y^T G_y e_y)(e_x^T G_x e_x). FITPACK's smoothing adds a penalty to that
+    least-squares problem, which only shrinks the variance, so this is an upper bound on
+    the fit's (the knots' own dependence on the data, and the gap fill's nodes counted as
+    measured, aside). It is sigma at the nodes of an interpolating spline (s = 0), and
+    larger at the lattice's edges and corners, where the fit has one-sided support.
+
+    Raises ValueError when the map carries none (built without ``std``)."""
+    S = m.metadata.get("std")
+    if not (isinstance(S, np.ndarray) and S.shape == m.stiffness.shape):
+        raise ValueError("the map carries no standard deviation (build_map(..., std=True) gives it)")
+    return S
 
 
 def _gap_fill(src, vals, at, smoothing: float) -> np.ndarray:
@@ -322,7 +383,7 @@ def _within_nodes(M, nodes, jn, inn, sigma) -> bool:
     return bool(np.all((M >= lo) & (M <= hi)))
 
 
-def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> StiffnessMap:
+def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std=False) -> StiffnessMap:
     """The map of samples on one line (along X when ``ys`` has one value, else along Y):
     a 1-D smoothing spline with s = m sigma^2, sigma from second differences; the map is
     one row (or column), NaN beyond the measured nodes and across gaps of more than one."""
@@ -345,15 +406,23 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata) -> Stiff
     values = spline(fine)
     near = np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)
     nodes = spline(grid)[None, :]
+    through_nodes = False
     if not _within_nodes(values[None, :], nodes, [0], near, sigma):   # as in build_map
         from scipy.interpolate import make_interp_spline
         values = make_interp_spline(grid, nodes[0], k=3)(fine)
+        through_nodes = True
     pad = np.pad(measured, 1)
     inside_node = measured | (pad[:-2] & pad[2:])
     values[~inside_node[near]] = np.nan
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=len(kv),
                 method="UnivariateSpline along the one line of samples")
+    if std:   # spline_std's formula along the one axis (the data at the measured nodes)
+        knots = spline.get_knots()   # FITPACK's ends, each k + 1 times in the full vector
+        t = np.concatenate([[knots[0]] * 3, knots, [knots[-1]] * 3])
+        S = sigma * np.sqrt(_hat_row_norms(tz, fine, t, 3, through=grid if through_nodes else None))
+        S[~inside_node[near]] = np.nan
+        meta.update(std=S[None, :] if along_x else S[:, None], std_method=SPLINE_STD_METHOD)
     if along_x:
         return StiffnessMap(fine, ys[:1].copy(), values[None, :], meta)
     return StiffnessMap(xs[:1].copy(), fine, values[:, None], meta)
