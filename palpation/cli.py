@@ -87,13 +87,22 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("show", help="plot a scan file")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", help="PNG to write (default: SCAN_<kind>.png)")
-    s.add_argument("--kind", choices=["surface", "heatmap", "path", "height", "overlay"], default="surface",
-                   help="surface: Fig. 15; heatmap: map and detections; path: the scan path; "
-                        "height: the measured surface height (surface search); overlay: the stiffness contours "
-                        "on a photo of the sample (--photo, --photo-extent-mm)")
+    s.add_argument("--kind", choices=["surface", "heatmap", "std", "profile", "path", "height", "overlay"],
+                   default="surface",
+                   help="surface: Fig. 15; heatmap: map and detections; std: the map's standard deviation; "
+                        "profile: the map along one line (--x or --y) with its +-2 std band; path: the scan path; "
+                        "height: the measured surface height less its fitted plane, um (surface search); overlay: "
+                        "the stiffness contours on a photo of the sample (--photo, --photo-extent-mm)")
     s.add_argument("--signal", choices=["stiffness", "modulus"], default=None,
-                   help="with --kind surface, heatmap or overlay: the map drawn, the stiffness or the Hertz modulus "
-                        "(default: what the stored detections were found in, else [detect] signal)")
+                   help="with --kind surface, heatmap, std, profile or overlay: the map drawn, the stiffness or the "
+                        "Hertz modulus (default: what the stored detections were found in, else [detect] signal)")
+    s.add_argument("--points", action="store_true",
+                   help="with --kind heatmap, std, height or profile: mark the measured probes (usable: dots; "
+                        "left out of the map: red crosses; a profile: the values within half a step of its line)")
+    s.add_argument("--x", type=float, metavar="X", help="with --kind profile: the line X = X mm (along Y)")
+    s.add_argument("--y", type=float, metavar="Y", help="with --kind profile: the line Y = Y mm (along X)")
+    s.add_argument("--absolute", action="store_true",
+                   help="with --kind height: the stage Z of the surface itself, mm, not its departure from the plane")
     s.add_argument("--photo", metavar="IMAGE", help="with --kind overlay: a photo of the sample (PNG or JPEG)")
     s.add_argument("--photo-extent-mm", type=_floats(4, "0,62,0,20"), metavar="X0,X1,Y0,Y1",
                    help="with --kind overlay: the stage X, Y (mm) of the photo's left, right, bottom, top edges")

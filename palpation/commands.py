@@ -565,6 +565,7 @@ def cmd_show(args):
             raise BadInput(f"--photo: {exc}") from None
     elif args.photo is not None or args.photo_extent_mm is not None:
         raise BadInput(f"--photo and --photo-extent-mm are for --kind overlay, not --kind {args.kind}")
+    _check_show_flags(args)
     _picture(out)
     _not_an_input(out, {"the scan file": args.scan, "the photo": args.photo})
     meta = maps.read_meta(args.scan)
@@ -572,6 +573,138 @@ def cmd_show(args):
         _draw(args, out, meta)
     _said(out, f"Wrote {out}")
     return 0
+
+
+#: the kinds ``show --points`` marks the probes on (a plan view or a profile)
+POINTS_KINDS = ("heatmap", "std", "height", "profile")
+
+
+def _check_show_flags(args):
+    """BadInput (one line) for flags of ``show`` that do not fit its --kind."""
+    if args.kind == "profile":
+        if (args.x is None) == (args.y is None):
+            raise BadInput("--kind profile needs exactly one of --x X (the line X = X mm, along Y) or --y Y (the line "
+                           "Y = Y mm, along X)" + (", not both" if args.x is not None else ""))
+        v = args.x if args.x is not None else args.y
+        if not math.isfinite(v):
+            raise BadInput(f"--{'x' if args.x is not None else 'y'} must be a finite number of mm, got {v:g}")
+    elif args.x is not None or args.y is not None:
+        raise BadInput(f"--{'x' if args.x is not None else 'y'} places the line of --kind profile; --kind {args.kind} "
+                       "draws no line (add --kind profile)")
+    if args.points and args.kind not in POINTS_KINDS:
+        why = ("draws every probe already" if args.kind == "path" else
+               "is a 3-D surface, which would hide them" if args.kind == "surface" else "draws contours on a photo")
+        raise BadInput(f"--points marks the probes on --kind {', '.join(POINTS_KINDS)}; --kind {args.kind} {why}")
+    if args.absolute and args.kind != "height":
+        raise BadInput(f"--absolute is for --kind height (the stage Z itself), not --kind {args.kind}")
+
+
+def _probe_places(s):
+    """Where the samples ``s`` were measured (a sliding scan's ramps: where they were taken), mm."""
+    if s.sliding:
+        return s.position[:, 0], s.position[:, 1]
+    return s.x, s.y
+
+
+def _probe_points(s):
+    """(x, y, usable) of the measured probes, for ``plots``' ``points``."""
+    x, y = _probe_places(s)
+    d = s.done
+    return x[d], y[d], s.usable[d]
+
+
+def _outline(m, x, y, *, layer: bool = False):
+    """The polygon a scattered map ``m`` is masked to, from the points it was built of
+    (x, y mm): its smooth edge (``maps.views.probed_outline``); None for a lattice map,
+    whose blank pixels are the lattice nodes not measured. ``layer``: the outline of a
+    layer of ``m`` (the modulus), built of its own points with the default margin, half
+    their spacing (``palpation.run.mechanics_layer``)."""
+    from maps import views
+    from maps.scattered import nearest_spacing
+    margin = m.metadata.get("margin_mm")
+    if not views.is_scattered(m) or margin is None or len(x) < 4:
+        return None
+    if layer:
+        margin = 0.5 * nearest_spacing(np.column_stack([x, y]))
+    return views.probed_outline(x, y, float(margin)) if np.isfinite(margin) else None
+
+
+def _draw_height(args, out, name, imported, cfg, s):
+    """``show --kind height``: the surface height map less its least-squares plane, um,
+    + towards the probe (or, --absolute, the stored height itself)."""
+    import maps
+    from maps import plots, views
+    from maps.stiffness import StiffnessMap
+
+    h = maps.load_surface(args.scan)
+    if h is None:
+        why = ("the scan used [probe] surface = \"fixed\"" if cfg.probe.surface == "fixed" else
+               "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
+        raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
+    x, y = _probe_places(s)
+    # the points the height map was built of (palpation.run: an import's measured points,
+    # a scan's usable ones), each with a height
+    ok = (s.done if imported else s.usable) & np.isfinite(s.surface_z)
+    points = _probe_points(s) if args.points else None
+    outline = _outline(h, x[ok], y[ok])
+    if args.absolute:
+        label = "height above the fitted plane (mm)" if imported else "stage Z of the surface (mm)"
+        plots.plot_height(h, out, title=f"{name}: surface height", label=label, points=points, outline=outline)
+        return
+    try:
+        plane = views.fit_plane(x[ok], y[ok], s.surface_z[ok])
+    except ValueError as exc:
+        raise BadInput(f"{args.scan}: no plane to take out of the height ({exc}); draw it with --absolute") from None
+    dep, plane = views.plane_departure(h, plane)
+    # the sign: a scan's stored height is the stage Z of contact, and stage +Z moves into
+    # the sample (the probe descends to surface_z + depth), so a point nearer the probe has
+    # a smaller Z; an import's is the height along the outward normal, + towards the probe
+    sign = 1.0 if imported else -1.0
+    H = StiffnessMap(h.x, h.y, sign * dep * 1000.0, {k: v for k, v in h.metadata.items() if k == "coordinates"})
+    u, v = ("u", "v") if imported else ("X", "Y")
+    what = "height" if imported else "stage Z"
+    caption = (f"fitted plane (least squares, {plane.points} heights): tilt {plane.tilt_deg:.3f} deg, its {what} "
+               f"{1000 * plane.slope_x:+.1f} um/mm along {u}, {1000 * plane.slope_y:+.1f} um/mm along {v}")
+    plots.plot_height(H, out, title=f"{name}: surface height less its plane",
+                      label="height above the fitted plane (um), + towards the probe", unit="um", points=points,
+                      outline=outline, caption=caption)
+
+
+def _draw_profile(args, out, name, m, view, signal, s, found, truth):
+    """``show --kind profile``: the map along the line --x or --y, its +-2 std band where
+    the map's standard deviation is known."""
+    from maps import plots, views
+    quantity = "modulus" if signal == "modulus" else "stiffness"
+    note = ""
+    try:
+        view.metadata["std"] = views.map_std(m, s, quantity)[0]
+    except ValueError as exc:
+        view.metadata.pop("std", None)
+        note = f"; no error band: {exc}"
+    try:
+        line = views.section(view, x=args.x, y=args.y)
+    except ValueError as exc:
+        raise BadInput(f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}: {exc}; "
+                       "give a line through the map") from None
+    along_x = args.y is not None
+    at = float(line.y[0] if along_x else line.x[0])
+    c = 1 if along_x else 0   # the inclusions the line crosses
+    crossed = [i for i in (found or []) if abs(i.center_mm[c] - at) < i.diameter_mm / 2]
+    shown = [t for t in (truth or []) if abs(t["center_mm"][c] - at) < t["diameter_mm"] / 2]
+    near = None
+    if args.points:
+        x, y = _probe_places(s)
+        v = s.modulus if quantity == "modulus" else s.stiffness
+        ok = s.usable & np.isfinite(v)
+        half = 0.5 * float(m.metadata.get("lattice_step_mm") or m.metadata.get("point_spacing_mm") or m.spacing_mm)
+        across, along = (y, x) if along_x else (x, y)
+        sel = ok & (np.abs(across - at) <= half + 1e-9)
+        near = (along[sel], v[sel])
+    axes = plots.SURFACE_AXES if m.metadata.get("coordinates") == "surface" else ("stage X (mm)", "stage Y (mm)")
+    where = f"{axes[1 if along_x else 0].split(' (')[0]} = {at:g} mm{note}"
+    what = "Hertz modulus" if quantity == "modulus" else "stiffness"
+    plots.plot_profile(line, out, inclusions=crossed, truth=shown, samples=near, where=where,
+                       title=f"{name}: {what} profile")
 
 
 def _draw(args, out, meta):
@@ -585,10 +718,11 @@ def _draw(args, out, meta):
     cfg = file_config(args.scan, strict=False)
     region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
     if args.signal and args.kind in ("path", "height"):
-        raise BadInput(f"--signal {args.signal} chooses the map drawn by --kind surface, heatmap or overlay; "
-                       f"--kind {args.kind} draws no map of it")
+        raise BadInput(f"--signal {args.signal} chooses the map drawn by --kind surface, heatmap, std, profile or "
+                       f"overlay; --kind {args.kind} draws no map of it")
+    need = args.points or args.kind in ("std", "profile", "height", "path")
+    s = maps.read_samples(args.scan) if need else None
     if args.kind == "path":
-        s = maps.read_samples(args.scan)
         adaptive = not imported and cfg.scan.strategy == "adaptive"
         done = np.nonzero(s.done)[0]
         order = done[np.argsort(s.time[done], kind="stable")] if adaptive else None
@@ -598,13 +732,7 @@ def _draw(args, out, meta):
                         names=plots.SURFACE_AXES if imported else None, order=order,
                         **({} if imported else plan_boxes(cfg, meta)))
     elif args.kind == "height":
-        h = maps.load_surface(args.scan)
-        if h is None:
-            why = ("the scan used [probe] surface = \"fixed\"" if cfg.probe.surface == "fixed" else
-                   "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
-            raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
-        label = "height above the fitted plane (mm)" if imported else "stage Z of the surface (mm)"
-        plots.plot_height(h, out, title=f"{name}: surface height", label=label)
+        _draw_height(args, out, name, imported, cfg, s)
     else:
         m = maps.load(args.scan)
         # the map drawn: --signal, else what the stored detections were found in, else [detect] signal
@@ -619,12 +747,34 @@ def _draw(args, out, meta):
         if args.kind == "surface":
             plots.plot_surface(view, out, title=f"{name}: {what} surface")
             return
+        from maps import views
+        if s is None and views.is_scattered(m):   # its smooth edge is the points'
+            s = maps.read_samples(args.scan)
+        points = _probe_points(s) if args.points else None
+        outline = None
+        if s is not None:   # a scattered map's smooth edge: the points it was built of
+            x, y = _probe_places(s)
+            layer = signal == "modulus"
+            ok = s.usable & np.isfinite(s.modulus if layer else s.stiffness)
+            outline = _outline(m, x[ok], y[ok], layer=layer)
         found = m.inclusions
         if found is None and not plots.is_line(m):
             try:
                 found = maps.detect_inclusions(m, cfg.detect_params(), signal=signal)
             except ValueError:   # too small a field to detect in: the map alone
                 found = []
+        truth = meta["sim"]["inclusions"] if meta["sim"] else None
+        if args.kind == "std":
+            try:
+                sm = views.std_map(m, s, "modulus" if signal == "modulus" else "stiffness")
+            except ValueError as exc:
+                raise BadInput(f"{args.scan}: --kind std: {exc}") from None
+            plots.plot_std(sm, out, inclusions=found, points=points, outline=outline,
+                           title=f"{name}: {what} standard deviation")
+            return
+        if args.kind == "profile":
+            _draw_profile(args, out, name, m, view, signal, s, found, truth)
+            return
         if args.kind == "overlay":
             x0, x1, y0, y1 = args.photo_extent_mm
             e = plots._extent(m)
@@ -635,9 +785,8 @@ def _draw(args, out, meta):
             plots.plot_overlay(view, args.photo_image, args.photo_extent_mm, out, inclusions=found,
                                title=f"{name}: {what} contours on the sample")
             return
-        truth = meta["sim"]["inclusions"] if meta["sim"] else None
         on = m.metadata.get("detection_signal", signal) if m.inclusions is not None else signal
-        plots.plot_heatmap(view, out, inclusions=found, truth=truth, region=region,
+        plots.plot_heatmap(view, out, inclusions=found, truth=truth, region=region, points=points, outline=outline,
                            title=f"{name}: {what} and detections" + (f" (found on the {on})" if on != signal else ""))
 
 
