@@ -89,6 +89,8 @@ def main():
     palpation("scan", "-o", "demo.h5", "--force")
     for kind in ("surface", "heatmap", "path", "height"):
         palpation("show", "demo.h5", "--kind", kind, "-o", f"{kind}.png")
+    palpation("show", "demo.h5", "--kind", "std", "--points", "-o", "std.png")
+    palpation("show", "demo.h5", "--kind", "profile", "--y", "10", "--points", "-o", "profile.png")
     extent = synthetic_photo(OUT / "photo.png")
     palpation("show", "demo.h5", "--kind", "overlay", "--photo", "photo.png", "--photo-extent-mm", extent,
               "-o", "overlay.png")

@@ -663,8 +663,10 @@ def _draw_height(args, out, name, imported, cfg, s):
     H = StiffnessMap(h.x, h.y, sign * dep * 1000.0, {k: v for k, v in h.metadata.items() if k == "coordinates"})
     u, v = ("u", "v") if imported else ("X", "Y")
     what = "height" if imported else "stage Z"
+    from .figures import fmt_number
     caption = (f"fitted plane (least squares, {plane.points} heights): tilt {plane.tilt_deg:.3f} deg, its {what} "
-               f"{1000 * plane.slope_x:+.1f} um/mm along {u}, {1000 * plane.slope_y:+.1f} um/mm along {v}")
+               f"{fmt_number(1000 * plane.slope_x, '{:+.1f}')} um/mm along {u}, "
+               f"{fmt_number(1000 * plane.slope_y, '{:+.1f}')} um/mm along {v}")
     plots.plot_height(H, out, title=f"{name}: surface height less its plane",
                       label="height above the fitted plane (um), + towards the probe", unit="um", points=points,
                       outline=outline, caption=caption)
