@@ -630,7 +630,10 @@ def plot_height(h, path=None, *, title="Surface height", label="stage Z of the s
     a line under the title. Returns the Figure (saved to ``path`` when given)."""
     from matplotlib.ticker import MaxNLocator
     if is_line(h):
-        return plot_profile(h, path, label=label, title=title)
+        fig = plot_profile(h, None, label=label, title=title)
+        if caption:
+            fig.axes[0].set_title(f"{fig.axes[0].get_title()}\n{caption}", fontsize=10)
+        return _finish(fig, path)
     ext = _extent(h)
     fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2], extra=1.6 + (0.3 if caption else 0)))
     ax = fig.add_subplot()

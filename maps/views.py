@@ -165,16 +165,24 @@ class Plane:
 
 def fit_plane(x, y, z) -> Plane:
     """The least-squares plane through the heights ``z`` at ``x``, ``y`` (mm; non-finite
-    values skipped). ValueError with fewer than 3 points, or points on one line."""
+    values skipped). Points on one line (a one-row scan) determine its slope along the
+    line only: the plane through the least-squares line, level across it. ValueError
+    with fewer than 2 distinct places."""
     x, y, z = (np.asarray(a, float).ravel() for a in (x, y, z))
     ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
-    if ok.sum() < 3:
-        raise ValueError(f"a plane needs at least 3 heights, got {int(ok.sum())}")
-    A = np.column_stack([x[ok] - x[ok].mean(), y[ok] - y[ok].mean(), np.ones(int(ok.sum()))])
-    if np.linalg.matrix_rank(A[:, :2]) < 2:
-        raise ValueError("the heights lie on one line: no plane is determined")
-    (a, b, c), *_ = np.linalg.lstsq(A, z[ok], rcond=None)
-    return Plane(float(a), float(b), float(c - a * x[ok].mean() - b * y[ok].mean()), int(ok.sum()))
+    n = int(ok.sum())
+    x0, y0 = (float(x[ok].mean()), float(y[ok].mean())) if n else (0.0, 0.0)
+    D = np.column_stack([x[ok] - x0, y[ok] - y0])
+    if n < 2 or not np.abs(D).max() > 0:
+        raise ValueError(f"a plane needs heights at 2 places at least, got {n} height(s) at "
+                         f"{len(np.unique(D, axis=0)) if n else 0}")
+    if np.linalg.matrix_rank(D, tol=1e-9 * np.abs(D).max()) < 2:   # on one line: its slope along it
+        d = np.linalg.svd(D, full_matrices=False)[2][0]
+        (a, c), *_ = np.linalg.lstsq(np.column_stack([D @ d, np.ones(n)]), z[ok], rcond=None)
+        sx, sy = a * d[0], a * d[1]
+    else:
+        (sx, sy, c), *_ = np.linalg.lstsq(np.column_stack([D, np.ones(n)]), z[ok], rcond=None)
+    return Plane(float(sx), float(sy), float(c - sx * x0 - sy * y0), n)
 
 
 def plane_departure(h: StiffnessMap, plane: Plane | None = None) -> tuple[np.ndarray, Plane]:

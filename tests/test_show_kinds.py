@@ -194,8 +194,11 @@ def test_the_plane_fit_removes_an_exact_tilt():
     assert np.nanmax(np.abs(dep)) < 1e-12 and np.isnan(dep[0, 0])
     assert plane.slope_x == pytest.approx(a) and plane.slope_y == pytest.approx(b)
     assert plane.tilt_deg == pytest.approx(np.degrees(np.arctan(np.hypot(a, b))))
-    with pytest.raises(ValueError, match="on one line"):
-        views.fit_plane(x, 2 * x, x)
+    # heights on one line (a one-row scan): the slope along it, none across it
+    line = views.fit_plane(x, 2 * x + 1, 3.0 + 0.01 * x)
+    assert np.allclose(line(x, 2 * x + 1), 3.0 + 0.01 * x) and line(0.0, 1.0) == pytest.approx(line(-2.0, 2.0))
+    with pytest.raises(ValueError, match="2 places at least"):
+        views.fit_plane([1.0, 1.0], [2.0, 2.0], [3.0, 4.0])
 
 
 def test_show_height_is_the_departure_from_the_plane_in_um_towards_the_probe(scanned, tmp_path, monkeypatch):
