@@ -199,7 +199,7 @@ def build_report(path) -> list:
     from maps import plots
 
     from .run import is_imported
-    from .stored import file_config, plan_boxes, scanned_region
+    from .stored import file_config, height_view, plan_boxes, scanned_region
 
     meta = maps.read_meta(path)
     samples = maps.read_samples(path)
@@ -290,8 +290,13 @@ def build_report(path) -> list:
                                                     "tissue")
         for fig, kind in zip(figs[1:], extra):
             if kind == "height":
-                label = "height above the fitted plane (mm)" if imported else "stage Z of the surface (mm)"
-                plots.plot_height(height, figure=fig, title="Surface height", label=label)
+                ok = (samples.done if imported else samples.usable) & np.isfinite(samples.surface_z)
+                try:   # as show --kind height draws it: less its plane, in um
+                    H, label, caption = height_view(height, sx[ok], sy[ok], samples.surface_z[ok], imported=imported)
+                    plots.plot_height(H, figure=fig, title="Surface height less its plane", label=label, unit="um",
+                                      caption=caption)
+                except ValueError:   # no plane to take out: the height itself
+                    plots.plot_height(height, figure=fig, title="Surface height", label="stage Z of the surface (mm)")
             else:
                 plots.plot_heatmap(maps.layer_map(m, "modulus"), inclusions=[], region=region, figure=fig,
                                    title="Hertz modulus map")

@@ -77,3 +77,28 @@ def relaxation_summary(samples) -> str | None:
         if len(r):
             line += f", relaxed modulus median {np.median(r):.4g} kPa"
     return line
+
+
+def height_view(h, x, y, z, *, imported: bool):
+    """The surface height map ``h`` (mm) as drawn: its departure from the least-squares
+    plane through the measured heights ``z`` at ``x``, ``y`` (mm), in um, + towards the
+    probe. Returns (that map, its label, a caption giving the plane's tilt and slopes);
+    ValueError when no plane can be fitted.
+
+    The sign: a scan's stored height is the stage Z of contact, and stage +Z moves into
+    the sample (the probe descends to surface_z + depth), so a point nearer the probe has
+    a smaller Z; an import's is the height along the outward normal, + towards the probe."""
+    from maps import views
+    from maps.stiffness import StiffnessMap
+
+    from .figures import fmt_number
+    plane = views.fit_plane(x, y, z)
+    dep, plane = views.plane_departure(h, plane)
+    sign = 1.0 if imported else -1.0
+    H = StiffnessMap(h.x, h.y, sign * dep * 1000.0, {k: v for k, v in h.metadata.items() if k == "coordinates"})
+    u, v = ("u", "v") if imported else ("X", "Y")
+    what = "height" if imported else "stage Z"
+    caption = (f"fitted plane (least squares, {plane.points} heights): tilt {plane.tilt_deg:.3f} deg, its {what} "
+               f"{fmt_number(1000 * plane.slope_x, '{:+.1f}')} um/mm along {u}, "
+               f"{fmt_number(1000 * plane.slope_y, '{:+.1f}')} um/mm along {v}")
+    return H, "height above the fitted plane (um), + towards the probe", caption
