@@ -530,20 +530,22 @@ def inside_share(x0: float, y0: float, diameter: float, box) -> float:
 def _implausible(ball, p: DetectParams, box, model: BumpModel) -> str | None:
     """Why a fitted (x0, y0, diameter, depth) is no inclusion the model can vouch for."""
     x0, y0, d, z = ball
-    if d > p.max_diameter_mm or z > p.max_depth_mm:
-        return "larger or deeper than max_diameter_mm / max_depth_mm"
+    if d > p.max_diameter_mm:
+        return f"larger than max_diameter_mm: {d:.2f} mm > {p.max_diameter_mm:g} mm"
+    if z > p.max_depth_mm:
+        return f"deeper than max_depth_mm: {z:.2f} mm > {p.max_depth_mm:g} mm"
     # a ball centred on the scan's edge or corner shows enough of its bump to fit, and
     # fits within a fraction of a millimetre of it; a wide fit further out is the
     # background's edge
     m = min(d / 4, EDGE_MM)
     if not (box[0] - m <= x0 <= box[1] + m and box[2] - m <= y0 <= box[3] + m):
-        return "centre outside the scan"
+        return f"centre outside the scan: ({x0:.2f}, {y0:.2f}) mm"
     share = inside_share(x0, y0, d, box)
     if share < MIN_INSIDE_SHARE:
-        return f"less than {MIN_INSIDE_SHARE:.0%} of its disc in the scan (a corner's fit)"
+        return f"{share:.0%} of its disc in the scan, less than {MIN_INSIDE_SHARE:.0%} (a corner's fit)"
     if z > model.depth_range_mm[1] and share < MIN_INSIDE_SHARE_DEEP:
-        return (f"deeper than the model's calibration ({model.depth_range_mm[1]:g} mm) with less than "
-                f"{MIN_INSIDE_SHARE_DEEP:.0%} of its disc in the scan (an edge's fit)")
+        return (f"deeper than the model's calibration: {z:.2f} mm > {model.depth_range_mm[1]:g} mm, with "
+                f"{share:.0%} of its disc in the scan, less than {MIN_INSIDE_SHARE_DEEP:.0%} (an edge's fit)")
     return None
 
 
@@ -882,10 +884,11 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
         ball, std, ok = fitted[i]
         snr = float(S[r, c])
         reason = None
+        # each reason names the limit and the value it rejected (the CLI and JSON show them)
         if snr < p.threshold_sigma:
-            reason = "below threshold_sigma"
+            reason = f"below threshold_sigma: SNR {snr:.1f} < {p.threshold_sigma:g}"
         elif ball[2] < p.min_diameter_mm:
-            reason = "smaller than min_diameter_mm"
+            reason = f"smaller than min_diameter_mm: {ball[2]:.2f} mm < {p.min_diameter_mm:g} mm"
         elif why := _implausible(ball, p, box, model):
             reason = why
         elif not ok:

@@ -22,6 +22,11 @@ and is resumed in its own layout. Format 5 adds each hold's stress relaxation
 (``RELAXATION_FIELDS``: the relaxation time, its error, the relaxed-to-instant modulus
 ratio and the relaxed modulus); older files read them as NaN the same way.
 
+Every dataset has a ``description`` (``maps.schema``); strings are variable-length
+UTF-8; ``/entry/config_resolved`` holds every key of the config that ran beside the
+user's ``/entry/config``; ``/entry/detection_runs`` keeps every earlier detection. These
+add to format 5 (a reader that knows none of them reads the file as before).
+
 Durability. The file is created whole, with every planned grid point's row already
 allocated (contiguous datasets, flags = 0 "pending"), in a temporary file that is
 fsync'd and renamed into place. While the scan runs the HDF5 structure is never
@@ -71,6 +76,7 @@ from pathlib import Path
 import numpy as np
 
 from . import outputs
+from .schema import describe
 from .outputs import current_umask
 
 # Row flags
@@ -262,6 +268,8 @@ def _damaged(path, what: str, exc: BaseException | None = None) -> ScanFileError
 # -- checksummed datasets ------------------------------------------------------------------
 
 def _crc_of(data: np.ndarray) -> int:
+    if data.dtype == object:   # variable-length strings: their UTF-8 bytes, NUL-separated
+        return zlib.crc32(b"\0".join(v.encode("utf-8") if isinstance(v, str) else bytes(v) for v in data.ravel()))
     return zlib.crc32(np.ascontiguousarray(data).tobytes())
 
 
@@ -280,12 +288,14 @@ def _put(group, name: str, data, *, units: str | None = None, long_name: str | N
 
 
 def _put_str(group, name: str, text: str):
-    """A string as a fixed-length UTF-8 dataset (its bytes in the file, no global heap),
-    with its CRC-32."""
+    """A string as a variable-length UTF-8 scalar dataset (what NeXus readers, HDFView
+    and h5dump show as text; h5py gives its bytes, ``ds.asstr()[()]`` its str), with the
+    CRC-32 of its UTF-8 bytes. Earlier files hold fixed-length UTF-8 strings, read the
+    same way (so the format's version is unchanged: either reader reads either)."""
     b = text.encode("utf-8")
     if name in group:
         del group[name]
-    ds = group.create_dataset(name, data=np.array(b, dtype=_h5().string_dtype("utf-8", max(1, len(b)))))
+    ds = group.create_dataset(name, data=text, dtype=_h5().string_dtype("utf-8"))
     ds.attrs["crc32"] = np.uint32(zlib.crc32(b))
     return ds
 
@@ -691,14 +701,17 @@ def estimated_size(n: int, depth_steps: int = 1, text_bytes: int = 0, *, sliding
 
 def create(path, xy, *, config_text: str, program: str, version: str, sim: dict | None = None,
            extra: dict | None = None, depth_steps: int = 1, instrument: dict | None = None,
-           sample: dict | None = None, stream_rows: int | None = None, sliding: bool | None = None) -> None:
+           sample: dict | None = None, stream_rows: int | None = None, sliding: bool | None = None,
+           resolved_text: str | None = None) -> None:
     """Create a scan file for the planned points ``xy`` (n, 2) mm, atomically, with
     ``depth_steps`` force-depth points per sample; ``instrument`` and ``sample`` are
     descriptions (see ``write_description``) of /entry/instrument and /entry/sample.
     ``stream_rows``: a sliding scan's file, one row per planned ramp at ``xy`` (its
     ``SLIDING_FIELDS`` too) and /entry/stream/readings allocated for that many readings;
     ``sliding`` without ``stream_rows``: those rows without a stream (an imported record's
-    ramps, whose readings ``write_sliding_records`` adds)."""
+    ramps, whose readings ``write_sliding_records`` adds). ``resolved_text``: the config
+    that runs with every key, defaults included (/entry/config_resolved, beside the
+    user's own ``config_text``)."""
     h5py = _h5()
     xy = np.asarray(xy, float)
     n = len(xy)
@@ -721,6 +734,8 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             _put_str(e, "program_name", program)
             e["program_name"].attrs["version"] = version
             _put_str(e, "config", config_text)
+            if resolved_text is not None:
+                _put_str(e, "config_resolved", resolved_text)
             for k, v in (extra or {}).items():
                 e.attrs[k] = v
             for name, spec in (("instrument", instrument), ("sample", sample)):
@@ -759,7 +774,8 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
                                         "(N), line, ramp; CRC-32 per row (unwritten rows fail it)")
             if sim is not None:
                 _write_sim(e, sim)
-    _atomic_replace(path, build, estimated_size(n, depth_steps, len(config_text.encode()), sliding=sliding,
+            describe(f)
+    _atomic_replace(path, build, estimated_size(n, depth_steps, 2 * len(config_text.encode()), sliding=sliding,
                                                 stream_rows=int(stream_rows or 0)))
 
 
@@ -1082,6 +1098,7 @@ def rewrite(path, edit, *, extra_bytes: int = 0) -> None:
         try:
             with h5py.File(tmp, "r+", libver=_LIBVER) as f:
                 edit(f)
+                describe(f)   # what the edit added explains itself too
         except (ScanFileError, OSError) as exc:
             if isinstance(exc, ScanFileError) or exc.errno in (errno.ENOSPC, errno.EFBIG):
                 raise
@@ -1100,8 +1117,10 @@ def copy(src, dst) -> None:
     _atomic_replace(dst, lambda tmp: shutil.copyfile(src, tmp), os.path.getsize(src))
 
 
-def set_status(path, status: str, *, end: bool = False, pid: int | None = None, config_text: str | None = None):
-    """Record a status (and the end time, the writer, the config as run)."""
+def set_status(path, status: str, *, end: bool = False, pid: int | None = None, config_text: str | None = None,
+               resolved_text: str | None = None):
+    """Record a status (and the end time, the writer, the config as run: the user's text
+    and, ``resolved_text``, every key of it)."""
     def edit(f):
         e = f["entry"]
         _put_str(e, "status", status)
@@ -1112,7 +1131,9 @@ def set_status(path, status: str, *, end: bool = False, pid: int | None = None, 
             e.attrs["host"] = socket.gethostname()
         if config_text is not None:
             _put_str(e, "config", config_text)
-    rewrite(path, edit, extra_bytes=len((config_text or "").encode()))
+        if resolved_text is not None:
+            _put_str(e, "config_resolved", resolved_text)
+    rewrite(path, edit, extra_bytes=len((config_text or "").encode()) + len((resolved_text or "").encode()))
 
 
 def store_results(path, *, status: str, end: bool, stiffness_map=None, surface_map=None, detections=None,
@@ -1256,7 +1277,7 @@ def write_inclusions(f, found, bg: float | None = None, *, stored_by: str = "pal
         pg = g.create_group("parameters")
         pg.attrs["NX_class"] = "NXparameters"
         for k, v in asdict(res.params).items():
-            _put(pg, k, np.array(v))
+            _put(pg, k, np.array(v), units="mm" if k.endswith("_mm") else None)
 
 
 #: /entry/detection_runs: every set of detections the file stored before the current
@@ -1658,19 +1679,21 @@ def write_records(path, records: dict, source: dict) -> None:
     labelled as the surface's coordinates."""
     if set(records) != set(RECORD_FIELDS):
         raise ValueError(f"records must hold {sorted(RECORD_FIELDS)}, got {sorted(records)}")
-    data = {k: (np.array([i.encode() for i in v]) if k == "point_id" else np.asarray(v)) for k, v in records.items()}
+    data = {k: (np.array(list(v), dtype=object) if k == "point_id" else np.asarray(v)) for k, v in records.items()}
 
     def edit(f):
         s = f["entry/samples"]
-        for name, (units, desc) in RECORD_FIELDS.items():
-            _put(s, name, data[name], units=units, long_name=desc)
+        for name, (units, desc) in RECORD_FIELDS.items():   # point ids: variable-length UTF-8
+            kw = {"dtype": _h5().string_dtype("utf-8")} if name == "point_id" else {}
+            _put(s, name, data[name], units=units, long_name=desc, **kw)
         g = f["entry"].create_group("source")
         g.attrs["NX_class"] = "NXcollection"
         _put_str(g, "source_json", json.dumps(source))
         s["x"].attrs["long_name"] = "in-surface u of the point"
         s["y"].attrs["long_name"] = "in-surface v of the point"
         s["surface_z"].attrs["long_name"] = "height of the surface point above the fitted plane"
-    rewrite(path, edit, extra_bytes=sum(v.nbytes for v in data.values()) + 64 * 1024)
+    ids = sum(len(i.encode("utf-8")) + 16 for i in records["point_id"])
+    rewrite(path, edit, extra_bytes=ids + sum(v.nbytes for k, v in data.items() if k != "point_id") + 64 * 1024)
 
 
 #: /entry/records of a file imported from a continuous-palpation record: {name: (units, description)}
@@ -1741,7 +1764,8 @@ def read_records(path) -> dict:
         except Exception as exc:   # a missing or damaged group
             raise _damaged(path, "the imported records cannot be read", exc) from None
         # each written whole with its @crc32: a flipped byte is a damaged file, never a number
-        out = {name: _get(s, name, path, kind="S" if name == "point_id" else "iuf") for name in RECORD_FIELDS}
+        # (point ids: variable-length, or fixed-length in files before they were)
+        out = {name: _get(s, name, path, kind="SO" if name == "point_id" else "iuf") for name in RECORD_FIELDS}
     ids = []
     for k, b in enumerate(out["point_id"]):
         try:

@@ -272,7 +272,9 @@ def _print_detections(found, path, *, candidates=False, ran=False):
         print(f"{len(cands)} candidate(s) not reported:" if cands else "No other candidates.")
         for c in cands:
             d = "-" if not math.isfinite(c.diameter_mm) else f"{c.diameter_mm:.1f} mm"
-            print(f"      ({c.center_mm[0]:.2f}, {c.center_mm[1]:.2f}) mm  SNR {c.snr:5.1f}  diameter {d}: {c.reason}")
+            z = "-" if not math.isfinite(c.depth_mm) else f"{c.depth_mm:.2f} mm"
+            print(f"      ({c.center_mm[0]:.2f}, {c.center_mm[1]:.2f}) mm  SNR {c.snr:5.1f}  diameter {d}  depth {z}: "
+                  f"{c.reason}")
     meta = read_meta(path)
     if meta["sim"] and attempted:   # no score for a detection that was not run
         from maps import score

@@ -454,6 +454,12 @@ class Config:
                                           "depth_mm": i.depth_mm} for i in self.inclusions]
         return out
 
+    def resolved_text(self) -> str:
+        """The config as TOML with every key, defaults included: what ran, whatever the
+        user's text left out (the scan file keeps it as /entry/config_resolved)."""
+        head = f"# the configuration that ran, every key ({self.source}, with the defaults of what it left out)\n"
+        return head + to_toml(self.to_dict(), comments=False)
+
     def updated(self, **changes) -> "Config":
         """A new config with some keys changed, checked as a file would be, e.g.
         ``cfg.updated(scan={"step_mm": 2.0}, inclusions=[...])``; sections are named by

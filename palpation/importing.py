@@ -131,8 +131,8 @@ def import_sliding(cfg, src, out, *, force: bool = False, save_picture: bool = T
     normals = rec.normals if rec.normals is not None else np.broadcast_to(est.frame.e3, rec.positions.shape)
     def write(path):
         from . import describe
-        scanfile.create(path, np.column_stack([est.u, est.v]), config_text=cfg.text, program="palpation",
-                        version=__version__, extra={"source": IMPORTED}, sliding=True,
+        scanfile.create(path, np.column_stack([est.u, est.v]), config_text=cfg.text, resolved_text=cfg.resolved_text(),
+                        program="palpation", version=__version__, extra={"source": IMPORTED}, sliding=True,
                         instrument=describe.imported_instrument(source),
                         sample=describe.imported_sample(src.name, est.u, est.v))
         nan3 = np.full(3, np.nan)
@@ -233,8 +233,8 @@ def _write_import(cfg, out, rec, pts, source):
     for i, (p, f) in enumerate(zip(rec.positions, rec.forces)):
         P[i, :len(p)], F[i, :len(f)] = p, f
     from . import describe
-    scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, program="palpation",
-                    version=__version__, extra={"source": IMPORTED}, depth_steps=K,
+    scanfile.create(out, np.column_stack([pts.u, pts.v]), config_text=cfg.text, resolved_text=cfg.resolved_text(),
+                    program="palpation", version=__version__, extra={"source": IMPORTED}, depth_steps=K,
                     instrument=describe.imported_instrument(source),
                     sample=describe.imported_sample(source.get("name", "probing.csv"), pts.u, pts.v))
     with scanfile.Recorder(out, sync=False) as r:

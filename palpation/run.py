@@ -459,13 +459,14 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps
     stage and load cells, whose firmware versions /entry/instrument records. A resumed
     file keeps the instrument of the run that created it."""
     if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
-        scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text)
+        scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text,
+                            resolved_text=cfg.resolved_text())
         return
     from . import describe
     sim = rig.phantom.to_dict() if rig is not None and cfg.stage.driver == "sim" else None
     try:
-        scanfile.create(out, plan.candidate_points(), config_text=cfg.text, program="palpation", version=__version__,
-                        sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps,
+        scanfile.create(out, plan.candidate_points(), config_text=cfg.text, resolved_text=cfg.resolved_text(),
+                        program="palpation", version=__version__, sim=sim, extra={"surface_normal": cfg.probe.surface_normal}, depth_steps=depth_steps,
                         instrument=describe.instrument(cfg, *devices), sample=describe.sample(cfg, sim),
                         stream_rows=plan.readings if isinstance(plan, SlidingPlan) else None)
     except OSError as exc:

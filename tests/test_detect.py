@@ -134,7 +134,7 @@ def test_nothing_on_plain_silicone_and_spikes_are_no_inclusions():
     smp, m = samples([], seed=9, spikes=12, spike_amplitude=2.0)
     res = maps.detect_inclusions(m, samples=smp)
     assert len(res) == 0
-    assert all(c.snr < res.params.threshold_sigma or c.reason != "below threshold_sigma" for c in res.candidates)
+    assert all(c.snr < res.params.threshold_sigma or not c.reason.startswith("below threshold_sigma") for c in res.candidates)
 
 
 def test_a_lower_threshold_admits_more():
@@ -142,7 +142,7 @@ def test_a_lower_threshold_admits_more():
     smp, m = samples(deep, seed=21)
     hi = maps.detect_inclusions(m, samples=smp, threshold_sigma=50)
     lo = maps.detect_inclusions(m, samples=smp, threshold_sigma=3, candidate_sigma=3)
-    assert len(hi) == 0 and any(c.reason == "below threshold_sigma" for c in hi.candidates)
+    assert len(hi) == 0 and any(c.reason.startswith("below threshold_sigma: SNR ") for c in hi.candidates)
     assert len(lo) >= 1 and lo.params.threshold_sigma == 3
 
 

@@ -120,3 +120,61 @@ def test_resume_with_another_strategy_names_that_alone(tmp_path):
     line = one_line_error(cli("scan", other, "-o", out, "--resume", "--no-plot"))
     assert "cannot resume, the config differs: scan.strategy: file has 'raster', config has 'adaptive'" in line
     assert "detect." not in line and "<absent>" not in line
+
+
+# -- a file that stands alone --------------------------------------------------------------
+
+def _datasets(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda n, o: out.__setitem__(n, (dict(o.attrs), o.dtype)) if isinstance(o, h5py.Dataset) else None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def imported(scanned, tmp_path_factory):
+    d = tmp_path_factory.mktemp("imported")
+    assert cli("export", scanned, "-o", d / "rec.csv").returncode == 0
+    assert cli("import", "probing", d / "rec.csv", "-o", d / "imp.h5", "--no-plot").returncode == 0
+    return d / "imp.h5"
+
+
+@pytest.mark.parametrize("kind", ["scan", "import", "stored detections"])
+def test_every_dataset_has_a_description_and_every_string_is_variable_length_utf8(kind, scanned, imported, copy):
+    path = {"scan": scanned, "import": imported, "stored detections": copy}[kind]
+    if kind == "stored detections":
+        assert cli("detect", copy, "--threshold-sigma", "1e6", "--store").returncode == 0
+    sets = _datasets(path)
+    if kind == "stored detections":
+        assert "entry/detection_runs/run_000/snr" in sets
+    bare = [n for n, (attrs, _) in sets.items() if not str(attrs.get("description", "")).strip()]
+    assert bare == [], bare
+    strings = {n: h5py.check_string_dtype(dt) for n, (_, dt) in sets.items() if h5py.check_string_dtype(dt)}
+    assert {"entry/status", "entry/config", "entry/program_name"} <= set(strings)
+    assert all(s.encoding == "utf-8" and s.length is None for s in strings.values()), strings
+    with h5py.File(path, "r") as f:   # text without a decode: as NeXus readers and HDFView show it
+        assert f["entry/status"].asstr()[()] == "complete"
+        assert f["entry/inclusions/snr"].attrs["description"].startswith("each inclusion's matched-filter")
+        assert f["entry/inclusions/parameters/min_diameter_mm"].attrs["units"] == "mm"
+
+
+def test_the_file_keeps_the_config_that_ran_with_every_key_beside_the_users_text(scanned):
+    from palpation import config
+    with h5py.File(scanned, "r") as f:
+        given = f["entry/config"].asstr()[()]
+        resolved = f["entry/config_resolved"].asstr()[()]
+    ran = config.parse(given, "given")
+    assert len(resolved.splitlines()) > 2 * len(given.splitlines())   # every key, not only the user's
+    assert config.parse(resolved, "resolved").to_dict() == ran.to_dict()   # the same config, read back
+    for table, keys in ran.to_dict().items():
+        if isinstance(keys, dict):
+            for k in keys:
+                assert f"\n{k} = " in resolved, (table, k)
+
+
+def test_a_rejected_candidate_names_the_limit_and_its_value_depth_too(copy):
+    d = json.loads(cli("detect", copy, "--json", "--candidates", "--threshold-sigma", "1e6").stdout)
+    (c,) = [c for c in d["candidates"] if c["snr"] > 100]   # the ball, now below an absurd threshold
+    assert c["reason"] == f"below threshold_sigma: SNR {c['snr']:.1f} < 1e+06"
+    text = cli("detect", copy, "--candidates", "--min-diameter-mm", "9").stdout
+    assert f"depth {c['depth_mm']:.2f} mm: smaller than min_diameter_mm: {c['diameter_mm']:.2f} mm < 9 mm" in text
