@@ -178,6 +178,12 @@ class AdaptivePlan(Plan):
         """The most probes this plan can take: the budget, else the whole lattice."""
         return self.budget or len(self.grid)
 
+    def probe_bounds(self, done: int) -> tuple[int, int]:
+        """(fewest, most) probes still to take after ``done`` (the coarse pass comes
+        first): the rest of the coarse pass, and the rest of ``max_probes``."""
+        hi = max(self.max_probes - int(done), 0)
+        return min(max(len(self.coarse) - int(done), 0), hi), hi
+
     @property
     def batches(self) -> list[list[int]]:
         """The batches chosen so far (the coarse pass first), lattice indices in probing order."""

@@ -196,6 +196,7 @@ def cmd_scan(args):
             print("  (with the default motion model: a scan uses the controller's own $110-$122 rates and "
                   "accelerations, which 'palpation hardware check' prints)")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
+        print(_bench_note(cfg, d.get("max_duration_s", d["predicted_duration_s"])))
         if args.plot:
             from maps.plots import plot_path
             from .run import make_plan
@@ -227,6 +228,18 @@ def cmd_scan(args):
     return 0
 
 
+def _bench_note(cfg, seconds: float) -> str:
+    """What a dry run's durations are: the bench's, and on the simulated rig what its
+    ``[sim] time_scale`` makes of the longest of them (``seconds``)."""
+    from .jobs import hms
+    if cfg.stage.driver != "sim":
+        return "  durations: the bench's, from this stage's motion model and the load cells' reading times"
+    ts = cfg.sim.time_scale
+    then = ("[sim] time_scale = 0 runs them as fast as this computer goes (seconds to minutes)" if ts == 0 else
+            f"[sim] time_scale = {ts:g} takes about {hms(seconds * ts)} of wall time for {hms(seconds)}")
+    return f"  durations: the bench's (a real stage and load cells); on the simulated rig, {then}"
+
+
 def _print_sliding_plan(d: dict, cfg):
     """A sliding plan's dry run: its lines, ramps, motion and price."""
     from .jobs import hms
@@ -244,6 +257,7 @@ def _print_sliding_plan(d: dict, cfg):
     print(f"  path length {d['path_length_mm'] / 1000:.2f} m, predicted duration {hms(d['predicted_duration_s'])} "
           f"(motion {hms(d['motion_s'])}), line turns and accelerations included")
     print(f"  every target within the stage's soft limits {d['limits']} mm")
+    print(_bench_note(cfg, d["predicted_duration_s"]))
 
 
 def _print_detections(found, path, *, candidates=False, ran=False):

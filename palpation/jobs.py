@@ -138,10 +138,14 @@ class Progress:
     redrawn in place; otherwise (a log file, a pipe, a batch job) one plain line at each
     tenth of the points and at least every ``line_every_s`` seconds, so a log shows the
     scan is alive. The ETA is the predicted time per point until ten points of this run
-    give a measured rate. ``clock``: seconds, monotonic (a test's own clock)."""
+    give a measured rate. ``clock``: seconds, monotonic (a test's own clock). ``bound``:
+    ``total`` is an upper bound (an adaptive scan's most probes), so the count is of
+    probes against it and the ETA is "at most"."""
 
     def __init__(self, total: int, done: int, stream=None, predicted_s_per_point: float | None = None, *,
-                 line_every_s: float = 30.0, clock=time.monotonic):
+                 line_every_s: float = 30.0, clock=time.monotonic, bound: bool = False):
+        self.bound = bool(bound)
+        self.unit = "probes" if bound else "points"
         self.stream = stream or sys.stderr
         self.bar = is_terminal(self.stream)
         self.total, self.done0, self.done = total, done, done
@@ -164,7 +168,7 @@ class Progress:
         rate = n / max(now - self.t0, 1e-9)
         per = 1.0 / rate if n >= 10 and rate > 0 else self.predicted
         eta = (self.total - done) * per if per else float("inf")
-        return rate, "--:--" if not math.isfinite(eta) else hms(eta)
+        return rate, "--:--" if not math.isfinite(eta) else ("<= " if self.bound else "") + hms(eta)
 
     def update(self, done: int, stiffness: float):
         self.done = done
@@ -186,7 +190,8 @@ class Progress:
             return
         self._tenth, self._last = tenth, now
         rate, eta = self._figures(done, now)
-        self.say(f"progress: {done}/{self.total} points ({100 * done / max(self.total, 1):.0f} %), "
+        count = f"{done} of at most {self.total}" if self.bound else f"{done}/{self.total}"
+        self.say(f"progress: {count} {self.unit} ({100 * done / max(self.total, 1):.0f} %), "
                  f"{rate:.2f} pt/s, ETA {eta}, last k = {k.strip()} N/mm")
 
     def close(self):

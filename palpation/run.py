@@ -759,14 +759,21 @@ class _Scan(RecordingRun):
     def _start(self, rec, progress_stream, predicted):
         self._load(rec)
         total = self.plan.max_probes
-        bar = Progress(total, len(self.history), progress_stream, predicted)
-        if predicted:
-            left = total - len(self.history)
-            sim = " (of simulated stage time)" if self.cfg.stage.driver == "sim" else ""
-            what = (f"up to {left} more probes (adaptive) of the {len(self.plan)}-point lattice"
-                    if isinstance(self.plan, AdaptivePlan) else f"{left} of {len(self.plan)} points")
-            bar.say(f"Scanning {what} into {self.out}; predicted {'at most ' if isinstance(self.plan, AdaptivePlan) else ''}"
-                    f"{hms(left * predicted)}{sim}")
+        adaptive = isinstance(self.plan, AdaptivePlan)
+        bar = Progress(total, len(self.history), progress_stream, predicted, bound=adaptive)
+        left = total - len(self.history)
+        sim = " of the bench's time" if self.cfg.stage.driver == "sim" else ""
+        if adaptive:   # the dry run's bounds: the probes, and the time, by the same rule
+            lo, hi = self.plan.probe_bounds(len(self.history))
+            when = ""
+            if predicted:
+                t_lo, t_hi = adaptive_duration_bounds(self.cfg, self.plan, self.ex.stage.motion, self.levels,
+                                                      predicted, lo, hi)
+                when = f"; predicted {hms(t_lo)} to {hms(t_hi)}{sim}"
+            bar.say(f"Scanning {lo} to {hi} more probes (adaptive, of the {len(self.plan)}-point lattice) into "
+                    f"{self.out}{when}")
+        elif predicted:
+            bar.say(f"Scanning {left} of {len(self.plan)} points into {self.out}; predicted {hms(left * predicted)}{sim}")
         return bar
 
     def _work(self, rec, bar):
@@ -1046,12 +1053,19 @@ def dry_run(cfg):
     if isinstance(plan, AdaptivePlan):
         # bounds: the coarse pass alone (all classified after it), or every probe the
         # budget allows, each after a stage crossing of the whole field
-        extra = plan.max_probes - len(plan.coarse)
-        (x0, x1), (y0, y1) = cfg.scan.x_mm, cfg.scan.y_mm
-        z = levels.travel
-        cross = float(stage.motion.move_times(np.array([[x0, y0, z]]), np.array([[x1, y1, z]]),
-                                              cfg.stage.feed_mm_min)[0])
-        out.update(lattice=len(plan), coarse_step_mm=plan.coarse_step_mm, min_probes=len(plan.coarse),
-                   max_probes=plan.max_probes, min_duration_s=pr.duration_s,
-                   max_duration_s=pr.duration_s + extra * (pr.per_point_s + cross))
+        lo, hi = plan.probe_bounds(0)
+        t_lo, t_hi = adaptive_duration_bounds(cfg, plan, stage.motion, levels, pr.per_point_s, lo, hi)
+        out.update(lattice=len(plan), coarse_step_mm=plan.coarse_step_mm, min_probes=lo, max_probes=hi,
+                   min_duration_s=t_lo, max_duration_s=t_hi)
     return out
+
+
+def adaptive_duration_bounds(cfg, plan, motion, levels, per_point_s: float, lo: int, hi: int) -> tuple[float, float]:
+    """The seconds an adaptive scan of ``lo`` to ``hi`` more probes takes, at
+    ``per_point_s`` a probe: at least the ``lo`` still owed to its coarse pass, at most
+    every probe the bound allows with a stage crossing of the whole field before each
+    one past the coarse pass. The dry run and the run state these same bounds."""
+    (x0, x1), (y0, y1) = cfg.scan.x_mm, cfg.scan.y_mm
+    z = levels.travel
+    cross = float(motion.move_times(np.array([[x0, y0, z]]), np.array([[x1, y1, z]]), cfg.stage.feed_mm_min)[0])
+    return lo * per_point_s, lo * per_point_s + (hi - lo) * (per_point_s + cross)

@@ -178,3 +178,60 @@ def test_a_rejected_candidate_names_the_limit_and_its_value_depth_too(copy):
     assert c["reason"] == f"below threshold_sigma: SNR {c['snr']:.1f} < 1e+06"
     text = cli("detect", copy, "--candidates", "--min-diameter-mm", "9").stdout
     assert f"depth {c['depth_mm']:.2f} mm: smaller than min_diameter_mm: {c['diameter_mm']:.2f} mm < 9 mm" in text
+
+
+# -- honest progress --------------------------------------------------------------------
+
+ADAPTIVE = '\n[scan]\nstrategy = "adaptive"\nbudget = 60\n[detect]\nmin_diameter_mm = 5.0\n'
+
+
+def test_an_adaptive_progress_counts_probes_against_its_bound():
+    import io
+
+    from palpation.jobs import Progress
+    t = [0.0]
+    out = io.StringIO()
+    bar = Progress(60, 0, out, 2.0, bound=True, clock=lambda: t[0])
+    for k in range(1, 13):
+        t[0] += 3.0
+        bar.update(k, 0.25)
+    line = out.getvalue().strip().splitlines()[-1]
+    # 12 probes in 36 s: 3 s each, measured (past ten); the rest of the bound at that rate
+    assert line.startswith("progress: 12 of at most 60 probes (20 %), 0.33 pt/s, ETA <= 0:02:24"), line
+    plain = io.StringIO()
+    Progress(60, 0, plain, 2.0, clock=lambda: 0.0).update(6, 0.25)
+    assert "6/60 points (10 %)" in plain.getvalue() and "<=" not in plain.getvalue()
+
+
+def _hms_s(text: str) -> int:
+    h, m, s = (int(v) for v in text.split(":"))
+    return 3600 * h + 60 * m + s
+
+
+def test_the_dry_run_and_the_run_state_the_same_bounds(tmp_path):
+    import re
+    from tests.helpers import small_config
+    cfg = small_config(tmp_path, extra=ADAPTIVE)
+    dry = cli("scan", cfg, "--dry-run").stdout
+    lo, hi = (int(v) for v in re.search(r"; (\d+) to (\d+) probes", dry).groups())
+    t_dry = [_hms_s(v) for v in re.search(r"whole scan: (\S+) to (\S+) ", dry).groups()]
+    assert "durations: the bench's (a real stage and load cells); on the simulated rig, [sim] time_scale = 0 " in dry
+    r = cli("scan", cfg, "-o", tmp_path / "a.h5", "--no-plot")
+    assert r.returncode == 0, r.stderr
+    said = re.search(r"Scanning (\d+) to (\d+) more probes \(adaptive, of the 187-point lattice\) into \S+; "
+                     r"predicted (\S+) to (\S+) of the bench's time", r.stderr)
+    assert said, r.stderr
+    assert (int(said[1]), int(said[2])) == (lo, hi) == (lo, 60)
+    # the same rule; the run prices its first points only (it pays that at every start)
+    for a, b in zip(t_dry, (_hms_s(said[3]), _hms_s(said[4]))):
+        assert abs(a - b) <= 0.05 * a, (t_dry, said.groups())
+    assert re.search(r"progress: \d+ of at most 60 probes", r.stderr)
+
+
+def test_the_dry_run_says_what_time_scale_makes_of_its_durations(tmp_path):
+    import re
+    from tests.helpers import small_config
+    dry = cli("scan", small_config(tmp_path, time_scale=0.5), "--dry-run").stdout
+    bench = _hms_s(re.search(r"predicted duration (\S+) ", dry)[1])
+    wall, of = (_hms_s(v) for v in re.search(r"time_scale = 0.5 takes about (\S+) of wall time for (\S+)", dry).groups())
+    assert of == bench and abs(wall - bench / 2) <= 1
