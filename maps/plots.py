@@ -373,6 +373,53 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     return _finish(fig, path)
 
 
+def plot_difference(c, path=None, *, names=("A", "B"), axes=None, title=None):
+    """The difference map of a comparison (``maps.compare.Comparison``): B - A over the
+    common region (N/mm, or kPa for two modulus maps), in a diverging colour map centred
+    at 0 with symmetric limits (the largest |B - A|), unmeasured pixels grey; A's
+    detections solid black, B's dashed magenta, and each match joined by a line.
+
+    ``names``: the two maps' names (their files) in the legend and title; ``axes``: the
+    axis labels (default stage X, Y). Returns the Figure (saved to ``path`` when given)."""
+    from matplotlib.colors import TwoSlopeNorm
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle
+    na, nb = names
+    D = np.asarray(c.difference, float)
+    fin = np.isfinite(D)
+    lim = float(np.max(np.abs(D[fin]))) if fin.any() else 0.0
+    lim = lim if lim > 0 else 1e-9   # two equal maps: a scale around 0 all the same
+    hx, hy = _half(c.x), _half(c.y)
+    ext = [float(c.x[0]) - hx, float(c.x[-1]) + hx, float(c.y[0]) - hy, float(c.y[-1]) + hy]
+    fig = _figure(*_plan_size(ext[1] - ext[0], ext[3] - ext[2]))
+    ax = fig.add_subplot()
+    im = ax.imshow(np.ma.masked_invalid(_display(c.x, c.y, D)[2]), origin="lower", cmap="RdBu_r", aspect="equal",
+                   extent=ext, interpolation="nearest", norm=TwoSlopeNorm(0.0, -lim, lim))
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
+    ax.set_facecolor("0.92")   # measured in one map only, or in neither
+    what = "Hertz modulus" if c.unit == "kPa" else "stiffness"
+    _colorbar(fig, im, ax, f"{what} B - A ({c.unit})")
+    handles = []
+    for incs, style, name in ((c.inclusions_a, dict(ec="black", ls="-"), na), (c.inclusions_b, dict(ec="m", ls="--"), nb)):
+        for inc in incs:
+            ax.add_patch(Circle(inc.center_mm, inc.diameter_mm / 2, fill=False, lw=1.5, **style))
+        if incs:
+            handles.append(Line2D([], [], color=style["ec"], ls=style["ls"], lw=1.5, label=f"detected in {name}"))
+    for m in c.matches:
+        (xa, ya), (xb, yb) = c.inclusions_a[m.a].center_mm, c.inclusions_b[m.b].center_mm
+        ax.plot([xa, xb], [ya, yb], color="0.1", lw=1.2, marker="o", ms=2.5, zorder=5)
+    if c.matches:
+        handles.append(Line2D([], [], color="0.1", lw=1.2, marker="o", ms=2.5, label="matched (centres joined)"))
+    _legend_below(fig, handles)
+    xl, yl = axes or ("stage X (mm)", "stage Y (mm)")
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
+    rms = f"rms {c.rms_difference:.3g} {c.unit}, mean {c.mean_difference:+.3g} {c.unit}"
+    ax.set_title(title or f"{nb} - {na}: {what} difference ({rms})", fontsize=10)
+    return _finish(fig, path)
+
+
 def _arrows(ax, x, y, *, count: int = 40, color="0.25"):
     """Arrowheads pointing the way the polyline (x, y) is travelled: one at the middle of
     each straight run (a serpentine's rows), at most ``count`` evenly chosen runs."""

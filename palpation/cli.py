@@ -171,6 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "column names)")
     s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
 
+    s = sub.add_parser("compare", help="two scans of one sample: the difference map B - A on their common region, "
+                                       "and their detections matched")
+    s.add_argument("a", metavar="A.h5", help="the reference scan file")
+    s.add_argument("b", metavar="B.h5", help="the scan file compared with it (B - A)")
+    s.add_argument("-o", "--output", metavar="DIFF.png", help="draw the difference map (- for standard output)")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--gate-mm", type=float, metavar="D", help="the largest centre distance of a match, mm (default: the "
+                                                              "larger of 3 mm and the larger ball's radius)")
+
     s = sub.add_parser("report", help="one-page PDF for a lab notebook: config, plan, map, detections, figures")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", metavar="REPORT.pdf", help="PDF to write (default: SCAN_report.pdf)")

@@ -532,6 +532,119 @@ def cmd_detect(args):
     return 0
 
 
+#: what names standard output besides ``-`` (a picture there and JSON would interleave)
+_STDOUT_NAMES = ("-", "/dev/stdout", "/dev/fd/1", "/proc/self/fd/1")
+
+
+def _file_detections(path, m):
+    """(the detections of scan file ``path``'s map ``m``, where they came from): those
+    the file stores, else the detector's run as ``report`` runs it (the file's own
+    ``[detect]``; an import's, the defaults on its stiffness), else none and why."""
+    import maps
+
+    from .run import is_imported
+    if m.inclusions is not None:
+        return list(m.inclusions), "stored in the file"
+    cfg = None if is_imported(maps.read_meta(path)) else file_config(path, strict=False)
+    try:
+        found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
+                                       signal=cfg.detect.signal if cfg else "stiffness")
+    except ValueError as exc:   # a field too small to detect in
+        return [], f"none: the file stores none and the detector cannot run ({exc})"
+    return list(found), "detected now: the file stores none (as report detects)"
+
+
+@_scan_errors
+def cmd_compare(args):
+    """B - A on the two maps' common region, and their detections matched: the
+    computation is ``maps.compare.compare_maps``; this prints and draws it."""
+    from pathlib import Path
+
+    import maps
+    from maps import compare, outputs, plots
+
+    out = args.output
+    to_stream = False
+    if out is not None:
+        if not out.strip():
+            raise BadInput("-o/--output is empty: give the difference picture's name, such as diff.png")
+        if args.json and out in _STDOUT_NAMES:
+            raise BadInput(f"-o {out} and --json would both write standard output; give the picture a file name")
+        _picture(out)
+        _not_an_input(out, {"A": args.a, "B": args.b})
+        to_stream = outputs.kind(out) != "file"
+    if args.gate_mm is not None and not (math.isfinite(args.gate_mm) and args.gate_mm > 0):
+        raise BadInput(f"--gate-mm must be a positive distance in mm, got {args.gate_mm}")
+    loaded = []
+    for path in (args.a, args.b):
+        m = maps.load(path)
+        if plots.is_line(m):
+            raise BadInput(f"{path}: is a line scan (a map of one {'row' if m.stiffness.shape[0] == 1 else 'column'}); "
+                           "compare needs two maps of an area")
+        loaded.append((m, *_file_detections(path, m)))
+    (ma, ia, how_a), (mb, ib, how_b) = loaded
+    try:
+        c = compare.compare_maps(ma, mb, inclusions_a=ia, inclusions_b=ib, gate_mm=args.gate_mm, names=(args.a, args.b))
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if out is not None:
+        with _drawing(out):
+            plots.plot_difference(c, out, names=(Path(args.a).name, Path(args.b).name), axes=plots.SURFACE_AXES if ma.metadata.get("coordinates") == "surface" else None)
+    if args.json:
+        d = {"a": str(args.a), "b": str(args.b), "detections_a": how_a, "detections_b": how_b,
+             "map_source_a": ma.metadata.get("map_source"), "map_source_b": mb.metadata.get("map_source"),
+             "gate": ("--gate-mm" if args.gate_mm is not None else
+                      f"per pair, the larger of {compare.MIN_GATE_MM:g} mm and the larger ball's radius")}
+        d.update(c.to_dict())
+        d["picture"] = out
+        print(json.dumps(d))
+        return 0
+    stream = sys.stderr if to_stream else sys.stdout
+    for line in _comparison_lines(c, args, (ma, how_a), (mb, how_b)):
+        print(line, file=stream)
+    if out is not None:
+        print(f"Difference picture: {out}", file=stream)
+    return 0
+
+
+def _comparison_lines(c, args, a, b) -> list[str]:
+    """The comparison ``c`` of ``args.b`` against ``args.a`` for a reader."""
+    from maps import compare
+
+    u = c.unit
+    x0, x1, y0, y1 = c.region_mm
+    lines = [f"{args.b} - {args.a} ({'Hertz modulus' if u == 'kPa' else 'stiffness'}, {u})"]
+    for name, (m, _) in ((args.a, a), (args.b, b)):
+        if m.metadata.get("map_source") == "samples":
+            lines.append(f"  {name}: no map stored; built from its samples (not written back)")
+    lines += [f"  common region: X {x0:g}..{x1:g} mm, Y {y0:g}..{y1:g} mm; {c.pixels} pixels measured in both "
+              f"(on {args.a}'s grid, {len(c.x)} x {len(c.y)} at {c.spacing_mm:.3g} mm)",
+              f"  difference: mean {c.mean_difference:+.4g} {u}, rms {c.rms_difference:.4g} {u}"]
+    if c.within_share is None:
+        lines.append(f"  within the uncertainty: not known ({c.uncertainty})")
+    else:
+        lines.append(f"  within the uncertainty: {100 * c.within_share:.1f} % of the pixels have |B - A| <= "
+                     f"{c.k:g} sqrt(sA^2 + sB^2), with {c.uncertainty}")
+    lines += [f"  note: {n}" for n in c.notes]
+    lines.append(f"  detections: {len(c.inclusions_a)} in {args.a} ({a[1]}), {len(c.inclusions_b)} in {args.b} ({b[1]})")
+    gate = (f"{args.gate_mm:g} mm (--gate-mm)" if args.gate_mm is not None else
+            f"the larger of {compare.MIN_GATE_MM:g} mm and the larger ball's radius")
+    if c.matches:
+        lines.append(f"  {len(c.matches)} matched one to one (centre distance within {gate}):")
+        lines.append("      A#   B#   dx (mm)   dy (mm)   distance (mm)   diameter B - A (mm)")
+        for m in c.matches:
+            dd = "-" if not math.isfinite(m.diameter_difference_mm) else f"{m.diameter_difference_mm:+.2f}"
+            lines.append(f"    {m.a + 1:>4} {m.b + 1:>4} {m.dx_mm:+9.2f} {m.dy_mm:+9.2f} {m.distance_mm:15.2f} {dd:>21}")
+    elif c.inclusions_a and c.inclusions_b:
+        lines.append(f"  no detection matched (none within {gate} of one in the other)")
+    for name, incs, idx in ((args.a, c.inclusions_a, c.unmatched_a), (args.b, c.inclusions_b, c.unmatched_b)):
+        for i in idx:
+            inc = incs[i]
+            lines.append(f"  unmatched in {name}: #{i + 1}, {inc.diameter_mm:.1f} mm at "
+                         f"({inc.center_mm[0]:.2f}, {inc.center_mm[1]:.2f}) mm")
+    return lines
+
+
 #: the narrowest photo an overlay draws, mm (a narrower span is a typing error, and
 #: matplotlib refuses the aspect of a vanishing one)
 MIN_PHOTO_MM = 0.001
