@@ -1283,6 +1283,21 @@ def read_parameters(f, path="scan file") -> dict | None:
     return {k: float(_get(g["parameters"], k, path, kind="fiub", ndim=0)) for k in g["parameters"]}
 
 
+def read_detection_noise(path) -> float | None:
+    """The sample noise (N/mm) the stored detections were found with
+    (/entry/inclusions/noise_n_per_mm), or None when the file stores none."""
+    with open_checked(path) as f:
+        try:
+            g = f["entry"].get("inclusions")
+            if g is None or "noise_n_per_mm" not in g:
+                return None
+            return float(_get(g, "noise_n_per_mm", path, ndim=0))
+        except ScanFileError:
+            raise
+        except Exception as exc:   # h5py on a damaged object
+            raise _damaged(path, "/entry/inclusions cannot be read", exc) from None
+
+
 def load_map(path):
     """The stored stiffness map with its stored detections (``inclusions``,
     ``background_n_per_mm``, and ``metadata["detection_signal"]``: what they were found

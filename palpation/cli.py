@@ -75,7 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="with -o: overwrite an existing NEW.h5")
 
     s = sub.add_parser("detect", help="detect inclusions again (re-tune without rescanning) and store them")
-    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("scan", nargs="+", metavar="SCAN.h5", help="scan file(s) (HDF5), each in turn")
+    s.add_argument("--summary", metavar="SUMMARY.csv", help="also write one row per scan file (its outcome, points, "
+                                                           "background, noise, detections, score) to this CSV")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--config", help="config TOML whose [detect] to use (default: the file's own)")
     s.add_argument("--threshold-sigma", type=float, metavar="X", help="significance an inclusion needs, sigmas")
@@ -164,12 +166,15 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--no-plot", action="store_true", help="do not save the map picture")
 
     s = sub.add_parser("export", help="write a scan file as CSV: its force-depth records (-o) or one row per point (--csv)")
-    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("scan", nargs="+", metavar="SCAN.h5", help="scan file(s) (HDF5), each in turn")
     s.add_argument("-o", "--output", metavar="OUT.csv", help="the long force-depth probing CSV to write "
-                                                            "(the format 'import probing' reads)")
+                                                            "(the format 'import probing' reads); {stem} in the name "
+                                                            "is each scan file's name without .h5")
     s.add_argument("--csv", metavar="OUT.csv", help="one row per probed point to write (plan order; units in the "
-                                                   "column names)")
+                                                   "column names); {stem} as for -o")
     s.add_argument("--force", action="store_true", help="overwrite an existing CSV")
+    s.add_argument("--summary", metavar="SUMMARY.csv", help="also write one row per scan file (its outcome, points, "
+                                                           "background, noise, detections, score) to this CSV")
 
     s = sub.add_parser("compare", help="two scans of one sample: the difference map B - A on their common region, "
                                        "and their detections matched")
@@ -187,7 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("config", help="print the default config as commented TOML")
 
     s = sub.add_parser("info", help="summary of a scan file")
-    s.add_argument("scan", help="scan file (HDF5)")
+    s.add_argument("scan", nargs="+", metavar="SCAN.h5", help="scan file(s) (HDF5), each in turn")
+    s.add_argument("--summary", metavar="SUMMARY.csv", help="also write one row per scan file (its outcome, points, "
+                                                           "background, noise, detections, score) to this CSV")
     return p
 
 

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+from .batch import each_file as _each_file, summary_row as _summary_row, with_file as _with_file
 from .errors import BadInput, RunFailed
 from .figures import fmt_number
 from .jobs import writing
@@ -446,7 +447,7 @@ def _map_picture(m, found, path, picture, meta):
 
 
 @_scan_errors
-def cmd_detect(args):
+def _detect_one(args):
     """Detect again from the file's samples with the file's [detect] (or --config's,
     or the flags'), print, and store the detections and parameters in the file."""
     import maps
@@ -513,7 +514,7 @@ def cmd_detect(args):
             out["ramps_without_modulus"] = int((u & ~np.isfinite(s.modulus)).sum())
         if meta["sim"]:
             out["score"] = maps.score(found, meta["sim"]["inclusions"], region=scanned_region(args.scan))
-        print(json.dumps(out))
+        print(json.dumps(_with_file(out, args)))
     else:
         if found.signal == "modulus":
             print(f"Detected on the Hertz modulus map: background {found.background_kpa:.4g} kPa, sample noise "
@@ -529,7 +530,14 @@ def cmd_detect(args):
         print(f"Parameters: threshold_sigma {pr.threshold_sigma:g}, min_diameter_mm {pr.min_diameter_mm:g} "
               f"({'stored in the file' if stored else 'not stored: ' + why})")
         _print_detections(found, args.scan, candidates=args.candidates, ran=True)
-    return 0
+    return _summary_row(args.scan, found=found, stored=stored)
+
+
+@_scan_errors
+def cmd_detect(args):
+    """``detect SCAN.h5 ...``: each file in turn (``_detect_one``), one's error not
+    stopping the others; ``--summary``: a row per file."""
+    return _each_file(args, _detect_one, ["stored"])
 
 
 #: what names standard output besides ``-`` (a picture there and JSON would interleave)
@@ -808,6 +816,13 @@ def cmd_watch(args):
 
 @_scan_errors
 def cmd_info(args):
+    """``info SCAN.h5 ...``: each file in turn (``_info_one``); ``--summary``: a row per file."""
+    return _each_file(args, _info_one)
+
+
+@_scan_errors
+def _info_one(args):
+    """Print the summary of the one scan file ``args.scan``; its row of a batch summary."""
     import maps
     from maps import scanfile
 
@@ -887,7 +902,7 @@ def cmd_info(args):
               f"{src['force_noise_n']:.4g} N")
         print(f"              x, y: in the plane fitted to the surface (tilted {src['tilt_deg']:.1f} deg from the "
               f"data's z); surface_z: the height above it")
-    return 0
+    return _summary_row(args.scan)
 
 
 @_scan_errors
@@ -956,22 +971,54 @@ def _import_sliding(args):
 
 @_scan_errors
 def cmd_export(args):
-    from .importing import export_probing, export_samples
-
+    """``export SCAN.h5 ...``: the flags checked once, then each file in turn
+    (``_export_one``); with several files the output's name holds ``{stem}``."""
     if (args.output is None) == (args.csv is None):
         raise BadInput("export takes one of -o OUT.csv (the force-depth records) or --csv OUT.csv (one row per "
                        "point)" + (", not both" if args.output is not None else ""))
     flag, out = ("-o/--output", args.output) if args.output is not None else ("--csv", args.csv)
     if not out.strip():
         raise BadInput(f"{flag} is empty: give the CSV's name")
+    stems = {}
+    for p in args.scan:
+        stems.setdefault(_stem(p), []).append(p)
+    if len(args.scan) > 1:
+        if STEM not in out:
+            raise BadInput(f"{flag} {out}: with {len(args.scan)} scan files, give a name with {STEM} in it, such as "
+                           f"'{STEM}_points.csv' ({STEM}: each scan file's name without .h5), so that each gets a CSV "
+                           "of its own")
+        same = next((ps for ps in stems.values() if len(ps) > 1), None)
+        if same:
+            raise BadInput(f"{same[0]} and {same[1]} have one stem, {_stem(same[0])!r}: {flag} {out} would write both "
+                           "to one CSV; put the directory in the name too, or export them apart")
+    return _each_file(args, _export_one, ["rows", "csv"],
+                      outputs=[out.replace(STEM, _stem(p)) for p in args.scan])
+
+
+#: what an export's output name holds in place of each scan file's stem
+STEM = "{stem}"
+
+
+def _stem(path) -> str:
+    from pathlib import Path
+    return Path(path).stem
+
+
+@_scan_errors
+def _export_one(args):
+    """Export the one scan file ``args.scan`` (``{stem}`` in the output's name: its
+    stem); its row of a batch summary."""
+    from .importing import export_probing, export_samples
+
+    out = (args.csv if args.csv is not None else args.output).replace(STEM, _stem(args.scan))
     if args.csv is not None:
         n = export_samples(args.scan, out, force=args.force)
         _said(out, f"Wrote {n} rows, one per probed point, to {out}")
-        return 0
-    n, sliding = export_probing(args.scan, out, force=args.force)
-    _said(out, f"Wrote {n} rows of the sliding stream (t_s, x_mm, y_mm, z_mm, fx_n, fy_n, fz_n, nx, ny, nz) to {out}"
-          if sliding else f"Wrote {n} rows of force-depth records to {out}")
-    return 0
+    else:
+        n, sliding = export_probing(args.scan, out, force=args.force)
+        _said(out, f"Wrote {n} rows of the sliding stream (t_s, x_mm, y_mm, z_mm, fx_n, fy_n, fz_n, nx, ny, nz) to {out}"
+              if sliding else f"Wrote {n} rows of force-depth records to {out}")
+    return dict(_summary_row(args.scan), rows=n, csv=out)
 
 
 def _said(out, text: str):
