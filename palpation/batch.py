@@ -97,11 +97,15 @@ def check_summary(path, inputs, outputs=()) -> None:
                        "give it a file name")
     try:
         policy.refuse_inputs(path, {f"the scan file {p}": p for p in inputs})
-        policy.refuse_inputs(path, {f"the output {o}": o for o in outputs})
         kind = policy.kind(path)
         target = policy.target(path)
     except policy.OutputError as exc:
         raise BadInput(f"--summary {exc}") from None
+    import os
+    for o in outputs:
+        if os.path.realpath(o) == str(target) or policy.same_file(o, target):
+            raise BadInput(f"--summary {path}: is also the CSV written for a scan file ({o}); give the summary "
+                           "another name")
     if kind == "file" and target.exists():
         with open(target, "rb") as fh:
             head = fh.readline(4096)
