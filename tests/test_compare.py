@@ -109,6 +109,9 @@ def test_the_difference_picture_is_a_png_of_the_figure_size(scanned, second, tmp
     # 10 in wide at 120 dpi; a 16 x 10 mm region drawn to scale: 0.8 * 10 * 10/16 + 1.6 in high
     assert img.shape[1] == 1200 and img.shape[2] in (3, 4)
     assert img.shape[0] == pytest.approx(120 * (0.8 * 10 * 10.1 / 16.1 + 1.6), abs=3)
+    piped = cli("compare", scanned, second, "-o", "-")   # the picture on stdout, the text on stderr
+    assert piped.returncode == 0 and "PNG" in piped.stdout[:8] and "common region" not in piped.stdout
+    assert "common region: X 4..20" in piped.stderr and "Difference picture: -" in piped.stderr
     line = one_line_error(cli("compare", scanned, second, "-o", "-", "--json"))
     assert "would both write standard output" in line
     before = scanned.read_bytes()
