@@ -19,8 +19,9 @@ from .errors import BadInput, RunFailed
 #: the columns every summary has (units in the names); a command adds its own
 COLUMNS = ["file", "result", "error", "status", "points_done", "points_usable", "background_n_per_mm",
            "noise_n_per_mm", "detections", "recall", "precision"]
-#: what the names of standard output are: a summary there would interleave with the per-file output
-_STDOUT = ("-", "/dev/stdout", "/dev/fd/1", "/proc/self/fd/1")
+#: the names of standard output: a summary (or a picture beside JSON) there would interleave
+#: with what the command prints
+STDOUT_NAMES = ("-", "/dev/stdout", "/dev/fd/1", "/proc/self/fd/1")
 
 
 def summary_row(path, *, found=None, stored=None) -> dict:
@@ -92,7 +93,7 @@ def check_summary(path, inputs, outputs=()) -> None:
     from maps import outputs as policy
     if not str(path).strip():
         raise BadInput("--summary is empty: give the summary CSV's name, such as summary.csv")
-    if str(path) in _STDOUT:
+    if str(path) in STDOUT_NAMES:
         raise BadInput(f"--summary {path}: the summary would interleave with each file's output on standard output; "
                        "give it a file name")
     try:

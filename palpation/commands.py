@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from .batch import each_file as _each_file, summary_row as _summary_row, with_file as _with_file
+from .batch import STDOUT_NAMES, each_file as _each_file, summary_row as _summary_row, with_file as _with_file
 from .errors import BadInput, RunFailed
 from .figures import fmt_number
 from .jobs import writing
@@ -540,10 +540,6 @@ def cmd_detect(args):
     return _each_file(args, _detect_one, ["stored"])
 
 
-#: what names standard output besides ``-`` (a picture there and JSON would interleave)
-_STDOUT_NAMES = ("-", "/dev/stdout", "/dev/fd/1", "/proc/self/fd/1")
-
-
 def _file_detections(path, m):
     """(the detections of scan file ``path``'s map ``m``, where they came from): those
     the file stores, else the detector's run as ``report`` runs it (the file's own
@@ -576,7 +572,7 @@ def cmd_compare(args):
     if out is not None:
         if not out.strip():
             raise BadInput("-o/--output is empty: give the difference picture's name, such as diff.png")
-        if args.json and out in _STDOUT_NAMES:
+        if args.json and out in STDOUT_NAMES:
             raise BadInput(f"-o {out} and --json would both write standard output; give the picture a file name")
         _picture(out)
         _not_an_input(out, {"A": args.a, "B": args.b})
