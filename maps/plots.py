@@ -502,6 +502,7 @@ def plot_std(s, path=None, *, inclusions=None, points=None, outline=None, title=
     fin = S[np.isfinite(S)]
     rng = f": {fin.min():.3g} to {fin.max():.3g} {label.rsplit('(', 1)[1][:-1]}" if len(fin) else ""
     ax.set_title(f"{title}{rng}" + (f"\n{how}" if how else ""), fontsize=10)
+    return _finish(fig, path)
 
 
 def plot_difference(c, path=None, *, names=("A", "B"), axes=None, title=None):

@@ -58,7 +58,7 @@ def test_one_file_without_a_summary_is_the_command_as_it_was(files):
 def test_detect_over_several_files_stores_each_and_summarises_its_result(files):
     d, good1, bad, good2, _ = files
     summary = d / "detect.csv"
-    r = cli("detect", good1, bad, good2, "--summary", summary, "--threshold-sigma", "6")
+    r = cli("detect", good1, bad, good2, "--summary", summary, "--threshold-sigma", "6", "--store")
     assert r.returncode == 2
     assert r.stdout.count("Parameters: threshold_sigma 6") == 2
     rows = _rows(summary)
