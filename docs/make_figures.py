@@ -1,4 +1,4 @@
-"""Regenerate the README's pictures (docs/figures/) with the commands a user runs.
+"""Regenerate the documentation's pictures (docs/figures/) with the commands a user runs.
 
     python docs/make_figures.py
 

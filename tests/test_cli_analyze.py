@@ -58,7 +58,7 @@ def test_readme_quick_start_and_config_reference_are_current():
     block = readme.split("## Quick start", 1)[1].split("```", 2)[1].strip().splitlines()
     assert len(block) == 2 and block[0].endswith("palpation scan") and "pytest" in block[1]
     assert block[1] in (root / ".ci" / "run").read_text()       # CI runs the README's test command
-    assert default_toml().strip() in readme
+    assert default_toml().strip() in (root / "docs" / "config.md").read_text()   # the config reference
 
 
 def test_a_negative_normal_can_follow_its_option_with_a_space():
