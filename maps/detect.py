@@ -10,10 +10,11 @@ when no samples are given.
    B(x, y) (a low-order Legendre polynomial, one degree per ``trend_mm`` of field,
    at most cubic) fitted with iterative 3-sigma clipping to the samples outside the
    candidate regions, which are masked and dilated (the approach of photutils'
-   background estimation); three rounds of mask and fit. The noise sigma is the robust
-   spread of each sample's difference from its four neighbours, on the unmasked
-   lattice (``maps.stiffness.noise_sigma``). Single-node stiff spots (the
-   silicone's spikes: no neighbour shares their excess) are left out first.
+   background estimation); four rounds of mask and fit (``_tissue``'s ``rounds``).
+   The noise sigma is the robust spread of each sample's difference from its four
+   neighbours, on the unmasked lattice (``maps.stiffness.noise_sigma``). Single-node
+   stiff spots (the silicone's spikes: no neighbour shares their excess) are left out
+   first.
 2. Detection on significance. The relative excess C = k / B - 1 is matched-filtered
    with a bank of bump templates (``maps.bump``: balls of 3 to 13 mm at 0.5 to 3 mm
    depth), normalised for gaps; each template's output is its least-squares

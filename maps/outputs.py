@@ -209,27 +209,65 @@ def open_output(path, *, mode_of=None):
     for stale in stale_temps(t.parent, f".{t.name}."):
         with contextlib.suppress(OSError):
             stale.unlink()
-    fd, tmp = tempfile.mkstemp(prefix=f".{t.name}.palpation-{os.getpid()}-", suffix=".tmp", dir=t.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    with atomic_file(t, prefix=f".{t.name}.palpation-{os.getpid()}-", mode_of=mode_of) as tmp:
+        with open(tmp, "wb") as fh:
             yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        try:
-            mode = stat.S_IMODE(os.stat(mode_of or t).st_mode)
-        except OSError:
-            mode = 0o666 & ~current_umask()
-        os.chmod(tmp, mode)
-        os.replace(tmp, t)
-        with contextlib.suppress(OSError):
-            dfd = os.open(t.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
+
+
+@contextlib.contextmanager
+def atomic_file(target: Path, *, prefix: str, mode_of=None, keep_owner: bool = False, before_rename=None):
+    """The one way a file is replaced whole: yields a new, empty, unique temporary file
+    beside ``target`` (``prefix`` + random, made with O_EXCL and O_NOFOLLOW by mkstemp)
+    for the caller to fill; on a clean exit of the block it is ``install``-ed over
+    ``target``; on any other exit (an error, Ctrl+C, SIGTERM) it is removed and
+    ``target`` is as it was. Every writer of a figure, a CSV, a PDF and the scan file
+    goes through here, so each has the same guarantees."""
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        install(tmp, target, mode_of=mode_of, keep_owner=keep_owner, before_rename=before_rename)
     finally:
         if os.path.lexists(tmp):
             os.unlink(tmp)
+
+
+def install(tmp: Path, target: Path, *, mode_of=None, keep_owner: bool = False, before_rename=None) -> None:
+    """Give the finished file ``tmp`` the name ``target``: the permission bits of
+    ``mode_of`` (default the target's own; 0666 less the umask for a new file) and, with
+    ``keep_owner``, its owner where allowed; its data fsync'd; then renamed over the
+    target with SIGINT and SIGTERM held back (``before_rename(tmp)`` first, in the same
+    window: the scan file's lock moves with its name), and the directory fsync'd."""
+    try:
+        st = os.stat(mode_of or target)
+    except OSError:
+        st = None
+    os.chmod(tmp, stat.S_IMODE(st.st_mode) if st is not None else 0o666 & ~current_umask())
+    if keep_owner and st is not None:
+        with contextlib.suppress(PermissionError):
+            os.chown(tmp, st.st_uid, st.st_gid)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    with signals_deferred():
+        if before_rename is not None:
+            before_rename(tmp)
+        os.replace(tmp, target)
+    fsync_directory(target)
+
+
+def fsync_directory(path: Path) -> None:
+    """fsync the directory holding ``path`` (a rename is durable once its directory is);
+    best effort: some file systems refuse it."""
+    with contextlib.suppress(OSError):
+        fd = os.open(Path(path).parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def stale_temps(directory: Path, prefix: str):

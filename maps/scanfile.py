@@ -384,17 +384,6 @@ def check_space(path, need_bytes: int, *, file_bytes: int | None = None) -> None
                                    f"of {soft / 1e6:.1f} MB (ulimit -f)")
 
 
-def _fsync_dir(path: Path):
-    try:
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
-
-
 def write_hint(exc: OSError) -> str:
     """How to fix a failed write, by its errno (nothing was changed: every write here is
     a temporary file renamed into place)."""
@@ -418,35 +407,23 @@ def _stale_tmps(target: Path):
 
 
 def _atomic_replace(path, build, need_bytes: int) -> None:
-    """Write a new version of ``path`` with ``build(tmp_path)`` beside it, fsync it, and
-    rename it into place: readers see the old file or the new one, never a partial one."""
+    """Write a new version of ``path`` with ``build(tmp_path)`` beside it and put it in
+    place (``maps.outputs.atomic_file``: fsync'd, the old file's mode and owner kept,
+    renamed with this process's WriterLock moved to it first): readers see the old file
+    or the new one, never a partial one."""
     target = resolve(path)
     check_space(target, need_bytes)
-    old = os.stat(target) if target.exists() else None
-    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(target), suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
+    with outputs.atomic_file(target, prefix=_tmp_prefix(target), keep_owner=True,
+                             before_rename=lambda tmp: _relock(target, tmp)) as tmp:
         build(tmp)
-        if old is not None:   # the file keeps its mode and, where allowed, its owner
-            os.chmod(tmp, stat.S_IMODE(old.st_mode))
-            try:
-                os.chown(tmp, old.st_uid, old.st_gid)
-            except PermissionError:
-                pass
-        else:
-            os.chmod(tmp, 0o666 & ~current_umask())
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        with outputs.signals_deferred():   # the lock moves with the name, never one without the other
-            held = _HELD.get(target)
-            if held is not None:   # the new inode is locked before it takes the name
-                held.relock(tmp)
-            os.replace(tmp, target)
-        _fsync_dir(target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+
+def _relock(target: Path, tmp) -> None:
+    """The lock this process holds on ``target`` moves to the new inode before it takes
+    the name (never one without the other)."""
+    held = _HELD.get(target)
+    if held is not None:
+        held.relock(tmp)
 
 
 def new_temp(path) -> Path:
@@ -461,21 +438,11 @@ def new_temp(path) -> Path:
 
 
 def publish(tmp, path) -> None:
-    """Give the finished file ``tmp`` (from ``new_temp``) the name ``path``: fsync'd,
-    moved under this process's WriterLock of ``path`` first, then renamed into place."""
+    """Give the finished file ``tmp`` (from ``new_temp``) the name ``path``
+    (``maps.outputs.install``, as every atomic write: fsync'd, moved under this process's
+    WriterLock of ``path`` first, then renamed into place)."""
     target = resolve(path)
-    os.chmod(tmp, 0o666 & ~current_umask())
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    with outputs.signals_deferred():
-        held = _HELD.get(target)
-        if held is not None:
-            held.relock(tmp)
-        os.replace(tmp, target)
-    _fsync_dir(target)
+    outputs.install(Path(tmp), target, keep_owner=True, before_rename=lambda t: _relock(target, t))
 
 
 # -- ownership -------------------------------------------------------------------------
@@ -1054,7 +1021,7 @@ class Recorder:
                     os.link(tmp, dest)   # never over a file that appeared there meanwhile
                 except FileExistsError:
                     continue
-                _fsync_dir(dest)
+                outputs.fsync_directory(dest)
                 return dest
             raise OSError(errno.EEXIST, f"every name from {names[0].name} to {names[-1].name} is taken")
         finally:

@@ -80,3 +80,16 @@ def test_the_architecture_page_names_every_module():
     missing = [f"{n}" for n in _modules() if not n.startswith("benchmarks") and "." in n
                and f"`{n.split('.')[-1]}`" not in page and f"`{n}`" not in page]
     assert not missing, missing
+
+
+def test_one_atomic_write_replaces_every_file():
+    """Every file the product replaces (scan files, figures, PDFs, CSVs, copies) is renamed
+    into place by ``maps.outputs.install`` alone: one set of guarantees (fsync, mode and
+    owner, signals held, directory fsync'd)."""
+    import re
+    renames = []
+    for name, path in _modules().items():
+        text = Path(path).read_text()
+        for m in re.finditer(r"\bos\.(replace|rename)\(|\.rename\(|shutil\.move\(", text):
+            renames.append((name, text[:m.start()].count("\n") + 1))
+    assert [n for n, _ in renames] == ["maps.outputs"], renames
