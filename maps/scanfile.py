@@ -70,6 +70,7 @@ import tempfile
 import warnings
 import zlib
 from dataclasses import dataclass
+from enum import Enum
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -229,6 +230,29 @@ def _from_version(data: dict, version: int) -> dict:
     return out
 
 
+class Status(str, Enum):
+    """A scan's state, as ``/entry/status`` holds it: running, complete, or interrupted
+    (stored as "interrupted: <why>", ``Status.interrupted(why)``). A str, so the stored
+    text compares with it: ``meta["status"] == Status.COMPLETE``."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"
+    INTERRUPTED = "interrupted"
+
+    @classmethod
+    def of(cls, text: str) -> "Status":
+        """The state of a stored status text (``ValueError`` for one no version wrote)."""
+        return cls(str(text).split(":", 1)[0].strip())
+
+    @staticmethod
+    def interrupted(why: str) -> str:
+        """The stored text of a scan interrupted because of ``why``."""
+        return f"{Status.INTERRUPTED.value}: {why}"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 class ScanFileError(ValueError):
     """A file that is not a readable scan file; the message names the file and the problem."""
 
@@ -292,6 +316,7 @@ def _put_str(group, name: str, text: str):
     and h5dump show as text; h5py gives its bytes, ``ds.asstr()[()]`` its str), with the
     CRC-32 of its UTF-8 bytes. Earlier files hold fixed-length UTF-8 strings, read the
     same way (so the format's version is unchanged: either reader reads either)."""
+    text = str(text)   # (a Status is a str; its value is what is stored)
     b = text.encode("utf-8")
     if name in group:
         del group[name]
@@ -695,7 +720,7 @@ def create(path, xy, *, config_text: str, program: str, version: str, sim: dict 
             e.attrs["format_version"] = FORMAT_VERSION
             e.attrs["pid"] = os.getpid()
             e.attrs["host"] = socket.gethostname()
-            _put_str(e, "status", "running")
+            _put_str(e, "status", Status.RUNNING)
             _put_str(e, "start_time", now_iso())
             _put_str(e, "end_time", "")
             _put_str(e, "program_name", program)
@@ -1762,9 +1787,9 @@ def describe_status(path, meta: dict) -> str:
     """The status as a user should read it: a file marked running whose writer is gone
     was interrupted."""
     status = meta["status"]
-    if status != "running":
+    if status != Status.RUNNING:
         return status
     holder = writer(path)
     if holder is not None:
         return f"running ({holder})"
-    return "interrupted (writer gone: the scan process ended without closing the file; complete it with --resume)"
+    return f"{Status.INTERRUPTED} (writer gone: the scan process ended without closing the file; complete it with --resume)"

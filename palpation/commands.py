@@ -318,9 +318,10 @@ def _pm(v, s):
 def _status_after_writer(path, meta) -> str:
     """The status a rewrite keeps: "running" only while a writer lives (the caller holds
     the lock, so none does): a gone writer's file was interrupted."""
-    if meta["status"] != "running":
+    from maps import scanfile
+    if meta["status"] != scanfile.Status.RUNNING:
         return meta["status"]
-    return "interrupted: the scan process ended without closing the file (writer gone)"
+    return scanfile.Status.interrupted("the scan process ended without closing the file (writer gone)")
 
 
 def _check_map_size(samples, cfg, path):
@@ -375,8 +376,9 @@ def cmd_map(args):
         if new:   # only the copy is written: the scan file (even one being scanned) is only read
             if samples.usable.sum() < 4:
                 raise BadInput(f"{args.scan}: fewer than 4 usable samples; nothing to map, nothing written")
-            if meta["status"] == "running" and scanfile.writer(args.scan) is not None:
-                status = "interrupted: copied by palpation map -o from a scan file still being written"
+            if meta["status"] == scanfile.Status.RUNNING and scanfile.writer(args.scan) is not None:
+                status = scanfile.Status.interrupted("copied by palpation map -o from a scan file still being "
+                                                     "written")
             # the copy is made and mapped in a temporary file, renamed over NEW.h5 only when
             # whole: an existing NEW.h5 (--force) stays as it was until then, whatever happens
             try:
@@ -1031,7 +1033,7 @@ def _info_one(args):
     from .run import is_imported
     if not is_imported(meta) and file_config(args.scan, strict=False).scan.strategy == "adaptive":
         print(f"  strategy:   adaptive: the {int((~done).sum())} lattice points not measured "
-              + ("were not needed (every one classified, or the budget reached)" if meta["status"] == "complete"
+              + ("were not needed (every one classified, or the budget reached)" if meta["status"] == scanfile.Status.COMPLETE
                  else "are unprobed so far"))
     for bit, name in scanfile.FLAG_NAMES.items():
         if bit != scanfile.MEASURED and (s.flags & bit).any():

@@ -169,7 +169,7 @@ def _import_whole(cfg, src, out, write):
             term.check()   # a signal whose exception a callback swallowed stops here
             m, found, height = build_results(scanfile.read_samples(tmp), cfg, scattered=True)
             term.check()
-            scanfile.store_results(tmp, status="complete", end=True, stiffness_map=m, surface_map=height,
+            scanfile.store_results(tmp, status=scanfile.Status.COMPLETE, end=True, stiffness_map=m, surface_map=height,
                                    detections=found, stored_by="palpation import")
             term.check()
             scanfile.publish(tmp, out)

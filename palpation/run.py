@@ -24,6 +24,7 @@ import numpy as np
 import maps
 import maps.stiffness
 from maps import scanfile
+from maps.scanfile import Status
 from stage.errors import HardwareError
 
 from . import __version__
@@ -459,7 +460,7 @@ def _prepare_file(cfg, out: Path, plan: GridPlan, resume: bool, rig, depth_steps
     stage and load cells, whose firmware versions /entry/instrument records. A resumed
     file keeps the instrument of the run that created it."""
     if resume:   # the config as run now (its [map] and [detect] may differ) is the file's
-        scanfile.set_status(out, "running", pid=os.getpid(), config_text=cfg.text,
+        scanfile.set_status(out, Status.RUNNING, pid=os.getpid(), config_text=cfg.text,
                             resolved_text=cfg.resolved_text())
         return
     from . import describe
@@ -682,7 +683,7 @@ def _adaptive_results(samples: scanfile.Samples, cfg):
     return m, found, height
 
 
-def finish_map(out: Path, cfg, *, status="complete", end=True, stored_by="palpation scan"):
+def finish_map(out: Path, cfg, *, status=Status.COMPLETE, end=True, stored_by="palpation scan"):
     """Build the map, the surface height map and the detections from the file's samples
     and store them with ``status`` in one atomic rewrite (``stored_by``: the command, kept
     with the detections). The caller holds the file's WriterLock."""
@@ -860,7 +861,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
     with signals_as_exceptions() as term, writing(out, "palpation scan" + (" --resume" if resume else "")):
         if resume:
             meta, samples = _check_resumable(cfg, out, plan)
-            if meta["status"] == "complete" and (samples.done.all() or isinstance(plan, AdaptivePlan)):
+            if meta["status"] == Status.COMPLETE and (samples.done.all() or isinstance(plan, AdaptivePlan)):
                 return ScanResult(out, int(samples.done.sum()), len(plan), 0, 0.0, [], "already complete")
         elif out.exists() and not force:   # before touching any hardware
             try:
@@ -910,7 +911,7 @@ def run_scan(cfg, out, *, resume=False, force=False, progress_stream=None, save_
                if getattr(dev, "traffic", None)}
     done, now = (len(scan.history), scan.measured_now) if scan is not None else (len(plan), 0)
     return ScanResult(out, done, len(plan), now, time.monotonic() - t0,
-                      found if found is not None else [], "complete", picture,
+                      found if found is not None else [], Status.COMPLETE, picture,
                       None if predicted is None else predicted * len(plan), recoveries, traffic)
 
 
@@ -1002,7 +1003,7 @@ def _prediction(cfg, motion) -> float | None:
 def _stored_complete(out: Path) -> bool:
     """The file's status on disk is "complete" (its map stored)."""
     try:
-        return scanfile.read_meta(out)["status"] == "complete"
+        return scanfile.read_meta(out)["status"] == Status.COMPLETE
     except (OSError, scanfile.ScanFileError):
         return False
 
@@ -1011,7 +1012,7 @@ def _mark_interrupted(out: Path, reason: str):
     """Best effort: the status says why the run ended (a full disk may refuse even that;
     the lock, released with the process, then tells readers the writer is gone)."""
     try:
-        scanfile.set_status(out, f"interrupted: {reason}", end=True)
+        scanfile.set_status(out, Status.interrupted(reason), end=True)
     except (OSError, scanfile.ScanFileError):
         pass
 

@@ -98,7 +98,7 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
     if adaptive:
         from .run import make_plan
         total = int(make_plan(cfg)[0].max_probes)
-    holder = scanfile.writer(path) if meta["status"] == "running" else None
+    holder = scanfile.writer(path) if meta["status"] == scanfile.Status.RUNNING else None
     running = holder is not None
     t = np.sort(s.time[idx])
     t = t[np.isfinite(t)]
@@ -120,7 +120,8 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
     return Snapshot(
         name=Path(path).name, x=s.x, y=s.y, done=done, stiffness=np.where(s.usable, s.stiffness, np.nan),
         order=order, total=total, adaptive=adaptive, running=running,
-        status="running" if running else scanfile.describe_status(path, meta), region=None if cfg is None else (*cfg.scan.x_mm, *cfg.scan.y_mm),
+        status=scanfile.Status.RUNNING.value if running else scanfile.describe_status(path, meta),
+        region=None if cfg is None else (*cfg.scan.x_mm, *cfg.scan.y_mm),
         step_mm=1.0 if cfg is None else float(cfg.scan.step_mm), map=m, inclusions=inclusions,
         rate_pt_s=rate, eta_s=eta, idle_s=idle)
 

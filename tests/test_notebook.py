@@ -235,3 +235,22 @@ def test_the_dry_run_says_what_time_scale_makes_of_its_durations(tmp_path):
     bench = _hms_s(re.search(r"predicted duration (\S+) ", dry)[1])
     wall, of = (_hms_s(v) for v in re.search(r"time_scale = 0.5 takes about (\S+) of wall time for (\S+)", dry).groups())
     assert of == bench and abs(wall - bench / 2) <= 1
+
+
+def test_a_scans_status_is_one_of_three_states():
+    from maps.scanfile import Status
+    assert Status.of("complete") is Status.COMPLETE and Status.of("running") is Status.RUNNING
+    assert Status.of(Status.interrupted("terminated (SIGTERM)")) is Status.INTERRUPTED
+    assert Status.interrupted("x") == "interrupted: x" and f"{Status.COMPLETE}" == "complete"
+    with pytest.raises(ValueError):
+        Status.of("finished")
+
+
+def test_every_status_a_run_stores_is_a_state(copy, tmp_path):
+    from maps.scanfile import Status
+    from tests.helpers import small_config
+    assert Status.of(maps.read_meta(copy)["status"]) is Status.COMPLETE
+    out = tmp_path / "cut.h5"
+    assert cli("scan", small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 12"), "-o", out,
+               "--no-plot").returncode == 1
+    assert Status.of(maps.read_meta(out)["status"]) is Status.INTERRUPTED
