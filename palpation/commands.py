@@ -493,28 +493,8 @@ def _detect_one(args):
     s = scanfile.read_samples(args.scan)
     m = maps.load(args.scan)
     u = s.usable
-    if u.sum() < 9:
-        raise BadInput(f"{args.scan}: only {int(u.sum())} usable samples; detection needs at least 9")
-    from .run import is_imported
-    # scattered points: candidates on the posterior map, balls fitted to the probes (the
-    # file's own strategy decides, whatever config --config gives [detect] from)
-    own = None if is_imported(meta) else file_config(args.scan, strict=False)
-    scattered = own is None or own.scan.strategy in ("adaptive", "sliding")
-    x, y = (s.position[:, 0], s.position[:, 1]) if s.sliding else (s.x, s.y)   # where each estimate was taken
-    from .run import detect_on_signal
-    signal = args.signal or cfg.detect.signal
-    if scattered and signal == "modulus":
-        what = ("an import's records" if own is None else
-                f"the points of {'an' if own.scan.strategy[0] in 'aeiou' else 'a'} {own.scan.strategy} scan")
-        raise BadInput(f"{args.scan}: detection on the modulus needs a raster scan's lattice of ramps; {what} are "
-                       "scattered and detected on their stiffness: use --signal stiffness")
-    try:
-        if scattered:
-            found = maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]))
-        else:
-            found = detect_on_signal(m, s, cfg, params, signal=signal)
-    except ValueError as exc:
-        raise BadInput(f"{args.scan}: {exc}") from None
+    from .analysis import detect_file
+    found = detect_file(args.scan, cfg, params, signal=args.signal, m=m, samples=s, meta=meta)
     # a trial unless --store: a re-tuning never silently replaces what the file holds
     stored, why = False, "a trial; --store keeps these as the file's detections"
     if args.store and not meta["has_map"]:
@@ -591,21 +571,15 @@ def cmd_detect(args):
 
 
 def _file_detections(path, m):
-    """(the detections of scan file ``path``'s map ``m``, where they came from): those
-    the file stores, else the detector's run as ``report`` runs it (the file's own
-    ``[detect]``; an import's, the defaults on its stiffness), else none and why."""
-    import maps
-
-    from .run import is_imported
-    if m.inclusions is not None:
-        return list(m.inclusions), "stored in the file"
-    cfg = None if is_imported(maps.read_meta(path)) else file_config(path, strict=False)
-    try:
-        found = maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
-                                       signal=cfg.detect.signal if cfg else "stiffness")
-    except ValueError as exc:   # a field too small to detect in
-        return [], f"none: the file stores none and the detector cannot run ({exc})"
-    return list(found), "detected now: the file stores none (as report detects)"
+    """(the detections of scan file ``path``'s map ``m``, where they came from), as
+    ``analysis.file_detections`` finds them."""
+    from .analysis import file_detections
+    d = file_detections(path, m)
+    if d.source == "stored":
+        return d.found, "stored in the file"
+    if d.source == "detected":
+        return list(d.found), "detected now: the file stores none (as report detects)"
+    return [], f"none: the file stores none and the detector cannot run ({d.reason})"
 
 
 @_scan_errors
@@ -869,8 +843,9 @@ def _draw(args, out, meta):
     import maps
     from maps import plots
 
+    from .run import is_imported
     name = Path(args.scan).name
-    imported = meta.get("source") == "probing import"
+    imported = is_imported(meta)
     cfg = file_config(args.scan, strict=False)
     region = None if imported else (*cfg.scan.x_mm, *cfg.scan.y_mm)
     if args.signal and args.kind in ("path", "height"):
@@ -913,12 +888,10 @@ def _draw(args, out, meta):
             layer = signal == "modulus"
             ok = s.usable & np.isfinite(s.modulus if layer else s.stiffness)
             outline = _outline(m, x[ok], y[ok], layer=layer)
-        found = m.inclusions
+        from .analysis import file_detections
+        found = file_detections(args.scan, m, signal=signal).found   # stored, else as the engine finds them
         if found is None and not plots.is_line(m):
-            try:
-                found = maps.detect_inclusions(m, cfg.detect_params(), signal=signal)
-            except ValueError:   # too small a field to detect in: the map alone
-                found = []
+            found = []   # too small a field to detect in: the map alone
         truth = meta["sim"]["inclusions"] if meta["sim"] else None
         if args.kind == "std":
             try:
@@ -1054,10 +1027,10 @@ def _info_one(args):
         if len(x):
             print(f"  region:     X {x.min():g}..{x.max():g} mm, Y {y.min():g}..{y.max():g} mm")
     z = s.surface_z[s.usable & np.isfinite(s.surface_z)]
-    if len(z) and meta.get("source") == "probing import" and s.sliding:
+    if len(z) and is_imported(meta) and s.sliding:
         print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to the probe's path "
               "(each ramp's contact point)")
-    elif len(z) and meta.get("source") == "probing import":
+    elif len(z) and is_imported(meta):
         print(f"  surface:    {z.min():.3f} .. {z.max():.3f} mm above the plane fitted to it "
               f"(up to {s.depths.shape[1]} force-depth points a sample)")
     elif len(z) and s.sliding:

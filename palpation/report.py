@@ -149,22 +149,13 @@ def _no_map(fig, why: str):
 
 
 def _analysis(path, cfg, meta, m):
-    """The detections a report shows (the file's stored ones, else found as ``show`` finds
-    them) and, when there are none, why."""
-    import maps
-    from maps import plots
-
+    """The detections a report shows (``analysis.file_detections``: the file's stored
+    ones, else found as the engine finds them) and, when there are none, why."""
     if m is None:
         return None, "no map"
-    if m.inclusions is not None:
-        return m.inclusions, ""
-    if plots.is_line(m):
-        return None, "a one-line map (the detector needs a 2-D field)"
-    try:
-        return maps.detect_inclusions(m, (cfg.detect_params() if cfg else None),
-                                      signal=cfg.detect.signal if cfg else "stiffness"), ""
-    except ValueError as exc:   # a field too small to detect in: not run, so not scored
-        return None, str(exc)
+    from .analysis import file_detections
+    d = file_detections(path, m)
+    return d.found, d.reason or ""
 
 
 def _planned(samples, cfg):

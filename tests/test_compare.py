@@ -70,11 +70,15 @@ def test_two_scans_of_one_phantom_differ_by_about_their_noise_and_find_the_same_
     assert "its sample noise" in r.stdout and "no per-pixel std" in r.stdout
 
 
-def test_a_shifted_map_gives_offsets_equal_to_the_shift_and_detects_what_a_file_does_not_store(scanned, tmp_path):
+def test_a_shifted_map_gives_offsets_equal_to_the_shift(scanned, tmp_path):
+    import maps
+    from maps.compare import compare_maps
     a = _edited(scanned, tmp_path / "a.h5")                      # the same map, no stored detections
     b = _edited(scanned, tmp_path / "b.h5", shift=(1.5, -0.7))   # the map moved by (1.5, -0.7) mm
-    d = _json(a, b)
-    assert d["detections_a"].startswith("detected now") and d["detections_b"].startswith("detected now")
+    ma, mb = maps.load(a), maps.load(b)
+    # the detector on each map (the samples were not moved: the maps alone carry the shift)
+    c = compare_maps(ma, mb, inclusions_a=list(maps.detect_inclusions(ma)), inclusions_b=list(maps.detect_inclusions(mb)))
+    d = c.to_dict()
     assert d["region_mm"] == pytest.approx([5.5, 20.0, 4.0, 13.3])
     (m,) = d["matches"]
     assert (m["dx_mm"], m["dy_mm"]) == (pytest.approx(1.5, abs=0.02), pytest.approx(-0.7, abs=0.02))
@@ -82,6 +86,16 @@ def test_a_shifted_map_gives_offsets_equal_to_the_shift_and_detects_what_a_file_
     assert m["diameter_difference_mm"] == pytest.approx(0, abs=0.05)
     assert d["rms_difference"] > 0.1   # the ball's edge moved: far beyond the noise there
     assert d["within_share"] < 0.9
+
+
+def test_a_file_that_stores_no_detections_is_detected_as_the_engine_detects(scanned, tmp_path):
+    import maps
+    a = _edited(scanned, tmp_path / "a.h5")
+    d = _json(scanned, a)
+    assert d["detections_a"] == "stored in the file" and d["detections_b"].startswith("detected now")
+    (m,) = d["matches"]   # on its samples, as the scan found it: the same ball, to the micrometre
+    (stored,) = maps.load(scanned).inclusions
+    assert m["distance_mm"] < 1e-6 and d["inclusions_b"][0]["diameter_mm"] == pytest.approx(stored.diameter_mm)
 
 
 def test_maps_without_a_common_region_are_one_line_naming_both_files(scanned, tmp_path):
