@@ -444,7 +444,7 @@ def plot_heatmap(m, path=None, *, inclusions=None, truth=None, region=None, titl
     ax.set_ylim(view[2], view[3])
     ax.set_facecolor("0.92")   # unmeasured: light grey, not a colour of the scale
     _colorbar(fig, im, ax, _label(m))
-    handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: left to right, top to bottom)")] \
+    handles = [Line2D([], [], color="red", lw=1.8, label="detected (#: by rows from the top, each row left to right)")] \
         if inclusions else []
     _probes(ax, points, handles)
     if region is not None and view != ext:

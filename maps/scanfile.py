@@ -246,7 +246,11 @@ class Status(str, Enum):
 
     @staticmethod
     def interrupted(why: str) -> str:
-        """The stored text of a scan interrupted because of ``why``."""
+        """The stored text of a scan interrupted because of ``why`` ("interrupted by
+        Ctrl+C" is stored "interrupted: by Ctrl+C", not the word twice)."""
+        why = str(why)
+        if why.startswith(Status.INTERRUPTED.value + " "):
+            why = why[len(Status.INTERRUPTED.value) + 1:]
         return f"{Status.INTERRUPTED.value}: {why}"
 
     def __str__(self) -> str:

@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gate-mm", type=float, metavar="D", help="the largest centre distance of a match, mm (default: the "
                                                               "larger of 3 mm and the larger ball's radius)")
 
-    s = sub.add_parser("report", help="one-page PDF for a lab notebook: config, plan, map, detections, figures")
+    s = sub.add_parser("report", help="a PDF for a lab notebook: the run, config, map, detections table, plan and path, surfaces")
     s.add_argument("scan", help="scan file (HDF5)")
     s.add_argument("-o", "--output", metavar="REPORT.pdf", help="PDF to write (default: SCAN_report.pdf)")
 

@@ -364,6 +364,7 @@ def cmd_map(args):
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg = cfg.updated(map={"smoothing": args.smoothing})
+    cfg, kept = _stored_detection(args.scan, cfg)
     target, picture = _map_output(args)
     new = args.output is not None
     with writing(target, "palpation map -o" if new else "palpation map"):
@@ -394,8 +395,10 @@ def cmd_map(args):
                     work.unlink(missing_ok=True)
                 raise
         try:
-            m, found = finish_map(work, cfg, status=status, end=False,
-                                  stored_by="palpation map -o" if new else "palpation map")
+            by = "palpation map -o" if new else "palpation map"
+            if kept:
+                by += ", with the parameters of " + kept.split("parameters of ", 1)[1].split(" (stored", 1)[0]
+            m, found = finish_map(work, cfg, status=status, end=False, stored_by=by)
             if new:
                 scanfile.publish(work, target)
         except OSError as exc:
@@ -419,12 +422,33 @@ def cmd_map(args):
     if imported and args.spacing_mm is not None and abs(m.spacing_mm - args.spacing_mm) > 1e-9:
         print(f"  (at {m.spacing_mm:g} mm, not the {args.spacing_mm:g} asked: a tenth of the points' "
               f"{m.metadata['point_spacing_mm']:.2g} mm spacing is as fine as a map of them gets)")
+    if kept:
+        print(kept)
     _print_detections(found if found is not None else [], target)
     if picture is None and not new:
         picture = _own_picture(target)   # the scan's own picture follows its new map
     if picture is not None:
         _map_picture(m, found, target, picture, meta)
     return 0
+
+
+def _stored_detection(path, cfg):
+    """(``cfg`` with the ``[detect]`` of the detections a user stored with ``detect
+    --store``, a line saying so) so that a rebuilt map finds them again as they were
+    tuned, not with the scan's own; (``cfg``, "") when the file holds none of those."""
+    from maps import scanfile
+    runs = scanfile.detection_runs(path)
+    cur = runs[-1] if runs and runs[-1]["current"] else None
+    # (a map rebuilt from them keeps them too: its run names the detect that chose them)
+    if cur is None or not cur["parameters"] or "palpation detect" not in cur["stored_by"]:
+        return cfg, ""
+    keys = set(dataclasses.asdict(cfg.detect))
+    keep = {k: v for k, v in cur["parameters"].items() if k in keys}
+    keep["signal"] = cur["signal"]
+    cfg = cfg.updated(detect=keep)
+    chose = cur["stored_by"].split("parameters of ", 1)[-1]
+    return cfg, (f"Detections found again with the parameters of {chose} (stored {cur['stored_at']}): "
+                 f"threshold_sigma {cfg.detect.threshold_sigma:g}, min_diameter_mm {cfg.detect.min_diameter_mm:g}")
 
 
 def _map_output(args):
@@ -476,10 +500,16 @@ def _detect_one(args):
 
     from . import config
 
-    cfg = config.load(args.config) if args.config else file_config(args.scan)
+    cfg = file_config(args.scan)
+    if args.config:   # its [detect] over the file's own config (its [sample] thickness and the rest stay the file's)
+        cfg = cfg.updated(detect=dataclasses.asdict(config.load(args.config).detect))
     det = dataclasses.asdict(cfg.detect_params())
-    for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: v > 0, "a positive number of sigmas"),
-                                ("--min-diameter-mm", "min_diameter_mm", lambda v: v >= 0, "a diameter >= 0 in mm")):
+    # the ranges of their [detect] keys: what a flag sets, a config (and a map rebuilt from
+    # the stored parameters) can hold
+    for flag, key, ok, need in (("--threshold-sigma", "threshold_sigma", lambda v: 0 < v <= 1000,
+                                 "a positive number of sigmas, at most 1000"),
+                                ("--min-diameter-mm", "min_diameter_mm", lambda v: 0 <= v <= 1000,
+                                 "a diameter >= 0 and <= 1000 in mm")):
         v = getattr(args, key)
         if v is not None:
             if not (math.isfinite(v) and ok(v)):
@@ -498,7 +528,8 @@ def _detect_one(args):
     # a trial unless --store: a re-tuning never silently replaces what the file holds
     stored, why = False, "a trial; --store keeps these as the file's detections"
     if args.store and not meta["has_map"]:
-        why = "the file has no map yet (palpation map builds it)"
+        why = ("a scan is writing it; store once it has finished" if scanfile.writer(args.scan) is not None
+               else "the file has no map yet (palpation map builds it)")
     elif args.store:
         try:   # the detections are printed whatever happens
             with writing(args.scan, "palpation detect"):
@@ -988,6 +1019,10 @@ def _info_one(args):
     status = scanfile.describe_status(args.scan, meta)
     print(f"{args.scan}")
     print(f"  status:     {status}")
+    from .report import sample_line
+    sample = sample_line(args.scan)
+    if sample:
+        print(f"  sample:     {sample}")
     print(f"  program:    {meta['program_name']} {meta['version']}")
     print(f"  started:    {meta['start_time']}   ended: {meta['end_time'] or '-'}")
     done = s.done
@@ -1004,9 +1039,12 @@ def _info_one(args):
     else:
         print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
     from .run import is_imported
-    if not is_imported(meta) and file_config(args.scan, strict=False).scan.strategy == "adaptive":
+    own = None if is_imported(meta) else file_config(args.scan, strict=False)
+    if own is not None and own.scan.strategy == "adaptive":
+        own_budget = own.scan.budget
         print(f"  strategy:   adaptive: the {int((~done).sum())} lattice points not measured "
-              + ("were not needed (every one classified, or the budget reached)" if meta["status"] == scanfile.Status.COMPLETE
+              + (("were not needed (every one classified" + (", or the budget reached)" if own_budget else ")"))
+                 if meta["status"] == scanfile.Status.COMPLETE
                  else "are unprobed so far"))
     for bit, name in scanfile.FLAG_NAMES.items():
         if bit != scanfile.MEASURED and (s.flags & bit).any():

@@ -66,9 +66,11 @@ def detection_columns(found) -> list[str]:
 DETECTION_COLUMNS = ["#", "x (mm)", "y (mm)", "diameter (mm)", "depth (mm)", "peak (N/mm)", "contrast", "SNR"]
 
 
-def summary_lines(path, meta, cfg, samples, signal: str | None = None) -> list[str]:
+def summary_lines(path, meta, cfg, samples, signal: str | None = None, stored: dict | None = None) -> list[str]:
     """The run and its configuration, one fact per line; ``signal``: what the detections
-    shown were found in (default ``[detect] signal``)."""
+    shown were found in (default ``[detect] signal``); ``stored``: the current stored
+    detection run (``maps.scanfile.detection_runs``), whose parameters are then the
+    ones named (those that found the table), with when and by what they were stored."""
     from maps import scanfile
 
     from .stored import relaxation_summary
@@ -77,6 +79,9 @@ def summary_lines(path, meta, cfg, samples, signal: str | None = None) -> list[s
              f"Program: {meta['program_name']} {meta['version']}    started {meta['start_time']}    "
              f"ended {meta['end_time'] or '-'}",
              f"Points: {int(done.sum())} of {len(done)} measured, {int(samples.usable.sum())} usable"]
+    sample = sample_line(path)
+    if sample:
+        lines.insert(1, f"Sample: {sample}")
     if cfg is None:
         lines.append("Imported probing records (no scan configuration)")
         return lines
@@ -90,9 +95,14 @@ def summary_lines(path, meta, cfg, samples, signal: str | None = None) -> list[s
         f"step {sc.step_mm:g} mm, {sc.order}",
         f"Devices: stage {cfg.stage.driver}" + (f" on {cfg.stage.port}" if cfg.stage.driver != "sim" else "")
         + f", load cells {cfg.loadcells.driver}" + (f" on {cfg.loadcells.port}" if cfg.loadcells.driver != "sim" else ""),
-        f"Map: spacing {cfg.map.spacing_mm:g} mm; detection on the {signal or cfg.detect.signal}: threshold "
-        f"{cfg.detect.threshold_sigma:g} sigma, min diameter {cfg.detect.min_diameter_mm:g} mm",
     ]
+    pr = (stored or {}).get("parameters") or {}
+    thr = pr.get("threshold_sigma", cfg.detect.threshold_sigma)
+    dmin = pr.get("min_diameter_mm", cfg.detect.min_diameter_mm)
+    how = (f" (stored {stored['stored_at']} by {stored['stored_by']})" if stored and stored.get("stored_by") else
+           " (the config's [detect])" if not stored else "")
+    lines.append(f"Map: spacing {cfg.map.spacing_mm:g} mm; detection on the {signal or cfg.detect.signal}: threshold "
+                 f"{thr:g} sigma, min diameter {dmin:g} mm{how}")
     u = samples.usable
     e = samples.modulus[u & np.isfinite(samples.modulus)]
     if len(e):
@@ -117,6 +127,15 @@ def _stack(page, heights):
     ratios = list(heights) + ([free] if free > 0.05 else [])
     figs = list(np.atleast_1d(page.subfigures(len(ratios), 1, height_ratios=ratios)))
     return figs[:len(heights)]
+
+
+def sample_line(path) -> str:
+    """The sample as the file names it (``/entry/sample``: its name and description),
+    or "" when it has neither."""
+    from maps import scanfile
+    d = scanfile.read_description(path, "sample") or {}
+    name, text = str(d.get("name", "")).strip(), str(d.get("description", "")).strip()
+    return name + (f" ({text})" if text and text != name else "") if name else text
 
 
 def _page(title: str):
@@ -215,7 +234,11 @@ def build_report(path) -> list:
     rows = detection_rows(found)
     first = rows[:FIRST_PAGE_ROWS]
     page = _page(title)
-    lines = [w for line in summary_lines(path, meta, cfg, samples, signal) for w in textwrap.wrap(line, SUMMARY_WIDTH)]
+    from maps import scanfile
+    runs = scanfile.detection_runs(path) if m is not None and m.inclusions is not None else []
+    current = runs[-1] if runs and runs[-1]["current"] else None
+    lines = [w for line in summary_lines(path, meta, cfg, samples, signal, current)
+             for w in textwrap.wrap(line, SUMMARY_WIDTH)]
     table_h = 0.5 + 0.24 * (len(first) + 1) if first else 0.6
     spans = (np.ptp(region[:2]), np.ptp(region[2:])) if region else \
         ((np.ptp(m.x), np.ptp(m.y)) if m is not None else (1.0, 0.5))

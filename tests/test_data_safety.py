@@ -81,7 +81,7 @@ def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path)
         wait_for(lambda: measured(out) >= 17 * 7 + 1)
         with frozen(p):
             r = cli("detect", out, "--store")   # printed; asked to store, it says why it could not
-            assert r.returncode == 1 and "not stored: the file has no map yet" in r.stderr
+            assert r.returncode == 1 and "not stored: a scan is writing it; store once it has finished" in r.stderr
     finally:
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=60)

@@ -270,16 +270,16 @@ def test_threshold_flag_retunes_without_rescanning(scanned, tmp_path):
     f = tmp_path / "b.h5"
     f.write_bytes(scanned.read_bytes())
     rows = maps.read_samples(f).stiffness.copy()
-    d = json.loads(cli("detect", f, "--json", "--threshold-sigma", "1e6", "--store").stdout)
-    assert d["inclusions"] == [] and d["parameters"]["threshold_sigma"] == 1e6
+    d = json.loads(cli("detect", f, "--json", "--threshold-sigma", "1000", "--store").stdout)
+    assert d["inclusions"] == [] and d["parameters"]["threshold_sigma"] == 1000
     assert d["score"]["precision"] is None and d["score"]["recall"] == 0.0
     assert len(d["score"]["missed"]) == 1
     np.testing.assert_array_equal(maps.read_samples(f).stiffness, rows)    # no rescan, samples untouched
     with h5py.File(f, "r") as h:                                            # stored with the detections
-        assert h["entry/inclusions/parameters/threshold_sigma"][()] == 1e6
+        assert h["entry/inclusions/parameters/threshold_sigma"][()] == 1000
         assert h["entry/inclusions/center_mm"].shape == (0, 2)
     assert maps.load(f).inclusions == []
-    text = cli("detect", f, "--threshold-sigma", "1e6", "--candidates").stdout
+    text = cli("detect", f, "--threshold-sigma", "1000", "--candidates").stdout
     assert "No inclusions detected." in text and "precision n/a" in text and "missed: the 8 mm ball" in text
     assert "below threshold_sigma" in text
     again = json.loads(cli("detect", f, "--json").stdout)                  # the file's own [detect] again

@@ -31,18 +31,18 @@ def copy(scanned, tmp_path):
 def test_a_trial_detection_changes_nothing_in_the_file(copy):
     before = _digest(copy)
     stored = maps.load(copy).inclusions
-    r = cli("detect", copy, "--threshold-sigma", "1e6")
+    r = cli("detect", copy, "--threshold-sigma", "1000")
     assert r.returncode == 0, r.stderr
     assert "No inclusions detected." in r.stdout
     assert "not stored: a trial; --store keeps these as the file's detections" in r.stdout
-    assert json.loads(cli("detect", copy, "--json", "--threshold-sigma", "1e6").stdout)["stored"] is False
+    assert json.loads(cli("detect", copy, "--json", "--threshold-sigma", "1000").stdout)["stored"] is False
     assert _digest(copy) == before and _rows(maps.load(copy).inclusions) == _rows(stored)
 
 
 def test_every_stored_run_is_kept_with_its_parameters_the_latest_current(copy):
     first = maps.load(copy).inclusions
     assert len(first) == 1
-    r = cli("detect", copy, "--threshold-sigma", "1e6", "--store")
+    r = cli("detect", copy, "--threshold-sigma", "1000", "--store")
     assert r.returncode == 0, r.stderr
     assert "stored in the file, the earlier detections kept" in r.stdout
     assert maps.load(copy).inclusions == []   # the latest is what the file's readers get
@@ -50,8 +50,8 @@ def test_every_stored_run_is_kept_with_its_parameters_the_latest_current(copy):
     assert [r["current"] for r in runs] == [False, True]
     assert _rows(runs[0]["inclusions"]) == _rows(first) and runs[0]["stored_by"] == "palpation scan"
     assert runs[0]["parameters"]["threshold_sigma"] == 5.0
-    assert runs[1]["parameters"]["threshold_sigma"] == 1e6
-    assert runs[1]["stored_by"] == "palpation detect --threshold-sigma 1e+06 --store"
+    assert runs[1]["parameters"]["threshold_sigma"] == 1000
+    assert runs[1]["stored_by"] == "palpation detect --threshold-sigma 1000 --store"
     assert runs[0]["stored_at"] <= runs[1]["stored_at"]
     # a third run: the two before it stay, in order
     assert cli("detect", copy, "--store").returncode == 0
@@ -61,7 +61,7 @@ def test_every_stored_run_is_kept_with_its_parameters_the_latest_current(copy):
         assert sorted(h["entry/detection_runs"]) == ["run_000", "run_001"]
     info = cli("info", copy).stdout
     assert "run_000: 1 on the stiffness (threshold_sigma 5, min_diameter_mm 3), stored" in info
-    assert "run_001: 0 on the stiffness (threshold_sigma 1e+06" in info and "current: 1 on the stiffness" in info
+    assert "run_001: 0 on the stiffness (threshold_sigma 1000" in info and "current: 1 on the stiffness" in info
 
 
 def test_a_rebuilt_map_keeps_the_old_detections_as_a_run(copy):
@@ -74,9 +74,9 @@ def test_the_scans_picture_follows_a_stored_detection_and_not_a_trial(copy):
     picture = copy.with_suffix(".png")
     assert cli("show", copy, "--kind", "heatmap", "-o", picture).returncode == 0
     before = _digest(picture)
-    assert cli("detect", copy, "--threshold-sigma", "1e6").returncode == 0
+    assert cli("detect", copy, "--threshold-sigma", "1000").returncode == 0
     assert _digest(picture) == before   # a trial draws nothing
-    r = cli("detect", copy, "--threshold-sigma", "1e6", "--store")
+    r = cli("detect", copy, "--threshold-sigma", "1000", "--store")
     assert r.returncode == 0 and f"Map picture: {picture}" in r.stdout
     assert _digest(picture) != before
 
@@ -143,7 +143,7 @@ def imported(scanned, tmp_path_factory):
 def test_every_dataset_has_a_description_and_every_string_is_variable_length_utf8(kind, scanned, imported, copy):
     path = {"scan": scanned, "import": imported, "stored detections": copy}[kind]
     if kind == "stored detections":
-        assert cli("detect", copy, "--threshold-sigma", "1e6", "--store").returncode == 0
+        assert cli("detect", copy, "--threshold-sigma", "1000", "--store").returncode == 0
     sets = _datasets(path)
     if kind == "stored detections":
         assert "entry/detection_runs/run_000/snr" in sets
@@ -173,9 +173,9 @@ def test_the_file_keeps_the_config_that_ran_with_every_key_beside_the_users_text
 
 
 def test_a_rejected_candidate_names_the_limit_and_its_value_depth_too(copy):
-    d = json.loads(cli("detect", copy, "--json", "--candidates", "--threshold-sigma", "1e6").stdout)
+    d = json.loads(cli("detect", copy, "--json", "--candidates", "--threshold-sigma", "1000").stdout)
     (c,) = [c for c in d["candidates"] if c["snr"] > 100]   # the ball, now below an absurd threshold
-    assert c["reason"] == f"below threshold_sigma: SNR {c['snr']:.1f} < 1e+06"
+    assert c["reason"] == f"below threshold_sigma: SNR {c['snr']:.1f} < 1000"
     text = cli("detect", copy, "--candidates", "--min-diameter-mm", "9").stdout
     assert f"depth {c['depth_mm']:.2f} mm: smaller than min_diameter_mm: {c['diameter_mm']:.2f} mm < 9 mm" in text
 
@@ -254,3 +254,29 @@ def test_every_status_a_run_stores_is_a_state(copy, tmp_path):
     assert cli("scan", small_config(tmp_path, extra="[sim.faults]\nalarm_after_moves = 12"), "-o", out,
                "--no-plot").returncode == 1
     assert Status.of(maps.read_meta(out)["status"]) is Status.INTERRUPTED
+
+
+# -- what was tuned stays tuned --------------------------------------------------------
+
+def test_a_rebuilt_map_and_the_report_keep_the_stored_detections_parameters(copy):
+    from matplotlib.text import Text
+
+    from palpation.report import build_report
+    assert cli("detect", copy, "--threshold-sigma", "1000", "--store").returncode == 0
+    r = cli("map", copy)
+    assert r.returncode == 0, r.stderr
+    assert ("Detections found again with the parameters of palpation detect --threshold-sigma 1000 --store"
+            in r.stdout) and "No inclusions detected." in r.stdout
+    cur = scanfile.detection_runs(copy)[-1]
+    assert cur["parameters"]["threshold_sigma"] == 1000 and cur["stored_by"].startswith("palpation map, with")
+    assert "threshold_sigma 1000" in cli("map", copy).stdout   # and again: the chain holds
+    head = next(t.get_text() for t in build_report(copy)[0].findobj(Text) if t.get_text().startswith("File:"))
+    assert "threshold 1000 sigma" in head and "by palpation map, with the parameters of palpation detect" in head
+
+
+def test_detect_config_gives_its_detect_section_only(copy, tmp_path):
+    det = tmp_path / "det.toml"
+    det.write_text("[detect]\nthreshold_sigma = 8.0\n")
+    with_config = json.loads(cli("detect", copy, "--json", "--config", det).stdout)["parameters"]
+    with_flag = json.loads(cli("detect", copy, "--json", "--threshold-sigma", "8").stdout)["parameters"]
+    assert with_config == with_flag   # the file's [sample] thickness (layer_mm) and the rest stay its own

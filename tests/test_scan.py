@@ -129,7 +129,7 @@ def test_ctrl_c_marks_interrupted_and_resumes(tmp_path):
     assert p.returncode == 1
     assert "interrupted by Ctrl+C" in err and "--resume" in err
     meta = maps.read_meta(out)
-    assert meta["status"].startswith("interrupted: interrupted by Ctrl+C")
+    assert meta["status"].startswith("interrupted: by Ctrl+C")
     kept = measured(out)
     assert kept >= 10
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0

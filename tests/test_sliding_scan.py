@@ -181,7 +181,7 @@ def test_ctrl_c_lifts_the_probe_keeps_the_ramps_and_resumes(tmp_path):
     _, err = p.communicate(timeout=60)
     assert p.returncode == 1
     assert "interrupted by Ctrl+C" in err and "--resume" in err
-    assert maps.read_meta(out)["status"].startswith("interrupted: interrupted by Ctrl+C")
+    assert maps.read_meta(out)["status"].startswith("interrupted: by Ctrl+C")
     assert measured(out) >= 5
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.sum() == len(plan)
