@@ -338,7 +338,7 @@ def _ticks(ax, axis: str, span: float, longest: float):
     getattr(ax, f"{axis}axis").set_major_locator(MaxNLocator(nbins=n, steps=[1, 2, 2.5, 5, 10]))
 
 
-def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250, figure=None):
+def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250, figure=None, zoom: float = 1.25):
     """The paper's Fig. 15: the stiffness surface of map ``m`` (N/mm over stage mm), x and
     y to scale, with the contours that stand out of the tissue (:func:`contour_levels`)
     projected beneath it. ``max_facets``: the most facets drawn along a side (a finer map
@@ -374,7 +374,7 @@ def plot_surface(m, path=None, *, title="Stiffness map", max_facets: int = 250, 
     _ticks(ax, "y", sy, longest)
     zt = MaxNLocator(4).tick_values(max(lo, 0.0), hi)
     ax.set_zticks(zt[(zt >= lo - 1e-12) & (zt <= hi + 1e-12)])   # no value ticks on the contour floor
-    ax.set_box_aspect((max(sx, 1e-9), max(sy, 1e-9), 0.35 * longest), zoom=1.25)
+    ax.set_box_aspect((max(sx, 1e-9), max(sy, 1e-9), 0.35 * longest), zoom=zoom)   # zoom: of the axes box
     ax.view_init(elev=25, azim=-60)
     ax.set_title(title + ("" if len(levels) else "\n(no contour: nothing stands 3 sigma above the tissue)"))
     # below, not beside: a bar at the side covers the z axis's label

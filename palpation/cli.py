@@ -210,6 +210,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _unrecognized(parser, args, extra) -> str:
+    """argparse's "unrecognized arguments", with the option meant when one is close, and
+    the help of the command given (not the top level's)."""
+    import difflib
+    words = [w for w in (getattr(args, "command", None), getattr(args, "what", None)) if w]
+    sub = parser
+    for w in words:   # the (sub)command's own parser
+        action = next((a for a in sub._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if action is None or w not in action.choices:
+            break
+        sub = action.choices[w]
+    options = [s for a in sub._actions for s in a.option_strings if s.startswith("--")]
+    hint = ""
+    for e in extra:
+        close = difflib.get_close_matches(e.split("=", 1)[0], options, n=1) if e.startswith("-") else []
+        if close:
+            hint = f" (did you mean {close[0]}?)"
+            break
+    return f"unrecognized arguments: {' '.join(extra)}{hint} (see '{sub.prog} --help')"
+
+
 def _dispatch(args) -> int:
     """Run the command with SIGTERM and Ctrl+C as exceptions (every command cleans up the
     same way for both); a signal whose exception Python swallowed (in a __del__) still
@@ -286,7 +307,9 @@ def _main(argv) -> int:
         logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            raise BadInput(_unrecognized(parser, args, extra))
         if args.command is None:
             parser.print_help()
             return 2

@@ -198,6 +198,8 @@ def cmd_scan(args):
                   "accelerations, which 'palpation hardware check' prints)")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
         print(_bench_note(cfg, d.get("max_duration_s", d["predicted_duration_s"])))
+        if _region_note(cfg):
+            print(_region_note(cfg))
         if args.plot:
             from maps.plots import plot_path
             from .run import make_plan
@@ -227,6 +229,22 @@ def cmd_scan(args):
     if res.picture:
         print(f"Map picture: {res.picture}")
     return 0
+
+
+def _region_note(cfg) -> str | None:
+    """On the simulated rig, a warning when the planned region reaches beyond the
+    simulated sample (its corner at stage X = Y = 0): those points would measure no
+    tissue. (A region inside it, leaving some of it unscanned, is a partial scan.)"""
+    if cfg.stage.driver != "sim":
+        return None
+    (x0, x1), (y0, y1) = cfg.scan.x_mm, cfg.scan.y_mm
+    sx, sy = cfg.sim_phantom.size_mm[:2]
+    tol = 0.5 * cfg.scan.step_mm
+    if x0 >= -tol and y0 >= -tol and x1 <= sx + tol and y1 <= sy + tol:
+        return None
+    return (f"  warning: the scan region X {x0:g} to {x1:g} mm, Y {y0:g} to {y1:g} mm reaches beyond the simulated "
+            f"sample (X 0 to {sx:g} mm, Y 0 to {sy:g} mm, [sim.phantom] size_mm): points there meet no tissue; "
+            "set [scan] x_mm and y_mm within it")
 
 
 def _bench_note(cfg, seconds: float) -> str:
@@ -259,6 +277,8 @@ def _print_sliding_plan(d: dict, cfg):
           f"(motion {hms(d['motion_s'])}), line turns and accelerations included")
     print(f"  every target within the stage's soft limits {d['limits']} mm")
     print(_bench_note(cfg, d["predicted_duration_s"]))
+    if _region_note(cfg):
+        print(_region_note(cfg))
 
 
 def _print_detections(found, path, *, candidates=False, ran=False):

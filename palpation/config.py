@@ -209,7 +209,7 @@ class ScanSection:
                         choices=("raster", "adaptive", "sliding"))
     budget: int = key(0, "adaptive: the most probes, coarse pass included (0 = until every point is classified)", _ints(0, 1_000_000))
     coarse_step_mm: float = key(0.0, "adaptive: step of the staggered coarse pass, a multiple of step_mm "
-                                "(0 = 0.8 [detect] min_diameter_mm)", _nonneg(1000.0))
+                                "(0 = the largest that leaves no point farther than half [detect] min_diameter_mm from a probe: 2 mm for 3 mm)", _nonneg(1000.0))
     confidence: float = key(0.95, "adaptive: stop when each unprobed point is above or below the detection level "
                             "with this probability", lambda v: None if 0.5 < v < 1 else "must be in (0.5, 1)")
     safe_z_mm: float = key(2.0, "retract height above the surface for travel, mm", _pos(1000.0))

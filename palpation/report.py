@@ -300,8 +300,8 @@ def build_report(path) -> list:
         page = _page(f"{title}: surfaces")
         figs = page.subfigures(1 + len(extra), 1, height_ratios=[1.4] + [1.0] * len(extra)) if extra else [page]
         figs = list(np.atleast_1d(figs))
-        plots.plot_surface(m, figure=figs[0], title="Stiffness surface (Fig. 15): contours from 3 sigma above the "
-                                                    "tissue")
+        plots.plot_surface(m, figure=figs[0], zoom=0.95,   # (the page's width: the axes' labels inside it)
+                           title="Stiffness surface (Fig. 15): contours from 3 sigma above the tissue")
         for fig, kind in zip(figs[1:], extra):
             if kind == "height":
                 ok = (samples.done if imported else samples.usable) & np.isfinite(samples.surface_z)

@@ -280,3 +280,20 @@ def test_detect_config_gives_its_detect_section_only(copy, tmp_path):
     with_config = json.loads(cli("detect", copy, "--json", "--config", det).stdout)["parameters"]
     with_flag = json.loads(cli("detect", copy, "--json", "--threshold-sigma", "8").stdout)["parameters"]
     assert with_config == with_flag   # the file's [sample] thickness (layer_mm) and the rest stay its own
+
+
+def test_a_dry_run_warns_of_a_region_beyond_the_simulated_sample(tmp_path):
+    naive = tmp_path / "naive.toml"   # a smaller phantom, the default region left as it was
+    naive.write_text("[sim.phantom]\nsize_mm = [40.0, 30.0, 10.0]\n[[sim.phantom.inclusions]]\n"
+                     "center_mm = [20.0, 15.0]\ndiameter_mm = 6.0\ndepth_mm = 0.5\n")
+    out = cli("scan", naive, "--dry-run").stdout
+    assert ("warning: the scan region X 0 to 62 mm, Y 0 to 20 mm reaches beyond the simulated sample (X 0 to 40 mm, "
+            "Y 0 to 30 mm, [sim.phantom] size_mm)") in out
+    assert "warning" not in cli("scan", "--dry-run").stdout   # the demo's region is its strip
+
+
+def test_a_mistyped_option_is_named_with_the_one_meant_and_its_commands_help(copy):
+    line = one_line_error(cli("detect", copy, "--treshold-sigma", "8"))
+    assert line == ("palpation: error: unrecognized arguments: --treshold-sigma 8 (did you mean --threshold-sigma?) "
+                    "(see 'palpation detect --help')")
+    assert "(see 'palpation import probing --help')" in one_line_error(cli("import", "probing", "x.csv", "--bogus"))
