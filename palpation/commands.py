@@ -520,9 +520,14 @@ def _detect_one(args):
 
     from . import config
 
-    cfg = file_config(args.scan)
     if args.config:   # its [detect] over the file's own config (its [sample] thickness and the rest stay the file's)
-        cfg = cfg.updated(detect=dataclasses.asdict(config.load(args.config).detect))
+        given = config.load(args.config)
+        try:
+            cfg = file_config(args.scan).updated(detect=dataclasses.asdict(given.detect))
+        except BadInput:   # the file's own does not load: the one given, whole (what the error says to do)
+            cfg = given
+    else:
+        cfg = file_config(args.scan)
     det = dataclasses.asdict(cfg.detect_params())
     # the ranges of their [detect] keys: what a flag sets, a config (and a map rebuilt from
     # the stored parameters) can hold
