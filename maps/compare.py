@@ -100,7 +100,9 @@ class Comparison:
         Pairs of one detection of A and one of B (the Hungarian assignment within the
         gate), in A's order.
     unmatched_a, unmatched_b : list of int
-        Indices of the detections without a partner.
+        Indices (from 0) of the detections without a partner inside the common region.
+    outside_a, outside_b : list of int
+        Indices of those outside it, which the other scan could not have seen.
     unit : str
         The maps' unit ("N/mm", or "kPa").
     notes : list of str
@@ -127,6 +129,8 @@ class Comparison:
     unmatched_b: list
     unit: str = "N/mm"
     notes: list = field(default_factory=list)
+    outside_a: list = field(default_factory=list)
+    outside_b: list = field(default_factory=list)
 
     @property
     def spacing_mm(self) -> float:
@@ -144,7 +148,8 @@ class Comparison:
                 "inclusions_a": [i.to_dict() for i in self.inclusions_a],
                 "inclusions_b": [i.to_dict() for i in self.inclusions_b],
                 "matches": [m.to_dict() for m in self.matches],
-                "unmatched_a": list(self.unmatched_a), "unmatched_b": list(self.unmatched_b), "notes": list(self.notes)}
+                "unmatched_a": list(self.unmatched_a), "unmatched_b": list(self.unmatched_b),
+                "outside_a": list(self.outside_a), "outside_b": list(self.outside_b), "notes": list(self.notes)}
 
 
 def _num(v):
@@ -302,8 +307,16 @@ def compare_maps(a: StiffnessMap, b: StiffnessMap, *, inclusions_a=None, inclusi
     incs_a = list(a.inclusions or []) if inclusions_a is None else list(inclusions_a)
     incs_b = list(b.inclusions or []) if inclusions_b is None else list(inclusions_b)
     matches, un_a, un_b = match_detections(incs_a, incs_b, gate_mm=gate_mm)
+
+    def seen(inc):   # in the common region: where the other scan could have found it too
+        cx, cy = inc.center_mm
+        return region[0] <= cx <= region[1] and region[2] <= cy <= region[3]
+    out_a = [i for i in un_a if not seen(incs_a[i])]
+    out_b = [i for i in un_b if not seen(incs_b[i])]
+    un_a = [i for i in un_a if i not in out_a]
+    un_b = [i for i in un_b if i not in out_b]
     return Comparison(region, x, y, D, sigma, float(k), pixels, float(d.mean()), float(np.sqrt(np.mean(d ** 2))),
-                      within, how, noise_a, noise_b, incs_a, incs_b, matches, un_a, un_b, unit, notes)
+                      within, how, noise_a, noise_b, incs_a, incs_b, matches, un_a, un_b, unit, notes, out_a, out_b)
 
 
 def match_detections(inclusions_a, inclusions_b, *, gate_mm: float | None = None):

@@ -1291,9 +1291,16 @@ def retire_inclusions(f) -> str | None:
     runs = e.require_group(DETECTION_RUNS)
     runs.attrs["NX_class"] = "NXcollection"
     runs.attrs["description"] = "detections stored before /entry/inclusions, oldest first, each with its parameters"
-    name = f"run_{len(runs):03d}"
+    taken = [_run_number(k) for k in runs]
+    name = f"run_{max([n for n in taken if n is not None], default=-1) + 1:03d}"   # after the last, gaps or not
     e.move("inclusions", f"{DETECTION_RUNS}/{name}")
     return name
+
+
+def _run_number(name: str) -> int | None:
+    """The N of a ``run_NNN`` group's name (None for any other name)."""
+    head, _, n = name.partition("_")
+    return int(n) if head == "run" and n.isdigit() else None
 
 
 def detection_runs(path) -> list[dict]:
@@ -1307,7 +1314,11 @@ def detection_runs(path) -> list[dict]:
     with open_checked(path) as f:
         try:
             e = f["entry"]
-            groups = [e[DETECTION_RUNS][k] for k in sorted(e[DETECTION_RUNS])] if DETECTION_RUNS in e else []
+            runs = e[DETECTION_RUNS] if DETECTION_RUNS in e else {}
+            if not hasattr(runs, "keys"):
+                raise _damaged(path, f"/entry/{DETECTION_RUNS} is not a group")
+            names = sorted((n, k) for k in runs.keys() if (n := _run_number(k)) is not None)   # by number, not text
+            groups = [runs[k] for _, k in names]
             if "inclusions" in e:
                 groups.append(e["inclusions"])
             for g in groups:

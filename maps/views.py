@@ -107,7 +107,7 @@ def section(m: StiffnessMap, *, x: float | None = None, y: float | None = None) 
     lo, hi = float(axis[0]), float(axis[-1])
     tol = 1e-9 * max(1.0, abs(lo), abs(hi))
     if not (np.isfinite(at) and lo - tol <= at <= hi + tol):
-        raise ValueError(f"{name} = {at:g} mm is outside the map ({name} {lo:g} to {hi:g} mm)")
+        raise ValueError(f"{name} = {at:.10g} mm is outside the map ({name} {lo:g} to {hi:g} mm)")
     at = float(np.clip(at, lo, hi))
     j = int(np.clip(np.searchsorted(axis, at, side="right") - 1, 0, max(len(axis) - 2, 0)))
     if len(axis) == 1:

@@ -594,7 +594,12 @@ def _detect_one(args):
         picture = _own_picture(args.scan)
         if picture is not None:   # the scan's map picture follows what the file holds
             m.inclusions = list(found)
-            _map_picture(m, found, args.scan, picture, meta, stream=sys.stderr if args.json else sys.stdout)
+            try:
+                _map_picture(m, found, args.scan, picture, meta, stream=sys.stderr if args.json else sys.stdout)
+            except BaseException:   # Ctrl+C, SIGTERM: the detections are stored, the picture is the old one
+                print(f"palpation: note: the detections are stored; {picture} still shows the earlier ones: redraw "
+                      f"it with: palpation show {args.scan} --kind heatmap -o {picture}", file=sys.stderr)
+                raise
     elif args.store:   # asked for and not done: said, after the detections (nothing is lost)
         raise RunFailed(f"{args.scan}: --store: the detections were not stored: {why}")
     return _summary_row(args.scan, found=found, stored=stored)
@@ -656,6 +661,12 @@ def cmd_compare(args):
             raise BadInput(f"-o {out} and --json would both write standard output; give the picture a file name")
         _picture(out)
         _not_an_input(out, {"A": args.a, "B": args.b})
+        from pathlib import Path as _P
+        for scan in (args.a, args.b):   # a scan's own map picture (which detect --store redraws) stays its own
+            own = _P(scan).with_suffix(".png")
+            if outputs.kind(out) == "file" and own.exists() and outputs.same_file(out, own):
+                raise BadInput(f"-o {out}: is {scan}'s own map picture; give the difference picture another name, "
+                               "such as diff.png")
         to_stream = outputs.kind(out) != "file"
     if args.gate_mm is not None and not (math.isfinite(args.gate_mm) and args.gate_mm > 0):
         raise BadInput(f"--gate-mm must be a positive distance in mm, got {args.gate_mm}")
@@ -721,11 +732,13 @@ def _comparison_lines(c, args, a, b) -> list[str]:
             lines.append(f"    {m.a + 1:>4} {m.b + 1:>4} {m.dx_mm:+9.2f} {m.dy_mm:+9.2f} {m.distance_mm:15.2f} {dd:>21}")
     elif c.inclusions_a and c.inclusions_b:
         lines.append(f"  no detection matched (none within {gate} of one in the other)")
-    for name, incs, idx in ((args.a, c.inclusions_a, c.unmatched_a), (args.b, c.inclusions_b, c.unmatched_b)):
-        for i in idx:
-            inc = incs[i]
-            lines.append(f"  unmatched in {name}: #{i + 1}, {inc.diameter_mm:.1f} mm at "
-                         f"({inc.center_mm[0]:.2f}, {inc.center_mm[1]:.2f}) mm")
+    for name, incs, idx, out in ((args.a, c.inclusions_a, c.unmatched_a, c.outside_a),
+                                 (args.b, c.inclusions_b, c.unmatched_b, c.outside_b)):
+        for what, ids in (("unmatched in", idx), ("outside the common region, in", out)):
+            for i in ids:
+                inc = incs[i]
+                lines.append(f"  {what} {name}: #{i + 1}, {inc.diameter_mm:.1f} mm at "
+                             f"({inc.center_mm[0]:.2f}, {inc.center_mm[1]:.2f}) mm")
     return lines
 
 
@@ -872,6 +885,12 @@ def _draw_profile(args, out, name, m, view, signal, s, found, truth):
     except ValueError as exc:
         raise BadInput(f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}: {exc}; "
                        "give a line through the map") from None
+    flag = f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}"
+    if np.isfinite(line.stiffness).sum() < 2:   # a line across a one-row map, or through unmeasured pixels only
+        raise BadInput(f"{flag}: the map has {'no value' if not np.isfinite(line.stiffness).any() else 'one value'} "
+                       f"along that line ({line.stiffness.size} pixels); give a line along the map's measured part"
+                       + (" (a one-row map: the profile along its row is --kind profile with --y of that row)"
+                          if min(m.stiffness.shape) == 1 else ""))
     along_x = args.y is not None
     at = float(line.y[0] if along_x else line.x[0])
     c = 1 if along_x else 0   # the inclusions the line crosses
@@ -983,6 +1002,8 @@ def cmd_report(args):
 
     from maps import outputs
 
+    if args.output is not None and not args.output.strip():
+        raise BadInput("-o/--output is empty: give the report's name, such as report.pdf (or - for standard output)")
     out = Path(args.output) if args.output else Path(args.scan).with_name(Path(args.scan).stem + "_report.pdf")
     try:
         stream = outputs.kind(out) != "file"
@@ -1025,6 +1046,10 @@ def cmd_watch(args):
     if not snap.running:
         print(f"{args.scan}: not running: {snap.status}; drawn once" + (f" -> {out}" if out else ""))
     return 0
+
+
+#: the most detection runs ``info`` lists (the latest)
+INFO_RUNS = 10
 
 
 @_scan_errors
@@ -1108,8 +1133,17 @@ def _info_one(args):
               + (f" (stiffness; also {', '.join(layers)})" if layers else ""))
         print(f"  inclusions: {len(m.inclusions or [])}" + (" (found on the modulus map)"
                                                           if m.metadata.get("detection_signal") == "modulus" else ""))
-        runs = scanfile.detection_runs(args.scan)
-        for r in runs if len(runs) > 1 or any(r["stored_by"] for r in runs) else ():
+        try:
+            runs = scanfile.detection_runs(args.scan)
+        except scanfile.ScanFileError as exc:   # an earlier run damaged: the rest of the file still reads
+            print(f"              the detection runs cannot be read ({str(exc).split(': ', 1)[-1]})")
+            runs = []
+        shown = runs if len(runs) > 1 or any(r["stored_by"] for r in runs) else []
+        if len(shown) > INFO_RUNS:
+            print(f"              ({len(shown) - INFO_RUNS} earlier runs not listed; "
+                  "maps.scanfile.detection_runs reads them all)")
+            shown = shown[-INFO_RUNS:]
+        for r in shown:
             pr = r["parameters"] or {}
             how = ", ".join(f"{k} {pr[k]:g}" for k in ("threshold_sigma", "min_diameter_mm") if k in pr)
             print(f"              {'current' if r['current'] else r['name'].rsplit('/', 1)[-1]}: "

@@ -1,5 +1,5 @@
-"""``palpation report``: a PDF for a lab notebook, A4 portrait, vector throughout (the
-map's own pixels are the only image in it).
+"""``palpation report``: a PDF for a lab notebook, A4 portrait, vector throughout (its
+only images are the maps' own pixels and their colour bars' strips).
 
 Page 1: the run (file, status, times, program), the configuration that matters (robot,
 probing, plan, devices, map and detection settings), the map with its detections, the

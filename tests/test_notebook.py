@@ -297,3 +297,51 @@ def test_a_mistyped_option_is_named_with_the_one_meant_and_its_commands_help(cop
     assert line == ("palpation: error: unrecognized arguments: --treshold-sigma 8 (did you mean --threshold-sigma?) "
                     "(see 'palpation detect --help')")
     assert "(see 'palpation import probing --help')" in one_line_error(cli("import", "probing", "x.csv", "--bogus"))
+
+
+# -- the hostile run's findings -------------------------------------------------------------
+
+def test_a_gap_in_the_runs_never_blocks_a_store_and_runs_read_in_number_order(copy):
+    for _ in range(3):
+        assert cli("detect", copy, "--store").returncode == 0
+    with h5py.File(copy, "r+") as h:
+        del h["entry/detection_runs/run_001"]                      # a gap
+        h.copy(h["entry/detection_runs/run_000"], "entry/detection_runs/run_1000")   # and a run past 999
+    assert cli("detect", copy, "--store", "--threshold-sigma", "9").returncode == 0
+    names = [r["name"].rsplit("/", 1)[-1] for r in scanfile.detection_runs(copy)]
+    assert names == ["run_000", "run_002", "run_1000", "run_1001", "inclusions"]
+
+
+def test_info_reads_a_file_whose_earlier_run_is_damaged(copy):
+    assert cli("detect", copy, "--store").returncode == 0
+    with h5py.File(copy, "r+") as h:
+        d = h["entry/detection_runs/run_000/center_mm"]
+        d[0, 0] = d[0, 0] + 1.0   # its checksum no longer holds
+    r = cli("info", copy)
+    assert r.returncode == 0, r.stderr
+    assert "the detection runs cannot be read (/entry/detection_runs/run_000/center_mm fails its checksum" in r.stdout
+
+
+def test_compare_keeps_apart_what_the_other_scan_could_not_see(scanned, tmp_path):
+    from maps.compare import compare_maps
+    from maps.detect import Inclusion
+    a = maps.load(scanned)
+    inside, beyond = Inclusion((12.0, 9.0), 8.0, 1.0, 2.0, 50.0), Inclusion((40.0, 9.0), 8.0, 1.0, 2.0, 50.0)
+    c = compare_maps(a, a, inclusions_a=[inside, beyond], inclusions_b=[inside])
+    assert len(c.matches) == 1 and c.unmatched_a == [] and c.outside_a == [1]
+    own = tmp_path / "a.png"
+    f = tmp_path / "a.h5"
+    f.write_bytes(scanned.read_bytes())
+    assert cli("show", f, "--kind", "heatmap", "-o", own).returncode == 0   # the scan's own picture
+    line = one_line_error(cli("compare", f, scanned, "-o", own))
+    assert "is " in line and "own map picture; give the difference picture another name" in line
+
+
+def test_a_profile_with_no_values_along_its_line_is_refused(scanned, tmp_path):
+    row = tmp_path / "row.h5"
+    from tests.helpers import small_config
+    assert cli("scan", small_config(tmp_path, extra="[scan]\ny_mm = [9.0, 9.5]"), "-o", row, "--no-plot").returncode == 0
+    line = one_line_error(cli("show", row, "--kind", "profile", "--x", "10", "-o", tmp_path / "p.png"))
+    assert "--x 10: the map has one value along that line" in line and "one-row map" in line
+    assert cli("show", row, "--kind", "profile", "--y", "9", "-o", tmp_path / "p.png").returncode == 0
+    assert "report's name" in one_line_error(cli("report", scanned, "-o", ""))
