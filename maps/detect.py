@@ -819,11 +819,14 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
     start = {k: v for k, v in start.items() if np.all(np.isfinite(v))}   # a segment with no excess: its marker
     clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
     fitted = {}
+    groups = []
     for cl in range(1, n_cl + 1):
         members = [i for i in range(len(kept)) if clusters[kept[i][0], kept[i][1]] == cl]
-        if not members:
-            continue
-        support = ndimage.binary_dilation(clusters == cl, iterations=max(1, int(round(2.0 / h)))) & valid
+        if members:
+            groups += [(part, clusters == cl if len(part) == len(members) else np.isin(labels, [i + 1 for i in part]))
+                       for part in _split_cluster(members, kept)]
+    for members, region in groups:
+        support = ndimage.binary_dilation(region, iterations=max(1, int(round(2.0 / h)))) & valid
         data = _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts)
         guess = []
         for i in members:
@@ -911,6 +914,27 @@ def _bic(fit, n: int) -> float:
         return math.inf
     k = 4 * len(fit.params) + 1
     return fit.chi2_red * max(1, n - k) + k * math.log(max(n, 2))
+
+
+#: the most balls fitted jointly: a joint fit's cost grows with the cube of its balls (a
+#: 36-ball cluster took 95 s, a 225-ball one over half an hour); a larger cluster of
+#: touching segments (a crowded field) is fitted in parts of at most this many
+MAX_JOINT_BALLS = 16
+
+
+def _split_cluster(members: list, kept) -> list[list]:
+    """``members`` (indices into the markers ``kept``, (row, col) each) in parts of at
+    most ``MAX_JOINT_BALLS``, split across the longer side of their spread at its median
+    until each part fits (a ball at a part's edge is then fitted without its neighbour
+    over the edge: the price of finishing on a field of hundreds of touching balls)."""
+    if len(members) <= MAX_JOINT_BALLS:
+        return [members]
+    rc = np.array([kept[i] for i in members], float)
+    axis = int(np.argmax(np.ptp(rc, axis=0)))
+    order = np.argsort(rc[:, axis], kind="stable")
+    half = len(members) // 2
+    return (_split_cluster([members[j] for j in order[:half]], kept)
+            + _split_cluster([members[j] for j in order[half:]], kept))
 
 
 def _one_ball(model, data, guess, segment, excess, X, Y, h: float):

@@ -401,3 +401,18 @@ def test_balls_whose_tops_have_no_samples_are_one_ball_each_not_rings_of_small_o
     for mt in sc["matches"]:
         inc, t = res[mt["detection"]], PAPER_INCLUSIONS[mt["truth"]]
         assert abs(inc.diameter_mm - t.diameter_mm) < 3 * inc.diameter_std_mm, (inc, t)
+
+
+def test_a_cluster_of_hundreds_of_touching_balls_is_fitted_in_parts():
+    """A crowded field's one cluster of 225 markers (a 15 x 15 grid) is split across its
+    longer spread until each part can be fitted jointly; a cluster the size of the
+    benchmark's crowded fields is fitted whole, as before."""
+    from maps.detect import MAX_JOINT_BALLS, _split_cluster
+    kept = [(10 * r, 10 * c) for r in range(15) for c in range(15)]
+    parts = _split_cluster(list(range(len(kept))), kept)
+    assert sorted(i for p in parts for i in p) == list(range(225))
+    assert all(0 < len(p) <= MAX_JOINT_BALLS for p in parts) and len(parts) == 16
+    for p in parts:   # each part a compact patch of the grid, not a scatter over it
+        rows, cols = zip(*(kept[i] for i in p))
+        assert max(rows) - min(rows) <= 40 and max(cols) - min(cols) <= 40
+    assert _split_cluster(list(range(MAX_JOINT_BALLS)), kept) == [list(range(MAX_JOINT_BALLS))]
