@@ -819,12 +819,15 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
     start = {k: v for k, v in start.items() if np.all(np.isfinite(v))}   # a segment with no excess: its marker
     clusters, n_cl = ndimage.label(labels > 0, structure=np.ones((3, 3)))
     fitted = {}
-    groups = []
+    groups, split = [], []
     for cl in range(1, n_cl + 1):
         members = [i for i in range(len(kept)) if clusters[kept[i][0], kept[i][1]] == cl]
         if members:
+            parts = _split_cluster(members, kept)
+            if len(parts) > 1:
+                split.append(members)
             groups += [(part, clusters == cl if len(part) == len(members) else np.isin(labels, [i + 1 for i in part]))
-                       for part in _split_cluster(members, kept)]
+                       for part in parts]
     for members, region in groups:
         support = ndimage.binary_dilation(region, iterations=max(1, int(round(2.0 / h)))) & valid
         data = _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts)
@@ -881,6 +884,14 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
             fit = _fit_cluster(model, data, guess, seg_d if len(members) == 1 else ())
         for j, i in enumerate(members):
             fitted[i] = (fit.params[j], fit.std[j], fit.ok)
+    for whole in split:   # markers of one ball fitted in two parts: the weaker goes, as within one fit
+        alive = [i for i in sorted(whole) if i in fitted]   # (the markers are strongest first)
+        for k, a in enumerate(alive):
+            for b in alive[k + 1:]:
+                if a in fitted and b in fitted:
+                    pa, pb = np.asarray(fitted[a][0]), np.asarray(fitted[b][0])
+                    if np.hypot(*(pa[:2] - pb[:2])) < 0.25 * max(pa[2], pb[2]):
+                        del fitted[b]
     out = []
     for i, (r, c) in enumerate(kept):
         if i not in fitted:

@@ -150,6 +150,63 @@ class Watch:
     record: bool = False
 
 
+class WatchJudge:
+    """A guarded move's judgement of its ``Watch``, reading by reading: a pure state
+    machine fed each reading's stage Z (mm), normal force (N), whether a load cell is
+    saturated, and the force still to come while the stage comes to rest (``rise_n``, N);
+    it touches no device (the executor reads them and feeds it).
+
+    The limits hold on two readings in a row: a reading garbled on the line (the LC3
+    protocol has no checksum) does not stop a scan, an overload stops it one reading
+    later; a saturated cell hides the force, so it stops the move too. Contact is the
+    force rising ``contact_n`` above the median of the move's first ``reference`` readings
+    on ``consecutive`` readings in a row. After contact the move goes ``then_mm`` deeper,
+    judged at the rest position (``reach_mm`` past where the judge says stop).
+
+    ``stopped``: None while the move goes on, else "saturated", "limit", "contact" or
+    "depth". ``contact_now``: contact was declared at the last reading fed."""
+
+    def __init__(self, watch: Watch, reach_mm: float = 0.0):
+        self.watch, self.reach_mm = watch, float(reach_mm)
+        self.stopped: str | None = None
+        self.contact_now = False
+        self._ref: list[float] = []
+        self._above = 0
+        self._deep_at: float | None = None
+        self._over = {"saturated": 0, "limit": 0}
+
+    def feed(self, z: float, force_n: float, *, saturated: bool = False, rise_n: float = 0.0) -> bool:
+        """Judge one reading; True when the move must stop (``stopped`` says why)."""
+        w = self.watch
+        self.contact_now = False
+        self._over["saturated"] = self._over["saturated"] + 1 if saturated else 0
+        self._over["limit"] = self._over["limit"] + 1 if force_n + rise_n > w.limit_n else 0
+        if self._over["saturated"] >= 2:
+            self.stopped = "saturated"
+        elif self._over["limit"] >= 2:
+            self.stopped = "limit"
+        elif self.stopped is not None:
+            pass        # coming to rest after a stop: judged only against the limits
+        elif self._deep_at is not None:
+            if z >= self._deep_at - self.reach_mm:
+                self.stopped = "depth"
+        elif w.contact_n is not None:
+            if len(self._ref) < w.reference:
+                self._ref.append(force_n)
+                if len(self._ref) == w.reference:   # the median: one garbled reading must not hide the contact
+                    self._ref.append(float(np.median(self._ref)))
+                return False
+            base = self._ref[-1] if self._ref else 0.0   # (reference = 0: the rise from zero)
+            self._above = self._above + 1 if force_n - base > w.contact_n else 0
+            if self._above >= w.consecutive:
+                self.contact_now = True
+                if w.then_mm is None:
+                    self.stopped = "contact"
+                else:
+                    self._deep_at = z + w.then_mm
+        return self.stopped is not None
+
+
 @dataclass(frozen=True)
 class Move:
     """Move the stage (None keeps an axis) at ``feed`` mm/min; guarded when ``watch`` is given.

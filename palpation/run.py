@@ -39,7 +39,7 @@ from .plan import GridPlan, Levels, Plan, check_limits
 from .sliding import SlidingPlan
 from .slidejob import slip_conditioning_of
 from .procedure import PROCEDURES, Dwell, ForceSensor, Record, Move, MoveResult, PointContext, ProbeSettings, Read, \
-    SurfacePredictor
+    SurfacePredictor, WatchJudge
 
 log = logging.getLogger("palpation.run")
 
@@ -239,52 +239,26 @@ class Executor:
         lc, normal_force = self.loadcells, self.sensor.normal_force
         zs, taus = [], []
         out = MoveResult(position=None)
-        ref, above, deep_at = [], 0, None
-        over = {"saturated": 0, "limit": 0}
         # the stage comes to rest this far past where the monitor says stop (the controller's
         # prepared motion and its deceleration): the depth and the force limit are judged
         # at the rest position, so the probe stops at depth_mm, and under max_force_n
         reach = float(self.stage.reach_mm(step.x, step.y, step.z, step.feed))
         window = max(reach, 0.02)
         rise_ahead = RiseAhead((step.x, step.y, step.z), window, reach)
+        judge = WatchJudge(w, reach)   # the watch's rules; the executor only reads and feeds it
 
         def monitor(pos):
-            nonlocal above, deep_at
             tau = lc.read(1)[0]
             fn = float(normal_force(tau, w.tau_free))
             out.last_force_n = fn
-            if w.record:
+            if w.record:   # recorded while it comes to rest too
                 zs.append(pos[2])
                 taus.append(tau)
-            rise = rise_ahead(pos, fn)
-            # the limits hold on two readings in a row: a reading garbled on the line (the
-            # LC3 protocol has no checksum) does not stop a scan, an overload stops it one
-            # reading later
-            over["saturated"] = over["saturated"] + 1 if lc.saturated(tau) else 0
-            over["limit"] = over["limit"] + 1 if fn + rise > w.limit_n else 0
-            if over["saturated"] >= 2:
-                out.stopped = "saturated"
-            elif over["limit"] >= 2:
-                out.stopped = "limit"
-            elif out.stopped is not None:
-                pass        # coming to rest after a stop: recorded, and judged only against the limits
-            elif deep_at is not None:
-                if pos[2] >= deep_at - reach:
-                    out.stopped = "depth"
-            elif w.contact_n is not None:
-                if len(ref) < w.reference:
-                    ref.append(fn)
-                    if len(ref) == w.reference:   # the median: one garbled reading must not hide the contact
-                        ref.append(float(np.median(ref)))
-                    return False
-                above = above + 1 if fn - (ref[-1] if ref else 0.0) > w.contact_n else 0
-                if above >= w.consecutive:
-                    out.contact = pos
-                    if w.then_mm is None:
-                        out.stopped = "contact"
-                    else:
-                        deep_at = pos[2] + w.then_mm
-            return out.stopped is not None
+            stop = judge.feed(pos[2], fn, saturated=lc.saturated(tau), rise_n=rise_ahead(pos, fn))
+            if judge.contact_now:
+                out.contact = pos
+            out.stopped = judge.stopped
+            return stop
 
         res = self.stage.guarded_move(step.x, step.y, step.z, step.feed, monitor=monitor)
         out.position = res.position

@@ -435,3 +435,33 @@ def test_a_ramp_with_a_gap_is_probed_once_more(monkeypatch):
     assert len(calls) == 2 and res.flags & scanfile.UNFIT      # once more, not forever
     res, calls = run([good])
     assert len(calls) == 1
+
+
+# -- the watch's judgement, a state machine fed readings ----------------------------------
+
+def test_the_watch_judge_declares_contact_on_a_rise_over_the_free_readings_median():
+    from palpation.procedure import Watch, WatchJudge
+    j = WatchJudge(Watch(None, limit_n=2.0, contact_n=0.05, consecutive=2, reference=3))
+    # free readings with a friction offset of 0.3 N, one garbled among them
+    for z, f in ((0.0, 0.30), (0.1, 0.9), (0.2, 0.31)):
+        assert j.feed(z, f) is False
+    assert j.feed(0.3, 0.33) is False and j.feed(0.4, 0.37) is False   # one reading above: not yet
+    assert j.feed(0.5, 0.38) is True and j.contact_now and j.stopped == "contact"
+    assert j.feed(0.6, 0.40) is True and not j.contact_now             # coming to rest: still stopped
+
+
+def test_the_watch_judge_goes_on_to_depth_and_holds_the_limits_on_two_readings():
+    from palpation.procedure import Watch, WatchJudge
+    j = WatchJudge(Watch(None, limit_n=1.0, contact_n=0.05, reference=1, then_mm=0.5), reach_mm=0.1)
+    assert j.feed(0.0, 0.0) is False                        # the reference
+    assert j.feed(1.0, 0.1) is False and j.feed(1.1, 0.1) is False and j.contact_now   # contact at Z 1.1
+    assert j.feed(1.4, 0.3) is False                        # short of 1.6 less the 0.1 mm reach
+    assert j.feed(1.5, 0.4) is True and j.stopped == "depth"
+    k = WatchJudge(Watch(None, limit_n=1.0))
+    assert k.feed(0.0, 1.5) is False                        # one reading over: a garbled one
+    assert k.feed(0.1, 0.2) is False
+    assert k.feed(0.2, 0.8, rise_n=0.3) is False and k.feed(0.3, 0.9, rise_n=0.3) is True   # the rise to come counts
+    assert k.stopped == "limit"
+    s = WatchJudge(Watch(None, limit_n=1.0))
+    assert s.feed(0.0, 0.0, saturated=True) is False and s.feed(0.1, 0.0, saturated=True) is True
+    assert s.stopped == "saturated"
