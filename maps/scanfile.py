@@ -77,7 +77,7 @@ from pathlib import Path
 import numpy as np
 
 from . import outputs
-from .schema import describe
+from .schema import attr_text, describe
 from .outputs import current_umask
 
 # Row flags
@@ -1323,9 +1323,9 @@ def detection_runs(path) -> list[dict]:
                 groups.append(e["inclusions"])
             for g in groups:
                 incs, bg = read_inclusions(f, path, g.name)
-                attr = lambda k, d="": (lambda v: v.decode() if isinstance(v, bytes) else str(v))(g.attrs.get(k, d))  # noqa: E731
-                out.append({"name": g.name, "current": g.name == "/entry/inclusions", "stored_at": attr("stored_at"),
-                            "stored_by": attr("stored_by"), "signal": attr("signal", "stiffness"),
+                out.append({"name": g.name, "current": g.name == "/entry/inclusions",
+                            "stored_at": attr_text(g, "stored_at"), "stored_by": attr_text(g, "stored_by"),
+                            "signal": attr_text(g, "signal", "stiffness"),
                             "inclusions": incs, "background_n_per_mm": bg,
                             "parameters": read_parameters(f, path, g.name)})
         except ScanFileError:
@@ -1355,8 +1355,7 @@ def detection_signal(f) -> str:
     """What the stored detections were found in: "stiffness" (also a file from before the
     choice) or "modulus"."""
     g = f["entry"].get("inclusions")
-    v = g.attrs.get("signal", "stiffness") if g is not None else "stiffness"
-    return v.decode() if isinstance(v, bytes) else str(v)
+    return attr_text(g, "signal", "stiffness") if g is not None else "stiffness"
 
 
 def read_parameters(f, path="scan file", group: str = "entry/inclusions") -> dict | None:
@@ -1455,6 +1454,14 @@ class Samples:
         """The rows are a sliding scan's ramps (x, y their planned places, ``position``
         where they were taken)."""
         return self.position is not None
+
+    @property
+    def places(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) mm where each row was measured: a sliding scan's ramps where they were
+        taken (``position``), every other row its planned point."""
+        if self.sliding:
+            return self.position[:, 0], self.position[:, 1]
+        return self.x, self.y
 
     def __repr__(self) -> str:
         """One line: how many rows, how many finished and usable, the stiffness range."""

@@ -86,6 +86,13 @@ def description_of(path: str) -> str | None:
     return DESCRIPTIONS.get(_RUN.sub("inclusions/", key))
 
 
+def attr_text(obj, key: str, default: str = "") -> str:
+    """The text attribute ``key`` of an HDF5 object (h5py gives str, or bytes for a
+    fixed-length one), or ``default``."""
+    v = obj.attrs.get(key, default)
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
 def describe(f) -> None:
     """Give every dataset of the open file ``f`` (h5py, writable) its ``description``."""
     import h5py
@@ -95,8 +102,7 @@ def describe(f) -> None:
             return
         text = description_of(name)
         if text is None and "long_name" in obj.attrs:
-            v = obj.attrs["long_name"]
-            text = v.decode() if isinstance(v, bytes) else str(v)
+            text = attr_text(obj, "long_name")
         if text is not None:
             obj.attrs["description"] = text
     f.visititems(visit)

@@ -74,7 +74,7 @@ def detect_file(path, cfg, params=None, *, signal: str | None = None, m=None, sa
                 raise BadInput(f"{path}: detection on the modulus needs a raster scan's lattice of ramps; "
                                f"{_scattered_what(path, meta)} are scattered and detected on their stiffness: "
                                "use --signal stiffness")
-            x, y = (s.position[:, 0], s.position[:, 1]) if s.sliding else (s.x, s.y)   # where each was taken
+            x, y = s.places   # where each was taken
             return maps.detect_inclusions(m, params, scattered=(x[u], y[u], s.stiffness[u]))
         return detect_on_signal(m, s, cfg, params, signal=signal)
     except ValueError as exc:   # a field too small, or too flat, to detect in

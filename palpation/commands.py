@@ -198,8 +198,8 @@ def cmd_scan(args):
                   "accelerations, which 'palpation hardware check' prints)")
         print(f"  every target within the stage's soft limits {d['limits']} mm")
         print(_bench_note(cfg, d.get("max_duration_s", d["predicted_duration_s"])))
-        if _region_note(cfg):
-            print(_region_note(cfg))
+        if note := _region_note(cfg):
+            print(note)
         if args.plot:
             from maps.plots import plot_path
             from .run import make_plan
@@ -277,8 +277,8 @@ def _print_sliding_plan(d: dict, cfg):
           f"(motion {hms(d['motion_s'])}), line turns and accelerations included")
     print(f"  every target within the stage's soft limits {d['limits']} mm")
     print(_bench_note(cfg, d["predicted_duration_s"]))
-    if _region_note(cfg):
-        print(_region_note(cfg))
+    if note := _region_note(cfg):
+        print(note)
 
 
 def _print_detections(found, path, *, candidates=False, ran=False):
@@ -384,7 +384,7 @@ def cmd_map(args):
         if not (_m.isfinite(args.smoothing) and args.smoothing >= 0):
             raise BadInput(f"--smoothing must be >= 0, got {args.smoothing}")
         cfg = cfg.updated(map={"smoothing": args.smoothing})
-    cfg, kept = _stored_detection(args.scan, cfg)
+    cfg, kept = _stored_detection(args.scan, cfg)   # (kept: the stored run whose parameters map reuses)
     target, picture = _map_output(args)
     new = args.output is not None
     with writing(target, "palpation map -o" if new else "palpation map"):
@@ -415,9 +415,7 @@ def cmd_map(args):
                     work.unlink(missing_ok=True)
                 raise
         try:
-            by = "palpation map -o" if new else "palpation map"
-            if kept:
-                by += ", with the parameters of " + kept.split("parameters of ", 1)[1].split(" (stored", 1)[0]
+            by = ("palpation map -o" if new else "palpation map") + (f", with the parameters of {kept[0]}" if kept else "")
             m, found = finish_map(work, cfg, status=status, end=False, stored_by=by)
             if new:
                 scanfile.publish(work, target)
@@ -443,7 +441,8 @@ def cmd_map(args):
         print(f"  (at {m.spacing_mm:g} mm, not the {args.spacing_mm:g} asked: a tenth of the points' "
               f"{m.metadata['point_spacing_mm']:.2g} mm spacing is as fine as a map of them gets)")
     if kept:
-        print(kept)
+        print(f"Detections found again with the parameters of {kept[0]} (stored {kept[1]}): threshold_sigma "
+              f"{cfg.detect.threshold_sigma:g}, min_diameter_mm {cfg.detect.min_diameter_mm:g}")
     _print_detections(found if found is not None else [], target)
     if picture is None and not new:
         picture = _own_picture(target)   # the scan's own picture follows its new map
@@ -454,21 +453,21 @@ def cmd_map(args):
 
 def _stored_detection(path, cfg):
     """(``cfg`` with the ``[detect]`` of the detections a user stored with ``detect
-    --store``, a line saying so) so that a rebuilt map finds them again as they were
-    tuned, not with the scan's own; (``cfg``, "") when the file holds none of those."""
+    --store``, (the command that chose them, when they were stored)) so that a rebuilt
+    map finds them again as they were tuned, not with the scan's own; (``cfg``, None)
+    when the file holds none of those."""
     from maps import scanfile
     runs = scanfile.detection_runs(path)
     cur = runs[-1] if runs and runs[-1]["current"] else None
     # (a map rebuilt from them keeps them too: its run names the detect that chose them)
     if cur is None or not cur["parameters"] or "palpation detect" not in cur["stored_by"]:
-        return cfg, ""
+        return cfg, None
     keys = set(dataclasses.asdict(cfg.detect))
     keep = {k: v for k, v in cur["parameters"].items() if k in keys}
     keep["signal"] = cur["signal"]
-    cfg = cfg.updated(detect=keep)
+    # the detect that chose them (a map's run: "palpation map, with the parameters of <it>")
     chose = cur["stored_by"].split("parameters of ", 1)[-1]
-    return cfg, (f"Detections found again with the parameters of {chose} (stored {cur['stored_at']}): "
-                 f"threshold_sigma {cfg.detect.threshold_sigma:g}, min_diameter_mm {cfg.detect.min_diameter_mm:g}")
+    return cfg.updated(detect=keep), (chose, cur["stored_at"])
 
 
 def _map_output(args):
@@ -661,9 +660,8 @@ def cmd_compare(args):
             raise BadInput(f"-o {out} and --json would both write standard output; give the picture a file name")
         _picture(out)
         _not_an_input(out, {"A": args.a, "B": args.b})
-        from pathlib import Path as _P
         for scan in (args.a, args.b):   # a scan's own map picture (which detect --store redraws) stays its own
-            own = _P(scan).with_suffix(".png")
+            own = Path(scan).with_suffix(".png")
             if outputs.kind(out) == "file" and own.exists() and outputs.same_file(out, own):
                 raise BadInput(f"-o {out}: is {scan}'s own map picture; give the difference picture another name, "
                                "such as diff.png")
@@ -809,16 +807,9 @@ def _check_show_flags(args):
         raise BadInput(f"--absolute is for --kind height (the stage Z itself), not --kind {args.kind}")
 
 
-def _probe_places(s):
-    """Where the samples ``s`` were measured (a sliding scan's ramps: where they were taken), mm."""
-    if s.sliding:
-        return s.position[:, 0], s.position[:, 1]
-    return s.x, s.y
-
-
 def _probe_points(s):
     """(x, y, usable) of the measured probes, for ``plots``' ``points``."""
-    x, y = _probe_places(s)
+    x, y = s.places
     d = s.done
     return x[d], y[d], s.usable[d]
 
@@ -850,7 +841,7 @@ def _draw_height(args, out, name, imported, cfg, s):
         why = ("the scan used [probe] surface = \"fixed\"" if cfg.probe.surface == "fixed" else
                "too few points met the surface for one, or the file has not been mapped yet (palpation map)")
         raise BadInput(f"{args.scan}: has no surface height map (/entry/surface): {why}")
-    x, y = _probe_places(s)
+    x, y = s.places
     # the points the height map was built of (palpation.run: an import's measured points,
     # a scan's usable ones), each with a height
     ok = (s.done if imported else s.usable) & np.isfinite(s.surface_z)
@@ -880,12 +871,11 @@ def _draw_profile(args, out, name, m, view, signal, s, found, truth):
     except ValueError as exc:
         view.metadata.pop("std", None)
         note = f"; no error band: {exc}"
+    flag = f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}"
     try:
         line = views.section(view, x=args.x, y=args.y)
     except ValueError as exc:
-        raise BadInput(f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}: {exc}; "
-                       "give a line through the map") from None
-    flag = f"--{'x' if args.x is not None else 'y'} {args.x if args.x is not None else args.y:g}"
+        raise BadInput(f"{flag}: {exc}; give a line through the map") from None
     if np.isfinite(line.stiffness).sum() < 2:   # a line across a one-row map, or through unmeasured pixels only
         raise BadInput(f"{flag}: the map has {'no value' if not np.isfinite(line.stiffness).any() else 'one value'} "
                        f"along that line ({line.stiffness.size} pixels); give a line along the map's measured part"
@@ -898,7 +888,7 @@ def _draw_profile(args, out, name, m, view, signal, s, found, truth):
     shown = [t for t in (truth or []) if abs(t["center_mm"][c] - at) < t["diameter_mm"] / 2]
     near = None
     if args.points:
-        x, y = _probe_places(s)
+        x, y = s.places
         v = s.modulus if quantity == "modulus" else s.stiffness
         ok = s.usable & np.isfinite(v)
         half = 0.5 * float(m.metadata.get("lattice_step_mm") or m.metadata.get("point_spacing_mm") or m.spacing_mm)
@@ -959,7 +949,7 @@ def _draw(args, out, meta):
         points = _probe_points(s) if args.points else None
         outline = None
         if s is not None:   # a scattered map's smooth edge: the points it was built of
-            x, y = _probe_places(s)
+            x, y = s.places
             layer = signal == "modulus"
             ok = s.usable & np.isfinite(s.modulus if layer else s.stiffness)
             outline = _outline(m, x[ok], y[ok], layer=layer)
@@ -1069,7 +1059,7 @@ def _info_one(args):
     status = scanfile.describe_status(args.scan, meta)
     print(f"{args.scan}")
     print(f"  status:     {status}")
-    from .report import sample_line
+    from .stored import sample_line
     sample = sample_line(args.scan)
     if sample:
         print(f"  sample:     {sample}")
@@ -1110,7 +1100,9 @@ def _info_one(args):
         holds = relaxation_summary(s)
         if holds:
             print(f"  relaxation: {holds}")
-        x, y = (s.position[done, 0], s.position[done, 1]) if s.sliding else (s.x, s.y)
+        x, y = s.places
+        if s.sliding:   # its ramps where they were taken (a raster's region: its planned points)
+            x, y = x[done], y[done]
         x, y = x[np.isfinite(x)], y[np.isfinite(y)]
         if len(x):
             print(f"  region:     X {x.min():g}..{x.max():g} mm, Y {y.min():g}..{y.max():g} mm")

@@ -79,6 +79,7 @@ def summary_lines(path, meta, cfg, samples, signal: str | None = None, stored: d
              f"Program: {meta['program_name']} {meta['version']}    started {meta['start_time']}    "
              f"ended {meta['end_time'] or '-'}",
              f"Points: {int(done.sum())} of {len(done)} measured, {int(samples.usable.sum())} usable"]
+    from .stored import sample_line
     sample = sample_line(path)
     if sample:
         lines.insert(1, f"Sample: {sample}")
@@ -127,15 +128,6 @@ def _stack(page, heights):
     ratios = list(heights) + ([free] if free > 0.05 else [])
     figs = list(np.atleast_1d(page.subfigures(len(ratios), 1, height_ratios=ratios)))
     return figs[:len(heights)]
-
-
-def sample_line(path) -> str:
-    """The sample as the file names it (``/entry/sample``: its name and description),
-    or "" when it has neither."""
-    from maps import scanfile
-    d = scanfile.read_description(path, "sample") or {}
-    name, text = str(d.get("name", "")).strip(), str(d.get("description", "")).strip()
-    return name + (f" ({text})" if text and text != name else "") if name else text
 
 
 def _page(title: str):
@@ -274,7 +266,7 @@ def build_report(path) -> list:
 
     # -- page 2: the plan as planned, the path as taken ---------------------------------
     page = _page(f"{title}: plan and path")
-    sx, sy = (samples.position[:, 0], samples.position[:, 1]) if samples.sliding else (samples.x, samples.y)
+    sx, sy = samples.places
     fin = np.isfinite(sx) & np.isfinite(sy)
     spans = (np.ptp(sx[fin]), np.ptp(sy[fin])) if fin.any() else (1.0, 0.5)
     h = min(_plan_height(*spans, extra=2.0), (PAGE_IN[1] - 0.7) / 2)

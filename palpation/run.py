@@ -466,8 +466,8 @@ def build_results(samples: scanfile.Samples, cfg, *, scattered: bool = False):
     if samples.sliding:   # each ramp's estimate where it was taken
         u = samples.usable
         z = u & np.isfinite(samples.surface_z)
-        p = samples.position
-        return scattered_results((p[u, 0], p[u, 1], samples.stiffness[u]), (p[z, 0], p[z, 1], samples.surface_z[z]),
+        x, y = samples.places
+        return scattered_results((x[u], y[u], samples.stiffness[u]), (x[z], y[z], samples.surface_z[z]),
                                  cfg, {"strategy": "sliding", "estimates": int(u.sum())})
     if cfg.scan.strategy == "adaptive":
         return _adaptive_results(samples, cfg)

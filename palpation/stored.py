@@ -102,3 +102,12 @@ def height_view(h, x, y, z, *, imported: bool):
                f"{fmt_number(1000 * plane.slope_x, '{:+.1f}')} um/mm along {u}, "
                f"{fmt_number(1000 * plane.slope_y, '{:+.1f}')} um/mm along {v}")
     return H, "height above the fitted plane (um), + towards the probe", caption
+
+
+def sample_line(path) -> str:
+    """The sample as the file names it (``/entry/sample``: its name and description),
+    or "" when it has neither."""
+    from maps import scanfile
+    d = scanfile.read_description(path, "sample") or {}
+    name, text = str(d.get("name", "")).strip(), str(d.get("description", "")).strip()
+    return name + (f" ({text})" if text and text != name else "") if name else text
