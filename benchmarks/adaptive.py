@@ -49,7 +49,8 @@ def _config(seed, size, incs, strategy):
 
 def _one(seed, tmp: Path):
     import maps
-    from palpation.run import price, run_scan
+    from palpation.pricing import price
+    from palpation.run import run_scan
 
     size, incs = phantom(seed)
     out = {}

@@ -67,7 +67,7 @@ def one_run(exe: Path, work: Path, *, override: int = 100, region=REGION, label:
             log_dir: Path | None = None) -> dict:
     """One scan on the firmware: returns its figures."""
     from palpation import config
-    from palpation.run import price
+    from palpation.pricing import price
     from stage.grblsim import GrblSim, sample_under
 
     import maps

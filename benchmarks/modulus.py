@@ -39,7 +39,8 @@ SEEDS = range(0, 8)
 def run_one(seed: int, tmp: Path) -> dict:
     import maps
     from palpation import config
-    from palpation.run import detect_on_signal, run_scan
+    from palpation.analysis import SampleKind, detect_samples
+    from palpation.run import run_scan
 
     from .calibrate_bump import layout
 
@@ -55,7 +56,7 @@ def run_one(seed: int, tmp: Path) -> dict:
     m, s = maps.load(out), maps.read_samples(out)
     row = {"seed": seed, "balls": len(incs), "wall_s": wall}
     for signal in ("modulus", "stiffness"):
-        res = detect_on_signal(m, s, cfg, signal=signal)
+        res = detect_samples(m, s, SampleKind.LATTICE, cfg, signal=signal)
         sc = maps.score(res, incs)
         errs = np.array([(res[mt["detection"]].diameter_mm - incs[mt["truth"]]["diameter_mm"],
                           res[mt["detection"]].depth_mm - incs[mt["truth"]]["depth_mm"]) for mt in sc["matches"]]

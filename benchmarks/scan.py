@@ -47,7 +47,8 @@ def h5py_append_loop(path: Path, n: int) -> float:
 
 def _per_point(cfg, d: Path, name: str) -> tuple[float, float, int]:
     """(seconds per point, seconds of the final map, points) of one simulated scan."""
-    from palpation.run import finish_map, run_scan
+    from palpation.analysis import finish_map
+    from palpation.run import run_scan
     out = d / f"{name}.h5"
     t0 = time.perf_counter()
     res = run_scan(cfg, out, save_picture=False, progress_stream=open(os.devnull, "w"))

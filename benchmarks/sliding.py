@@ -92,7 +92,8 @@ def _scored(found, incs):
 def _raster(seed, size, incs, tmp: Path):
     import maps
     from palpation import factory
-    from palpation.run import price, run_scan
+    from palpation.pricing import price
+    from palpation.run import run_scan
     cfg = _config(seed, size, incs)
     path = tmp / f"{seed}-raster.h5"
     with open(os.devnull, "w") as null:
@@ -107,7 +108,7 @@ def _sliding(seed, size, incs):
     settings from the config), in memory; and its stream sensed again with the fixed
     tangent."""
     from palpation import factory
-    from palpation.run import scattered_results
+    from palpation.analysis import scattered_analysis
     from palpation.slidejob import make_sliding_plan, sensor_of
     from palpation.sliding import SlipSensor, estimate_stream, slide
     cfg = _config(seed, size, incs, "sliding")
@@ -123,7 +124,8 @@ def _sliding(seed, size, incs):
     out = {}
     for name, est in (("sliding", res.estimates), ("fixed", estimate_stream(res.stream, fixed, plan.axis))):
         u = est.usable
-        m, found, _ = scattered_results((est.x[u], est.y[u], est.stiffness[u]), ([], [], []), cfg)
+        a = scattered_analysis((est.x[u], est.y[u], est.stiffness[u]), ([], [], []), cfg)
+        m, found = a.stiffness_map, a.detections
         # each estimate against the phantom where it was placed, more than 1 mm inside the strip
         # (at its edge the probe's footprint hangs off it)
         L, W = size[0], size[1]

@@ -25,7 +25,8 @@ def _config(surface: str, quick: bool):
 
 def main(quick: bool = False) -> bool:
     from palpation.factory import build_rig
-    from palpation.run import dry_run, run_scan
+    from palpation.pricing import dry_run
+    from palpation.run import run_scan
     import maps
 
     out = {}

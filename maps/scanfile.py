@@ -1224,6 +1224,9 @@ def _read_nxdata(f, path, group: str, signal: str):
         raise _damaged(path, f"/entry/{group}/{signal} has shape {k.shape}, expected (ny, nx) = ({len(y)}, {len(x)})")
     meta = {k_: (v.tolist() if hasattr(v, "tolist") else v) for k_, v in g.attrs.items()
             if k_ not in ("NX_class", "signal", "axes", "x_indices", "y_indices", "auxiliary_signals")}
+    old = meta.pop("detection", None)   # before no_detection: the reason after "none: "
+    if isinstance(old, str) and old.startswith("none: "):
+        meta.setdefault("no_detection", old[len("none: "):])
     if f"{signal}_std" in g:
         meta["std"] = _get(g, f"{signal}_std", path, shape=k.shape)
     for name in MAP_LAYERS:

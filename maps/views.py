@@ -64,7 +64,7 @@ def map_std(m: StiffnessMap, samples=None, quantity: str = "stiffness") -> tuple
         x, y, v = samples.x[u], samples.y[u], samples.stiffness[u]
         smoothing = m.metadata.get("smoothing")
         smoothing = float(smoothing) if smoothing is not None and np.isfinite(smoothing) else None
-    else:   # the modulus layer is built with the default smoothing (palpation.run.mechanics_layer)
+    else:   # the modulus layer is built with the default smoothing (palpation.analysis.mechanics_layer)
         ok = u & np.isfinite(samples.modulus)
         x, y, v, smoothing = samples.x[ok], samples.y[ok], samples.modulus[ok], None
     spacing = m.spacing_mm if np.isfinite(m.spacing_mm) else 0.1

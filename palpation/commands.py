@@ -144,7 +144,8 @@ def cmd_scan(args):
 
     from . import config
     from .jobs import hms
-    from .run import dry_run, run_scan
+    from .pricing import dry_run
+    from .run import run_scan
 
     if args.output is not None and not args.output.strip():
         raise BadInput("-o/--output is empty: give the scan file's name, such as scan.h5")
@@ -160,7 +161,7 @@ def cmd_scan(args):
             _print_sliding_plan(d, cfg)
             if args.plot:
                 from maps.plots import plot_path
-                from .run import make_plan
+                from .planning import make_plan
                 pts = make_plan(cfg)[0].candidate_points()
                 with _drawing(_picture(args.plot)):
                     plot_path(pts[:, 0], pts[:, 1], np.zeros(len(pts), bool), np.full(len(pts), np.nan), args.plot,
@@ -202,7 +203,7 @@ def cmd_scan(args):
             print(note)
         if args.plot:
             from maps.plots import plot_path
-            from .run import make_plan
+            from .planning import make_plan
             plan = make_plan(cfg)[0]
             pts = plan.candidate_points()
             if d["strategy"] == "adaptive":   # what is planned before anything is measured: the coarse pass
@@ -287,11 +288,10 @@ def _print_detections(found, path, *, candidates=False, ran=False):
     ``ran``: the detector has just run (the map's note of an earlier attempt is stale)."""
     import maps
     from maps import read_meta
-    attempted = True
+    why = None   # why the detector could not run, when it could not
     if not len(found):
-        note = "" if ran or not read_meta(path)["has_map"] else maps.load(path).metadata.get("detection", "")
-        attempted = not note.startswith("none: ")
-        print("No inclusions detected." if attempted else f"No detection: {note[len('none: '):]}.")
+        why = None if ran or not read_meta(path)["has_map"] else maps.load(path).metadata.get("no_detection")
+        print("No inclusions detected." if why is None else f"No detection: {why}.")
     else:
         modulus = any(math.isfinite(i.peak_kpa) for i in found)
         print(f"{len(found)} inclusion(s)" + (" (found on the Hertz modulus map; contrast of the modulus):" if modulus
@@ -311,7 +311,7 @@ def _print_detections(found, path, *, candidates=False, ran=False):
             print(f"      ({c.center_mm[0]:.2f}, {c.center_mm[1]:.2f}) mm  SNR {c.snr:5.1f}  diameter {d}  depth {z}: "
                   f"{c.reason}")
     meta = read_meta(path)
-    if meta["sim"] and attempted:   # no score for a detection that was not run
+    if meta["sim"] and why is None:   # no score for a detection that was not run
         from maps import score
         sc = score(found, meta["sim"]["inclusions"], region=scanned_region(path))
         ce = "n/a" if sc["mean_center_error_mm"] is None else f"{sc['mean_center_error_mm']:.2f} mm"
@@ -360,9 +360,7 @@ def cmd_map(args):
     import math as _m
 
     from maps import scanfile
-    from .run import finish_map
-
-    from .run import is_imported
+    from .analysis import finish_map, is_imported
 
     cfg = file_config(args.scan)
     imported = is_imported(scanfile.read_meta(args.scan))
@@ -416,7 +414,8 @@ def cmd_map(args):
                 raise
         try:
             by = ("palpation map -o" if new else "palpation map") + (f", with the parameters of {kept[0]}" if kept else "")
-            m, found = finish_map(work, cfg, status=status, end=False, stored_by=by)
+            done = finish_map(work, cfg, status=status, end=False, stored_by=by)
+            m, found = done.stiffness_map, done.detections
             if new:
                 scanfile.publish(work, target)
         except OSError as exc:
@@ -475,7 +474,7 @@ def _map_output(args):
     picture, or -o's new file, checked before any work, and the picture beside it."""
     from pathlib import Path
 
-    from .run import check_output
+    from .runfile import check_output
     if args.output is None:
         if args.force:
             raise BadInput("--force is for -o NEW.h5 (map rewrites the scan file itself otherwise)")
@@ -559,7 +558,8 @@ def _detect_one(args):
             with writing(args.scan, "palpation detect"):
                 def store(f):
                     scanfile.write_inclusions(f, found, stored_by=_detect_command(args))   # the old: an earlier run
-                    f["entry/map"].attrs.pop("detection", None)   # why an earlier attempt gave none: stale now
+                    for why in ("no_detection", "detection"):   # why an earlier attempt gave none: stale now
+                        f["entry/map"].attrs.pop(why, None)
                 scanfile.rewrite(args.scan, store)
             stored = True
         except BadInput as exc:   # the lock: busy, or its path is not a lock file's
@@ -819,7 +819,7 @@ def _outline(m, x, y, *, layer: bool = False):
     (x, y mm): its smooth edge (``maps.views.probed_outline``); None for a lattice map,
     whose blank pixels are the lattice nodes not measured. ``layer``: the outline of a
     layer of ``m`` (the modulus), built of its own points with the default margin, half
-    their spacing (``palpation.run.mechanics_layer``)."""
+    their spacing (``palpation.analysis.mechanics_layer``)."""
     from maps import views
     from maps.scattered import nearest_spacing
     margin = m.metadata.get("margin_mm")
@@ -908,7 +908,7 @@ def _draw(args, out, meta):
     import maps
     from maps import plots
 
-    from .run import is_imported
+    from .analysis import is_imported
     name = Path(args.scan).name
     imported = is_imported(meta)
     cfg = file_config(args.scan, strict=False)
@@ -1078,7 +1078,7 @@ def _info_one(args):
             print(f"  stream:     unreadable ({exc})")
     else:
         print(f"  points:     {int(done.sum())} of {len(done)} measured, {int(s.usable.sum())} usable")
-    from .run import is_imported
+    from .analysis import is_imported
     own = None if is_imported(meta) else file_config(args.scan, strict=False)
     if own is not None and own.scan.strategy == "adaptive":
         own_budget = own.scan.budget

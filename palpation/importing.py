@@ -27,9 +27,9 @@ from maps.forcedepth import fit_force_depth
 from . import __version__
 from .errors import BadInput, RunFailed
 from .jobs import Terminate, shell_arg, signals_as_exceptions, writing
+from .analysis import IMPORTED, SampleKind, analyse, is_imported
+from .runfile import check_output
 from .stored import file_config
-from .run import (IMPORTED, build_results, check_output,
-                  is_imported)
 
 
 @dataclass
@@ -167,10 +167,11 @@ def _import_whole(cfg, src, out, write):
             tmp = scanfile.new_temp(out)
             write(tmp)
             term.check()   # a signal whose exception a callback swallowed stops here
-            m, found, height = build_results(scanfile.read_samples(tmp), cfg, scattered=True)
+            a = analyse(scanfile.read_samples(tmp), cfg, SampleKind.IMPORTED)
+            m, found = a.stiffness_map, a.detections
             term.check()
-            scanfile.store_results(tmp, status=scanfile.Status.COMPLETE, end=True, stiffness_map=m, surface_map=height,
-                                   detections=found, stored_by="palpation import")
+            scanfile.store_results(tmp, status=scanfile.Status.COMPLETE, end=True, stiffness_map=m,
+                                   surface_map=a.surface_map, detections=found, stored_by="palpation import")
             term.check()
             scanfile.publish(tmp, out)
         except BaseException as exc:

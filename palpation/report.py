@@ -175,7 +175,7 @@ def _planned(samples, cfg):
     adaptive plan fixes only its coarse pass in advance."""
     x, y = samples.x, samples.y
     if cfg is not None and cfg.scan.strategy == "adaptive":
-        from .run import make_plan
+        from .planning import make_plan
         try:
             coarse = np.asarray(make_plan(cfg)[0].coarse, int)
         except (ValueError, AttributeError):
@@ -200,7 +200,7 @@ def build_report(path) -> list:
     import maps
     from maps import plots
 
-    from .run import is_imported
+    from .analysis import is_imported
     from .stored import file_config, height_view, plan_boxes, scanned_region
 
     meta = maps.read_meta(path)

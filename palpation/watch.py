@@ -77,7 +77,7 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
     from maps import scanfile
 
     from .stored import file_config
-    from .run import is_imported
+    from .analysis import is_imported
 
     import warnings
 
@@ -96,7 +96,7 @@ def snapshot(path, *, now: float | None = None, window: int = 20) -> Snapshot:
     adaptive = cfg is not None and cfg.scan.strategy == "adaptive"
     total = len(done)
     if adaptive:
-        from .run import make_plan
+        from .planning import make_plan
         total = int(make_plan(cfg)[0].max_probes)
     holder = scanfile.writer(path) if meta["status"] == scanfile.Status.RUNNING else None
     running = holder is not None

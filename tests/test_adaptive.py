@@ -10,7 +10,7 @@ import maps
 from palpation import config
 from palpation.adaptive import AdaptivePlan, _short_path, auto_coarse_step, coarse_covering_radius, coarse_pattern
 from palpation.plan import GridPlan
-from palpation.run import make_plan
+from palpation.planning import make_plan
 from tests.helpers import cli, one_line_error, popen, small_config
 from tests.test_scan import _kill_when, measured
 

@@ -129,11 +129,11 @@ def test_show_overlay_on_a_photo_and_its_errors(tmp_path, scanned):
 
 def test_map_to_a_new_file_that_fails_leaves_no_copy(tmp_path, scanned, monkeypatch, capsys):
     from palpation import cli as palpation_cli
-    from palpation import run
+    from palpation import analysis
 
     def broken(*a, **k):
         raise ValueError("the spline through the samples is unstable")
-    monkeypatch.setattr(run, "finish_map", broken)
+    monkeypatch.setattr(analysis, "finish_map", broken)
     before = scanned.read_bytes()
     new = tmp_path / "new.h5"
     code = palpation_cli.main(["map", str(scanned), "-o", str(new)])

@@ -408,6 +408,12 @@ def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
     assert "recall" not in r.stdout and "missed" not in r.stdout
     m = maps.load(tmp_path / "row.h5")
     assert m.stiffness.shape == (1, 161) and np.isfinite(m.stiffness).all()
+    assert m.metadata["no_detection"].startswith("a one-row (or one-column) scan gives a profile")
+    # a file written before the reason had its own attribute: "detection" = "none: <reason>"
+    with h5py.File(tmp_path / "row.h5", "r+") as f:
+        f["entry/map"].attrs["detection"] = "none: " + f["entry/map"].attrs.pop("no_detection")
+    old = maps.load(tmp_path / "row.h5").metadata
+    assert old["no_detection"] == m.metadata["no_detection"] and "detection" not in old
     col = small_config(tmp_path, extra="[scan]\nx_mm = [12.0, 12.2]\n", name="col.toml")
     assert cli("scan", col, "-o", tmp_path / "col.h5", "--no-plot").returncode == 0
     assert maps.load(tmp_path / "col.h5").stiffness.shape == (101, 1)

@@ -118,7 +118,7 @@ def test_scan_file_round_trip(tmp_path):
     np.testing.assert_array_equal(s.stiffness[::2], 0.2 * np.arange(0, 30, 2))
     np.testing.assert_array_equal(s.tau_contact[4], [4, 5, 6])
     assert np.isnan(s.stiffness[1])
-    from palpation.run import finish_map
+    from palpation.analysis import finish_map
     from palpation import config
     finish_map(path, config.defaults())
     with h5py.File(path, "r") as f:

@@ -96,7 +96,7 @@ def test_store_on_a_file_without_a_map_says_why_and_exits_1(copy):
 
 def test_the_resume_mismatch_names_only_real_differences():
     from palpation import config
-    from palpation.run import config_diff
+    from palpation.runfile import config_diff
     ref = config.defaults().to_dict()
     raster = config.parse("", "file")
     adaptive = config.parse('[scan]\nstrategy = "adaptive"\n', "cfg")

@@ -11,7 +11,7 @@ import estimator as est
 import maps
 from maps import scanfile
 from maps.forcedepth import bin_force_depth, fit_force_depth
-from palpation import config, run
+from palpation import config, pricing, run
 from palpation.errors import RunFailed
 from palpation.procedure import ForceSensor, ProbeSettings, SurfacePredictor
 from tests.helpers import cli, one_line_error, small_config
@@ -260,7 +260,7 @@ def devices(monkeypatch):
 
 def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path, monkeypatch, devices):
     cfg = job(tmp_path, "[scan]\nx_mm = [4.0, 8.0]\ny_mm = [4.0, 6.0]\n")
-    monkeypatch.setattr(run, "_prediction", lambda cfg, motion: None)   # pricing runs the sensor too
+    monkeypatch.setattr(run, "predicted_per_point", lambda cfg, motion: None)   # pricing runs the sensor too
     calls = {"n": 0}
     real = ForceSensor.wrench
 
@@ -282,7 +282,7 @@ def test_an_exception_inside_a_point_stops_retracts_and_marks_the_file(tmp_path,
 
 def test_dry_run_prices_the_same_procedure_the_scan_runs(tmp_path, devices):
     cfg = job(tmp_path, TILTED + "[scan]\ny_mm = [4.0, 14.0]\n")
-    d = run.dry_run(cfg)
+    d = pricing.dry_run(cfg)
     assert d["exact"] and d["points"] == 29 * 6
     scan(cfg, tmp_path / "priced.h5")
     stage, loadcells, _ = devices["all"]
@@ -292,8 +292,8 @@ def test_dry_run_prices_the_same_procedure_the_scan_runs(tmp_path, devices):
 
 def test_dry_run_of_a_long_plan_extrapolates_from_its_first_points(tmp_path):
     cfg = job(tmp_path, "[scan]\nx_mm = [0.0, 20.0]\ny_mm = [0.0, 15.0]\n[sim.phantom]\nsize_mm = [24.0, 18.0, 15.0]\n")
-    full = run.price(cfg, points=10_000)
-    part = run.price(cfg, points=120)
+    full = pricing.price(cfg, points=10_000)
+    part = pricing.price(cfg, points=120)
     assert full.exact and not part.exact
     assert part.duration_s == pytest.approx(full.duration_s, rel=0.03)
     assert part.path_length_mm == pytest.approx(full.path_length_mm, rel=0.03)
@@ -382,7 +382,7 @@ def test_a_baseline_that_is_not_a_number_is_not_read_as_contact():
 
 
 def test_the_rise_ahead_is_the_force_slope_over_travel_times_the_reach(rng):
-    from palpation.run import RiseAhead
+    from palpation.executor import RiseAhead
     k, reach, window = 0.8, 0.21, 0.21          # N/mm; mm
     rise = RiseAhead((None, None, -2.0), window, reach)   # x and y stay where the move starts
     start = np.array([3.0, 4.0, 0.0])

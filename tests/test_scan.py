@@ -271,7 +271,7 @@ def test_row_times_are_the_rigs_clock_continued_across_resume(tmp_path):
     """Row times are simulated seconds on the simulated rig, continued from the last row
     over a resume: the last row's time is what the dry run prices the scan at, whatever
     the wall clock did between the runs."""
-    from palpation.run import price
+    from palpation.pricing import price
     faulty = small_config(tmp_path, extra="\n[sim.faults]\nalarm_after_moves = 60\n", name="a.toml")
     out = tmp_path / "t.h5"
     assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1

@@ -44,7 +44,7 @@ def test_a_sliding_scan_writes_one_row_per_ramp_and_its_stream(tmp_path):
     assert len(stream) == plan.readings
     assert np.all(np.diff(stream["t_s"]) > 0)             # the rig's clock, in reading order
     # the rows' times are the rig's clock too: the last ramp ends where the dry run's price does
-    from palpation.run import price
+    from palpation.pricing import price
     predicted = price(config.load(cfg)).duration_s
     assert np.all(np.diff(s.time) > 0)
     assert s.time[-1] == pytest.approx(predicted, rel=0.02)
@@ -344,3 +344,29 @@ def test_no_surface_in_range_is_a_failed_run_that_lifts_the_probe(tmp_path):
     r = cli("scan", cfg, "-o", tmp_path / "n.h5", "--no-plot")
     assert r.returncode == 1 and "internal error" not in r.stderr
     assert "no surface found within 2 mm past Z = 10 mm at the first line's start" in r.stderr
+
+
+def test_detect_on_an_import_fits_the_balls_in_the_maps_own_coordinates(exported):
+    """An import's rows are in the surface's coordinates (u, v), its ramps' positions in
+    the records' frame: ``detect`` fits the balls where the map has them, as the import
+    itself did. The records are tilted 25 degrees about Y (positions, forces and normals
+    alike), so the two frames differ by most of a mm across the field."""
+    import json
+    d, _, csv_path = exported
+    lines = csv_path.read_text().splitlines()
+    a = np.radians(25.0)
+    R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    data = np.array([r.split(",") for r in lines[1:]], float)
+    for c in (1, 4, 7):   # x, y, z; fx, fy, fz; nx, ny, nz
+        data[:, c:c + 3] = data[:, c:c + 3] @ R.T
+    tilted = d / "tilted.csv"
+    tilted.write_text("\n".join([lines[0]] + [",".join(repr(float(v)) for v in row) for row in data]) + "\n")
+    assert cli("import", "sliding", tilted, "-o", d / "tilted.h5", "--no-plot", "--force").returncode == 0
+    s = maps.read_samples(d / "tilted.h5")
+    assert np.nanmax(np.abs(s.position[:, 0] - s.x)) > 0.5   # the frames do differ
+    stored = maps.load(d / "tilted.h5").inclusions
+    r = cli("detect", d / "tilted.h5", "--json")
+    assert r.returncode == 0, r.stderr
+    again = json.loads(r.stdout)["inclusions"]
+    assert len(stored) == len(again) == 1
+    assert np.allclose(again[0]["center_mm"], stored[0].center_mm, atol=1e-6), (again, stored[0])
