@@ -36,7 +36,9 @@ import numpy as np
 
 import maps
 from maps import bump
-from maps.detect import DetectParams, Trend, lattice_from_samples, detect_inclusions
+from maps.background import Trend
+from maps.detect import DetectParams, detect_inclusions
+from maps.matched import lattice_from_samples
 from maps.stiffness import noise_sigma
 
 from ._sim import CALIBRATION_SEEDS, random_layout, scan, usable

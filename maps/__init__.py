@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 from .bump import BumpModel
-from .detect import Candidate, DetectionResult, DetectParams, Inclusion, detect_inclusions, score
+from .detect import Candidate, DetectionResult, DetectParams, Inclusion, detect_inclusions
+from .scoring import score
 from .scanfile import ScanFileError, read_meta, read_samples
 from .stiffness import StiffnessMap, build_map, layer_map
 

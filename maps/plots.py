@@ -155,7 +155,7 @@ def silicone_level(K) -> tuple[float, float]:
     """The plain tissue's level and spread in a map ``K`` (N/mm): the sigma-clipped median
     (what stands out, the inclusions, clipped off) and the robust sigma of what is left.
     The spread is the tissue's own variation on the map, noise and nonuniformity both."""
-    from .detect import clipped_median
+    from .background import clipped_median
     from .robust import robust_sigma
     v = np.asarray(K, float)[np.isfinite(K)]
     if len(v) < 4:

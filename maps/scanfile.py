@@ -59,26 +59,42 @@ the file-size limit) a write needs is checked before anything is written.
 from __future__ import annotations
 
 import errno
-import fcntl
 import json
 import os
 import shutil
 import socket
 import stat
-import struct
 import tempfile
 import warnings
 import zlib
 from dataclasses import dataclass
 from enum import Enum
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 from . import outputs
-from .schema import attr_text, describe
 from .outputs import current_umask
+# the file's errors, its path and its writer's lock have modules of their own; they are
+# part of this module's interface too (__all__: scanfile.ScanFileError, scanfile.WriterLock)
+from .scanerrors import FileBusy, ScanFileError, ScanFileMoved, ScanFileWarning
+from .scanpath import check_space, resolve, temp_prefix, write_hint
+from .schema import attr_text, describe
+from .writerlock import WriterLock, now_iso, relock, writer
+
+__all__ = ["MEASURED", "BASELINE_REUSED", "FORCE_LIMIT", "SATURATED", "NO_CONTACT", "UNFIT", "RELAX_UNRESOLVED",
+           "FLAG_NAMES", "FORMAT_VERSION", "READABLE_VERSIONS", "SLIDING_FIELDS", "MECHANICS_FIELDS",
+           "RELAXATION_FIELDS", "STREAM_DTYPE", "sample_fields", "WRITTEN", "written_fields", "journal_dtype",
+           "Status", "new_temp", "publish", "estimated_size", "create", "write_description", "read_description",
+           "journal_row", "journal_valid", "Recorder", "rewrite", "copy", "set_status", "store_results",
+           "MAP_LAYERS", "write_map", "write_surface", "write_inclusions", "DETECTION_RUNS", "retire_inclusions",
+           "detection_runs", "read_inclusions", "detection_signal", "read_parameters", "read_detection_noise",
+           "load_map", "load_surface", "Samples", "is_usable", "open_checked", "read_samples", "read_stream",
+           "read_meta", "RECORD_FIELDS", "is_hdf5", "write_records", "SLIDING_RECORD_FIELDS",
+           "write_sliding_records", "read_sliding_records", "read_source", "read_records", "describe_status",
+           # from its neighbours
+           "FileBusy", "ScanFileError", "ScanFileMoved", "ScanFileWarning", "check_space", "resolve", "write_hint",
+           "WriterLock", "now_iso", "writer"]
 
 # Row flags
 MEASURED = 1          # the row holds a finished point
@@ -257,32 +273,6 @@ class Status(str, Enum):
         return self.value
 
 
-class ScanFileError(ValueError):
-    """A file that is not a readable scan file; the message names the file and the problem."""
-
-
-class FileBusy(ScanFileError):
-    """Another live process is writing the file."""
-
-
-class ScanFileMoved(ScanFileError):
-    """The scan file was renamed or deleted under a running scan. ``where`` is the file
-    that now holds every finished point (its new name, or the copy restored in its
-    place), or None."""
-
-    def __init__(self, message: str, where: Path | None):
-        super().__init__(message)
-        self.where = where
-
-
-class ScanFileWarning(UserWarning):
-    """Something in the file was damaged and has been worked around (the message says how)."""
-
-
-def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
 def _h5():
     import h5py
     return h5py
@@ -374,66 +364,6 @@ def _get_str(group, name: str, path) -> str:
 
 # -- the path ---------------------------------------------------------------------------------
 
-def resolve(path) -> Path:
-    """The file a write to ``path`` replaces: the symlink's target, checked to be a
-    regular file or not yet there, in a directory that exists."""
-    p = Path(path)
-    if str(path) == "":
-        raise ScanFileError("the output path is empty: give a file name such as scan.h5")
-    try:
-        k = outputs.kind(path)
-    except outputs.OutputError as exc:
-        raise ScanFileError(str(exc)) from None
-    if k != "file":   # - , /dev/stdout, a FIFO: a scan file is written in place as it grows
-        raise ScanFileError(f"{p}: is {'standard output' if k == 'stdout' else 'not a regular file (a device or pipe)'}; "
-                            "a scan file is HDF5, written in place as it grows: give a file name such as scan.h5")
-    target = Path(os.path.realpath(p))
-    if target.exists() and not target.is_file():
-        kind = "a directory" if target.is_dir() else "not a regular file (a device, pipe or socket)"
-        raise ScanFileError(f"{p}: is {kind}; give the path of a scan file")
-    if not target.parent.is_dir():
-        raise ScanFileError(f"{p}: directory {target.parent} does not exist")
-    return target
-
-
-def check_space(path, need_bytes: int, *, file_bytes: int | None = None) -> None:
-    """Refuse (OSError ENOSPC / EFBIG) writes of ``need_bytes`` that the file system's
-    free space cannot hold, or a file of ``file_bytes`` (default: all of it) over the
-    file-size limit (``ulimit -f``)."""
-    import resource
-    target = Path(path)
-    file_bytes = need_bytes if file_bytes is None else file_bytes
-    free = shutil.disk_usage(target.parent).free
-    if need_bytes > free:
-        raise OSError(errno.ENOSPC, f"needs {need_bytes / 1e6:.1f} MB, {free / 1e6:.1f} MB free on "
-                                    f"{target.parent}: free some space or write elsewhere")
-    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    if soft != resource.RLIM_INFINITY and file_bytes > soft:
-        raise OSError(errno.EFBIG, f"needs a {file_bytes / 1e6:.1f} MB file, over the file-size limit "
-                                   f"of {soft / 1e6:.1f} MB (ulimit -f)")
-
-
-def write_hint(exc: OSError) -> str:
-    """How to fix a failed write, by its errno (nothing was changed: every write here is
-    a temporary file renamed into place)."""
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        return "free some space on that disk, or write elsewhere; nothing was changed"
-    if exc.errno == errno.EFBIG:
-        return "raise the file-size limit (ulimit -f), or write elsewhere; nothing was changed"
-    if exc.errno == errno.EROFS:
-        return "the file system is read-only: write elsewhere; nothing was changed"
-    return "nothing was changed"
-
-
-def _tmp_prefix(target: Path) -> str:
-    return f"{target.name}.palpation-{os.getpid()}-"
-
-
-def _stale_tmps(target: Path):
-    """Temporary files of ``target`` left by writers of this host that are gone (named
-    ``<file>.palpation-<pid>-<random>.tmp``: nobody else's file matches)."""
-    return outputs.stale_temps(target.parent, f"{target.name}.")
-
 
 def _atomic_replace(path, build, need_bytes: int) -> None:
     """Write a new version of ``path`` with ``build(tmp_path)`` beside it and put it in
@@ -442,17 +372,9 @@ def _atomic_replace(path, build, need_bytes: int) -> None:
     or the new one, never a partial one."""
     target = resolve(path)
     check_space(target, need_bytes)
-    with outputs.atomic_file(target, prefix=_tmp_prefix(target), keep_owner=True,
-                             before_rename=lambda tmp: _relock(target, tmp)) as tmp:
+    with outputs.atomic_file(target, prefix=temp_prefix(target), keep_owner=True,
+                             before_rename=lambda tmp: relock(target, tmp)) as tmp:
         build(tmp)
-
-
-def _relock(target: Path, tmp) -> None:
-    """The lock this process holds on ``target`` moves to the new inode before it takes
-    the name (never one without the other)."""
-    held = _HELD.get(target)
-    if held is not None:
-        held.relock(tmp)
 
 
 def new_temp(path) -> Path:
@@ -461,7 +383,7 @@ def new_temp(path) -> Path:
     never seen half-made under the name, and one left by a kill -9 is removed by the next
     writer of ``path`` (``WriterLock``)."""
     target = resolve(path)
-    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(target), suffix=".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(target), suffix=".tmp", dir=target.parent)
     os.close(fd)
     return Path(tmp)
 
@@ -471,216 +393,7 @@ def publish(tmp, path) -> None:
     (``maps.outputs.install``, as every atomic write: fsync'd, moved under this process's
     WriterLock of ``path`` first, then renamed into place)."""
     target = resolve(path)
-    outputs.install(Path(tmp), target, keep_owner=True, before_rename=lambda t: _relock(target, t))
-
-
-# -- ownership -------------------------------------------------------------------------
-
-def _boot_id() -> str:
-    try:
-        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        return ""
-
-
-#: struct flock (Linux, 64-bit off_t): l_type, l_whence, l_start, l_len, l_pid
-_FLOCK = "hhqqi4x"
-#: open-file-description locks (Linux): owned by one open file, so h5py or a Recorder
-#: opening and closing the same file in this process never drops them
-_OFD_SETLK = getattr(fcntl, "F_OFD_SETLK", None)
-_OFD_GETLK = getattr(fcntl, "F_OFD_GETLK", None)
-#: this process's WriterLocks by target (the kernel's locks are per process too)
-_HELD: dict = {}
-
-
-def _flock(kind) -> bytes:
-    return struct.pack(_FLOCK, kind, os.SEEK_SET, 0, 0, 0)
-
-
-def _write_locked_elsewhere(fd, ofd: bool) -> bool:
-    """Whether another process (another open file, for ``ofd``) holds a lock on ``fd``'s
-    file: asked, not taken, so a look never blocks a writer, and read-only will do."""
-    cmd = _OFD_GETLK if ofd else fcntl.F_GETLK
-    if cmd is None:
-        return False
-    got = fcntl.fcntl(fd, cmd, _flock(fcntl.F_WRLCK))
-    return struct.unpack(_FLOCK, got)[0] != fcntl.F_UNLCK
-
-
-class WriterLock:
-    """Exclusive right to write a scan file, for one command's whole run.
-
-    Two locks, both released by the kernel when their process ends, however it ends (so
-    a lock left by a dead writer, a previous boot or a crashed host is no lock at all):
-
-    - a POSIX record lock (``fcntl.lockf``, which NFS passes between hosts too) on
-      ``<target>.lock``, which holds who took it (pid, host, command, since when);
-    - a lock on the scan file itself (an open-file-description lock, on Linux), which
-      goes with the file when it is renamed or reached by a hard link: a second writer
-      under another name is refused too. It is moved to each new version of the file
-      (``relock``) before that version takes the name.
-
-    Entering also removes the temporary files this file's dead writers left beside it.
-    """
-
-    def __init__(self, path, command: str):
-        self.target = resolve(path)
-        self.lock_path = self.target.with_name(self.target.name + ".lock")
-        self.command = command
-        self._fd = None
-        self._data_fd = None
-
-    def __enter__(self):
-        with outputs.signals_deferred():   # taken whole or not at all: no lock file a signal strands
-            return self._enter()
-
-    def _enter(self):
-        if self.target in _HELD:
-            raise FileBusy(f"{self.target}: is already being written by this process")
-        for _ in range(10):
-            try:   # never through a symlink, never waiting on a FIFO
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK,
-                             0o666 & ~current_umask())
-            except OSError as exc:
-                if exc.errno == errno.ELOOP:
-                    raise ScanFileError(f"{self.lock_path}: is a symlink; palpation's lock file is never followed: "
-                                        "remove it (no palpation command makes one)") from None
-                raise ScanFileError(f"{self.target}: cannot write beside it ({self.lock_path}: "
-                                    f"{exc.strerror}); write the scan file somewhere writable") from None
-            if not stat.S_ISREG(os.fstat(fd).st_mode):
-                os.close(fd)
-                raise ScanFileError(f"{self.lock_path}: is not a regular file (a FIFO, socket or device); "
-                                    "palpation keeps its lock there: move it away")
-            try:
-                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                if exc.errno not in (errno.EACCES, errno.EAGAIN):
-                    os.close(fd)
-                    raise
-                holder = _read_holder(fd)
-                os.close(fd)
-                raise FileBusy(f"{self.target}: is being written by {holder}; wait for it to finish "
-                               "or stop it (Ctrl+C) first") from None
-            try:   # the lock file may have been removed and made anew while we waited
-                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        else:
-            raise FileBusy(f"{self.target}: its lock file keeps changing; another writer is starting")
-        if not _is_holder_record(os.pread(fd, 4096, 0)):
-            os.close(fd)
-            raise ScanFileError(f"{self.lock_path}: exists and is not a palpation lock file; move it away "
-                                "(palpation keeps the name of who writes the scan file there)")
-        self._fd = fd
-        try:
-            if self.target.exists():
-                self.relock(self.target)
-        except BaseException:
-            self._release()
-            raise
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "boot_id": _boot_id(), "since": now_iso(),
-                "command": self.command}
-        try:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, json.dumps(info).encode(), 0)
-        except OSError as exc:   # a full disk: no lock file is left behind (empty, it would name nobody)
-            self._release()
-            raise ScanFileError(f"{self.target}: cannot write its lock file {self.lock_path.name} "
-                                f"({exc.strerror or exc}); {write_hint(exc)}") from None
-        _HELD[self.target] = self
-        for stale in _stale_tmps(self.target):
-            try:
-                stale.unlink()
-            except OSError:
-                pass
-        return self
-
-    def relock(self, path) -> None:
-        """Hold the file-identity lock on ``path`` (the file, or its next version) instead."""
-        try:
-            fd = os.open(path, os.O_RDWR)
-            kind = fcntl.F_WRLCK
-        except PermissionError:   # a read-only file, replaced (not written) by a rewrite
-            fd = os.open(path, os.O_RDONLY)
-            kind = fcntl.F_RDLCK
-        if _OFD_SETLK is not None:
-            try:
-                fcntl.fcntl(fd, _OFD_SETLK, _flock(kind))
-            except OSError as exc:
-                os.close(fd)
-                if exc.errno not in (errno.EACCES, errno.EAGAIN):
-                    raise
-                raise FileBusy(f"{self.target}: is being written by another process under another name "
-                               "(the file was renamed while scanning, or is a hard link); wait for it to "
-                               "finish or stop it first") from None
-        if self._data_fd is not None:
-            os.close(self._data_fd)
-        self._data_fd = fd
-
-    def _release(self):
-        for attr in ("_data_fd", "_fd"):
-            fd = getattr(self, attr)
-            if fd is not None:
-                if attr == "_fd":
-                    try:
-                        os.unlink(self.lock_path)   # while still holding it; waiters check the inode
-                    except OSError:
-                        pass
-                os.close(fd)
-                setattr(self, attr, None)
-
-    def __exit__(self, *exc):
-        with outputs.signals_deferred():
-            if _HELD.get(self.target) is self:
-                del _HELD[self.target]
-            self._release()
-        return False
-
-
-def _is_holder_record(raw: bytes) -> bool:
-    """Empty (new) or a holder record of ours."""
-    if not raw.strip():
-        return True
-    try:
-        info = json.loads(raw.decode())
-    except (UnicodeDecodeError, ValueError):
-        return False
-    return isinstance(info, dict) and {"pid", "command"} <= set(info)
-
-
-def _read_holder(fd) -> str:
-    try:
-        info = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
-        return (f"pid {info.get('pid', '?')} on {info.get('host', '?')} ({info.get('command', '?')}, "
-                f"since {info.get('since', '?')})")
-    except (OSError, ValueError, AttributeError):
-        return "another process"
-
-
-def writer(path) -> str | None:
-    """Who holds the write lock of ``path`` now (a description), or None. Only asks the
-    kernel (F_GETLK): a read-only look, which never holds up a writer."""
-    try:
-        target = Path(os.path.realpath(path))
-    except OSError:
-        return None
-    lock_path = target.with_name(target.name + ".lock")
-    for where, ofd in ((lock_path, False), (target, True)):
-        try:
-            fd = os.open(where, os.O_RDONLY)
-        except OSError:
-            continue          # no lock file: no writer by this name (every writer makes one)
-        try:
-            if _write_locked_elsewhere(fd, ofd):
-                return _read_holder(fd) if not ofd else "another process, under another name"
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
-    return None
+    outputs.install(Path(tmp), target, keep_owner=True, before_rename=lambda t: relock(target, t))
 
 
 # -- creating ------------------------------------------------------------------------------
@@ -1034,7 +747,7 @@ class Recorder:
                  for k in range(1000)]
         if dest is not None:
             names.insert(0, dest)
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(names[0]), suffix=".tmp", dir=names[0].parent)
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(names[0]), suffix=".tmp", dir=names[0].parent)
         try:
             size, off = os.fstat(self._fd).st_size, 0
             while off < size:

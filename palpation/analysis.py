@@ -253,6 +253,50 @@ def _adaptive_analysis(samples: scanfile.Samples, cfg) -> Analysis:
     return _noted(Analysis(m, height, found, why))
 
 
+def map_config(path, cfg, kind: SampleKind, *, spacing_mm: float | None = None, smoothing: float | None = None):
+    """``cfg`` with the map's spacing (mm) and smoothing (FITPACK s, (N/mm)^2) given for
+    a rebuild of file ``path``'s map (``palpation map --spacing-mm, --smoothing``), each
+    checked against what its samples of ``kind`` allow: a lattice's spacing no coarser
+    than its step, a scattered map's no coarser than the detector's 1 mm, and smoothing
+    for a lattice's spline only (a posterior's noise is fitted to the points). BadInput
+    naming the flag otherwise."""
+    import math
+    if spacing_mm is not None:
+        if not (math.isfinite(spacing_mm) and spacing_mm > 0):
+            raise BadInput(f"--spacing-mm must be a positive spacing in mm, got {spacing_mm}")
+        if kind is SampleKind.IMPORTED and spacing_mm > 1.0:
+            raise BadInput(f"--spacing-mm {spacing_mm:g} is coarser than the 1 mm at which inclusions are "
+                           "detected; use 1 or less")
+        if kind is not SampleKind.IMPORTED and spacing_mm > cfg.scan.step_mm:
+            raise BadInput(f"--spacing-mm {spacing_mm:g} is coarser than the scan's {cfg.scan.step_mm:g} mm "
+                           f"step: the map would fall between measured points; use {cfg.scan.step_mm:g} or less")
+        cfg = cfg.updated(map={"spacing_mm": spacing_mm})
+    if smoothing is not None and kind.scattered:
+        what = {SampleKind.IMPORTED: "an imported file's", SampleKind.ADAPTIVE: "an adaptive scan's",
+                SampleKind.SLIDING: "a sliding scan's"}[kind]
+        raise BadInput(f"{path}: --smoothing is for raster scans; {what} map is a Gaussian-process "
+                       "posterior whose noise is fitted to the points")
+    if smoothing is not None:
+        if not (math.isfinite(smoothing) and smoothing >= 0):
+            raise BadInput(f"--smoothing must be >= 0, got {smoothing}")
+        cfg = cfg.updated(map={"smoothing": smoothing})
+    return cfg
+
+
+def check_map_size(samples: scanfile.Samples, cfg, path) -> None:
+    """BadInput (naming ``path``) when the map of ``samples`` with ``cfg``'s spacing and
+    every layer its samples would give is too large to build (``maps.stiffness.
+    map_shape``): refused before anything is written."""
+    from maps.stiffness import map_shape, sample_layers
+    u = samples.usable
+    if u.sum() >= 4:
+        try:
+            map_shape(samples.x[u], samples.y[u], min(cfg.map.spacing_mm, cfg.scan.step_mm), cfg.scan.step_mm,
+                      layers=sample_layers(samples.modulus[u], samples.relax_time[u]))
+        except ValueError as exc:
+            raise BadInput(f"{path}: {exc}") from None
+
+
 def modulus_layer(m, samples: scanfile.Samples, u, cfg, *, step_mm: float | None = None) -> None:
     """The Hertz modulus map on the stiffness map's grid, kPa, as ``m.metadata["modulus"]``
     (and a posterior's ``"modulus_std"``), from the points ``u`` that have one:

@@ -93,3 +93,16 @@ def test_one_atomic_write_replaces_every_file():
         for m in re.finditer(r"\bos\.(replace|rename)\(|\.rename\(|shutil\.move\(", text):
             renames.append((name, text[:m.start()].count("\n") + 1))
     assert [n for n, _ in renames] == ["maps.outputs"], renames
+
+
+def test_the_scan_files_interface_lists_every_public_name():
+    """``maps.scanfile`` passes on its neighbours' names (errors, path, lock) beside its
+    own: its ``__all__`` names every public name it defines, and each it lists exists."""
+    import maps.scanfile as sf
+    tree = ast.parse((ROOT / "maps" / "scanfile.py").read_text())
+    own = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    own |= {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+    own |= {n.target.id for n in tree.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)}
+    public = {n for n in own if not n.startswith("_")}
+    assert public <= set(sf.__all__), sorted(public - set(sf.__all__))
+    assert all(hasattr(sf, n) for n in sf.__all__), [n for n in sf.__all__ if not hasattr(sf, n)]

@@ -110,15 +110,15 @@ def test_a_summary_is_never_written_over_an_input_or_another_file(files):
 
 
 def test_ctrl_c_in_a_batch_keeps_the_rows_so_far_in_the_summary(files, monkeypatch):
-    from palpation import commands
+    from palpation.commands import viewing
     d, good1, _, good2, _ = files
-    real = commands._info_one
+    real = viewing._info_one
 
     def second_interrupted(args):
         if args.scan == str(good2):
             raise KeyboardInterrupt
         return real(args)
-    monkeypatch.setattr(commands, "_info_one", second_interrupted)
+    monkeypatch.setattr(viewing, "_info_one", second_interrupted)
     summary = d / "stopped.csv"
     r = cli("info", good1, good2, good1, "--summary", summary)
     assert "interrupted by Ctrl+C" in one_line_error(r, code=1)

@@ -348,7 +348,7 @@ def test_a_trend_of_mostly_equal_values_is_not_clipped_to_nothing():
     """Five equal stiffnesses and one ball (a flat stretch of a partial map): their robust
     sigma is 0, which would clip every point off the fit and leave a zero trend (a
     detect on a running scan divided by it)."""
-    from maps.detect import Trend
+    from maps.background import Trend
     x = np.arange(6.0)
     y = np.zeros(6)
     k = np.array([0.2, 0.2, 0.2, 0.2, 0.2, 1.0])
@@ -359,10 +359,10 @@ def test_a_trend_of_mostly_equal_values_is_not_clipped_to_nothing():
 
 def test_inside_share_of_a_disc_in_the_scan():
     box = (0.0, 40.0, 0.0, 30.0)
-    assert maps.detect.inside_share(20.0, 15.0, 8.0, box) == 1.0
-    assert maps.detect.inside_share(0.0, 15.0, 8.0, box) == pytest.approx(0.5, abs=0.02)
-    assert maps.detect.inside_share(0.0, 0.0, 8.0, box) == pytest.approx(0.25, abs=0.02)
-    assert maps.detect.inside_share(-5.0, 15.0, 8.0, box) == 0.0
+    assert maps.ballfit.inside_share(20.0, 15.0, 8.0, box) == 1.0
+    assert maps.ballfit.inside_share(0.0, 15.0, 8.0, box) == pytest.approx(0.5, abs=0.02)
+    assert maps.ballfit.inside_share(0.0, 0.0, 8.0, box) == pytest.approx(0.25, abs=0.02)
+    assert maps.ballfit.inside_share(-5.0, 15.0, 8.0, box) == 0.0
 
 
 @pytest.mark.parametrize("corner, reported", [(3.6, False), (2.0, True)])
@@ -407,12 +407,12 @@ def test_a_cluster_of_hundreds_of_touching_balls_is_fitted_in_parts():
     """A crowded field's one cluster of 225 markers (a 15 x 15 grid) is split across its
     longer spread until each part can be fitted jointly; a cluster the size of the
     benchmark's crowded fields is fitted whole, as before."""
-    from maps.detect import MAX_JOINT_BALLS, _split_cluster
+    from maps.ballfit import MAX_JOINT_BALLS, split_cluster
     kept = [(10 * r, 10 * c) for r in range(15) for c in range(15)]
-    parts = _split_cluster(list(range(len(kept))), kept)
+    parts = split_cluster(list(range(len(kept))), kept)
     assert sorted(i for p in parts for i in p) == list(range(225))
     assert all(0 < len(p) <= MAX_JOINT_BALLS for p in parts) and len(parts) == 16
     for p in parts:   # each part a compact patch of the grid, not a scatter over it
         rows, cols = zip(*(kept[i] for i in p))
         assert max(rows) - min(rows) <= 40 and max(cols) - min(cols) <= 40
-    assert _split_cluster(list(range(MAX_JOINT_BALLS)), kept) == [list(range(MAX_JOINT_BALLS))]
+    assert split_cluster(list(range(MAX_JOINT_BALLS)), kept) == [list(range(MAX_JOINT_BALLS))]
