@@ -175,7 +175,7 @@ class ForceTrials:
     load: np.ndarray         # (n,) load-step number
 
 
-def simulate_experiment_one(rig_factory, *, samples: int = 10, repeats: int = REPEATS) -> ForceTrials:
+def simulate_experiment_one(rig_factory, *, readings: int = 10, repeats: int = REPEATS) -> ForceTrials:
     """The paper's protocol on the simulated rig (its first and third configurations of
     Fig. 12, and ``STAND_IN`` for the second, whose heading the source lost): a thread
     pulling at the end-disk centre parallel to the BDS XY plane with 5.4 ... 55.4 g,
@@ -191,11 +191,11 @@ def simulate_experiment_one(rig_factory, *, samples: int = 10, repeats: int = RE
                 rig.trial = rep * 100 + j
                 rig.external_wrench = np.zeros(6)
                 rig.moved(rig.position)
-                free = rig.read(samples).mean(axis=0)
+                free = rig.read(readings).mean(axis=0)
                 f = m * N_PER_GRAM * u
                 rig.external_wrench = np.concatenate([f, np.zeros(3)])
                 rig.moved(rig.position)
-                tau = rig.read(samples).mean(axis=0)
+                tau = rig.read(readings).mean(axis=0)
                 for k, v in (("psi", psi), ("force", f), ("tau", tau), ("tau_free", free), ("config", c), ("load", j)):
                     rows[k].append(v)
     return ForceTrials(*(np.array(rows[k]) for k in ("psi", "force", "tau", "tau_free", "config", "load")))

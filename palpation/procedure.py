@@ -94,7 +94,7 @@ class ProbeSettings:
     safe_z_mm: float
     depth_mm: float
     depth_steps: int
-    samples: int
+    readings: int                # load-cell readings averaged at full depth ([probe] samples)
     settle_s: float
     max_force_n: float
     contact_force_n: float
@@ -115,7 +115,7 @@ class ProbeSettings:
         p, s = cfg.probe, cfg.scan
         return cls(surface=p.surface, surface_z_mm=s.surface_z_mm, safe_z_mm=s.safe_z_mm,
                    depth_mm=p.depth_mm, depth_steps=p.depth_steps if p.surface == "search" else 1,
-                   samples=p.samples, settle_s=p.settle_s, max_force_n=p.max_force_n,
+                   readings=p.samples, settle_s=p.settle_s, max_force_n=p.max_force_n,
                    contact_force_n=p.contact_force_n, search_range_mm=p.search_range_mm,
                    approach_margin_mm=p.approach_margin_mm, feed_mm_min=cfg.stage.feed_mm_min,
                    approach_feed_mm_min=p.approach_feed_mm_min, baseline=p.baseline,
@@ -392,7 +392,7 @@ def _baseline(ctx: PointContext):
     if s.baseline == "once" and ctx.baseline_once is not None:
         tau, sigma, model = ctx.baseline_once
         return tau, sigma, scanfile.BASELINE_REUSED, model
-    r = yield Read(s.samples)
+    r = yield Read(s.readings)
     tau = robust_mean(r)
     # by the model alone (eq 16 with grad E) a reading in free space is no force; one that
     # is, is the probe touching the sample at travel height
@@ -455,18 +455,18 @@ def _limited(res: PointResult, move: MoveResult, where: str, s: ProbeSettings) -
 
 
 def _hold(ctx: PointContext, res: PointResult, tau_free, travel: float):
-    """At full depth: settle, average ``samples`` readings (the static contact force, as
+    """At full depth: settle, average ``readings`` load-cell readings ([probe] samples: the static force, as
     the paper measures it), retract. Fills the result's tau_contact, wrench and normal
     force; returns the readings."""
     s = ctx.settings
     if s.hold_s > 0:   # recorded from the ramp's end on: the relaxation starts there
         rec = yield Record(s.hold_s)
         r = rec[:, 1:]
-        static = r[-s.samples:]    # the static force: the hold's last readings, the most relaxed
+        static = r[-s.readings:]    # the static force: the hold's last readings, the most relaxed
     else:
         yield Dwell(s.settle_s)
         rec = None
-        static = r = yield Read(s.samples)
+        static = r = yield Read(s.readings)
     yield Move(z=travel, feed=s.feed_mm_min, kind="retract")
     res.tau_contact = robust_mean(static)
     res.wrench = ctx.sensor.wrench(res.tau_contact, tau_free)

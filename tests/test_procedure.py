@@ -74,7 +74,7 @@ def test_bin_force_depth_means_per_interval():
 
 
 def _settings(**kw):
-    base = dict(surface="search", surface_z_mm=10.0, safe_z_mm=2.0, depth_mm=0.5, depth_steps=5, samples=10,
+    base = dict(surface="search", surface_z_mm=10.0, safe_z_mm=2.0, depth_mm=0.5, depth_steps=5, readings=10,
                 settle_s=0.2, max_force_n=2.0, contact_force_n=0.02, search_range_mm=2.0, approach_margin_mm=0.1,
                 feed_mm_min=600.0, approach_feed_mm_min=150.0, baseline="each")
     base.update(kw)
