@@ -280,15 +280,3 @@ def cmd_detect(args):
     """``detect SCAN.h5 ...``: each file in turn (``_detect_one``), one's error not
     stopping the others; ``--summary``: a row per file."""
     return _each_file(args, _detect_one, ["stored"])
-
-
-def shown_detections(path, m):
-    """(the detections of scan file ``path``'s map ``m``, where they came from), as
-    ``analysis.file_detections`` finds them."""
-    from ..analysis import file_detections
-    d = file_detections(path, m)
-    if d.source == "stored":
-        return d.found, "stored in the file"
-    if d.source == "detected":
-        return list(d.found), "detected now: the file stores none (as report detects)"
-    return [], f"none: the file stores none and the detector cannot run ({d.reason})"

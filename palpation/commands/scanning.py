@@ -217,10 +217,17 @@ def cmd_import(args):
                          tip_radius_mm=args.tip_radius_mm, poisson=args.poisson)
     print(f"Imported {res.points} points from {args.data}: {res.usable} with a stiffness, {res.with_modulus} with a "
           f"Hertz modulus (median {res.modulus_median_kpa:.4g} kPa) -> {res.path}")
+    return _imported(res, out, f"  normal force {res.sign_how}; force noise {res.noise_n:.4g} N",
+                     f"  surface: a plane tilted {res.tilt_deg:.1f} deg, the points within {res.height_range_mm:.2f} "
+                     "mm of it")
+
+
+def _imported(res, out, *lines) -> int:
+    """The end of an import's report: its flagged counts, ``lines``, the detections, the picture."""
     for name, count in res.flagged.items():
         print(f"  {count} flagged {name}")
-    print(f"  normal force {res.sign_how}; force noise {res.noise_n:.4g} N")
-    print(f"  surface: a plane tilted {res.tilt_deg:.1f} deg, the points within {res.height_range_mm:.2f} mm of it")
+    for line in lines:
+        print(line)
     print_detections(res.inclusions, out)
     if res.picture:
         print(f"Map picture: {res.picture}")
@@ -246,10 +253,5 @@ def _import_sliding(args):
     res = import_sliding(cfg, args.data, out, force=args.force, save_picture=not args.no_plot)
     print(f"Imported {res.readings} readings from {args.data}: {res.ramps} ramps, {res.usable} with a stiffness "
           f"-> {res.path}")
-    for name, count in res.flagged.items():
-        print(f"  {count} flagged {name}")
-    print(f"  surface normal {res.normals}; a plane tilted {res.tilt_deg:.1f} deg; force noise {res.noise_n:.4g} N")
-    print_detections(res.inclusions, out)
-    if res.picture:
-        print(f"Map picture: {res.picture}")
-    return 0
+    return _imported(res, out, f"  surface normal {res.normals}; a plane tilted {res.tilt_deg:.1f} deg; force noise "
+                               f"{res.noise_n:.4g} N")

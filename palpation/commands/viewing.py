@@ -12,7 +12,6 @@ from ..batch import STDOUT_NAMES, each_file as _each_file, summary_row as _summa
 from ..errors import BadInput
 from ..stored import file_config, plan_boxes, relaxation_summary
 from .common import checked_picture, drawing, not_an_input, said, scan_errors, stem
-from .mapping import shown_detections
 
 
 #: the narrowest photo an overlay draws, mm (a narrower span is a typing error, and
@@ -24,6 +23,18 @@ POINTS_KINDS = ("heatmap", "std", "height", "profile")
 INFO_RUNS = 10
 #: what an export's output name holds in place of each scan file's stem
 STEM = "{stem}"
+
+
+def shown_detections(path, m):
+    """(the detections of scan file ``path``'s map ``m``, where they came from), as
+    ``analysis.file_detections`` finds them."""
+    from ..analysis import file_detections
+    d = file_detections(path, m)
+    if d.source == "stored":
+        return d.found, "stored in the file"
+    if d.source == "detected":
+        return list(d.found), "detected now: the file stores none (as report detects)"
+    return [], f"none: the file stores none and the detector cannot run ({d.reason})"   # said, not parsed
 
 
 @scan_errors
