@@ -130,13 +130,10 @@ def detect_samples(m, samples: scanfile.Samples, kind: SampleKind, cfg, params=N
     have one); on scattered points, the stiffness, the balls fitted to the points.
 
     Returns a ``maps.DetectionResult``. ValueError (its message the reason) when the
-    field cannot be detected in: a one-line map, a field too small or too flat, the
-    modulus asked of scattered points."""
+    field cannot be detected in: a field too small or too flat (a partial scan's first
+    rows too), the modulus asked of scattered points."""
     params = cfg.detect_params() if params is None else params
     signal = signal or cfg.detect.signal
-    if min(m.stiffness.shape) == 1:   # a single row or column: a 1-D map, nothing to detect in
-        raise ValueError("a one-row (or one-column) scan gives a profile; detection needs a field of at least "
-                         "7 x 7 points")
     u = samples.usable
     if kind.scattered:
         if signal == "modulus":
@@ -168,7 +165,11 @@ def _lattice_analysis(samples: scanfile.Samples, cfg) -> Analysis:
                            smoothing=smoothing, step_mm=cfg.scan.step_mm)
         modulus_layer(m, samples, u, cfg, step_mm=cfg.scan.step_mm)
         relaxation_layers(m, samples, u, step_mm=cfg.scan.step_mm)
-        found, why = _detected(m, samples, SampleKind.LATTICE, cfg)
+        if min(m.stiffness.shape) == 1:   # a finished single row or column: a profile, nothing to detect in
+            why = ("a one-row (or one-column) scan gives a profile; detection needs a field of at least 7 x 7 "
+                   "points")
+        else:
+            found, why = _detected(m, samples, SampleKind.LATTICE, cfg)
         z = u & np.isfinite(samples.surface_z)
         if z.sum() >= 4:
             try:
