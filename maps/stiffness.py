@@ -11,9 +11,17 @@ values of noise sigma, FITPACK's own recommendation) is evaluated on the map gri
 sigma is measured from the data: the robust spread of each node's difference from the
 mean of its four neighbours. Map points are NaN unless their nearest lattice node was
 measured, or is a single gap between measured nodes.
+
+Where a step cannot be taken as described, the build falls back (a linear RBF where a
+gap's nearest samples lie on one line, a larger s where FITPACK misorders its knots or
+runs out of iterations, the interpolating spline through the smoothing spline's node
+values where it swings between them, s = 0 where the noise cannot be measured), and
+says so: ``metadata["fallbacks"]`` is a list of one line of text per fallback taken,
+naming what happened, where or why, and its figures; empty when none was.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +31,13 @@ from .robust import robust_sigma
 
 @dataclass
 class StiffnessMap:
-    """A stiffness map: x (nx,), y (ny,) in mm; stiffness (ny, nx) in N/mm, NaN where unmeasured."""
+    """A stiffness map: x (nx,), y (ny,) in mm; stiffness (ny, nx) in N/mm, NaN where unmeasured.
+
+    ``metadata`` holds how the map was made: its ``method``, and ``fallbacks`` (list of
+    str): each fallback its build took, one line naming what happened, where or why, and
+    its figures (``FALLBACKS``); empty for a map built as its method says. A map of a
+    file written before it was recorded has no such key.
+    """
 
     x: np.ndarray
     y: np.ndarray
@@ -49,6 +63,11 @@ class StiffnessMap:
             if len(axis) > 1:
                 return float(axis[1] - axis[0])
         return float("nan")
+
+
+#: ``StiffnessMap.metadata`` key of the fallbacks a map's build took: a list of str, one
+#: line each (what happened, where or why, the figures); stored as /entry/map/fallbacks
+FALLBACKS = "fallbacks"
 
 
 def layer_map(m: StiffnessMap, name: str = "modulus") -> StiffnessMap:
@@ -186,9 +205,12 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     Returns
     -------
     StiffnessMap
-        With ``metadata["noise_sigma_n_per_mm"]`` and ``metadata["smoothing"]``. Samples
-        on one line (a one-row or one-column scan) give a map of one row or column: a
-        1-D smoothing spline along it.
+        With ``metadata["noise_sigma_n_per_mm"]`` and ``metadata["smoothing"]`` (the s
+        used), and ``metadata["fallbacks"]``: a list of str, one line for each fallback
+        the build took (a linear RBF gap fill, a raised or zero s, the interpolating
+        spline through the node values), empty when it took none. Samples on one line
+        (a one-row or one-column scan) give a map of one row or column: a 1-D smoothing
+        spline along it.
 
     Raises
     ------
@@ -226,6 +248,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     ys = y0 + h * np.arange(ny)
     if ny == 1 or nx == 1:
         return _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std)
+    notes: list[str] = []   # the fallbacks taken (metadata["fallbacks"])
     Z = np.full((ny, nx), np.nan)
     measured = np.zeros((ny, nx), bool)
     if on_lattice:
@@ -243,12 +266,15 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
             [xs[np.nonzero(measured)[1]], ys[np.nonzero(measured)[0]]])
         vals = kv if not on_lattice else Z[measured]
         jj, ii = np.nonzero(todo)
-        Z[jj, ii] = _gap_fill(src, vals, np.column_stack([xs[ii], ys[jj]]), 0.0 if on_lattice else 1e-3)
+        Z[jj, ii] = _gap_fill(src, vals, np.column_stack([xs[ii], ys[jj]]), 0.0 if on_lattice else 1e-3, notes)
     sigma = noise_sigma(np.where(measured, Z, np.nan))
     m = int(measured.sum())
     s = m * sigma ** 2 if smoothing is None else float(smoothing)
+    if smoothing is None and _noise_residuals(np.where(measured, Z, np.nan)) < 8:
+        notes.append(f"noise not measurable ({_noise_residuals(np.where(measured, Z, np.nan))} measured nodes with "
+                     "four measured neighbours, 8 needed): s = 0, the spline interpolates the nodes")
     kx, ky = min(3, nx - 1), min(3, ny - 1)
-    spline, s = _smoothing_spline(ys, xs, Z, ky, kx, s)
+    spline, s = _smoothing_spline(ys, xs, Z, ky, kx, s, notes)
     xf, yf = grid_axis(x0, xs[-1], spacing_mm), grid_axis(y0, ys[-1], spacing_mm)
     jn = np.rint((yf - y0) / h).astype(int).clip(0, ny - 1)
     inn = np.rint((xf - x0) / h).astype(int).clip(0, nx - 1)
@@ -256,15 +282,17 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     method = "RectBivariateSpline on the sample lattice (RBF gap fill)"
     nodes = spline(ys, xs)
     through_nodes = False
-    if not _within_nodes(M, nodes, jn, inn, sigma):
+    swing = _swing(M, nodes, jn, inn, sigma)
+    if swing > 0:
         # FITPACK's regrid can put a knot at every node near an edge, where the
         # spline then has more freedom than data and swings between the nodes
         # (seen: +-10 N/mm over samples of 0.13-0.41). Its values at the nodes are
         # sound; the interpolating spline through them is well posed.
+        notes.append(_swing_note(M, nodes, swing))
         M = RectBivariateSpline(ys, xs, nodes, kx=ky, ky=kx, s=0)(yf, xf)
         through_nodes = True
         method = "RectBivariateSpline on the sample lattice (RBF gap fill), interpolated through its node values"
-        if not _within_nodes(M, nodes, jn, inn, sigma):
+        if _swing(M, nodes, jn, inn, sigma) > 0:
             raise ValueError("the spline through the samples is unstable (it swings far beyond them between "
                              "the nodes); try a larger smoothing")
     # inside: measured nodes, and single gaps with measured nodes on both sides (an
@@ -277,7 +305,7 @@ def build_map(x, y, stiffness, *, spacing_mm: float = 0.1, smoothing: float | No
     M[~inside] = np.nan
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=int(ok.sum()),
-                method=method)
+                method=method, fallbacks=notes)
     if std:
         ty, tx = spline.get_knots()   # the spline's first axis is y
         qx = _hat_row_norms(xs, xf, tx, kx, through=xs if through_nodes else None)
@@ -337,50 +365,134 @@ def spline_std(m: StiffnessMap) -> np.ndarray:
     return S
 
 
-def _gap_fill(src, vals, at, smoothing: float) -> np.ndarray:
+def _gap_fill(src, vals, at, smoothing: float, notes: list | None = None) -> np.ndarray:
     """Values at ``at`` (m, 2) mm from the samples ``src`` (n, 2), ``vals`` (n,): a local
     thin-plate RBF over the 16 nearest samples. Where those all lie on one line (a scan
     stopped early in its second row: the rest of that row's nearest samples are all in
-    the first), the thin plate's linear term is not determined; there the RBF is linear
-    with a constant term, which any set of distinct points determines."""
+    the first), the thin plate's linear term is not determined; at those points alone the
+    RBF is linear with a constant term, which any set of distinct points determines (each
+    point's value depends on its own 16 nearest samples only, so the others are the thin
+    plate's as before). Each such fallback is appended to ``notes`` as a line of text."""
     from scipy.interpolate import RBFInterpolator
     k = min(16, len(vals))
+    tps = lambda p: RBFInterpolator(src, vals, neighbors=k, kernel="thin_plate_spline", smoothing=smoothing)(p)  # noqa: E731
+    lin = lambda p: RBFInterpolator(src, vals, neighbors=k, kernel="linear", degree=0, smoothing=smoothing)(p)  # noqa: E731
+    notes = [] if notes is None else notes
     try:
-        return RBFInterpolator(src, vals, neighbors=k, kernel="thin_plate_spline", smoothing=smoothing)(at)
-    except np.linalg.LinAlgError:
-        return RBFInterpolator(src, vals, neighbors=k, kernel="linear", degree=0, smoothing=smoothing)(at)
+        return tps(at)
+    except np.linalg.LinAlgError:   # some point's k nearest samples lie on one line (its system is singular)
+        pass
+    line = _on_one_line(src, at, k)
+    span = lambda v: f"{v.min():g}" if v.min() == v.max() else f"{v.min():g}..{v.max():g}"   # noqa: E731
+    where = f"x {span(at[line, 0])}, y {span(at[line, 1])} mm" if line.any() else ""
+    out = np.empty(len(at))
+    try:
+        if (~line).any():
+            out[~line] = tps(at[~line])
+    except np.linalg.LinAlgError:   # a neighbourhood the line test did not see as one: linear everywhere
+        notes.append(f"gap fill: the thin-plate spline is not determined at some of the {len(at)} filled nodes "
+                     f"(their {k} nearest samples on one line, or nearly): a linear RBF at all of them")
+        return lin(at)
+    out[line] = lin(at[line])
+    notes.append(f"gap fill: the {k} nearest samples of {int(line.sum())} of the {len(at)} filled nodes lie on one "
+                 f"line ({where}): a linear RBF there, the thin-plate spline elsewhere")
+    return out
 
 
-def _smoothing_spline(ys, xs, Z, ky, kx, s):
+def _on_one_line(src, at, k: int, chunk: int = 65536) -> np.ndarray:
+    """(m,) bool: whether the ``k`` samples of ``src`` nearest each point of ``at`` (as
+    ``RBFInterpolator`` chooses them: a ``KDTree`` query) lie on one line (the smaller
+    singular value of their centred coordinates below 1e-8 of the larger)."""
+    from scipy.spatial import KDTree
+    tree = KDTree(src)
+    out = np.empty(len(at), bool)
+    for i in range(0, len(at), chunk):
+        _, idx = tree.query(at[i:i + chunk], k)
+        P = src[np.asarray(idx).reshape(-1, k)]
+        sv = np.linalg.svd(P - P.mean(axis=1, keepdims=True), compute_uv=False)
+        out[i:i + chunk] = sv[:, -1] <= 1e-8 * sv[:, 0]
+    return out
+
+
+#: the multiples of s tried in turn where FITPACK misorders its knots or stops at an s
+S_FACTORS = (1.0, 1.001, 1.01, 1.1, 1.5)
+
+
+def _fitpack_stopped(exc: ValueError) -> bool:
+    """Whether ``RectBivariateSpline``'s ValueError is FITPACK's giving up at this s (its
+    ier 1-5: out of storage, of iterations or of knots, each message saying "s too
+    small"), not an error in its input (which the next s would meet again)."""
+    text = str(exc)
+    return "s too small" in text or "s or m too small" in text or "maxit" in text
+
+
+def _smoothing_spline(ys, xs, Z, ky, kx, s, notes: list | None = None):
     """RectBivariateSpline(ys, xs, Z, s) with its knots in order, and the s it used.
 
     FITPACK's regrid can return knots out of order (seen on a scan stopped in its eighth
     row: 37 knots along X as 2, 20, 24, 28, 3, 32, ...). The spline is then a different
     function on each side of every break, and the map steps by several noise sigmas
     there. A slightly larger s moves the knot placement off the fault (an s at which
-    FITPACK runs out of iterations is passed over); the interpolating spline (s = 0,
-    knots at the nodes) is the last resort."""
+    FITPACK runs out of iterations is passed over): ``S_FACTORS``; the interpolating
+    spline (s = 0, knots at the nodes) is the last resort. Each s passed over, and why,
+    is appended to ``notes`` as one line of text."""
     from scipy.interpolate import RectBivariateSpline
-    for factor in (1.0, 1.001, 1.01, 1.1, 1.5):
+    notes = [] if notes is None else notes
+    why: dict[str, list[str]] = {}   # each reason an s was passed over: those s
+    for factor in S_FACTORS:
         try:
             spline = RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=s * factor)
-        except ValueError:   # FITPACK out of iterations at this s (ier = 3): the next s
+        except ValueError as exc:   # FITPACK out of iterations at this s (ier = 3): the next s
+            if not _fitpack_stopped(exc):
+                raise
+            why.setdefault(f"FITPACK stopped ({str(exc).split(':')[0].strip()})", []).append(f"{s * factor:.4g}")
             continue
-        if all(np.all(np.diff(t) >= 0) for t in spline.get_knots()):
+        bad = [axis for axis, t in zip("YX", spline.get_knots()) if not np.all(np.diff(t) >= 0)]
+        if not bad:
+            if why:
+                notes.append(f"smoothing spline: {_reasons(why)}: s raised to {s * factor:.4g} (x{factor:g})")
             return spline, s * factor
+        why.setdefault(f"knots along {' and '.join(bad)} out of order", []).append(f"{s * factor:.4g}")
+    notes.append(f"smoothing spline: {_reasons(why)}: the interpolating spline (s = 0) instead")
     return RectBivariateSpline(ys, xs, Z, kx=ky, ky=kx, s=0), 0.0
 
 
-def _within_nodes(M, nodes, jn, inn, sigma) -> bool:
-    """Whether every map pixel lies within the values of the nodes around it (the 5 x 5
-    nodes about its nearest), widened by their range and 3 sigma: a cubic through
-    the nodes overshoots by a fraction of their range, an unstable fit by far more."""
+def _reasons(why: dict) -> str:
+    """``{reason: [s, ...]}`` as "reason at s = a, b; other at s = c"."""
+    return "; ".join(f"{r} at s = {', '.join(v)}" for r, v in why.items())
+
+
+def _noise_residuals(Z: np.ndarray) -> int:
+    """How many residuals ``noise_sigma`` measures the noise from (finite nodes with four
+    finite neighbours); it needs 8."""
+    c = Z[1:-1, 1:-1]
+    nb = Z[:-2, 1:-1] + Z[2:, 1:-1] + Z[1:-1, :-2] + Z[1:-1, 2:]
+    return int(np.isfinite(c + nb).sum())
+
+
+def _swing(M, nodes, jn, inn, sigma) -> float:
+    """How far the map goes beyond the values of the nodes around its pixels (the 5 x 5
+    nodes about each pixel's nearest), widened by their range and 3 sigma: a cubic
+    through the nodes overshoots by a fraction of their range, an unstable fit by far
+    more. 0 when every pixel lies within, else the largest excess (the values' units;
+    inf where a pixel or node is NaN)."""
     from scipy import ndimage
     lo = ndimage.minimum_filter(nodes, size=5, mode="nearest")
     hi = ndimage.maximum_filter(nodes, size=5, mode="nearest")
     pad = (hi - lo) + 3 * (sigma if np.isfinite(sigma) else 0.0)
     lo, hi = (lo - pad)[np.ix_(jn, inn)], (hi + pad)[np.ix_(jn, inn)]
-    return bool(np.all((M >= lo) & (M <= hi)))
+    with np.errstate(invalid="ignore"):
+        excess = np.maximum(lo - M, M - hi)
+    if np.isnan(excess).any():   # a NaN pixel or node is within nothing
+        return float("inf")
+    return float(max(0.0, excess.max())) if excess.size else 0.0
+
+
+def _swing_note(M, nodes, swing: float) -> str:
+    """The fallback's line when the smoothing spline swung beyond its nodes."""
+    return (f"smoothing spline swung beyond its nodes (map {np.nanmin(M):.4g} to {np.nanmax(M):.4g} over node "
+            f"values of {np.nanmin(nodes):.4g} to {np.nanmax(nodes):.4g}, up to {swing:.3g} beyond the 5 x 5 nodes "
+            "about a pixel): interpolated through its node values")
 
 
 def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std=False) -> StiffnessMap:
@@ -398,25 +510,41 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std=Fals
     tz, z = grid[measured], acc[measured] / cnt[measured]
     if len(z) < 4:
         raise ValueError(f"need at least 4 measured points along the line for a map, got {len(z)}")
+    notes: list[str] = []   # the fallbacks taken (metadata["fallbacks"])
     r = z[1:-1] - 0.5 * (z[:-2] + z[2:])   # white noise: var(r) = 1.5 sigma^2
     sigma = float(robust_sigma(r) / np.sqrt(1.5)) if len(r) >= 8 else 0.0
     s = len(z) * sigma ** 2 if smoothing is None else float(smoothing)
-    spline = UnivariateSpline(tz, z, k=3, s=s)
+    if smoothing is None and len(r) < 8:
+        notes.append(f"noise not measurable ({len(r)} second differences along the line, 8 needed): s = 0, the "
+                     "spline interpolates the nodes")
+    with warnings.catch_warnings(record=True) as said:   # FITPACK's ier > 0 is a warning here, not an error
+        warnings.simplefilter("always")
+        spline = UnivariateSpline(tz, z, k=3, s=s)
+    for w in said:
+        if w.category is UserWarning:   # FITPACK's ier >= 1 (the one warning this call gives)
+            notes.append(f"smoothing spline along the line: FITPACK stopped short of s = {s:.6g} "
+                         f"({str(w.message).split(':')[0].strip()}): its last spline kept")
+        else:   # not FITPACK's: the caller sees it, as without the record
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     fine = grid_axis(grid[0], grid[-1], spacing_mm)
     values = spline(fine)
     near = np.rint((fine - grid[0]) / h).astype(int).clip(0, len(grid) - 1)
     nodes = spline(grid)[None, :]
     through_nodes = False
-    if not _within_nodes(values[None, :], nodes, [0], near, sigma):   # as in build_map
+    method = "UnivariateSpline along the one line of samples"
+    swing = _swing(values[None, :], nodes, [0], near, sigma)   # as in build_map
+    if swing > 0:
         from scipy.interpolate import make_interp_spline
+        notes.append(_swing_note(values, nodes, swing))
         values = make_interp_spline(grid, nodes[0], k=3)(fine)
         through_nodes = True
+        method += ", interpolated through its node values"
     pad = np.pad(measured, 1)
     inside_node = measured | (pad[:-2] & pad[2:])
     values[~inside_node[near]] = np.nan
     meta = dict(metadata or {})
     meta.update(noise_sigma_n_per_mm=sigma, smoothing=s, lattice_step_mm=h, samples_used=len(kv),
-                method="UnivariateSpline along the one line of samples")
+                method=method, fallbacks=notes)
     if std:   # spline_std's formula along the one axis (the data at the measured nodes)
         knots = spline.get_knots()   # FITPACK's ends, each k + 1 times in the full vector
         t = np.concatenate([[knots[0]] * 3, knots, [knots[-1]] * 3])
