@@ -306,6 +306,8 @@ class DetectionResult:
     signal : "stiffness" or "modulus", what the balls were found in.
     background_kpa, noise_kpa : the modulus's background and noise, kPa (NaN when
         detected on the stiffness).
+    fallbacks : list of str, each fallback the detection took, one line (a ball fitted
+        to the lattice's values for want of probes under it); empty when none.
     """
 
     inclusions: list
@@ -317,6 +319,7 @@ class DetectionResult:
     signal: str = "stiffness"
     background_kpa: float = float("nan")
     noise_kpa: float = float("nan")
+    fallbacks: list = field(default_factory=list)
 
     def __repr__(self) -> str:
         incs = "".join(f"\n  #{k + 1} {inc!r}" for k, inc in enumerate(self.inclusions))
@@ -665,13 +668,15 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, None, p, h)
     if not sigma0:   # the noise, now from the tissue's own nodes
         sigma = noise_sigma(np.where(mask, np.nan, Z)) or sigma
-    found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts)
+    notes = []   # the fallbacks of the last pass (DetectionResult.fallbacks)
+    found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts, notes)
     # 2. again, with every ball found masked to its fitted edge (its faint rim included)
     discs = _disk_mask(Z.shape, xs, ys, [(f["ball"][0], f["ball"][1], f["ball"][2] / 2 + MASK_DILATE_MM)
                                          for f in found if f["reason"] is None])
     if discs.any():
         background, mask = _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, discs, p, h)
-        found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts)
+        notes = []
+        found = _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p, h, box, floor, pts, notes)
     B = background(X, Y)
     bref = float(np.median(B[valid]))
 
@@ -692,7 +697,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
                                     x_std_mm=float(std[0]), y_std_mm=float(std[1])))
     inclusions = reading_order(inclusions)
     candidates.sort(key=lambda c: -c.snr)
-    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
+    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background, fallbacks=notes)
 
 
 def _on_modulus(m: StiffnessMap, params, samples, scattered, model, overrides) -> DetectionResult:
@@ -763,7 +768,7 @@ def _tissue(Z, valid, X, Y, xs, ys, box, degrees, sigma, extra, p: DetectParams,
 
 
 def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: DetectParams, h, box, floor,
-          pts=None):
+          pts=None, notes=None):
     """The candidate balls: significance peaks of the matched filter, split by a watershed
     of the excess, each cluster of touching segments fitted jointly with the bump model
     (to the lattice's values, or to the scattered samples ``pts`` = (x, y, k, sigma)
@@ -830,7 +835,7 @@ def _find(Z, valid, X, Y, xs, ys, background, sigma, mask, templates, model, p: 
                        for part in parts]
     for members, region in groups:
         support = ndimage.binary_dilation(region, iterations=max(1, int(round(2.0 / h)))) & valid
-        data = _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts)
+        data = _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts, notes)
         guess = []
         for i in members:
             r, c = start.get(i + 1, kept[i])
@@ -984,8 +989,9 @@ def _fit_cluster(model, data, guess, sizes=()):
     return fit
 
 
-def _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
-    """(x, y, k, background, sigma) the bump model is fitted to over ``support``."""
+def _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts, notes=None):
+    """(x, y, k, background, sigma) the bump model is fitted to over ``support`` (the
+    lattice's values where fewer than 6 probes lie under it: appended to ``notes``)."""
     if pts is None:
         return X[support], Y[support], Z[support], B[support], sigma
     px, py, pk, noise = pts
@@ -995,6 +1001,9 @@ def _fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
     sel = np.zeros(len(px), bool)
     sel[on] = support[r[on], c[on]]
     if sel.sum() < 6:   # too few probes under it to fit four numbers: the lattice's values
+        if notes is not None:
+            notes.append(f"the cluster near ({X[support].mean():.1f}, {Y[support].mean():.1f}) mm: {int(sel.sum())} "
+                         f"probes under it (6 needed): fitted to the map's {int(support.sum())} lattice values")
         return X[support], Y[support], Z[support], B[support], sigma
     return px[sel], py[sel], pk[sel], background(px[sel], py[sel]), noise
 

@@ -1190,6 +1190,9 @@ def _write_nxdata(f, group: str, signal: str, m, units: str, long_name: str):
     for k, v in m.metadata.items():
         if isinstance(v, (int, float, str, np.integer, np.floating)):
             g.attrs[k] = v
+    if "fallbacks" in m.metadata:   # the build's fallbacks, one line each (none: empty), variable-length UTF-8
+        _put(g, "fallbacks", np.array([str(s) for s in m.metadata["fallbacks"]], dtype=object).reshape(-1),
+             dtype=_h5().string_dtype("utf-8"))
 
 
 #: /entry/map's layers beside the stiffness (``StiffnessMap.metadata`` arrays on its grid):
@@ -1229,6 +1232,9 @@ def _read_nxdata(f, path, group: str, signal: str):
     for name in MAP_LAYERS:
         if name in g:
             meta[name] = _get(g, name, path, shape=k.shape)
+    if "fallbacks" in g:   # (a file from before they were recorded has none: not known)
+        lines = _get(g, "fallbacks", path, kind="O", ndim=1)
+        meta["fallbacks"] = [s.decode() if isinstance(s, bytes) else str(s) for s in lines]
     return StiffnessMap(x, y, k, meta)
 
 

@@ -55,6 +55,9 @@ class GPHyper:
     length_mm : l, the Matern 5/2 length scale, mm.
     noise : sigma_n, the measurement noise standard deviation, same units.
     log_likelihood : the log marginal likelihood at these values.
+    rejected, evaluations : of the fit's likelihood evaluations (``evaluations``), how
+        many met a covariance that was not positive definite (-inf, rejected); 0 and 0
+        for hyperparameters given rather than fitted.
     """
 
     mean: float
@@ -62,6 +65,10 @@ class GPHyper:
     length_mm: float
     noise: float
     log_likelihood: float
+    #: likelihood evaluations of the fit at which K was not positive definite (its
+    #: Cholesky factor failed: those hyperparameters were rejected), and how many were made
+    rejected: int = 0
+    evaluations: int = 0
 
 
 def matern52(r, length_mm: float):
@@ -110,7 +117,7 @@ def log_marginal_likelihood(log_theta, X, y, *, R=None):
     K = a * a * C + sn * sn * np.eye(n)
     try:
         cf = cho_factor(K, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    except np.linalg.LinAlgError:   # K not positive definite at these values: no likelihood (the fit rejects them)
         return -np.inf, np.zeros(3), float(np.mean(y))
     one = np.ones(n)
     Ki1 = cho_solve(cf, one, check_finite=False)
@@ -176,8 +183,12 @@ def fit_hyperparameters(X, y, *, noise_max: float | None = None, length_min_mm: 
     bounds = [(np.log(1e-3 * sd), np.log(10 * sd)), (np.log(low), np.log(2 * span)),
               (np.log(1e-4 * sd), np.log(top))]
 
+    calls = [0, 0]   # evaluations, rejected (K not positive definite)
+
     def neg(t):
         L, g, _ = log_marginal_likelihood(t, Xs, ys, R=R)
+        calls[0] += 1
+        calls[1] += not np.isfinite(L)
         return (1e300, np.zeros(3)) if not np.isfinite(L) else (-L, -g)
 
     best = None
@@ -188,7 +199,7 @@ def fit_hyperparameters(X, y, *, noise_max: float | None = None, length_min_mm: 
             best = res
     L, _, mu = log_marginal_likelihood(best.x, Xs, ys, R=R)
     a, l, sn = np.exp(best.x)
-    return GPHyper(float(mu), float(a), float(l), float(sn), float(L))
+    return GPHyper(float(mu), float(a), float(l), float(sn), float(L), calls[1], calls[0])
 
 
 def _factor(hyper: GPHyper, X):
@@ -268,7 +279,7 @@ def tile_side(X, neighbours: int = NEIGHBOURS) -> float:
     ``neighbours`` points at the points' mean density (their convex hull's area over n),
     so that the nearest points to a tile's centre surround its every pixel."""
     area = hull_area(X)
-    if not area > 0:   # points on a line: their length times the spacing along it
+    if not area > 0:   # points on a line (no hull, see gp_fallbacks): their length times the spacing along it
         area = float(np.ptp(X, axis=0).max()) * max(nearest_spacing(X), 1e-3)
     return float(np.sqrt(neighbours / 8.0 * area / len(X)))
 
@@ -399,7 +410,7 @@ def hull_mask(X, gx, gy, margin_mm: float) -> np.ndarray:
     P = np.column_stack([GX.ravel(), GY.ravel()])
     try:
         eq = ConvexHull(X).equations                 # rows (nx, ny, c): n . p + c <= 0 inside
-    except QhullError:                             # collinear points: a band along their line
+    except QhullError:   # collinear points (no hull; gp_fallbacks records it): a band along their line
         from scipy.spatial import cKDTree
         d, _ = cKDTree(X).query(P)
         return (d <= max(margin_mm, 1e-9)).reshape(GX.shape)
@@ -413,10 +424,30 @@ def effective_noise(noise: float, X, lattice_step_mm: float) -> float:
     the same standard error of a footprint's mean the nodes count as noise sigma_n s / h
     (s the samples' mean spacing, from the hull's area; never below sigma_n)."""
     area = hull_area(X)
-    if not area > 0:
+    if not area > 0:   # points on a line (no hull's area to measure their spacing from; gp_fallbacks says so)
         return float(noise)
     s = np.sqrt(area / len(X))
     return float(noise * max(1.0, s / lattice_step_mm))
+
+
+def gp_fallbacks(X, values, hyper: GPHyper, margin_mm: float) -> list[str]:
+    """The fallbacks a map of ``values`` at the points ``X`` (n, 2) mm with ``hyper``
+    takes, one line of text each (``build_scattered_map``'s ``metadata["fallbacks"]``):
+    points on one line (no convex hull: the map is a band about them and the detector's
+    noise unscaled), values all equal (no process fitted), likelihood evaluations
+    rejected in the fit."""
+    out = []
+    if not hull_area(X) > 0:
+        out.append(f"the {len(X)} points lie on one line (no convex hull): the map is the band within "
+                   f"{max(margin_mm, 1e-9):.3g} mm of them, and the noise a detector assumes is the samples' own, "
+                   "not scaled to the lattice step")
+    if hyper.amplitude == 0 and np.ptp(values) == 0:
+        out.append(f"all {len(X)} values equal ({hyper.mean:.6g}): no process fitted, the map is that value")
+    if hyper.rejected:
+        out.append(f"Gaussian-process fit: the covariance was not positive definite (its Cholesky factor failed) "
+                   f"at {hyper.rejected} of {hyper.evaluations} likelihood evaluations; those hyperparameters "
+                   "were rejected")
+    return out
 
 
 def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: float | None = None,
@@ -451,7 +482,8 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
     -------
     StiffnessMap
         NaN outside the probed area. ``metadata`` holds the hyperparameters, the sample
-        noise (``sample_noise``) and the method.
+        noise (``sample_noise``), the method, and ``fallbacks``: a list of str, one line
+        for each fallback taken (``gp_fallbacks``), empty when none was.
 
     Raises
     ------
@@ -521,7 +553,8 @@ def build_scattered_map(x, y, values, *, spacing_mm: float = 0.1, margin_mm: flo
                 gp_mean=hyper.mean, gp_amplitude=hyper.amplitude, gp_length_mm=hyper.length_mm,
                 gp_noise=hyper.noise, sample_noise=sample_noise, gp_log_likelihood=hyper.log_likelihood,
                 samples_used=int(len(X)), point_spacing_mm=h, margin_mm=margin, lattice_step_mm=float(lattice_step_mm),
-                noise_sigma_n_per_mm=effective_noise(sample_noise, X, lattice_step_mm), smoothing=float("nan"))
+                noise_sigma_n_per_mm=effective_noise(sample_noise, X, lattice_step_mm), smoothing=float("nan"),
+                fallbacks=gp_fallbacks(X, vals, hyper, margin))
     if std:
         meta["std"] = S
     return StiffnessMap(gx, gy, M, meta)

@@ -69,6 +69,9 @@ DESCRIPTIONS: dict[str, str] = {
     "sim/youngs_modulus_mpa": "simulation truth: the phantom's silicone Young's modulus, MPa",
     "sim/phantom_json": "simulation truth: the whole simulated phantom (JSON)",
     "source/source_json": "the imported records: their file, checksum and how they were read (JSON)",
+    "map/fallbacks": "each fallback the map's build took, one line of text each: what happened, where or why, "
+                     "and its figures (empty: none; StiffnessMap.metadata['fallbacks'])",
+    "surface/fallbacks": "each fallback the surface height map's build took, one line of text each (empty: none)",
 }
 for _axis in "xyz":
     DESCRIPTIONS[f"instrument/stage/{_axis}/name"] = f"the stage's {_axis.upper()} axis"

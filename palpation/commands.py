@@ -1123,6 +1123,8 @@ def _info_one(args):
         layers = [k for k in scanfile.MAP_LAYERS if isinstance(m.metadata.get(k), np.ndarray)]
         print(f"  map:        {m.stiffness.shape[1]} x {m.stiffness.shape[0]} at {m.spacing_mm:g} mm"
               + (f" (stiffness; also {', '.join(layers)})" if layers else ""))
+        for i, line in enumerate(m.metadata.get("fallbacks") or []):   # what the map's build fell back on
+            print(f"  {'map fallbacks:' if i == 0 else '':14} {line}")
         print(f"  inclusions: {len(m.inclusions or [])}" + (" (found on the modulus map)"
                                                           if m.metadata.get("detection_signal") == "modulus" else ""))
         try:

@@ -565,6 +565,7 @@ def mechanics_layer(m, x, y, values, *, name: str, what: str, step_mm: float | N
             m.metadata[name] = e.stiffness
             if with_std:
                 m.metadata[f"{name}_std"] = e.metadata["std"]
+            m.metadata.setdefault("fallbacks", []).extend(f"{name} layer: {s}" for s in e.metadata["fallbacks"])
             return
         e = maps.build_map(x, y, v, spacing_mm=m.spacing_mm, step_mm=step_mm)
     except ValueError as exc:   # too few, or too flat, to map: the samples keep their values
@@ -573,6 +574,7 @@ def mechanics_layer(m, x, y, values, *, name: str, what: str, step_mm: float | N
     if min(e.stiffness.shape) < 2:
         m.metadata[f"{name}_note"] = f"no {name} map: the points with {what} lie on one line"
         return
+    m.metadata.setdefault("fallbacks", []).extend(f"{name} layer: {s}" for s in e.metadata["fallbacks"])
     if e.stiffness.shape == m.stiffness.shape and np.allclose(e.x, m.x) and np.allclose(e.y, m.y):
         m.metadata[name] = e.stiffness
         return
