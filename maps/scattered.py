@@ -443,7 +443,11 @@ def gp_fallbacks(X, values, hyper: GPHyper, margin_mm: float) -> list[str]:
                    "not scaled to the lattice step")
     if hyper.amplitude == 0 and np.ptp(values) == 0:
         out.append(f"all {len(X)} values equal ({hyper.mean:.6g}): no process fitted, the map is that value")
-    if hyper.rejected:
+    if hyper.rejected and hyper.rejected >= hyper.evaluations:
+        out.append(f"Gaussian-process fit: the covariance was not positive definite (its Cholesky factor failed) "
+                   f"at all {hyper.evaluations} likelihood evaluations: the hyperparameters are the fit's start "
+                   f"(a = {hyper.amplitude:.4g}, l = {hyper.length_mm:.4g} mm, sigma_n = {hyper.noise:.4g}), not fitted")
+    elif hyper.rejected:
         out.append(f"Gaussian-process fit: the covariance was not positive definite (its Cholesky factor failed) "
                    f"at {hyper.rejected} of {hyper.evaluations} likelihood evaluations; those hyperparameters "
                    "were rejected")

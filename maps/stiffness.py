@@ -445,7 +445,7 @@ def _smoothing_spline(ys, xs, Z, ky, kx, s, notes: list | None = None):
         except ValueError as exc:   # FITPACK out of iterations at this s (ier = 3): the next s
             if not _fitpack_stopped(exc):
                 raise
-            why.setdefault(f"FITPACK stopped ({str(exc).split(':')[0].strip()})", []).append(f"{s * factor:.4g}")
+            why.setdefault(f"FITPACK stopped ({' '.join(str(exc).split(':')[0].split())})", []).append(f"{s * factor:.4g}")
             continue
         bad = [axis for axis, t in zip("YX", spline.get_knots()) if not np.all(np.diff(t) >= 0)]
         if not bad:
@@ -523,7 +523,7 @@ def _build_line(xv, yv, kv, xs, ys, h, spacing_mm, smoothing, metadata, std=Fals
     for w in said:
         if w.category is UserWarning:   # FITPACK's ier >= 1 (the one warning this call gives)
             notes.append(f"smoothing spline along the line: FITPACK stopped short of s = {s:.6g} "
-                         f"({str(w.message).split(':')[0].strip()}): its last spline kept")
+                         f"({' '.join(str(w.message).split(':')[0].split())}): its last spline kept")
         else:   # not FITPACK's: the caller sees it, as without the record
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     fine = grid_axis(grid[0], grid[-1], spacing_mm)
