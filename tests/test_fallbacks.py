@@ -194,6 +194,16 @@ def test_a_line_maps_fallbacks_are_recorded(monkeypatch):
         m.metadata["fallbacks"], "smoothing spline swung")
 
 
+def test_a_short_lines_unmeasurable_noise_is_recorded():
+    x = np.arange(0, 8.0)
+    k = 0.2 + 0.01 * np.sin(x)
+    m = maps.build_map(x, np.zeros_like(x), k)
+    sound(m, k, 0.01)
+    assert m.metadata["smoothing"] == 0.0
+    assert m.metadata["fallbacks"] == ["noise not measurable (6 second differences along the line, 8 needed): s = 0, "
+                                       "the spline interpolates the nodes"]
+
+
 def test_a_layers_fallbacks_join_the_maps():
     from palpation.run import mechanics_layer
     ph = Phantom(size_mm=(62, 20, 15), inclusions=(), seed=3)
@@ -208,6 +218,13 @@ def test_a_layers_fallbacks_join_the_maps():
     assert isinstance(m.metadata["modulus"], np.ndarray)
     assert one(m.metadata["fallbacks"], "modulus layer: gap fill:").startswith(
         "modulus layer: gap fill: the 16 nearest samples of 17 of the 25 filled nodes lie on one line")
+    # a posterior's layer (scattered points): its values all equal
+    rng = np.random.default_rng(3)
+    px, py = rng.uniform(0, 20, 40), rng.uniform(0, 20, 40)
+    g = build_scattered_map(px, py, 0.2 + 0.01 * np.sin(px), spacing_mm=0.5)
+    assert g.metadata["fallbacks"] == []
+    mechanics_layer(g, px, py, np.full(40, 55.0), name="modulus", what="a Hertz modulus")
+    assert g.metadata["fallbacks"] == ["modulus layer: all 40 values equal (55): no process fitted, the map is that value"]
 
 
 # -- the scattered posterior ----------------------------------------------------------------
