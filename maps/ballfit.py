@@ -89,7 +89,7 @@ class Search:
     points: tuple | None = None
 
 
-def find_balls(lat, search: Search, background, mask):
+def find_balls(lat, search: Search, background, mask, notes: list | None = None):
     """The candidate balls: significance peaks of the matched filter, split by a watershed
     of the excess, each cluster of touching segments fitted jointly with the bump model
     (to the lattice's values, or to the scattered samples ``pts`` = (x, y, k, sigma)
@@ -99,7 +99,8 @@ def find_balls(lat, search: Search, background, mask):
 
     ``lat``: the ``maps.matched.Lattice``; ``background``: the tissue's
     ``maps.background.Background``; ``mask``: (ny, nx) bool, the nodes that stand out
-    of the tissue."""
+    of the tissue; ``notes``: where each fallback taken is appended (a ball fitted to
+    the lattice's values for want of probes)."""
     from scipy import ndimage
     from skimage.measure import regionprops
     from skimage.segmentation import watershed
@@ -164,7 +165,7 @@ def find_balls(lat, search: Search, background, mask):
                        for part in parts]
     for members, region in groups:
         support = ndimage.binary_dilation(region, iterations=max(1, int(round(2.0 / h)))) & valid
-        data = fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts)
+        data = fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts, notes)
         guess = []
         for i in members:
             r, c = start.get(i + 1, kept[i])
@@ -318,8 +319,9 @@ def fit_cluster(model, data, guess, sizes=()):
     return fit
 
 
-def fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
-    """(x, y, k, background, sigma) the bump model is fitted to over ``support``."""
+def fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts, notes=None):
+    """(x, y, k, background, sigma) the bump model is fitted to over ``support`` (the
+    lattice's values where fewer than 6 probes lie under it: appended to ``notes``)."""
     if pts is None:
         return X[support], Y[support], Z[support], B[support], sigma
     px, py, pk, noise = pts
@@ -329,5 +331,8 @@ def fit_data(support, X, Y, Z, B, sigma, xs, ys, h, background, pts):
     sel = np.zeros(len(px), bool)
     sel[on] = support[r[on], c[on]]
     if sel.sum() < 6:   # too few probes under it to fit four numbers: the lattice's values
+        if notes is not None:
+            notes.append(f"the cluster near ({X[support].mean():.1f}, {Y[support].mean():.1f}) mm: {int(sel.sum())} "
+                         f"probes under it (6 needed): fitted to the map's {int(support.sum())} lattice values")
         return X[support], Y[support], Z[support], B[support], sigma
     return px[sel], py[sel], pk[sel], background(px[sel], py[sel]), noise

@@ -216,6 +216,8 @@ class DetectionResult:
     signal : "stiffness" or "modulus", what the balls were found in.
     background_kpa, noise_kpa : the modulus's background and noise, kPa (NaN when
         detected on the stiffness).
+    fallbacks : list of str, each fallback the detection took, one line (a ball fitted
+        to the lattice's values for want of probes under it); empty when none.
     """
 
     inclusions: list
@@ -227,6 +229,7 @@ class DetectionResult:
     signal: str = "stiffness"
     background_kpa: float = float("nan")
     noise_kpa: float = float("nan")
+    fallbacks: list = field(default_factory=list)
 
     def __repr__(self) -> str:
         incs = "".join(f"\n  #{k + 1} {inc!r}" for k, inc in enumerate(self.inclusions))
@@ -373,13 +376,15 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
     if not sigma0:   # the noise, now from the tissue's own nodes
         sigma = noise_sigma(np.where(mask, np.nan, Z)) or sigma
     search = Search(sigma, templates, model, p, floor, pts)
-    found = find_balls(lat, search, background, mask)
+    notes = []   # the fallbacks of the last pass (DetectionResult.fallbacks)
+    found = find_balls(lat, search, background, mask, notes)
     # 2. again, with every ball found masked to its fitted edge (its faint rim included)
     discs = disk_mask(Z.shape, xs, ys, [(f["ball"][0], f["ball"][1], f["ball"][2] / 2 + MASK_DILATE_MM)
                                          for f in found if f["reason"] is None])
     if discs.any():
         background, mask = tissue_background(lat, degrees, sigma, discs, p.background_mm)
-        found = find_balls(lat, search, background, mask)
+        notes = []
+        found = find_balls(lat, search, background, mask, notes)
     B = background(X, Y)
     bref = float(np.median(B[valid]))
 
@@ -400,7 +405,7 @@ def detect_inclusions(m: StiffnessMap, params: DetectParams | None = None, *, sa
                                     x_std_mm=float(std[0]), y_std_mm=float(std[1])))
     inclusions = reading_order(inclusions)
     candidates.sort(key=lambda c: -c.snr)
-    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background)
+    return DetectionResult(inclusions, candidates, bref, float(sigma), p, background, fallbacks=notes)
 
 
 def _on_modulus(m: StiffnessMap, params, samples, scattered, model, overrides) -> DetectionResult:
