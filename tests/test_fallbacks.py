@@ -157,12 +157,8 @@ def test_fitpacks_error_in_its_input_is_not_swallowed(monkeypatch):
 
 @pytest.mark.parametrize("seed", [4, 21])
 def test_a_spline_that_swings_between_its_nodes_is_interpolated_through_them_and_says_how_far(seed):
-    ph = Phantom(size_mm=(60, 20, 15), inclusions=(), seed=seed, nonuniformity=0.3, spikes=40, spike_amplitude=1.0)
-    x, y = lattice(61, 21)
-    k = ph.stiffness(x, y) + np.random.default_rng(seed).normal(0, 0.005, x.shape)
-    m = maps.build_map(x, y, k)
-    span = k.max() - k.min()
-    assert k.min() - 0.2 * span < np.nanmin(m.stiffness) and np.nanmax(m.stiffness) < k.max() + 0.2 * span
+    from tests.test_maps import rough_silicone
+    x, y, k, m = rough_silicone(seed)
     assert m.metadata["method"].endswith("interpolated through its node values")   # the method still says it
     note = one(m.metadata["fallbacks"], "smoothing spline swung")
     got = re.fullmatch(r"smoothing spline swung beyond its nodes \(map (\S+) to (\S+) over node values of (\S+) to "

@@ -209,17 +209,25 @@ def test_journal_alone_recovers_points_and_rejects_torn_rows(tmp_path):
         assert (f["entry/samples/flags"][...] & 1).sum() == 6
 
 
-@pytest.mark.parametrize("seed", [4, 8, 21])
-def test_map_of_rough_silicone_stays_within_its_samples(seed):
-    """FITPACK's smoothing regrid puts a knot at every node near an edge of these
-    fields and swings between the nodes (unguarded: -109..96, -602..236 and
-    -3580..1466 N/mm over samples of 0.13-0.39 N/mm); the map must stay with its data."""
+def rough_silicone(seed):
+    """(x, y, k, map) of a 60 x 20 mm silicone with 40 spikes, on which FITPACK's
+    smoothing spline swings between its nodes for seeds 4, 8 and 21; the map stays
+    within the samples' range widened by a fifth (asserted)."""
     ph = Phantom(size_mm=(60, 20, 15), inclusions=(), seed=seed, nonuniformity=0.3, spikes=40, spike_amplitude=1.0)
     x, y = lattice(61, 21)
     k = ph.stiffness(x, y) + np.random.default_rng(seed).normal(0, 0.005, x.shape)
     m = maps.build_map(x, y, k)
     span = k.max() - k.min()
     assert k.min() - 0.2 * span < np.nanmin(m.stiffness) and np.nanmax(m.stiffness) < k.max() + 0.2 * span
+    return x, y, k, m
+
+
+@pytest.mark.parametrize("seed", [4, 8, 21])
+def test_map_of_rough_silicone_stays_within_its_samples(seed):
+    """FITPACK's smoothing regrid puts a knot at every node near an edge of these
+    fields and swings between the nodes (unguarded: -109..96, -602..236 and
+    -3580..1466 N/mm over samples of 0.13-0.39 N/mm); the map must stay with its data."""
+    x, y, k, m = rough_silicone(seed)
     assert "interpolated through its node values" in m.metadata["method"]
     nodes = m.stiffness[::10, ::10].ravel()          # spacing 0.1 mm: every 10th pixel is a node
     assert np.sqrt(np.mean((nodes - k) ** 2)) < 3 * m.metadata["noise_sigma_n_per_mm"] + 0.01
