@@ -113,9 +113,45 @@ def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def popen(*args, cwd=None):
-    return subprocess.Popen([sys.executable, "-m", "palpation", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd, preexec_fn=_default_sigint)
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def popen(*args, cwd=None, pause=None):
+    """``palpation ARGS`` in a process of its own (stdout, stderr: text pipes). ``pause``
+    ("rows=N[,M...]" or "temp=N"): the process stops itself (SIGSTOP) there, exactly
+    (tests/paused.py); ``stopped(p)`` waits for that, SIGCONT lets it go on."""
+    head = [sys.executable, "-m", "palpation"] if pause is None else [sys.executable, "-m", "tests.paused", pause]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH")))))
+    return subprocess.Popen([*head, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=cwd, env=env, preexec_fn=_default_sigint)
+
+
+def stopped(p, timeout=120):
+    """Wait until the process ``p`` (``popen(..., pause=...)``) has stopped itself at its
+    pause; its exit before that fails the test with its stderr. ``timeout``: seconds
+    (SIGALRM) after which the test fails (a pause the command never reached)."""
+    def expire(signum, frame):
+        raise _Timeout
+
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        _, status = os.waitpid(p.pid, os.WUNTRACED)
+    except _Timeout:
+        raise AssertionError(f"the command never reached its pause in {timeout} s") from None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    if os.WIFSTOPPED(status):
+        return
+    p.returncode = os.waitstatus_to_exitcode(status)   # reaped here: Popen must not wait for it again
+    out, err = p.communicate()
+    raise AssertionError(f"the command ended (exit {p.returncode}) before its pause: {out}{err}")
+
+
+def go_on(p):
+    """Let a process stopped at its pause (``stopped``) go on."""
+    os.kill(p.pid, signal.SIGCONT)
 
 
 #: what a scan writes to stderr off a terminal besides errors: its plan line and progress lines

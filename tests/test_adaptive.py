@@ -11,8 +11,8 @@ from palpation import config
 from palpation.adaptive import AdaptivePlan, _short_path, auto_coarse_step, coarse_covering_radius, coarse_pattern
 from palpation.plan import GridPlan
 from palpation.run import make_plan
-from tests.helpers import cli, one_line_error, popen, small_config
-from tests.test_scan import _kill_when, measured
+from tests.helpers import cli, one_line_error, small_config
+from tests.test_scan import killed_at, measured
 
 ADAPTIVE = "\n[scan]\nstrategy = \"adaptive\"\n[detect]\nmin_diameter_mm = 5.0\n"
 
@@ -154,7 +154,7 @@ def test_dry_run_prints_the_coarse_pass_and_the_bounds(tmp_path):
 
 
 def test_kill_9_then_resume_equals_the_uninterrupted_adaptive_scan(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02, extra=ADAPTIVE)
+    cfg = small_config(tmp_path, extra=ADAPTIVE)
     ref_cfg = small_config(tmp_path, extra=ADAPTIVE, name="ref.toml")
     ref_out = tmp_path / "ref.h5"
     r = cli("scan", ref_cfg, "-o", ref_out, "--no-plot")
@@ -164,9 +164,8 @@ def test_kill_9_then_resume_equals_the_uninterrupted_adaptive_scan(tmp_path):
     coarse = len(make_plan(config.load(ref_cfg))[0].coarse)
     assert coarse < n < len(ref.x)     # refined beyond the coarse pass, far from the whole lattice
     out = tmp_path / "k.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _kill_when(p, out, coarse + 3)     # inside the first refinement batch
-    assert measured(out) < n
+    killed_at(cfg, out, coarse + 3)     # inside the first refinement batch
+    assert measured(out) == coarse + 3 < n
     r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
     got = maps.read_samples(out)

@@ -10,7 +10,7 @@ import pytest
 import maps
 from maps import scanfile
 from palpation import config
-from tests.helpers import cli, one_line_error, popen, small_config
+from tests.helpers import cli, go_on, one_line_error, popen, small_config, stopped
 
 N_SMALL = 17 * 11
 
@@ -78,37 +78,45 @@ def _uninterrupted(tmp_path, cfg):
     return maps.read_samples(ref)
 
 
-def _wait_rows(proc, path, at_least, timeout=60):
-    """Wait until the running scan has finished ``at_least`` points."""
-    t0 = time.monotonic()
-    while measured(path) < at_least:
-        assert proc.poll() is None, f"scan ended before the signal: {proc.communicate()}"
-        assert time.monotonic() - t0 < timeout
-        time.sleep(0.02)
+def paused_at(cfg, out, rows, *args):
+    """``palpation scan CFG -o OUT --no-plot ARGS`` in a process of its own, stopped with
+    exactly ``rows`` rows of this run written and the next not yet (tests/paused.py):
+    what a signal or a kill meets there does not depend on the machine's load."""
+    p = popen("scan", cfg, "-o", out, "--no-plot", *args, pause=f"rows={rows}")
+    stopped(p)
+    return p
 
 
-def _kill_when(proc, path, at_least):
-    _wait_rows(proc, path, at_least)
-    proc.kill()          # SIGKILL: no cleanup at all
-    proc.wait()
+def killed_at(cfg, out, rows, *args):
+    """As ``paused_at``, then kill -9 (SIGKILL: no cleanup at all)."""
+    p = paused_at(cfg, out, rows, *args)
+    p.kill()
+    p.communicate()
+
+
+def signalled_at(cfg, out, rows, sig, *args):
+    """As ``paused_at``, then ``sig``, delivered as the process goes on: (exit code, stderr)."""
+    p = paused_at(cfg, out, rows, *args)
+    p.send_signal(sig)
+    go_on(p)
+    _, err = p.communicate(timeout=60)
+    return p.returncode, err
 
 
 def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "k.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _kill_when(p, out, 25)
+    killed_at(cfg, out, 25)
     first = measured(out)
-    assert 25 <= first < N_SMALL
+    assert first == 25
     # killed before the fields' first flush: those points are in the journal alone, and a
     # new process reads them back from it
     assert in_fields(out) < first
     assert maps.read_samples(out).done.sum() == first
     r = cli("info", out)                       # the file opens after kill -9
     assert r.returncode == 0 and "interrupted (writer gone" in r.stdout
-    p = popen("scan", cfg, "-o", out, "--resume", "--no-plot")
-    _kill_when(p, out, first + 25)
-    assert measured(out) < N_SMALL
+    killed_at(cfg, out, 25, "--resume")
+    assert measured(out) == first + 25 < N_SMALL
     r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
     got = maps.read_samples(out)
@@ -120,18 +128,15 @@ def test_kill_9_twice_then_resume_equals_uninterrupted(tmp_path):
 
 
 def test_ctrl_c_marks_interrupted_and_resumes(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "c.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _wait_rows(p, out, 10)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=30)
-    assert p.returncode == 1
+    code, err = signalled_at(cfg, out, 10, signal.SIGINT)
+    assert code == 1
     assert "interrupted by Ctrl+C" in err and "--resume" in err
+    assert f"10 of {N_SMALL} points kept" in err
     meta = maps.read_meta(out)
     assert meta["status"].startswith("interrupted: by Ctrl+C")
-    kept = measured(out)
-    assert kept >= 10
+    assert measured(out) == 10
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.all()
 
@@ -232,13 +237,10 @@ def test_mixed_sim_and_real_devices_are_refused(tmp_path):
 
 
 def test_sigterm_is_handled_like_ctrl_c(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _wait_rows(p, out, 5)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=30)
-    assert p.returncode == 1 and "terminated (SIGTERM)" in err
+    code, err = signalled_at(cfg, out, 5, signal.SIGTERM)
+    assert code == 1 and "terminated (SIGTERM)" in err
     assert maps.read_meta(out)["status"] == "interrupted: terminated (SIGTERM)"
 
 
@@ -255,11 +257,10 @@ def test_plot_without_dry_run_is_refused_before_anything_runs(tmp_path):
 
 
 def test_map_refuses_a_file_being_scanned(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "busy.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
+    p = paused_at(cfg, out, 5)     # the writer holds the lock, stopped mid-scan
     try:
-        _wait_rows(p, out, 5)
         line = one_line_error(cli("map", out))
         assert f"is being written by pid {p.pid}" in line and "(palpation scan, since" in line
     finally:
@@ -267,7 +268,7 @@ def test_map_refuses_a_file_being_scanned(tmp_path):
         p.wait()
 
 
-def test_row_times_are_the_rigs_clock_continued_across_resume(tmp_path):
+def test_row_times_are_the_rigs_clock_continued_across_resume(tmp_path, monkeypatch):
     """Row times are simulated seconds on the simulated rig, continued from the last row
     over a resume: the last row's time is what the dry run prices the scan at, whatever
     the wall clock did between the runs."""
@@ -276,7 +277,9 @@ def test_row_times_are_the_rigs_clock_continued_across_resume(tmp_path):
     out = tmp_path / "t.h5"
     assert cli("scan", faulty, "-o", out, "--no-plot").returncode == 1
     first = maps.read_samples(out).done
-    time.sleep(1.0)     # the wall clock moves on between the runs; the rig's does not
+    # the wall clock moves on an hour between the runs; the rig's does not
+    for name in ("monotonic", "time"):
+        monkeypatch.setattr(time, name, lambda real=getattr(time, name): real() + 3600.0)
     cfg = small_config(tmp_path, name="b.toml")
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     s = maps.read_samples(out)

@@ -11,8 +11,8 @@ import maps
 from maps import scanfile
 from palpation import config
 from palpation.slidejob import make_sliding_plan
-from tests.helpers import assert_streamed_ramps, cli, one_line_error, popen, small_config
-from tests.test_scan import _kill_when, _wait_rows, measured
+from tests.helpers import assert_streamed_ramps, cli, one_line_error, small_config
+from tests.test_scan import killed_at, measured, signalled_at
 
 SLIDING = "\n[scan]\nstrategy = \"sliding\"\n"
 
@@ -145,13 +145,12 @@ def test_a_stage_x_along_the_normal_is_refused(tmp_path):
 
 
 def test_kill_9_then_resume_equals_the_uninterrupted_sliding_scan(tmp_path):
-    cfg = job(tmp_path, time_scale=0.05)
+    cfg = job(tmp_path)
     plan = plan_of(cfg)
     out = tmp_path / "k.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _kill_when(p, out, plan.ramps_per_line() + 3)     # mid-way through the second line
+    killed_at(cfg, out, plan.ramps_per_line() + 3)     # mid-way through the second line
     first = measured(out)
-    assert first < len(plan)
+    assert first == plan.ramps_per_line() + 3 < len(plan)
     assert "interrupted (writer gone" in cli("info", out).stdout
     r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
@@ -172,17 +171,14 @@ def test_kill_9_then_resume_equals_the_uninterrupted_sliding_scan(tmp_path):
 
 
 def test_ctrl_c_lifts_the_probe_keeps_the_ramps_and_resumes(tmp_path):
-    cfg = job(tmp_path, time_scale=0.05)
+    cfg = job(tmp_path)
     plan = plan_of(cfg)
     out = tmp_path / "c.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _wait_rows(p, out, 5)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 1
+    code, err = signalled_at(cfg, out, 5, signal.SIGINT)
+    assert code == 1
     assert "interrupted by Ctrl+C" in err and "--resume" in err
     assert maps.read_meta(out)["status"].startswith("interrupted: by Ctrl+C")
-    assert measured(out) >= 5
+    assert measured(out) == 5
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.sum() == len(plan)
 
