@@ -158,37 +158,74 @@ def test_a_hard_link_to_a_file_being_scanned_is_refused(tmp_path):
         p.communicate(timeout=60)
 
 
+#: a looker in a process of its own: for each "look" line it reads, one ``scanfile.writer``
+#: look, stopped after every C call the look makes (sys.setprofile: every system call is
+#: one), saying "stop" and going on at "go"; then "result <repr>"
+LOOKER = r"""
+import sys
+from maps import scanfile
+path = sys.argv[1]
+
+def stop(frame, event, arg):
+    if event in ("c_return", "c_exception"):
+        sys.stdout.write("stop\n")
+        sys.stdout.flush()
+        assert sys.stdin.readline() == "go\n"
+
+print("ready", flush=True)
+for line in sys.stdin:
+    sys.setprofile(stop)
+    try:
+        got = scanfile.writer(path)
+    finally:
+        sys.setprofile(None)
+    print("result", repr(got), flush=True)
+"""
+
+
 def test_looking_at_a_file_never_takes_its_lock(tmp_path):
     """`info` asks the kernel who holds the lock (F_GETLK), read-only: a writer
-    starting meanwhile is never refused, and a read-only view sees a live writer."""
+    starting meanwhile is never refused, and a read-only view sees a live writer.
+
+    By construction, not by timing: a look in another process is stopped after each C
+    call it makes (each system call: every moment at which it could hold a lock), and at
+    each stop this process takes the writer's lock and lets it go, as a scan starting
+    right then would. A look that held a lock at any of those moments refuses that take
+    (FileBusy: the failure)."""
     cfg = small_config(tmp_path)
     out = tmp_path / "a.h5"
     assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
-    # The looker looks until it has seen the writer there and not there 100 times each: the looks
-    # overlap the writer's taking and releasing of the lock by construction, not by timing.
-    # A look that took the lock, however briefly, would refuse one of the writer's takes.
-    poll = subprocess.Popen([sys.executable, "-c", f"""
-from maps import scanfile
-print("ready", flush=True)
-seen = {{True: 0, False: 0}}
-for _ in range(2_000_000):
-    seen[scanfile.writer({str(out)!r}) is not None] += 1
-    if min(seen.values()) >= 100:
-        break
-print(seen[True], seen[False], flush=True)
-"""], stdout=subprocess.PIPE, text=True)
+    looker = subprocess.Popen([sys.executable, "-c", LOOKER, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+
+    def look(probe):
+        """One look; ``probe`` at each of its stops. (the look's result, the stops)"""
+        looker.stdin.write("look\n")
+        looker.stdin.flush()
+        stops = 0
+        while (line := looker.stdout.readline()) == "stop\n":
+            stops += 1
+            probe()
+            looker.stdin.write("go\n")
+            looker.stdin.flush()
+        assert line.startswith("result "), line
+        return line[len("result "):].strip(), stops
+
+    def take():
+        with scanfile.WriterLock(out, "test"):   # FileBusy here is the failure
+            pass
     try:
-        assert poll.stdout.readline() == "ready\n"
-        takes = 0
-        while poll.poll() is None:
-            with scanfile.WriterLock(out, "test"):   # FileBusy here is the failure
-                takes += 1
-                time.sleep(0.001)
-        seen_writer, seen_none = map(int, poll.stdout.readline().split())
+        assert looker.stdout.readline() == "ready\n"
+        for _ in range(2):
+            got, stops = look(take)              # nobody writes: every stop, a writer starts
+            assert got == "None" and stops >= 4, (got, stops)   # the lock file's and the file's own look
+        with scanfile.WriterLock(out, "test"):
+            got, _ = look(lambda: None)           # a writer holds it: the look sees it
+            assert f"pid {os.getpid()}" in got and "(test, since" in got, got
+        take()                                    # and it left nothing held behind
     finally:
-        poll.kill()
-        poll.wait(timeout=60)
-    assert poll.returncode == 0 and seen_writer >= 100 and seen_none >= 100 and takes >= 1
+        looker.kill()
+        looker.wait(timeout=60)
     with scanfile.WriterLock(out, "test"):
         code = ("import os; from maps import scanfile; "
                 f"fd = os.open({str(out)!r} + '.lock', os.O_RDONLY); print(scanfile.writer({str(out)!r}))")
