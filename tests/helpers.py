@@ -118,7 +118,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def popen(*args, cwd=None, pause=None):
     """``palpation ARGS`` in a process of its own (stdout, stderr: text pipes). ``pause``
-    ("rows=N[,M...]" or "temp=N"): the process stops itself (SIGSTOP) there, exactly
+    ("rows=N[,M...]", "made=N", "h5=N"): the process stops itself (SIGSTOP) there, exactly
     (tests/paused.py); ``stopped(p)`` waits for that, SIGCONT lets it go on."""
     head = [sys.executable, "-m", "palpation"] if pause is None else [sys.executable, "-m", "tests.paused", pause]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH")))))
@@ -126,9 +126,9 @@ def popen(*args, cwd=None, pause=None):
                             cwd=cwd, env=env, preexec_fn=_default_sigint)
 
 
-def stopped(p, timeout=120):
+def stopped_or_ended(p, timeout=120) -> bool:
     """Wait until the process ``p`` (``popen(..., pause=...)``) has stopped itself at its
-    pause; its exit before that fails the test with its stderr. ``timeout``: seconds
+    pause (True) or ended (False; reaped: ``p.returncode`` is set). ``timeout``: seconds
     (SIGALRM) after which the test fails (a pause the command never reached)."""
     def expire(signum, frame):
         raise _Timeout
@@ -138,15 +138,22 @@ def stopped(p, timeout=120):
     try:
         _, status = os.waitpid(p.pid, os.WUNTRACED)
     except _Timeout:
-        raise AssertionError(f"the command never reached its pause in {timeout} s") from None
+        raise AssertionError(f"the command neither reached its pause nor ended in {timeout} s") from None
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
     if os.WIFSTOPPED(status):
-        return
+        return True
     p.returncode = os.waitstatus_to_exitcode(status)   # reaped here: Popen must not wait for it again
-    out, err = p.communicate()
-    raise AssertionError(f"the command ended (exit {p.returncode}) before its pause: {out}{err}")
+    return False
+
+
+def stopped(p, timeout=120):
+    """Wait until the process ``p`` (``popen(..., pause=...)``) has stopped itself at its
+    pause; its end before that fails the test with its output."""
+    if not stopped_or_ended(p, timeout):
+        out, err = p.communicate()
+        raise AssertionError(f"the command ended (exit {p.returncode}) before its pause: {out}{err}")
 
 
 def go_on(p):

@@ -8,12 +8,16 @@ EVENT:
   rows  N (M, ...) rows recorded by this run, the next about to be: the process stops on
         entering its (N+1)th ``Recorder.record`` (the N rows are in the file's journal,
         which another process reads; the next point is measured, not yet written)
-  temp  the Nth (Mth, ...) temporary file of an atomic write (``<name>.palpation-*.tmp``,
-        made with ``tempfile.mkstemp``) exists
+  made  the Nth (Mth, ...) temporary file of an atomic write (``<name>.palpation-*.tmp``)
+        has just been made: the process stops inside ``tempfile.mkstemp``, before the
+        writer has its name
+  h5    the Nth (Mth, ...) such temporary file is open in h5py for writing: the process
+        stops as ``h5py.File`` returns it to its writer (a new scan file's, a rewrite's, an
+        import's)
 
 The process stays stopped until it gets SIGCONT (or SIGKILL). A signal sent while it is
 stopped is delivered when it continues, right where it stopped: inside the scan loop
-after that row, inside the write of that temporary file.
+before that row, inside the making or the writing of that temporary file.
 
 Test code only: the command itself is the product's, unchanged.
 """
@@ -46,7 +50,7 @@ def main(argv):
             seen[0] += 1
             return record(self, *a, **kw)
         scanfile.Recorder.record = recorded
-    elif kind == "temp":
+    elif kind == "made":
         mkstemp = tempfile.mkstemp
 
         def made(*a, **kw):
@@ -56,8 +60,18 @@ def main(argv):
                 hit()
             return fd, name
         tempfile.mkstemp = made
+    elif kind == "h5":
+        import h5py
+        init = h5py.File.__init__
+
+        def opened(self, name, mode="r", *a, **kw):
+            init(self, name, mode, *a, **kw)
+            if mode != "r" and ".palpation-" in os.path.basename(str(name)):
+                seen[0] += 1
+                hit()
+        h5py.File.__init__ = opened
     else:
-        raise SystemExit(f"tests.paused: unknown event {kind!r} (rows, temp)")
+        raise SystemExit(f"tests.paused: unknown event {kind!r} (rows, made, h5)")
     sys.argv = ["palpation", *args]
     runpy.run_module("palpation", run_name="__main__", alter_sys=True)
 

@@ -1,7 +1,6 @@
 """Data safety: one writer per file (raced for real), nothing destroyed at the path, every
 failure a clean stop (SIGTERM in the map, a full disk), corruption detected, work bounded
 before anything is allocated, and the small things (BOM, quoting, -0, absurd values)."""
-import contextlib
 import os
 import resource
 import signal
@@ -16,7 +15,7 @@ import pytest
 
 import maps
 from maps import scanfile
-from tests.helpers import cli, one_line_error, popen, small_config
+from tests.helpers import cli, go_on, one_line_error, popen, small_config, stopped, stopped_or_ended
 
 N_SMALL = 17 * 11
 
@@ -29,15 +28,21 @@ def measured(path):
         return 0
 
 
-@contextlib.contextmanager
-def frozen(proc):
-    """The scan process stopped (SIGSTOP) for the block, then let go on: what is in its
-    file stays as it is while the block looks, however loaded the machine."""
-    os.kill(proc.pid, signal.SIGSTOP)
-    try:
-        yield
-    finally:
-        os.kill(proc.pid, signal.SIGCONT)
+def paused_at(cfg, out, rows):
+    """``palpation scan CFG -o OUT --no-plot`` in a process of its own, stopped (SIGSTOP)
+    with exactly ``rows`` rows written (one count or "N,M": stopped at each in turn, go_on
+    between): what is in its file stays as it is while the test looks, however loaded
+    the machine (tests/paused.py)."""
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause=f"rows={rows}")
+    stopped(p)
+    return p
+
+
+def stop_scan(p):
+    """Ctrl+C to a paused scan, and its end."""
+    p.send_signal(signal.SIGINT)
+    go_on(p)
+    p.communicate(timeout=60)
 
 
 def wait_for(cond, timeout=60):
@@ -48,9 +53,17 @@ def wait_for(cond, timeout=60):
 
 
 def test_two_scans_of_one_file_race_and_one_wins(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.01)
+    cfg = small_config(tmp_path)
     out = tmp_path / "same.h5"
-    procs = [popen("scan", cfg, "-o", out, "--no-plot") for _ in range(2)]
+    # both race for the file for real; whichever wins stops itself at its first row with the
+    # lock held, so the other meets it however the machine schedules the two: the loser
+    # ends at once, the winner only goes on once the loser has ended
+    procs = [popen("scan", cfg, "-o", out, "--no-plot", pause="rows=1") for _ in range(2)]
+    paused = [stopped_or_ended(p) for p in procs]
+    assert sorted(paused) == [False, True], "both scans took the file" if all(paused) else "neither took it"
+    for p, waiting in zip(procs, paused):
+        if waiting:
+            go_on(p)
     results = [p.communicate(timeout=300) + (p.returncode,) for p in procs]
     codes = sorted(r[2] for r in results)
     assert codes == [0, 2], results
@@ -65,38 +78,35 @@ def test_two_scans_of_one_file_race_and_one_wins(tmp_path):
 
 
 def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "busy.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
+    p = paused_at(cfg, out, "9,120")   # 9: detect's least number of samples; 120: seven rows and one point
     try:
-        wait_for(lambda: measured(out) >= 9)   # detect's least number of samples
-        with frozen(p):
-            assert measured(out) < 17 * 2   # under two rows: no field to detect in yet
-            for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out)):
-                line = one_line_error(cli(*args))
-                assert f"is being written by pid {p.pid}" in line, args
-            r = cli("detect", out)   # a reader: it says what it cannot tell, and stores nothing
-            assert r.returncode == 2 and "too small to tell" in r.stderr
-            assert "running (pid" in cli("info", out).stdout
-        wait_for(lambda: measured(out) >= 17 * 7 + 1)
-        with frozen(p):
-            r = cli("detect", out, "--store")   # printed; asked to store, it says why it could not
-            assert r.returncode == 1 and "not stored: a scan is writing it; store once it has finished" in r.stderr
+        assert measured(out) == 9   # under two rows: no field to detect in yet
+        for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out)):
+            line = one_line_error(cli(*args))
+            assert f"is being written by pid {p.pid}" in line, args
+        r = cli("detect", out)   # a reader: it says what it cannot tell, and stores nothing
+        assert r.returncode == 2 and "too small to tell" in r.stderr
+        assert "running (pid" in cli("info", out).stdout
+        go_on(p)
+        stopped(p)
+        assert measured(out) == 17 * 7 + 1
+        r = cli("detect", out, "--store")   # printed; asked to store, it says why it could not
+        assert r.returncode == 1 and "not stored: a scan is writing it; store once it has finished" in r.stderr
     finally:
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
+        stop_scan(p)
     # the scan that was refused nothing: it resumes to the end
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.all()
 
 
 def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "dead.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     p.kill()
-    p.wait()
+    p.communicate()
     # the pid the file records now belongs to a live process (ours): still not a writer
     with h5py.File(out, "r+") as f:
         f["entry"].attrs["pid"] = os.getpid()
@@ -107,11 +117,11 @@ def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
 
 
 def test_a_file_renamed_under_a_scan_stops_it_and_keeps_every_point_there(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out, moved = tmp_path / "mv.h5", tmp_path / "moved.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     os.rename(out, moved)
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     line = err.strip().splitlines()[-1]
@@ -125,11 +135,11 @@ def test_a_file_renamed_under_a_scan_stops_it_and_keeps_every_point_there(tmp_pa
 
 
 def test_a_file_deleted_under_a_scan_is_restored_with_its_points(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "d.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     out.unlink()
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     line = err.strip().splitlines()[-1]
@@ -141,21 +151,18 @@ def test_a_file_deleted_under_a_scan_is_restored_with_its_points(tmp_path):
 
 
 def test_a_hard_link_to_a_file_being_scanned_is_refused(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out, link = tmp_path / "a.h5", tmp_path / "b.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
+    p = paused_at(cfg, out, 5)
     try:
-        wait_for(lambda: measured(out) >= 5)
         os.link(out, link)
-        with frozen(p):
-            for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
-                line = one_line_error(cli(*args))
-                assert "is being written by another process under another name" in line, args
-            assert "running (another process, under another name" in cli("info", link).stdout
+        for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
+            line = one_line_error(cli(*args))
+            assert "is being written by another process under another name" in line, args
+        assert "running (another process, under another name" in cli("info", link).stdout
         assert os.stat(link).st_ino == os.stat(out).st_ino
     finally:
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
+        stop_scan(p)
 
 
 #: a looker in a process of its own: for each "look" line it reads, one ``scanfile.writer``
@@ -331,20 +338,25 @@ def test_a_symlink_keeps_pointing_at_the_replaced_file_and_modes_are_kept(tmp_pa
 
 def test_new_files_honour_the_umask(tmp_path):
     out = tmp_path / "u.h5"
-    r = subprocess.run([sys.executable, "-m", "palpation", "scan", small_config(tmp_path), "-o", str(out), "--no-plot"],
-                       capture_output=True, text=True, preexec_fn=lambda: os.umask(0o027), timeout=120)
+    old = os.umask(0o027)    # this process's: the command runs in it
+    try:
+        r = cli("scan", small_config(tmp_path), "-o", out, "--no-plot")
+    finally:
+        os.umask(old)
     assert r.returncode == 0, r.stderr
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o640
 
 
 def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path):
-    # a fine map (3201 x 2001) makes the map phase seconds long: 0.3 s into it is inside it
-    cfg = small_config(tmp_path, extra="[map]\nspacing_mm = 0.005\n")
+    # the scan stops itself as h5py opens its second temporary file (the first is the new
+    # file's own): the map phase's rewrite, every point recorded; the signal lands there
+    cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) == N_SMALL)
-    time.sleep(0.3)
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause="h5=2")
+    stopped(p)
+    assert measured(out) == N_SMALL and len(list(tmp_path.glob("t.h5.palpation-*.tmp"))) == 1
     p.send_signal(signal.SIGTERM)
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     assert "terminated (SIGTERM) while building the map" in err and f"build the map with: palpation map {out}" in err
@@ -357,6 +369,24 @@ def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path
     r = cli("scan", alarm, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
     assert f"Scan complete: {N_SMALL} points (0 this run)" in r.stdout and maps.read_meta(out)["status"] == "complete"
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a known gap, left to the product: maps.outputs.atomic_file makes its temporary file before "
+    "its try (a signal between mkstemp and the try leaves the file behind), and "
+    "outputs.signals_deferred's pthread_sigmask blocks the calling thread only: numpy's "
+    "BLAS threads take a SIGTERM sent to the process and Python runs the handler anyway"))
+def test_a_sigterm_as_the_maps_temporary_file_is_made_leaves_nothing(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "t.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause="made=2")   # the map phase's rewrite
+    stopped(p)
+    assert measured(out) == N_SMALL and len(list(tmp_path.glob("t.h5.palpation-*.tmp"))) == 1
+    p.send_signal(signal.SIGTERM)
+    go_on(p)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1 and "terminated (SIGTERM) while building the map" in err, err
+    assert not list(tmp_path.glob("t.h5.*"))
 
 
 def _limited(limit):
