@@ -14,6 +14,9 @@ EVENT:
   h5    the Nth (Mth, ...) such temporary file is open in h5py for writing: the process
         stops as ``h5py.File`` returns it to its writer (a new scan file's, a rewrite's, an
         import's)
+  open  the Nth (Mth, ...) HDF5 file the command opens, for reading or writing, is open:
+        the process stops as ``h5py.File`` returns it (its libraries imported, its work
+        begun)
 
 The process stays stopped until it gets SIGCONT (or SIGKILL). A signal sent while it is
 stopped is delivered when it continues, right where it stopped: inside the scan loop
@@ -60,18 +63,18 @@ def main(argv):
                 hit()
             return fd, name
         tempfile.mkstemp = made
-    elif kind == "h5":
+    elif kind in ("h5", "open"):
         import h5py
         init = h5py.File.__init__
 
         def opened(self, name, mode="r", *a, **kw):
             init(self, name, mode, *a, **kw)
-            if mode != "r" and ".palpation-" in os.path.basename(str(name)):
+            if kind == "open" or (mode != "r" and ".palpation-" in os.path.basename(str(name))):
                 seen[0] += 1
                 hit()
         h5py.File.__init__ = opened
     else:
-        raise SystemExit(f"tests.paused: unknown event {kind!r} (rows, made, h5)")
+        raise SystemExit(f"tests.paused: unknown event {kind!r} (rows, made, h5, open)")
     sys.argv = ["palpation", *args]
     runpy.run_module("palpation", run_name="__main__", alter_sys=True)
 

@@ -1,6 +1,7 @@
 """Every command as safe as scan: what a file holds is checked on every read path,
 outputs follow one policy, signals stop every command cleanly, and a full disk or an odd
 lock path is one line."""
+import fcntl
 import os
 import signal
 import stat
@@ -14,8 +15,8 @@ import pytest
 
 import maps
 from maps import scanfile
-from tests.helpers import cli, one_line_error, popen, small_config
-from tests.test_data_safety import measured, wait_for
+from tests.helpers import cli, go_on, one_line_error, popen, small_config, stopped
+from tests.test_data_safety import measured, paused_at, stop_scan
 from tests.test_import import _ramp_csv
 
 
@@ -61,16 +62,16 @@ def test_a_csv_byte_that_is_not_utf8_is_one_line_naming_the_line(tmp_path):
 
 
 def test_a_replaced_scan_file_is_recovered_under_a_free_name(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "d.h5"
     taken = [tmp_path / "d.recovered.h5", tmp_path / "d.recovered-1.h5"]
     for t in taken:
         t.write_bytes(b"someone's file")
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     other = tmp_path / "other"
     other.write_bytes(b"not the scan")
     os.replace(other, out)             # the scan's inode is unlinked; a new file has the name
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     dest = tmp_path / "d.recovered-2.h5"
@@ -161,21 +162,19 @@ def test_a_fifo_is_written_as_a_stream_or_refused_at_once_when_nobody_reads_it(b
     assert "is a FIFO that no process is reading; start its reader first" in \
         one_line_error(cli("export", base, "--csv", fifo, timeout=30), code=2)
     assert time.monotonic() - t < 20 and stat.S_ISFIFO(os.stat(fifo).st_mode)
-    got = tmp_path / "got.csv"
-    reader = subprocess.Popen(["sh", "-c", f"cat '{fifo}' > '{got}'"])
-    time.sleep(0.3)
+    # a reader there before the export starts (this process: its read end open, the pipe
+    # made big enough to hold the whole CSV, read once the export has closed its end)
+    rd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
     try:
-        for _ in range(100):   # the reader opens the FIFO when it is scheduled
-            r = cli("export", base, "--csv", fifo)
-            if r.returncode == 0:
-                break
-            time.sleep(0.1)
+        fcntl.fcntl(rd, fcntl.F_SETPIPE_SZ, 1 << 20)
+        r = cli("export", base, "--csv", fifo)
         assert r.returncode == 0, r.stderr
+        got = b"".join(iter(lambda: os.read(rd, 1 << 20), b""))
     finally:
-        reader.wait(timeout=30)
+        os.close(rd)
     ref = tmp_path / "ref.csv"
     assert cli("export", base, "--csv", ref).returncode == 0
-    assert got.read_bytes() == ref.read_bytes() and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    assert len(ref.read_bytes()) < 1 << 20 and got == ref.read_bytes() and stat.S_ISFIFO(os.stat(fifo).st_mode)
     os.mkfifo(tmp_path / "in.h5")   # a FIFO given as a scan file: never opened, never waited on
     assert "is not a regular file" in one_line_error(cli("export", tmp_path / "in.h5", "--csv", tmp_path / "n.csv",
                                                          timeout=30))
@@ -237,20 +236,23 @@ def test_a_descriptor_opened_on_the_input_is_not_an_output(base, tmp_path):
 
 
 def test_ctrl_c_stops_a_watch_with_exit_0_and_the_scan_goes_on(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.05)
+    cfg = small_config(tmp_path)
     out, pic = tmp_path / "run.h5", tmp_path / "w.png"
-    scan = popen("scan", cfg, "-o", out, "--no-plot")
+    scan = paused_at(cfg, out, 3)      # a running scan, held at its third row while the watch runs
     try:
-        wait_for(lambda: measured(out) >= 3)
         w = popen("watch", out, "--no-window", "-o", pic, "--interval", "0.5")
-        wait_for(lambda: pic.exists())
+        head = [w.stdout.readline(), w.stdout.readline()]   # "Watching ...", then its first frame's line
+        assert head[0].startswith(f"Watching {out}") and head[1].startswith("3/187 points") and pic.exists(), head
         w.send_signal(signal.SIGINT)
         wout, werr = w.communicate(timeout=60)
         assert w.returncode == 0 and "Stopped watching; the scan goes on." in wout and werr == "", werr
-        assert scan.poll() is None   # the scan was not touched
+        assert scan.poll() is None   # the scan was not touched: it goes on to its end
+        go_on(scan)
+        _, err = scan.communicate(timeout=120)
+        assert scan.returncode == 0, err
     finally:
-        scan.send_signal(signal.SIGINT)
-        scan.communicate(timeout=60)
+        if scan.returncode is None:
+            stop_scan(scan)
 
 
 def test_toml_that_python_cannot_hold_is_one_line(tmp_path):
@@ -313,14 +315,13 @@ def test_sigterm_anywhere_in_a_command_is_one_line_not_an_internal_error(base, m
     assert line == "palpation: error: terminated (SIGTERM); nothing half-written is left"
 
 
-def _sigterm_when(cond, args, timeout=60):
-    """Start ``palpation ARGS``, SIGTERM it once ``cond()`` holds (the command is mid-way),
-    and return (returncode, stderr)."""
-    p = popen(*args)
-    t = time.monotonic()
-    while not cond() and p.poll() is None and time.monotonic() - t < timeout:
-        time.sleep(0.005)
+def _sigterm_at(pause, args):
+    """Start ``palpation ARGS`` stopping itself at ``pause`` (tests/paused.py: the command
+    mid-way), SIGTERM it there, and return (returncode, stderr)."""
+    p = popen(*args, pause=pause)
+    stopped(p)
     p.send_signal(signal.SIGTERM)
+    go_on(p)
     _, err = p.communicate(timeout=120)
     return p.returncode, err
 
@@ -333,15 +334,14 @@ def test_sigterm_in_map_o_leaves_no_copy_lock_or_temporary(base, tmp_path):
     src = tmp_path / "src.h5"
     src.write_bytes(base.read_bytes())
     new = tmp_path / "new.h5"
-    rc, err = _sigterm_when(lambda: (tmp_path / "new.h5.lock").exists(),
-                            ("map", src, "-o", new, "--spacing-mm", "0.02"))
+    # stopped as h5py opens the copy's rewrite: the copy, its lock and two temporaries exist
+    rc, err = _sigterm_at("h5=1", ("map", src, "-o", new, "--spacing-mm", "0.02"))
     assert rc == 1 and err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
     assert not new.exists() and _leftovers(tmp_path) == [] and src.read_bytes() == base.read_bytes()
-    # with --force over an old NEW.h5: the old one stays until the new one is whole (a map
-    # of 6 million pixels: the signal lands while it is built, not after its rename)
+    # with --force over an old NEW.h5: the old one stays until the new one is whole (the
+    # signal lands as the new map is written into the copy, before its rename)
     new.write_bytes(b"the old copy")
-    rc, err = _sigterm_when(lambda: any(p.name.startswith("new.h5.palpation-") for p in tmp_path.iterdir()),
-                            ("map", src, "-o", new, "--spacing-mm", "0.005", "--force"))
+    rc, err = _sigterm_at("h5=1", ("map", src, "-o", new, "--spacing-mm", "0.02", "--force"))
     assert rc == 1 and "terminated (SIGTERM)" in err, err
     assert new.read_bytes() == b"the old copy" and _leftovers(tmp_path) == []
 
@@ -352,19 +352,15 @@ def test_sigterm_mid_command_leaves_the_scan_file_as_it_was_or_whole(base, tmp_p
     f = tmp_path / "s.h5"
     f.write_bytes(base.read_bytes())
     argv = [a.format(f=f, d=tmp_path) for a in args]
-    # once the command has imported its libraries and begun (its first temporary or lock,
-    # or a moment after start for those that take none)
-    t0 = time.monotonic()
-    rc, err = _sigterm_when(lambda: _leftovers(tmp_path) or time.monotonic() - t0 > 2.5, argv)
-    assert rc in (0, 1), err
-    if rc == 1:
-        assert err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
-        assert "Traceback" not in err and "internal error" not in err
+    # once the command has imported its libraries and begun: stopped as it has the scan
+    # file open (tests/paused.py), the signal lands there
+    rc, err = _sigterm_at("open=1", argv)
+    assert rc == 1, err
+    assert err.strip().splitlines()[-1].startswith("palpation: error: terminated (SIGTERM)"), err
+    assert "Traceback" not in err and "internal error" not in err
     assert _leftovers(tmp_path) == []
     maps.load(f)   # whole: the old version or the new one
-    for out in ("r.pdf", "s.png"):
-        if (tmp_path / out).exists():
-            assert rc == 0 and (tmp_path / out).read_bytes()[:4] in (b"%PDF", b"\x89PNG")
+    assert not (tmp_path / "r.pdf").exists() and not (tmp_path / "s.png").exists()
 
 
 def test_a_sigterm_after_the_map_is_stored_leaves_the_scan_complete(tmp_path, monkeypatch):
@@ -382,7 +378,7 @@ def test_a_sigterm_after_the_map_is_stored_leaves_the_scan_complete(tmp_path, mo
 
 
 def _big_records(tmp_path, n=30):
-    """A level record of n x n points (each a ramp of 13 steps): an import of a few seconds."""
+    """A level record of n x n points (each a ramp of 13 steps; n = 30: an import of a few seconds)."""
     lines = ["point,x_mm,y_mm,z_mm,nx,ny,nz,fx_n,fy_n,fz_n"]
     rng = np.random.default_rng(11)
     for i in range(n * n):
@@ -396,14 +392,14 @@ def _big_records(tmp_path, n=30):
 
 
 def test_a_kill_9_of_an_import_leaves_no_half_made_file(tmp_path):
-    src = _big_records(tmp_path)
+    src = _big_records(tmp_path, n=6)   # the kill comes at an exact point: no need of a long import
     out = tmp_path / "big.h5"
     out.write_bytes(b"the old file, kept until the new one is whole")   # --force replaces it only at the end
-    p = popen("import", "probing", src, "-o", out, "--force", "--no-plot")
-    wait_for(lambda: any(q.name.startswith("big.h5.palpation-") for q in tmp_path.iterdir()) or p.poll() is not None)
-    assert p.poll() is None, "the import ended before its temporary file was seen"
+    p = popen("import", "probing", src, "-o", out, "--force", "--no-plot", pause="h5=1")
+    stopped(p)   # the new file half made: open in h5py under its temporary name
+    assert [q.name for q in tmp_path.iterdir() if q.name.startswith("big.h5.palpation-")], list(tmp_path.iterdir())
     p.kill()
-    p.wait()
+    p.communicate()
     assert out.read_bytes() == b"the old file, kept until the new one is whole"
     assert "not an HDF5 file" in one_line_error(cli("info", out))
     r = cli("import", "probing", src, "-o", out, "--force", "--no-plot")
