@@ -1,28 +1,27 @@
 """palpation watch: the live view of a running scan only reads the file, follows it as
 points land, and stops by itself when the scan ends; a finished scan is drawn once."""
 import re
-import time
 
 import numpy as np
 
 import maps
-from tests.helpers import cli, one_line_error, popen, small_config
+from tests.helpers import cli, go_on, one_line_error, popen, small_config, stopped, stopped_or_ended
 
 
-def _measured(path):
-    try:
-        return int(maps.read_samples(path).done.sum())
-    except Exception:   # not created yet
-        return 0
-
-
-def test_watch_follows_a_running_scan_and_stops_when_it_ends(tmp_path):
+def test_watch_follows_a_running_scan_and_stops_when_it_ends(tmp_path, monkeypatch):
+    from palpation import watch
     out = tmp_path / "s.h5"
-    scan = popen("scan", small_config(tmp_path, time_scale=0.03), "-o", out)
-    t0 = time.monotonic()
-    while _measured(out) < 10 and time.monotonic() - t0 < 60:
-        time.sleep(0.1)
-    assert _measured(out) >= 10, "the scan did not start"
+    # the scan in a process of its own, stopped at 10, 60 and 120 rows (tests/paused.py);
+    # the watch's wait between refreshes lets it go on to its next stop, or its end: each
+    # refresh sees a known number of points, however loaded the machine
+    scan = popen("scan", small_config(tmp_path), "-o", out, pause="rows=10,60,120")
+    stopped(scan)
+
+    def until_the_next_stop(interval_s):
+        go_on(scan)
+        stopped_or_ended(scan)
+    real = watch.watch
+    monkeypatch.setattr(watch, "watch", lambda *a, **kw: real(*a, **kw, sleep=until_the_next_stop))
     view = tmp_path / "live.png"
     r = cli("watch", out, "-o", view, "--interval", "0.3", timeout=120)
     scan_out, scan_err = scan.communicate(timeout=120)
@@ -30,7 +29,7 @@ def test_watch_follows_a_running_scan_and_stops_when_it_ends(tmp_path):
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stdout.splitlines() if re.match(r"\d+/\d+ points", ln)]
     counts = [int(ln.split("/")[0]) for ln in lines]
-    assert len(lines) >= 3 and counts == sorted(counts) and counts[0] < 187, r.stdout
+    assert counts == [10, 60, 120, 187], r.stdout
     assert re.search(r"\d+\.\d\d pt/s, ETA \d:\d\d:\d\d, running", lines[0]), lines[0]
     assert lines[-1].startswith("187/187 points (100 %)") and "complete" in lines[-1], r.stdout
     assert view.read_bytes()[:4] == b"\x89PNG" and "drawn once" not in r.stdout.splitlines()[0]
