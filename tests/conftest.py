@@ -1,3 +1,15 @@
+import os
+
+# One BLAS/OpenMP thread per process, before numpy loads its library: the suite runs one
+# pytest-xdist worker per core (-n auto), and each worker's (and each command process's)
+# BLAS pool of a thread per core would oversubscribe the cores, and spinning BLAS threads
+# slow the numerical tests (the scattered maps' Gaussian processes) several times over, the
+# more so the more loaded the machine (test_import's rig records on 2 busy cores: 64 s with
+# a thread per core, 24 s with one). The children the tests start (popen, the byte-flip
+# workers) inherit it. A value set by hand is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import numpy as np
 import pytest
 

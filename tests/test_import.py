@@ -380,17 +380,17 @@ def test_export_writes_over_nothing_it_should_not_and_keeps_the_normals_as_recor
 
 def test_sigterm_during_an_import_leaves_nothing(rig_records, tmp_path):
     import signal
-    import time
 
-    from tests.helpers import popen
+    from tests.helpers import go_on, popen, stopped
     d, _ = rig_records
     out = tmp_path / "t.h5"
-    p = popen("import", "probing", d / "rig.csv", "-o", out)
-    t0 = time.monotonic()
-    # the import's temporary file exists (the scan file is made there, whole, then renamed)
-    while not any(x.name.startswith("t.h5.palpation-") for x in tmp_path.iterdir()) and time.monotonic() - t0 < 60:
-        time.sleep(0.01)
+    # stopped with its temporary file open in h5py (the scan file is made there, whole,
+    # then renamed): the signal lands there (tests/paused.py)
+    p = popen("import", "probing", d / "rig.csv", "-o", out, pause="h5=1")
+    stopped(p)
+    assert [x.name for x in tmp_path.iterdir() if x.name.startswith("t.h5.palpation-")], list(tmp_path.iterdir())
     p.send_signal(signal.SIGTERM)
+    go_on(p)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 1 and "terminated (SIGTERM)" in err and "nothing was written" in err, err
     assert sorted(x.name for x in tmp_path.iterdir()) == []
