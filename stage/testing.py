@@ -5,6 +5,12 @@ tests and for trying the drivers without hardware (``serve_pty`` gives a device 
 Both inject the faults a real serial line has, seeded (``LineFaults``): lines garbled (a
 byte lost, changed or added; now and then the line end itself, which merges two lines),
 dropped, or late (held back, and everything after it, since a line keeps its order).
+
+Simulation only, for tests that must not depend on the host's timing: ``serve_inline``
+gives a serial-like object (pyserial's read/write/in_waiting) that runs the fake in the
+caller's thread, and ``clock`` (a ``VirtualClock``) its time; a driver whose ``time`` is
+the same clock's then talks to the fake in simulated time: a read with nothing waiting
+takes the port's timeout of it, a sleep takes its length, and nothing else takes any.
 """
 from __future__ import annotations
 
@@ -86,6 +92,86 @@ class LineFaults:
         return bytes(b)
 
 
+class VirtualClock:
+    """Simulation only: a monotonic clock that moves only when told (``sleep``, and an
+    inline port's read with nothing waiting). ``module()`` is a stand-in for the ``time``
+    module of the code that should run on it."""
+
+    def __init__(self, start: float = 1000.0):
+        self.now = float(start)
+        self._wall0 = time.time() - self.now
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0.0, float(seconds))
+
+    def module(self):
+        """A ``time`` module on this clock: monotonic, perf_counter, sleep and time (the
+        wall clock moved on as this clock has); anything else is the real module's."""
+        clock = self
+
+        class _Time:
+            def __getattr__(self, name):
+                return getattr(time, name)
+
+            monotonic = perf_counter = staticmethod(clock.__call__)
+            sleep = staticmethod(clock.sleep)
+
+            @staticmethod
+            def time():
+                return clock._wall0 + clock.now
+        return _Time()
+
+
+class InlinePort:
+    """Simulation only: a serial-like port (pyserial's ``read``, ``write``, ``in_waiting``,
+    ``flush``, ``close``) joined to a fake in the caller's thread: writing feeds it, and
+    every access first runs it up to its clock's now. A read with nothing waiting sleeps
+    the port's ``timeout`` on the device's clock (a VirtualClock), as pyserial's read blocks
+    for it. ``devices``: the fakes it also runs up to now (another device whose state a
+    reading depends on, e.g. the stage under a load cell)."""
+
+    def __init__(self, device, timeout: float = 0.02, devices=()):
+        self.device, self.timeout, self.devices = device, float(timeout), tuple(devices)
+        self.port = f"inline:{type(device).__name__}"
+        self._rx = bytearray()
+
+    def _run(self):
+        for d in (*self.devices, self.device):
+            d.tick()
+            d._pump()
+
+    @property
+    def in_waiting(self) -> int:
+        self._run()
+        return len(self._rx)
+
+    def read(self, n: int = 1) -> bytes:
+        self._run()
+        if not self._rx:
+            self.device.clock.sleep(self.timeout)
+            self._run()
+        out = bytes(self._rx[:n])
+        del self._rx[:n]
+        return out
+
+    def write(self, data: bytes) -> int:
+        self._run()
+        if not self.device.link.closed:
+            self.device.rx += data
+            self.device.feed(bytes(data))
+            self.device._pump()
+        return len(data)
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+
 class _Link:
     """Byte pipe to one client: a pty master fd, or an accepted socket."""
 
@@ -95,6 +181,7 @@ class _Link:
         self.path = None
         self._listener = None
         self.closed = False
+        self.inline = None        # an InlinePort: bytes sent go to it, in the caller's thread
 
     def pty(self):
         master, slave = os.openpty()
@@ -132,6 +219,9 @@ class _Link:
     def send(self, data: bytes):
         if self.closed:
             return
+        if self.inline is not None:
+            self.inline._rx += data
+            return
         try:
             if self.fd is not None:
                 os.write(self.fd, data)
@@ -153,7 +243,8 @@ class _Link:
 
 
 class _FakeDevice:
-    def __init__(self, faults: LineFaults | None = None):
+    def __init__(self, faults: LineFaults | None = None, clock=None):
+        self.clock = clock if clock is not None else time.monotonic   # simulation only: a VirtualClock
         self.link = _Link()
         self.rx = bytearray()     # every byte received
         self.tx = bytearray()     # every byte sent
@@ -173,6 +264,12 @@ class _FakeDevice:
         self._start()
         return url
 
+    def serve_inline(self, devices=()) -> InlinePort:
+        """Simulation only: an InlinePort on this fake (no thread, no pty); ``devices``:
+        other fakes its reads run up to now too."""
+        self.link.inline = InlinePort(self, devices=devices)
+        return self.link.inline
+
     def _start(self):
         self._thread = threading.Thread(target=self._run, daemon=True, name=type(self).__name__)
         self._thread.start()
@@ -187,13 +284,13 @@ class _FakeDevice:
             data, delay = self.faults.apply(data)
             if data is None:
                 return
-        now = time.monotonic()
+        now = self.clock()
         due = max(now + delay, self._outq[-1][0] if self._outq else now)
         self._outq.append((due, data))
         self._pump()
 
     def _pump(self):
-        now = time.monotonic()
+        now = self.clock()
         while self._outq and self._outq[0][0] <= now:
             data = self._outq.pop(0)[1]
             self.tx += data
@@ -259,6 +356,8 @@ class FakeGrbl(_FakeDevice):
     with ``freeze_survives_reset``), ``garble_status`` (the next N status
     reports are preceded by a garbled line and one corrupt report), ``faults``
     (a LineFaults on the lines it sends).
+    Simulation only: ``clock``, its time (default ``time.monotonic``; a VirtualClock with
+    ``serve_inline``).
     """
 
     def __init__(self, *, start_in_alarm=False, banner_on_wake=True, speed_scale=20.0,
@@ -266,8 +365,8 @@ class FakeGrbl(_FakeDevice):
                  silent_after_moves=None, disconnect_after_moves=None, freeze_after_moves=None,
                  freeze_survives_reset=False, garble_status=0,
                  settings=None, faults: LineFaults | None = None, prepared_s=0.06, wco_every=10, ov_every=10,
-                 pins=""):
-        super().__init__(faults)
+                 pins="", clock=None):
+        super().__init__(faults, clock)
         self.prepared_s, self.wco_every, self.ov_every, self.pins = float(prepared_s), wco_every, ov_every, pins
         self.feed_override = 100
         self.reports = 0
@@ -295,7 +394,7 @@ class FakeGrbl(_FakeDevice):
         self._motion: list[tuple[np.ndarray, float]] = []
         self._hold = False
         self._woke = False
-        self._last = time.monotonic()
+        self._last = self.clock()
         self.feed_rate = 0.0
         self.modal_g = None
 
@@ -339,7 +438,7 @@ class FakeGrbl(_FakeDevice):
 
     def _begin_stop(self, kind):
         self._stopping = kind
-        self._stopping_until = time.monotonic() + self.prepared_s / self.speed_scale
+        self._stopping_until = self.clock() + self.prepared_s / self.speed_scale
         if kind == "hold":
             self.state = "Hold:1"
 
@@ -538,7 +637,7 @@ class FakeGrbl(_FakeDevice):
         return d / dist * rate / 60.0 * self.speed_scale
 
     def tick(self):
-        now = time.monotonic()
+        now = self.clock()
         dt, self._last = now - self._last, now
         if self._stopping_until is not None and now >= self._stopping_until:
             self._finish_stop()
@@ -574,11 +673,13 @@ class FakeLc3(_FakeDevice):
     reply_override : a dict of command -> raw reply line, for malformed-reply tests.
     silent_after_reads : stop answering after this many READs.
     faults : a LineFaults on its replies.
+    clock : simulation only: its time (default ``time.monotonic``; a VirtualClock with
+        ``serve_inline``).
     """
 
     def __init__(self, source=(0.0, 0.0, 0.0), firmware="2.1", reply_override=None, silent_after_reads=None,
-                 faults: LineFaults | None = None):
-        super().__init__(faults)
+                 faults: LineFaults | None = None, clock=None):
+        super().__init__(faults, clock)
         self.source = source if callable(source) else (lambda v=np.asarray(source, float): v)
         self.firmware = firmware
         self.override = dict(reply_override or {})

@@ -189,7 +189,37 @@ def assert_streamed_ramps(plan, stream):
         ln = plan.lines[row // per]
         a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
         j = row % per
-        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len), row
+        # (1e-9: a reading exactly at the ramp's end, which the simulated clock can give, is
+        # on the ramp: (j + 1) * ramp_len rounds below it)
+        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len + 1e-9), row
     deep = stream["position"][:, 2] - stream["followed_z"]
     assert np.percentile(deep, 99) == pytest.approx(st.depth_mm, abs=0.05)
     assert np.percentile(deep, 1) == pytest.approx(st.depth_mm - st.modulation_mm, abs=0.1)
+
+
+#: the modules whose ``time`` an inline bench puts on its VirtualClock: the drivers and
+#: their serial lines, the readings' timing, the sliding engine's and the rows' clock
+_TIMED = ("stage.grbl", "stage.lc3", "stage._serial", "stage.base", "palpation.sliding", "palpation.jobs")
+
+
+def inline_bench(monkeypatch, clock, grbl, lc3):
+    """Join a FakeGrbl and a FakeLc3 made with ``clock`` (a stage.testing.VirtualClock) to
+    the real drivers in this thread (``serve_inline``: no pty, no thread): the ports
+    "inline://grbl" and "inline://lc3" of a config open them, and the drivers' time is
+    ``clock``'s. The drivers' every exchange, retry, timeout and fault then happens as on
+    the bench, but in simulated time: what they do does not depend on the machine's load,
+    and a scan takes the computer's time, not the bench's. The load cells' reads run the
+    stage up to their time first (a reading of the stage's position then). Returns the
+    two port URLs."""
+    import importlib
+
+    import serial
+
+    ports = {"inline://grbl": grbl.serve_inline(), "inline://lc3": lc3.serve_inline(devices=(grbl,))}
+    real = serial.serial_for_url
+    monkeypatch.setattr(serial, "serial_for_url",
+                        lambda url, *a, **kw: ports[url] if url in ports else real(url, *a, **kw))
+    fake_time = clock.module()
+    for name in _TIMED:
+        monkeypatch.setattr(importlib.import_module(name), "time", fake_time)
+    return "inline://grbl", "inline://lc3"

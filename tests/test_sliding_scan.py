@@ -11,7 +11,7 @@ import maps
 from maps import scanfile
 from palpation import config
 from palpation.slidejob import make_sliding_plan
-from tests.helpers import assert_streamed_ramps, cli, one_line_error, small_config
+from tests.helpers import assert_streamed_ramps, cli, inline_bench, one_line_error, small_config
 from tests.test_scan import killed_at, measured, signalled_at
 
 SLIDING = "\n[scan]\nstrategy = \"sliding\"\n"
@@ -70,43 +70,48 @@ def test_the_dry_run_prices_the_lines_and_refuses_nothing_it_can_run(tmp_path):
     assert "line turns and accelerations included" in r.stdout
 
 
-def hardware_job(tmp_path, faults=None, speed_scale=1.0, extra=""):
+def hardware_job(tmp_path, monkeypatch, faults=None, speed_scale=1.0, extra=""):
     """The sliding job through the real GRBL and LC3 drivers, on a FakeGrbl and a FakeLc3
     whose readings are the simulated rig's physics at the fake stage's position and
     velocity (the tip's friction along the sample's motion included): the same rig the
-    job's own config simulates. Returns (config path, the simulated config, the fakes)."""
+    job's own config simulates. Returns (config path, the simulated config, the fakes).
+    The drivers and the fakes run in this thread on one simulated clock (inline_bench):
+    every exchange as on the bench, none of it paced by the wall clock or the machine's
+    load."""
     from palpation.factory import build_rig
-    from stage.testing import FakeGrbl, FakeLc3
+    from stage.testing import FakeGrbl, FakeLc3, VirtualClock
 
     sim_cfg = job(tmp_path, extra, name="sim.toml")
     rig = build_rig(config.load(sim_cfg))
-    grbl = FakeGrbl(speed_scale=speed_scale, faults=None if faults is None else faults(1))
+    clock = VirtualClock()
+    grbl = FakeGrbl(speed_scale=speed_scale, faults=None if faults is None else faults(1), clock=clock)
     count = [0]
 
     def reading():
         count[0] += 1
         return rig.stream_readings(grbl.pos[None], grbl.velocity_mm_s()[None], key=0, first=count[0])[0]
 
-    lc3 = FakeLc3(source=reading, faults=None if faults is None else faults(2))
+    lc3 = FakeLc3(source=reading, faults=None if faults is None else faults(2), clock=clock)
+    gport, lport = inline_bench(monkeypatch, clock, grbl, lc3)
     cfg = job(tmp_path, extra + f"""
 [stage]
 driver = "grbl"
-port = "{grbl.serve_pty()}"
+port = "{gport}"
 feed_mm_min = 1200.0
 poll_s = 0.005
 
 [loadcells]
 driver = "lc3"
-port = "{lc3.serve_pty()}"
+port = "{lport}"
 """, name="hw.toml")
     return cfg, sim_cfg, grbl, lc3
 
 
 @pytest.mark.parametrize("noisy", [False, True], ids=["clean line", "garbled, dropped and late lines"])
-def test_a_sliding_scan_through_the_real_drivers(tmp_path, noisy):
+def test_a_sliding_scan_through_the_real_drivers(tmp_path, monkeypatch, noisy):
     from stage.testing import LineFaults
     faults = (lambda k: LineFaults(garble=0.01, drop=0.005, late=0.003, late_s=0.1, seed=40 + k)) if noisy else None
-    cfg, sim_cfg, grbl, lc3 = hardware_job(tmp_path, faults)
+    cfg, sim_cfg, grbl, lc3 = hardware_job(tmp_path, monkeypatch, faults)
     out, ref = tmp_path / "hw.h5", tmp_path / "sim.h5"
     try:
         r = cli("scan", cfg, "-o", out, "--no-plot", timeout=600)
