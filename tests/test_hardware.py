@@ -5,24 +5,27 @@ import pytest
 import maps
 from stage.sim.phantom import Phantom
 from stage.sim.rig import SimRig, paper_probe_psi
-from stage.testing import FakeGrbl, FakeLc3, LineFaults
-from tests.helpers import cli, small_config
+from stage.testing import FakeGrbl, FakeLc3, LineFaults, VirtualClock
+from tests.helpers import cli, inline_bench, small_config
 
 
-def bench(tmp_path, *, phantom=None, faults=None, speed_scale=50.0, extra="", spike=None):
-    """A FakeGrbl and a FakeLc3 on ptys whose readings follow the fake stage over a
-    simulated sample, and a config that drives them. ``spike(tau, rig, pos)``: what the
+def bench(tmp_path, monkeypatch, *, phantom=None, faults=None, speed_scale=50.0, extra="", spike=None):
+    """A FakeGrbl and a FakeLc3 whose readings follow the fake stage over a simulated
+    sample, joined to the real drivers in this thread on a simulated clock (inline_bench:
+    the drivers' every exchange as on the bench, none of it paced by the wall clock or the
+    machine's load), and a config that drives them. ``spike(tau, rig, pos)``: what the
     load cells report instead of the reading ``tau`` (N) at stage position ``pos``."""
     rig = SimRig(phantom or Phantom(), paper_probe_psi(), [-1, 0, 0], [0, 1, 0], 10.0)
-    grbl = FakeGrbl(start_in_alarm=True, speed_scale=speed_scale, faults=faults)
+    clock = VirtualClock()
+    grbl = FakeGrbl(start_in_alarm=True, speed_scale=speed_scale, faults=faults, clock=clock)
 
     def reading():
         if not np.array_equal(rig.position, grbl.pos):
             rig.moved(grbl.pos.copy())
         tau = rig.read(1)[0]
         return tau if spike is None else spike(tau, rig, grbl.pos)
-    lc3 = FakeLc3(source=reading)
-    gport, lport = grbl.serve_pty(), lc3.serve_pty()
+    lc3 = FakeLc3(source=reading, clock=clock)
+    gport, lport = inline_bench(monkeypatch, clock, grbl, lc3)
     cfg = small_config(tmp_path, name="hw.toml", extra=f"""
 [stage]
 driver = "grbl"
@@ -42,9 +45,9 @@ settle_s = 0.0
 
 
 @pytest.fixture
-def rigged(tmp_path):
+def rigged(tmp_path, monkeypatch):
     # a search-mode ramp needs the fake to move slowly enough for a dozen readings
-    cfg, grbl, lc3, rig = bench(tmp_path, speed_scale=2.0, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 11.0]\n")
+    cfg, grbl, lc3, rig = bench(tmp_path, monkeypatch, speed_scale=2.0, extra="[scan]\nx_mm = [10.0, 14.0]\ny_mm = [8.0, 11.0]\n")
     yield cfg, grbl, lc3
     grbl.close()
     lc3.close()
@@ -143,12 +146,12 @@ def test_scan_through_real_drivers(rigged, tmp_path):
 
 
 @pytest.mark.heavy
-def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path):
+def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path, monkeypatch):
     """The real-protocol drivers against fakes whose status reports are 2 % garbled and
     1 % lost: the scan completes in one run with every point, near the true stiffness."""
     faults = LineFaults(garble=0.02, drop=0.01, kinds=("status",), seed=5)
     ph = Phantom(size_mm=(40.0, 30.0, 15.0), inclusions=())
-    cfg, grbl, lc3, rig = bench(tmp_path, phantom=ph, faults=faults, extra="""
+    cfg, grbl, lc3, rig = bench(tmp_path, monkeypatch, phantom=ph, faults=faults, extra="""
 [scan]
 x_mm = [2.0, 26.0]
 y_mm = [2.0, 21.0]
@@ -174,7 +177,7 @@ samples = 2
     assert "stage: the serial line needed" in r.stdout and "status reasked" in r.stdout
 
 
-def _spiky_bench(tmp_path, state, window=(8.6, 8.8)):
+def _spiky_bench(tmp_path, monkeypatch, state, window=(8.6, 8.8)):
     """The bench, whose load cells read a 0.1 N normal push while the first point's
     approach passes stage Z in ``window`` (mm), once: a spike 1.3 mm above the surface
     (Z 10), as a late or garbled line can give."""
@@ -186,7 +189,7 @@ def _spiky_bench(tmp_path, state, window=(8.6, 8.8)):
         if state["spiked"] and z > window[1]:
             state["armed"] = False
         return tau
-    cfg, grbl, lc3, _ = bench(tmp_path, speed_scale=2.0, spike=spike,
+    cfg, grbl, lc3, _ = bench(tmp_path, monkeypatch, speed_scale=2.0, spike=spike,
                               extra="[scan]\nx_mm = [10.0, 12.0]\ny_mm = [8.0, 8.5]\n")
     return cfg, grbl, lc3
 
@@ -199,7 +202,7 @@ def test_a_spike_taken_for_contact_is_searched_again(tmp_path, monkeypatch, seco
     if not second_search:   # what the scan did before: one search, the point lost
         monkeypatch.setitem(procedure.PROCEDURES, "search", procedure._search_once)
     state = {"spiked": 0, "armed": True}
-    cfg, grbl, lc3 = _spiky_bench(tmp_path, state)
+    cfg, grbl, lc3 = _spiky_bench(tmp_path, monkeypatch, state)
     try:
         with open(os.devnull, "w") as quiet:
             run.run_scan(config.load(cfg), tmp_path / "s.h5", save_picture=False, progress_stream=quiet)
