@@ -128,9 +128,9 @@ class VirtualClock:
 class InlinePort:
     """Simulation only: a serial-like port (pyserial's ``read``, ``write``, ``in_waiting``,
     ``flush``, ``close``) joined to a fake in the caller's thread: writing feeds it, and
-    every access first runs it up to its clock's now. A read with nothing waiting sleeps
-    the port's ``timeout`` on the device's clock (a VirtualClock), as pyserial's read blocks
-    for it. ``devices``: the fakes it also runs up to now (another device whose state a
+    every access first runs it up to its clock's now. A read with nothing waiting sleeps on
+    the device's clock (a VirtualClock) until the next byte the fake holds back is due, or
+    for the port's ``timeout`` if that comes first, as pyserial's read blocks. ``devices``: the fakes it also runs up to now (another device whose state a
     reading depends on, e.g. the stage under a load cell)."""
 
     def __init__(self, device, timeout: float = 0.02, devices=()):
@@ -150,8 +150,9 @@ class InlinePort:
 
     def read(self, n: int = 1) -> bytes:
         self._run()
-        if not self._rx:
-            self.device.clock.sleep(self.timeout)
+        if not self._rx:   # as pyserial's read: until the next byte is due, or the timeout
+            clock, q = self.device.clock, self.device._outq
+            clock.sleep(min(self.timeout, max(0.0, q[0][0] - clock())) if q else self.timeout)
             self._run()
         out = bytes(self._rx[:n])
         del self._rx[:n]

@@ -292,17 +292,18 @@ def test_grbl_reach_is_the_reading_the_prepared_segments_and_the_deceleration():
     assert st.reach_mm(z=0.0, feed=150) == 0.0
 
 
-def test_grbl_guarded_move_never_jogs_far_ahead_of_a_stalled_monitor(fake_grbl):
+def test_grbl_guarded_move_never_jogs_far_ahead_of_a_stalled_monitor(inline_grbl):
     """A monitor that stalls (a load-cell reply lost and asked again) leaves the stage
     stopped within the lookahead of where it last looked."""
-    fake, path = fake_grbl(speed_scale=1.0)
+    fake, path = inline_grbl(speed_scale=1.0)
     with GrblStage(path, timeout_s=2.0, poll_s=0.01) as st:
         seen = []
 
         def slow(p):
             seen.append(p[2])
             if len(seen) == 3:
-                time.sleep(1.0)            # 1 s blind: at 5 mm/s an unsegmented jog would go 5 mm on
+                fake.clock.sleep(1.0)      # 1 s blind: at 5 mm/s an unsegmented jog would go 5 mm on
+                fake.tick()
                 seen.append(float(fake.pos[2]))
             return len(seen) > 4
         st.guarded_move(z=20.0, feed=300, monitor=slow)
@@ -382,6 +383,25 @@ def fake_grbl():
         f.close()
 
 
+@pytest.fixture
+def inline_grbl(monkeypatch):
+    """make(**kw) -> (a FakeGrbl on a simulated clock, its InlinePort): the driver given the
+    port talks to it in this thread, its time (stage.grbl's, stage._serial's) the clock's,
+    so what the session does never depends on the machine's load (tests.helpers.inline_bench
+    for whole scans). The clock is ``fake.clock``."""
+    import importlib
+
+    from stage.testing import VirtualClock
+    clock = VirtualClock()
+    for name in ("stage.grbl", "stage._serial", "stage.base"):
+        monkeypatch.setattr(importlib.import_module(name), "time", clock.module())
+
+    def make(**kw):
+        f = FakeGrbl(clock=clock, **kw)
+        return f, f.serve_inline()
+    return make
+
+
 def test_grbl_session_against_fake_over_pty(fake_grbl):
     fake, path = fake_grbl(start_in_alarm=True)
     with GrblStage(path, timeout_s=2.0, limits_mm=[[-5, 50], [-5, 50], [-10, 10]]) as st:
@@ -423,9 +443,9 @@ def test_grbl_session_survives_a_noisy_line(fake_grbl, seed):
     assert st.stats["status_reasked"] >= faults.counts["dropped"]
 
 
-def test_grbl_lost_and_garbled_replies_are_recovered(fake_grbl):
+def test_grbl_lost_and_garbled_replies_are_recovered(inline_grbl):
     faults = LineFaults(garble=0.15, drop=0.10, kinds=("reply",), seed=4)
-    fake, path = fake_grbl(faults=faults)
+    fake, path = inline_grbl(faults=faults)
     with GrblStage(path, timeout_s=2.0, limits_mm=[[-5, 50], [-5, 50], [-10, 10]], status_wait_s=0.05) as st:
         for i in range(20):
             np.testing.assert_allclose(st.move_to(x=0.5 * i, feed=1500), [0.5 * i, 0, 0], atol=1e-3)
