@@ -31,12 +31,37 @@ def _scripts_fully_used():
 
 
 @pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
+def scanned(tmp_path_factory, _small_scan_file):
     """The small test job scanned on the simulated rig: one file per test module (a
-    module's tests may store detections in it; another module's never see them)."""
-    from tests.helpers import cli, small_config
+    module's tests may store detections in it; another module's never see them): a copy
+    of the process's one scan of it."""
+    import shutil
     d = tmp_path_factory.mktemp("scan")
+    out = d / "s.h5"
+    shutil.copyfile(_small_scan_file, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def _small_scan_file(tmp_path_factory):
+    """The small test job scanned once per test process (the simulated rig is seeded: every
+    scan of that job gives this file's samples, map and detections)."""
+    from tests.helpers import cli, small_config
+    d = tmp_path_factory.mktemp("small-scan")
     out = d / "s.h5"
     r = cli("scan", small_config(d), "-o", out, "--no-plot")
     assert r.returncode == 0, r.stderr
     return out
+
+
+@pytest.fixture
+def small_scan(_small_scan_file):
+    """``small_scan(path)``: a finished scan of the small test job (``small_config``'s, as
+    ``palpation scan JOB -o PATH --no-plot`` leaves it) copied to ``path``, which is
+    returned: for the tests that need such a file, not the scan that makes it."""
+    import shutil
+
+    def copy(path):
+        shutil.copyfile(_small_scan_file, path)
+        return path
+    return copy

@@ -190,7 +190,7 @@ for line in sys.stdin:
 """
 
 
-def test_looking_at_a_file_never_takes_its_lock(tmp_path):
+def test_looking_at_a_file_never_takes_its_lock(tmp_path, small_scan):
     """`info` asks the kernel who holds the lock (F_GETLK), read-only: a writer
     starting meanwhile is never refused, and a read-only view sees a live writer.
 
@@ -199,9 +199,8 @@ def test_looking_at_a_file_never_takes_its_lock(tmp_path):
     each stop this process takes the writer's lock and lets it go, as a scan starting
     right then would. A look that held a lock at any of those moments refuses that take
     (FileBusy: the failure)."""
-    cfg = small_config(tmp_path)
     out = tmp_path / "a.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     looker = subprocess.Popen([sys.executable, "-c", LOOKER, str(out)], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True)
 
@@ -241,13 +240,12 @@ def test_looking_at_a_file_never_takes_its_lock(tmp_path):
 
 
 
-def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch):
+def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch, small_scan):
     """What `writer` does to the locks, call by call: it asks (F_GETLK, F_OFD_GETLK), on
     descriptors opened read-only, and takes nothing, whether a writer is there or not."""
     import fcntl
-    cfg = small_config(tmp_path)
     out = tmp_path / "a.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     asks = {fcntl.F_GETLK, getattr(fcntl, "F_OFD_GETLK", fcntl.F_GETLK)}
     calls = []
     real_fcntl, real_open = fcntl.fcntl, os.open
@@ -280,10 +278,9 @@ def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch):
         assert all(c[1] in asks for c in calls if c[0] == "fcntl"), calls
         assert all(c[2] == 0 for c in calls if c[0] == "open"), calls   # read-only, never created
 
-def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path):
-    cfg = small_config(tmp_path)
+def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path, small_scan):
     out = tmp_path / "scan.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     notes, backup = tmp_path / "scan.h5.notes.tmp", tmp_path / "scan.h5.backup.tmp"
     notes.write_text("notes")
     backup.write_bytes(out.read_bytes())
@@ -431,9 +428,9 @@ def test_a_disk_full_in_the_map_phase_is_one_line_and_every_point_is_kept(tmp_pa
     assert cli("map", out).returncode == 0
 
 
-def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_path):
+def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_path, small_scan):
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     before = out.read_bytes()
     r = subprocess.run([sys.executable, "-m", "palpation", "map", str(out), "--spacing-mm", "0.01"],
                        capture_output=True, text=True, preexec_fn=_limited(len(before) + 10_000), timeout=120)
@@ -442,9 +439,9 @@ def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_pat
     assert out.read_bytes() == before and not list(tmp_path.glob("s.h5.*"))
 
 
-def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
+def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path, small_scan):
     out = tmp_path / "flip.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     good = maps.read_samples(out).stiffness[7]
     with h5py.File(out, "r+") as f:
         f["entry/samples/stiffness"][7] = 99.0
@@ -454,9 +451,9 @@ def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
     assert r.returncode == 0 and r.stderr.startswith("palpation: warning: ") and "journal's values are used" in r.stderr
 
 
-def test_damaged_map_and_strings_fail_their_checksums(tmp_path):
+def test_damaged_map_and_strings_fail_their_checksums(tmp_path, small_scan):
     out = tmp_path / "crc.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     with h5py.File(out, "r+") as f:
         f["entry/map/x"][3] += 0.5                      # raw data: no HDF5 checksum, ours
     assert "/entry/map/x fails its checksum" in one_line_error(cli("show", out, "--kind", "heatmap"))
@@ -582,9 +579,9 @@ def test_a_csv_with_a_bom_is_read(tmp_path):
     assert fit["kappa"] == pytest.approx(1.169, rel=1e-6) and fit["theta_c_deg"] == pytest.approx(15.21, rel=1e-6)
 
 
-def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp_path):
+def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp_path, small_scan):
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     with h5py.File(out, "r") as f:
         assert "inclusions" in f["entry"] and "surface" in f["entry"]
     m = maps.load(out)
@@ -596,20 +593,20 @@ def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp
     assert "--spacing-mm 30 is coarser than the scan's 1 mm step" in line
 
 
-def test_resuming_a_damaged_file_is_one_line(tmp_path):
+def test_resuming_a_damaged_file_is_one_line(tmp_path, small_scan):
     cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     os.truncate(out, os.path.getsize(out) - 1)
     line = one_line_error(cli("scan", cfg, "-o", out, "--resume"))
     assert f"{out}: the HDF5 file is truncated or damaged" in line
 
 
-def test_a_huge_background_scale_is_the_fields_own(tmp_path):
+def test_a_huge_background_scale_is_the_fields_own(tmp_path, small_scan):
     """The drift smoothing wider than twice the field is a weighted mean: 1e9 mm gives
     what 1e5 mm gives, without a kernel of 4e9 mm."""
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     s, m = maps.read_samples(out), maps.load(out)
     u = s.usable
     res = [maps.detect_inclusions(m, maps.DetectParams(background_mm=b), samples=(s.x[u], s.y[u], s.stiffness[u]))
@@ -617,10 +614,10 @@ def test_a_huge_background_scale_is_the_fields_own(tmp_path):
     assert [i.center_mm for i in res[0]] == [i.center_mm for i in res[1]] and len(res[0]) == 1
 
 
-def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path):
+def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path, small_scan):
     cfg = small_config(tmp_path)
     base = tmp_path / "base.h5"
-    assert cli("scan", cfg, "-o", base, "--no-plot").returncode == 0
+    small_scan(base)
     victim = tmp_path / "victim.h5"
     victim.write_bytes(base.read_bytes())
     (tmp_path / "q.png").symlink_to(victim)

@@ -103,10 +103,12 @@ def popen_cat(src, fifo):
 # -- item 1: one output policy ------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
+def base(tmp_path_factory, _small_scan_file):
+    """A finished scan of the small test job (a copy of the process's one scan of it)."""
+    import shutil
     d = tmp_path_factory.mktemp("base")
     out = d / "base.h5"
-    assert cli("scan", small_config(d), "-o", out, "--no-plot").returncode == 0
+    shutil.copyfile(_small_scan_file, out)
     return out
 
 

@@ -37,9 +37,9 @@ def test_watch_follows_a_running_scan_and_stops_when_it_ends(tmp_path, monkeypat
     assert int(maps.read_samples(out).done.sum()) == 187
 
 
-def test_watch_draws_a_finished_scan_once(tmp_path):
+def test_watch_draws_a_finished_scan_once(tmp_path, small_scan):
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     r = cli("watch", out, "--interval", "60", timeout=60)   # would wait a minute if it did not stop
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[-1] == f"{out}: not running: complete; drawn once -> {tmp_path / 's_watch.png'}"
@@ -72,13 +72,13 @@ def test_watch_errors_are_one_line(tmp_path):
     assert not (tmp_path / "v.png").exists() and not (tmp_path / "t_watch.png").exists()
 
 
-def test_the_window_path_draws_into_one_figure(tmp_path):
+def test_the_window_path_draws_into_one_figure(tmp_path, small_scan):
     """With a display, watch draws into one pyplot figure; here pyplot's Agg stands in for
     the GUI (in a subprocess: pyplot is global state)."""
     import subprocess
     import sys
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     code = f"""
 import io, warnings, matplotlib
 matplotlib.use("Agg")
