@@ -6,7 +6,6 @@ import argparse
 import glob
 import re
 import shlex
-import shutil
 from pathlib import Path
 
 import pytest
@@ -133,28 +132,41 @@ def _run(command: str, cwd: Path):
     return cli(*expanded, cwd=cwd, timeout=300)
 
 
-def test_the_tour_and_every_example_run(tmp_path):
+def _tour() -> list[str]:
     readme = (ROOT / "README.md").read_text()
-    tour = readme.split("## A tour", 1)[1].split("```", 2)[1].strip().splitlines()
+    return readme.split("## A tour", 1)[1].split("```", 2)[1].strip().splitlines()
+
+
+@pytest.mark.heavy
+def test_the_tour_runs_in_order(tmp_path):
+    """The README's tour, each command on the files the ones before made: the demo at its
+    own size (the default job's scan and the import of its records are most of the time)."""
+    tour = _tour()
     assert len(tour) >= 10
     for command in tour:
         r = _run(command, tmp_path)
         assert r.returncode == 0, (command, r.stderr)
     assert (tmp_path / "demo_report.pdf").read_bytes().startswith(b"%PDF")
-    # the pages' examples, on the tour's files: a bench's config from the hardware page
+
+
+def test_every_pages_example_runs(tmp_path, small_scan):
+    """The pages' other examples, on the files they name: the bench's config from the
+    hardware page, and scan files (the small test job's; the tour's own commands run in
+    test_the_tour_runs_in_order)."""
     hardware = (ROOT / "docs" / "hardware.md").read_text()
     bench = next(b for b in hardware.split("```")[1::2] if "bench.toml" in b.split("\n", 2)[1])
     (tmp_path / "bench.toml").write_text(bench.split("\n", 1)[1])
-    shutil.copy(tmp_path / "demo.h5", tmp_path / "strip.h5")
+    small_scan(tmp_path / "strip.h5")
     (tmp_path / "runs").mkdir()
     for k in (1, 2):
-        shutil.copy(tmp_path / "demo.h5", tmp_path / "runs" / f"run{k}.h5")
+        small_scan(tmp_path / "runs" / f"run{k}.h5")
     parsers = _parsers()
-    ran, skipped = set(tour), set()
+    tour = set(_tour())
+    ran, skipped = set(), set()
     for page in PAGES:
         for command in commands(page):
             words = command.split()
-            if is_synopsis(command) or command in ran:
+            if is_synopsis(command) or command in tour or command in ran:
                 continue
             if len(words) == 2 and words[1] not in ("config",):
                 assert words[1] in parsers or any(n.startswith(words[1] + " ") for n in parsers), command
@@ -166,4 +178,4 @@ def test_the_tour_and_every_example_run(tmp_path):
             assert r.returncode == 0, (page.name, command, r.stderr)
             ran.add(command)
     assert skipped == NEEDS_THE_BENCH   # none of them vanished from the pages unnoticed
-    assert len(ran) > len(tour) + 4
+    assert len(ran) > 4

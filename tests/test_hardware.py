@@ -145,7 +145,6 @@ def test_scan_through_real_drivers(rigged, tmp_path):
     assert grbl.rx.count(b"\x85") >= 20
 
 
-@pytest.mark.heavy
 def test_a_500_point_scan_survives_a_noisy_serial_line(tmp_path, monkeypatch):
     """The real-protocol drivers against fakes whose status reports are 2 % garbled and
     1 % lost: the scan completes in one run with every point, near the true stiffness."""
