@@ -113,9 +113,52 @@ def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def popen(*args, cwd=None):
-    return subprocess.Popen([sys.executable, "-m", "palpation", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd, preexec_fn=_default_sigint)
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def popen(*args, cwd=None, pause=None):
+    """``palpation ARGS`` in a process of its own (stdout, stderr: text pipes). ``pause``
+    ("rows=N[,M...]", "made=N", "h5=N"): the process stops itself (SIGSTOP) there, exactly
+    (tests/paused.py); ``stopped(p)`` waits for that, SIGCONT lets it go on."""
+    head = [sys.executable, "-m", "palpation"] if pause is None else [sys.executable, "-m", "tests.paused", pause]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH")))))
+    return subprocess.Popen([*head, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=cwd, env=env, preexec_fn=_default_sigint)
+
+
+def stopped_or_ended(p, timeout=120) -> bool:
+    """Wait until the process ``p`` (``popen(..., pause=...)``) has stopped itself at its
+    pause (True) or ended (False; reaped: ``p.returncode`` is set). ``timeout``: seconds
+    (SIGALRM) after which the test fails (a pause the command never reached)."""
+    def expire(signum, frame):
+        raise _Timeout
+
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        _, status = os.waitpid(p.pid, os.WUNTRACED)
+    except _Timeout:
+        raise AssertionError(f"the command neither reached its pause nor ended in {timeout} s") from None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    if os.WIFSTOPPED(status):
+        return True
+    p.returncode = os.waitstatus_to_exitcode(status)   # reaped here: Popen must not wait for it again
+    return False
+
+
+def stopped(p, timeout=120):
+    """Wait until the process ``p`` (``popen(..., pause=...)``) has stopped itself at its
+    pause; its end before that fails the test with its output."""
+    if not stopped_or_ended(p, timeout):
+        out, err = p.communicate()
+        raise AssertionError(f"the command ended (exit {p.returncode}) before its pause: {out}{err}")
+
+
+def go_on(p):
+    """Let a process stopped at its pause (``stopped``) go on."""
+    os.kill(p.pid, signal.SIGCONT)
 
 
 #: what a scan writes to stderr off a terminal besides errors: its plan line and progress lines
@@ -146,7 +189,37 @@ def assert_streamed_ramps(plan, stream):
         ln = plan.lines[row // per]
         a = (stream["position"][stream["ramp"] == row, plan.axis] - ln.start_mm) * ln.direction
         j = row % per
-        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len), row
+        # (1e-9: a reading exactly at the ramp's end, which the simulated clock can give, is
+        # on the ramp: (j + 1) * ramp_len rounds below it)
+        assert a.min() >= j * ramp_len - 0.05 and (j == per - 1 or a.max() < (j + 1) * ramp_len + 1e-9), row
     deep = stream["position"][:, 2] - stream["followed_z"]
     assert np.percentile(deep, 99) == pytest.approx(st.depth_mm, abs=0.05)
     assert np.percentile(deep, 1) == pytest.approx(st.depth_mm - st.modulation_mm, abs=0.1)
+
+
+#: the modules whose ``time`` an inline bench puts on its VirtualClock: the drivers and
+#: their serial lines, the readings' timing, the sliding engine's and the rows' clock
+_TIMED = ("stage.grbl", "stage.lc3", "stage._serial", "stage.base", "palpation.sliding", "palpation.jobs")
+
+
+def inline_bench(monkeypatch, clock, grbl, lc3):
+    """Join a FakeGrbl and a FakeLc3 made with ``clock`` (a stage.testing.VirtualClock) to
+    the real drivers in this thread (``serve_inline``: no pty, no thread): the ports
+    "inline://grbl" and "inline://lc3" of a config open them, and the drivers' time is
+    ``clock``'s. The drivers' every exchange, retry, timeout and fault then happens as on
+    the bench, but in simulated time: what they do does not depend on the machine's load,
+    and a scan takes the computer's time, not the bench's. The load cells' reads run the
+    stage up to their time first (a reading of the stage's position then). Returns the
+    two port URLs."""
+    import importlib
+
+    import serial
+
+    ports = {"inline://grbl": grbl.serve_inline(), "inline://lc3": lc3.serve_inline(devices=(grbl,))}
+    real = serial.serial_for_url
+    monkeypatch.setattr(serial, "serial_for_url",
+                        lambda url, *a, **kw: ports[url] if url in ports else real(url, *a, **kw))
+    fake_time = clock.module()
+    for name in _TIMED:
+        monkeypatch.setattr(importlib.import_module(name), "time", fake_time)
+    return "inline://grbl", "inline://lc3"

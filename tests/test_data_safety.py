@@ -1,7 +1,6 @@
 """Data safety: one writer per file (raced for real), nothing destroyed at the path, every
 failure a clean stop (SIGTERM in the map, a full disk), corruption detected, work bounded
 before anything is allocated, and the small things (BOM, quoting, -0, absurd values)."""
-import contextlib
 import os
 import resource
 import signal
@@ -16,7 +15,7 @@ import pytest
 
 import maps
 from maps import scanfile
-from tests.helpers import cli, one_line_error, popen, small_config
+from tests.helpers import cli, go_on, one_line_error, popen, small_config, stopped, stopped_or_ended
 
 N_SMALL = 17 * 11
 
@@ -29,15 +28,21 @@ def measured(path):
         return 0
 
 
-@contextlib.contextmanager
-def frozen(proc):
-    """The scan process stopped (SIGSTOP) for the block, then let go on: what is in its
-    file stays as it is while the block looks, however loaded the machine."""
-    os.kill(proc.pid, signal.SIGSTOP)
-    try:
-        yield
-    finally:
-        os.kill(proc.pid, signal.SIGCONT)
+def paused_at(cfg, out, rows):
+    """``palpation scan CFG -o OUT --no-plot`` in a process of its own, stopped (SIGSTOP)
+    with exactly ``rows`` rows written (one count or "N,M": stopped at each in turn, go_on
+    between): what is in its file stays as it is while the test looks, however loaded
+    the machine (tests/paused.py)."""
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause=f"rows={rows}")
+    stopped(p)
+    return p
+
+
+def stop_scan(p):
+    """Ctrl+C to a paused scan, and its end."""
+    p.send_signal(signal.SIGINT)
+    go_on(p)
+    p.communicate(timeout=60)
 
 
 def wait_for(cond, timeout=60):
@@ -48,9 +53,17 @@ def wait_for(cond, timeout=60):
 
 
 def test_two_scans_of_one_file_race_and_one_wins(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.01)
+    cfg = small_config(tmp_path)
     out = tmp_path / "same.h5"
-    procs = [popen("scan", cfg, "-o", out, "--no-plot") for _ in range(2)]
+    # both race for the file for real; whichever wins stops itself at its first row with the
+    # lock held, so the other meets it however the machine schedules the two: the loser
+    # ends at once, the winner only goes on once the loser has ended
+    procs = [popen("scan", cfg, "-o", out, "--no-plot", pause="rows=1") for _ in range(2)]
+    paused = [stopped_or_ended(p) for p in procs]
+    assert sorted(paused) == [False, True], "both scans took the file" if all(paused) else "neither took it"
+    for p, waiting in zip(procs, paused):
+        if waiting:
+            go_on(p)
     results = [p.communicate(timeout=300) + (p.returncode,) for p in procs]
     codes = sorted(r[2] for r in results)
     assert codes == [0, 2], results
@@ -65,38 +78,35 @@ def test_two_scans_of_one_file_race_and_one_wins(tmp_path):
 
 
 def test_force_map_and_a_second_resume_are_refused_while_a_scan_writes(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "busy.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
+    p = paused_at(cfg, out, "9,120")   # 9: detect's least number of samples; 120: seven rows and one point
     try:
-        wait_for(lambda: measured(out) >= 9)   # detect's least number of samples
-        with frozen(p):
-            assert measured(out) < 17 * 2   # under two rows: no field to detect in yet
-            for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out)):
-                line = one_line_error(cli(*args))
-                assert f"is being written by pid {p.pid}" in line, args
-            r = cli("detect", out)   # a reader: it says what it cannot tell, and stores nothing
-            assert r.returncode == 2 and "too small to tell" in r.stderr
-            assert "running (pid" in cli("info", out).stdout
-        wait_for(lambda: measured(out) >= 17 * 7 + 1)
-        with frozen(p):
-            r = cli("detect", out, "--store")   # printed; asked to store, it says why it could not
-            assert r.returncode == 1 and "not stored: a scan is writing it; store once it has finished" in r.stderr
+        assert measured(out) == 9   # under two rows: no field to detect in yet
+        for args in (("scan", cfg, "-o", out, "--force"), ("scan", cfg, "-o", out, "--resume"), ("map", out)):
+            line = one_line_error(cli(*args))
+            assert f"is being written by pid {p.pid}" in line, args
+        r = cli("detect", out)   # a reader: it says what it cannot tell, and stores nothing
+        assert r.returncode == 2 and "too small to tell" in r.stderr
+        assert "running (pid" in cli("info", out).stdout
+        go_on(p)
+        stopped(p)
+        assert measured(out) == 17 * 7 + 1
+        r = cli("detect", out, "--store")   # printed; asked to store, it says why it could not
+        assert r.returncode == 1 and "not stored: a scan is writing it; store once it has finished" in r.stderr
     finally:
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
+        stop_scan(p)
     # the scan that was refused nothing: it resumes to the end
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.all()
 
 
 def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "dead.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     p.kill()
-    p.wait()
+    p.communicate()
     # the pid the file records now belongs to a live process (ours): still not a writer
     with h5py.File(out, "r+") as f:
         f["entry"].attrs["pid"] = os.getpid()
@@ -107,11 +117,11 @@ def test_a_dead_writers_file_is_resumed_without_force(tmp_path):
 
 
 def test_a_file_renamed_under_a_scan_stops_it_and_keeps_every_point_there(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out, moved = tmp_path / "mv.h5", tmp_path / "moved.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     os.rename(out, moved)
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     line = err.strip().splitlines()[-1]
@@ -125,11 +135,11 @@ def test_a_file_renamed_under_a_scan_stops_it_and_keeps_every_point_there(tmp_pa
 
 
 def test_a_file_deleted_under_a_scan_is_restored_with_its_points(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out = tmp_path / "d.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) >= 5)
+    p = paused_at(cfg, out, 5)
     out.unlink()
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     line = err.strip().splitlines()[-1]
@@ -141,54 +151,87 @@ def test_a_file_deleted_under_a_scan_is_restored_with_its_points(tmp_path):
 
 
 def test_a_hard_link_to_a_file_being_scanned_is_refused(tmp_path):
-    cfg = small_config(tmp_path, time_scale=0.02)
+    cfg = small_config(tmp_path)
     out, link = tmp_path / "a.h5", tmp_path / "b.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
+    p = paused_at(cfg, out, 5)
     try:
-        wait_for(lambda: measured(out) >= 5)
         os.link(out, link)
-        with frozen(p):
-            for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
-                line = one_line_error(cli(*args))
-                assert "is being written by another process under another name" in line, args
-            assert "running (another process, under another name" in cli("info", link).stdout
+        for args in (("map", link), ("scan", cfg, "-o", link, "--resume")):
+            line = one_line_error(cli(*args))
+            assert "is being written by another process under another name" in line, args
+        assert "running (another process, under another name" in cli("info", link).stdout
         assert os.stat(link).st_ino == os.stat(out).st_ino
     finally:
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
+        stop_scan(p)
 
 
-def test_looking_at_a_file_never_takes_its_lock(tmp_path):
-    """`info` asks the kernel who holds the lock (F_GETLK), read-only: a writer
-    starting meanwhile is never refused, and a read-only view sees a live writer."""
-    cfg = small_config(tmp_path)
-    out = tmp_path / "a.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
-    # The looker looks until it has seen the writer there and not there 100 times each: the looks
-    # overlap the writer's taking and releasing of the lock by construction, not by timing.
-    # A look that took the lock, however briefly, would refuse one of the writer's takes.
-    poll = subprocess.Popen([sys.executable, "-c", f"""
+#: a looker in a process of its own: for each "look" line it reads, one ``scanfile.writer``
+#: look, stopped after every C call the look makes (sys.setprofile: every system call is
+#: one), saying "stop" and going on at "go"; then "result <repr>"
+LOOKER = r"""
+import sys
 from maps import scanfile
+path = sys.argv[1]
+
+def stop(frame, event, arg):
+    if event in ("c_return", "c_exception"):
+        sys.stdout.write("stop\n")
+        sys.stdout.flush()
+        assert sys.stdin.readline() == "go\n"
+
 print("ready", flush=True)
-seen = {{True: 0, False: 0}}
-for _ in range(2_000_000):
-    seen[scanfile.writer({str(out)!r}) is not None] += 1
-    if min(seen.values()) >= 100:
-        break
-print(seen[True], seen[False], flush=True)
-"""], stdout=subprocess.PIPE, text=True)
+for line in sys.stdin:
+    sys.setprofile(stop)
     try:
-        assert poll.stdout.readline() == "ready\n"
-        takes = 0
-        while poll.poll() is None:
-            with scanfile.WriterLock(out, "test"):   # FileBusy here is the failure
-                takes += 1
-                time.sleep(0.001)
-        seen_writer, seen_none = map(int, poll.stdout.readline().split())
+        got = scanfile.writer(path)
     finally:
-        poll.kill()
-        poll.wait(timeout=60)
-    assert poll.returncode == 0 and seen_writer >= 100 and seen_none >= 100 and takes >= 1
+        sys.setprofile(None)
+    print("result", repr(got), flush=True)
+"""
+
+
+def test_looking_at_a_file_never_takes_its_lock(tmp_path, small_scan):
+    """`info` asks the kernel who holds the lock (F_GETLK), read-only: a writer
+    starting meanwhile is never refused, and a read-only view sees a live writer.
+
+    By construction, not by timing: a look in another process is stopped after each C
+    call it makes (each system call: every moment at which it could hold a lock), and at
+    each stop this process takes the writer's lock and lets it go, as a scan starting
+    right then would. A look that held a lock at any of those moments refuses that take
+    (FileBusy: the failure)."""
+    out = tmp_path / "a.h5"
+    small_scan(out)
+    looker = subprocess.Popen([sys.executable, "-c", LOOKER, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+
+    def look(probe):
+        """One look; ``probe`` at each of its stops. (the look's result, the stops)"""
+        looker.stdin.write("look\n")
+        looker.stdin.flush()
+        stops = 0
+        while (line := looker.stdout.readline()) == "stop\n":
+            stops += 1
+            probe()
+            looker.stdin.write("go\n")
+            looker.stdin.flush()
+        assert line.startswith("result "), line
+        return line[len("result "):].strip(), stops
+
+    def take():
+        with scanfile.WriterLock(out, "test"):   # FileBusy here is the failure
+            pass
+    try:
+        assert looker.stdout.readline() == "ready\n"
+        for _ in range(2):
+            got, stops = look(take)              # nobody writes: every stop, a writer starts
+            assert got == "None" and stops >= 4, (got, stops)   # the lock file's and the file's own look
+        with scanfile.WriterLock(out, "test"):
+            got, _ = look(lambda: None)           # a writer holds it: the look sees it
+            assert f"pid {os.getpid()}" in got and "(test, since" in got, got
+        take()                                    # and it left nothing held behind
+    finally:
+        looker.kill()
+        looker.wait(timeout=60)
     with scanfile.WriterLock(out, "test"):
         code = ("import os; from maps import scanfile; "
                 f"fd = os.open({str(out)!r} + '.lock', os.O_RDONLY); print(scanfile.writer({str(out)!r}))")
@@ -197,13 +240,12 @@ print(seen[True], seen[False], flush=True)
 
 
 
-def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch):
+def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch, small_scan):
     """What `writer` does to the locks, call by call: it asks (F_GETLK, F_OFD_GETLK), on
     descriptors opened read-only, and takes nothing, whether a writer is there or not."""
     import fcntl
-    cfg = small_config(tmp_path)
     out = tmp_path / "a.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     asks = {fcntl.F_GETLK, getattr(fcntl, "F_OFD_GETLK", fcntl.F_GETLK)}
     calls = []
     real_fcntl, real_open = fcntl.fcntl, os.open
@@ -236,10 +278,9 @@ def test_a_look_only_asks_the_kernel(tmp_path, monkeypatch):
         assert all(c[1] in asks for c in calls if c[0] == "fcntl"), calls
         assert all(c[2] == 0 for c in calls if c[0] == "open"), calls   # read-only, never created
 
-def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path):
-    cfg = small_config(tmp_path)
+def test_files_beside_the_scan_file_that_are_not_ours_are_left_alone(tmp_path, small_scan):
     out = tmp_path / "scan.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     notes, backup = tmp_path / "scan.h5.notes.tmp", tmp_path / "scan.h5.backup.tmp"
     notes.write_text("notes")
     backup.write_bytes(out.read_bytes())
@@ -294,20 +335,25 @@ def test_a_symlink_keeps_pointing_at_the_replaced_file_and_modes_are_kept(tmp_pa
 
 def test_new_files_honour_the_umask(tmp_path):
     out = tmp_path / "u.h5"
-    r = subprocess.run([sys.executable, "-m", "palpation", "scan", small_config(tmp_path), "-o", str(out), "--no-plot"],
-                       capture_output=True, text=True, preexec_fn=lambda: os.umask(0o027), timeout=120)
+    old = os.umask(0o027)    # this process's: the command runs in it
+    try:
+        r = cli("scan", small_config(tmp_path), "-o", out, "--no-plot")
+    finally:
+        os.umask(old)
     assert r.returncode == 0, r.stderr
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o640
 
 
 def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path):
-    # a fine map (3201 x 2001) makes the map phase seconds long: 0.3 s into it is inside it
-    cfg = small_config(tmp_path, extra="[map]\nspacing_mm = 0.005\n")
+    # the scan stops itself as h5py opens its second temporary file (the first is the new
+    # file's own): the map phase's rewrite, every point recorded; the signal lands there
+    cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    wait_for(lambda: measured(out) == N_SMALL)
-    time.sleep(0.3)
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause="h5=2")
+    stopped(p)
+    assert measured(out) == N_SMALL and len(list(tmp_path.glob("t.h5.palpation-*.tmp"))) == 1
     p.send_signal(signal.SIGTERM)
+    go_on(p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 1, err
     assert "terminated (SIGTERM) while building the map" in err and f"build the map with: palpation map {out}" in err
@@ -320,6 +366,24 @@ def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path
     r = cli("scan", alarm, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
     assert f"Scan complete: {N_SMALL} points (0 this run)" in r.stdout and maps.read_meta(out)["status"] == "complete"
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a known gap, left to the product: maps.outputs.atomic_file makes its temporary file before "
+    "its try (a signal between mkstemp and the try leaves the file behind), and "
+    "outputs.signals_deferred's pthread_sigmask blocks the calling thread only: numpy's "
+    "BLAS threads take a SIGTERM sent to the process and Python runs the handler anyway"))
+def test_a_sigterm_as_the_maps_temporary_file_is_made_leaves_nothing(tmp_path):
+    cfg = small_config(tmp_path)
+    out = tmp_path / "t.h5"
+    p = popen("scan", cfg, "-o", out, "--no-plot", pause="made=2")   # the map phase's rewrite
+    stopped(p)
+    assert measured(out) == N_SMALL and len(list(tmp_path.glob("t.h5.palpation-*.tmp"))) == 1
+    p.send_signal(signal.SIGTERM)
+    go_on(p)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1 and "terminated (SIGTERM) while building the map" in err, err
+    assert not list(tmp_path.glob("t.h5.*"))
 
 
 def _limited(limit):
@@ -364,9 +428,9 @@ def test_a_disk_full_in_the_map_phase_is_one_line_and_every_point_is_kept(tmp_pa
     assert cli("map", out).returncode == 0
 
 
-def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_path):
+def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_path, small_scan):
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     before = out.read_bytes()
     r = subprocess.run([sys.executable, "-m", "palpation", "map", str(out), "--spacing-mm", "0.01"],
                        capture_output=True, text=True, preexec_fn=_limited(len(before) + 10_000), timeout=120)
@@ -375,9 +439,9 @@ def test_a_map_the_file_size_limit_cannot_hold_leaves_the_file_unchanged(tmp_pat
     assert out.read_bytes() == before and not list(tmp_path.glob("s.h5.*"))
 
 
-def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
+def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path, small_scan):
     out = tmp_path / "flip.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     good = maps.read_samples(out).stiffness[7]
     with h5py.File(out, "r+") as f:
         f["entry/samples/stiffness"][7] = 99.0
@@ -387,9 +451,9 @@ def test_a_flipped_value_is_replaced_by_its_checksummed_journal_row(tmp_path):
     assert r.returncode == 0 and r.stderr.startswith("palpation: warning: ") and "journal's values are used" in r.stderr
 
 
-def test_damaged_map_and_strings_fail_their_checksums(tmp_path):
+def test_damaged_map_and_strings_fail_their_checksums(tmp_path, small_scan):
     out = tmp_path / "crc.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     with h5py.File(out, "r+") as f:
         f["entry/map/x"][3] += 0.5                      # raw data: no HDF5 checksum, ours
     assert "/entry/map/x fails its checksum" in one_line_error(cli("show", out, "--kind", "heatmap"))
@@ -521,9 +585,9 @@ def test_a_csv_with_a_bom_is_read(tmp_path):
     assert fit["kappa"] == pytest.approx(1.169, rel=1e-6) and fit["theta_c_deg"] == pytest.approx(15.21, rel=1e-6)
 
 
-def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp_path):
+def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp_path, small_scan):
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     with h5py.File(out, "r") as f:
         assert "inclusions" in f["entry"] and "surface" in f["entry"]
     m = maps.load(out)
@@ -535,20 +599,20 @@ def test_a_new_map_drops_the_old_maps_detections_and_a_coarse_map_is_refused(tmp
     assert "--spacing-mm 30 is coarser than the scan's 1 mm step" in line
 
 
-def test_resuming_a_damaged_file_is_one_line(tmp_path):
+def test_resuming_a_damaged_file_is_one_line(tmp_path, small_scan):
     cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
-    assert cli("scan", cfg, "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     os.truncate(out, os.path.getsize(out) - 1)
     line = one_line_error(cli("scan", cfg, "-o", out, "--resume"))
     assert f"{out}: the HDF5 file is truncated or damaged" in line
 
 
-def test_a_huge_background_scale_is_the_fields_own(tmp_path):
+def test_a_huge_background_scale_is_the_fields_own(tmp_path, small_scan):
     """The drift smoothing wider than twice the field is a weighted mean: 1e9 mm gives
     what 1e5 mm gives, without a kernel of 4e9 mm."""
     out = tmp_path / "s.h5"
-    assert cli("scan", small_config(tmp_path), "-o", out, "--no-plot").returncode == 0
+    small_scan(out)
     s, m = maps.read_samples(out), maps.load(out)
     u = s.usable
     res = [maps.detect_inclusions(m, maps.DetectParams(background_mm=b), samples=(s.x[u], s.y[u], s.stiffness[u]))
@@ -556,10 +620,10 @@ def test_a_huge_background_scale_is_the_fields_own(tmp_path):
     assert [i.center_mm for i in res[0]] == [i.center_mm for i in res[1]] and len(res[0]) == 1
 
 
-def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path):
+def test_pictures_never_overwrite_what_is_not_a_picture(tmp_path, small_scan):
     cfg = small_config(tmp_path)
     base = tmp_path / "base.h5"
-    assert cli("scan", cfg, "-o", base, "--no-plot").returncode == 0
+    small_scan(base)
     victim = tmp_path / "victim.h5"
     victim.write_bytes(base.read_bytes())
     (tmp_path / "q.png").symlink_to(victim)

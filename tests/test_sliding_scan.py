@@ -11,8 +11,8 @@ import maps
 from maps import scanfile
 from palpation import config
 from palpation.slidejob import make_sliding_plan
-from tests.helpers import assert_streamed_ramps, cli, one_line_error, popen, small_config
-from tests.test_scan import _kill_when, _wait_rows, measured
+from tests.helpers import assert_streamed_ramps, cli, inline_bench, one_line_error, small_config
+from tests.test_scan import killed_at, measured, signalled_at
 
 SLIDING = "\n[scan]\nstrategy = \"sliding\"\n"
 
@@ -70,43 +70,48 @@ def test_the_dry_run_prices_the_lines_and_refuses_nothing_it_can_run(tmp_path):
     assert "line turns and accelerations included" in r.stdout
 
 
-def hardware_job(tmp_path, faults=None, speed_scale=1.0, extra=""):
+def hardware_job(tmp_path, monkeypatch, faults=None, speed_scale=1.0, extra=""):
     """The sliding job through the real GRBL and LC3 drivers, on a FakeGrbl and a FakeLc3
     whose readings are the simulated rig's physics at the fake stage's position and
     velocity (the tip's friction along the sample's motion included): the same rig the
-    job's own config simulates. Returns (config path, the simulated config, the fakes)."""
+    job's own config simulates. Returns (config path, the simulated config, the fakes).
+    The drivers and the fakes run in this thread on one simulated clock (inline_bench):
+    every exchange as on the bench, none of it paced by the wall clock or the machine's
+    load."""
     from palpation.factory import build_rig
-    from stage.testing import FakeGrbl, FakeLc3
+    from stage.testing import FakeGrbl, FakeLc3, VirtualClock
 
     sim_cfg = job(tmp_path, extra, name="sim.toml")
     rig = build_rig(config.load(sim_cfg))
-    grbl = FakeGrbl(speed_scale=speed_scale, faults=None if faults is None else faults(1))
+    clock = VirtualClock()
+    grbl = FakeGrbl(speed_scale=speed_scale, faults=None if faults is None else faults(1), clock=clock)
     count = [0]
 
     def reading():
         count[0] += 1
         return rig.stream_readings(grbl.pos[None], grbl.velocity_mm_s()[None], key=0, first=count[0])[0]
 
-    lc3 = FakeLc3(source=reading, faults=None if faults is None else faults(2))
+    lc3 = FakeLc3(source=reading, faults=None if faults is None else faults(2), clock=clock)
+    gport, lport = inline_bench(monkeypatch, clock, grbl, lc3)
     cfg = job(tmp_path, extra + f"""
 [stage]
 driver = "grbl"
-port = "{grbl.serve_pty()}"
+port = "{gport}"
 feed_mm_min = 1200.0
 poll_s = 0.005
 
 [loadcells]
 driver = "lc3"
-port = "{lc3.serve_pty()}"
+port = "{lport}"
 """, name="hw.toml")
     return cfg, sim_cfg, grbl, lc3
 
 
 @pytest.mark.parametrize("noisy", [False, True], ids=["clean line", "garbled, dropped and late lines"])
-def test_a_sliding_scan_through_the_real_drivers(tmp_path, noisy):
+def test_a_sliding_scan_through_the_real_drivers(tmp_path, monkeypatch, noisy):
     from stage.testing import LineFaults
     faults = (lambda k: LineFaults(garble=0.01, drop=0.005, late=0.003, late_s=0.1, seed=40 + k)) if noisy else None
-    cfg, sim_cfg, grbl, lc3 = hardware_job(tmp_path, faults)
+    cfg, sim_cfg, grbl, lc3 = hardware_job(tmp_path, monkeypatch, faults)
     out, ref = tmp_path / "hw.h5", tmp_path / "sim.h5"
     try:
         r = cli("scan", cfg, "-o", out, "--no-plot", timeout=600)
@@ -145,13 +150,12 @@ def test_a_stage_x_along_the_normal_is_refused(tmp_path):
 
 
 def test_kill_9_then_resume_equals_the_uninterrupted_sliding_scan(tmp_path):
-    cfg = job(tmp_path, time_scale=0.05)
+    cfg = job(tmp_path)
     plan = plan_of(cfg)
     out = tmp_path / "k.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _kill_when(p, out, plan.ramps_per_line() + 3)     # mid-way through the second line
+    killed_at(cfg, out, plan.ramps_per_line() + 3)     # mid-way through the second line
     first = measured(out)
-    assert first < len(plan)
+    assert first == plan.ramps_per_line() + 3 < len(plan)
     assert "interrupted (writer gone" in cli("info", out).stdout
     r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
@@ -172,17 +176,14 @@ def test_kill_9_then_resume_equals_the_uninterrupted_sliding_scan(tmp_path):
 
 
 def test_ctrl_c_lifts_the_probe_keeps_the_ramps_and_resumes(tmp_path):
-    cfg = job(tmp_path, time_scale=0.05)
+    cfg = job(tmp_path)
     plan = plan_of(cfg)
     out = tmp_path / "c.h5"
-    p = popen("scan", cfg, "-o", out, "--no-plot")
-    _wait_rows(p, out, 5)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 1
+    code, err = signalled_at(cfg, out, 5, signal.SIGINT)
+    assert code == 1
     assert "interrupted by Ctrl+C" in err and "--resume" in err
     assert maps.read_meta(out)["status"].startswith("interrupted: by Ctrl+C")
-    assert measured(out) >= 5
+    assert measured(out) == 5
     assert cli("scan", cfg, "-o", out, "--resume", "--no-plot").returncode == 0
     assert maps.read_samples(out).done.sum() == len(plan)
 
