@@ -64,20 +64,34 @@ def _descriptor(path) -> int | None:
 
 @contextlib.contextmanager
 def signals_deferred():
-    """SIGINT and SIGTERM held back (blocked) while the block runs, in the main thread:
-    a step that must happen whole (a lock taken and recorded, released and its file
-    removed) is never cut in two; a signal that came meanwhile is delivered at the end."""
+    """SIGINT and SIGTERM held back while the block runs, in the main thread: a step that
+    must happen whole (a lock taken and recorded, released and its file removed; a
+    temporary file made and known) is never cut in two; a signal that came meanwhile is
+    delivered at the end.
+
+    Blocking them in this thread is not enough: a signal sent to the process may land in
+    another thread (numpy's BLAS pool), whose C handler still has Python run the
+    handler in this one. So the Python handlers are swapped for one that only notes the
+    signal too, and each signal noted is raised again once the old handlers are back."""
     import signal
     import threading
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
+    held = (signal.SIGINT, signal.SIGTERM)
+    came = []
+    swapped = {s: h for s in held if (h := signal.getsignal(s)) is not None}   # None: not set from Python
     old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    for s in swapped:
+        signal.signal(s, lambda signum, frame: came.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, h in swapped.items():
+            signal.signal(s, h)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)   # one that waited on this thread: delivered here
+        for s in dict.fromkeys(came):
+            signal.raise_signal(s)
 
 
 def kind(path) -> str:
@@ -222,14 +236,16 @@ def atomic_file(target: Path, *, prefix: str, mode_of=None, keep_owner: bool = F
     ``target``; on any other exit (an error, Ctrl+C, SIGTERM) it is removed and
     ``target`` is as it was. Every writer of a figure, a CSV, a PDF and the scan file
     goes through here, so each has the same guarantees."""
-    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp)
+    tmp = None
     try:
+        with signals_deferred():   # made and named together: a signal never strands it
+            fd, name = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=target.parent)
+            os.close(fd)
+            tmp = Path(name)
         yield tmp
         install(tmp, target, mode_of=mode_of, keep_owner=keep_owner, before_rename=before_rename)
     finally:
-        if os.path.lexists(tmp):
+        if tmp is not None and os.path.lexists(tmp):
             os.unlink(tmp)
 
 

@@ -383,8 +383,15 @@ def new_temp(path) -> Path:
     never seen half-made under the name, and one left by a kill -9 is removed by the next
     writer of ``path`` (``WriterLock``)."""
     target = resolve(path)
-    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(target), suffix=".tmp", dir=target.parent)
-    os.close(fd)
+    tmp = None
+    try:
+        with outputs.signals_deferred():   # made and named together: a signal never strands it
+            fd, tmp = tempfile.mkstemp(prefix=temp_prefix(target), suffix=".tmp", dir=target.parent)
+            os.close(fd)
+    except BaseException:   # a signal that came while it was made, delivered as the block ended
+        if tmp is not None:
+            os.unlink(tmp)
+        raise
     return Path(tmp)
 
 

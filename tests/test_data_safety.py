@@ -368,12 +368,11 @@ def test_sigterm_while_building_the_map_leaves_no_temporary_and_says_so(tmp_path
     assert f"Scan complete: {N_SMALL} points (0 this run)" in r.stdout and maps.read_meta(out)["status"] == "complete"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a known gap, left to the product: maps.outputs.atomic_file makes its temporary file before "
-    "its try (a signal between mkstemp and the try leaves the file behind), and "
-    "outputs.signals_deferred's pthread_sigmask blocks the calling thread only: numpy's "
-    "BLAS threads take a SIGTERM sent to the process and Python runs the handler anyway"))
 def test_a_sigterm_as_the_maps_temporary_file_is_made_leaves_nothing(tmp_path):
+    """The temporary file of the map phase's rewrite is made and named with the signals
+    held (``outputs.signals_deferred``, whose handlers note a signal whichever thread it
+    lands in: numpy's BLAS threads take a process's SIGTERM too): a SIGTERM right as it
+    is made is delivered inside the block that removes it."""
     cfg = small_config(tmp_path)
     out = tmp_path / "t.h5"
     p = popen("scan", cfg, "-o", out, "--no-plot", pause="made=2")   # the map phase's rewrite
