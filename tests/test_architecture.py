@@ -106,3 +106,14 @@ def test_the_scan_files_interface_lists_every_public_name():
     public = {n for n in own if not n.startswith("_")}
     assert public <= set(sf.__all__), sorted(public - set(sf.__all__))
     assert all(hasattr(sf, n) for n in sf.__all__), [n for n in sf.__all__ if not hasattr(sf, n)]
+
+
+def test_every_package_is_installed():
+    """A wheel holds the packages pyproject lists, not what the tree holds (the tests run
+    from the tree, so a package left out passes them and fails on install): every folder
+    with an ``__init__.py`` in the four packages is listed."""
+    import tomllib
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(f.parent.relative_to(ROOT).parts) for pkg in PACKAGES if pkg != "benchmarks"
+             for f in (ROOT / pkg).rglob("__init__.py")}
+    assert found <= listed, sorted(found - listed)
