@@ -415,8 +415,17 @@ def detect_file(path, cfg, params=None, *, signal: str | None = None, m=None, sa
     u = s.usable
     if u.sum() < 9:
         raise BadInput(f"{path}: only {int(u.sum())} usable samples; detection needs at least 9")
+    kind = file_kind(path, meta)
     try:
-        return detect_samples(m, s, file_kind(path, meta), cfg, params, signal=signal)
+        if kind.scattered and m.metadata.get("map_source") == "samples":
+            # no stored map (a scan stopped before its map phase): maps.load's stand-in is a
+            # lattice spline, but scattered points are detected on their posterior, the map
+            # the engine would store
+            m = analyse(s, cfg, kind).stiffness_map
+            if m is None:
+                raise ValueError(f"{int(u.sum())} usable points give no map yet (a map needs 4 and the tissue's "
+                                 "level); finish the scan with --resume")
+        return detect_samples(m, s, kind, cfg, params, signal=signal)
     except ValueError as exc:   # a field too small, or too flat, to detect in
         raise BadInput(f"{path}: {exc}") from None
 

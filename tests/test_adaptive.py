@@ -166,6 +166,11 @@ def test_kill_9_then_resume_equals_the_uninterrupted_adaptive_scan(tmp_path):
     out = tmp_path / "k.h5"
     killed_at(cfg, out, coarse + 3)     # inside the first refinement batch
     assert measured(out) == coarse + 3 < n
+    # the points so far, before any map is stored: detected on their posterior, as the
+    # engine would (not on maps.load's lattice stand-in, which has no sample noise)
+    r = cli("detect", out, "--json")
+    assert r.returncode == 0 and "sample_noise" not in r.stderr, r.stderr
+    assert json.loads(r.stdout)["noise_n_per_mm"] > 0
     r = cli("scan", cfg, "-o", out, "--resume", "--no-plot")
     assert r.returncode == 0, r.stderr
     got = maps.read_samples(out)
