@@ -472,6 +472,7 @@ def test_one_row_and_one_column_grids_map_in_one_dimension(tmp_path):
     m = maps.load(tmp_path / "row.h5")
     assert m.stiffness.shape == (1, 161) and np.isfinite(m.stiffness).all()
     assert m.metadata["no_detection"].startswith("a one-row (or one-column) scan gives a profile")
+    assert "no detection: a one-row (or one-column) scan gives a profile" in cli("info", tmp_path / "row.h5").stdout
     # a file written before the reason had its own attribute: "detection" = "none: <reason>"
     with h5py.File(tmp_path / "row.h5", "r+") as f:
         f["entry/map"].attrs["detection"] = "none: " + f["entry/map"].attrs.pop("no_detection")

@@ -480,6 +480,8 @@ def _info_one(args):
             print(f"  {'map fallbacks:' if i == 0 else '':14} {line}")
         print(f"  inclusions: {len(m.inclusions or [])}" + (" (found on the modulus map)"
                                                           if m.metadata.get("detection_signal") == "modulus" else ""))
+        if not m.inclusions and m.metadata.get("no_detection"):   # why the detector could not run
+            print(f"              no detection: {m.metadata['no_detection']}")
         try:
             runs = scanfile.detection_runs(args.scan)
         except scanfile.ScanFileError as exc:   # an earlier run damaged: the rest of the file still reads
