@@ -10,7 +10,12 @@ import numpy as np
 
 from ..errors import BadInput, RunFailed
 from ..figures import fmt_number
-from .common import checked_picture, drawing, fmt_matrix
+from .common import checked_picture, drawing
+
+
+def fmt_matrix(m, fmt="{:9.4f}"):
+    """A matrix as the console shows it: one bracketed row a line."""
+    return "\n".join("    [" + " ".join(fmt_number(v, fmt) for v in row) + " ]" for row in np.atleast_2d(m))
 
 
 def cmd_analyze(args):

@@ -1,20 +1,13 @@
 """What the command handlers share: scan-file errors as bad input, pictures checked
-before any work and written with one-line errors, outputs that are not inputs, the
-detections table (with the score of a simulated scan), and words for the console."""
+before any work and written with one-line errors, the detections table (with the score
+of a simulated scan), and words for the console."""
 from __future__ import annotations
 
 import math
 import sys
 
-import numpy as np
-
 from ..errors import BadInput, RunFailed
-from ..figures import fmt_number
 from ..stored import scanned_region
-
-
-def fmt_matrix(m, fmt="{:9.4f}"):
-    return "\n".join("    [" + " ".join(fmt_number(v, fmt) for v in row) + " ]" for row in np.atleast_2d(m))
 
 
 def scan_errors(fn):
@@ -39,16 +32,6 @@ def checked_picture(path, default_format=".png"):
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     return path
-
-
-def not_an_input(out, inputs: dict):
-    """BadInput when the output ``out`` is one of the command's ``inputs`` (a descriptor
-    or standard output opened on it too: ``maps.outputs.refuse_inputs``)."""
-    from maps import outputs
-    try:
-        outputs.refuse_inputs(out, inputs)
-    except outputs.OutputError as exc:
-        raise BadInput(str(exc)) from None
 
 
 def drawing(path):

@@ -11,7 +11,17 @@ import numpy as np
 from ..batch import STDOUT_NAMES, each_file as _each_file, summary_row as _summary_row
 from ..errors import BadInput
 from ..stored import file_config, plan_boxes, relaxation_summary
-from .common import checked_picture, drawing, not_an_input, said, scan_errors, stem
+from .common import checked_picture, drawing, said, scan_errors, stem
+
+
+def not_an_input(out, inputs: dict):
+    """BadInput when the output ``out`` is one of the command's ``inputs`` (a descriptor
+    or standard output opened on it too: ``maps.outputs.refuse_inputs``)."""
+    from maps import outputs
+    try:
+        outputs.refuse_inputs(out, inputs)
+    except outputs.OutputError as exc:
+        raise BadInput(str(exc)) from None
 
 
 #: the narrowest photo an overlay draws, mm (a narrower span is a typing error, and
